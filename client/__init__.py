@@ -1,0 +1,1 @@
+"""Python client library of the collision server (and the `clearance` command)."""

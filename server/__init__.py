@@ -1,0 +1,1 @@
+"""The collision server: distance engine, scene state, store and daemon."""

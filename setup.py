@@ -1,0 +1,16 @@
+"""Build hook for the one compiled module: the dual-tree distance kernel.
+
+Everything else about the package lives in pyproject.toml; setuptools reads the
+C extension from here because pyproject ext-modules are still experimental.
+"""
+from setuptools import Extension, setup
+
+setup(
+    ext_modules=[
+        Extension(
+            "clearance.server._native",
+            sources=["server/_native.c"],
+            extra_compile_args=["-O3", "-std=c99"],
+        )
+    ]
+)
