@@ -11,11 +11,12 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from clearance.proto.checks import check_distance, check_name, check_points, check_pose
+from clearance.proto.checks import ORTHONORMAL_TOL, check_distance, check_name, check_points, check_pose
 from clearance.proto.errors import InvalidInput, UnknownObject
 
 from . import methods
@@ -74,12 +75,22 @@ class PairDistance:
 
 @dataclass(frozen=True)
 class QueryResult:
-    """All pair distances of one query, with the scene version they came from."""
+    """All pair distances of one query, with the scene version they came from.
 
-    pairs: tuple[PairDistance, ...]
+    table : (m, 11) float64 rows [distance_m, lower_bound_m, point_a_world (3),
+        point_b_world (3), direction_world (3)], one per pair of ``specs`` (the
+        compact form the server encodes; ``pairs`` gives the same as objects).
+    """
+
+    specs: tuple[PairSpec, ...]
+    table: np.ndarray
     scene_version: int
     compute_s: float
     method: str
+
+    @cached_property
+    def pairs(self) -> tuple[PairDistance, ...]:
+        return tuple(_pair_result(p, row) for p, row in zip(self.specs, self.table))
 
     def pair(self, a: str, b: str) -> PairDistance:
         for p in self.pairs:
@@ -89,7 +100,25 @@ class QueryResult:
 
     @property
     def min_distance_m(self) -> float:
-        return min((p.distance_m for p in self.pairs), default=math.inf)
+        return float(self.table[:, 0].min()) if len(self.table) else math.inf
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """What a query over a fixed pair selection needs, computed once per scene version.
+
+    posed : names of the posed clouds the pairs use, in pose-stack order; the
+        stack has one more slot at the end, the identity, for world-frame clouds.
+    idx_a, idx_b : (m,) int64 pose-stack slots of each pair's clouds.
+    """
+
+    specs: tuple[PairSpec, ...]
+    clouds_a: tuple[Cloud, ...]
+    clouds_b: tuple[Cloud, ...]
+    posed: tuple[str, ...]
+    idx_a: np.ndarray
+    idx_b: np.ndarray
+    margins: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -99,6 +128,28 @@ class SceneState:
     clouds: Mapping[str, Cloud] = field(default_factory=dict)
     pairs: tuple[PairSpec, ...] = ()
     version: int = 0
+    _plans: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def plan(self, specs: tuple[PairSpec, ...]) -> _Plan:
+        """The (cached) query plan for a pair selection of this version."""
+        got = self._plans.get(specs)
+        if got is None:
+            posed = tuple(dict.fromkeys(n for p in specs for n in (p.a, p.b) if not self.clouds[n].is_static))
+            slot = {n: i for i, n in enumerate(posed)}
+            world = len(posed)
+            got = _Plan(
+                specs,
+                tuple(self.clouds[p.a] for p in specs),
+                tuple(self.clouds[p.b] for p in specs),
+                posed,
+                np.array([slot.get(p.a, world) for p in specs], dtype=np.int64),
+                np.array([slot.get(p.b, world) for p in specs], dtype=np.int64),
+                np.array([p.margin_m for p in specs], dtype=np.float64),
+            )
+            if len(self._plans) > 256:
+                self._plans.clear()
+            self._plans[specs] = got
+        return got
 
 
 class DistanceEngine:
@@ -112,8 +163,9 @@ class DistanceEngine:
         self.range_m = check_distance(range_m, "range_m", allow_zero=False)
         self._state = SceneState()
         self._write_lock = threading.Lock()
-        # Warm starts of the fast method: last closest point indices per pair key.
-        self._hints: dict[tuple[str, str, int, int], np.ndarray] = {}
+        # Warm starts of the fast method: (a, b, version_a, version_b) -> the
+        # last closest point indices (i, j); small, cleared when it grows.
+        self._hint_memo: dict[tuple[str, str, int, int], tuple[int, int]] = {}
 
     # ---------------------------------------------------------------- state
     @property
@@ -208,34 +260,31 @@ class DistanceEngine:
         exact : report the true distance however far apart (no range cutoff).
         """
         t0 = time.perf_counter()
-        st = self._state
+        st = self._state  # one snapshot for the whole query: no torn reads
         if method not in METHODS:
             raise InvalidInput(f"method: expected one of {METHODS}, got {method!r}")
         if not isinstance(exact, bool):
             raise InvalidInput(f"exact: expected a bool, got {type(exact).__name__}")
+        if method == "paper" and exact:
+            raise InvalidInput("exact=True is not available with method 'paper' (its boxes are bounded by the range)")
         specs = self._select_pairs(st, pairs)
         if margin_m is not None:
             m = check_distance(margin_m, "margin_m")
             if m > self.range_m and not exact:
                 raise InvalidInput(f"margin_m: expected <= the engine range {self.range_m} m (or exact=True), got {m}")
             specs = tuple(PairSpec(p.a, p.b, m) for p in specs)
-        T_world = self._check_poses(st, poses)
-        if method == "paper" and exact:
-            raise InvalidInput("exact=True is not available with method 'paper' (its boxes are bounded by the range)")
-
-        ca = [st.clouds[p.a] for p in specs]
-        cb = [st.clouds[p.b] for p in specs]
-        Ta = np.stack([T_world[p.a] for p in specs]) if specs else np.zeros((0, 4, 4))
-        Tb = np.stack([T_world[p.b] for p in specs]) if specs else np.zeros((0, 4, 4))
+        plan = st.plan(specs)
+        stack = _pose_stack(st, plan.posed, poses)
+        Ta = stack[plan.idx_a]
+        Tb = stack[plan.idx_b]
         cutoff = np.full(len(specs), math.inf if exact else self.range_m)
         if method == "fast":
-            hints = self._hint_array(specs, ca, cb)
-            out = methods.fast.distances(ca, cb, Ta, Tb, cutoff, hints)
-            self._store_hints(specs, ca, cb, hints)
+            hints = self._hints_for(plan)
+            table = methods.fast.distances(plan.clouds_a, plan.clouds_b, Ta, Tb, cutoff, hints)
+            self._keep_hints(plan, hints)
         else:
-            out = methods.BY_NAME[method].distances(ca, cb, Ta, Tb, cutoff, self.range_m)
-        results = tuple(_pair_result(p, row) for p, row in zip(specs, out))
-        return QueryResult(results, st.version, time.perf_counter() - t0, method)
+            table = methods.BY_NAME[method].distances(plan.clouds_a, plan.clouds_b, Ta, Tb, cutoff, self.range_m)
+        return QueryResult(specs, table, st.version, time.perf_counter() - t0, method)
 
     def _select_pairs(self, st: SceneState, pairs: Sequence[tuple[str, str]] | None) -> tuple[PairSpec, ...]:
         if pairs is None:
@@ -251,47 +300,73 @@ class DistanceEngine:
             out.append(spec)
         return tuple(out)
 
-    @staticmethod
-    def _check_poses(st: SceneState, poses: Mapping[str, Any]) -> dict[str, np.ndarray]:
-        if not isinstance(poses, Mapping):
-            raise InvalidInput(f"poses: expected a mapping of name -> (4, 4) pose, got {type(poses).__name__}")
-        T: dict[str, np.ndarray] = {}
-        for name, pose in poses.items():
-            if name not in st.clouds:
-                raise UnknownObject(f"poses: no cloud named {name!r}; known: {sorted(st.clouds)}")
-            T[name] = check_pose(pose, f"pose of {name!r}")
-        for name, cloud in st.clouds.items():
-            if name not in T:
-                if not cloud.is_static:
-                    # Only checked lazily per pair below would give a worse message.
-                    T[name] = _MISSING
-                else:
-                    T[name] = _IDENTITY
-        missing = [n for n, v in T.items() if v is _MISSING and any(True for p in st.pairs if n in (p.a, p.b))]
-        if missing:
-            raise InvalidInput(f"poses: expected a pose for every posed cloud in the pairs, missing {sorted(missing)}")
-        return T
+    def _hints_for(self, plan: _Plan) -> np.ndarray:
+        """Warm starts for the fast method: the last closest point indices per pair.
 
-    def _hint_array(self, specs, ca, cb) -> np.ndarray:
-        hints = np.full((len(specs), 2), -1, dtype=np.int64)
-        for i, (p, a, b) in enumerate(zip(specs, ca, cb)):
-            h = self._hints.get((p.a, p.b, a.version, b.version))
+        Kept per pair and cloud versions, so a replaced cloud starts cold.
+        """
+        hints = np.full((len(plan.specs), 2), -1, dtype=np.int64)
+        memo = self._hint_memo
+        for i, (p, a, b) in enumerate(zip(plan.specs, plan.clouds_a, plan.clouds_b)):
+            h = memo.get((p.a, p.b, a.version, b.version))
             if h is not None:
                 hints[i] = h
         return hints
 
-    def _store_hints(self, specs, ca, cb, hints: np.ndarray) -> None:
-        for i, (p, a, b) in enumerate(zip(specs, ca, cb)):
-            if hints[i, 0] >= 0:
-                self._hints[(p.a, p.b, a.version, b.version)] = hints[i].copy()
-        if len(self._hints) > 4 * max(1, len(self._state.pairs)) + 64:
-            self._hints.clear()  # stale versions; cheap to rebuild
+    def _keep_hints(self, plan: _Plan, hints: np.ndarray) -> None:
+        memo = self._hint_memo
+        if len(memo) > 1024:
+            memo.clear()
+        for (p, a, b), (i, j) in zip(zip(plan.specs, plan.clouds_a, plan.clouds_b), hints.tolist()):
+            if i >= 0:
+                memo[(p.a, p.b, a.version, b.version)] = (i, j)
+
+
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_EYE3 = np.eye(3)
+
+
+def _pose_stack(st: SceneState, posed: tuple[str, ...], poses: Mapping[str, Any]) -> np.ndarray:
+    """Validate the query's poses in one batched pass; (k + 1, 4, 4) with identity last.
+
+    Slot i holds T_world_<posed[i]>; the last slot is the identity for the
+    clouds fixed in the world frame. On any failure the offending pose is
+    re-checked alone for a message naming it.
+    """
+    if not isinstance(poses, Mapping):
+        raise InvalidInput(f"poses: expected a mapping of name -> (4, 4) pose, got {type(poses).__name__}")
+    unknown = poses.keys() - st.clouds.keys()
+    if unknown:
+        raise UnknownObject(f"poses: no cloud named {sorted(map(str, unknown))[0]!r}; known: {sorted(st.clouds)}")
+    missing = [n for n in posed if n not in poses]
+    if missing:
+        raise InvalidInput(f"poses: expected a pose for every posed cloud of the pairs, missing {missing}")
+    stack = np.empty((len(posed) + 1, 4, 4))
+    try:
+        for i, n in enumerate(posed):
+            stack[i] = poses[n]
+    except (ValueError, TypeError):
+        check_pose(poses[posed[i]], f"pose of {posed[i]!r}")  # raises with the details
+        raise
+    stack[-1] = _IDENTITY
+    k = len(posed)
+    if k:
+        R = stack[:k, :3, :3]
+        ortho = np.abs(R.transpose(0, 2, 1) @ R - _EYE3).max(axis=(1, 2))
+        bad = ~(ortho <= ORTHONORMAL_TOL)  # also catches NaN
+        bad |= ~(np.abs(stack[:k, 3] - _LAST_ROW).max(axis=1) <= 1e-12)
+        bad |= ~np.isfinite(stack[:k, :3, 3]).all(axis=1)
+        if not bad.any():
+            bad |= np.linalg.det(R) <= 0.0  # orthonormal: det is +1 or -1 (a reflection)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            check_pose(poses[posed[i]], f"pose of {posed[i]!r}")
+            raise InvalidInput(f"pose of {posed[i]!r}: expected a proper rigid transform")  # not reached
+    return stack
 
 
 _IDENTITY = np.eye(4)
 _IDENTITY.flags.writeable = False
-_MISSING = np.full((4, 4), np.nan)
-_ZERO3 = np.zeros(3)
 
 
 def _pair_result(spec: PairSpec, row: np.ndarray) -> PairDistance:
@@ -301,9 +376,9 @@ def _pair_result(spec: PairSpec, row: np.ndarray) -> PairDistance:
         b=spec.b,
         distance_m=d,
         lower_bound_m=float(row[1]),
-        point_a_world=row[2:5].copy(),
-        point_b_world=row[5:8].copy(),
-        direction_world=row[8:11].copy(),
+        point_a_world=row[2:5],
+        point_b_world=row[5:8],
+        direction_world=row[8:11],
         margin_m=spec.margin_m,
         within_margin=d <= spec.margin_m,
     )

@@ -1,6 +1,65 @@
-"""(placeholder: being written)"""
+"""The compiled dual-tree method (``clearance.server._native``): exact, warm-started.
+
+Each cloud gets a bounding-volume tree (box + sphere per node) built once and
+cached on the Cloud (``Cloud.index("native", ...)``). A query runs every pair in
+one call into C, with the GIL released: branch and bound over node pairs of the
+two trees, seeded with the previous closest pair (``hints``) evaluated at the
+new poses. Distances are exact (they equal brute force to rounding) up to the
+cutoff; beyond it a pair is "clear" with a proven lower bound > cutoff.
+
+``hints`` : (m, 2) int64, read and written in place: original point indices
+(i in a, j in b) of each pair's last closest pair, -1 = none. Indices that are
+out of range for the cloud are ignored (treated as no hint).
+"""
 from __future__ import annotations
 
+import numpy as np
 
-def distances(clouds_a, clouds_b, T_world_a, T_world_b, cutoff, *rest):
-    raise NotImplementedError("fast")
+from .. import _native
+from .common import N_COLS
+
+#: The Cloud.index kind under which the tree is cached.
+INDEX_KIND = "native"
+
+_Tree = _native.Tree
+_query_pairs = _native.query_pairs
+_empty = np.empty
+_full = np.full
+_int64 = np.int64
+_f64 = np.float64
+
+
+def build_tree(points: np.ndarray, leaf_size: int = 8) -> _native.Tree:
+    """The tree of one (n, 3) float64 C-contiguous point set (local frame)."""
+    return _Tree(points, leaf_size)
+
+
+def tree_of(cloud) -> _native.Tree:
+    """The cached tree of ``cloud`` (built on first use, thread-safe)."""
+    return cloud.index(INDEX_KIND, _Tree)
+
+
+def _c64(x) -> np.ndarray:
+    # Fast path: the engine already passes C-contiguous float64 arrays.
+    if type(x) is np.ndarray and x.dtype == _f64 and x.flags.c_contiguous:
+        return x
+    return np.ascontiguousarray(x, dtype=_f64)
+
+
+def distances(clouds_a, clouds_b, T_world_a, T_world_b, cutoff, hints=None, *rest) -> np.ndarray:
+    """(m, 11) result rows (see ``methods/__init__``); updates ``hints`` in place.
+
+    hints : (m, 2) int64 C-contiguous warm starts, or None (no warm start); a
+        non-array here (the range_m the other methods take) also means none.
+    """
+    m = len(clouds_a)
+    kind = INDEX_KIND
+    build = _Tree
+    trees_a = [c.index(kind, build) for c in clouds_a]
+    trees_b = [c.index(kind, build) for c in clouds_b]
+    if type(hints) is not np.ndarray:
+        # None, or the range_m float the other methods take in this position
+        hints = _full((m, 2), -1, dtype=_int64)
+    out = _empty((m, N_COLS))
+    _query_pairs(trees_a, trees_b, _c64(T_world_a), _c64(T_world_b), _c64(cutoff), hints, out)
+    return out

@@ -1,0 +1,367 @@
+"""Scene files: robots, clouds and collision pairs read from TOML, and the engine they build.
+
+A scene file (see scenes/paper.toml, the shipped default) has ``name``,
+``range_m``, ``[robots.<name>]`` (CraneModel.from_dict), ``[clouds.<name>]``
+(generated or read from a file, attached to a robot link or the world) and
+``[[pairs]]`` (a, b, margin_m). Relative file paths resolve against the scene
+file's folder. Errors name the file and the field.
+"""
+from __future__ import annotations
+
+import importlib.resources
+import math
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+try:
+    import tomllib
+except ImportError:  # Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
+from clearance.controller.kinematics import CraneModel, link_poses
+from clearance.proto.checks import check_name, check_points
+from clearance.proto.errors import InvalidInput, UnknownObject
+
+from .cloud import WORLD_FRAME
+from .engine import DEFAULT_RANGE_M, DistanceEngine, PairSpec
+from .meshes import MESH_SUFFIXES, load_mesh_cloud
+from .scenario import (
+    DEFAULT_SCANNER_XYZ_M,
+    GRID_SPACING_M,
+    BoxObstacle,
+    WorkingArea,
+    environment_grid_cloud,
+    grabber_cloud,
+    link_cloud,
+)
+
+#: The generators a cloud's ``generate`` field may name ("link:<name>" for any link).
+GENERATORS = ("grabber", "link:<name>", "environment_grid")
+#: The shipped default scene (package clearance.server, folder scenes/).
+DEFAULT_SCENE = "paper.toml"
+_SCENE_NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+class SceneError(InvalidInput):
+    """A scene file is missing, unreadable, or has a bad field (the message names both)."""
+
+
+@dataclass(frozen=True, eq=False)
+class SceneCloud:
+    """One cloud of a scene.
+
+    points_local : (n, 3) float64, metres, in ``frame`` (read-only).
+    frame : the engine frame, "world" (static) or "<robot>.<link>".
+    robot, link : the robot link it is attached to (None for world clouds).
+    source : "generate:<generator>" or the resolved file path.
+    """
+
+    name: str
+    points_local: np.ndarray
+    frame: str
+    robot: str | None
+    link: str | None
+    source: str
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """A loaded scene: the engine's range, robot models, generated/loaded clouds and pairs.
+
+    generation_s : wall time spent generating and loading the clouds.
+    """
+
+    name: str
+    range_m: float
+    robots: Mapping[str, CraneModel]
+    clouds: Mapping[str, SceneCloud]
+    pairs: tuple[PairSpec, ...]
+    path: str | None = None
+    generation_s: float = 0.0
+    _by_robot: Mapping[str, tuple[tuple[str, str], ...]] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        by_robot: dict[str, list[tuple[str, str]]] = {r: [] for r in self.robots}
+        for c in self.clouds.values():
+            if c.robot is not None:
+                by_robot[c.robot].append((c.name, c.link))
+        object.__setattr__(self, "_by_robot", {r: tuple(v) for r, v in by_robot.items()})
+
+    def build_engine(self) -> DistanceEngine:
+        """A new DistanceEngine with every cloud of the scene and its pairs."""
+        engine = DistanceEngine(range_m=self.range_m)
+        for c in self.clouds.values():
+            engine.put_cloud(c.name, c.points_local, frame=c.frame)
+        engine.set_pairs(self.pairs)
+        return engine
+
+    def poses_from_joints(self, robot: str, q: Any) -> dict[str, np.ndarray]:
+        """cloud name -> T_world_<link> (4, 4) for every cloud attached to ``robot``'s links.
+
+        q : (dof,) joint values, rad / m. The result is what DistanceEngine.query
+        takes as ``poses`` (world clouds need none).
+        """
+        model = self.robots.get(robot)
+        if model is None:
+            raise UnknownObject(f"no robot named {robot!r} in scene {self.name!r}; known: {sorted(self.robots)}")
+        T = link_poses(model, q)
+        return {cloud: T[link] for cloud, link in self._by_robot[robot]}
+
+
+# ------------------------------------------------------------------ loading
+def load_scene(path: str | os.PathLike | None = None) -> Scene:
+    """Read and build a scene file; None loads the shipped scenes/paper.toml.
+
+    Raises SceneError (an InvalidInput) naming the file and the field.
+    """
+    if path is None:
+        ref = importlib.resources.files("clearance.server").joinpath("scenes", DEFAULT_SCENE)
+        with importlib.resources.as_file(ref) as p:
+            return _load(os.fspath(p))
+    return _load(os.fspath(path))
+
+
+def _load(path: str) -> Scene:
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except FileNotFoundError:
+        raise SceneError(f"{path}: no such scene file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SceneError(f"{path}: cannot read the scene file ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(f"{path}: not valid TOML ({exc})") from None
+    try:
+        return parse_scene(data, base_dir=os.path.dirname(os.path.abspath(path)), path=path)
+    except SceneError:
+        raise
+    except (InvalidInput, UnknownObject) as exc:
+        raise SceneError(f"{path}: {exc}") from None
+
+
+def parse_scene(data: Mapping[str, Any], *, base_dir: str = ".", path: str | None = None) -> Scene:
+    """Build a Scene from an already parsed TOML mapping (errors name the field)."""
+    _keys(data, {"name", "range_m", "robots", "clouds", "pairs"}, "the scene")
+    name = _req(data, "name", "name")
+    if not isinstance(name, str) or not _SCENE_NAME_RE.match(name):
+        raise InvalidInput(f"name: expected 1-64 characters of [A-Za-z0-9_-] (it becomes part of Zenoh keys), got {name!r}")
+    range_m = _num(data, "range_m", "range_m", DEFAULT_RANGE_M, positive=True)
+
+    robots: dict[str, CraneModel] = {}
+    raw_robots = data.get("robots", {})
+    if not isinstance(raw_robots, Mapping):
+        raise InvalidInput(f"robots: expected a table of robot tables, got {raw_robots!r}")
+    for rname, table in raw_robots.items():
+        check_name(rname, f"robots.{rname}: robot name")
+        robots[rname] = CraneModel.from_dict(table, name=rname, where=f"robots.{rname}")
+
+    t0 = time.perf_counter()
+    raw_clouds = _req(data, "clouds", "clouds")
+    if not isinstance(raw_clouds, Mapping) or not raw_clouds:
+        raise InvalidInput("clouds: expected at least one [clouds.<name>] table")
+    clouds = {cname: _cloud(cname, table, robots, base_dir) for cname, table in raw_clouds.items()}
+    generation_s = time.perf_counter() - t0
+
+    raw_pairs = data.get("pairs", [])
+    if not isinstance(raw_pairs, list):
+        raise InvalidInput(f"pairs: expected a list of [[pairs]] tables, got {raw_pairs!r}")
+    pairs = []
+    seen: set[frozenset[str]] = set()
+    for i, p in enumerate(raw_pairs):
+        w = f"pairs[{i}]"
+        if not isinstance(p, Mapping):
+            raise InvalidInput(f"{w}: expected a table with a, b, margin_m, got {p!r}")
+        _keys(p, {"a", "b", "margin_m"}, w)
+        a, b = _req(p, "a", w + ".a"), _req(p, "b", w + ".b")
+        for key, v in (("a", a), ("b", b)):
+            if v not in clouds:
+                raise InvalidInput(f"{w}.{key}: no cloud named {v!r}; known: {sorted(clouds)}")
+        if a == b:
+            raise InvalidInput(f"{w}: a cloud cannot be paired with itself ({a!r})")
+        if frozenset((a, b)) in seen:
+            raise InvalidInput(f"{w}: pair ({a!r}, {b!r}) is listed twice")
+        seen.add(frozenset((a, b)))
+        margin = _num(p, "margin_m", w + ".margin_m", None, positive=False)
+        if margin > range_m:
+            raise InvalidInput(f"{w}.margin_m: expected <= range_m = {range_m} m, got {margin}")
+        pairs.append(PairSpec(a, b, margin))
+    return Scene(name, range_m, robots, clouds, tuple(pairs), path, generation_s)
+
+
+def _cloud(cname: str, t: Any, robots: Mapping[str, CraneModel], base_dir: str) -> SceneCloud:
+    w = f"clouds.{cname}"
+    check_name(cname, f"{w}: cloud name")
+    if not isinstance(t, Mapping):
+        raise InvalidInput(f"{w}: expected a table, got {t!r}")
+    gen, fname = t.get("generate"), t.get("file")
+    if (gen is None) == (fname is None):
+        raise InvalidInput(f"{w}: expected exactly one of generate = {GENERATORS} or file = '<path>'")
+
+    # Attachment: a robot link, or the world.
+    robot, link = t.get("robot"), t.get("link")
+    frame = t.get("frame", WORLD_FRAME if robot is None else None)
+    model: CraneModel | None = None
+    if robot is not None:
+        if robot not in robots:
+            raise InvalidInput(f"{w}.robot: no robot named {robot!r}; known: {sorted(robots)}")
+        if "frame" in t:
+            raise InvalidInput(f"{w}.frame: give either frame = 'world' or robot + link, not both")
+        model = robots[robot]
+        if gen is not None and isinstance(gen, str) and gen.startswith("link:") and link is None:
+            link = gen[len("link:"):]
+        if gen == "grabber" and link is None and model.grabber is not None:
+            link = model.grabber.name
+        if link is None:
+            raise InvalidInput(f"{w}.link: missing (expected one of robot {robot!r}'s links {list(model.link_names)})")
+        if link not in model.link_names:
+            key = "link" if "link" in t else "generate"
+            raise InvalidInput(f"{w}.{key}: robot {robot!r} has no link {link!r}; known: {list(model.link_names)}")
+        frame = f"{robot}.{link}"
+        check_name(frame, f"{w}: frame name {frame!r}")
+    elif link is not None:
+        raise InvalidInput(f"{w}.link: needs robot = '<name>' as well")
+    elif frame != WORLD_FRAME:
+        raise InvalidInput(f"{w}.frame: expected 'world' (or robot + link), got {frame!r}")
+
+    if fname is not None:
+        _keys(t, {"file", "points", "seed", "robot", "link", "frame"}, w)
+        pts, source = _file_cloud(t, w, base_dir)
+    else:
+        pts, source = _generated_cloud(t, w, gen, model, link), f"generate:{gen}"
+    pts = check_points(pts, f"{w}: points")
+    pts.flags.writeable = False
+    return SceneCloud(cname, pts, frame, robot, link if robot is not None else None, source)
+
+
+def _generated_cloud(t: Mapping[str, Any], w: str, gen: Any, model: CraneModel | None, link: str | None) -> np.ndarray:
+    if not isinstance(gen, str):
+        raise InvalidInput(f"{w}.generate: expected one of {GENERATORS}, got {gen!r}")
+    common = {"generate", "robot", "link", "frame"}
+    if gen == "grabber":
+        _keys(t, common | {"points", "seed"}, w)
+        if model is not None and (model.grabber is None or link != model.grabber.name):
+            raise InvalidInput(f"{w}.link: the grabber cloud belongs on the robot's grabber link, got {link!r}")
+        return grabber_cloud(_int(t, "points", w, 1000), _int(t, "seed", w, 1, minimum=0))
+    if gen.startswith("link:"):
+        _keys(t, common | {"points", "seed", "width_m"}, w)
+        gen_link = gen[len("link:"):]
+        if model is None:
+            raise InvalidInput(f"{w}.robot: generate = {gen!r} needs robot = '<name>'")
+        if gen_link not in model.link_names:
+            raise InvalidInput(f"{w}.generate: robot {model.name!r} has no link {gen_link!r}; known: {list(model.link_names)}")
+        if link != gen_link:
+            raise InvalidInput(f"{w}.link: expected {gen_link!r} for generate = {gen!r}, got {link!r}")
+        width = _num(t, "width_m", w + ".width_m", None, positive=True) if "width_m" in t else None
+        n = _int(t, "points", w, None) if "points" in t else None
+        return link_cloud(model, gen_link, n, _int(t, "seed", w, 2, minimum=0), width_m=width)
+    if gen == "environment_grid":
+        _keys(
+            t,
+            common | {"spacing_m", "box_centre_xy_m", "box_size_m", "area_r_min_m", "area_r_max_m",
+                      "area_half_angle_deg", "scanner_xyz_m"},
+            w,
+        )
+        if model is not None:
+            raise InvalidInput(f"{w}.robot: the environment is a world cloud (frame = 'world')")
+        box0, area0 = BoxObstacle(), WorkingArea()
+        box = BoxObstacle(
+            tuple(_vec(t, "box_centre_xy_m", w, 2, box0.centre_xy_m)),  # type: ignore[arg-type]
+            tuple(_vec(t, "box_size_m", w, 3, box0.size_m, positive=True)),  # type: ignore[arg-type]
+        )
+        area = WorkingArea(
+            _num(t, "area_r_min_m", f"{w}.area_r_min_m", area0.r_min_m),
+            _num(t, "area_r_max_m", f"{w}.area_r_max_m", area0.r_max_m, positive=True),
+            math.radians(_num(t, "area_half_angle_deg", f"{w}.area_half_angle_deg", math.degrees(area0.half_angle_rad), positive=True)),
+        )
+        if not area.r_min_m < area.r_max_m:
+            raise InvalidInput(f"{w}.area_r_max_m: expected > area_r_min_m = {area.r_min_m}, got {area.r_max_m}")
+        scanner = t.get("scanner_xyz_m", list(DEFAULT_SCANNER_XYZ_M))
+        if scanner is not False:
+            scanner = _vec(t, "scanner_xyz_m", w, 3, DEFAULT_SCANNER_XYZ_M)
+        else:
+            scanner = None
+        spacing = _num(t, "spacing_m", f"{w}.spacing_m", GRID_SPACING_M, positive=True)
+        if spacing < 0.001:
+            raise InvalidInput(f"{w}.spacing_m: expected >= 0.001 m (finer grids are too large), got {spacing}")
+        return environment_grid_cloud(spacing_m=spacing, box=box, area=area, scanner_xyz_m=scanner)
+    raise InvalidInput(f"{w}.generate: unknown generator {gen!r}; expected one of {GENERATORS}")
+
+
+def _file_cloud(t: Mapping[str, Any], w: str, base_dir: str) -> tuple[np.ndarray, str]:
+    fname = t["file"]
+    if not isinstance(fname, str) or not fname:
+        raise InvalidInput(f"{w}.file: expected a path string, got {fname!r}")
+    p = fname if os.path.isabs(fname) else os.path.normpath(os.path.join(base_dir, fname))
+    suffix = os.path.splitext(p)[1].lower()
+    seed = _int(t, "seed", w, 0, minimum=0)
+    if suffix == ".npy":
+        n = _int(t, "points", w, None) if "points" in t else None
+        if not os.path.isfile(p):
+            raise InvalidInput(f"{w}.file: {p}: no such file")
+        try:
+            arr = np.load(p, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise InvalidInput(f"{w}.file: {p}: cannot read the .npy file ({exc})") from None
+        arr = check_points(arr, f"{w}.file: {p}")
+        if n is not None and len(arr) > n:
+            arr = arr[np.sort(np.random.default_rng(seed).choice(len(arr), size=n, replace=False))]
+        return arr, p
+    if suffix not in MESH_SUFFIXES:
+        raise InvalidInput(f"{w}.file: {p}: expected a file ending in one of {MESH_SUFFIXES + ('.npy',)}")
+    n = _int(t, "points", w, None)
+    try:
+        return load_mesh_cloud(p, n, seed), p
+    except InvalidInput as exc:
+        raise InvalidInput(f"{w}.file: {exc}") from None
+
+
+# ------------------------------------------------------------------ field helpers
+def _keys(t: Mapping[str, Any], allowed: set[str], where: str) -> None:
+    extra = sorted(set(t) - allowed)
+    if extra:
+        raise InvalidInput(f"{where}: unknown field(s) {extra}; allowed: {sorted(allowed)}")
+
+
+def _req(t: Mapping[str, Any], key: str, where: str) -> Any:
+    if key not in t:
+        raise InvalidInput(f"{where}: missing")
+    return t[key]
+
+
+def _num(t: Mapping[str, Any], key: str, where: str, default: float | None, *, positive: bool = False) -> float:
+    if key not in t:
+        if default is None:
+            raise InvalidInput(f"{where}: missing (expected a number)")
+        return float(default)
+    v = t[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (positive and v == 0):
+        raise InvalidInput(f"{where}: expected a finite number {'> 0' if positive else '>= 0'}, got {v!r}")
+    return float(v)
+
+
+def _int(t: Mapping[str, Any], key: str, where: str, default: int | None, *, minimum: int = 1) -> int:
+    if key not in t:
+        if default is None:
+            raise InvalidInput(f"{where}.{key}: missing (expected an integer >= {minimum})")
+        return default
+    v = t[key]
+    if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+        raise InvalidInput(f"{where}.{key}: expected an integer >= {minimum}, got {v!r}")
+    return v
+
+
+def _vec(t: Mapping[str, Any], key: str, where: str, n: int, default: Any, *, positive: bool = False) -> list[float]:
+    v = t.get(key, list(default))
+    if not isinstance(v, list) or len(v) != n:
+        raise InvalidInput(f"{where}.{key}: expected a list of {n} numbers, got {v!r}")
+    out = []
+    for x in v:
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) or (positive and x <= 0):
+            raise InvalidInput(f"{where}.{key}: expected {n} finite numbers{' > 0' if positive else ''}, got {v!r}")
+        out.append(float(x))
+    return out
