@@ -14,6 +14,9 @@ import sys
 #: name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("clearance.server.bench", "benchmark the distance methods on the paper's scenario"),
+    "serve": ("clearance.server.daemon", "run the collision server daemon"),
+    "query": ("clearance.client.query", "send one distance query to the server"),
+    "info": ("clearance.client.info", "list the server's clouds, pairs, robots and stats"),
 }
 
 

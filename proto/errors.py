@@ -24,3 +24,46 @@ class UnknownObject(ClearanceError, KeyError):
 
     def __str__(self) -> str:  # KeyError would repr() the message
         return str(self.args[0]) if self.args else ""
+
+
+class DecodeError(InvalidInput):
+    """A payload could not be decoded (not msgpack / JSON, or not a map)."""
+
+    code = "decode_error"
+
+
+class PayloadTooLarge(InvalidInput):
+    """A request payload exceeded the server's configured limit."""
+
+    code = "payload_too_large"
+
+
+class Unsupported(ClearanceError):
+    """The request is well formed but this server cannot do it (e.g. a method not built in)."""
+
+    code = "unimplemented"
+
+
+class Busy(ClearanceError):
+    """The server's queue for this kind of request is full; retry later."""
+
+    code = "busy"
+
+
+class StoreError(ClearanceError):
+    """The durable cloud store could not be written; the change was not applied."""
+
+    code = "store_error"
+
+
+class InternalError(ClearanceError):
+    """An unexpected failure inside the server (a bug); the server keeps serving."""
+
+    code = "internal"
+
+
+#: Every wire code this package emits, for documentation and client-side mapping.
+CODES = {
+    cls.code: cls
+    for cls in (ClearanceError, InvalidInput, UnknownObject, DecodeError, PayloadTooLarge, Unsupported, Busy, StoreError, InternalError)
+}

@@ -1,5 +1,854 @@
-/* placeholder: the dual-tree kernel is being written */
+/*
+ * clearance.server._native -- the dual-tree nearest-pair kernel.
+ *
+ * Plain C99 + the CPython C API; arrays come in through the buffer protocol
+ * (no numpy headers needed).
+ *
+ *   Tree(points, leaf_size=8)
+ *       A bounding-volume tree over an (n, 3) float64 C-contiguous point set in
+ *       its local frame. Every node has an axis-aligned box (centre c, half
+ *       extents h) and a bounding sphere about the same centre (radius r).
+ *       Median split on the box's longest axis. Nodes are stored in preorder:
+ *       the left child of node i is i + 1, the right child is node.right
+ *       (-1 for a leaf).
+ *
+ *   query_pairs(trees_a, trees_b, T_world_a, T_world_b, cutoff, hints, out)
+ *       Exact closest pair of m cloud pairs by dual-tree branch and bound.
+ *       See the docstring of query_pairs below for the contract.
+ *
+ * Exactness. Node-pair lower bounds are the maximum of two valid bounds on the
+ * distance between any point of node a and any point of node b, computed in
+ * a's frame with b's centre transformed by T_a_b = inv(T_world_a) T_world_b:
+ *   sphere: dist(c_b', box_a) - r_b
+ *   box:    per-axis gap between box_a and the axis-aligned box enclosing the
+ *           rotated box_b (half extents |R_a_b| h_b).
+ * Both are reduced by a tiny slack (1e-12 relative to the coordinates'
+ * magnitudes) that covers floating-point rounding, so pruning never discards
+ * the true closest pair. The cutoff is inflated by a relative 1e-12 internally
+ * (plus the slack), so a pair whose distance equals the cutoff is reported
+ * even when rounding puts it a hair above; such a reported distance may exceed
+ * the cutoff by that margin (~1e-12 relative). When clear, the lower bound is
+ * > the inflated cutoff.
+ */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
-static struct PyModuleDef mod = {PyModuleDef_HEAD_INIT, "_native", NULL, -1, NULL};
-PyMODINIT_FUNC PyInit__native(void) { return PyModule_Create(&mod); }
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#define STACK_MAX 512
+#define REL_EPS 1e-12
+
+/* ------------------------------------------------------------------ tree */
+
+typedef struct {
+    double c[3];   /* box centre = sphere centre */
+    double h[3];   /* box half extents */
+    double r;      /* sphere radius about c */
+    int32_t start; /* first point (in the reordered array) */
+    int32_t count; /* number of points */
+    int32_t right; /* right child, -1 for a leaf; left child is self + 1 */
+    int32_t depth;
+} Node;
+
+typedef struct {
+    PyObject_HEAD
+    Py_ssize_t n;
+    int leaf_size;
+    int32_t node_count;
+    int32_t depth;     /* levels (a single leaf: 1) */
+    double scale;      /* max |coordinate| + max radius, for the rounding slack */
+    Node *nodes;
+    double *pts;       /* (n, 3) reordered */
+    int64_t *perm;     /* reordered position -> original index */
+    int32_t *iperm;    /* original index -> reordered position */
+} TreeObject;
+
+typedef struct {
+    double p[3];
+    int64_t idx;
+} BPt;
+
+static void insertion_sort_axis(BPt *a, Py_ssize_t lo, Py_ssize_t hi, int ax) {
+    for (Py_ssize_t i = lo + 1; i <= hi; i++) {
+        BPt v = a[i];
+        double key = v.p[ax];
+        Py_ssize_t j = i - 1;
+        while (j >= lo && a[j].p[ax] > key) {
+            a[j + 1] = a[j];
+            j--;
+        }
+        a[j + 1] = v;
+    }
+}
+
+static inline double med3(double x, double y, double z) {
+    if (x < y) return (y < z) ? y : ((x < z) ? z : x);
+    return (x < z) ? x : ((y < z) ? z : y);
+}
+
+/* Reorder a[0..n) so that a[k] has the k-th smallest coordinate on ax,
+ * everything before it <= and everything after it >=. */
+static void nth_element_axis(BPt *a, Py_ssize_t n, Py_ssize_t k, int ax) {
+    Py_ssize_t lo = 0, hi = n - 1;
+    while (hi > lo) {
+        if (hi - lo < 16) {
+            insertion_sort_axis(a, lo, hi, ax);
+            return;
+        }
+        Py_ssize_t mid = lo + (hi - lo) / 2;
+        double piv;
+        if (hi - lo > 512) { /* Tukey's ninther */
+            Py_ssize_t s = (hi - lo) / 8;
+            double m1 = med3(a[lo].p[ax], a[lo + s].p[ax], a[lo + 2 * s].p[ax]);
+            double m2 = med3(a[mid - s].p[ax], a[mid].p[ax], a[mid + s].p[ax]);
+            double m3 = med3(a[hi - 2 * s].p[ax], a[hi - s].p[ax], a[hi].p[ax]);
+            piv = med3(m1, m2, m3);
+        } else {
+            piv = med3(a[lo].p[ax], a[mid].p[ax], a[hi].p[ax]);
+        }
+        Py_ssize_t i = lo, j = hi;
+        while (i <= j) {
+            while (a[i].p[ax] < piv) i++;
+            while (a[j].p[ax] > piv) j--;
+            if (i <= j) {
+                BPt t = a[i];
+                a[i] = a[j];
+                a[j] = t;
+                i++;
+                j--;
+            }
+        }
+        if (k <= j) hi = j;
+        else if (k >= i) lo = i;
+        else return;
+    }
+}
+
+static int32_t count_nodes(Py_ssize_t count, int leaf) {
+    if (count <= leaf) return 1;
+    Py_ssize_t half = count / 2;
+    return 1 + count_nodes(half, leaf) + count_nodes(count - half, leaf);
+}
+
+typedef struct {
+    BPt *bp;
+    Node *nodes;
+    int32_t nn;
+    int leaf;
+    int32_t maxdepth;
+    double maxr;
+} Builder;
+
+static int32_t build_node(Builder *B, Py_ssize_t start, Py_ssize_t count, int32_t depth) {
+    int32_t id = B->nn++;
+    Node *nd = &B->nodes[id];
+    BPt *p = B->bp + start;
+    double lo[3], hi[3];
+    for (int k = 0; k < 3; k++) lo[k] = hi[k] = p[0].p[k];
+    for (Py_ssize_t i = 1; i < count; i++) {
+        for (int k = 0; k < 3; k++) {
+            double v = p[i].p[k];
+            if (v < lo[k]) lo[k] = v;
+            if (v > hi[k]) hi[k] = v;
+        }
+    }
+    double r2 = 0.0;
+    for (int k = 0; k < 3; k++) {
+        nd->c[k] = 0.5 * (lo[k] + hi[k]);
+        /* half extent covering both ends despite rounding of the centre */
+        double h1 = hi[k] - nd->c[k], h2 = nd->c[k] - lo[k];
+        nd->h[k] = h1 > h2 ? h1 : h2;
+    }
+    for (Py_ssize_t i = 0; i < count; i++) {
+        double dx = p[i].p[0] - nd->c[0], dy = p[i].p[1] - nd->c[1], dz = p[i].p[2] - nd->c[2];
+        double d2 = dx * dx + dy * dy + dz * dz;
+        if (d2 > r2) r2 = d2;
+    }
+    nd->r = sqrt(r2);
+    if (nd->r > B->maxr) B->maxr = nd->r;
+    nd->start = (int32_t)start;
+    nd->count = (int32_t)count;
+    nd->depth = depth;
+    if (depth + 1 > B->maxdepth) B->maxdepth = depth + 1;
+    if (count <= B->leaf) {
+        nd->right = -1;
+        return id;
+    }
+    int ax = 0;
+    double e0 = hi[0] - lo[0], e1 = hi[1] - lo[1], e2 = hi[2] - lo[2];
+    if (e1 > e0 && e1 >= e2) ax = 1;
+    else if (e2 > e0 && e2 > e1) ax = 2;
+    Py_ssize_t half = count / 2;
+    nth_element_axis(p, count, half, ax);
+    build_node(B, start, half, depth + 1);
+    int32_t right = build_node(B, start + half, count - half, depth + 1);
+    B->nodes[id].right = right;
+    return id;
+}
+
+static void Tree_dealloc(TreeObject *self) {
+    PyMem_RawFree(self->nodes);
+    PyMem_RawFree(self->pts);
+    PyMem_RawFree(self->perm);
+    PyMem_RawFree(self->iperm);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+/* "d", "<d", "=d", "@d" (little-endian hosts) */
+static int format_is(const char *fmt, char want1, char want2) {
+    if (fmt == NULL) return want1 == 'B';
+    if (*fmt == '@' || *fmt == '=' || *fmt == '<') fmt++;
+    return (fmt[0] == want1 || (want2 && fmt[0] == want2)) && fmt[1] == '\0';
+}
+
+static void describe_buffer(Py_buffer *v, char *buf, size_t len) {
+    char shape[160] = "(";
+    size_t pos = 1;
+    for (int i = 0; i < v->ndim && pos < sizeof(shape) - 24; i++)
+        pos += (size_t)snprintf(shape + pos, sizeof(shape) - pos, i ? ", %zd" : "%zd", v->shape[i]);
+    if (v->ndim == 1 && pos < sizeof(shape) - 2) shape[pos++] = ',';
+    shape[pos] = ')';
+    shape[pos + 1] = '\0';
+    snprintf(buf, len, "shape %s, format '%s', itemsize %zd", shape, v->format ? v->format : "B", v->itemsize);
+}
+
+static int Tree_init(TreeObject *self, PyObject *args, PyObject *kwds) {
+    static char *kwlist[] = {"points", "leaf_size", NULL};
+    PyObject *obj;
+    int leaf = 8;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "O|i:Tree", kwlist, &obj, &leaf)) return -1;
+    if (self->nodes) {
+        PyErr_SetString(PyExc_TypeError, "Tree: already initialised");
+        return -1;
+    }
+    if (leaf < 1 || leaf > 4096) {
+        PyErr_Format(PyExc_ValueError, "Tree: leaf_size: expected 1..4096, got %d", leaf);
+        return -1;
+    }
+    Py_buffer v;
+    if (PyObject_GetBuffer(obj, &v, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+        PyErr_Clear();
+        PyErr_Format(PyExc_TypeError,
+                     "Tree: points: expected a C-contiguous float64 buffer of shape (n, 3), got %.100s",
+                     Py_TYPE(obj)->tp_name);
+        return -1;
+    }
+    char desc[256];
+    describe_buffer(&v, desc, sizeof desc);
+    if (!format_is(v.format, 'd', 0) || v.itemsize != 8) {
+        PyErr_Format(PyExc_TypeError, "Tree: points: expected float64 (format 'd'), got %s", desc);
+        PyBuffer_Release(&v);
+        return -1;
+    }
+    if (v.ndim != 2 || v.shape[1] != 3) {
+        PyErr_Format(PyExc_ValueError, "Tree: points: expected shape (n, 3), got %s", desc);
+        PyBuffer_Release(&v);
+        return -1;
+    }
+    Py_ssize_t n = v.shape[0];
+    if (n < 1) {
+        PyErr_SetString(PyExc_ValueError, "Tree: points: expected at least one point, got an empty (0, 3) array");
+        PyBuffer_Release(&v);
+        return -1;
+    }
+    if (n > INT32_MAX / 2) {
+        PyErr_Format(PyExc_ValueError, "Tree: points: expected at most %d points, got %zd", INT32_MAX / 2, n);
+        PyBuffer_Release(&v);
+        return -1;
+    }
+    const double *src = (const double *)v.buf;
+    for (Py_ssize_t i = 0; i < 3 * n; i++) {
+        if (!isfinite(src[i])) {
+            PyErr_Format(PyExc_ValueError, "Tree: points: expected finite coordinates, got a non-finite value at row %zd",
+                         i / 3);
+            PyBuffer_Release(&v);
+            return -1;
+        }
+    }
+    int32_t nn = count_nodes(n, leaf);
+    BPt *bp = PyMem_RawMalloc(sizeof(BPt) * (size_t)n);
+    Node *nodes = PyMem_RawMalloc(sizeof(Node) * (size_t)nn);
+    double *pts = PyMem_RawMalloc(sizeof(double) * 3 * (size_t)n);
+    int64_t *perm = PyMem_RawMalloc(sizeof(int64_t) * (size_t)n);
+    int32_t *iperm = PyMem_RawMalloc(sizeof(int32_t) * (size_t)n);
+    if (!bp || !nodes || !pts || !perm || !iperm) {
+        PyMem_RawFree(bp);
+        PyMem_RawFree(nodes);
+        PyMem_RawFree(pts);
+        PyMem_RawFree(perm);
+        PyMem_RawFree(iperm);
+        PyBuffer_Release(&v);
+        PyErr_NoMemory();
+        return -1;
+    }
+    Builder B;
+    double maxabs = 0.0;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < n; i++) {
+        for (int k = 0; k < 3; k++) {
+            double x = src[3 * i + k];
+            bp[i].p[k] = x;
+            if (fabs(x) > maxabs) maxabs = fabs(x);
+        }
+        bp[i].idx = i;
+    }
+    B.bp = bp;
+    B.nodes = nodes;
+    B.nn = 0;
+    B.leaf = leaf;
+    B.maxdepth = 0;
+    B.maxr = 0.0;
+    build_node(&B, 0, n, 0);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        pts[3 * i] = bp[i].p[0];
+        pts[3 * i + 1] = bp[i].p[1];
+        pts[3 * i + 2] = bp[i].p[2];
+        perm[i] = bp[i].idx;
+        iperm[bp[i].idx] = (int32_t)i;
+    }
+    Py_END_ALLOW_THREADS
+    PyMem_RawFree(bp);
+    PyBuffer_Release(&v);
+    self->n = n;
+    self->leaf_size = leaf;
+    self->node_count = B.nn;
+    self->depth = B.maxdepth;
+    self->scale = maxabs + B.maxr;
+    self->nodes = nodes;
+    self->pts = pts;
+    self->perm = perm;
+    self->iperm = iperm;
+    return 0;
+}
+
+static PyObject *Tree_get_size(TreeObject *self, void *c) { return PyLong_FromSsize_t(self->n); }
+static PyObject *Tree_get_node_count(TreeObject *self, void *c) { return PyLong_FromLong(self->node_count); }
+static PyObject *Tree_get_depth(TreeObject *self, void *c) { return PyLong_FromLong(self->depth); }
+static PyObject *Tree_get_leaf_size(TreeObject *self, void *c) { return PyLong_FromLong(self->leaf_size); }
+static PyObject *Tree_get_nbytes(TreeObject *self, void *c) {
+    size_t b = sizeof(Node) * (size_t)self->node_count + (3 * sizeof(double) + sizeof(int64_t) + sizeof(int32_t)) * (size_t)self->n;
+    return PyLong_FromSize_t(b);
+}
+
+static PyGetSetDef Tree_getset[] = {
+    {"size", (getter)Tree_get_size, NULL, "number of points", NULL},
+    {"node_count", (getter)Tree_get_node_count, NULL, "number of tree nodes", NULL},
+    {"depth", (getter)Tree_get_depth, NULL, "number of levels (a single leaf: 1)", NULL},
+    {"leaf_size", (getter)Tree_get_leaf_size, NULL, "maximum points per leaf", NULL},
+    {"nbytes", (getter)Tree_get_nbytes, NULL, "memory held by the tree, bytes", NULL},
+    {NULL},
+};
+
+static PyObject *Tree_repr(TreeObject *self) {
+    return PyUnicode_FromFormat("<clearance.server._native.Tree size=%zd nodes=%d depth=%d leaf_size=%d>", self->n,
+                                (int)self->node_count, (int)self->depth, self->leaf_size);
+}
+
+PyDoc_STRVAR(Tree_doc,
+             "Tree(points, leaf_size=8)\n\n"
+             "Bounding-volume tree (box + sphere per node, median split on the longest\n"
+             "axis) over a C-contiguous float64 (n, 3) point buffer, n >= 1, finite.\n"
+             "The points are copied. Attributes: size, node_count, depth, leaf_size, nbytes.");
+
+static PyTypeObject TreeType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "clearance.server._native.Tree",
+    .tp_basicsize = sizeof(TreeObject),
+    .tp_itemsize = 0,
+    .tp_dealloc = (destructor)Tree_dealloc,
+    .tp_repr = (reprfunc)Tree_repr,
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = Tree_doc,
+    .tp_getset = Tree_getset,
+    .tp_init = (initproc)Tree_init,
+    .tp_new = PyType_GenericNew,
+};
+
+/* ----------------------------------------------------------------- query */
+
+typedef struct {
+    double R[9]; /* R_a_b, row-major */
+    double A[9]; /* |R_a_b| */
+    double t[3]; /* t_a_b */
+    double tb[3]; /* t_b_a = -R_a_b^T t_a_b */
+    double slack;
+} Rel;
+
+#ifdef CLEARANCE_STATS
+static long long st_bounds, st_leafpairs, st_pointpairs, st_pops;
+#define STAT(x) (x)++
+#else
+#define STAT(x) ((void)0)
+#endif
+
+/* Bound computed in b's frame: box b vs the enclosing box of rotated box a. */
+static inline double node_lb2_in_b(const Node *na, const Node *nb, const Rel *T) {
+    const double *R = T->R, *A = T->A;
+    const double ax = na->c[0], ay = na->c[1], az = na->c[2];
+    const double hx = na->h[0], hy = na->h[1], hz = na->h[2];
+    /* c_a in b = R^T c_a + t_b_a; |R^T| h_a uses columns of A */
+    double e0 = fabs(R[0] * ax + R[3] * ay + R[6] * az + T->tb[0] - nb->c[0]) - nb->h[0] -
+                (A[0] * hx + A[3] * hy + A[6] * hz) - T->slack;
+    double e1 = fabs(R[1] * ax + R[4] * ay + R[7] * az + T->tb[1] - nb->c[1]) - nb->h[1] -
+                (A[1] * hx + A[4] * hy + A[7] * hz) - T->slack;
+    double e2 = fabs(R[2] * ax + R[5] * ay + R[8] * az + T->tb[2] - nb->c[2]) - nb->h[2] -
+                (A[2] * hx + A[5] * hy + A[8] * hz) - T->slack;
+    e0 = e0 > 0.0 ? e0 : 0.0;
+    e1 = e1 > 0.0 ? e1 : 0.0;
+    e2 = e2 > 0.0 ? e2 : 0.0;
+    return e0 * e0 + e1 * e1 + e2 * e2;
+}
+
+static inline double node_lb2(const Node *na, const Node *nb, const Rel *T) {
+    STAT(st_bounds);
+    const double *R = T->R, *A = T->A;
+    const double bx = nb->c[0], by = nb->c[1], bz = nb->c[2];
+    const double hx = nb->h[0], hy = nb->h[1], hz = nb->h[2];
+    double d0 = fabs(R[0] * bx + R[1] * by + R[2] * bz + T->t[0] - na->c[0]) - na->h[0];
+    double d1 = fabs(R[3] * bx + R[4] * by + R[5] * bz + T->t[1] - na->c[1]) - na->h[1];
+    double d2 = fabs(R[6] * bx + R[7] * by + R[8] * bz + T->t[2] - na->c[2]) - na->h[2];
+    /* box of b (rotated, enclosed axis-aligned) vs box of a */
+    double e0 = d0 - (A[0] * hx + A[1] * hy + A[2] * hz) - T->slack;
+    double e1 = d1 - (A[3] * hx + A[4] * hy + A[5] * hz) - T->slack;
+    double e2 = d2 - (A[6] * hx + A[7] * hy + A[8] * hz) - T->slack;
+    e0 = e0 > 0.0 ? e0 : 0.0;
+    e1 = e1 > 0.0 ? e1 : 0.0;
+    e2 = e2 > 0.0 ? e2 : 0.0;
+    double lbb = e0 * e0 + e1 * e1 + e2 * e2;
+    /* sphere of b vs box of a */
+    d0 = d0 > 0.0 ? d0 : 0.0;
+    d1 = d1 > 0.0 ? d1 : 0.0;
+    d2 = d2 > 0.0 ? d2 : 0.0;
+    double s2 = d0 * d0 + d1 * d1 + d2 * d2;
+    double rr = nb->r + T->slack;
+    if (s2 > rr * rr) {
+        double s = sqrt(s2) - rr;
+        s *= s;
+        if (s > lbb) lbb = s;
+    }
+#ifndef NO_SYM
+    double lb2 = node_lb2_in_b(na, nb, T);
+    if (lb2 > lbb) lbb = lb2;
+#endif
+    return lbb;
+}
+
+typedef struct {
+    int32_t a, b;
+    double lb2;
+} Item;
+
+typedef struct {
+    double best2;  /* squared distance of the best pair so far (or the cutoff) */
+    double lbmin2; /* min bound / distance of everything pruned or evaluated and rejected */
+    int32_t bi, bj;
+    int found;
+} Search;
+
+static inline void leaf_leaf(const TreeObject *TA, const TreeObject *TB, const Node *na, const Node *nb,
+                             const Rel *T, Search *S) {
+    const double *pa = TA->pts + 3 * (size_t)na->start;
+    const double *pb = TB->pts + 3 * (size_t)nb->start;
+    const int ca = na->count, cb = nb->count;
+    const double *R = T->R;
+    const double cx = na->c[0], cy = na->c[1], cz = na->c[2];
+    const double hx = na->h[0] + T->slack, hy = na->h[1] + T->slack, hz = na->h[2] + T->slack;
+    double best2 = S->best2, lbmin2 = S->lbmin2;
+    int32_t bi = -1, bj = -1;
+    for (int j = 0; j < cb; j++) {
+        const double x = pb[3 * j], y = pb[3 * j + 1], z = pb[3 * j + 2];
+        const double qx = R[0] * x + R[1] * y + R[2] * z + T->t[0];
+        const double qy = R[3] * x + R[4] * y + R[5] * z + T->t[1];
+        const double qz = R[6] * x + R[7] * y + R[8] * z + T->t[2];
+        double gx = fabs(qx - cx) - hx, gy = fabs(qy - cy) - hy, gz = fabs(qz - cz) - hz;
+        gx = gx > 0.0 ? gx : 0.0;
+        gy = gy > 0.0 ? gy : 0.0;
+        gz = gz > 0.0 ? gz : 0.0;
+        double g2 = gx * gx + gy * gy + gz * gz;
+        if (g2 >= best2) {
+            if (g2 < lbmin2) lbmin2 = g2;
+            continue;
+        }
+        for (int i = 0; i < ca; i++) {
+            double dx = pa[3 * i] - qx, dy = pa[3 * i + 1] - qy, dz = pa[3 * i + 2] - qz;
+            double d2 = dx * dx + dy * dy + dz * dz;
+            STAT(st_pointpairs);
+            if (d2 < best2) {
+                best2 = d2;
+                bi = i;
+                bj = j;
+            } else if (d2 < lbmin2) {
+                lbmin2 = d2;
+            }
+        }
+    }
+    S->lbmin2 = lbmin2;
+    if (bi >= 0) {
+        S->best2 = best2;
+        S->bi = na->start + bi;
+        S->bj = nb->start + bj;
+        S->found = 1;
+    }
+}
+
+static void search_pair(const TreeObject *TA, const TreeObject *TB, const Rel *T, Search *S) {
+    Item stack[STACK_MAX];
+    int sp = 0;
+    const Node *NA = TA->nodes, *NB = TB->nodes;
+    double lb = node_lb2(&NA[0], &NB[0], T);
+    if (lb >= S->best2) {
+        if (lb < S->lbmin2) S->lbmin2 = lb;
+        return;
+    }
+    stack[sp].a = 0;
+    stack[sp].b = 0;
+    stack[sp].lb2 = lb;
+    sp++;
+    while (sp > 0) {
+        Item it = stack[--sp];
+        if (it.lb2 >= S->best2) {
+            if (it.lb2 < S->lbmin2) S->lbmin2 = it.lb2;
+            continue;
+        }
+        const Node *na = &NA[it.a], *nb = &NB[it.b];
+        const int leafa = na->right < 0, leafb = nb->right < 0;
+        STAT(st_pops);
+        if (leafa && leafb) {
+            STAT(st_leafpairs);
+            leaf_leaf(TA, TB, na, nb, T, S);
+            continue;
+        }
+#ifdef SPLIT_BOTH
+        if (!leafa && !leafb) {
+            int32_t ca[2] = {it.a + 1, na->right}, cb[2] = {it.b + 1, nb->right};
+            Item c[4];
+            for (int u = 0; u < 2; u++)
+                for (int w = 0; w < 2; w++) {
+                    c[2 * u + w].a = ca[u];
+                    c[2 * u + w].b = cb[w];
+                    c[2 * u + w].lb2 = node_lb2(&NA[ca[u]], &NB[cb[w]], T);
+                }
+            /* sort 4 descending */
+            for (int u = 1; u < 4; u++) {
+                Item v = c[u];
+                int w = u - 1;
+                while (w >= 0 && c[w].lb2 < v.lb2) { c[w + 1] = c[w]; w--; }
+                c[w + 1] = v;
+            }
+            const double best2 = S->best2;
+            for (int u = 0; u < 4; u++) {
+                if (c[u].lb2 >= best2) {
+                    if (c[u].lb2 < S->lbmin2) S->lbmin2 = c[u].lb2;
+                } else stack[sp++] = c[u];
+            }
+            continue;
+        }
+#endif
+        int32_t a1, a2, b1, b2;
+        if (!leafa && (leafb || na->r >= nb->r)) {
+            a1 = it.a + 1;
+            a2 = na->right;
+            b1 = b2 = it.b;
+        } else {
+            a1 = a2 = it.a;
+            b1 = it.b + 1;
+            b2 = nb->right;
+        }
+        double l1 = node_lb2(&NA[a1], &NB[b1], T);
+        double l2 = node_lb2(&NA[a2], &NB[b2], T);
+        const double best2 = S->best2;
+        /* push the farther first so the nearer is popped first */
+        if (l1 > l2) {
+            double tl = l1;
+            l1 = l2;
+            l2 = tl;
+            int32_t t = a1;
+            a1 = a2;
+            a2 = t;
+            t = b1;
+            b1 = b2;
+            b2 = t;
+        }
+        if (l2 >= best2) {
+            if (l2 < S->lbmin2) S->lbmin2 = l2;
+        } else {
+            stack[sp].a = a2;
+            stack[sp].b = b2;
+            stack[sp].lb2 = l2;
+            sp++;
+        }
+        if (l1 >= best2) {
+            if (l1 < S->lbmin2) S->lbmin2 = l1;
+        } else {
+            stack[sp].a = a1;
+            stack[sp].b = b1;
+            stack[sp].lb2 = l1;
+            sp++;
+        }
+    }
+}
+
+typedef struct {
+    Py_buffer Ta, Tb, cut, hints, out;
+    int have[5];
+} Bufs;
+
+static void release_bufs(Bufs *B) {
+    Py_buffer *all[5] = {&B->Ta, &B->Tb, &B->cut, &B->hints, &B->out};
+    for (int i = 0; i < 5; i++)
+        if (B->have[i]) PyBuffer_Release(all[i]);
+}
+
+/* Get a C-contiguous buffer of the given element kind and shape (-1 = m, set
+ * from the first one when m < 0). */
+static int get_array(PyObject *obj, Py_buffer *v, int *have, const char *name, int want_int, int writable,
+                     int ndim, const Py_ssize_t *tail, Py_ssize_t m) {
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    const char *kind = want_int ? "int64" : "float64";
+    char want[64];
+    if (ndim == 1) snprintf(want, sizeof want, "(%zd,)", m);
+    else if (ndim == 2) snprintf(want, sizeof want, "(%zd, %zd)", m, tail[0]);
+    else snprintf(want, sizeof want, "(%zd, %zd, %zd)", m, tail[0], tail[1]);
+    if (PyObject_GetBuffer(obj, v, flags) < 0) {
+        PyErr_Clear();
+        PyErr_Format(PyExc_TypeError, "query_pairs: %s: expected a C-contiguous%s %s buffer of shape %s, got %.100s",
+                     name, writable ? " writable" : "", kind, want, Py_TYPE(obj)->tp_name);
+        return -1;
+    }
+    *have = 1;
+    char desc[256];
+    describe_buffer(v, desc, sizeof desc);
+    int okfmt = want_int ? format_is(v->format, 'l', 'q') : format_is(v->format, 'd', 0);
+    if (!okfmt || v->itemsize != 8) {
+        PyErr_Format(PyExc_TypeError, "query_pairs: %s: expected %s, got %s", name, kind, desc);
+        return -1;
+    }
+    int ok = v->ndim == ndim && v->shape[0] == m;
+    for (int i = 1; ok && i < ndim; i++) ok = v->shape[i] == tail[i - 1];
+    if (!ok) {
+        PyErr_Format(PyExc_ValueError, "query_pairs: %s: expected shape %s, got %s", name, want, desc);
+        return -1;
+    }
+    return 0;
+}
+
+static const double NaN_ = NAN;
+
+static void solve_one(const TreeObject *TA, const TreeObject *TB, const double *Ta, const double *Tb,
+                      double cutoff, int64_t *hint, double *out) {
+    /* T_a_b = inv(T_world_a) T_world_b: R = Ra^T Rb, t = Ra^T (tb - ta) */
+    Rel T;
+    double dt[3] = {Tb[3] - Ta[3], Tb[7] - Ta[7], Tb[11] - Ta[11]};
+    for (int i = 0; i < 3; i++) {
+        for (int j = 0; j < 3; j++) {
+            double s = Ta[0 * 4 + i] * Tb[0 * 4 + j] + Ta[1 * 4 + i] * Tb[1 * 4 + j] + Ta[2 * 4 + i] * Tb[2 * 4 + j];
+            T.R[3 * i + j] = s;
+            T.A[3 * i + j] = fabs(s);
+        }
+        T.t[i] = Ta[0 * 4 + i] * dt[0] + Ta[1 * 4 + i] * dt[1] + Ta[2 * 4 + i] * dt[2];
+    }
+    for (int j = 0; j < 3; j++) /* t_b_a = -R^T t_a_b = Rb^T (ta - tb) */
+        T.tb[j] = -(Tb[0 * 4 + j] * dt[0] + Tb[1 * 4 + j] * dt[1] + Tb[2 * 4 + j] * dt[2]);
+    double tn = fabs(T.t[0]) + fabs(T.t[1]) + fabs(T.t[2]);
+    double tw = fabs(Ta[3]) + fabs(Ta[7]) + fabs(Ta[11]) + fabs(Tb[3]) + fabs(Tb[7]) + fabs(Tb[11]);
+    T.slack = REL_EPS * (1.0 + TA->scale + TB->scale + tn + tw);
+
+    Search S;
+    double cut_in = isinf(cutoff) ? INFINITY : cutoff + REL_EPS * (1.0 + cutoff) + T.slack;
+    S.best2 = isinf(cut_in) ? INFINITY : cut_in * cut_in;
+    S.lbmin2 = INFINITY;
+    S.bi = S.bj = -1;
+    S.found = 0;
+
+    /* warm start: the last closest pair under the new poses */
+    int64_t hi_ = hint[0], hj = hint[1];
+    if (hi_ >= 0 && hj >= 0 && hi_ < TA->n && hj < TB->n) {
+        int32_t pi = TA->iperm[hi_], pj = TB->iperm[hj];
+        const double *p = TA->pts + 3 * (size_t)pi, *q = TB->pts + 3 * (size_t)pj;
+        const double *R = T.R;
+        double qx = R[0] * q[0] + R[1] * q[1] + R[2] * q[2] + T.t[0];
+        double qy = R[3] * q[0] + R[4] * q[1] + R[5] * q[2] + T.t[1];
+        double qz = R[6] * q[0] + R[7] * q[1] + R[8] * q[2] + T.t[2];
+        double dx = p[0] - qx, dy = p[1] - qy, dz = p[2] - qz;
+        double d2 = dx * dx + dy * dy + dz * dz;
+        if (d2 < S.best2) {
+            S.best2 = d2;
+            S.bi = pi;
+            S.bj = pj;
+            S.found = 1;
+        }
+    }
+
+    search_pair(TA, TB, &T, &S);
+
+    if (S.found) {
+        const double *p = TA->pts + 3 * (size_t)S.bi, *q = TB->pts + 3 * (size_t)S.bj;
+        double pa[3], pb[3], v[3];
+        for (int k = 0; k < 3; k++) {
+            pa[k] = Ta[4 * k] * p[0] + Ta[4 * k + 1] * p[1] + Ta[4 * k + 2] * p[2] + Ta[4 * k + 3];
+            pb[k] = Tb[4 * k] * q[0] + Tb[4 * k + 1] * q[1] + Tb[4 * k + 2] * q[2] + Tb[4 * k + 3];
+            v[k] = pa[k] - pb[k];
+        }
+        double d = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+        /* d <= cutoff, or above it by no more than the rounding margin: the
+         * true distance may be <= cutoff, so never call such a pair clear */
+        if (d <= cut_in) {
+            out[0] = d;
+            out[1] = d;
+            for (int k = 0; k < 3; k++) {
+                out[2 + k] = pa[k];
+                out[5 + k] = pb[k];
+                out[8 + k] = d > 0.0 ? v[k] / d : 0.0;
+            }
+            hint[0] = TA->perm[S.bi];
+            hint[1] = TB->perm[S.bj];
+            return;
+        }
+        /* (not reached in practice: local and world distances differ by less
+         * than the margin) the exact minimum d is the tightest lower bound */
+        S.lbmin2 = d * d;
+    }
+    out[0] = INFINITY;
+    {
+        double lb = sqrt(S.lbmin2);
+        out[1] = lb > cutoff ? lb : nextafter(cutoff, INFINITY);
+    }
+    for (int k = 2; k < 8; k++) out[k] = NaN_;
+    out[8] = out[9] = out[10] = 0.0;
+    hint[0] = -1;
+    hint[1] = -1;
+}
+
+PyDoc_STRVAR(query_pairs_doc,
+             "query_pairs(trees_a, trees_b, T_world_a, T_world_b, cutoff, hints, out) -> None\n\n"
+             "Exact closest pair of m cloud pairs (dual-tree branch and bound).\n\n"
+             "trees_a, trees_b : lists or tuples of m Tree.\n"
+             "T_world_a, T_world_b : C-contiguous float64 (m, 4, 4), world <- local.\n"
+             "cutoff : float64 (m,), metres, >= 0; inf = exact however far.\n"
+             "hints : int64 (m, 2), read and written: original indices (i in a, j in b)\n"
+             "    of the last closest pair, -1 = none. Indices out of range are ignored\n"
+             "    (treated as no hint). On return: the new closest pair, or -1, -1 when\n"
+             "    nothing lies within the cutoff.\n"
+             "out : float64 (m, 11), written: [distance, lower_bound, pa_world(3),\n"
+             "    pb_world(3), dir_world(3)]. Within cutoff: distance = lower_bound = d\n"
+             "    = |pa - pb|, dir = (pa - pb) / d (zeros if d == 0). Beyond: distance\n"
+             "    inf, points NaN, dir 0, lower_bound a proven bound > cutoff.\n"
+             "The GIL is released during the computation.");
+
+static PyObject *query_pairs(PyObject *mod, PyObject *args) {
+    PyObject *la, *lb, *oTa, *oTb, *ocut, *ohint, *oout;
+    if (!PyArg_ParseTuple(args, "OOOOOOO:query_pairs", &la, &lb, &oTa, &oTb, &ocut, &ohint, &oout)) return NULL;
+    if (!(PyList_Check(la) || PyTuple_Check(la)) || !(PyList_Check(lb) || PyTuple_Check(lb))) {
+        PyErr_Format(PyExc_TypeError, "query_pairs: trees_a, trees_b: expected lists or tuples of Tree, got %.100s and %.100s",
+                     Py_TYPE(la)->tp_name, Py_TYPE(lb)->tp_name);
+        return NULL;
+    }
+    Py_ssize_t m = PySequence_Fast_GET_SIZE(la);
+    if (PySequence_Fast_GET_SIZE(lb) != m) {
+        PyErr_Format(PyExc_ValueError, "query_pairs: trees_b: expected %zd trees (as many as trees_a), got %zd", m,
+                     PySequence_Fast_GET_SIZE(lb));
+        return NULL;
+    }
+    Bufs B;
+    memset(&B, 0, sizeof B);
+    static const Py_ssize_t t44[2] = {4, 4}, t2[1] = {2}, t11[1] = {11};
+    if (get_array(oTa, &B.Ta, &B.have[0], "T_world_a", 0, 0, 3, t44, m) < 0 ||
+        get_array(oTb, &B.Tb, &B.have[1], "T_world_b", 0, 0, 3, t44, m) < 0 ||
+        get_array(ocut, &B.cut, &B.have[2], "cutoff", 0, 0, 1, NULL, m) < 0 ||
+        get_array(ohint, &B.hints, &B.have[3], "hints", 1, 1, 2, t2, m) < 0 ||
+        get_array(oout, &B.out, &B.have[4], "out", 0, 1, 2, t11, m) < 0) {
+        release_bufs(&B);
+        return NULL;
+    }
+    const double *Ta = B.Ta.buf, *Tb = B.Tb.buf, *cut = B.cut.buf;
+    for (Py_ssize_t k = 0; k < m; k++) {
+        for (int e = 0; e < 16; e++) {
+            if (!isfinite(Ta[16 * k + e]) || !isfinite(Tb[16 * k + e])) {
+                PyErr_Format(PyExc_ValueError, "query_pairs: T_world_%c[%zd]: expected finite entries, got a non-finite value",
+                             isfinite(Ta[16 * k + e]) ? 'b' : 'a', k);
+                release_bufs(&B);
+                return NULL;
+            }
+        }
+        if (!(cut[k] >= 0.0)) {
+            char *txt = PyOS_double_to_string(cut[k], 'r', 0, 0, NULL);
+            PyErr_Format(PyExc_ValueError, "query_pairs: cutoff[%zd]: expected a number >= 0 (inf allowed), got %s", k,
+                         txt ? txt : "?");
+            PyMem_Free(txt);
+            release_bufs(&B);
+            return NULL;
+        }
+    }
+    TreeObject *small[16];
+    TreeObject **trees = small;
+    if (2 * m > 16) {
+        trees = PyMem_Malloc(sizeof(TreeObject *) * 2 * (size_t)m);
+        if (!trees) {
+            release_bufs(&B);
+            return PyErr_NoMemory();
+        }
+    }
+    PyObject **ia = PySequence_Fast_ITEMS(la), **ib = PySequence_Fast_ITEMS(lb);
+    for (Py_ssize_t k = 0; k < m; k++) {
+        PyObject *x = ia[k], *y = ib[k];
+        if (!PyObject_TypeCheck(x, &TreeType) || !PyObject_TypeCheck(y, &TreeType) ||
+            ((TreeObject *)x)->nodes == NULL || ((TreeObject *)y)->nodes == NULL) {
+            int bad_a = !PyObject_TypeCheck(x, &TreeType) || ((TreeObject *)x)->nodes == NULL;
+            PyErr_Format(PyExc_TypeError, "query_pairs: trees_%c[%zd]: expected an initialised Tree, got %.100s",
+                         bad_a ? 'a' : 'b', k, Py_TYPE(bad_a ? x : y)->tp_name);
+            for (Py_ssize_t q = 0; q < 2 * k; q++) Py_DECREF(trees[q]);
+            if (trees != small) PyMem_Free(trees);
+            release_bufs(&B);
+            return NULL;
+        }
+        Py_INCREF(x);
+        Py_INCREF(y);
+        trees[2 * k] = (TreeObject *)x;
+        trees[2 * k + 1] = (TreeObject *)y;
+    }
+    int64_t *hints = B.hints.buf;
+    double *out = B.out.buf;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t k = 0; k < m; k++)
+        solve_one(trees[2 * k], trees[2 * k + 1], Ta + 16 * k, Tb + 16 * k, cut[k], hints + 2 * k, out + 11 * k);
+    Py_END_ALLOW_THREADS
+    for (Py_ssize_t q = 0; q < 2 * m; q++) Py_DECREF(trees[q]);
+    if (trees != small) PyMem_Free(trees);
+    release_bufs(&B);
+    Py_RETURN_NONE;
+}
+
+#ifdef CLEARANCE_STATS
+static PyObject *stats(PyObject *mod, PyObject *noargs) {
+    PyObject *r = Py_BuildValue("{sLsLsLsL}", "bounds", st_bounds, "pops", st_pops, "leaf_pairs", st_leafpairs,
+                                "point_pairs", st_pointpairs);
+    st_bounds = st_pops = st_leafpairs = st_pointpairs = 0;
+    return r;
+}
+#endif
+
+static PyMethodDef methods[] = {
+    {"query_pairs", (PyCFunction)query_pairs, METH_VARARGS, query_pairs_doc},
+#ifdef CLEARANCE_STATS
+    {"_stats", (PyCFunction)stats, METH_NOARGS, "debug counters since the last call (reset)"},
+#endif
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef mod = {
+    PyModuleDef_HEAD_INIT, "_native",
+    "Dual-tree exact nearest-pair kernel for point clouds (Tree, query_pairs).", -1, methods,
+};
+
+PyMODINIT_FUNC PyInit__native(void) {
+    if (PyType_Ready(&TreeType) < 0) return NULL;
+    PyObject *m = PyModule_Create(&mod);
+    if (!m) return NULL;
+    Py_INCREF(&TreeType);
+    if (PyModule_AddObject(m, "Tree", (PyObject *)&TreeType) < 0) {
+        Py_DECREF(&TreeType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

@@ -118,3 +118,27 @@ def test_exact_reports_far_pairs(method):
     assert e.query({"a": np.eye(4), "b": T_b}, method=method).pairs[0].clear
     r = e.query({"a": np.eye(4), "b": T_b}, method=method, exact=True).pairs[0]
     assert abs(r.distance_m - truth) <= 1e-9 and not r.within_margin
+
+
+def test_paper_scenario_all_methods_agree_with_brute_force():
+    """The shipped scene, at reproducible configurations near and far: every pair checked."""
+    from clearance.server.bench import trajectory
+    from clearance.server.scene import load_scene
+
+    scene = load_scene(None)
+    engine = scene.build_engine()
+    robot = next(iter(scene.robots))
+    qs = trajectory(scene.robots[robot], 24, seed=11, steps_per_leg=3)
+    checked = 0
+    for q in qs:
+        poses = scene.poses_from_joints(robot, q)
+        truth = engine.query(poses, method="brute", exact=True)
+        for method in ("fast", "paper", "fcl"):
+            got = engine.query(poses, method=method)
+            for row, trow, spec in zip(got.table, truth.table, truth.specs):
+                if trow[0] <= engine.range_m:
+                    assert abs(row[0] - trow[0]) <= 1e-9, (method, spec, row[0], trow[0])
+                    checked += 1
+                else:
+                    assert np.isinf(row[0]) or abs(row[0] - trow[0]) <= 1e-9
+    assert checked > 50  # near pairs really were exercised

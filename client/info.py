@@ -1,0 +1,50 @@
+"""`clearance info`: the server's objects, pairs, robots and stats."""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+from clearance.proto.config import add_transport_arguments
+from .query import _table
+
+
+# ---------------------------------------------------------------------- info
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--timeout-s", type=float, default=2.0)
+    parser.add_argument("--json", action="store_true", help="print objects and stats as JSON")
+    add_transport_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    from clearance.proto import codec
+
+    from .client import Client
+    from .errors import ClientError
+
+    try:
+        with Client.from_args(args, timeout_s=args.timeout_s, use_querier=False) as c:
+            o, s = c.objects(), c.stats()
+    except ClientError as exc:
+        print(f"clearance info: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(codec.dumps({"objects": o.to_wire(codec.JSON), "stats": s.to_wire(codec.JSON)}, codec.JSON).decode())
+        return 0
+    print(f"scene {o.scene!r} version {o.scene_version}, protocol v{o.protocol_version}, range {o.range_m} m, "
+          f"default method {o.default_method}")
+    _table([("cloud", "frame", "points", "version", "sha256")]
+           + [(c.name, c.frame, c.n_points, c.version, c.sha256[:16]) for c in o.clouds])
+    print()
+    _table([("pair a", "pair b", "margin_m")] + [(p.a, p.b, f"{p.margin_m:.3f}") for p in o.pairs])
+    if o.robots:
+        print()
+        _table([("robot", "joints", "clouds")] + [(r.name, r.n_joints, ",".join(r.clouds)) for r in o.robots])
+    print()
+    ms = lambda x: "-" if math.isnan(x) else f"{x * 1e3:.3f}"  # noqa: E731
+    print(f"uptime {s.uptime_s:.1f} s; requests {dict(s.requests)}; errors {dict(s.errors)}")
+    print(f"distance server time over the last {s.window_n}: p50 {ms(s.distance_p50_s)} ms, "
+          f"p99 {ms(s.distance_p99_s)} ms, max {ms(s.distance_max_s)} ms")
+    return 0
+
+

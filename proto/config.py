@@ -1,0 +1,113 @@
+"""Transport flags shared by every `clearance` command, and the Zenoh config they make.
+
+No Zenoh import here: ``zenoh_settings()`` gives (key path, value) pairs that
+the Zenoh-facing code inserts into a ``zenoh.Config`` (from ``--config FILE``
+or a default config). Every flag can also come from an environment variable
+``CLEARANCE_<FLAG>`` (e.g. ``CLEARANCE_CONNECT=tcp/10.0.0.2:7447``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from dataclasses import dataclass
+from typing import Any
+
+#: Where the server listens, and the client connects, unless told otherwise.
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+MODES = ("peer", "client", "router")
+ENV_PREFIX = "CLEARANCE_"
+
+
+def _env_list(name: str) -> list[str] | None:
+    v = os.environ.get(ENV_PREFIX + name)
+    return [e for e in v.split(",") if e] if v else None
+
+
+def add_transport_arguments(parser: argparse.ArgumentParser) -> None:
+    """--mode / --listen / --connect / --config / --scouting (the zenoh-python example set)."""
+    g = parser.add_argument_group("Zenoh transport")
+    g.add_argument("--mode", choices=MODES, default=os.environ.get(ENV_PREFIX + "MODE"),
+                   help="Zenoh session mode (default peer) [env CLEARANCE_MODE]")
+    g.add_argument("--listen", "-l", action="append", metavar="ENDPOINT", default=None,
+                   help=f"endpoint to listen on, repeatable (server default {DEFAULT_ENDPOINT}; "
+                        "clients listen nowhere) [env CLEARANCE_LISTEN, comma-separated]")
+    g.add_argument("--connect", "-e", action="append", metavar="ENDPOINT", default=None,
+                   help=f"endpoint to connect to, repeatable (client default {DEFAULT_ENDPOINT}; "
+                        "the server connects nowhere) [env CLEARANCE_CONNECT, comma-separated]")
+    g.add_argument("--config", "-c", metavar="FILE", default=os.environ.get(ENV_PREFIX + "CONFIG"),
+                   help="Zenoh JSON5 config file; the flags above override it [env CLEARANCE_CONFIG]")
+    g.add_argument("--scouting", action="store_true", default=bool(os.environ.get(ENV_PREFIX + "SCOUTING")),
+                   help="enable multicast scouting (off by default: explicit endpoints only)")
+    g.add_argument("--scene-name", metavar="NAME", default=os.environ.get(ENV_PREFIX + "SCENE_NAME"),
+                   help="scene name in the key expressions (clients: default 'paper'; the server: its scene's name)")
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    """What the transport flags say. None = not given (role defaults apply)."""
+
+    mode: str | None = None
+    listen: tuple[str, ...] | None = None
+    connect: tuple[str, ...] | None = None
+    config_file: str | None = None
+    scouting: bool = False
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> "TransportConfig":
+        listen = args.listen if args.listen is not None else _env_list("LISTEN")
+        connect = args.connect if args.connect is not None else _env_list("CONNECT")
+        return cls(
+            mode=args.mode,
+            listen=None if listen is None else tuple(listen),
+            connect=None if connect is None else tuple(connect),
+            config_file=args.config,
+            scouting=bool(args.scouting),
+        )
+
+    @classmethod
+    def server(cls, listen: str = DEFAULT_ENDPOINT) -> "TransportConfig":
+        return cls(listen=(listen,), connect=())
+
+    @classmethod
+    def client(cls, connect: str = DEFAULT_ENDPOINT) -> "TransportConfig":
+        return cls(listen=(), connect=(connect,))
+
+    def zenoh_settings(self, *, role: str) -> list[tuple[str, Any]]:
+        """(config key path, value) pairs for a ``role`` of "server" or "client".
+
+        With a config file, only what a flag says explicitly (plus scouting off
+        unless --scouting) overrides it; without one the role defaults apply.
+        """
+        out: list[tuple[str, Any]] = []
+        from_file = self.config_file is not None
+        if self.mode is not None or not from_file:
+            out.append(("mode", self.mode or "peer"))
+        listen = self.listen
+        if listen is None and not from_file:
+            listen = (DEFAULT_ENDPOINT,) if role == "server" else ()
+        if listen is not None:
+            out.append(("listen/endpoints", list(listen)))
+        connect = self.connect
+        if connect is None and not from_file:
+            connect = () if role == "server" else (DEFAULT_ENDPOINT,)
+        if connect is not None:
+            out.append(("connect/endpoints", list(connect)))
+        if not self.scouting:
+            out.append(("scouting/multicast/enabled", False))
+        if True:  # also over a config file: a correctness workaround, not a tunable
+            # zenoh #2628: under CPU load a query sent through shared memory can be
+            # dropped silently; keep SHM for puts (large clouds) only.
+            out.append(("transport/shared_memory/transport_optimization/messages", ["put"]))
+        return out
+
+    def json5(self, *, role: str) -> str:
+        """The whole config as JSON5 text (nested objects), for ``zenoh.Config.from_json5``."""
+        root: dict[str, Any] = {}
+        for path, value in self.zenoh_settings(role=role):
+            node = root
+            parts = path.split("/")
+            for p in parts[:-1]:
+                node = node.setdefault(p, {})
+            node[parts[-1]] = value
+        return json.dumps(root)

@@ -1,0 +1,56 @@
+"""Key expressions of the wire protocol: one versioned prefix per scene.
+
+Every key lives under ``clearance/<scene>/v<PROTOCOL_VERSION>/``. Within a
+version only fields with defaults are added; anything incompatible bumps
+PROTOCOL_VERSION (and so every key).
+"""
+from __future__ import annotations
+
+from .checks import check_name
+
+#: The one place the protocol version is written down.
+PROTOCOL_VERSION = 1
+ROOT = "clearance"
+
+#: Leaf names under the prefix (queryables unless noted).
+DISTANCE = "distance"  # distance query (hot path)
+CLOUD = "cloud"  # cloud/<name>: put / delete / get of one cloud
+OBJECTS = "objects"  # list clouds, pairs, robots
+STATS = "stats"  # server counters and latency percentiles
+ALIVE = "alive"  # liveliness token of a running server
+
+
+def prefix(scene: str) -> str:
+    """``clearance/<scene>/v1``."""
+    return f"{ROOT}/{check_name(scene, 'scene name')}/v{PROTOCOL_VERSION}"
+
+
+def distance(scene: str) -> str:
+    return f"{prefix(scene)}/{DISTANCE}"
+
+
+def cloud(scene: str, name: str = "*") -> str:
+    """``.../cloud/<name>``; the default ``*`` is the wildcard the server declares."""
+    return f"{prefix(scene)}/{CLOUD}/{name if name == '*' else check_name(name, 'cloud name')}"
+
+
+def objects(scene: str) -> str:
+    return f"{prefix(scene)}/{OBJECTS}"
+
+
+def stats(scene: str) -> str:
+    return f"{prefix(scene)}/{STATS}"
+
+
+def alive(scene: str) -> str:
+    return f"{prefix(scene)}/{ALIVE}"
+
+
+def cloud_name_from_key(key: str) -> str:
+    """The ``<name>`` of a ``.../cloud/<name>`` key (validated)."""
+    head, sep, name = str(key).rpartition(f"/{CLOUD}/")
+    if not sep:
+        from .errors import InvalidInput
+
+        raise InvalidInput(f"key: expected .../{CLOUD}/<name>, got {key!r}")
+    return check_name(name, "cloud name (from the key)")
