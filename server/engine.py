@@ -173,10 +173,16 @@ class DistanceEngine:
         """The current snapshot (read it once per operation)."""
         return self._state
 
-    def put_cloud(self, name: str, points_local: Any, *, frame: str = WORLD_FRAME) -> Cloud:
+    def put_cloud(
+        self, name: str, points_local: Any, *, frame: str = WORLD_FRAME, pairs: Iterable[PairSpec | tuple] = ()
+    ) -> Cloud:
         """Add or atomically replace cloud ``name``; returns the new Cloud (version bumped).
 
         points_local : (n, 3) float, metres, in frame ``frame`` ("world" = static).
+        pairs : collision pairs to add with it (replacing pairs of the same (a, b)),
+            in the same snapshot: no query sees the cloud without them.
+        The default method's index is built before the swap, so the first query
+        after it pays nothing extra.
         """
         name = check_name(name, "cloud name")
         frame = check_name(frame, "frame")
@@ -187,7 +193,11 @@ class DistanceEngine:
             cloud = Cloud(name, pts, frame=frame, version=(old.version + 1) if old else 1)
             clouds = dict(st.clouds)
             clouds[name] = cloud
-            self._state = SceneState(clouds, st.pairs, st.version + 1)
+            new = self._check_pairs(pairs, SceneState(clouds))
+            keys = {p.key for p in new} | {(p.b, p.a) for p in new}
+            specs = tuple(p for p in st.pairs if p.key not in keys) + new
+            methods.fast.tree_of(cloud)
+            self._state = SceneState(clouds, specs, st.version + 1)
         return cloud
 
     def delete_cloud(self, name: str) -> None:
@@ -212,7 +222,7 @@ class DistanceEngine:
         with self._write_lock:
             st = self._state
             new = self._check_pairs(pairs, st)
-            keys = {p.key for p in new}
+            keys = {p.key for p in new} | {(p.b, p.a) for p in new}
             specs = tuple(p for p in st.pairs if p.key not in keys) + new
             self._state = SceneState(st.clouds, specs, st.version + 1)
 

@@ -209,10 +209,11 @@ class Service:
         kept = [Pair(p.a, p.b, p.margin_m) for p in st.pairs if name in (p.a, p.b) and (p.a, p.b) not in new_keys]
         if self.store is not None:  # durable before it is visible, and before the reply
             self.store.put(StoredCloud(name, req.frame, req.points, tuple(kept) + new_pairs))
-        cloud = self.engine.put_cloud(name, req.points, frame=req.frame)
-        if new_pairs:
-            self.engine.add_pairs([(p.a, p.b, p.margin_m) for p in new_pairs])
-        self.warm_up(name)
+        # cloud and its new pairs in one snapshot, its index built before the swap
+        cloud = self.engine.put_cloud(name, req.points, frame=req.frame,
+                                      pairs=[(p.a, p.b, p.margin_m) for p in new_pairs])
+        if self.default_method != "fast":
+            self.warm_up(name)
         log.info("cloud %r put: %d points in frame %r, version %d, %d new pairs", name, cloud.size, req.frame,
                  cloud.version, len(new_pairs))
         return CloudReply("put", name, self.engine.state.version, self._info(cloud)).encode(fmt)
