@@ -1,8 +1,8 @@
 """The `clearance` command: one thin dispatcher over the subcommands of every package.
 
-Each subcommand lives next to the code it drives and is registered here as
-"module:attribute" so that `clearance --help` does not import Zenoh or the
-engine. A subcommand module offers ``add_arguments(parser)`` and
+Each subcommand lives next to the code it drives and is registered here by
+module name; only the chosen subcommand's module is imported, so `clearance
+--help` does not import Zenoh or the engine. A subcommand module offers ``add_arguments(parser)`` and
 ``run(args) -> int``.
 """
 from __future__ import annotations
@@ -17,21 +17,37 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("clearance.server.daemon", "run the collision server daemon"),
     "query": ("clearance.client.query", "send one distance query to the server"),
     "info": ("clearance.client.info", "list the server's clouds, pairs, robots and stats"),
+    "scan": ("clearance.client.scan", "simulate a rotating 2D laser scan; save, put or stream it"),
+    "upload": ("clearance.client.upload", "put a point file (PLY, PCD, XYZ, CSV, NPY) to the server as a cloud"),
+    "serve-live": ("clearance.server.live_env", "run the server with a live environment rebuilt from streamed scans"),
+    "scan-bench": ("clearance.server.scan_bench", "benchmark the scan pipeline and queries during live updates"),
+    "sim": ("clearance.controller.sim", "run the crane simulator (hydraulic joints, ground truth, watchdog)"),
+    "control": ("clearance.controller.loop", "run the 10 ms collision-avoidance controller"),
+    "demo": ("clearance.controller.demo", "run the paper's experiment end to end and write a report"),
+    "router": ("clearance.server.router", "run a Zenoh router (like zenohd) for server, controller and simulator on different hosts"),
+    "load-bench": ("clearance.server.load_bench", "load test: N client processes at 100 Hz while the environment is replaced"),
+    "secure-init": ("clearance.server.secure", "write passwords, certificates and the access-controlled Zenoh configs"),
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser; with ``only``, just that subcommand's module is imported."""
     parser = argparse.ArgumentParser(prog="clearance", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_) in SUBCOMMANDS.items():
         p = sub.add_parser(name, help=help_, description=help_)
         p.set_defaults(_module=module)
-        importlib.import_module(module).add_arguments(p)
+        if only is None or name == only:
+            importlib.import_module(module).add_arguments(p)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # Import only the chosen subcommand's module: `clearance serve` must not
+    # load the simulator, and a broken optional module must not break the rest.
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(chosen if chosen in SUBCOMMANDS else "")
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):
         parser.print_help()
