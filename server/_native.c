@@ -16,15 +16,21 @@
  *       Exact closest pair of m cloud pairs by dual-tree branch and bound.
  *       See the docstring of query_pairs below for the contract.
  *
- * Exactness. Node-pair lower bounds are the maximum of two valid bounds on the
- * distance between any point of node a and any point of node b, computed in
- * a's frame with b's centre transformed by T_a_b = inv(T_world_a) T_world_b:
- *   sphere: dist(c_b', box_a) - r_b
- *   box:    per-axis gap between box_a and the axis-aligned box enclosing the
- *           rotated box_b (half extents |R_a_b| h_b).
- * Both are reduced by a tiny slack (1e-12 relative to the coordinates'
- * magnitudes) that covers floating-point rounding, so pruning never discards
- * the true closest pair. The cutoff is inflated by a relative 1e-12 internally
+ * Exactness. A node-pair lower bound is the maximum of valid bounds on the
+ * distance between any point of node a and any point of node b, with
+ * T_a_b = inv(T_world_a) T_world_b (rotation transposed, not inverted):
+ *   sphere (a's frame): dist(c_b', box_a) - r_b
+ *   box    (a's frame): per-axis gap between box_a and the axis-aligned box
+ *           enclosing the rotated box_b (half extents |R_a_b| h_b)
+ *   box    (b's frame): the same with the roles swapped (skipped when the
+ *           others already prune); it is what makes a flat floor patch vs a
+ *           tilted link tight
+ *   parent: the bound of the parent pair (a child pair is a subset).
+ * Traversal is depth-first with an explicit stack, nearer child pair first,
+ * splitting the node with the larger sphere. Bounds are reduced by a tiny
+ * slack (1e-12 relative to the coordinates' and translations' magnitudes)
+ * that covers floating-point rounding, so pruning never discards the true
+ * closest pair. The cutoff is inflated by a relative 1e-12 internally
  * (plus the slack), so a pair whose distance equals the cutoff is reported
  * even when rounding puts it a hair above; such a reported distance may exceed
  * the cutoff by that margin (~1e-12 relative). When clear, the lower bound is
@@ -36,6 +42,8 @@
 #include <stdint.h>
 #include <string.h>
 
+/* Each pop pushes at most 2, one level deeper in one tree, so the stack holds
+ * at most depth_a + depth_b + 1 <= 2 * 31 + 1 items (n <= 2^30, median split). */
 #define STACK_MAX 512
 #define REL_EPS 1e-12
 
@@ -62,6 +70,7 @@ typedef struct {
     double *pts;       /* (n, 3) reordered */
     int64_t *perm;     /* reordered position -> original index */
     int32_t *iperm;    /* original index -> reordered position */
+    int building;      /* __init__ in progress (the GIL is released while building) */
 } TreeObject;
 
 typedef struct {
@@ -218,7 +227,7 @@ static int Tree_init(TreeObject *self, PyObject *args, PyObject *kwds) {
     PyObject *obj;
     int leaf = 8;
     if (!PyArg_ParseTupleAndKeywords(args, kwds, "O|i:Tree", kwlist, &obj, &leaf)) return -1;
-    if (self->nodes) {
+    if (self->nodes || self->building) {
         PyErr_SetString(PyExc_TypeError, "Tree: already initialised");
         return -1;
     }
@@ -284,6 +293,7 @@ static int Tree_init(TreeObject *self, PyObject *args, PyObject *kwds) {
     }
     Builder B;
     double maxabs = 0.0;
+    self->building = 1;
     Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t i = 0; i < n; i++) {
         for (int k = 0; k < 3; k++) {
@@ -308,6 +318,7 @@ static int Tree_init(TreeObject *self, PyObject *args, PyObject *kwds) {
         iperm[bp[i].idx] = (int32_t)i;
     }
     Py_END_ALLOW_THREADS
+    self->building = 0;
     PyMem_RawFree(bp);
     PyBuffer_Release(&v);
     self->n = n;
@@ -399,7 +410,10 @@ static inline double node_lb2_in_b(const Node *na, const Node *nb, const Rel *T)
     return e0 * e0 + e1 * e1 + e2 * e2;
 }
 
-static inline double node_lb2(const Node *na, const Node *nb, const Rel *T) {
+/* Squared lower bound on the distance between any point of na and any of nb,
+ * at least `floor2` (the parent pair's bound: a child pair is a subset); the
+ * second (b-frame) bound is skipped when the first already reaches `prune2`. */
+static inline double node_lb2(const Node *na, const Node *nb, const Rel *T, double floor2, double prune2) {
     STAT(st_bounds);
     const double *R = T->R, *A = T->A;
     const double bx = nb->c[0], by = nb->c[1], bz = nb->c[2];
@@ -426,11 +440,10 @@ static inline double node_lb2(const Node *na, const Node *nb, const Rel *T) {
         s *= s;
         if (s > lbb) lbb = s;
     }
-#ifndef NO_SYM
+    if (floor2 > lbb) lbb = floor2;
+    if (lbb >= prune2) return lbb;
     double lb2 = node_lb2_in_b(na, nb, T);
-    if (lb2 > lbb) lbb = lb2;
-#endif
-    return lbb;
+    return lb2 > lbb ? lb2 : lbb;
 }
 
 typedef struct {
@@ -495,7 +508,7 @@ static void search_pair(const TreeObject *TA, const TreeObject *TB, const Rel *T
     Item stack[STACK_MAX];
     int sp = 0;
     const Node *NA = TA->nodes, *NB = TB->nodes;
-    double lb = node_lb2(&NA[0], &NB[0], T);
+    double lb = node_lb2(&NA[0], &NB[0], T, 0.0, INFINITY);
     if (lb >= S->best2) {
         if (lb < S->lbmin2) S->lbmin2 = lb;
         return;
@@ -518,32 +531,6 @@ static void search_pair(const TreeObject *TA, const TreeObject *TB, const Rel *T
             leaf_leaf(TA, TB, na, nb, T, S);
             continue;
         }
-#ifdef SPLIT_BOTH
-        if (!leafa && !leafb) {
-            int32_t ca[2] = {it.a + 1, na->right}, cb[2] = {it.b + 1, nb->right};
-            Item c[4];
-            for (int u = 0; u < 2; u++)
-                for (int w = 0; w < 2; w++) {
-                    c[2 * u + w].a = ca[u];
-                    c[2 * u + w].b = cb[w];
-                    c[2 * u + w].lb2 = node_lb2(&NA[ca[u]], &NB[cb[w]], T);
-                }
-            /* sort 4 descending */
-            for (int u = 1; u < 4; u++) {
-                Item v = c[u];
-                int w = u - 1;
-                while (w >= 0 && c[w].lb2 < v.lb2) { c[w + 1] = c[w]; w--; }
-                c[w + 1] = v;
-            }
-            const double best2 = S->best2;
-            for (int u = 0; u < 4; u++) {
-                if (c[u].lb2 >= best2) {
-                    if (c[u].lb2 < S->lbmin2) S->lbmin2 = c[u].lb2;
-                } else stack[sp++] = c[u];
-            }
-            continue;
-        }
-#endif
         int32_t a1, a2, b1, b2;
         if (!leafa && (leafb || na->r >= nb->r)) {
             a1 = it.a + 1;
@@ -554,9 +541,9 @@ static void search_pair(const TreeObject *TA, const TreeObject *TB, const Rel *T
             b1 = it.b + 1;
             b2 = nb->right;
         }
-        double l1 = node_lb2(&NA[a1], &NB[b1], T);
-        double l2 = node_lb2(&NA[a2], &NB[b2], T);
         const double best2 = S->best2;
+        double l1 = node_lb2(&NA[a1], &NB[b1], T, it.lb2, best2);
+        double l2 = node_lb2(&NA[a2], &NB[b2], T, it.lb2, best2);
         /* push the farther first so the nearer is popped first */
         if (l1 > l2) {
             double tl = l1;

@@ -20,6 +20,9 @@ from .common import N_COLS
 
 #: The Cloud.index kind under which the tree is cached.
 INDEX_KIND = "native"
+#: Points per tree leaf. 16 measured ~10-25 % faster than the kernel's default
+#: 8 on the paper's scene (near pairs, floor contact) and on a 1M-point floor.
+LEAF_SIZE = 16
 
 _Tree = _native.Tree
 _query_pairs = _native.query_pairs
@@ -29,14 +32,14 @@ _int64 = np.int64
 _f64 = np.float64
 
 
-def build_tree(points: np.ndarray, leaf_size: int = 8) -> _native.Tree:
+def build_tree(points: np.ndarray, leaf_size: int = LEAF_SIZE) -> _native.Tree:
     """The tree of one (n, 3) float64 C-contiguous point set (local frame)."""
     return _Tree(points, leaf_size)
 
 
 def tree_of(cloud) -> _native.Tree:
     """The cached tree of ``cloud`` (built on first use, thread-safe)."""
-    return cloud.index(INDEX_KIND, _Tree)
+    return cloud.index(INDEX_KIND, build_tree)
 
 
 def _c64(x) -> np.ndarray:
@@ -54,12 +57,17 @@ def distances(clouds_a, clouds_b, T_world_a, T_world_b, cutoff, hints=None, *res
     """
     m = len(clouds_a)
     kind = INDEX_KIND
-    build = _Tree
+    build = build_tree
     trees_a = [c.index(kind, build) for c in clouds_a]
     trees_b = [c.index(kind, build) for c in clouds_b]
     if type(hints) is not np.ndarray:
         # None, or the range_m float the other methods take in this position
         hints = _full((m, 2), -1, dtype=_int64)
     out = _empty((m, N_COLS))
-    _query_pairs(trees_a, trees_b, _c64(T_world_a), _c64(T_world_b), _c64(cutoff), hints, out)
+    try:  # the engine passes C-contiguous float64 arrays: no conversion
+        _query_pairs(trees_a, trees_b, T_world_a, T_world_b, cutoff, hints, out)
+    except (TypeError, ValueError):
+        # lists, other dtypes, non-contiguous views; a genuinely bad input
+        # raises again with the kernel's message
+        _query_pairs(trees_a, trees_b, _c64(T_world_a), _c64(T_world_b), _c64(cutoff), hints, out)
     return out
