@@ -88,7 +88,7 @@ def _time_method(engine, poses_list, method: str, *, cold: bool = False) -> tupl
         engine.query(poses, method=method)
     for poses in poses_list:
         if cold:
-            engine._hint_memo.clear()
+            engine.forget_warm_starts()
         t0 = time.perf_counter()
         r = engine.query(poses, method=method)
         times.append(time.perf_counter() - t0)

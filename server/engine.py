@@ -19,7 +19,7 @@ import numpy as np
 from clearance.proto.checks import ORTHONORMAL_TOL, check_distance, check_name, check_points, check_pose
 from clearance.proto.errors import InvalidInput, UnknownObject
 
-from . import methods
+from . import _native, methods
 from .cloud import WORLD_FRAME, Cloud
 
 #: Default query range: distances up to this are exact, beyond it a pair is "clear".
@@ -119,6 +119,16 @@ class _Plan:
     idx_a: np.ndarray
     idx_b: np.ndarray
     margins: np.ndarray
+    #: Warm starts of the fast method, (m, 2) int64: the last closest point
+    #: indices per pair. Shared by concurrent queries on purpose: any value is
+    #: a valid start (out-of-range ones are ignored), so races cost nothing.
+    hints: np.ndarray = field(default=None)
+    #: Per-method prepared inputs (the fast method's tree lists).
+    prepared: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.hints is None:
+            object.__setattr__(self, "hints", np.full((len(self.specs), 2), -1, dtype=np.int64))
 
 
 @dataclass(frozen=True)
@@ -163,9 +173,6 @@ class DistanceEngine:
         self.range_m = check_distance(range_m, "range_m", allow_zero=False)
         self._state = SceneState()
         self._write_lock = threading.Lock()
-        # Warm starts of the fast method: (a, b, version_a, version_b) -> the
-        # last closest point indices (i, j); small, cleared when it grows.
-        self._hint_memo: dict[tuple[str, str, int, int], tuple[int, int]] = {}
 
     # ---------------------------------------------------------------- state
     @property
@@ -289,9 +296,10 @@ class DistanceEngine:
         Tb = stack[plan.idx_b]
         cutoff = np.full(len(specs), math.inf if exact else self.range_m)
         if method == "fast":
-            hints = self._hints_for(plan)
-            table = methods.fast.distances(plan.clouds_a, plan.clouds_b, Ta, Tb, cutoff, hints)
-            self._keep_hints(plan, hints)
+            trees = plan.prepared.get("fast")
+            if trees is None:
+                trees = plan.prepared["fast"] = methods.fast.prepare(plan.clouds_a, plan.clouds_b)
+            table = methods.fast.distances_prepared(trees, Ta, Tb, cutoff, plan.hints)
         else:
             table = methods.BY_NAME[method].distances(plan.clouds_a, plan.clouds_b, Ta, Tb, cutoff, self.range_m)
         return QueryResult(specs, table, st.version, time.perf_counter() - t0, method)
@@ -310,30 +318,13 @@ class DistanceEngine:
             out.append(spec)
         return tuple(out)
 
-    def _hints_for(self, plan: _Plan) -> np.ndarray:
-        """Warm starts for the fast method: the last closest point indices per pair.
-
-        Kept per pair and cloud versions, so a replaced cloud starts cold.
-        """
-        hints = np.full((len(plan.specs), 2), -1, dtype=np.int64)
-        memo = self._hint_memo
-        for i, (p, a, b) in enumerate(zip(plan.specs, plan.clouds_a, plan.clouds_b)):
-            h = memo.get((p.a, p.b, a.version, b.version))
-            if h is not None:
-                hints[i] = h
-        return hints
-
-    def _keep_hints(self, plan: _Plan, hints: np.ndarray) -> None:
-        memo = self._hint_memo
-        if len(memo) > 1024:
-            memo.clear()
-        for (p, a, b), (i, j) in zip(zip(plan.specs, plan.clouds_a, plan.clouds_b), hints.tolist()):
-            if i >= 0:
-                memo[(p.a, p.b, a.version, b.version)] = (i, j)
+    def forget_warm_starts(self) -> None:
+        """Make the next fast queries start cold (for benchmarks)."""
+        for plan in self._state._plans.values():
+            plan.hints.fill(-1)
 
 
-_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
-_EYE3 = np.eye(3)
+_check_rigid = _native.check_rigid
 
 
 def _pose_stack(st: SceneState, posed: tuple[str, ...], poses: Mapping[str, Any]) -> np.ndarray:
@@ -359,19 +350,12 @@ def _pose_stack(st: SceneState, posed: tuple[str, ...], poses: Mapping[str, Any]
         check_pose(poses[posed[i]], f"pose of {posed[i]!r}")  # raises with the details
         raise
     stack[-1] = _IDENTITY
-    k = len(posed)
-    if k:
-        R = stack[:k, :3, :3]
-        ortho = np.abs(R.transpose(0, 2, 1) @ R - _EYE3).max(axis=(1, 2))
-        bad = ~(ortho <= ORTHONORMAL_TOL)  # also catches NaN
-        bad |= ~(np.abs(stack[:k, 3] - _LAST_ROW).max(axis=1) <= 1e-12)
-        bad |= ~np.isfinite(stack[:k, :3, 3]).all(axis=1)
-        if not bad.any():
-            bad |= np.linalg.det(R) <= 0.0  # orthonormal: det is +1 or -1 (a reflection)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            check_pose(poses[posed[i]], f"pose of {posed[i]!r}")
-            raise InvalidInput(f"pose of {posed[i]!r}: expected a proper rigid transform")  # not reached
+    # One compiled pass over all poses (finite, last row, R^T R = I, det > 0);
+    # on a failure the offending pose is re-checked alone for a message naming it.
+    bad = _check_rigid(stack, len(posed), ORTHONORMAL_TOL)
+    if bad >= 0:
+        check_pose(poses[posed[bad]], f"pose of {posed[bad]!r}")
+        raise InvalidInput(f"pose of {posed[bad]!r}: expected a proper rigid transform")  # not reached
     return stack
 
 

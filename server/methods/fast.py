@@ -49,6 +49,18 @@ def _c64(x) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=_f64)
 
 
+def prepare(clouds_a, clouds_b) -> tuple[list, list]:
+    """The tree lists of a fixed pair selection (the engine caches them per plan)."""
+    return [tree_of(c) for c in clouds_a], [tree_of(c) for c in clouds_b]
+
+
+def distances_prepared(trees, T_world_a, T_world_b, cutoff, hints) -> np.ndarray:
+    """``distances`` for trees from ``prepare`` and engine-made C-contiguous float64 arrays."""
+    out = _empty((len(trees[0]), N_COLS))
+    _query_pairs(trees[0], trees[1], T_world_a, T_world_b, cutoff, hints, out)
+    return out
+
+
 def distances(clouds_a, clouds_b, T_world_a, T_world_b, cutoff, hints=None, *rest) -> np.ndarray:
     """(m, 11) result rows (see ``methods/__init__``); updates ``hints`` in place.
 
