@@ -1,0 +1,381 @@
+"""`clearance control`: the 10 ms controller process (read state, query the server, the law, command).
+
+One cycle, at absolute deadlines tick_k = t0 + k period (time.perf_counter):
+
+1. take the latest joint state (subscriber, 100 Hz from `clearance sim`);
+2. ask the collision server for every monitored pair's distance at those
+   joints (``Client.distance(robot=..., q=...)``, a declared querier whose
+   timeout ends inside the period);
+3. the law (controller.law) -> joint velocity command -> publish;
+4. record the cycle: server round trip, compute, work, lateness (work end
+   minus tick_k + period; > 0 is a deadline miss).
+
+Fail-safe: a cycle without a fresh distance answer (server gone, erroring,
+or answering after the query timeout) or without a fresh joint state
+(older than ``state_timeout_s``) commands zero velocity with the
+``stop`` flag at once and reports PROTECTIVE_STOP; motion resumes only after
+``resume_after`` consecutive fresh answers, from rest. The controller never
+moves on stale distances.
+
+Keys (clearance.proto.control): subscribes ``state`` and ``goal``; publishes
+``command``, ``status``, ``telemetry``.
+"""
+from __future__ import annotations
+
+import argparse
+import gc
+import logging
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from clearance.proto.config import TransportConfig, add_transport_arguments
+
+log = logging.getLogger("clearance.control")
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """What `clearance control` is told.
+
+    period_s : control period. query_timeout_s : distance query timeout (inside
+    the period). state_timeout_s : a joint state older than this is stale.
+    resume_after : consecutive fresh answers needed to leave a protective stop.
+    goal : an initial TCP goal (3,), world frame, metres (None: wait for one on Zenoh).
+    record_path : write every cycle's record there (.npz) at exit.
+    law_overrides : Gains fields to override (name -> value).
+    """
+
+    scene_path: str | None = None
+    scene_name: str = "paper"
+    robot: str = "crane"
+    period_s: float = 0.01
+    query_timeout_s: float = 0.005
+    state_timeout_s: float = 0.05
+    resume_after: int = 2
+    goal: tuple[float, float, float] | None = None
+    mode: str = "avoid"
+    record_path: str | None = None
+    law_overrides: tuple[tuple[str, float], ...] = ()
+    transport: TransportConfig = field(default_factory=TransportConfig)
+
+
+class SlackGC:
+    """Garbage collection in a loop's slack time instead of at random allocations.
+
+    The automatic collector is disabled; ``idle(time_left_s)`` collects the young
+    generation when at least ``min_slack_s`` remain before the next tick, the
+    middle one every ``mid_every`` such calls. Start-up objects are frozen out
+    of the generations, so nothing old is ever scanned inside the loop.
+    """
+
+    def __init__(self, min_slack_s: float = 0.003, mid_every: int = 50) -> None:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        self.min_slack_s = min_slack_s
+        self.mid_every = mid_every
+        self._n = 0
+
+    def idle(self, time_left_s: float) -> None:
+        if time_left_s < self.min_slack_s:
+            return
+        self._n += 1
+        gc.collect(1 if self._n % self.mid_every == 0 else 0)
+
+    def close(self) -> None:
+        gc.enable()
+
+
+class CycleLog:
+    """Per-cycle records in preallocated growing arrays (cheap appends in the loop)."""
+
+    def __init__(self, fields: tuple[str, ...], dof: int, capacity: int = 8192) -> None:
+        import numpy as np
+
+        self._np = np
+        self.fields = fields
+        self.dof = dof
+        self.rows = np.zeros((capacity, len(fields)))
+        self.q = np.zeros((capacity, dof))
+        self.qdot = np.zeros((capacity, dof))
+        self.n = 0
+
+    def add(self, row: Any, q: Any, qdot: Any) -> None:
+        if self.n == len(self.rows):
+            np = self._np
+            self.rows = np.concatenate([self.rows, np.zeros_like(self.rows)])
+            self.q = np.concatenate([self.q, np.zeros_like(self.q)])
+            self.qdot = np.concatenate([self.qdot, np.zeros_like(self.qdot)])
+        self.rows[self.n] = row
+        self.q[self.n] = q
+        self.qdot[self.n] = qdot
+        self.n += 1
+
+    def save(self, path: str) -> None:
+        self._np.savez(path, fields=self._np.array(self.fields), rows=self.rows[: self.n], q=self.q[: self.n],
+                       qdot=self.qdot[: self.n])
+
+
+class Controller:
+    """The controller daemon: startup, the fixed-period loop, shutdown."""
+
+    def __init__(self, config: ControlConfig) -> None:
+        self.config = config
+        self.should_exit = threading.Event()
+        self.session: Any = None
+        self.client: Any = None
+        self._declared: list[Any] = []
+        self._state: Any = None
+        self._goal_pending: Any = None
+        self.cycles = 0
+        self.misses = 0
+        self.protective_stops = 0
+
+    # -------------------------------------------------------------- startup
+    def startup(self) -> None:
+        import numpy as np
+        import zenoh
+
+        from clearance.client.client import Client, zenoh_config
+        from clearance.proto import control
+
+        from .groundtruth import robot_from_scene, scene_table
+        from .law import ControlLaw, Gains
+
+        cfg = self.config
+        self._np, self._c = np, control
+        self.model = robot_from_scene(scene_table(cfg.scene_path), cfg.robot)
+        self.law = ControlLaw(self.model, Gains(**dict(cfg.law_overrides)))
+        self.session = zenoh.open(zenoh_config(cfg.transport, role="client"))
+        self.client = Client(self.session, scene=cfg.scene_name, timeout_s=cfg.query_timeout_s, use_querier=True)
+        key = lambda leaf: control.crane_key(cfg.scene_name, cfg.robot, leaf)  # noqa: E731
+        self.pub_cmd = self.session.declare_publisher(key(control.COMMAND))
+        self.pub_status = self.session.declare_publisher(key(control.STATUS))
+        self.pub_tel = self.session.declare_publisher(key(control.TELEMETRY))
+        self._declared += [self.pub_cmd, self.pub_status, self.pub_tel]
+        self._declared.append(self.session.declare_subscriber(key(control.STATE), self._on_state))
+        self._declared.append(self.session.declare_subscriber(key(control.GOAL), self._on_goal))
+        if cfg.goal is not None:
+            self._goal_pending = control.Goal(tuple(cfg.goal), cfg.mode, "cli")
+        self.log = CycleLog(control.TELEMETRY_FIELDS, self.model.dof)
+        sys.setswitchinterval(0.0005)  # a Zenoh callback thread yields the GIL to the loop quickly
+        log.info("clearance control: robot %r of scene %r, period %.1f ms, query timeout %.1f ms, keys %s, pid %d",
+                 cfg.robot, cfg.scene_name, cfg.period_s * 1e3, cfg.query_timeout_s * 1e3, key("*"), os.getpid())
+
+    def _on_state(self, sample: Any) -> None:
+        try:
+            self._state = self._c.JointState.decode(sample.payload.to_bytes())
+        except Exception as exc:
+            log.warning("clearance control: bad joint state dropped: %s", exc)
+
+    def _on_goal(self, sample: Any) -> None:
+        try:
+            self._goal_pending = self._c.Goal.decode(sample.payload.to_bytes())
+        except Exception as exc:
+            log.warning("clearance control: bad goal dropped: %s", exc)
+
+    # -------------------------------------------------------------- the loop
+    def serve_forever(self) -> None:
+        from clearance.client.errors import ClientError
+
+        np, c, cfg = self._np, self._c, self.config
+        law, client = self.law, self.client
+        period = cfg.period_s
+        dof = self.model.dof
+        zeros = (0.0,) * dof
+        robot = cfg.robot
+        codes = c.STATE_CODES
+        leg, mode = "", c.MODE_AVOID
+        fresh_run = 0
+        stopped = False
+        reason = ""
+        last_state = c.IDLE
+        last_status_t = 0.0
+        seq = 0
+        pc = time.perf_counter
+        slack_gc = SlackGC()
+        tick = pc() + period
+        while not self.should_exit.is_set():
+            delay = tick - pc()
+            if delay > 0.0:
+                time.sleep(delay)
+            t0 = pc()
+            seq += 1
+            goal = self._goal_pending
+            if goal is not None:
+                self._goal_pending = None
+                leg, mode = goal.leg, goal.mode
+                law.set_goal(goal.p_world if len(goal.p_world) == 3 else None, goal.mode)
+                log.info("clearance control: goal %s (%s, leg %r)", list(goal.p_world), goal.mode, leg)
+            st = self._state
+            now_mono = time.monotonic()
+            state_age = math.inf if st is None else now_mono - st.stamp_s
+            rtt = math.nan
+            reply = None
+            if st is None or state_age > cfg.state_timeout_s:
+                reason = "no fresh joint state"
+            else:
+                tq = pc()
+                try:
+                    reply = client.distance(robot=robot, q=st.q)
+                    rtt = pc() - tq
+                    if rtt > cfg.query_timeout_s:  # arrived, but too late to act on within this period
+                        reply = None
+                        reason = f"distance answer late ({rtt * 1e3:.1f} ms > {cfg.query_timeout_s * 1e3:.1f} ms)"
+                except ClientError as exc:
+                    rtt = pc() - tq
+                    reason = f"no fresh distance answer ({type(exc).__name__}: {exc})"
+            fresh = reply is not None
+            fresh_run = fresh_run + 1 if fresh else 0
+            tc = pc()
+            if not fresh or (stopped and fresh_run < cfg.resume_after):
+                if not stopped:
+                    self.protective_stops += 1
+                    log.warning("clearance control: protective stop: %s", reason)
+                    law.reset()
+                stopped = True
+                qdot = zeros
+                self.pub_cmd.put(c.JointCommand(seq, time.monotonic(), qdot, True).encode())
+                state_name = c.PROTECTIVE_STOP
+                p = (math.nan,) * 3
+                pdot = (0.0,) * 3
+                err = math.nan
+                d_min = math.nan
+                dists: tuple = ()
+                compute = pc() - tc
+            else:
+                if stopped:
+                    log.info("clearance control: resuming after %d fresh answers", fresh_run)
+                    stopped = False
+                    reason = ""
+                out = law.step(np.asarray(st.q), reply.pairs, period)
+                qdot = tuple(out.qdot.tolist())
+                compute = pc() - tc
+                self.pub_cmd.put(c.JointCommand(seq, time.monotonic(), qdot, False).encode())
+                state_name = out.state
+                p = tuple(out.p_tcp.tolist())
+                pdot = tuple(out.pdot.tolist())
+                err = out.error_m
+                d_min = out.d_min_m
+                dists = tuple(pr.distance_m for pr in reply.pairs)
+            t_work = pc()
+            lateness = t_work - (tick + period)
+            if lateness > 0.0:
+                self.misses += 1
+            self.cycles = seq
+            row = (now_mono, tick, state_age, rtt, compute, t_work - t0, lateness, 1.0 if fresh else 0.0,
+                   float(codes.get(state_name, -1)), *p, *pdot, err, d_min)
+            q_rec = st.q if st is not None else zeros
+            self.log.add(row, q_rec, qdot)
+            self.pub_tel.put(c.Telemetry(seq, leg, mode, row, tuple(q_rec), qdot, dists).encode())
+            if state_name != last_state or now_mono - last_status_t > 0.1:
+                self.pub_status.put(c.Status(now_mono, state_name, leg, mode, err, reason if stopped else "",
+                                             seq, self.misses, self.protective_stops).encode())
+                if state_name != last_state:
+                    log.info("clearance control: %s -> %s (leg %r, error %.3f m)", last_state, state_name, leg, err)
+                last_state, last_status_t = state_name, now_mono
+            tick += period
+            if tick < pc():  # overran a whole period: count the skipped ticks as misses, do not catch up
+                skipped = int((pc() - tick) // period) + 1
+                self.misses += skipped
+                tick += skipped * period
+            slack_gc.idle(tick - pc())
+        slack_gc.close()
+
+    # -------------------------------------------------------------- shutdown
+    def shutdown(self) -> None:
+        c = getattr(self, "_c", None)
+        if c is not None and self.session is not None:
+            try:  # leave the crane at rest
+                self.pub_cmd.put(c.JointCommand(self.cycles + 1, time.monotonic(), (0.0,) * self.model.dof, True).encode())
+            except Exception:
+                pass
+        if self.config.record_path and getattr(self, "log", None) is not None:
+            self.log.save(self.config.record_path)
+        if self.client is not None:
+            self.client.close()
+        for d in reversed(self._declared):
+            try:
+                d.undeclare()
+            except Exception as exc:
+                log.debug("undeclare: %s", exc)
+        self._declared.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        log.info("clearance control: stopped after %d cycles, %d deadline misses, %d protective stops",
+                 self.cycles, self.misses, self.protective_stops)
+
+    def run(self) -> int:
+        def on_signal(signum: int, frame: Any) -> None:
+            self.should_exit.set()
+
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+        try:
+            self.startup()
+        except Exception as exc:
+            self.shutdown()  # an open session would keep the process alive
+            log.error("clearance control: cannot start: %s", exc)
+            return 1
+        try:
+            self.serve_forever()
+        finally:
+            self.shutdown()
+        return 0
+
+
+# ------------------------------------------------------------------------ CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scene", metavar="SCENE_FILE", default=os.environ.get("CLEARANCE_SCENE"),
+                        help="scene TOML the server runs (for the robot model; default the paper scene)")
+    parser.add_argument("--robot", default="crane", help="robot to control (default crane)")
+    parser.add_argument("--period-s", type=float, default=0.01, help="control period (default 0.01 s)")
+    parser.add_argument("--query-timeout-s", type=float, default=0.005,
+                        help="distance query timeout, inside the period (default 0.005 s)")
+    parser.add_argument("--resume-after", type=int, default=2, help="fresh answers needed to resume (default 2)")
+    parser.add_argument("--goal", help="initial TCP goal x,y,z (metres, world frame); else wait for one on Zenoh")
+    parser.add_argument("--law", choices=("avoid", "conventional"), default="avoid",
+                        help="law of the --goal: with avoidance, or the conventional one (default avoid)")
+    parser.add_argument("--record", metavar="FILE.npz", help="write every cycle's record here at exit")
+    parser.add_argument("--gain", action="append", default=[], metavar="NAME=VALUE",
+                        help="override a law gain (controller.law.Gains field), repeatable")
+    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_transport_arguments(parser)
+
+
+def config_from_args(args: argparse.Namespace) -> ControlConfig:
+    goal = None if args.goal is None else tuple(float(x) for x in args.goal.split(","))
+    if goal is not None and len(goal) != 3:
+        raise SystemExit(f"--goal: expected x,y,z, got {args.goal!r}")
+    overrides = []
+    for g in args.gain:
+        name, sep, value = g.partition("=")
+        if not sep:
+            raise SystemExit(f"--gain: expected NAME=VALUE, got {g!r}")
+        overrides.append((name.strip(), float(value)))
+    return ControlConfig(scene_path=args.scene, scene_name=args.scene_name or "paper", robot=args.robot,
+                         period_s=args.period_s, query_timeout_s=args.query_timeout_s, resume_after=args.resume_after,
+                         goal=goal, mode=args.law, record_path=args.record, law_overrides=tuple(overrides),
+                         transport=TransportConfig.from_args(args))
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=args.log_level, stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    return Controller(config_from_args(args)).run()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="clearance control", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
