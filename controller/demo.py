@@ -60,6 +60,10 @@ class DemoConfig:
     plots: bool = True
     progress: bool = True
     extra_control_args: tuple[str, ...] = ()
+    #: "scan": the environment cloud the server uses is a simulated laser scan
+    #: (server/scanner.py: real occlusion, density falling with distance),
+    #: put to the server before the run; "grid": the scene file's own cloud.
+    environment: str = "scan"
 
 
 def free_port() -> int:
@@ -255,6 +259,28 @@ def scenario_of(cfg: DemoConfig) -> Scenario:
                     tuple(env.get("box_size_m", (0.4, 1.2, 1.3))), margins)
 
 
+def _put_scanned_environment(cfg: DemoConfig, server_ep: str, out: Path) -> None:
+    """Scan the scene with the simulated scanner and replace the server's environment cloud.
+
+    The pairs naming "environment" stay; the points are kept in the report
+    folder (environment.npy) for the plots.
+    """
+    import numpy as np
+
+    from clearance.client.client import Client
+    from clearance.proto.config import TransportConfig
+    from clearance.server.scanner import simulated_environment_cloud
+    from clearance.server.scene import load_scene
+
+    t0 = time.monotonic()
+    pts = simulated_environment_cloud(load_scene(cfg.scene_path), seed=0)
+    np.save(out / "environment.npy", pts)
+    with Client.open(TransportConfig.client(server_ep), scene=cfg.scene_name) as c:
+        c.put_cloud("environment", pts)
+    _say(cfg, f"clearance demo: environment from a simulated scan, {len(pts)} points "
+              f"({time.monotonic() - t0:.2f} s), put to the server")
+
+
 def run_demo(cfg: DemoConfig) -> dict:
     """Run the experiment; returns the metrics (also written to cfg.out_dir/metrics.json)."""
     import zenoh
@@ -297,6 +323,8 @@ def run_demo(cfg: DemoConfig) -> dict:
     t_run0 = time.monotonic()
     try:
         procs[0].start().wait_for_log("listening on", 60.0)
+        if cfg.environment == "scan":
+            _put_scanned_environment(cfg, ep["server"], out)
         procs[1].start()
         procs[2].start()
         procs[3].start()
@@ -408,6 +436,8 @@ def _run_leg(cfg: DemoConfig, rec: Recorder, pub_goal: Any, sc: Scenario, mode: 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="report", help="report folder (default ./report)")
     parser.add_argument("--scene", metavar="SCENE_FILE", default=None, help="scene TOML (default the paper scene)")
+    parser.add_argument("--environment", choices=("scan", "grid"), default="scan",
+                        help="the server's environment cloud: a simulated laser scan (default) or the scene file's own")
     parser.add_argument("--quick", action="store_true",
                         help="short run for CI: 0.5 s holds, no conventional return leg")
     parser.add_argument("--radius-m", type=float, default=2.5, help="start/goal TCP radius (default 2.5 m)")
@@ -424,7 +454,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     hold = args.hold_s if args.hold_s is not None else (0.5 if args.quick else 2.0)
-    cfg = DemoConfig(out_dir=args.out, scene_path=args.scene, radius_m=args.radius_m, slew_deg=args.slew_deg,
+    cfg = DemoConfig(out_dir=args.out, scene_path=args.scene, environment=args.environment, radius_m=args.radius_m, slew_deg=args.slew_deg,
                      height_m=args.height_m, hold_s=hold, leg_timeout_s=args.leg_timeout_s, quick=args.quick,
                      realtime=args.realtime, plots=not args.no_plots, extra_control_args=tuple(args.control_arg))
     try:

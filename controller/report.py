@@ -211,6 +211,7 @@ def compute_metrics(data: dict, runs: Sequence[Any], sc: Any, cfg: Any, realtime
             "start_tcp_world_m": list(sc.start), "goal_tcp_world_m": list(sc.goal), "q_start": list(sc.q_start),
             "box_centre_xy_m": list(sc.box_centre_xy_m), "box_size_m": list(sc.box_size_m), "pair_margins_m": sc.margins,
             "radius_m": cfg.radius_m, "slew_deg": cfg.slew_deg, "height_m": cfg.height_m,
+            "environment_source": getattr(cfg, "environment", "grid"),
         },
         "run": {"quick": cfg.quick, "hold_s": cfg.hold_s, "realtime_sched_fifo": realtime, "wall_s": wall_s,
                 "cpus": _cpus(), "load_average_1_5_15": list(os.getloadavg()) if hasattr(os, "getloadavg") else None},
@@ -275,7 +276,8 @@ def write_plots(out: Path, data: dict, runs: Sequence[Any], sc: Any, cfg: Any) -
     from clearance.server.scene import load_scene
 
     model = robot_from_scene(scene_table(cfg.scene_path), "crane")
-    env = load_scene(cfg.scene_path).clouds["environment"].points_local
+    scanned = out / "environment.npy"  # the demo's simulated scan, when it used one
+    env = np.load(scanned) if scanned.exists() else load_scene(cfg.scene_path).clouds["environment"].points_local
     files = [_plot_paths(plt, out, data, runs, sc, model, env), _plot_clearance(plt, out, data, runs, sc),
              _plot_joints(plt, out, data, runs, model), _plot_timing(plt, out, data, runs)]
     return files
@@ -300,7 +302,8 @@ def _plot_paths(plt: Any, out: Path, data: dict, runs: Sequence[Any], sc: Any, m
     S = data["state"]
     T = data["truth"]
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(15, 6.4), gridspec_kw={"width_ratios": [1.0, 1.25]})
-    floor, box = env[env[:, 2] < 1e-6], env[env[:, 2] >= 1e-6]
+    # floor vs obstacle points; 5 cm is well above a scan's range noise on the floor
+    floor, box = env[env[:, 2] < 0.05], env[env[:, 2] >= 0.05]
     ax1.scatter(floor[:, 0], floor[:, 1], s=0.3, c="0.85", rasterized=True)
     ax1.scatter(box[:, 0], box[:, 1], s=1.0, c="0.45", rasterized=True, label="scanned cloud (box: front and top)")
     cx, cy = sc.box_centre_xy_m
