@@ -1,6 +1,6 @@
 """Request and reply messages: small frozen dataclasses, one encode/decode pair each.
 
-Conventions (written down once, mirrored in docs/protocol.md):
+Conventions (written down once, mirrored in the README, "Wire protocol"):
 
 - Units are SI (metres, seconds, radians); frames are in the field names.
 - ``T_world_<obj>`` maps object coordinates to world coordinates; a pose is

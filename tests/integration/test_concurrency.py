@@ -80,7 +80,7 @@ def test_slow_requests_do_not_delay_fast_queries(daemon_factory, client_factory)
     """An exact query on a 200k-point cloud and a 300k-point (7 MB) put, each from
     another process, while this client queries at 100 Hz with the controller's 10 ms deadline.
 
-    (Known limit, see docs/protocol.md: GIL-holding work in the server — the numpy
+    (Known limit, see the README, "Known limits": GIL-holding work in the server — the numpy
     brute / paper methods, and the payload copies of puts over ~10 MB — can still
     delay the fast lane by 10-50 ms on 2 cores.)"""
     import json
