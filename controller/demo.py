@@ -448,6 +448,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realtime", choices=("auto", "on", "off"), default="auto",
                         help="SCHED_FIFO priorities for server, simulator and controller (default auto: if permitted)")
     parser.add_argument("--no-plots", action="store_true", help="metrics only")
+    parser.add_argument("--strict", action="store_true",
+                        help="exit with code 3 when an acceptance criterion fails (default: 0 once the report is written)")
     parser.add_argument("--control-arg", action="append", default=[], metavar="ARG",
                         help="extra argument for `clearance control` (e.g. --control-arg=--gain=k_v=1.0)")
 
@@ -462,7 +464,7 @@ def run(args: argparse.Namespace) -> int:
     except RuntimeError as exc:
         print(f"clearance demo: {exc}", file=sys.stderr)
         return 1
-    return 0 if metrics["acceptance"]["pass"] else 3
+    return 3 if args.strict and not metrics["acceptance"]["pass"] else 0
 
 
 def main(argv: list[str] | None = None) -> int:

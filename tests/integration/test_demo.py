@@ -26,7 +26,7 @@ def test_demo_quick_meets_the_acceptance_figures(tmp_path):
     out = tmp_path / "report"
     r = subprocess.run([sys.executable, "-m", "clearance.controller.demo", "--quick", "--out", str(out)],
                        capture_output=True, text=True, timeout=180, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    assert r.returncode in (0, 3), f"demo failed ({r.returncode}):\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+    assert r.returncode == 0, f"demo failed ({r.returncode}):\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
     m = json.loads((out / "metrics.json").read_text())
     legs = {(x["controller"], x["leg"]): x for x in m["legs"]}
     margins = m["scenario"]["pair_margins_m"]
