@@ -7,6 +7,14 @@
 Results mirror the engine's (DistanceReply ~ QueryResult, PairResult ~
 PairDistance). Timeouts are in seconds. Errors: ServerError (code, message),
 RequestTimeout, NoServer, all ClientError.
+
+Redundant servers: by default every request goes to every matching server
+(``QueryTarget.ALL``, no consolidation). A read (distance, objects, stats, a
+cloud get) takes the first reply and leaves the rest, so a dead or hung
+server costs nothing while another answers; a write (cloud put / delete)
+waits for every server's reply and succeeds only when all that answered
+applied it. ``target="best_matching"`` sends each request to one server that
+Zenoh picks instead (a hung one then times out until its lease expires).
 """
 from __future__ import annotations
 
@@ -35,6 +43,8 @@ from .errors import NoServer, RequestTimeout, ServerError
 #: Default timeout of a request, seconds; puts of big clouds get PUT_TIMEOUT_S.
 DEFAULT_TIMEOUT_S = 1.0
 PUT_TIMEOUT_S = 30.0
+#: Which servers a request goes to (see the module docstring).
+TARGETS = ("all", "best_matching")
 
 
 def zenoh_config(tc: TransportConfig, *, role: str = "client") -> Any:
@@ -60,6 +70,8 @@ class Client:
     timeout_s : default request timeout, seconds.
     fmt : codec.MSGPACK (default) or codec.JSON.
     use_querier : send distance queries through a declared Querier (steadier).
+    target : "all" (default: every matching server; reads take the first
+        reply, writes wait for all) or "best_matching" (one server Zenoh picks).
     """
 
     def __init__(
@@ -71,16 +83,28 @@ class Client:
         timeout_s: float = DEFAULT_TIMEOUT_S,
         fmt: str = codec.MSGPACK,
         use_querier: bool = True,
+        target: str = "all",
     ) -> None:
         import zenoh
 
+        if target not in TARGETS:
+            raise ValueError(f"target: expected one of {TARGETS}, got {target!r}")
         self.scene = keys.check_name(scene, "scene name")
         self.timeout_s = float(timeout_s)
         self.fmt = fmt
+        self.target = target
+        # No consolidation: with the default (AUTO = LATEST for plain keys) Zenoh
+        # holds every reply until all servers have answered, i.e. until the
+        # slowest (or a hung one's timeout).
+        self._route = {
+            "target": zenoh.QueryTarget.ALL if target == "all" else zenoh.QueryTarget.BEST_MATCHING,
+            "consolidation": zenoh.ConsolidationMode.NONE,
+        }
         self._own = session is None
         self.session = zenoh.open(zenoh_config(transport or TransportConfig(), role="client")) if session is None else session
         self._querier = (
-            self.session.declare_querier(keys.distance(self.scene), timeout=self.timeout_s) if use_querier else None
+            self.session.declare_querier(keys.distance(self.scene), timeout=self.timeout_s, **self._route)
+            if use_querier else None
         )
 
     @classmethod
@@ -142,13 +166,15 @@ class Client:
         """
         ps = tuple(p if isinstance(p, Pair) else Pair(*p) for p in pairs)
         req = CloudRequest("put", np.asarray(points, dtype=np.float64), frame, ps)
-        rep = CloudReply.decode(self._call(keys.cloud(self.scene, name), req.encode(self.fmt), timeout_s), self.fmt_of_reply)
+        rep = CloudReply.decode(self._call(keys.cloud(self.scene, name), req.encode(self.fmt), timeout_s, write=True),
+                                self.fmt_of_reply)
         assert rep.cloud is not None
         return rep.cloud
 
     def delete_cloud(self, name: str, *, timeout_s: float | None = None) -> int:
         """Remove cloud ``name`` and its pairs; returns the new scene version."""
-        rep = CloudReply.decode(self._call(keys.cloud(self.scene, name), CloudRequest("delete").encode(self.fmt), timeout_s), self.fmt_of_reply)
+        rep = CloudReply.decode(self._call(keys.cloud(self.scene, name), CloudRequest("delete").encode(self.fmt), timeout_s,
+                                           write=True), self.fmt_of_reply)
         return rep.scene_version
 
     def get_cloud(self, name: str, *, timeout_s: float | None = PUT_TIMEOUT_S) -> tuple[CloudInfo, np.ndarray]:
@@ -173,19 +199,50 @@ class Client:
     def fmt_of_reply(self) -> str:
         return self.fmt  # the server answers in the request's encoding
 
-    def _call(self, key: str, payload: bytes, timeout_s: float | None, querier: Any = None) -> bytes:
+    def _call(self, key: str, payload: bytes, timeout_s: float | None, querier: Any = None, *,
+              write: bool = False) -> bytes:
+        """The payload of the (first) success reply; raises the typed error otherwise.
+
+        A read returns at the first reply. A write collects every server's reply
+        (until Zenoh's final, or the timeout) and fails unless all that answered
+        said yes.
+        """
         timeout = self.timeout_s if timeout_s is None else float(timeout_s)
         t0 = time.perf_counter()
         if querier is not None:
             replies = querier.get(payload=payload, encoding=self.fmt)
         else:
-            replies = self.session.get(key, payload=payload, encoding=self.fmt, timeout=timeout)
+            replies = self.session.get(key, payload=payload, encoding=self.fmt, timeout=timeout, **self._route)
+        if not write:
+            for r in replies:
+                ok = r.ok
+                if ok is not None:
+                    return ok.payload.to_bytes()
+                raise _error_of(r.err, key, timeout, time.perf_counter() - t0)
+            raise self._no_server(key)
+        oks: list[bytes] = []
+        errs: list[Exception] = []
         for r in replies:
-            ok = r.ok
-            if ok is not None:
-                return ok.payload.to_bytes()
-            raise _error_of(r.err, key, timeout, time.perf_counter() - t0)
-        raise NoServer(
+            if r.ok is not None:
+                oks.append(r.ok.payload.to_bytes())
+            else:
+                errs.append(_error_of(r.err, key, timeout, time.perf_counter() - t0))
+        if errs:
+            first = next((e for e in errs if isinstance(e, ServerError)), errs[0])
+            if oks:  # some servers applied it, another refused or did not answer: say so
+                note = f" ({len(oks)} server(s) applied it, {len(errs)} did not: the servers now differ; retry)"
+                if isinstance(first, ServerError):
+                    err = ServerError(first.code, first.message + note)
+                else:
+                    err = type(first)(str(first) + note)
+                raise err
+            raise first
+        if not oks:
+            raise self._no_server(key)
+        return oks[0]
+
+    def _no_server(self, key: str) -> NoServer:
+        return NoServer(
             f"no server answered on {key}: not running, wrong key (scene {self.scene!r}, protocol "
             f"v{keys.PROTOCOL_VERSION}), or denied by access control"
         )

@@ -14,6 +14,9 @@ from .errors import InvalidInput
 
 #: Tolerance on R^T R - I (max abs entry) for a pose's rotation block.
 ORTHONORMAL_TOL = 1e-6
+#: Largest |coordinate| of a cloud point or a pose translation, metres: far beyond
+#: any crane site, and small enough that no squared distance overflows float64.
+MAX_COORD_M = 1e6
 _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}$")
 
 
@@ -55,6 +58,9 @@ def check_points(points: Any, what: str = "points", *, allow_empty: bool = False
     if not np.isfinite(arr).all():
         bad = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
         raise InvalidInput(f"{what}: expected finite coordinates, got {arr[bad].tolist()} at row {bad}")
+    extent = float(np.abs(arr).max()) if arr.size else 0.0
+    if extent > MAX_COORD_M:
+        raise InvalidInput(f"{what}: expected coordinates within +-{MAX_COORD_M:g} m, got |{extent:.6g}| m")
     return arr
 
 
@@ -74,6 +80,8 @@ def check_pose(T: Any, what: str = "pose") -> np.ndarray:
         raise InvalidInput(f"{what}: expected finite entries, got {arr.tolist()}")
     if not np.allclose(arr[3], (0.0, 0.0, 0.0, 1.0), atol=1e-12, rtol=0.0):
         raise InvalidInput(f"{what}: expected last row [0, 0, 0, 1], got {arr[3].tolist()}")
+    if np.abs(arr[:3, 3]).max() > MAX_COORD_M:
+        raise InvalidInput(f"{what}: expected a translation within +-{MAX_COORD_M:g} m, got {arr[:3, 3].tolist()}")
     R = arr[:3, :3]
     err = float(np.abs(R.T @ R - np.eye(3)).max())
     if err > ORTHONORMAL_TOL or np.linalg.det(R) <= 0.0:

@@ -103,7 +103,13 @@ def pose_from_wire(v: Any, what: str) -> np.ndarray:
     """``T_world_obj`` (4, 4) float64 from ``{"T": ...}`` or ``{"quat_xyzw", "t"}``."""
     v = _map(v, what)
     if "T" in v:
-        arr = codec.array_from_wire(v["T"], f"{what}.T")
+        m = v["T"]
+        # The hot path of every distance request: a 4x4 little-endian float64 array map.
+        if type(m) is dict and m.get("dtype") == "<f8" and m.get("shape") == [4, 4]:
+            data = m.get("data")
+            if type(data) is bytes and len(data) == 128:
+                return np.frombuffer(data, dtype="<f8").reshape(4, 4)
+        arr = codec.array_from_wire(m, f"{what}.T")
         if arr.shape == (16,):
             arr = arr.reshape(4, 4)
         if arr.shape != (4, 4) or arr.dtype.kind != "f":

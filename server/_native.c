@@ -806,17 +806,18 @@ static PyObject *query_pairs(PyObject *mod, PyObject *args) {
 }
 
 PyDoc_STRVAR(check_rigid_doc,
-             "check_rigid(T, count, tol) -> int\n\n"
+             "check_rigid(T, count, tol, max_abs_t) -> int\n\n"
              "Index of the first of T[:count] that is not a proper rigid transform, or -1.\n\n"
              "T : C-contiguous float64 (k, 4, 4), k >= count. A proper rigid transform has\n"
              "finite entries, last row [0, 0, 0, 1] (within 1e-12), |R^T R - I| <= tol entrywise\n"
-             "and det R > 0. The engine's batched boundary check of query poses.");
+             "det R > 0 and |t| <= max_abs_t entrywise. The engine's batched boundary check\n"
+             "of query poses.");
 
 static PyObject *check_rigid(PyObject *mod, PyObject *args) {
     PyObject *oT;
     Py_ssize_t count;
-    double tol;
-    if (!PyArg_ParseTuple(args, "Ond:check_rigid", &oT, &count, &tol)) return NULL;
+    double tol, max_t;
+    if (!PyArg_ParseTuple(args, "Ondd:check_rigid", &oT, &count, &tol, &max_t)) return NULL;
     Py_buffer v;
     if (PyObject_GetBuffer(oT, &v, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_ND) < 0) return NULL;
     if (!format_is(v.format, 'd', 'd') || v.ndim != 3 || v.shape[1] != 4 || v.shape[2] != 4 || count < 0 ||
@@ -832,6 +833,7 @@ static PyObject *check_rigid(PyObject *mod, PyObject *args) {
         int ok = 1;
         for (int e = 0; e < 16; e++) ok &= isfinite(M[e]) != 0;
         ok &= fabs(M[12]) <= 1e-12 && fabs(M[13]) <= 1e-12 && fabs(M[14]) <= 1e-12 && fabs(M[15] - 1.0) <= 1e-12;
+        ok &= fabs(M[3]) <= max_t && fabs(M[7]) <= max_t && fabs(M[11]) <= max_t;
         for (int i = 0; ok && i < 3; i++)
             for (int j = 0; j < 3; j++) {
                 /* (R^T R)_ij = sum_r R_ri R_rj */

@@ -4,7 +4,9 @@ Start-up loads the scene, builds its engine, replays the durable store, opens
 a Zenoh session, declares one queryable per operation and a liveliness token,
 and logs one line saying where it listens. It serves until SIGINT / SIGTERM
 (the handlers only set a flag), then undeclares everything, closes the session
-and exits 0.
+and exits 0. Any start-up failure (a bad scene or point file, a taken port, a
+bad Zenoh config) is one ``cannot start:`` line naming the file and what is
+wrong, and exit code 1.
 
 Threads: each queryable has a channel and its own receive loop, so a slow
 request of one kind never blocks another kind: the distance loop answers
@@ -156,8 +158,12 @@ class Server:
         self._threads.append(t)
         self._declared.append(self.session.liveliness().declare_token(keys.alive(name)))
         st = svc.engine.state
-        listen = dict(self.config.transport.zenoh_settings(role="server")).get("listen/endpoints")
+        settings = dict(self.config.transport.zenoh_settings(role="server"))
+        listen = settings.get("listen/endpoints")
         where = ", ".join(listen) if listen else f"the endpoints of {self.config.transport.config_file}"
+        if settings.get("connect/endpoints"):  # e.g. client mode behind a router
+            where += f" ({settings.get('mode', 'mode of the config file')} mode, connected to " \
+                     f"{', '.join(settings['connect/endpoints'])})"
         log.info("clearance serve: scene %r (%d clouds, %d pairs, version %d) listening on %s, keys %s/*, "
                  "default method %s, store %s, pid %d", name, len(st.clouds), len(st.pairs), st.version, where,
                  keys.prefix(name), svc.default_method, self.config.store_dir or "none", os.getpid())
@@ -285,8 +291,12 @@ class Server:
         self.install_signal_handlers()
         try:
             self.startup()
-        except ClearanceError as exc:
-            log.error("clearance serve: cannot start: %s", exc)
+        except Exception as exc:  # a bad scene / point file, a taken port, a bad Zenoh config...
+            # ClearanceErrors (SceneError, ...) already name the file and the field.
+            what = str(exc) if isinstance(exc, ClearanceError) else f"{type(exc).__name__}: {exc}"
+            log.error("clearance serve: cannot start: %s", what)
+            log.debug("start-up failure", exc_info=True)
+            self.shutdown()
             return 1
         try:
             self.serve_forever()

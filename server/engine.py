@@ -16,7 +16,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from clearance.proto.checks import ORTHONORMAL_TOL, check_distance, check_name, check_points, check_pose
+from clearance.proto.checks import MAX_COORD_M, ORTHONORMAL_TOL, check_distance, check_name, check_points, check_pose
 from clearance.proto.errors import InvalidInput, UnknownObject
 
 from . import _native, methods
@@ -350,9 +350,10 @@ def _pose_stack(st: SceneState, posed: tuple[str, ...], poses: Mapping[str, Any]
         check_pose(poses[posed[i]], f"pose of {posed[i]!r}")  # raises with the details
         raise
     stack[-1] = _IDENTITY
-    # One compiled pass over all poses (finite, last row, R^T R = I, det > 0);
+    # One compiled pass over all poses (finite, last row, R^T R = I, det > 0,
+    # translation within MAX_COORD_M);
     # on a failure the offending pose is re-checked alone for a message naming it.
-    bad = _check_rigid(stack, len(posed), ORTHONORMAL_TOL)
+    bad = _check_rigid(stack, len(posed), ORTHONORMAL_TOL, MAX_COORD_M)
     if bad >= 0:
         check_pose(poses[posed[bad]], f"pose of {posed[bad]!r}")
         raise InvalidInput(f"pose of {posed[bad]!r}: expected a proper rigid transform")  # not reached

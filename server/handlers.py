@@ -50,8 +50,6 @@ KINDS = ("distance", "cloud", "objects", "stats")
 DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 #: Distance latencies kept for the stats percentiles.
 STATS_WINDOW = 2000
-
-
 @dataclass(frozen=True)
 class Reply:
     """What to send back: ``ok`` -> ``query.reply``, else ``query.reply_err``; payload in ``fmt``."""
@@ -169,6 +167,7 @@ class Service:
         poses: Any = req.poses
         if req.robot is not None:
             poses = self._robot_poses(req)
+        # rigidity, finiteness and extent of the poses: the engine, in one compiled pass
         res = self.engine.query(poses, pairs=req.pairs, margin_m=req.margin_m,
                                 method=req.method or self.default_method, exact=req.exact)
         wire = DistanceReply.wire_from_table(res.specs, res.table, res.scene_version, res.compute_s, res.method,

@@ -113,6 +113,13 @@ class CloudStore:
         """Every readable record, and (path, reason) for each damaged file (skipped)."""
         good: list[StoredCloud] = []
         bad: list[tuple[Path, str]] = []
+        for p in sorted(self.dir.glob(".*" + SUFFIX + ".*.tmp")):
+            # a write cut short by a crash: never renamed, so never acknowledged
+            log.warning("store: removing %s, an unfinished write (the put it belongs to was not acknowledged)", p)
+            try:
+                p.unlink()
+            except OSError as exc:
+                log.error("store: cannot remove %s: %s", p, exc)
         for p in sorted(self.dir.glob("*" + SUFFIX)):
             try:
                 good.append(self._read(p))

@@ -1,0 +1,159 @@
+"""Faults while the crane moves: SIGKILL / SIGSTOP the collision server under a running simulator
+and controller (the demo's processes). The controller must command zero velocity (stop flag)
+within two periods; after the restart every cloud is restored from the store (checksums equal)
+and the controller resumes."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from clearance.client.client import Client
+from clearance.proto import control
+from integration.conftest import free_port, wait_for_server
+
+pytestmark = pytest.mark.timeout(150)
+
+PERIOD_S = 0.01
+SCENE = "paper"
+#: The stop's delay in time is asserted only with CLEARANCE_STRICT_DEADLINES=1 (as in test_demo): on
+#: this shared, non-preemptive machine a process can be held off the CPU 10-30 ms. In cycles it is
+#: always asserted: at most one more moving command after the fault (the stop by the 2nd period).
+STRICT = bool(os.environ.get("CLEARANCE_STRICT_DEADLINES"))
+
+
+class Proc:
+    def __init__(self, log_path: Path, *argv: str) -> None:
+        self.log_path = log_path
+        self._log = open(log_path, "ab")
+        self.proc = subprocess.Popen([sys.executable, "-m", *argv], stdout=self._log, stderr=subprocess.STDOUT,
+                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGCONT)
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+
+
+class Commands:
+    """Every JointCommand the controller publishes: (stamp_s on its monotonic clock, stop, qdot)."""
+
+    def __init__(self, session) -> None:
+        self.rows: list[tuple[float, bool, tuple]] = []
+        self.state = ""
+        self._lock = threading.Lock()
+        self._subs = [
+            session.declare_subscriber(control.crane_key(SCENE, "crane", control.COMMAND), self._on_cmd),
+            session.declare_subscriber(control.crane_key(SCENE, "crane", control.STATUS), self._on_status),
+        ]
+
+    def _on_cmd(self, sample) -> None:
+        c = control.JointCommand.decode(sample.payload.to_bytes())
+        with self._lock:
+            self.rows.append((c.stamp_s, c.stop, c.qdot))
+
+    def _on_status(self, sample) -> None:
+        self.state = control.Status.decode(sample.payload.to_bytes()).state
+
+    def since(self, t: float) -> list:
+        with self._lock:
+            return [r for r in self.rows if r[0] > t]
+
+    def wait_moving(self, timeout_s: float = 20.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            recent = self.since(time.monotonic() - 0.1)
+            if len(recent) >= 5 and all(not s for _, s, _ in recent) and any(any(q) for _, _, q in recent):
+                return
+            time.sleep(0.02)
+        raise AssertionError(f"the controller is not moving (state {self.state!r}, {len(self.rows)} commands)")
+
+
+def _stop_latency(cmds: Commands, t_fault: float) -> tuple[float, int]:
+    """(time from the fault to the first stop command, moving commands published after the fault)."""
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline:
+        after = cmds.since(t_fault)
+        first = next((r for r in after if r[1]), None)
+        if first is not None:
+            moving = [r for r in after if r[0] < first[0] and not r[1]]
+            assert all(q == 0.0 for q in first[2]), first
+            return first[0] - t_fault, len(moving)
+        time.sleep(0.01)
+    raise AssertionError("no stop command after the fault")
+
+
+def _checksums(c: Client) -> dict:
+    return {x.name: (x.n_points, x.sha256) for x in c.objects().clouds}
+
+
+def test_controller_stops_and_resumes_across_server_faults(daemon_factory, tmp_path):
+    import zenoh
+
+    from clearance.client.client import zenoh_config
+    from clearance.controller.demo import DemoConfig, scenario_of
+    from clearance.proto.config import TransportConfig
+    from clearance.server.scanner import simulated_environment_cloud
+    from clearance.server.scene import load_scene
+
+    store = tmp_path / "store"
+    d = daemon_factory("--store", str(store), scene=SCENE)
+    sc = scenario_of(DemoConfig())
+    with Client.open(d.transport(), scene=SCENE) as c:
+        wait_for_server(c)
+        c.put_cloud("environment", simulated_environment_cloud(load_scene(None), seed=0))  # as the demo does
+        before = _checksums(c)
+    ep_sim, ep_ctl = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
+    procs = [
+        Proc(tmp_path / "sim.log", "clearance.controller.sim", "--listen", ep_sim, "--connect", d.endpoint,
+             "--scene-name", SCENE, "--q0", ",".join(repr(x) for x in sc.q_start)),
+        Proc(tmp_path / "control.log", "clearance.controller.loop", "--listen", ep_ctl, "--connect", d.endpoint,
+             "--connect", ep_sim, "--scene-name", SCENE, "--goal", ",".join(repr(x) for x in sc.goal)),
+    ]
+    session = zenoh.open(zenoh_config(TransportConfig(listen=(), connect=(ep_sim, ep_ctl)), role="client"))
+    figures = []
+    try:
+        cmds = Commands(session)
+        cmds.wait_moving()
+        for sig in (signal.SIGKILL, signal.SIGSTOP):
+            t_fault = time.monotonic()
+            d.proc.send_signal(sig)
+            latency, moving_after = _stop_latency(cmds, t_fault)
+            time.sleep(0.5)
+            held = cmds.since(t_fault + latency)
+            assert held and all(s and not any(q) for _, s, q in held), "moved while the server was down"
+            if sig == signal.SIGKILL:
+                d.proc.wait(5)
+                t_restart = time.monotonic()
+                d = daemon_factory("--store", str(store), scene=SCENE, port=d.port)
+                with Client.open(d.transport(), scene=SCENE) as c:
+                    wait_for_server(c)
+                    assert _checksums(c) == before  # every cloud restored, byte for byte
+                assert "restored 1 clouds" in d.log()
+            else:
+                t_restart = time.monotonic()
+                d.proc.send_signal(signal.SIGCONT)
+            cmds.wait_moving()
+            resumed = next(r[0] for r in cmds.since(t_restart) if not r[1]) - t_restart
+            figures.append((signal.Signals(sig).name, latency, moving_after, resumed))
+            assert moving_after <= 1, f"{sig!r}: {moving_after} moving commands after the fault"
+            assert latency <= (2 * PERIOD_S if STRICT else 0.2), f"{sig!r}: first stop {latency * 1e3:.1f} ms after the fault"
+    finally:
+        session.close()
+        for p in procs:
+            p.stop()
+    print("\n" + "; ".join(f"{name}: stop command {lat * 1e3:.1f} ms after the fault ({n} moving commands in "
+                           f"between), moving again {res:.2f} s after restart / SIGCONT"
+                           for name, lat, n, res in figures))
