@@ -180,6 +180,10 @@ def load_mesh(path: str | os.PathLike) -> trimesh.Trimesh | trimesh.PointCloud:
     try:
         with _quiet_trimesh():
             geom = trimesh.load(p, force="mesh", process=True)
+    except ModuleNotFoundError:
+        # trimesh falls back to guessing a text encoding (with an optional
+        # module) only for a file that is neither valid binary nor ASCII
+        raise InvalidInput(f"{p}: cannot read the mesh: not a valid binary or ASCII {suffix[1:].upper()} file") from None
     except Exception as exc:  # trimesh raises many types for corrupt files
         raise InvalidInput(f"{p}: cannot read the mesh ({type(exc).__name__}: {exc})") from None
     if isinstance(geom, trimesh.Trimesh):

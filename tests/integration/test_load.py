@@ -1,6 +1,6 @@
 """Load, the short CI run of `clearance load-bench`: 8 client processes at 100 Hz each while the
 environment is replaced once a second, 5 s. No reply lost, none wrong; timings are printed figures
-(the documented 60 s run and its numbers: docs/reliability.md)."""
+(the documented 60 s run and its numbers: the README, "Reliability and security")."""
 from __future__ import annotations
 
 import json
