@@ -20,8 +20,13 @@ from .common import N_COLS
 
 #: The Cloud.index kind under which the tree is cached.
 INDEX_KIND = "native"
-#: Points per tree leaf. 16 measured ~10-25 % faster than the kernel's default
-#: 8 on the paper's scene (near pairs, floor contact) and on a 1M-point floor.
+#: Leaf size of the trees by cloud size. Small (robot-part) clouds get small
+#: leaves: their tight leaf boxes prune the points of a dense environment one
+#: by one, which is where a near-tie case (a link parallel to a 1M-point floor)
+#: spends its time: p99 of the 1M-point scaling run 1.1 ms with 16, 0.78 ms
+#: with 4; the paper scenario's p99 0.09 -> 0.11 ms. Large clouds keep 16.
+SMALL_CLOUD_POINTS = 50_000
+LEAF_SIZE_SMALL = 4
 LEAF_SIZE = 16
 
 _Tree = _native.Tree
@@ -32,8 +37,10 @@ _int64 = np.int64
 _f64 = np.float64
 
 
-def build_tree(points: np.ndarray, leaf_size: int = LEAF_SIZE) -> _native.Tree:
+def build_tree(points: np.ndarray, leaf_size: int | None = None) -> _native.Tree:
     """The tree of one (n, 3) float64 C-contiguous point set (local frame)."""
+    if leaf_size is None:
+        leaf_size = LEAF_SIZE_SMALL if len(points) <= SMALL_CLOUD_POINTS else LEAF_SIZE
     return _Tree(points, leaf_size)
 
 
