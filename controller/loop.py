@@ -27,7 +27,6 @@ import gc
 import logging
 import math
 import os
-import signal
 import sys
 import threading
 import time
@@ -35,6 +34,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from clearance.proto.config import TransportConfig, add_transport_arguments
+from clearance.proto.lifecycle import Lifecycle
 
 log = logging.getLogger("clearance.control")
 
@@ -122,8 +122,11 @@ class CycleLog:
                        qdot=self.qdot[: self.n])
 
 
-class Controller:
+class Controller(Lifecycle):
     """The controller daemon: startup, the fixed-period loop, shutdown."""
+
+    process_name = "clearance control"
+    _log = log
 
     def __init__(self, config: ControlConfig) -> None:
         self.config = config
@@ -311,24 +314,6 @@ class Controller:
             self.session = None
         log.info("clearance control: stopped after %d cycles, %d deadline misses, %d protective stops",
                  self.cycles, self.misses, self.protective_stops)
-
-    def run(self) -> int:
-        def on_signal(signum: int, frame: Any) -> None:
-            self.should_exit.set()
-
-        signal.signal(signal.SIGINT, on_signal)
-        signal.signal(signal.SIGTERM, on_signal)
-        try:
-            self.startup()
-        except Exception as exc:
-            self.shutdown()  # an open session would keep the process alive
-            log.error("clearance control: cannot start: %s", exc)
-            return 1
-        try:
-            self.serve_forever()
-        finally:
-            self.shutdown()
-        return 0
 
 
 # ------------------------------------------------------------------------ CLI

@@ -16,7 +16,6 @@ import argparse
 import logging
 import math
 import os
-import signal
 import sys
 import threading
 import time
@@ -24,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from clearance.proto.config import TransportConfig, add_transport_arguments
+from clearance.proto.lifecycle import Lifecycle
 
 log = logging.getLogger("clearance.sim")
 
@@ -52,8 +52,11 @@ class SimConfig:
     transport: TransportConfig = field(default_factory=TransportConfig)
 
 
-class Simulator:
+class Simulator(Lifecycle):
     """The simulator daemon: startup, a fixed-period loop, shutdown (signal handlers set a flag)."""
+
+    process_name = "clearance sim"
+    _log = log
 
     def __init__(self, config: SimConfig) -> None:
         self.config = config
@@ -175,24 +178,6 @@ class Simulator:
             self.session.close()
             self.session = None
         log.info("clearance sim: stopped after %d ticks (%d late)", self.ticks, self.late_ticks)
-
-    def run(self) -> int:
-        def on_signal(signum: int, frame: Any) -> None:
-            self.should_exit.set()
-
-        signal.signal(signal.SIGINT, on_signal)
-        signal.signal(signal.SIGTERM, on_signal)
-        try:
-            self.startup()
-        except Exception as exc:
-            self.shutdown()  # an open session would keep the process alive
-            log.error("clearance sim: cannot start: %s", exc)
-            return 1
-        try:
-            self.serve_forever()
-        finally:
-            self.shutdown()
-        return 0
 
 
 # ------------------------------------------------------------------------ CLI

@@ -19,7 +19,6 @@ import argparse
 import logging
 import os
 import queue
-import signal
 import sys
 import threading
 import time
@@ -28,6 +27,7 @@ from typing import Any
 
 from clearance.proto.config import TransportConfig, add_transport_arguments
 from clearance.proto.errors import Busy, ClearanceError, PayloadTooLarge
+from clearance.proto.lifecycle import Lifecycle
 
 # Heavier modules (numpy, the engine, Zenoh) are imported when the server starts,
 # so that `clearance --help` stays quick.
@@ -91,8 +91,11 @@ def load_scene(path: str | None) -> Any:
     return scene_mod.load_scene(path)
 
 
-class Server:
+class Server(Lifecycle):
     """The daemon. Give ``engine`` (and optionally ``scene``) to serve a prepared engine."""
+
+    process_name = "clearance serve"
+    _log = log
 
     def __init__(self, config: Config, *, engine: Any = None, scene: Any = None) -> None:
         self.config = config
@@ -260,14 +263,6 @@ class Server:
                 q.drop()
 
     # -------------------------------------------------------------- running
-    def install_signal_handlers(self) -> None:
-        def on_signal(signum: int, frame: Any) -> None:
-            log.info("clearance serve: %s received, shutting down", signal.Signals(signum).name)
-            self.should_exit.set()
-
-        signal.signal(signal.SIGINT, on_signal)
-        signal.signal(signal.SIGTERM, on_signal)
-
     def serve_forever(self) -> None:
         while not self.should_exit.wait(0.5):
             pass
@@ -286,23 +281,6 @@ class Server:
             self.session.close()
             self.session = None
         log.info("clearance serve: stopped")
-
-    def run(self) -> int:
-        self.install_signal_handlers()
-        try:
-            self.startup()
-        except Exception as exc:  # a bad scene / point file, a taken port, a bad Zenoh config...
-            # ClearanceErrors (SceneError, ...) already name the file and the field.
-            what = str(exc) if isinstance(exc, ClearanceError) else f"{type(exc).__name__}: {exc}"
-            log.error("clearance serve: cannot start: %s", what)
-            log.debug("start-up failure", exc_info=True)
-            self.shutdown()
-            return 1
-        try:
-            self.serve_forever()
-        finally:
-            self.shutdown()
-        return 0
 
 
 # ------------------------------------------------------------------------ CLI

@@ -1,0 +1,49 @@
+"""The lifecycle every long-running clearance process shares (uvicorn style).
+
+start-up, serve until SIGINT / SIGTERM (the handlers only set a flag), shut
+down; a start-up failure is one log line and exit code 1, never a traceback.
+"""
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from typing import Any
+
+from .errors import ClearanceError
+
+
+class Lifecycle:
+    """Mixin: subclasses set ``process_name`` and ``_log`` and define
+    ``startup()``, ``serve_forever()`` (until ``should_exit`` is set) and
+    ``shutdown()`` (safe to call after a partial start-up)."""
+
+    process_name = "clearance"
+    _log = logging.getLogger("clearance")
+    should_exit: threading.Event
+
+    def install_signal_handlers(self) -> None:
+        def on_signal(signum: int, frame: Any) -> None:
+            self._log.info("%s: %s received, shutting down", self.process_name, signal.Signals(signum).name)
+            self.should_exit.set()
+
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+
+    def run(self) -> int:
+        """Start, serve, shut down; the process exit code (0, or 1 when it cannot start)."""
+        self.install_signal_handlers()
+        try:
+            self.startup()  # type: ignore[attr-defined]
+        except Exception as exc:  # a bad scene / point file, a taken port, a bad Zenoh config...
+            # ClearanceErrors (SceneError, ...) already name the file and the field.
+            what = str(exc) if isinstance(exc, ClearanceError) else f"{type(exc).__name__}: {exc}"
+            self._log.error("%s: cannot start: %s", self.process_name, what)
+            self._log.debug("start-up failure", exc_info=True)
+            self.shutdown()  # type: ignore[attr-defined]  # an open session would keep the process alive
+            return 1
+        try:
+            self.serve_forever()  # type: ignore[attr-defined]
+        finally:
+            self.shutdown()  # type: ignore[attr-defined]
+        return 0
