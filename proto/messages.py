@@ -243,7 +243,7 @@ class DistanceRequest(_Message):
 
 @dataclass(frozen=True, eq=False)
 class PairResult:
-    """The distance of one pair (mirrors clearance.server.engine.PairDistance).
+    """The distance of one pair; the engine's result type too (engine.PairDistance).
 
     distance_m : metres; inf when clear (nothing within the server's range).
     lower_bound_m : = distance_m when finite, else a proven bound >= the range.

@@ -18,6 +18,8 @@ import numpy as np
 
 from clearance.proto.checks import MAX_COORD_M, ORTHONORMAL_TOL, check_distance, check_name, check_points, check_pose
 from clearance.proto.errors import InvalidInput, UnknownObject
+# One result type in process and on the wire: the distance of one pair.
+from clearance.proto.messages import PairResult as PairDistance
 
 from . import _native, methods
 from .cloud import WORLD_FRAME, Cloud
@@ -42,35 +44,6 @@ class PairSpec:
     @property
     def key(self) -> tuple[str, str]:
         return (self.a, self.b)
-
-
-@dataclass(frozen=True)
-class PairDistance:
-    """The shortest distance of one collision pair.
-
-    distance_m : exact shortest distance between the two clouds, metres; ``inf``
-        when the pair is clear (nothing within the query range).
-    lower_bound_m : equals distance_m when that is finite; for a clear pair the
-        lower bound the method proved (>= the range).
-    point_a_world, point_b_world : (3,) float64, closest points on a and b, world
-        frame; NaN when clear.
-    direction_world : (3,) unit vector from point_b to point_a (the direction that
-        moves a away from b); zeros when clear or when the clouds touch (distance 0).
-    """
-
-    a: str
-    b: str
-    distance_m: float
-    lower_bound_m: float
-    point_a_world: np.ndarray
-    point_b_world: np.ndarray
-    direction_world: np.ndarray
-    margin_m: float
-    within_margin: bool
-
-    @property
-    def clear(self) -> bool:
-        return math.isinf(self.distance_m)
 
 
 @dataclass(frozen=True)
