@@ -18,7 +18,6 @@ Zenoh picks instead (a hung one then times out until its lease expires).
 """
 from __future__ import annotations
 
-import math
 import time
 from typing import Any, Iterable, Mapping, Sequence
 

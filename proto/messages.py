@@ -22,7 +22,7 @@ from typing import Any, ClassVar, Mapping
 import numpy as np
 
 from . import codec
-from .checks import check_distance, check_name, check_points, check_pose
+from .checks import check_distance, check_name, check_points
 from .errors import InvalidInput, UnknownObject
 
 #: Tolerance on |q| - 1 of a pose quaternion; within it the quaternion is normalized.

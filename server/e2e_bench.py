@@ -100,8 +100,6 @@ def _trajectory(scene: Any, n: int, seed: int):
 
 
 def run_e2e(args: argparse.Namespace) -> int:
-    import numpy as np
-
     from clearance.client.client import Client
     from clearance.client.errors import ClientError, NoServer
     from clearance.proto import codec, keys

@@ -37,9 +37,11 @@ class Daemon:
         self.args = list(args)
         self.proc: subprocess.Popen | None = None
 
+    #: the command that runs the daemon (before --listen ...)
+    command: tuple[str, ...] = ("-m", "clearance.client.cli", "serve")
+
     def start(self, timeout_s: float = 30.0) -> "Daemon":
-        cmd = [sys.executable, "-m", "clearance.client.cli", "serve", "--listen", self.endpoint,
-               "--scene-name", self.scene, *self.args]
+        cmd = [sys.executable, *self.command, "--listen", self.endpoint, "--scene-name", self.scene, *self.args]
         self._log = open(self.log_path, "ab")
         self._offset = self.log_path.stat().st_size
         env = dict(os.environ, PYTHONUNBUFFERED="1")

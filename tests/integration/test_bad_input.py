@@ -1,7 +1,6 @@
 """Bad input never hurts the server: each kind gets an error reply with a code, one log line, and serving goes on."""
 from __future__ import annotations
 
-import json
 
 import msgpack
 import numpy as np

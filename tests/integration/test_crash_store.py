@@ -7,7 +7,6 @@ import hashlib
 import random
 import signal
 import threading
-import time
 
 import numpy as np
 import pytest

@@ -2,13 +2,11 @@
 from __future__ import annotations
 
 import json
-import math
 import signal
 import subprocess
 import sys
 import time
 
-import msgpack
 import numpy as np
 import pytest
 

@@ -6,10 +6,6 @@ test process and its lines are published on ``.../scan/environment``.
 """
 from __future__ import annotations
 
-import math
-import os
-import subprocess
-import sys
 import threading
 import time
 from dataclasses import replace
@@ -86,21 +82,10 @@ def test_live_environment_replaces_lines_by_encoder_bin():
 class LiveDaemon(Daemon):
     """`clearance serve-live` in a subprocess (conftest.Daemon runs `clearance serve`)."""
 
+    command = ("-m", "clearance.server.live_env")
+
     def start(self, timeout_s: float = 60.0) -> "LiveDaemon":
-        cmd = [sys.executable, "-m", "clearance.server.live_env", "--listen", self.endpoint,
-               "--scene-name", self.scene, *self.args]
-        self._log = open(self.log_path, "ab")
-        self._offset = self.log_path.stat().st_size
-        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if "listening on" in self.log():
-                return self
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"daemon exited with {self.proc.returncode}:\n{self.log()}")
-            time.sleep(0.05)
-        self.proc.kill()
-        raise RuntimeError(f"daemon did not start within {timeout_s} s:\n{self.log()}")
+        return super().start(timeout_s)
 
 
 @pytest.fixture

@@ -1,7 +1,6 @@
 """Every distance method against brute force, through the engine's public query."""
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
