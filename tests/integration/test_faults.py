@@ -52,12 +52,30 @@ class Commands:
 
     def __init__(self, session) -> None:
         self.rows: list[tuple[float, bool, tuple]] = []
+        self.states: list[tuple[float, tuple]] = []  # the simulator's (stamp_s, qdot)
+        self.events: list = []  # the simulator's ground-truth events
         self.state = ""
         self._lock = threading.Lock()
         self._subs = [
             session.declare_subscriber(control.crane_key(SCENE, "crane", control.COMMAND), self._on_cmd),
+            session.declare_subscriber(control.crane_key(SCENE, "crane", control.STATE), self._on_state),
+            session.declare_subscriber(control.crane_key(SCENE, "crane", control.EVENTS), self._on_event),
             session.declare_subscriber(control.crane_key(SCENE, "crane", control.STATUS), self._on_status),
         ]
+
+    def _on_state(self, sample) -> None:
+        js = control.JointState.decode(sample.payload.to_bytes())
+        with self._lock:
+            self.states.append((js.stamp_s, js.qdot))
+
+    def _on_event(self, sample) -> None:
+        ev = control.Event.decode(sample.payload.to_bytes())
+        with self._lock:
+            self.events.append(ev)
+
+    def states_since(self, t: float) -> list:
+        with self._lock:
+            return [r for r in self.states if r[0] > t]
 
     def _on_cmd(self, sample) -> None:
         c = control.JointCommand.decode(sample.payload.to_bytes())
@@ -134,6 +152,10 @@ def test_controller_stops_and_resumes_across_server_faults(daemon_factory, tmp_p
             time.sleep(0.5)
             held = cmds.since(t_fault + latency)
             assert held and all(s and not any(q) for _, s, q in held), "moved while the server was down"
+            # the simulator's own view: the joints at rest while the server is down
+            # (0.3 s after the fault: the hydraulics' lag has long run out by then)
+            resting = cmds.states_since(t_fault + 0.3)
+            assert resting and all(not any(qd) for _, qd in resting), f"{sig!r}: joints still moving"
             if sig == signal.SIGKILL:
                 d.proc.wait(5)
                 t_restart = time.monotonic()
@@ -150,6 +172,8 @@ def test_controller_stops_and_resumes_across_server_faults(daemon_factory, tmp_p
             figures.append((signal.Signals(sig).name, latency, moving_after, resumed))
             assert moving_after <= 1, f"{sig!r}: {moving_after} moving commands after the fault"
             assert latency <= (2 * PERIOD_S if STRICT else 0.2), f"{sig!r}: first stop {latency * 1e3:.1f} ms after the fault"
+        contacts = [e for e in cmds.events if e.kind == "contact_start"]
+        assert not contacts, f"contact during the faults: {contacts}"
     finally:
         session.close()
         for p in procs:
