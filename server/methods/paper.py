@@ -8,7 +8,9 @@ that lies inside the other and express it in that cloud's local frame (steps
 by the other (step 11; never an |A| x |B| loop).
 
 Exact for every pair whose distance is <= the extension delta (= the engine
-range); see ../shared/design/method.md for the argument. Beyond it the pair is
+range): the closest pair, if d <= delta apart, lies in both enlarged boxes,
+hence in their overlap and in the boxes queried (the README gives the
+argument in full). Beyond it the pair is
 clear, with the proven lower bound: 2 delta when the EOBBs are separated (the
 tight boxes are then more than 2 delta apart), delta otherwise.
 """
