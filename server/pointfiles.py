@@ -158,15 +158,20 @@ def _read_ply(data: bytes, path: str) -> np.ndarray:
     return np.column_stack([v[c].astype(np.float64) for c in "xyz"])
 
 
-def _write_ply(path: str, pts: np.ndarray, binary: bool) -> None:
-    head = (f"ply\nformat {'binary_little_endian' if binary else 'ascii'} 1.0\ncomment clearance point cloud\n"
-            f"element vertex {len(pts)}\nproperty double x\nproperty double y\nproperty double z\nend_header\n")
+def _write_with_header(path: str, head: str, pts: np.ndarray, binary: bool) -> None:
+    """An ASCII header, then the points as little-endian float64 rows or as text."""
     with open(path, "wb") as f:
         f.write(head.encode("ascii"))
         if binary:
             f.write(np.ascontiguousarray(pts, dtype="<f8").tobytes())
         else:
             np.savetxt(f, pts, fmt="%.17g")
+
+
+def _write_ply(path: str, pts: np.ndarray, binary: bool) -> None:
+    head = (f"ply\nformat {'binary_little_endian' if binary else 'ascii'} 1.0\ncomment clearance point cloud\n"
+            f"element vertex {len(pts)}\nproperty double x\nproperty double y\nproperty double z\nend_header\n")
+    _write_with_header(path, head, pts, binary)
 
 
 # ------------------------------------------------------------------ PCD
@@ -239,12 +244,7 @@ def _write_pcd(path: str, pts: np.ndarray, binary: bool) -> None:
     n = len(pts)
     head = (f"# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 8 8 8\nTYPE F F F\n"
             f"COUNT 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {'binary' if binary else 'ascii'}\n")
-    with open(path, "wb") as f:
-        f.write(head.encode("ascii"))
-        if binary:
-            f.write(np.ascontiguousarray(pts, dtype="<f8").tobytes())
-        else:
-            np.savetxt(f, pts, fmt="%.17g")
+    _write_with_header(path, head, pts, binary)
 
 
 # ------------------------------------------------------------------ XYZ / CSV
