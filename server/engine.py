@@ -92,6 +92,8 @@ class _Plan:
     idx_a: np.ndarray
     idx_b: np.ndarray
     margins: np.ndarray
+    #: World-frame clouds of the pairs (identity pose unless a query gives one).
+    static: tuple[str, ...] = ()
     #: Warm starts of the fast method, (m, 2) int64: the last closest point
     #: indices per pair. Shared by concurrent queries on purpose: any value is
     #: a valid start (out-of-range ones are ignored), so races cost nothing.
@@ -113,11 +115,18 @@ class SceneState:
     version: int = 0
     _plans: dict = field(default_factory=dict, repr=False, compare=False)
 
-    def plan(self, specs: tuple[PairSpec, ...]) -> _Plan:
-        """The (cached) query plan for a pair selection of this version."""
-        got = self._plans.get(specs)
+    def plan(self, specs: tuple[PairSpec, ...], posed_static: tuple[str, ...] = ()) -> _Plan:
+        """The (cached) query plan for a pair selection of this version.
+
+        posed_static : world-frame clouds of the pairs that this query gives a
+            pose for anyway (then that pose is used instead of the identity).
+        """
+        key = (specs, posed_static)
+        got = self._plans.get(key)
         if got is None:
-            posed = tuple(dict.fromkeys(n for p in specs for n in (p.a, p.b) if not self.clouds[n].is_static))
+            names = tuple(dict.fromkeys(n for p in specs for n in (p.a, p.b)))
+            static = tuple(n for n in names if self.clouds[n].is_static)
+            posed = tuple(n for n in names if n not in static or n in posed_static)
             slot = {n: i for i, n in enumerate(posed)}
             world = len(posed)
             got = _Plan(
@@ -128,10 +137,11 @@ class SceneState:
                 np.array([slot.get(p.a, world) for p in specs], dtype=np.int64),
                 np.array([slot.get(p.b, world) for p in specs], dtype=np.int64),
                 np.array([p.margin_m for p in specs], dtype=np.float64),
+                static,
             )
             if len(self._plans) > 256:
                 self._plans.clear()
-            self._plans[specs] = got
+            self._plans[key] = got
         return got
 
 
@@ -241,7 +251,8 @@ class DistanceEngine:
         """Shortest distance of every monitored pair (or of ``pairs``) at ``poses``.
 
         poses : name -> T_world_<name>, (4, 4) float, metres. Clouds in the
-            "world" frame may be omitted (identity). Extra names are refused.
+            "world" frame may be omitted (identity); a pose given for one is
+            used. Unknown names are refused.
         pairs : optional subset of the monitored pairs, as (a, b) names.
         margin_m : overrides every selected pair's margin for this query.
         method : "fast" (default, compiled dual-tree), "paper" (the paper's
@@ -264,6 +275,8 @@ class DistanceEngine:
                 raise InvalidInput(f"margin_m: expected <= the engine range {self.range_m} m (or exact=True), got {m}")
             specs = tuple(PairSpec(p.a, p.b, m) for p in specs)
         plan = st.plan(specs)
+        if plan.static and isinstance(poses, Mapping) and not poses.keys().isdisjoint(plan.static):
+            plan = st.plan(specs, tuple(n for n in plan.static if n in poses))
         stack = _pose_stack(st, plan.posed, poses)
         Ta = stack[plan.idx_a]
         Tb = stack[plan.idx_b]

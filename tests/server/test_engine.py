@@ -142,3 +142,19 @@ def test_a_query_sees_one_scene_version_while_clouds_are_replaced():
     finally:
         stop.set()
         t.join()
+
+
+def test_a_pose_given_for_a_world_frame_cloud_is_used(engine):
+    from clearance.server.methods.brute import closest_pair
+
+    T_g = _pose(0.5)
+    g = engine.state.clouds["grabber"].points_local + [0, 0, 0.5]
+    env = engine.state.clouds["env"].points_local
+    d0 = engine.query({"grabber": T_g}).pairs[0].distance_m
+    assert d0 == pytest.approx(closest_pair(g, env)[2], abs=1e-12)
+    truth = closest_pair(g, env + [0, 0, 0.2])[2]  # the environment raised by 0.2 m
+    for method in ("fast", "brute", "paper"):
+        r = engine.query({"grabber": T_g, "env": _pose(0.2)}, method=method)
+        assert r.pairs[0].distance_m == pytest.approx(truth, abs=1e-9), method
+    assert engine.query({"grabber": T_g, "env": np.eye(4)}).pairs[0].distance_m == pytest.approx(d0, abs=1e-12)
+    assert engine.query({"grabber": T_g}).pairs[0].distance_m == pytest.approx(d0, abs=1e-12)  # identity again
