@@ -56,6 +56,8 @@ class Config:
     range_m : engine range for an empty scene, metres.
     switch_interval_s : Python's GIL switch interval; short, so a busy thread
         (a big put) yields to the distance loop quickly.
+    slow_lane_process : run slow queries in a worker process (server/slowlane.py),
+        so their long numpy calls cannot hold this process's GIL.
     """
 
     scene_path: str | None = None
@@ -69,6 +71,7 @@ class Config:
     slow_lane: int = 16
     range_m: float = 1.0
     switch_interval_s: float = 0.0005
+    slow_lane_process: bool = True
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "Config":
@@ -81,6 +84,7 @@ class Config:
             default_method=args.default_method,
             max_payload_bytes=args.max_payload_mib * 1024 * 1024,
             range_m=args.range_m,
+            slow_lane_process=not args.slow_lane_in_process,
         )
 
 
@@ -139,6 +143,10 @@ class Server(Lifecycle):
 
         sys.setswitchinterval(self.config.switch_interval_s)
         self.service = svc = self._build_service()
+        if self.config.slow_lane_process:
+            from .slowlane import SlowLane
+
+            svc.slow_engine = SlowLane(svc.engine)  # its worker starts with the first slow query
         self.session = zenoh.open(zenoh_config(self.config.transport, role="server"))
         name = svc.scene_name
         ring = zenoh.handlers.RingChannel
@@ -277,6 +285,8 @@ class Server(Lifecycle):
         self._slow.put(None)
         for t in self._threads:
             t.join(timeout=5.0)
+        if self.service is not None and self.service.slow_engine is not None:
+            self.service.slow_engine.close()
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -295,6 +305,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-payload-mib", type=int, default=int(os.environ.get(ENV + "MAX_PAYLOAD_MIB", "64")),
                         help="largest request payload accepted, MiB (default 64)")
     parser.add_argument("--range-m", type=float, default=1.0, help="engine range of an --empty scene, metres")
+    parser.add_argument("--slow-lane-in-process", action="store_true",
+                        help="answer exact / non-default-method queries in this process (default: a worker process)")
     parser.add_argument("--log-level", default=os.environ.get(ENV + "LOG_LEVEL", "INFO"),
                         choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     add_transport_arguments(parser)

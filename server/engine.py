@@ -12,7 +12,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -156,6 +156,9 @@ class DistanceEngine:
         self.range_m = check_distance(range_m, "range_m", allow_zero=False)
         self._state = SceneState()
         self._write_lock = threading.Lock()
+        # Called as fn(op, args, version) after each change, under the write
+        # lock, in change order (the slow-lane worker mirrors the scene with it).
+        self._listeners: list[Callable[[str, tuple, int], None]] = []
 
     # ---------------------------------------------------------------- state
     @property
@@ -188,6 +191,7 @@ class DistanceEngine:
             specs = tuple(p for p in st.pairs if p.key not in keys) + new
             methods.fast.tree_of(cloud)
             self._state = SceneState(clouds, specs, st.version + 1)
+            self._changed("put_cloud", (name, pts, frame, tuple((p.a, p.b, p.margin_m) for p in new)))
         return cloud
 
     def delete_cloud(self, name: str) -> None:
@@ -199,6 +203,7 @@ class DistanceEngine:
             clouds = {k: v for k, v in st.clouds.items() if k != name}
             pairs = tuple(p for p in st.pairs if name not in (p.a, p.b))
             self._state = SceneState(clouds, pairs, st.version + 1)
+            self._changed("delete_cloud", (name,))
 
     def set_pairs(self, pairs: Iterable[PairSpec | tuple]) -> None:
         """Replace the collision pair list (each pair's clouds must exist)."""
@@ -206,6 +211,7 @@ class DistanceEngine:
             st = self._state
             specs = self._check_pairs(pairs, st)
             self._state = SceneState(st.clouds, specs, st.version + 1)
+            self._changed("set_pairs", (tuple((p.a, p.b, p.margin_m) for p in specs),))
 
     def add_pairs(self, pairs: Iterable[PairSpec | tuple]) -> None:
         """Add pairs (replacing any with the same (a, b))."""
@@ -215,6 +221,32 @@ class DistanceEngine:
             keys = {p.key for p in new} | {(p.b, p.a) for p in new}
             specs = tuple(p for p in st.pairs if p.key not in keys) + new
             self._state = SceneState(st.clouds, specs, st.version + 1)
+            self._changed("add_pairs", (tuple((p.a, p.b, p.margin_m) for p in new),))
+
+    def add_listener(self, fn: Callable[[str, tuple, int], None]) -> None:
+        """Call ``fn(op, args, version)`` after every change: op is the method name
+        ("put_cloud", "delete_cloud", "set_pairs", "add_pairs"), args its
+        positional arguments (pairs as (a, b, margin_m)), version the new one."""
+        self._listeners.append(fn)
+
+    def _changed(self, op: str, args: tuple) -> None:
+        for fn in self._listeners:
+            fn(op, args, self._state.version)
+
+    def snapshot(self) -> tuple[list, list, int]:
+        """The scene as plain data: ([(name, points_local, frame, version)], [(a, b, margin_m)], version)."""
+        st = self._state
+        clouds = [(c.name, c.points_local, c.frame, c.version) for c in st.clouds.values()]
+        return clouds, [(p.a, p.b, p.margin_m) for p in st.pairs], st.version
+
+    def load_snapshot(self, clouds: list, pairs: list, version: int) -> None:
+        """Replace the scene by a ``snapshot()`` of another engine, versions included."""
+        with self._write_lock:
+            built = {n: Cloud(n, check_points(pts, f"points of cloud {n!r}"), frame=f, version=v) for n, pts, f, v in clouds}
+            for c in built.values():
+                methods.fast.tree_of(c)
+            specs = self._check_pairs(pairs, SceneState(built))
+            self._state = SceneState(built, specs, version)
 
     def _check_pairs(self, pairs: Iterable[PairSpec | tuple], st: SceneState) -> tuple[PairSpec, ...]:
         out: list[PairSpec] = []

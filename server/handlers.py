@@ -115,6 +115,9 @@ class Service:
         self.default_method = default_method
         self.max_payload_bytes = max_payload_bytes
         self.stats = Stats()
+        #: Where slow requests run (a SlowLane worker process, set by the daemon);
+        #: None: in this process.
+        self.slow_engine: Any = None
         self._write_lock = threading.Lock()
         self._scene_clouds = set(getattr(scene, "clouds", {}) or {}) if scene is not None else set(engine.state.clouds)
         self._sha: "weakref.WeakKeyDictionary[Any, str]" = weakref.WeakKeyDictionary()
@@ -168,8 +171,9 @@ class Service:
         if req.robot is not None:
             poses = self._robot_poses(req)
         # rigidity, finiteness and extent of the poses: the engine, in one compiled pass
-        res = self.engine.query(poses, pairs=req.pairs, margin_m=req.margin_m,
-                                method=req.method or self.default_method, exact=req.exact)
+        engine = self.slow_engine if self.slow_engine is not None and self.is_slow(req) else self.engine
+        res = engine.query(poses, pairs=req.pairs, margin_m=req.margin_m,
+                           method=req.method or self.default_method, exact=req.exact)
         wire = DistanceReply.wire_from_table(res.specs, res.table, res.scene_version, res.compute_s, res.method,
                                              time.perf_counter() - t0)
         return codec.dumps(wire, fmt)
