@@ -56,8 +56,9 @@ class Config:
     range_m : engine range for an empty scene, metres.
     switch_interval_s : Python's GIL switch interval; short, so a busy thread
         (a big put) yields to the distance loop quickly.
-    slow_lane_process : run slow queries in a worker process (server/slowlane.py),
-        so their long numpy calls cannot hold this process's GIL.
+    slow_lane_process : run queries of the numpy methods (paper, brute, fcl) in a
+        worker process (server/slowlane.py), so their long numpy calls cannot
+        hold this process's GIL.
     """
 
     scene_path: str | None = None
@@ -306,7 +307,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="largest request payload accepted, MiB (default 64)")
     parser.add_argument("--range-m", type=float, default=1.0, help="engine range of an --empty scene, metres")
     parser.add_argument("--slow-lane-in-process", action="store_true",
-                        help="answer exact / non-default-method queries in this process (default: a worker process)")
+                        help="answer paper / brute / fcl queries in this process (default: a worker process)")
     parser.add_argument("--log-level", default=os.environ.get(ENV + "LOG_LEVEL", "INFO"),
                         choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     add_transport_arguments(parser)

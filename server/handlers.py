@@ -171,9 +171,11 @@ class Service:
         if req.robot is not None:
             poses = self._robot_poses(req)
         # rigidity, finiteness and extent of the poses: the engine, in one compiled pass
-        engine = self.slow_engine if self.slow_engine is not None and self.is_slow(req) else self.engine
-        res = engine.query(poses, pairs=req.pairs, margin_m=req.margin_m,
-                           method=req.method or self.default_method, exact=req.exact)
+        method = req.method or self.default_method
+        # The numpy methods hold the GIL for long calls: they run in the worker
+        # process. The compiled fast method releases it, even when exact.
+        engine = self.slow_engine if self.slow_engine is not None and method != "fast" else self.engine
+        res = engine.query(poses, pairs=req.pairs, margin_m=req.margin_m, method=method, exact=req.exact)
         wire = DistanceReply.wire_from_table(res.specs, res.table, res.scene_version, res.compute_s, res.method,
                                              time.perf_counter() - t0)
         return codec.dumps(wire, fmt)

@@ -1,4 +1,4 @@
-"""The slow lane's worker process: exact and non-default-method queries off the daemon's GIL.
+"""The slow lane's worker process: queries of the numpy methods off the daemon's GIL.
 
 A `paper` or `brute` query on a big cloud runs long numpy calls that hold the
 GIL, and in the daemon's process they would delay the 100 Hz distance lane by
