@@ -805,6 +805,27 @@ static PyObject *query_pairs(PyObject *mod, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+/* One row-major 4x4: finite, last row [0, 0, 0, 1] (within 1e-12), |R^T R - I| <= tol
+ * entrywise, det R > 0, |t| <= max_t entrywise. */
+static int rigid_ok(const double *M, double tol, double max_t) {
+    int ok = 1;
+    for (int e = 0; e < 16; e++) ok &= isfinite(M[e]) != 0;
+    ok &= fabs(M[12]) <= 1e-12 && fabs(M[13]) <= 1e-12 && fabs(M[14]) <= 1e-12 && fabs(M[15] - 1.0) <= 1e-12;
+    ok &= fabs(M[3]) <= max_t && fabs(M[7]) <= max_t && fabs(M[11]) <= max_t;
+    for (int i = 0; ok && i < 3; i++)
+        for (int j = 0; j < 3; j++) {
+            /* (R^T R)_ij = sum_r R_ri R_rj */
+            double d = M[i] * M[j] + M[4 + i] * M[4 + j] + M[8 + i] * M[8 + j] - (i == j ? 1.0 : 0.0);
+            ok &= fabs(d) <= tol;
+        }
+    if (ok) {
+        double det = M[0] * (M[5] * M[10] - M[6] * M[9]) - M[1] * (M[4] * M[10] - M[6] * M[8]) +
+                     M[2] * (M[4] * M[9] - M[5] * M[8]);
+        ok &= det > 0.0;
+    }
+    return ok;
+}
+
 PyDoc_STRVAR(check_rigid_doc,
              "check_rigid(T, count, tol, max_abs_t) -> int\n\n"
              "Index of the first of T[:count] that is not a proper rigid transform, or -1.\n\n"
@@ -828,25 +849,8 @@ static PyObject *check_rigid(PyObject *mod, PyObject *args) {
     }
     const double *T = v.buf;
     Py_ssize_t bad = -1;
-    for (Py_ssize_t k = 0; k < count && bad < 0; k++) {
-        const double *M = T + 16 * k;
-        int ok = 1;
-        for (int e = 0; e < 16; e++) ok &= isfinite(M[e]) != 0;
-        ok &= fabs(M[12]) <= 1e-12 && fabs(M[13]) <= 1e-12 && fabs(M[14]) <= 1e-12 && fabs(M[15] - 1.0) <= 1e-12;
-        ok &= fabs(M[3]) <= max_t && fabs(M[7]) <= max_t && fabs(M[11]) <= max_t;
-        for (int i = 0; ok && i < 3; i++)
-            for (int j = 0; j < 3; j++) {
-                /* (R^T R)_ij = sum_r R_ri R_rj */
-                double d = M[i] * M[j] + M[4 + i] * M[4 + j] + M[8 + i] * M[8 + j] - (i == j ? 1.0 : 0.0);
-                ok &= fabs(d) <= tol;
-            }
-        if (ok) {
-            double det = M[0] * (M[5] * M[10] - M[6] * M[9]) - M[1] * (M[4] * M[10] - M[6] * M[8]) +
-                         M[2] * (M[4] * M[9] - M[5] * M[8]);
-            ok &= det > 0.0;
-        }
-        if (!ok) bad = k;
-    }
+    for (Py_ssize_t k = 0; k < count && bad < 0; k++)
+        if (!rigid_ok(T + 16 * k, tol, max_t)) bad = k;
     PyBuffer_Release(&v);
     return PyLong_FromSsize_t(bad);
 }
@@ -859,6 +863,9 @@ static PyObject *stats(PyObject *mod, PyObject *noargs) {
     return r;
 }
 #endif
+
+/* The server's compiled hot path (WirePlan): msgpack request -> query -> msgpack reply. */
+#include "_wire.h"
 
 static PyMethodDef methods[] = {
     {"query_pairs", (PyCFunction)query_pairs, METH_VARARGS, query_pairs_doc},
@@ -881,6 +888,16 @@ PyMODINIT_FUNC PyInit__native(void) {
     Py_INCREF(&TreeType);
     if (PyModule_AddObject(m, "Tree", (PyObject *)&TreeType) < 0) {
         Py_DECREF(&TreeType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    if (PyType_Ready(&WirePlanType) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    Py_INCREF(&WirePlanType);
+    if (PyModule_AddObject(m, "WirePlan", (PyObject *)&WirePlanType) < 0) {
+        Py_DECREF(&WirePlanType);
         Py_DECREF(m);
         return NULL;
     }

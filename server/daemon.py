@@ -197,6 +197,13 @@ class Server(Lifecycle):
         return payload.to_bytes(), fmt, None
 
     @staticmethod
+    def _send_ok(q: Any, payload: bytes, fmt: str) -> None:
+        try:
+            q.reply(q.key_expr, payload, encoding=fmt)
+        except Exception as exc:  # e.g. the querier is gone
+            log.warning("reply on %s failed: %s", q.key_expr, exc)
+
+    @staticmethod
     def _send(q: Any, rep: Any) -> None:
         try:
             if rep.ok:
@@ -235,6 +242,10 @@ class Server(Lifecycle):
                 data, fmt, err = self._read(q)
                 if err is not None:
                     self._send(q, err)
+                    continue
+                out = svc.distance_hot(data, fmt, t0)  # the common request, in one compiled call
+                if out is not None:
+                    self._send_ok(q, out, fmt)
                     continue
                 try:
                     req = DistanceRequest.decode(data, fmt)

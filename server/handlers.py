@@ -39,6 +39,7 @@ from clearance.proto.messages import (
     StatsReply,
 )
 
+from . import hotpath
 from .engine import DistanceEngine
 from .store import CloudStore, StoredCloud, points_sha256
 
@@ -157,6 +158,21 @@ class Service:
         return Reply(False, ErrorReply(exc.code, msg).encode(fmt), fmt, exc.code)
 
     # ------------------------------------------------------------- distance
+    def distance_hot(self, data: bytes, fmt: str, t0: float) -> bytes | None:
+        """The reply bytes of a distance request of the common shape, in one compiled
+        call (server/hotpath.py); None: answer it with ``handle`` (any other shape,
+        JSON, a non-fast default method, and every bad request)."""
+        if fmt != codec.MSGPACK or self.default_method != "fast" or type(data) is not bytes:
+            return None
+        try:
+            out = hotpath.reply(self.engine, data, t0)
+        except Exception:  # a bug: the Python path still answers
+            log.exception("distance hot path")
+            return None
+        if out is not None:
+            self.stats.ok("distance", time.perf_counter() - t0)
+        return out
+
     def is_slow(self, req: DistanceRequest) -> bool:
         """Requests that may take long go to the slow lane (exact, or a non-default method)."""
         return req.exact or (req.method is not None and req.method != self.default_method)

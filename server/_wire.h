@@ -1,0 +1,548 @@
+/*
+ * WirePlan -- the collision server's distance hot path in one call.
+ * Included by _native.c (it needs Tree, solve_one and rigid_ok).
+ *
+ *   WirePlan(posed, unused, trees_a, trees_b, idx_a, idx_b, cutoff, hints, margins,
+ *            names_a, names_b, scene_version, method, tol, max_t)
+ *       One scene version's default query (the monitored pairs with their
+ *       margins, method "fast") ready to run; built once per scene version by
+ *       server/hotpath.py.
+ *
+ *   WirePlan.reply(data, t0) -> bytes | None
+ *       data: a msgpack distance request. When it has the common shape
+ *           {"poses": {name: {"T": {"dtype": "<f8", "shape": [4, 4],
+ *                                   "data": <128 bytes>}}, ...}}
+ *       naming exactly the posed clouds, every pose passes the rigid check and
+ *       nothing else is in the map, the pairs are run and the msgpack reply is
+ *       returned: byte for byte what the Python path writes
+ *       (DistanceReply.wire_from_table, then msgpack.packb). Anything else --
+ *       other keys (robot, pairs, margin_m, exact, method), other array forms,
+ *       a pose for a world-frame cloud, an unknown or missing name, a bad pose,
+ *       malformed or trailing bytes -- returns None and the Python path answers
+ *       it, with its error messages. So this decides nothing about validity;
+ *       it only skips work. t0: time.perf_counter() when the request arrived
+ *       (CLOCK_MONOTONIC on Linux), for the reply's server_s.
+ *
+ * Why in C: at 100 Hz every request finds cold caches, and the Python decode,
+ * glue and encode around the kernel cost ~3x the kernel itself (README
+ * "Figures", e2e profile). One call touches far less memory.
+ */
+#include <time.h>
+
+#define WIRE_SMALL 32 /* posed clouds / pairs handled with stack scratch */
+
+typedef struct {
+    const char *s;
+    Py_ssize_t n;
+} WStr;
+
+typedef struct {
+    PyObject_HEAD
+    Py_ssize_t k;         /* posed clouds; pose-stack slot k is the identity */
+    Py_ssize_t e;         /* other moving clouds: a request may pose them (ignored) */
+    Py_ssize_t m;         /* pairs */
+    WStr *posed;          /* k + e names (utf-8): the posed clouds, then the unused ones */
+    WStr *name_a, *name_b; /* m names each */
+    char *strings;        /* one block holding every name and the method */
+    TreeObject **trees;   /* 2m owned references: a0, b0, a1, b1, ... */
+    Py_ssize_t *idx;      /* 2m stack slots: a0, b0, a1, b1, ... in [0, k] */
+    double *cutoff;       /* m */
+    double *margins;      /* m */
+    Py_buffer hints;      /* int64 (m, 2), shared with the engine's plan */
+    int have_hints;
+    unsigned long long version;
+    WStr method;
+    double tol, max_t;
+    Py_ssize_t reply_cap; /* upper bound of a reply's size, bytes */
+} WirePlanObject;
+
+/* ------------------------------------------------------------ msgpack reading */
+typedef struct {
+    const unsigned char *p, *end;
+} Rd;
+
+static int rd_be(Rd *r, int n, uint64_t *v) {
+    if (r->end - r->p < n) return -1;
+    uint64_t x = 0;
+    for (int i = 0; i < n; i++) x = (x << 8) | r->p[i];
+    r->p += n;
+    *v = x;
+    return 0;
+}
+
+/* a map / array header (fix, 16, 32) */
+static int rd_head(Rd *r, int map, uint64_t *n) {
+    if (r->p >= r->end) return -1;
+    unsigned b = *r->p++;
+    if (map ? (b & 0xf0) == 0x80 : (b & 0xf0) == 0x90) {
+        *n = b & 0x0f;
+        return 0;
+    }
+    if (b == (map ? 0xde : 0xdc)) return rd_be(r, 2, n);
+    if (b == (map ? 0xdf : 0xdd)) return rd_be(r, 4, n);
+    return -1;
+}
+
+static int rd_str(Rd *r, const unsigned char **s, uint64_t *n) {
+    if (r->p >= r->end) return -1;
+    unsigned b = *r->p++;
+    if ((b & 0xe0) == 0xa0)
+        *n = b & 0x1f;
+    else if (b == 0xd9 ? rd_be(r, 1, n) : b == 0xda ? rd_be(r, 2, n) : b == 0xdb ? rd_be(r, 4, n) : -1)
+        return -1;
+    if ((uint64_t)(r->end - r->p) < *n) return -1;
+    *s = r->p;
+    r->p += *n;
+    return 0;
+}
+
+static int rd_bin(Rd *r, const unsigned char **s, uint64_t *n) {
+    if (r->p >= r->end) return -1;
+    unsigned b = *r->p++;
+    if (b == 0xc4 ? rd_be(r, 1, n) : b == 0xc5 ? rd_be(r, 2, n) : b == 0xc6 ? rd_be(r, 4, n) : -1) return -1;
+    if ((uint64_t)(r->end - r->p) < *n) return -1;
+    *s = r->p;
+    r->p += *n;
+    return 0;
+}
+
+/* a non-negative integer (positive fixint or uint 8..64) */
+static int rd_uint(Rd *r, uint64_t *v) {
+    if (r->p >= r->end) return -1;
+    unsigned b = *r->p++;
+    if (b < 0x80) {
+        *v = b;
+        return 0;
+    }
+    if (b >= 0xcc && b <= 0xcf) return rd_be(r, 1 << (b - 0xcc), v);
+    return -1;
+}
+
+static int str_is(const unsigned char *s, uint64_t n, const char *lit) {
+    size_t L = strlen(lit);
+    return n == L && memcmp(s, lit, L) == 0;
+}
+
+/* {"dtype": "<f8", "shape": [4, 4], "data": <128 bytes>} in any key order -> M (row-major) */
+static int rd_pose_array(Rd *r, double *M) {
+    uint64_t n, len, v0, v1, dims;
+    const unsigned char *s;
+    int seen = 0;
+    if (rd_head(r, 1, &n) < 0 || n != 3) return -1;
+    for (int i = 0; i < 3; i++) {
+        if (rd_str(r, &s, &len) < 0) return -1;
+        if (str_is(s, len, "dtype")) {
+            if ((seen & 1) || rd_str(r, &s, &len) < 0 || !str_is(s, len, "<f8")) return -1;
+            seen |= 1;
+        } else if (str_is(s, len, "shape")) {
+            if ((seen & 2) || rd_head(r, 0, &dims) < 0 || dims != 2 || rd_uint(r, &v0) < 0 || rd_uint(r, &v1) < 0 ||
+                v0 != 4 || v1 != 4)
+                return -1;
+            seen |= 2;
+        } else if (str_is(s, len, "data")) {
+            if ((seen & 4) || rd_bin(r, &s, &len) < 0 || len != 128) return -1;
+            for (int e = 0; e < 16; e++) { /* little-endian float64, whatever the host */
+                uint64_t bits = 0;
+                for (int b = 7; b >= 0; b--) bits = (bits << 8) | s[8 * e + b];
+                memcpy(M + e, &bits, 8);
+            }
+            seen |= 4;
+        } else
+            return -1;
+    }
+    return seen == 7 ? 0 : -1;
+}
+
+/* The request's poses into stack[0..k) (slot order of self->posed); 0, or -1 = not the common shape.
+ * Poses of the unused clouds (self->posed[k..k+e)) are read and dropped, as the Python path does. */
+static int rd_request(const WirePlanObject *self, Rd *r, double *stack, unsigned char *have) {
+    uint64_t n, np_, len;
+    const unsigned char *s;
+    const Py_ssize_t k = self->k, ke = self->k + self->e;
+    double unused[16];
+    if (rd_head(r, 1, &n) < 0 || n != 1) return -1;
+    if (rd_str(r, &s, &len) < 0 || !str_is(s, len, "poses")) return -1;
+    if (rd_head(r, 1, &np_) < 0 || np_ < (uint64_t)k || np_ > (uint64_t)ke) return -1;
+    memset(have, 0, (size_t)ke);
+    for (uint64_t i = 0; i < np_; i++) {
+        if (rd_str(r, &s, &len) < 0) return -1;
+        Py_ssize_t slot = -1;
+        for (Py_ssize_t j = 0; j < ke; j++)
+            if ((uint64_t)self->posed[j].n == len && memcmp(self->posed[j].s, s, (size_t)len) == 0) {
+                slot = j;
+                break;
+            }
+        if (slot < 0 || have[slot]) return -1; /* a world-frame / unknown name, or a duplicate */
+        have[slot] = 1;
+        uint64_t nt;
+        if (rd_head(r, 1, &nt) < 0 || nt != 1 || rd_str(r, &s, &len) < 0 || !str_is(s, len, "T")) return -1;
+        if (rd_pose_array(r, slot < k ? stack + 16 * slot : unused) < 0) return -1;
+    }
+    for (Py_ssize_t j = 0; j < k; j++)
+        if (!have[j]) return -1; /* a posed cloud without a pose */
+    return r->p == r->end ? 0 : -1;
+}
+
+/* ------------------------------------------------------------ msgpack writing */
+/* The encodings msgpack-python's packb(use_bin_type=True) picks. */
+static inline unsigned char *w_be(unsigned char *p, uint64_t v, int n) {
+    for (int i = n - 1; i >= 0; i--) {
+        p[i] = (unsigned char)(v & 0xff);
+        v >>= 8;
+    }
+    return p + n;
+}
+
+static unsigned char *w_head(unsigned char *p, int map, uint64_t n) {
+    if (n < 16) {
+        *p++ = (unsigned char)((map ? 0x80 : 0x90) | n);
+        return p;
+    }
+    if (n < 65536) {
+        *p++ = map ? 0xde : 0xdc;
+        return w_be(p, n, 2);
+    }
+    *p++ = map ? 0xdf : 0xdd;
+    return w_be(p, n, 4);
+}
+
+static unsigned char *w_str(unsigned char *p, const char *s, Py_ssize_t n) {
+    if (n < 32)
+        *p++ = (unsigned char)(0xa0 | n);
+    else if (n < 256) {
+        *p++ = 0xd9;
+        *p++ = (unsigned char)n;
+    } else if (n < 65536) {
+        *p++ = 0xda;
+        p = w_be(p, (uint64_t)n, 2);
+    } else {
+        *p++ = 0xdb;
+        p = w_be(p, (uint64_t)n, 4);
+    }
+    memcpy(p, s, (size_t)n);
+    return p + n;
+}
+
+#define W_LIT(p, lit) w_str((p), (lit), (Py_ssize_t)(sizeof(lit) - 1))
+
+static unsigned char *w_f64(unsigned char *p, double x) {
+    uint64_t bits;
+    memcpy(&bits, &x, 8);
+    *p++ = 0xcb;
+    return w_be(p, bits, 8);
+}
+
+static unsigned char *w_uint(unsigned char *p, unsigned long long v) {
+    if (v < 128) {
+        *p++ = (unsigned char)v;
+        return p;
+    }
+    if (v < 256) {
+        *p++ = 0xcc;
+        return w_be(p, v, 1);
+    }
+    if (v < 65536) {
+        *p++ = 0xcd;
+        return w_be(p, v, 2);
+    }
+    if (v < 4294967296ULL) {
+        *p++ = 0xce;
+        return w_be(p, v, 4);
+    }
+    *p++ = 0xcf;
+    return w_be(p, v, 8);
+}
+
+static double mono_s(void) {
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+/* ------------------------------------------------------------------- type */
+static void WirePlan_dealloc(WirePlanObject *self) {
+    if (self->trees) {
+        for (Py_ssize_t i = 0; i < 2 * self->m; i++) Py_XDECREF(self->trees[i]);
+        PyMem_Free(self->trees);
+    }
+    if (self->have_hints) PyBuffer_Release(&self->hints);
+    PyMem_Free(self->posed);
+    PyMem_Free(self->name_a);
+    PyMem_Free(self->name_b);
+    PyMem_Free(self->strings);
+    PyMem_Free(self->idx);
+    PyMem_Free(self->cutoff);
+    PyMem_Free(self->margins);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+/* utf-8 of str item i of seq, or NULL with an error */
+static const char *wp_utf8(PyObject *seq, Py_ssize_t i, Py_ssize_t *n, const char *what) {
+    PyObject *o = PySequence_Fast_GET_ITEM(seq, i);
+    if (!PyUnicode_Check(o)) {
+        PyErr_Format(PyExc_TypeError, "WirePlan: %s[%zd]: expected a str, got %.100s", what, i, Py_TYPE(o)->tp_name);
+        return NULL;
+    }
+    return PyUnicode_AsUTF8AndSize(o, n);
+}
+
+static int WirePlan_init(WirePlanObject *self, PyObject *args, PyObject *kw) {
+    PyObject *o_posed, *o_unused, *o_ta, *o_tb, *o_ia, *o_ib, *o_cut, *o_hints, *o_marg, *o_na, *o_nb, *o_method;
+    unsigned long long version;
+    double tol, max_t;
+    if (self->trees) {
+        PyErr_SetString(PyExc_RuntimeError, "WirePlan: already initialised");
+        return -1;
+    }
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOOKUdd:WirePlan", &o_posed, &o_unused, &o_ta, &o_tb, &o_ia, &o_ib, &o_cut, &o_hints,
+                          &o_marg, &o_na, &o_nb, &version, &o_method, &tol, &max_t))
+        return -1;
+    PyObject *seq[10] = {0};
+    PyObject *src[10] = {o_posed, o_ta, o_tb, o_ia, o_ib, o_cut, o_marg, o_na, o_nb, o_unused};
+    static const char *what[10] = {"posed", "trees_a", "trees_b", "idx_a", "idx_b", "cutoff", "margins", "names_a",
+                                   "names_b", "unused"};
+    int rc = -1;
+    for (int i = 0; i < 10; i++)
+        if (!(seq[i] = PySequence_Fast(src[i], what[i]))) goto done;
+    Py_ssize_t k = PySequence_Fast_GET_SIZE(seq[0]), m = PySequence_Fast_GET_SIZE(seq[1]);
+    Py_ssize_t e = PySequence_Fast_GET_SIZE(seq[9]);
+    for (int i = 2; i < 9; i++)
+        if (PySequence_Fast_GET_SIZE(seq[i]) != m) {
+            PyErr_Format(PyExc_ValueError, "WirePlan: %s: expected %zd items (one per pair), got %zd", what[i], m,
+                         PySequence_Fast_GET_SIZE(seq[i]));
+            goto done;
+        }
+    self->k = k;
+    self->e = e;
+    self->m = m;
+    /* names and the method in one block */
+    Py_ssize_t total = 0, n;
+    for (Py_ssize_t i = 0; i < k + e; i++) {
+        if (!wp_utf8(i < k ? seq[0] : seq[9], i < k ? i : i - k, &n, i < k ? "posed" : "unused")) goto done;
+        total += n;
+    }
+    for (int s = 7; s <= 8; s++)
+        for (Py_ssize_t i = 0; i < m; i++) {
+            if (!wp_utf8(seq[s], i, &n, what[s])) goto done;
+            total += n;
+        }
+    const char *meth = PyUnicode_AsUTF8AndSize(o_method, &n);
+    if (!meth) goto done;
+    total += n;
+    self->strings = PyMem_Malloc((size_t)total + 1);
+    self->posed = PyMem_Calloc((size_t)(k + e) + 1, sizeof(WStr));
+    self->name_a = PyMem_Calloc((size_t)m + 1, sizeof(WStr));
+    self->name_b = PyMem_Calloc((size_t)m + 1, sizeof(WStr));
+    self->trees = PyMem_Calloc(2 * (size_t)m + 1, sizeof(TreeObject *));
+    self->idx = PyMem_Calloc(2 * (size_t)m + 1, sizeof(Py_ssize_t));
+    self->cutoff = PyMem_Calloc((size_t)m + 1, sizeof(double));
+    self->margins = PyMem_Calloc((size_t)m + 1, sizeof(double));
+    if (!self->strings || !self->posed || !self->name_a || !self->name_b || !self->trees || !self->idx ||
+        !self->cutoff || !self->margins) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    char *w = self->strings;
+    Py_ssize_t names_len = 0;
+    for (Py_ssize_t i = 0; i < k + e; i++) {
+        const char *u = wp_utf8(i < k ? seq[0] : seq[9], i < k ? i : i - k, &n, "posed");
+        memcpy(w, u, (size_t)n);
+        self->posed[i] = (WStr){w, n};
+        w += n;
+    }
+    for (int s = 7; s <= 8; s++)
+        for (Py_ssize_t i = 0; i < m; i++) {
+            const char *u = wp_utf8(seq[s], i, &n, what[s]);
+            memcpy(w, u, (size_t)n);
+            (s == 7 ? self->name_a : self->name_b)[i] = (WStr){w, n};
+            w += n;
+            names_len += n;
+        }
+    meth = PyUnicode_AsUTF8AndSize(o_method, &n);
+    memcpy(w, meth, (size_t)n);
+    self->method = (WStr){w, n};
+    for (Py_ssize_t i = 0; i < m; i++) {
+        for (int s = 0; s < 2; s++) {
+            PyObject *t = PySequence_Fast_GET_ITEM(seq[1 + s], i);
+            if (!PyObject_TypeCheck(t, &TreeType) || ((TreeObject *)t)->nodes == NULL) {
+                PyErr_Format(PyExc_TypeError, "WirePlan: %s[%zd]: expected an initialised Tree, got %.100s", what[1 + s],
+                             i, Py_TYPE(t)->tp_name);
+                goto done;
+            }
+            Py_INCREF(t);
+            self->trees[2 * i + s] = (TreeObject *)t;
+            Py_ssize_t slot = PyLong_AsSsize_t(PySequence_Fast_GET_ITEM(seq[3 + s], i));
+            if (slot == -1 && PyErr_Occurred()) goto done;
+            if (slot < 0 || slot > k) {
+                PyErr_Format(PyExc_ValueError, "WirePlan: %s[%zd]: expected a pose slot in [0, %zd], got %zd",
+                             what[3 + s], i, k, slot);
+                goto done;
+            }
+            self->idx[2 * i + s] = slot;
+        }
+        double c = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq[5], i));
+        double g = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq[6], i));
+        if (PyErr_Occurred()) goto done;
+        if (!(c >= 0.0)) {
+            PyErr_Format(PyExc_ValueError, "WirePlan: cutoff[%zd]: expected a number >= 0", i);
+            goto done;
+        }
+        self->cutoff[i] = c;
+        self->margins[i] = g;
+    }
+    static const Py_ssize_t t2[1] = {2};
+    if (get_array(o_hints, &self->hints, &self->have_hints, "hints", 1, 1, 2, t2, m) < 0) goto done;
+    self->version = version;
+    self->tol = tol;
+    self->max_t = max_t;
+    /* top level: map, 6 keys (<= 15 bytes each), 4 float64 / uint64, the method;
+     * per pair: map, 9 keys (<= 16 bytes each), 2 names, 11 float64 + margin, 3 arrays, a bool */
+    self->reply_cap = 256 + self->method.n + 5 + m * 320 + names_len + 10 * m;
+    rc = 0;
+done:
+    for (int i = 0; i < 10; i++) Py_XDECREF(seq[i]);
+    return rc;
+}
+
+PyDoc_STRVAR(WirePlan_reply_doc,
+             "reply(data, t0) -> bytes | None\n\n"
+             "The msgpack reply to a msgpack distance request of the common shape (only\n"
+             "'poses', each the 4x4 '<f8' array map, naming exactly the posed clouds, all\n"
+             "proper rigid transforms); None for any other request (the Python path answers\n"
+             "it). t0: time.perf_counter() at arrival, for server_s. GIL released while the\n"
+             "pairs run.");
+
+static PyObject *WirePlan_reply(WirePlanObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2) {
+        PyErr_Format(PyExc_TypeError, "WirePlan.reply: expected 2 arguments (data, t0), got %zd", nargs);
+        return NULL;
+    }
+    if (!self->trees) {
+        PyErr_SetString(PyExc_RuntimeError, "WirePlan.reply: not initialised");
+        return NULL;
+    }
+    double t0 = PyFloat_AsDouble(args[1]);
+    if (t0 == -1.0 && PyErr_Occurred()) return NULL;
+    if (!PyBytes_Check(args[0])) Py_RETURN_NONE;
+    const Py_ssize_t k = self->k, m = self->m, ke = self->k + self->e;
+    double small_stack[16 * (WIRE_SMALL + 1)], small_T[32 * WIRE_SMALL], small_out[11 * WIRE_SMALL];
+    unsigned char small_have[WIRE_SMALL];
+    double *stack = small_stack, *T = small_T, *out = small_out;
+    unsigned char *have = small_have;
+    void *heap = NULL;
+    if (ke > WIRE_SMALL || m > WIRE_SMALL) {
+        size_t bytes = sizeof(double) * (16 * ((size_t)k + 1) + 32 * (size_t)m + 11 * (size_t)m) + (size_t)ke + 1;
+        if (!(heap = PyMem_Malloc(bytes))) return PyErr_NoMemory();
+        stack = heap;
+        T = stack + 16 * ((size_t)k + 1);
+        out = T + 32 * (size_t)m;
+        have = (unsigned char *)(out + 11 * (size_t)m);
+    }
+    PyObject *result = NULL;
+    Rd r = {(const unsigned char *)PyBytes_AS_STRING(args[0]),
+            (const unsigned char *)PyBytes_AS_STRING(args[0]) + PyBytes_GET_SIZE(args[0])};
+    if (rd_request(self, &r, stack, have) < 0) goto fallback;
+    double tc = mono_s();
+    for (Py_ssize_t i = 0; i < k; i++)
+        if (!rigid_ok(stack + 16 * i, self->tol, self->max_t)) goto fallback;
+    static const double I4[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+    memcpy(stack + 16 * k, I4, sizeof I4);
+    for (Py_ssize_t i = 0; i < m; i++) {
+        memcpy(T + 32 * i, stack + 16 * self->idx[2 * i], 16 * sizeof(double));
+        memcpy(T + 32 * i + 16, stack + 16 * self->idx[2 * i + 1], 16 * sizeof(double));
+    }
+    int64_t *hints = self->hints.buf;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < m; i++)
+        solve_one(self->trees[2 * i], self->trees[2 * i + 1], T + 32 * i, T + 32 * i + 16, self->cutoff[i],
+                  hints + 2 * i, out + 11 * i);
+    Py_END_ALLOW_THREADS
+    double t1 = mono_s();
+
+    result = PyBytes_FromStringAndSize(NULL, self->reply_cap);
+    if (!result) goto done;
+    unsigned char *p = (unsigned char *)PyBytes_AS_STRING(result);
+    double dmin = INFINITY;
+    p = w_head(p, 1, 6);
+    p = W_LIT(p, "pairs");
+    p = w_head(p, 0, (uint64_t)m);
+    for (Py_ssize_t i = 0; i < m; i++) {
+        const double *o = out + 11 * i;
+        double d = o[0];
+        if (d < dmin) dmin = d;
+        p = w_head(p, 1, 9);
+        p = W_LIT(p, "a");
+        p = w_str(p, self->name_a[i].s, self->name_a[i].n);
+        p = W_LIT(p, "b");
+        p = w_str(p, self->name_b[i].s, self->name_b[i].n);
+        p = W_LIT(p, "distance_m");
+        p = w_f64(p, d);
+        p = W_LIT(p, "lower_bound_m");
+        p = w_f64(p, o[1]);
+        static const char *vec[3] = {"point_a_world", "point_b_world", "direction_world"};
+        for (int v = 0; v < 3; v++) {
+            p = w_str(p, vec[v], (Py_ssize_t)strlen(vec[v]));
+            p = w_head(p, 0, 3);
+            for (int c = 0; c < 3; c++) p = w_f64(p, o[2 + 3 * v + c]);
+        }
+        p = W_LIT(p, "margin_m");
+        p = w_f64(p, self->margins[i]);
+        p = W_LIT(p, "within_margin");
+        *p++ = d <= self->margins[i] ? 0xc3 : 0xc2;
+    }
+    p = W_LIT(p, "scene_version");
+    p = w_uint(p, self->version);
+    p = W_LIT(p, "compute_s");
+    p = w_f64(p, t1 - tc);
+    p = W_LIT(p, "server_s");
+    p = w_f64(p, mono_s() - t0);
+    p = W_LIT(p, "method");
+    p = w_str(p, self->method.s, self->method.n);
+    p = W_LIT(p, "min_distance_m");
+    p = w_f64(p, dmin);
+    {
+        Py_ssize_t used = (Py_ssize_t)(p - (unsigned char *)PyBytes_AS_STRING(result));
+        if (used > self->reply_cap) Py_FatalError("WirePlan.reply: reply bound exceeded"); /* a bug, not input */
+        _PyBytes_Resize(&result, used);
+    }
+    goto done;
+fallback:
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    PyMem_Free(heap);
+    return result;
+}
+
+static PyObject *WirePlan_get_k(WirePlanObject *self, void *c) { return PyLong_FromSsize_t(self->k); }
+static PyObject *WirePlan_get_m(WirePlanObject *self, void *c) { return PyLong_FromSsize_t(self->m); }
+static PyObject *WirePlan_get_version(WirePlanObject *self, void *c) { return PyLong_FromUnsignedLongLong(self->version); }
+
+static PyGetSetDef WirePlan_getset[] = {
+    {"posed_count", (getter)WirePlan_get_k, NULL, "number of posed clouds", NULL},
+    {"pair_count", (getter)WirePlan_get_m, NULL, "number of pairs", NULL},
+    {"scene_version", (getter)WirePlan_get_version, NULL, "the scene version it answers for", NULL},
+    {NULL},
+};
+
+static PyMethodDef WirePlan_methods[] = {
+    {"reply", (PyCFunction)(void (*)(void))WirePlan_reply, METH_FASTCALL, WirePlan_reply_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject WirePlanType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "clearance.server._native.WirePlan",
+    .tp_basicsize = sizeof(WirePlanObject),
+    .tp_dealloc = (destructor)WirePlan_dealloc,
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "WirePlan(posed, unused, trees_a, trees_b, idx_a, idx_b, cutoff, hints, margins, names_a, names_b,\n"
+              "         scene_version, method, tol, max_t)\n\n"
+              "One scene version's default distance query, answered from and to msgpack bytes\n"
+              "in one call (see reply). idx_a / idx_b: pose slots in [0, len(posed)], the last\n"
+              "being the identity (world-frame clouds); unused: the other moving clouds, whose\n"
+              "poses a request may carry (read and ignored, as the Python path does).",
+    .tp_methods = WirePlan_methods,
+    .tp_getset = WirePlan_getset,
+    .tp_init = (initproc)WirePlan_init,
+    .tp_new = PyType_GenericNew,
+};
