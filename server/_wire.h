@@ -12,11 +12,13 @@
  *       data: a msgpack distance request. When it has the common shape
  *           {"poses": {name: {"T": {"dtype": "<f8", "shape": [4, 4],
  *                                   "data": <128 bytes>}}, ...}}
- *       naming exactly the posed clouds, every pose passes the rigid check and
+ *       naming exactly the posed clouds -- or {"robot": <its robot>, "q": [dof
+ *       numbers]} (with an empty "poses" or none) once set_robot was called, the
+ *       poses then by forward kinematics in C --, every pose passes the rigid check and
  *       nothing else is in the map, the pairs are run and the msgpack reply is
  *       returned: byte for byte what the Python path writes
  *       (DistanceReply.wire_from_table, then msgpack.packb). Anything else --
- *       other keys (robot, pairs, margin_m, exact, method), other array forms,
+ *       other keys (pairs, margin_m, exact, method), other array forms, another robot,
  *       a pose for a world-frame cloud, an unknown or missing name, a bad pose,
  *       malformed or trailing bytes -- returns None and the Python path answers
  *       it, with its error messages. So this decides nothing about validity;
@@ -54,6 +56,16 @@ typedef struct {
     WStr method;
     double tol, max_t;
     Py_ssize_t reply_cap; /* upper bound of a reply's size, bytes */
+    /* the robot of joint requests (set_robot); has_robot = 0: they fall back */
+    int has_robot;
+    WStr robot;
+    char *robot_name;
+    Py_ssize_t dof;
+    double T_base[16];     /* T_world_base, row-major */
+    double *jc;            /* dof x (revolute, theta, d, a, cos alpha, sin alpha) */
+    int *src;              /* k: DH frame (0..dof) posing each slot, or -1 = the grabber */
+    Py_ssize_t yaw_joint;  /* the grabber's yaw follows this joint ... */
+    double base_yaw;       /* ... plus the base's yaw */
 } WirePlanObject;
 
 /* ------------------------------------------------------------ msgpack reading */
@@ -153,16 +165,47 @@ static int rd_pose_array(Rd *r, double *M) {
     return seen == 7 ? 0 : -1;
 }
 
-/* The request's poses into stack[0..k) (slot order of self->posed); 0, or -1 = not the common shape.
- * Poses of the unused clouds (self->posed[k..k+e)) are read and dropped, as the Python path does. */
-static int rd_request(const WirePlanObject *self, Rd *r, double *stack, unsigned char *have) {
-    uint64_t n, np_, len;
+/* a msgpack number as a double: float64, float32 or an integer (as numpy's float64 conversion) */
+static int rd_number(Rd *r, double *x) {
+    if (r->p >= r->end) return -1;
+    unsigned b = *r->p;
+    uint64_t v;
+    if (b == 0xcb || b == 0xca) {
+        r->p++;
+        if (rd_be(r, b == 0xcb ? 8 : 4, &v) < 0) return -1;
+        if (b == 0xcb)
+            memcpy(x, &v, 8);
+        else {
+            uint32_t w = (uint32_t)v;
+            float f;
+            memcpy(&f, &w, 4);
+            *x = (double)f;
+        }
+        return 0;
+    }
+    if (b >= 0xe0) { /* negative fixint */
+        r->p++;
+        *x = (double)(int8_t)b;
+        return 0;
+    }
+    if (b < 0x80) {
+        r->p++;
+        *x = (double)b;
+        return 0;
+    }
+    return -1; /* wider integers, bools, ...: the Python path */
+}
+
+/* {"poses": ...} map: poses into stack[0..k) (slot order of self->posed); 0, or -1 = not the
+ * common shape. Poses of the unused clouds (self->posed[k..k+e)) are read and dropped, as the
+ * Python path does. need_all: every posed cloud must have a pose (else none may: joint requests). */
+static int rd_poses(const WirePlanObject *self, Rd *r, double *stack, unsigned char *have, int need_all) {
+    uint64_t np_, len;
     const unsigned char *s;
     const Py_ssize_t k = self->k, ke = self->k + self->e;
     double unused[16];
-    if (rd_head(r, 1, &n) < 0 || n != 1) return -1;
-    if (rd_str(r, &s, &len) < 0 || !str_is(s, len, "poses")) return -1;
-    if (rd_head(r, 1, &np_) < 0 || np_ < (uint64_t)k || np_ > (uint64_t)ke) return -1;
+    if (rd_head(r, 1, &np_) < 0) return -1;
+    if (need_all ? (np_ < (uint64_t)k || np_ > (uint64_t)ke) : np_ != 0) return -1;
     memset(have, 0, (size_t)ke);
     for (uint64_t i = 0; i < np_; i++) {
         if (rd_str(r, &s, &len) < 0) return -1;
@@ -178,9 +221,83 @@ static int rd_request(const WirePlanObject *self, Rd *r, double *stack, unsigned
         if (rd_head(r, 1, &nt) < 0 || nt != 1 || rd_str(r, &s, &len) < 0 || !str_is(s, len, "T")) return -1;
         if (rd_pose_array(r, slot < k ? stack + 16 * slot : unused) < 0) return -1;
     }
-    for (Py_ssize_t j = 0; j < k; j++)
+    for (Py_ssize_t j = 0; need_all && j < k; j++)
         if (!have[j]) return -1; /* a posed cloud without a pose */
-    return r->p == r->end ? 0 : -1;
+    return 0;
+}
+
+/* Forward kinematics of the plan's robot into stack[0..k): the same DH chain as
+ * controller/kinematics.py (frame_poses, _grabber_pose). */
+static void robot_poses(const WirePlanObject *self, const double *q, double *stack) {
+    double F[16 * (WIRE_SMALL + 1)]; /* DH frames 0..dof (set_robot bounds dof) */
+    memcpy(F, self->T_base, sizeof self->T_base);
+    for (Py_ssize_t j = 0; j < self->dof; j++) {
+        const double *c = self->jc + 6 * j;
+        double th = c[1], d = c[2], a = c[3], ca = c[4], sa = c[5];
+        if (c[0] != 0.0)
+            th = th + q[j];
+        else
+            d = d + q[j];
+        double ct = cos(th), st = sin(th);
+        const double A[16] = {ct, -st * ca, st * sa, a * ct, st, ct * ca, -ct * sa, a * st, 0.0, sa, ca, d, 0, 0, 0, 1};
+        const double *P = F + 16 * j;
+        double *N = F + 16 * (j + 1);
+        for (int r_ = 0; r_ < 4; r_++)
+            for (int c_ = 0; c_ < 4; c_++)
+                N[4 * r_ + c_] = P[4 * r_] * A[c_] + P[4 * r_ + 1] * A[4 + c_] + P[4 * r_ + 2] * A[8 + c_] +
+                                 P[4 * r_ + 3] * A[12 + c_];
+    }
+    for (Py_ssize_t i = 0; i < self->k; i++) {
+        double *out = stack + 16 * i;
+        if (self->src[i] >= 0) {
+            memcpy(out, F + 16 * self->src[i], 16 * sizeof(double));
+            continue;
+        }
+        const double *tcp = F + 16 * self->dof; /* the grabber: at the TCP, yawing with the slew */
+        double yaw = self->base_yaw + q[self->yaw_joint];
+        double c = cos(yaw), s = sin(yaw);
+        const double G[16] = {c, -s, 0.0, tcp[3], s, c, 0.0, tcp[7], 0.0, 0.0, 1.0, tcp[11], 0, 0, 0, 1};
+        memcpy(out, G, sizeof G);
+    }
+}
+
+/* The whole request: poses only, or the plan's robot with its joints (and an empty poses map). */
+static int rd_request(const WirePlanObject *self, Rd *r, double *stack, unsigned char *have) {
+    uint64_t n, len, nq;
+    const unsigned char *s;
+    int seen_poses = 0, seen_robot = 0, seen_q = 0;
+    double q[WIRE_SMALL];
+    if (rd_head(r, 1, &n) < 0 || n < 1 || n > 3) return -1;
+    const unsigned char *poses_at = NULL; /* set when the poses map is a full pose set */
+    for (uint64_t i = 0; i < n; i++) {
+        if (rd_str(r, &s, &len) < 0) return -1;
+        if (str_is(s, len, "poses")) {
+            if (seen_poses++) return -1;
+            poses_at = r->p;
+            if (rd_poses(self, r, stack, have, 1) < 0) { /* not a full pose set: maybe empty (joints) */
+                Rd again = {poses_at, r->end};
+                if (rd_poses(self, &again, stack, have, 0) < 0) return -1;
+                r->p = again.p;
+                poses_at = NULL; /* empty */
+            }
+        } else if (str_is(s, len, "robot")) {
+            if (seen_robot++ || rd_str(r, &s, &len) < 0 || !self->has_robot || (uint64_t)self->robot.n != len ||
+                memcmp(self->robot.s, s, (size_t)len) != 0)
+                return -1;
+        } else if (str_is(s, len, "q")) {
+            if (seen_q++ || rd_head(r, 0, &nq) < 0 || !self->has_robot || nq != (uint64_t)self->dof) return -1;
+            for (uint64_t j = 0; j < nq; j++)
+                if (rd_number(r, q + j) < 0 || !isfinite(q[j])) return -1;
+        } else
+            return -1;
+    }
+    if (r->p != r->end) return -1;
+    if (seen_robot || seen_q) {
+        if (!(seen_robot && seen_q) || poses_at != NULL) return -1; /* joints with poses: the Python path */
+        robot_poses(self, q, stack);
+        return 0;
+    }
+    return poses_at != NULL || self->k == 0 ? 0 : -1;
 }
 
 /* ------------------------------------------------------------ msgpack writing */
@@ -273,6 +390,9 @@ static void WirePlan_dealloc(WirePlanObject *self) {
     PyMem_Free(self->idx);
     PyMem_Free(self->cutoff);
     PyMem_Free(self->margins);
+    PyMem_Free(self->robot_name);
+    PyMem_Free(self->jc);
+    PyMem_Free(self->src);
     Py_TYPE(self)->tp_free((PyObject *)self);
 }
 
@@ -514,6 +634,102 @@ done:
     return result;
 }
 
+PyDoc_STRVAR(WirePlan_set_robot_doc,
+             "set_robot(name, T_world_base, joint_consts, sources, yaw_joint, base_yaw_rad) -> None\n\n"
+             "Answer joint requests ({'robot': name, 'q': [...]}, no poses) of this robot too.\n"
+             "T_world_base: 16 floats, row-major. joint_consts: dof rows (revolute 1/0, theta,\n"
+             "d, a, cos alpha, sin alpha) of the standard DH chain. sources: one per posed\n"
+             "cloud, the DH frame (0..dof) posing it, or -1 for the grabber (at the TCP, yaw =\n"
+             "base_yaw_rad + q[yaw_joint]). Called once, before the first reply.");
+
+static PyObject *WirePlan_set_robot(WirePlanObject *self, PyObject *args) {
+    PyObject *o_name, *o_base, *o_jc, *o_src;
+    Py_ssize_t yaw_joint;
+    double base_yaw;
+    if (!PyArg_ParseTuple(args, "UOOOnd:set_robot", &o_name, &o_base, &o_jc, &o_src, &yaw_joint, &base_yaw)) return NULL;
+    if (self->has_robot || !self->trees) {
+        PyErr_SetString(PyExc_RuntimeError, "WirePlan.set_robot: expected an initialised plan without a robot");
+        return NULL;
+    }
+    PyObject *base = NULL, *jc = NULL, *src = NULL, *ret = NULL;
+    double *jcv = NULL;
+    int *srcv = NULL;
+    char *name = NULL;
+    if (!(base = PySequence_Fast(o_base, "T_world_base")) || !(jc = PySequence_Fast(o_jc, "joint_consts")) ||
+        !(src = PySequence_Fast(o_src, "sources")))
+        goto out;
+    Py_ssize_t dof = PySequence_Fast_GET_SIZE(jc);
+    if (PySequence_Fast_GET_SIZE(base) != 16 || dof < 1 || dof > WIRE_SMALL || PySequence_Fast_GET_SIZE(src) != self->k ||
+        yaw_joint < 0 || yaw_joint >= dof) {
+        PyErr_Format(PyExc_ValueError, "WirePlan.set_robot: expected 16 base entries, 1..%d joints, %zd sources and "
+                     "0 <= yaw_joint < dof; got %zd, %zd, %zd, %zd", WIRE_SMALL, self->k, PySequence_Fast_GET_SIZE(base),
+                     dof, PySequence_Fast_GET_SIZE(src), yaw_joint);
+        goto out;
+    }
+    jcv = PyMem_Malloc(sizeof(double) * 6 * (size_t)dof);
+    srcv = PyMem_Malloc(sizeof(int) * ((size_t)self->k + 1));
+    Py_ssize_t nlen;
+    const char *u = PyUnicode_AsUTF8AndSize(o_name, &nlen);
+    if (!u) goto out;
+    name = PyMem_Malloc((size_t)nlen + 1);
+    if (!jcv || !srcv || !name) {
+        PyErr_NoMemory();
+        goto out;
+    }
+    memcpy(name, u, (size_t)nlen);
+    for (int i = 0; i < 16; i++) {
+        self->T_base[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(base, i));
+        if (PyErr_Occurred()) goto out;
+    }
+    for (Py_ssize_t j = 0; j < dof; j++) {
+        PyObject *row = PySequence_Fast(PySequence_Fast_GET_ITEM(jc, j), "joint_consts row");
+        if (!row) goto out;
+        if (PySequence_Fast_GET_SIZE(row) != 6) {
+            Py_DECREF(row);
+            PyErr_Format(PyExc_ValueError, "WirePlan.set_robot: joint_consts[%zd]: expected 6 numbers", j);
+            goto out;
+        }
+        for (int c = 0; c < 6; c++) jcv[6 * j + c] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(row, c));
+        Py_DECREF(row);
+        if (PyErr_Occurred()) goto out;
+    }
+    for (Py_ssize_t i = 0; i < self->k; i++) {
+        long v = PyLong_AsLong(PySequence_Fast_GET_ITEM(src, i));
+        if (v == -1 && PyErr_Occurred()) goto out;
+        if (v < -1 || v > dof) {
+            PyErr_Format(PyExc_ValueError, "WirePlan.set_robot: sources[%zd]: expected -1..%zd, got %ld", i, dof, v);
+            goto out;
+        }
+        srcv[i] = (int)v;
+    }
+    self->jc = jcv;
+    self->src = srcv;
+    self->robot_name = name;
+    jcv = NULL;
+    srcv = NULL;
+    name = NULL;
+    self->robot = (WStr){self->robot_name, nlen};
+    self->dof = dof;
+    self->yaw_joint = yaw_joint;
+    self->base_yaw = base_yaw;
+    self->has_robot = 1;
+    ret = Py_None;
+    Py_INCREF(ret);
+out:
+    Py_XDECREF(base);
+    Py_XDECREF(jc);
+    Py_XDECREF(src);
+    PyMem_Free(jcv);
+    PyMem_Free(srcv);
+    PyMem_Free(name);
+    return ret;
+}
+
+static PyObject *WirePlan_get_robot(WirePlanObject *self, void *c) {
+    if (!self->has_robot) Py_RETURN_NONE;
+    return PyUnicode_FromStringAndSize(self->robot.s, self->robot.n);
+}
+
 static PyObject *WirePlan_get_k(WirePlanObject *self, void *c) { return PyLong_FromSsize_t(self->k); }
 static PyObject *WirePlan_get_m(WirePlanObject *self, void *c) { return PyLong_FromSsize_t(self->m); }
 static PyObject *WirePlan_get_version(WirePlanObject *self, void *c) { return PyLong_FromUnsignedLongLong(self->version); }
@@ -522,11 +738,13 @@ static PyGetSetDef WirePlan_getset[] = {
     {"posed_count", (getter)WirePlan_get_k, NULL, "number of posed clouds", NULL},
     {"pair_count", (getter)WirePlan_get_m, NULL, "number of pairs", NULL},
     {"scene_version", (getter)WirePlan_get_version, NULL, "the scene version it answers for", NULL},
+    {"robot", (getter)WirePlan_get_robot, NULL, "the robot of joint requests, or None", NULL},
     {NULL},
 };
 
 static PyMethodDef WirePlan_methods[] = {
     {"reply", (PyCFunction)(void (*)(void))WirePlan_reply, METH_FASTCALL, WirePlan_reply_doc},
+    {"set_robot", (PyCFunction)WirePlan_set_robot, METH_VARARGS, WirePlan_set_robot_doc},
     {NULL, NULL, 0, NULL},
 };
 

@@ -165,7 +165,7 @@ class Service:
         if fmt != codec.MSGPACK or self.default_method != "fast" or type(data) is not bytes:
             return None
         try:
-            out = hotpath.reply(self.engine, data, t0)
+            out = hotpath.reply(self.engine, data, t0, self.scene)
         except Exception:  # a bug: the Python path still answers
             log.exception("distance hot path")
             return None

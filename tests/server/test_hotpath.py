@@ -244,3 +244,112 @@ def test_wireplan_constructor_checks_its_arguments():
     bad[8] = [0.1, 0.2]
     with pytest.raises(ValueError, match="one per pair"):
         _native.WirePlan(*bad)
+
+
+# ------------------------------------------------------------------ joint requests
+@pytest.fixture(scope="module")
+def paper():
+    from clearance.server.scene import load_scene
+
+    scene = load_scene(None)
+    return scene, scene.build_engine()
+
+
+def _assert_same_answer(py: dict, c: dict, atol: float = 1e-12) -> None:
+    """Equal up to the forward kinematics' rounding (numpy's matmul vs the C loop)."""
+    assert [(p["a"], p["b"], p["margin_m"]) for p in py["pairs"]] == [(p["a"], p["b"], p["margin_m"]) for p in c["pairs"]]
+    assert py["scene_version"] == c["scene_version"] and py["method"] == c["method"]
+    for x, y in zip(py["pairs"], c["pairs"]):
+        for k in ("distance_m", "lower_bound_m", "point_a_world", "point_b_world", "direction_world"):
+            a, b = np.array(x[k], float), np.array(y[k], float)
+            assert np.array_equal(np.isfinite(a), np.isfinite(b)), k
+            np.testing.assert_allclose(a[np.isfinite(a)], b[np.isfinite(b)], rtol=0, atol=atol)
+        assert x["within_margin"] == y["within_margin"]
+
+
+def test_joint_requests_are_answered_by_forward_kinematics_in_c(paper):
+    from clearance.server.e2e_bench import _trajectory
+
+    scene, e = paper
+    svc = Service(e, scene_name="paper", scene=scene)
+    assert hotpath.wire_plan(e, scene).robot == "crane"
+    robot, Q = _trajectory(scene, 300, 11)
+    for q in Q:
+        data = DistanceRequest({}, robot, tuple(q)).encode()
+        got = svc.distance_hot(data, M, time.perf_counter())
+        assert got is not None
+        _assert_same_answer(msgpack.unpackb(svc.handle("distance", "k", data, M).payload), msgpack.unpackb(got))
+        # and the same as the poses request of the same configuration
+        poses = DistanceRequest(scene.poses_from_joints(robot, q)).encode()
+        _assert_same_answer(msgpack.unpackb(hotpath.reply(e, poses, time.perf_counter(), scene)), msgpack.unpackb(got))
+
+
+def test_joint_values_may_be_integers_or_float32(paper):
+    scene, e = paper
+    svc = Service(e, scene_name="paper", scene=scene)
+    ints = msgpack.packb({"robot": "crane", "q": [0, 1, -1, 1]}, use_bin_type=True)
+    singles = msgpack.packb({"robot": "crane", "q": [0.1, 0.5, -0.7, 1.2]}, use_bin_type=True, use_single_float=True)
+    assert b"\xca" in singles  # float32 on the wire
+    for data in (ints, singles):
+        got = svc.distance_hot(data, M, time.perf_counter())
+        assert got is not None
+        _assert_same_answer(msgpack.unpackb(svc.handle("distance", "k", data, M).payload), msgpack.unpackb(got))
+
+
+JOINT_FALLBACKS = {
+    "another robot": {"robot": "other", "q": [0.0] * 4},
+    "short q": {"robot": "crane", "q": [0.0] * 3},
+    "NaN in q": {"robot": "crane", "q": [0.0, math.nan, 0.0, 0.0]},
+    "inf in q": {"robot": "crane", "q": [0.0, math.inf, 0.0, 0.0]},
+    "bool in q": {"robot": "crane", "q": [True, 0.0, 0.0, 0.0]},
+    "q as an array map": {"robot": "crane", "q": codec.array_to_wire(np.zeros(4), M)},
+    "robot without q": {"robot": "crane"},
+    "q without robot": {"q": [0.0] * 4},
+    "joints and poses": {"robot": "crane", "q": [0.0] * 4, "poses": {"grabber": _pose_map()}},
+    "robot not a string": {"robot": 3, "q": [0.0] * 4},
+    "telescope out of the world": {"robot": "crane", "q": [0.0, 0.0, 0.0, 2e6]},
+}
+
+
+@pytest.mark.parametrize("case", sorted(JOINT_FALLBACKS))
+def test_other_joint_requests_fall_back(paper, case):
+    scene, e = paper
+    svc = Service(e, scene_name="paper", scene=scene)
+    data = _raw(JOINT_FALLBACKS[case])
+    assert svc.distance_hot(data, M, time.perf_counter()) is None
+    rep = svc.handle("distance", "k", data, M)
+    # numpy reads True as 1.0 and the Python path takes array maps; every other one is refused
+    assert rep.ok == (case in ("bool in q", "q as an array map")), (case, rep)
+
+
+def test_joint_requests_need_the_scene_and_every_robot_cloud(paper):
+    scene, _ = paper
+    data = _raw({"poses": {}, "robot": "crane", "q": [0.0, 0.3, -0.3, 1.0]})
+    e = scene.build_engine()
+    assert hotpath.reply(e, data, time.perf_counter()) is None  # no scene: no robot
+    assert hotpath.reply(e, data, time.perf_counter(), scene) is not None
+    e.delete_cloud("base")  # the Python path now refuses the joints (they pose an unknown cloud)
+    assert hotpath.reply(e, data, time.perf_counter(), scene) is None
+    assert not Service(e, scene_name="paper", scene=scene).handle("distance", "k", data, M).ok
+
+
+def test_mutated_joint_requests_are_refused_or_answered_like_python(paper):
+    scene, e = paper
+    svc = Service(e, scene_name="paper", scene=scene)
+    good = DistanceRequest({}, "crane", (0.2, 0.4, -0.5, 1.1)).encode()
+    for n in range(len(good)):
+        assert svc.distance_hot(good[:n], M, time.perf_counter()) is None
+    rng = np.random.default_rng(4)
+    answered = 0
+    for _ in range(2000):
+        b = bytearray(good)
+        for i in rng.integers(0, len(b), size=int(rng.integers(1, 3))):
+            b[i] = int(rng.integers(0, 256))
+        got = svc.distance_hot(bytes(b), M, time.perf_counter())
+        if got is None:
+            continue
+        answered += 1
+        rep = svc.handle("distance", "k", bytes(b), M)
+        assert rep.ok, f"hot path answered a joint request the Python path refuses: {rep}"
+        _assert_same_answer(msgpack.unpackb(rep.payload), msgpack.unpackb(got))
+    assert answered > 100
