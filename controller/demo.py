@@ -97,12 +97,15 @@ PROBE_CODE = r'''
 import json, signal, sys, time
 stop = []
 signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
-p = 0.01; t = time.perf_counter() + p; late = []
+p = 0.01; t = time.perf_counter() + p; late = []; stalls = []
 while not stop:
     d = t - time.perf_counter()
     if d > 0:
         time.sleep(d)
-    late.append(time.perf_counter() - t)
+    x = time.perf_counter() - t
+    late.append(x)
+    if x > 0.002 and len(stalls) < 5000:  # perf_counter is CLOCK_MONOTONIC: comparable with the controller's ticks
+        stalls.append((t, x))
     t += p
     if t < time.perf_counter():
         t = time.perf_counter() + p
@@ -110,7 +113,7 @@ late.sort()
 n = len(late)
 json.dump({"ticks": n, "late_over_1ms": sum(x > 0.001 for x in late), "late_over_5ms": sum(x > 0.005 for x in late),
            "late_over_10ms": sum(x > 0.010 for x in late), "p99_ms": 1e3 * late[int(0.99 * (n - 1))] if n else None,
-           "max_ms": 1e3 * late[-1] if n else None}, open(sys.argv[1], "w"))
+           "max_ms": 1e3 * late[-1] if n else None, "stalls_over_2ms": stalls}, open(sys.argv[1], "w"))
 '''
 
 
@@ -361,9 +364,11 @@ def run_demo(cfg: DemoConfig) -> dict:
     data = report.recording_arrays(rec)
     metrics = report.compute_metrics(data, runs, sc, cfg, rt_ok, time.monotonic() - t_run0)
     try:
-        metrics["run"]["scheduler_probe"] = json.loads((out / "logs" / "probe.json").read_text())
+        probe = json.loads((out / "logs" / "probe.json").read_text())
     except (OSError, ValueError):
-        metrics["run"]["scheduler_probe"] = None
+        probe = None
+    metrics["run"]["scheduler_probe"] = probe
+    metrics["totals"].update(report.misses_during_stalls(data, runs, (probe or {}).get("stalls_over_2ms")))
     report.save_recording(out / "recording.npz", data)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default))
     if cfg.plots:

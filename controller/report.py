@@ -222,6 +222,36 @@ def compute_metrics(data: dict, runs: Sequence[Any], sc: Any, cfg: Any, realtime
     }
 
 
+def misses_during_stalls(data: dict, runs: Sequence[Any], stalls: Sequence[Sequence[float]] | None) -> dict:
+    """How many of the legs' late cycles overlap a stall that the scheduler probe saw.
+
+    The probe is a separate bare 100 Hz sleep loop; stalls: its (due time s, lateness s)
+    wake-ups more than 2 ms late, on the same CLOCK_MONOTONIC as the controller's ticks.
+    A late cycle spans [tick, tick + period + lateness] (period: the ticks' median
+    spacing). A miss during a probe stall
+    points at the machine (both processes held off the CPU), one without at the controller.
+    None for the second count when the probe did not report.
+    """
+    tel = data["tel"]
+    if not len(tel):
+        return {"deadline_miss_cycles": 0, "deadline_miss_cycles_during_probe_stalls": 0 if stalls is not None else None}
+    in_legs = np.zeros(len(tel), dtype=bool)
+    for r in runs:
+        in_legs |= _window(tel[:, 0], r.t_start, r.t_end)
+    late = _col(data, "lateness_s")
+    miss = (late > 0.0) & in_legs
+    out = {"deadline_miss_cycles": int(miss.sum()), "deadline_miss_cycles_during_probe_stalls": None}
+    if stalls is not None:
+        S = np.asarray(stalls, dtype=float).reshape(-1, 2)
+        ticks = _col(data, "tick_s")
+        period_s = float(np.median(np.diff(ticks))) if len(ticks) > 1 else 0.0
+        c0 = ticks[miss]
+        c1 = c0 + period_s + late[miss]
+        hit = (S[None, :, 0] <= c1[:, None]) & (S[None, :, 0] + S[None, :, 1] >= c0[:, None])
+        out["deadline_miss_cycles_during_probe_stalls"] = int(hit.any(axis=1).sum())
+    return out
+
+
 def _cpus() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 0)
 
@@ -252,6 +282,11 @@ def summary_table(metrics: dict) -> str:
     if probe:
         lines.append(f"  scheduler probe (a bare 100 Hz sleep loop beside the controller): {probe['late_over_10ms']} "
                      f"wake-ups > 10 ms late of {probe['ticks']}, max {probe['max_ms']:.1f} ms")
+    tot = metrics.get("totals", {})
+    if tot.get("deadline_miss_cycles") and tot.get("deadline_miss_cycles_during_probe_stalls") is not None:
+        lines.append(f"  late cycles in the legs: {tot['deadline_miss_cycles']}, of which "
+                     f"{tot['deadline_miss_cycles_during_probe_stalls']} while the probe was also held off "
+                     "the CPU (> 2 ms late): a machine stall, not the controller's work")
     lines.append(f"acceptance: {'PASS' if metrics['acceptance']['pass'] else 'FAIL'}")
     return "\n".join(lines)
 

@@ -2,9 +2,11 @@
 
 start-up, serve until SIGINT / SIGTERM (the handlers only set a flag), shut
 down; a start-up failure is one log line and exit code 1, never a traceback.
+What start-up built is frozen out of the garbage collector before serving.
 """
 from __future__ import annotations
 
+import gc
 import logging
 import signal
 import threading
@@ -42,6 +44,12 @@ class Lifecycle:
             self._log.debug("start-up failure", exc_info=True)
             self.shutdown()  # type: ignore[attr-defined]  # an open session would keep the process alive
             return 1
+        # Start-up objects (scene, indexes, modules: ~60k in the server) leave the
+        # collector's generations: a full collection over them took 10-16 ms,
+        # longer than a control period, at an allocation nobody chose. What the
+        # serving loop allocates is still collected.
+        gc.collect()
+        gc.freeze()
         try:
             self.serve_forever()  # type: ignore[attr-defined]
         finally:
