@@ -25,6 +25,11 @@ from . import codec
 from .checks import check_distance, check_name, check_points
 from .errors import InvalidInput, UnknownObject
 
+try:  # the compiled reply reader (built with the package); the Python decoder is the fallback
+    from clearance.server._native import parse_reply as _parse_reply
+except ImportError:  # pragma: no cover - a source tree without the built extension
+    _parse_reply = None
+
 #: Tolerance on |q| - 1 of a pose quaternion; within it the quaternion is normalized.
 QUAT_NORM_TOL = 1e-3
 
@@ -364,6 +369,35 @@ class DistanceReply(_Message):
             "method": self.method,
             "min_distance_m": float(self.min_distance_m),
         }
+
+    @classmethod
+    def decode(cls, data: bytes, fmt: str = codec.MSGPACK) -> "DistanceReply":
+        """The client's hot path: a reply in this server's own msgpack layout is read by
+        one compiled call (``_native.parse_reply``); anything else by ``from_wire``."""
+        if fmt == codec.MSGPACK and _parse_reply is not None and type(data) is bytes:
+            got = _parse_reply(data)
+            if got is not None:
+                return cls._from_rows(*got)
+        return cls.from_wire(codec.loads(data, fmt))
+
+    @classmethod
+    def _from_rows(cls, names_a: tuple, names_b: tuple, rows: bytearray, scene_version: int, compute_s: float,
+                   server_s: float, method: str) -> "DistanceReply":
+        """From parse_reply's output: rows (m, 13) [distance, lower_bound, point_a (3),
+        point_b (3), direction (3), margin, within]."""
+        m = len(names_a)
+        T = np.frombuffer(rows, dtype=np.float64).reshape(m, 13)  # writable: a bytearray
+        vecs = list(T[:, 2:11].reshape(3 * m, 3))  # (3,) views: point_a, point_b, direction of each pair
+        pairs = []
+        new = object.__new__
+        # Few numpy calls on purpose: at 100 Hz each costs ~20 us with cold caches.
+        for i, r in enumerate(T.tolist()):
+            p = new(PairResult)  # the fields straight into the frozen instance (its __init__ only sets them)
+            p.__dict__.update(a=names_a[i], b=names_b[i], distance_m=r[0], lower_bound_m=r[1],
+                              point_a_world=vecs[3 * i], point_b_world=vecs[3 * i + 1], direction_world=vecs[3 * i + 2],
+                              margin_m=r[11], within_margin=r[12] != 0.0)
+            pairs.append(p)
+        return cls(tuple(pairs), scene_version, compute_s, method, server_s)
 
     @classmethod
     def from_wire(cls, d: dict) -> "DistanceReply":

@@ -870,6 +870,7 @@ static PyObject *stats(PyObject *mod, PyObject *noargs) {
 static PyMethodDef methods[] = {
     {"query_pairs", (PyCFunction)query_pairs, METH_VARARGS, query_pairs_doc},
     {"check_rigid", (PyCFunction)check_rigid, METH_VARARGS, check_rigid_doc},
+    {"parse_reply", (PyCFunction)parse_reply, METH_O, parse_reply_doc},
 #ifdef CLEARANCE_STATS
     {"_stats", (PyCFunction)stats, METH_NOARGS, "debug counters since the last call (reset)"},
 #endif

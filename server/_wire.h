@@ -725,6 +725,92 @@ out:
     return ret;
 }
 
+/* ------------------------------------------------------------ reply parsing (clients) */
+static int rd_f64(Rd *r, double *x) {
+    uint64_t v;
+    if (r->p >= r->end || *r->p != 0xcb) return -1;
+    r->p++;
+    if (rd_be(r, 8, &v) < 0) return -1;
+    memcpy(x, &v, 8);
+    return 0;
+}
+
+static int rd_key(Rd *r, const char *lit) {
+    const unsigned char *s;
+    uint64_t n;
+    return rd_str(r, &s, &n) < 0 || !str_is(s, n, lit) ? -1 : 0;
+}
+
+static PyObject *rd_pystr(Rd *r) {
+    const unsigned char *s;
+    uint64_t n;
+    if (rd_str(r, &s, &n) < 0) return NULL;
+    PyObject *o = PyUnicode_DecodeUTF8((const char *)s, (Py_ssize_t)n, "strict");
+    if (!o) PyErr_Clear();
+    return o;
+}
+
+PyDoc_STRVAR(parse_reply_doc,
+             "parse_reply(data) -> (names_a, names_b, rows, scene_version, compute_s, server_s, method) | None\n\n"
+             "A msgpack distance reply in the layout this server writes (the keys in\n"
+             "DistanceReply.wire_from_table's order, float64 numbers), read in one call: names\n"
+             "as two tuples of str, rows a bytearray of m x 13 float64 [distance, lower_bound,\n"
+             "point_a (3), point_b (3), direction (3), margin, within (0 / 1)]. None for any\n"
+             "other bytes: the Python decoder then reads (or refuses) them.");
+
+static PyObject *parse_reply(PyObject *mod, PyObject *arg) {
+    if (!PyBytes_Check(arg)) Py_RETURN_NONE;
+    Rd r = {(const unsigned char *)PyBytes_AS_STRING(arg),
+            (const unsigned char *)PyBytes_AS_STRING(arg) + PyBytes_GET_SIZE(arg)};
+    uint64_t n, m, k;
+    PyObject *na = NULL, *nb = NULL, *rows = NULL, *method = NULL, *out = NULL;
+    if (rd_head(&r, 1, &n) < 0 || n != 6 || rd_key(&r, "pairs") < 0 || rd_head(&r, 0, &m) < 0) Py_RETURN_NONE;
+    if (m > (uint64_t)(r.end - r.p)) Py_RETURN_NONE; /* every pair takes bytes: a bound before allocating */
+    if (!(na = PyTuple_New((Py_ssize_t)m)) || !(nb = PyTuple_New((Py_ssize_t)m)) ||
+        !(rows = PyByteArray_FromStringAndSize(NULL, (Py_ssize_t)(13 * m * sizeof(double)))))
+        goto error;
+    double *row = (double *)PyByteArray_AS_STRING(rows);
+    static const char *vec[3] = {"point_a_world", "point_b_world", "direction_world"};
+    for (uint64_t i = 0; i < m; i++, row += 13) {
+        PyObject *o;
+        if (rd_head(&r, 1, &k) < 0 || k != 9 || rd_key(&r, "a") < 0 || !(o = rd_pystr(&r))) goto fallback;
+        PyTuple_SET_ITEM(na, (Py_ssize_t)i, o);
+        if (rd_key(&r, "b") < 0 || !(o = rd_pystr(&r))) goto fallback;
+        PyTuple_SET_ITEM(nb, (Py_ssize_t)i, o);
+        if (rd_key(&r, "distance_m") < 0 || rd_f64(&r, row) < 0 || rd_key(&r, "lower_bound_m") < 0 ||
+            rd_f64(&r, row + 1) < 0)
+            goto fallback;
+        for (int v = 0; v < 3; v++) {
+            if (rd_key(&r, vec[v]) < 0 || rd_head(&r, 0, &k) < 0 || k != 3) goto fallback;
+            for (int c = 0; c < 3; c++)
+                if (rd_f64(&r, row + 2 + 3 * v + c) < 0) goto fallback;
+        }
+        if (rd_key(&r, "margin_m") < 0 || rd_f64(&r, row + 11) < 0 || rd_key(&r, "within_margin") < 0) goto fallback;
+        if (r.p >= r.end || (*r.p != 0xc2 && *r.p != 0xc3)) goto fallback;
+        row[12] = *r.p++ == 0xc3 ? 1.0 : 0.0;
+    }
+    uint64_t version;
+    double compute_s, server_s, dmin;
+    if (rd_key(&r, "scene_version") < 0 || rd_uint(&r, &version) < 0 || rd_key(&r, "compute_s") < 0 ||
+        rd_f64(&r, &compute_s) < 0 || rd_key(&r, "server_s") < 0 || rd_f64(&r, &server_s) < 0 ||
+        rd_key(&r, "method") < 0 || !(method = rd_pystr(&r)) || rd_key(&r, "min_distance_m") < 0 ||
+        rd_f64(&r, &dmin) < 0 || r.p != r.end)
+        goto fallback;
+    out = Py_BuildValue("(NNNKddN)", na, nb, rows, (unsigned long long)version, compute_s, server_s, method);
+    return out; /* Py_BuildValue stole (N) the four objects, also on failure */
+fallback:
+    Py_XDECREF(na);
+    Py_XDECREF(nb);
+    Py_XDECREF(rows);
+    Py_XDECREF(method);
+    Py_RETURN_NONE;
+error:
+    Py_XDECREF(na);
+    Py_XDECREF(nb);
+    Py_XDECREF(rows);
+    return NULL;
+}
+
 static PyObject *WirePlan_get_robot(WirePlanObject *self, void *c) {
     if (!self->has_robot) Py_RETURN_NONE;
     return PyUnicode_FromStringAndSize(self->robot.s, self->robot.n);

@@ -245,7 +245,9 @@ class Server(Lifecycle):
                     continue
                 out = svc.distance_hot(data, fmt, t0)  # the common request, in one compiled call
                 if out is not None:
+                    dt = time.perf_counter() - t0
                     self._send_ok(q, out, fmt)
+                    svc.stats.ok(kind, dt)  # after the reply: off the round trip
                     continue
                 try:
                     req = DistanceRequest.decode(data, fmt)

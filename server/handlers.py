@@ -122,6 +122,7 @@ class Service:
         self._write_lock = threading.Lock()
         self._scene_clouds = set(getattr(scene, "clouds", {}) or {}) if scene is not None else set(engine.state.clouds)
         self._sha: "weakref.WeakKeyDictionary[Any, str]" = weakref.WeakKeyDictionary()
+        self._hot = hotpath.HotPath(engine, scene)
 
     # ------------------------------------------------------------ dispatch
     def handle(self, kind: str, key: str, data: bytes | DistanceRequest, fmt: str, t0: float | None = None) -> Reply:
@@ -161,17 +162,18 @@ class Service:
     def distance_hot(self, data: bytes, fmt: str, t0: float) -> bytes | None:
         """The reply bytes of a distance request of the common shape, in one compiled
         call (server/hotpath.py); None: answer it with ``handle`` (any other shape,
-        JSON, a non-fast default method, and every bad request)."""
+        JSON, a non-fast default method, and every bad request).
+
+        Not counted in the stats: the caller calls ``stats.ok("distance", dt)``
+        once the reply is sent (it costs ~20 us with cold caches; not on the
+        round trip)."""
         if fmt != codec.MSGPACK or self.default_method != "fast" or type(data) is not bytes:
             return None
         try:
-            out = hotpath.reply(self.engine, data, t0, self.scene)
+            return self._hot.reply(data, t0)
         except Exception:  # a bug: the Python path still answers
             log.exception("distance hot path")
             return None
-        if out is not None:
-            self.stats.ok("distance", time.perf_counter() - t0)
-        return out
 
     def is_slow(self, req: DistanceRequest) -> bool:
         """Requests that may take long go to the slow lane (exact, or a non-default method)."""

@@ -25,13 +25,14 @@ from .engine import DistanceEngine
 _PREPARED_KEY = "wire"
 
 
-def wire_plan(engine: DistanceEngine, scene: Any = None) -> _native.WirePlan:
-    """The WirePlan of the engine's current snapshot (built on first use, cached on its plan).
+def wire_plan(engine: DistanceEngine, scene: Any = None, st: Any = None) -> _native.WirePlan:
+    """The WirePlan of a snapshot (default: the engine's current one), built on first
+    use and cached on its plan.
 
     scene : the Scene whose robot models joint requests name (None: joint
         requests take the Python path). One Service passes the same scene always.
     """
-    st = engine.state
+    st = engine.state if st is None else st
     plan = st.plan(st.pairs)
     got = plan.prepared.get(_PREPARED_KEY)
     if got is not None and got[0] is scene:
@@ -86,10 +87,30 @@ def _robot_for(st: Any, posed: tuple[str, ...], scene: Any) -> tuple | None:
     return None
 
 
-def reply(engine: DistanceEngine, data: bytes, t0: float, scene: Any = None) -> bytes | None:
-    """The msgpack reply to ``data`` (a msgpack distance request), or None when the
-    request is not of the common shape (the caller then takes the Python path).
+class HotPath:
+    """The hot path of one engine and scene: ``reply(data, t0)``.
 
-    t0 : time.perf_counter() when the request arrived (the reply's server_s).
+    Remembers the last snapshot's WirePlan by identity: the plan lookup by pair
+    specs hashes every spec, ~28 us with cold caches, a third of the whole call.
     """
+
+    def __init__(self, engine: DistanceEngine, scene: Any = None) -> None:
+        self.engine, self.scene = engine, scene
+        self._last: tuple[Any, _native.WirePlan] | None = None
+
+    def reply(self, data: bytes, t0: float) -> bytes | None:
+        """The msgpack reply to ``data`` (a msgpack distance request), or None when the
+        request is not of a common shape (the caller then takes the Python path).
+
+        t0 : time.perf_counter() when the request arrived (the reply's server_s).
+        """
+        st = self.engine.state  # one snapshot for the whole request
+        last = self._last
+        if last is None or last[0] is not st:
+            last = self._last = (st, wire_plan(self.engine, self.scene, st))
+        return last[1].reply(data, t0)
+
+
+def reply(engine: DistanceEngine, data: bytes, t0: float, scene: Any = None) -> bytes | None:
+    """``HotPath(engine, scene).reply(data, t0)`` without the cache (tests, one-off calls)."""
     return wire_plan(engine, scene).reply(data, t0)
