@@ -149,7 +149,8 @@ class Client:
             its joint vector (rad / m).
         """
         req = DistanceRequest(
-            {k: np.asarray(v, dtype=np.float64) for k, v in (poses or {}).items()},
+            {k: v if type(v) is np.ndarray and v.dtype == np.float64 else np.asarray(v, dtype=np.float64)
+             for k, v in (poses or {}).items()},
             robot, None if q is None else tuple(float(x) for x in q),
             None if pairs is None else tuple((a, b) for a, b in pairs), margin_m, exact, method,
         )

@@ -16,6 +16,7 @@ codec.MSGPACK or codec.JSON. ``to_wire`` / ``from_wire`` do the same on maps.
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Mapping
 
@@ -138,7 +139,14 @@ def pose_from_wire(v: Any, what: str) -> np.ndarray:
     raise InvalidInput(f"{what}: expected a map with 'T' (4x4 row-major) or 'quat_xyzw' and 't', got keys {sorted(v)}")
 
 
+_LITTLE = sys.byteorder == "little"
+
+
 def pose_to_wire(T: np.ndarray, fmt: str) -> dict:
+    # The hot path of every distance request: a float64 (4, 4) C array, msgpack, one numpy call.
+    if (_LITTLE and fmt != codec.JSON and type(T) is np.ndarray and T.dtype == np.float64 and T.shape == (4, 4)
+            and T.flags.c_contiguous):
+        return {"T": {"dtype": "<f8", "shape": [4, 4], "data": T.tobytes()}}
     return {"T": codec.array_to_wire(np.asarray(T, dtype=np.float64).reshape(4, 4), fmt)}
 
 

@@ -59,6 +59,8 @@ class Config:
     slow_lane_process : run queries of the numpy methods (paper, brute, fcl) in a
         worker process (server/slowlane.py), so their long numpy calls cannot
         hold this process's GIL.
+    hot_path : answer the common distance requests by one compiled call
+        (server/hotpath.py); False (``--no-hot-path``): all take the Python path.
     """
 
     scene_path: str | None = None
@@ -73,6 +75,7 @@ class Config:
     range_m: float = 1.0
     switch_interval_s: float = 0.0005
     slow_lane_process: bool = True
+    hot_path: bool = True
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "Config":
@@ -86,6 +89,7 @@ class Config:
             max_payload_bytes=args.max_payload_mib * 1024 * 1024,
             range_m=args.range_m,
             slow_lane_process=not args.slow_lane_in_process,
+            hot_path=not args.no_hot_path,
         )
 
 
@@ -131,7 +135,7 @@ class Server(Lifecycle):
         name = cfg.scene_name or getattr(scene, "name", None) or ("empty" if cfg.empty else "paper")
         store = CloudStore(cfg.store_dir) if cfg.store_dir else None
         svc = Service(engine, scene_name=name, scene=scene, store=store, default_method=cfg.default_method,
-                      max_payload_bytes=cfg.max_payload_bytes)
+                      max_payload_bytes=cfg.max_payload_bytes, hot_path=cfg.hot_path)
         svc.restore()
         svc.warm_up(None)  # build every index before the first query
         return svc
@@ -321,6 +325,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--range-m", type=float, default=1.0, help="engine range of an --empty scene, metres")
     parser.add_argument("--slow-lane-in-process", action="store_true",
                         help="answer paper / brute / fcl queries in this process (default: a worker process)")
+    parser.add_argument("--no-hot-path", action="store_true",
+                        help="answer every distance request by the Python path (decode, engine, encode), "
+                             "not the compiled one (a baseline, or to rule it out)")
     parser.add_argument("--log-level", default=os.environ.get(ENV + "LOG_LEVEL", "INFO"),
                         choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     add_transport_arguments(parser)

@@ -6,7 +6,8 @@ and this one, the client, which queries both at 100 Hz like the controller,
 interleaved (server at each 10 ms tick, echo 5 ms later), so both see the same
 conditions. The server's own overhead (decode, engine query, encode) is the
 difference of the raw round trips; "client" adds the client library's encode /
-decode, i.e. what the controller sees.
+decode, i.e. what the controller sees. ``--baseline-python-path`` adds a second
+server with ``--no-hot-path`` and alternates the raw queries between the two.
 """
 from __future__ import annotations
 
@@ -62,6 +63,9 @@ def add_e2e_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--joints", action="store_true", help="send joint vectors ({robot, q}) instead of link poses")
     g.add_argument("--warmup", type=int, default=100, help="queries before measuring (default 100)")
     g.add_argument("--timeout-ms", type=float, default=100.0, help="per-request timeout, ms (a miss counts as lost)")
+    g.add_argument("--baseline-python-path", action="store_true",
+                   help="also start a server with --no-hot-path and alternate the raw-bytes queries between the "
+                        "two: the compiled hot path against the Python path in the same run")
     add_transport_arguments(p)
 
 
@@ -119,12 +123,18 @@ def run_e2e(args: argparse.Namespace) -> int:
     tc = TransportConfig.from_args(args)
     own_server = not tc.connect
     try:
+        baseline = bool(getattr(args, "baseline_python_path", False)) and own_server
+        py_ep = f"tcp/127.0.0.1:{_free_port()}" if baseline else None
         if own_server:
             ep = f"tcp/127.0.0.1:{_free_port()}"
-            cmd = [sys.executable, "-m", "clearance.client.cli", "serve", "--listen", ep, "--log-level", "WARNING"]
-            if scene_path:
-                cmd += ["--scene", scene_path]
-            procs.append(subprocess.Popen(cmd))
+            for listen, extra in ((ep, []), (py_ep, ["--no-hot-path"])):
+                if listen is None:
+                    continue
+                cmd = [sys.executable, "-m", "clearance.client.cli", "serve", "--listen", listen, "--log-level",
+                       "WARNING", *extra]
+                if scene_path:
+                    cmd += ["--scene", scene_path]
+                procs.append(subprocess.Popen(cmd))
             tc = TransportConfig.client(ep)
         name = args.scene_name or scene.name
         client = Client.open(tc, scene=name, timeout_s=timeout_s)
@@ -158,6 +168,19 @@ def run_e2e(args: argparse.Namespace) -> int:
 
         esess = zenoh.open(zenoh_config(TransportConfig.client(echo_ep)))
         equerier = esess.declare_querier(echo_key, timeout=timeout_s)
+        pclient = pquerier = None
+        if baseline:  # the --no-hot-path server, through its own session
+            pclient = Client.open(TransportConfig.client(py_ep), scene=name, timeout_s=timeout_s)
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    pclient.objects(timeout_s=2)
+                    break
+                except NoServer:
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.1)
+            pquerier = pclient.session.declare_querier(keys.distance(name), timeout=timeout_s)
         squerier = client.session.declare_querier(keys.distance(name), timeout=timeout_s)
         deadline = time.monotonic() + 10
         while not equerier.matching_status and time.monotonic() < deadline:
@@ -168,8 +191,8 @@ def run_e2e(args: argparse.Namespace) -> int:
                 return r.ok.payload.to_bytes() if r.ok is not None else None
             return None
 
-        rtt_client, rtt_raw, rtt_echo, server_s, compute_s = [], [], [], [], []
-        lost = {"client": 0, "raw": 0, "echo": 0}
+        rtt_client, rtt_raw, rtt_echo, server_s, compute_s, rtt_py = [], [], [], [], [], []
+        lost = {"client": 0, "raw": 0, "echo": 0, **({"raw_python_path": 0} if baseline else {})}
         total = n + args.warmup
         t_next = time.perf_counter()
         for k in range(total):
@@ -188,6 +211,14 @@ def run_e2e(args: argparse.Namespace) -> int:
                         compute_s.append(r.compute_s)
                 except ClientError:
                     lost["client"] += measure
+            elif baseline and (k // 2) % 2 == 1:  # every other raw query: the Python-path server
+                got = raw(pquerier, payload)
+                dt = time.perf_counter() - t0
+                if measure:
+                    if got is None:
+                        lost["raw_python_path"] += 1
+                    else:
+                        rtt_py.append(dt)
             else:
                 got = raw(squerier, payload)
                 dt = time.perf_counter() - t0
@@ -212,6 +243,9 @@ def run_e2e(args: argparse.Namespace) -> int:
         squerier.undeclare()
         equerier.undeclare()
         esess.close()
+        if pclient is not None:
+            pquerier.undeclare()
+            pclient.close()
         client.close()
     finally:
         for p in procs:
@@ -237,6 +271,9 @@ def run_e2e(args: argparse.Namespace) -> int:
         "echo": _percentiles(rtt_echo), "server_side": _percentiles(server_s), "compute": _percentiles(compute_s),
         "lost": lost, "server_errors": dict(stats.errors),
     }
+    if rtt_py:
+        fig["server_raw_python_path"] = _percentiles(rtt_py)
+        fig["overhead_python_path_p50_ms"] = fig["server_raw_python_path"]["p50_ms"] - fig["echo"]["p50_ms"]
     fig["overhead_p50_ms"] = fig["server_raw"]["p50_ms"] - fig["echo"]["p50_ms"]
     fig["overhead_p99_ms"] = fig["server_raw"]["p99_ms"] - fig["echo"]["p99_ms"]
     best = fig["server_client_lib"]
@@ -261,11 +298,16 @@ def _print(fig: dict) -> None:
           f"reply {fig['reply_bytes']} B, {fig['pairs']} pairs")
     print(f"{'':34}{'n':>6}{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}{'max ms':>9}")
     for key, label in (("server_client_lib", "server, through Client.distance"), ("server_raw", "server, raw bytes"),
+                       ("server_raw_python_path", "server --no-hot-path, raw bytes"),
                        ("echo", "bare Zenoh echo, same sizes"), ("server_side", "server-side (decode+compute)"),
                        ("compute", "engine compute")):
-        r = fig[key]
+        r = fig.get(key)
+        if r is None:
+            continue
         print(f"{label:34}{r['n']:>6}{r['p50_ms']:>9.3f}{r.get('p90_ms', float('nan')):>9.3f}{r['p99_ms']:>9.3f}{r['max_ms']:>9.3f}")
     print(f"server overhead over the echo: p50 {fig['overhead_p50_ms']:.3f} ms, p99 {fig['overhead_p99_ms']:.3f} ms")
+    if "overhead_python_path_p50_ms" in fig:
+        print(f"  (the --no-hot-path server's: p50 {fig['overhead_python_path_p50_ms']:.3f} ms)")
     print(f"lost replies: {fig['lost']}; server error replies: {fig['server_errors'] or 'none'}")
     print("targets: " + ", ".join(f"{k} <= {v[0]}: {'ok' if v[1] else 'MISSED'}" for k, v in fig["targets"].items()))
 

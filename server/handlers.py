@@ -97,6 +97,8 @@ class Service:
     scene : the loaded Scene (robot models for joint queries) or None.
     store : the durable CloudStore or None (then run-time clouds are not kept).
     default_method : the method of a request that names none ("fast").
+    hot_path : answer the common distance requests by one compiled call
+        (server/hotpath.py); False: every request takes the Python path.
     """
 
     def __init__(
@@ -108,6 +110,7 @@ class Service:
         store: CloudStore | None = None,
         default_method: str = "fast",
         max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES,
+        hot_path: bool = True,
     ) -> None:
         self.engine = engine
         self.scene = scene
@@ -122,7 +125,8 @@ class Service:
         self._write_lock = threading.Lock()
         self._scene_clouds = set(getattr(scene, "clouds", {}) or {}) if scene is not None else set(engine.state.clouds)
         self._sha: "weakref.WeakKeyDictionary[Any, str]" = weakref.WeakKeyDictionary()
-        self._hot = hotpath.HotPath(engine, scene)
+        #: The compiled path for the common distance requests (None: all go the Python way).
+        self._hot = hotpath.HotPath(engine, scene) if hot_path else None
 
     # ------------------------------------------------------------ dispatch
     def handle(self, kind: str, key: str, data: bytes | DistanceRequest, fmt: str, t0: float | None = None) -> Reply:
@@ -167,7 +171,7 @@ class Service:
         Not counted in the stats: the caller calls ``stats.ok("distance", dt)``
         once the reply is sent (it costs ~20 us with cold caches; not on the
         round trip)."""
-        if fmt != codec.MSGPACK or self.default_method != "fast" or type(data) is not bytes:
+        if self._hot is None or fmt != codec.MSGPACK or self.default_method != "fast" or type(data) is not bytes:
             return None
         try:
             return self._hot.reply(data, t0)
