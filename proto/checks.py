@@ -17,7 +17,7 @@ ORTHONORMAL_TOL = 1e-6
 #: Largest |coordinate| of a cloud point or a pose translation, metres: far beyond
 #: any crane site, and small enough that no squared distance overflows float64.
 MAX_COORD_M = 1e6
-_NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}$")
+_NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}")  # fullmatch: "$" would let "name\n" in
 
 
 def _describe(value: Any) -> str:
@@ -32,7 +32,7 @@ def check_name(name: Any, what: str = "name") -> str:
     Names become parts of Zenoh key expressions and store file names, so
     '/', '*', '$', '?' and '#' are refused.
     """
-    if not isinstance(name, str) or not _NAME_RE.match(name):
+    if not isinstance(name, str) or not _NAME_RE.fullmatch(name):
         raise InvalidInput(
             f"{what}: expected 1-64 characters of [A-Za-z0-9_.-] not starting with '.' or '-', got {name!r}"
         )

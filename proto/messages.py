@@ -395,7 +395,7 @@ class DistanceReply(_Message):
         point_b (3), direction (3), margin, within]."""
         m = len(names_a)
         T = np.frombuffer(rows, dtype=np.float64).reshape(m, 13)  # writable: a bytearray
-        vecs = list(T[:, 2:11].reshape(3 * m, 3))  # (3,) views: point_a, point_b, direction of each pair
+        vecs = list(T[:, 2:11].reshape(3 * m, 3))  # (3,) rows of one copy: point_a, point_b, direction per pair
         pairs = []
         new = object.__new__
         # Few numpy calls on purpose: at 100 Hz each costs ~20 us with cold caches.

@@ -56,6 +56,7 @@ typedef struct {
     WStr method;
     double tol, max_t;
     Py_ssize_t reply_cap; /* upper bound of a reply's size, bytes */
+    int ready;            /* __init__ completed (a failed one leaves the object unusable) */
     /* the robot of joint requests (set_robot); has_robot = 0: they fall back */
     int has_robot;
     WStr robot;
@@ -410,7 +411,11 @@ static int WirePlan_init(WirePlanObject *self, PyObject *args, PyObject *kw) {
     PyObject *o_posed, *o_unused, *o_ta, *o_tb, *o_ia, *o_ib, *o_cut, *o_hints, *o_marg, *o_na, *o_nb, *o_method;
     unsigned long long version;
     double tol, max_t;
-    if (self->trees) {
+    if (kw && PyDict_GET_SIZE(kw)) {
+        PyErr_SetString(PyExc_TypeError, "WirePlan: expected positional arguments only");
+        return -1;
+    }
+    if (self->trees || self->ready) { /* also after a failed __init__: its arrays are half filled */
         PyErr_SetString(PyExc_RuntimeError, "WirePlan: already initialised");
         return -1;
     }
@@ -423,7 +428,7 @@ static int WirePlan_init(WirePlanObject *self, PyObject *args, PyObject *kw) {
                                    "names_b", "unused"};
     int rc = -1;
     for (int i = 0; i < 10; i++)
-        if (!(seq[i] = PySequence_Fast(src[i], what[i]))) goto done;
+        if (!(seq[i] = PySequence_Tuple(src[i]))) goto done; /* a copy: items cannot change under us */
     Py_ssize_t k = PySequence_Fast_GET_SIZE(seq[0]), m = PySequence_Fast_GET_SIZE(seq[1]);
     Py_ssize_t e = PySequence_Fast_GET_SIZE(seq[9]);
     for (int i = 2; i < 9; i++)
@@ -501,8 +506,9 @@ static int WirePlan_init(WirePlanObject *self, PyObject *args, PyObject *kw) {
             self->idx[2 * i + s] = slot;
         }
         double c = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq[5], i));
+        if (c == -1.0 && PyErr_Occurred()) goto done;
         double g = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq[6], i));
-        if (PyErr_Occurred()) goto done;
+        if (g == -1.0 && PyErr_Occurred()) goto done;
         if (!(c >= 0.0)) {
             PyErr_Format(PyExc_ValueError, "WirePlan: cutoff[%zd]: expected a number >= 0", i);
             goto done;
@@ -518,6 +524,7 @@ static int WirePlan_init(WirePlanObject *self, PyObject *args, PyObject *kw) {
     /* top level: map, 6 keys (<= 15 bytes each), 4 float64 / uint64, the method;
      * per pair: map, 9 keys (<= 16 bytes each), 2 names, 11 float64 + margin, 3 arrays, a bool */
     self->reply_cap = 256 + self->method.n + 5 + m * 320 + names_len + 10 * m;
+    self->ready = 1;
     rc = 0;
 done:
     for (int i = 0; i < 10; i++) Py_XDECREF(seq[i]);
@@ -537,7 +544,7 @@ static PyObject *WirePlan_reply(WirePlanObject *self, PyObject *const *args, Py_
         PyErr_Format(PyExc_TypeError, "WirePlan.reply: expected 2 arguments (data, t0), got %zd", nargs);
         return NULL;
     }
-    if (!self->trees) {
+    if (!self->ready) {
         PyErr_SetString(PyExc_RuntimeError, "WirePlan.reply: not initialised");
         return NULL;
     }
@@ -647,7 +654,7 @@ static PyObject *WirePlan_set_robot(WirePlanObject *self, PyObject *args) {
     Py_ssize_t yaw_joint;
     double base_yaw;
     if (!PyArg_ParseTuple(args, "UOOOnd:set_robot", &o_name, &o_base, &o_jc, &o_src, &yaw_joint, &base_yaw)) return NULL;
-    if (self->has_robot || !self->trees) {
+    if (self->has_robot || !self->ready) {
         PyErr_SetString(PyExc_RuntimeError, "WirePlan.set_robot: expected an initialised plan without a robot");
         return NULL;
     }
@@ -655,8 +662,7 @@ static PyObject *WirePlan_set_robot(WirePlanObject *self, PyObject *args) {
     double *jcv = NULL;
     int *srcv = NULL;
     char *name = NULL;
-    if (!(base = PySequence_Fast(o_base, "T_world_base")) || !(jc = PySequence_Fast(o_jc, "joint_consts")) ||
-        !(src = PySequence_Fast(o_src, "sources")))
+    if (!(base = PySequence_Tuple(o_base)) || !(jc = PySequence_Tuple(o_jc)) || !(src = PySequence_Tuple(o_src)))
         goto out;
     Py_ssize_t dof = PySequence_Fast_GET_SIZE(jc);
     if (PySequence_Fast_GET_SIZE(base) != 16 || dof < 1 || dof > WIRE_SMALL || PySequence_Fast_GET_SIZE(src) != self->k ||
@@ -677,21 +683,27 @@ static PyObject *WirePlan_set_robot(WirePlanObject *self, PyObject *args) {
         goto out;
     }
     memcpy(name, u, (size_t)nlen);
+    double T_base[16];
     for (int i = 0; i < 16; i++) {
-        self->T_base[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(base, i));
-        if (PyErr_Occurred()) goto out;
+        T_base[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(base, i));
+        if (T_base[i] == -1.0 && PyErr_Occurred()) goto out;
     }
     for (Py_ssize_t j = 0; j < dof; j++) {
-        PyObject *row = PySequence_Fast(PySequence_Fast_GET_ITEM(jc, j), "joint_consts row");
+        PyObject *row = PySequence_Tuple(PySequence_Fast_GET_ITEM(jc, j));
         if (!row) goto out;
-        if (PySequence_Fast_GET_SIZE(row) != 6) {
+        if (PyTuple_GET_SIZE(row) != 6) {
             Py_DECREF(row);
             PyErr_Format(PyExc_ValueError, "WirePlan.set_robot: joint_consts[%zd]: expected 6 numbers", j);
             goto out;
         }
-        for (int c = 0; c < 6; c++) jcv[6 * j + c] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(row, c));
+        for (int c = 0; c < 6; c++) {
+            jcv[6 * j + c] = PyFloat_AsDouble(PyTuple_GET_ITEM(row, c));
+            if (jcv[6 * j + c] == -1.0 && PyErr_Occurred()) {
+                Py_DECREF(row);
+                goto out;
+            }
+        }
         Py_DECREF(row);
-        if (PyErr_Occurred()) goto out;
     }
     for (Py_ssize_t i = 0; i < self->k; i++) {
         long v = PyLong_AsLong(PySequence_Fast_GET_ITEM(src, i));
@@ -702,6 +714,7 @@ static PyObject *WirePlan_set_robot(WirePlanObject *self, PyObject *args) {
         }
         srcv[i] = (int)v;
     }
+    memcpy(self->T_base, T_base, sizeof T_base);
     self->jc = jcv;
     self->src = srcv;
     self->robot_name = name;
@@ -765,7 +778,8 @@ static PyObject *parse_reply(PyObject *mod, PyObject *arg) {
     uint64_t n, m, k;
     PyObject *na = NULL, *nb = NULL, *rows = NULL, *method = NULL, *out = NULL;
     if (rd_head(&r, 1, &n) < 0 || n != 6 || rd_key(&r, "pairs") < 0 || rd_head(&r, 0, &m) < 0) Py_RETURN_NONE;
-    if (m > (uint64_t)(r.end - r.p)) Py_RETURN_NONE; /* every pair takes bytes: a bound before allocating */
+    /* a pair takes >= 150 bytes (9 keys, 11 float64, 2 names): bound m before allocating */
+    if (m > (uint64_t)(r.end - r.p) / 150) Py_RETURN_NONE;
     if (!(na = PyTuple_New((Py_ssize_t)m)) || !(nb = PyTuple_New((Py_ssize_t)m)) ||
         !(rows = PyByteArray_FromStringAndSize(NULL, (Py_ssize_t)(13 * m * sizeof(double)))))
         goto error;

@@ -103,9 +103,24 @@ def _trajectory(scene: Any, n: int, seed: int):
     return robot, waypoints[i] * (1 - f) + waypoints[i + 1] * f
 
 
+def _ready(client: Any, within_s: float = 60.0) -> Any:
+    """``client`` once its server answers (a freshly started one builds its indexes first)."""
+    from clearance.client.errors import NoServer
+
+    deadline = time.monotonic() + within_s
+    while True:
+        try:
+            client.objects(timeout_s=2)
+            return client
+        except NoServer:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+
+
 def run_e2e(args: argparse.Namespace) -> int:
     from clearance.client.client import Client
-    from clearance.client.errors import ClientError, NoServer
+    from clearance.client.errors import ClientError
     from clearance.proto import codec, keys
     from clearance.proto.config import TransportConfig
     from clearance.proto.messages import DistanceRequest
@@ -137,16 +152,7 @@ def run_e2e(args: argparse.Namespace) -> int:
                 procs.append(subprocess.Popen(cmd))
             tc = TransportConfig.client(ep)
         name = args.scene_name or scene.name
-        client = Client.open(tc, scene=name, timeout_s=timeout_s)
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                client.objects(timeout_s=2)
-                break
-            except NoServer:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.1)
+        client = _ready(Client.open(tc, scene=name, timeout_s=timeout_s))
 
         def request(k: int) -> DistanceRequest:
             if args.joints:
@@ -170,16 +176,7 @@ def run_e2e(args: argparse.Namespace) -> int:
         equerier = esess.declare_querier(echo_key, timeout=timeout_s)
         pclient = pquerier = None
         if baseline:  # the --no-hot-path server, through its own session
-            pclient = Client.open(TransportConfig.client(py_ep), scene=name, timeout_s=timeout_s)
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    pclient.objects(timeout_s=2)
-                    break
-                except NoServer:
-                    if time.monotonic() > deadline:
-                        raise
-                    time.sleep(0.1)
+            pclient = _ready(Client.open(TransportConfig.client(py_ep), scene=name, timeout_s=timeout_s))
             pquerier = pclient.session.declare_querier(keys.distance(name), timeout=timeout_s)
         squerier = client.session.declare_querier(keys.distance(name), timeout=timeout_s)
         deadline = time.monotonic() + 10
@@ -211,22 +208,15 @@ def run_e2e(args: argparse.Namespace) -> int:
                         compute_s.append(r.compute_s)
                 except ClientError:
                     lost["client"] += measure
-            elif baseline and (k // 2) % 2 == 1:  # every other raw query: the Python-path server
-                got = raw(pquerier, payload)
+            else:  # raw bytes; with a baseline, every other one to the Python-path server
+                to_python = baseline and (k // 2) % 2 == 1
+                got = raw(pquerier if to_python else squerier, payload)
                 dt = time.perf_counter() - t0
                 if measure:
                     if got is None:
-                        lost["raw_python_path"] += 1
+                        lost["raw_python_path" if to_python else "raw"] += 1
                     else:
-                        rtt_py.append(dt)
-            else:
-                got = raw(squerier, payload)
-                dt = time.perf_counter() - t0
-                if measure:
-                    if got is None:
-                        lost["raw"] += 1
-                    else:
-                        rtt_raw.append(dt)
+                        (rtt_py if to_python else rtt_raw).append(dt)
             t_next += period / 2
             time.sleep(max(0.0, t_next - time.perf_counter()))
             t0 = time.perf_counter()

@@ -171,7 +171,8 @@ class Service:
         Not counted in the stats: the caller calls ``stats.ok("distance", dt)``
         once the reply is sent (it costs ~20 us with cold caches; not on the
         round trip)."""
-        if self._hot is None or fmt != codec.MSGPACK or self.default_method != "fast" or type(data) is not bytes:
+        if (self._hot is None or fmt != codec.MSGPACK or self.default_method != "fast" or type(data) is not bytes
+                or len(data) > self.max_payload_bytes):  # handle() refuses that one with its code
             return None
         try:
             return self._hot.reply(data, t0)

@@ -81,7 +81,7 @@ def test_unknown_names_and_missing_poses(engine):
 
 
 def test_bad_names_and_pairs(engine):
-    for name in ["", "a/b", "*", "x" * 65, ".hidden", None]:
+    for name in ["", "a/b", "*", "x" * 65, ".hidden", None, "pallet\n", "pallet\n\n"]:  # a trailing newline too
         with pytest.raises(InvalidInput, match="expected"):
             engine.put_cloud(name, np.zeros((1, 3)))
     with pytest.raises(InvalidInput, match="itself"):

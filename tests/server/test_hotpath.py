@@ -199,29 +199,44 @@ def test_duplicate_names_and_trailing_bytes_fall_back():
         assert hotpath.reply(e, nonbytes, time.perf_counter()) is None
 
 
-def test_every_truncation_and_byte_flip_is_refused_or_answered_like_python():
-    """No crash on any prefix; a mutated request is either refused (None) or
-    answered exactly as the Python path answers it."""
-    e = _engine(2)
-    svc = Service(e, scene_name="t")
-    good = DistanceRequest({"link0": np.eye(4), "link1": random_pose(np.random.default_rng(2), 0.3)}).encode()
-    for n in range(len(good)):
-        assert hotpath.reply(e, good[:n], time.perf_counter()) is None
-    rng = np.random.default_rng(3)
-    answered = 0
-    for _ in range(3000):
+def _mutations(good: bytes, *, seed: int, count: int, max_flips: int):
+    """``count`` copies of ``good`` with 1..max_flips random bytes replaced (seeded)."""
+    rng = np.random.default_rng(seed)
+    for _ in range(count):
         b = bytearray(good)
-        for i in rng.integers(0, len(b), size=int(rng.integers(1, 4))):
+        for i in rng.integers(0, len(b), size=int(rng.integers(1, max_flips + 1))):
             b[i] = int(rng.integers(0, 256))
-        data = bytes(b)
-        got = hotpath.reply(e, data, time.perf_counter())
+        yield bytes(b)
+
+
+def _refused_or_answered_like_python(svc: Service, good: bytes, same, *, seed: int, count: int, max_flips: int) -> int:
+    """No crash on any prefix of ``good`` (all refused); each mutation refused (None) or
+    answered as the Python path answers it (``same(data, python_reply, hot_reply)``).
+    Returns how many mutations the hot path answered."""
+    for n in range(len(good)):
+        assert svc.distance_hot(good[:n], M, time.perf_counter()) is None
+    answered = 0
+    for data in _mutations(good, seed=seed, count=count, max_flips=max_flips):
+        got = svc.distance_hot(data, M, time.perf_counter())
         if got is None:
             continue
         answered += 1
         rep = svc.handle("distance", "k", data, M)
         assert rep.ok, f"hot path answered a request the Python path refuses: {rep}"
+        same(data, rep.payload, got)
+    return answered
+
+
+def test_every_truncation_and_byte_flip_is_refused_or_answered_like_python():
+    e = _engine(2)
+    good = DistanceRequest({"link0": np.eye(4), "link1": random_pose(np.random.default_rng(2), 0.3)}).encode()
+
+    def byte_equal(data, _py, got):
         d = msgpack.unpackb(got)
         assert got == _python_reply(e, data, d["compute_s"], d["server_s"])
+
+    answered = _refused_or_answered_like_python(Service(e, scene_name="t"), good, byte_equal, seed=3, count=3000,
+                                                max_flips=3)
     assert answered > 100  # flips inside the pose data still parse (and mostly fail the rigid check)
 
 
@@ -335,21 +350,25 @@ def test_joint_requests_need_the_scene_and_every_robot_cloud(paper):
 
 def test_mutated_joint_requests_are_refused_or_answered_like_python(paper):
     scene, e = paper
-    svc = Service(e, scene_name="paper", scene=scene)
     good = DistanceRequest({}, "crane", (0.2, 0.4, -0.5, 1.1)).encode()
-    for n in range(len(good)):
-        assert svc.distance_hot(good[:n], M, time.perf_counter()) is None
-    rng = np.random.default_rng(4)
-    answered = 0
-    for _ in range(2000):
-        b = bytearray(good)
-        for i in rng.integers(0, len(b), size=int(rng.integers(1, 3))):
-            b[i] = int(rng.integers(0, 256))
-        got = svc.distance_hot(bytes(b), M, time.perf_counter())
-        if got is None:
-            continue
-        answered += 1
-        rep = svc.handle("distance", "k", bytes(b), M)
-        assert rep.ok, f"hot path answered a joint request the Python path refuses: {rep}"
-        _assert_same_answer(msgpack.unpackb(rep.payload), msgpack.unpackb(got))
+    answered = _refused_or_answered_like_python(
+        Service(e, scene_name="paper", scene=scene), good,
+        lambda data, py, got: _assert_same_answer(msgpack.unpackb(py), msgpack.unpackb(got)),
+        seed=4, count=2000, max_flips=2)
     assert answered > 100
+
+
+def test_a_failed_constructor_leaves_an_unusable_plan_not_a_crash():
+    e = _engine(2)
+    plan = e.state.plan(e.state.pairs)
+    t = _native.Tree(np.zeros((1, 3)))
+    w = _native.WirePlan.__new__(_native.WirePlan)
+    with pytest.raises(TypeError):  # the second pair's tree is bad: fails half way through
+        w.__init__(("link0",), (), [t, t], [t, "x"], [0, 0], [1, 1], [1.0, 1.0], plan.hints[:2], [0.1, 0.1],
+                   ["a", "c"], ["b", "d"], 0, "fast", 1e-6, 1e6)
+    with pytest.raises(RuntimeError, match="not initialised"):
+        w.reply(_raw({"poses": {"link0": _pose_map()}}), time.perf_counter())
+    with pytest.raises(RuntimeError):
+        w.set_robot("r", [0.0] * 16, [[1, 0, 0, 0, 1, 0]], [0], 0, 0.0)
+    with pytest.raises(RuntimeError, match="already"):  # and it cannot be re-initialised over the debris
+        w.__init__(("link0",), (), [t], [t], [0], [1], [1.0], plan.hints[:1], [0.1], ["a"], ["b"], 0, "fast", 1e-6, 1e6)
