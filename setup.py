@@ -10,7 +10,7 @@ setup(
         Extension(
             "clearance.server._native",
             sources=["server/_native.c"],
-            depends=["server/_wire.h"],  # included by _native.c
+            depends=["server/_wire.h", "server/_kinematics.h"],  # included by _native.c
             extra_compile_args=["-O3", "-std=c99"],
         )
     ]

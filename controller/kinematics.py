@@ -34,6 +34,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from clearance.proto.errors import InvalidInput, UnknownObject
+from clearance.server import _native
 
 REVOLUTE = "revolute"
 PRISMATIC = "prismatic"
@@ -122,12 +123,16 @@ class CraneModel:
         consts = tuple(
             (j.kind == REVOLUTE, j.theta_rad, j.d_m, j.a_m, math.cos(j.alpha_rad), math.sin(j.alpha_rad)) for j in self.joints
         )
+        # The one forward kinematics of every path (controller, simulator, the server's
+        # Python path and its compiled hot path): bit-identical poses everywhere.
+        chain = _native.DHChain(T_world_base.reshape(-1).tolist(), [[1.0 if c[0] else 0.0, *c[1:]] for c in consts])
         object.__setattr__(
             self,
             "_c",
             _Derived(
                 T_world_base=T_world_base,
                 joint_consts=consts,
+                chain=chain,
                 revolute=np.array([j.kind == REVOLUTE for j in self.joints]),
                 link_frame=dict(self.links),
                 lower=np.array([j.lower for j in self.joints]),
@@ -195,6 +200,7 @@ class CraneModel:
 class _Derived:
     T_world_base: np.ndarray
     joint_consts: tuple
+    chain: Any  # _native.DHChain
     revolute: np.ndarray
     link_frame: dict
     lower: np.ndarray
@@ -425,18 +431,9 @@ def frame_poses(model: CraneModel, q: Any) -> list[np.ndarray]:
     q : (dof,) joint values, rad / m.
     """
     vals = _q_list(model, q)
-    T = model._c.T_world_base
-    out = [T.copy()]
-    for qi, (rev, th, d, a, ca, sa) in zip(vals, model._c.joint_consts):
-        if rev:
-            th = th + qi
-        else:
-            d = d + qi
-        ct, st = math.cos(th), math.sin(th)
-        A = np.array(((ct, -st * ca, st * sa, a * ct), (st, ct * ca, -ct * sa, a * st), (0.0, sa, ca, d), (0.0, 0.0, 0.0, 1.0)))
-        T = T @ A
-        out.append(T)
-    return out
+    # T_i = T_{i-1} A_i, A_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i), in C (server/_kinematics.h)
+    F = np.frombuffer(model._c.chain.frames(vals), dtype=np.float64).reshape(-1, 4, 4)  # writable: a bytearray
+    return list(F)
 
 
 def _grabber_pose(model: CraneModel, vals: Sequence[float], T_world_tcp: np.ndarray) -> np.ndarray:

@@ -864,7 +864,9 @@ static PyObject *stats(PyObject *mod, PyObject *noargs) {
 }
 #endif
 
-/* The server's compiled hot path (WirePlan): msgpack request -> query -> msgpack reply. */
+/* Forward kinematics (DHChain) and the server's compiled hot path (WirePlan):
+ * msgpack request -> poses (or joints -> poses) -> query -> msgpack reply. */
+#include "_kinematics.h"
 #include "_wire.h"
 
 static PyMethodDef methods[] = {
@@ -889,6 +891,16 @@ PyMODINIT_FUNC PyInit__native(void) {
     Py_INCREF(&TreeType);
     if (PyModule_AddObject(m, "Tree", (PyObject *)&TreeType) < 0) {
         Py_DECREF(&TreeType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    if (PyType_Ready(&DHChainType) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    Py_INCREF(&DHChainType);
+    if (PyModule_AddObject(m, "DHChain", (PyObject *)&DHChainType) < 0) {
+        Py_DECREF(&DHChainType);
         Py_DECREF(m);
         return NULL;
     }

@@ -227,27 +227,11 @@ static int rd_poses(const WirePlanObject *self, Rd *r, double *stack, unsigned c
     return 0;
 }
 
-/* Forward kinematics of the plan's robot into stack[0..k): the same DH chain as
- * controller/kinematics.py (frame_poses, _grabber_pose). */
+/* Forward kinematics of the plan's robot into stack[0..k): dh_frames, as
+ * controller/kinematics.py's frame_poses calls it, and its _grabber_pose. */
 static void robot_poses(const WirePlanObject *self, const double *q, double *stack) {
     double F[16 * (WIRE_SMALL + 1)]; /* DH frames 0..dof (set_robot bounds dof) */
-    memcpy(F, self->T_base, sizeof self->T_base);
-    for (Py_ssize_t j = 0; j < self->dof; j++) {
-        const double *c = self->jc + 6 * j;
-        double th = c[1], d = c[2], a = c[3], ca = c[4], sa = c[5];
-        if (c[0] != 0.0)
-            th = th + q[j];
-        else
-            d = d + q[j];
-        double ct = cos(th), st = sin(th);
-        const double A[16] = {ct, -st * ca, st * sa, a * ct, st, ct * ca, -ct * sa, a * st, 0.0, sa, ca, d, 0, 0, 0, 1};
-        const double *P = F + 16 * j;
-        double *N = F + 16 * (j + 1);
-        for (int r_ = 0; r_ < 4; r_++)
-            for (int c_ = 0; c_ < 4; c_++)
-                N[4 * r_ + c_] = P[4 * r_] * A[c_] + P[4 * r_ + 1] * A[4 + c_] + P[4 * r_ + 2] * A[8 + c_] +
-                                 P[4 * r_ + 3] * A[12 + c_];
-    }
+    dh_frames(self->T_base, self->jc, self->dof, q, F); /* the one FK of every path (_kinematics.h) */
     for (Py_ssize_t i = 0; i < self->k; i++) {
         double *out = stack + 16 * i;
         if (self->src[i] >= 0) {

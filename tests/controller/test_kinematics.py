@@ -228,3 +228,21 @@ def test_model_is_data():
     assert a.dof == 4 and a.link_names[-1] == "grabber"
     with pytest.raises(Exception):
         a.name = "x"  # frozen
+
+
+def test_the_compiled_chain_equals_the_dh_product_in_numpy():
+    """frame_poses runs server/_kinematics.h; the reference is T_i = T_{i-1} A_i in numpy."""
+    m = DEFAULT_CRANE
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        q = rng.uniform(-1.5, 1.5, m.dof)
+        T = m.T_world_base.copy()
+        ref = [T]
+        for qi, (rev, th, d, a, ca, sa) in zip(q, m._c.joint_consts):
+            th, d = (th + qi, d) if rev else (th, d + qi)
+            ct, st = math.cos(th), math.sin(th)
+            T = T @ np.array(((ct, -st * ca, st * sa, a * ct), (st, ct * ca, -ct * sa, a * st), (0, sa, ca, d), (0, 0, 0, 1.0)))
+            ref.append(T)
+        got = frame_poses(m, q)
+        assert len(got) == m.dof + 1 and all(F.shape == (4, 4) and F.flags.writeable for F in got)
+        np.testing.assert_allclose(np.array(got), np.array(ref), rtol=0, atol=1e-12)

@@ -270,16 +270,14 @@ def paper():
     return scene, scene.build_engine()
 
 
-def _assert_same_answer(py: dict, c: dict, atol: float = 1e-12) -> None:
-    """Equal up to the forward kinematics' rounding (numpy's matmul vs the C loop)."""
-    assert [(p["a"], p["b"], p["margin_m"]) for p in py["pairs"]] == [(p["a"], p["b"], p["margin_m"]) for p in c["pairs"]]
-    assert py["scene_version"] == c["scene_version"] and py["method"] == c["method"]
-    for x, y in zip(py["pairs"], c["pairs"]):
-        for k in ("distance_m", "lower_bound_m", "point_a_world", "point_b_world", "direction_world"):
-            a, b = np.array(x[k], float), np.array(y[k], float)
-            assert np.array_equal(np.isfinite(a), np.isfinite(b)), k
-            np.testing.assert_allclose(a[np.isfinite(a)], b[np.isfinite(b)], rtol=0, atol=atol)
-        assert x["within_margin"] == y["within_margin"]
+def _assert_same_answer(py: dict, c: dict) -> None:
+    """The same reply, timings aside: both paths pose the links by the one C forward
+    kinematics (server/_kinematics.h), so even joint requests are byte-equal."""
+    py, c = dict(py), dict(c)
+    for d in (py, c):
+        d.pop("compute_s")
+        d.pop("server_s")
+    assert msgpack.packb(py) == msgpack.packb(c)
 
 
 def test_joint_requests_are_answered_by_forward_kinematics_in_c(paper):
