@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from clearance.proto.config import TransportConfig, add_transport_arguments
-from clearance.proto.lifecycle import Lifecycle
+from clearance.proto.lifecycle import Lifecycle, configure_logging
 
 log = logging.getLogger("clearance.sim")
 
@@ -215,7 +215,7 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=args.log_level, stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(args.log_level)
     return Simulator(config_from_args(args)).run()
 
 

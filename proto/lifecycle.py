@@ -9,10 +9,19 @@ from __future__ import annotations
 import gc
 import logging
 import signal
+import sys
 import threading
 from typing import Any
 
 from .errors import ClearanceError
+
+
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+
+def configure_logging(level: str) -> None:
+    """The log setup every long-running clearance process shares: one line per record on stderr."""
+    logging.basicConfig(level=level, stream=sys.stderr, format=LOG_FORMAT)
 
 
 class Lifecycle:

@@ -315,6 +315,14 @@ class PairResult:
         )
 
 
+def find_pair(pairs: Any, a: str, b: str) -> PairResult:
+    """The result of pair (a, b) among ``pairs`` (a reply's or the engine's); UnknownObject if absent."""
+    for p in pairs:
+        if p.a == a and p.b == b:
+            return p
+    raise UnknownObject(f"no pair ({a!r}, {b!r}) in this result")
+
+
 @dataclass(frozen=True, eq=False)
 class DistanceReply(_Message):
     """Reply of ``.../distance`` (mirrors clearance.server.engine.QueryResult).
@@ -330,10 +338,7 @@ class DistanceReply(_Message):
     server_s: float = 0.0
 
     def pair(self, a: str, b: str) -> PairResult:
-        for p in self.pairs:
-            if p.a == a and p.b == b:
-                return p
-        raise UnknownObject(f"no pair ({a!r}, {b!r}) in this result")
+        return find_pair(self.pairs, a, b)
 
     @property
     def min_distance_m(self) -> float:

@@ -27,7 +27,7 @@ from typing import Any
 
 from clearance.proto.config import TransportConfig, add_transport_arguments
 from clearance.proto.errors import Busy, ClearanceError, PayloadTooLarge
-from clearance.proto.lifecycle import Lifecycle
+from clearance.proto.lifecycle import Lifecycle, configure_logging
 
 # Heavier modules (numpy, the engine, Zenoh) are imported when the server starts,
 # so that `clearance --help` stays quick.
@@ -334,8 +334,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=args.log_level, stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(args.log_level)
     return Server(Config.from_args(args)).run()
 
 

@@ -19,7 +19,7 @@ import numpy as np
 from clearance.proto.checks import MAX_COORD_M, ORTHONORMAL_TOL, check_distance, check_name, check_points, check_pose
 from clearance.proto.errors import InvalidInput, UnknownObject
 # One result type in process and on the wire: the distance of one pair.
-from clearance.proto.messages import PairResult as PairDistance
+from clearance.proto.messages import PairResult as PairDistance, find_pair
 
 from . import _native, methods
 from .cloud import WORLD_FRAME, Cloud
@@ -66,10 +66,7 @@ class QueryResult:
         return tuple(_pair_result(p, row) for p, row in zip(self.specs, self.table))
 
     def pair(self, a: str, b: str) -> PairDistance:
-        for p in self.pairs:
-            if p.a == a and p.b == b:
-                return p
-        raise UnknownObject(f"no pair ({a!r}, {b!r}) in this result")
+        return find_pair(self.pairs, a, b)
 
     @property
     def min_distance_m(self) -> float:

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable, Mapping
 
 from clearance.proto.errors import ClearanceError, InvalidInput
+from clearance.proto.lifecycle import configure_logging
 
 if TYPE_CHECKING:
     import numpy as np
@@ -533,7 +534,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from .daemon import Config
 
-    logging.basicConfig(level=args.log_level, stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(args.log_level)
     return _server_class()(Config.from_args(args), live_config_from_args(args)).run()
 
 

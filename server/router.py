@@ -26,6 +26,7 @@ import threading
 from typing import Any
 
 from clearance.proto.config import DEFAULT_ENDPOINT, TransportConfig, add_transport_arguments
+from clearance.proto.lifecycle import configure_logging
 
 log = logging.getLogger("clearance.router")
 
@@ -89,8 +90,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=args.log_level, stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(args.log_level)
     if args.mode not in (None, "router"):
         log.warning("clearance router: --mode %s ignored (always router)", args.mode)
     return Router(router_transport(args)).run()
