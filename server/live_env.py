@@ -434,10 +434,14 @@ class LiveEnvironment:
                 log.debug("undeclare: %s", exc)
             self._sub = None
         self._stop.set()
+        # The stop sentinel must reach the worker even when the inbox is full (a fast
+        # scan stream): no new lines come (unsubscribed) and the worker keeps draining,
+        # so wait for room. A dropped sentinel left the child process blocked on its
+        # inbox until the 5 s join timeout and a terminate.
         try:
-            self._inbox.put_nowait(None)
+            self._inbox.put(None, timeout=5.0)
         except queue.Full:
-            pass
+            log.warning("live environment: the worker did not take the stop signal within 5 s")
         proc = getattr(self, "_proc", None)
         if proc is not None:
             proc.join(timeout=5.0)

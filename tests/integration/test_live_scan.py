@@ -235,3 +235,17 @@ def test_updates_during_queries_never_tear_an_answer(live_daemon):
             want = float(np.sqrt(cdist(x[None], pts, "sqeuclidean").min()))
             assert dist[n] == pytest.approx(want, abs=1e-9), f"torn answer at scene version {v}: {n}"
     assert len(checked) > 5, f"only {len(checked)} of {len(versions)} versions could be checked"
+
+
+def test_close_with_a_full_inbox_stops_the_worker_process_cleanly():
+    """The stop sentinel used to be dropped when the inbox was full: the child then sat on
+    its inbox until a 5 s join timeout and was terminated (exit code -15)."""
+    from clearance.server.live_env import INBOX_LINES
+
+    live = LiveEnvironment(DistanceEngine(1.0), LiveConfig(rate_hz=10.0, worker="process")).start()
+    line = codec.dumps({"t_s": "not a line"}, codec.MSGPACK)
+    for _ in range(3 * INBOX_LINES):  # faster than the child drains: the inbox fills
+        live.submit(line)
+    proc = live._proc
+    live.close()
+    assert proc.exitcode == 0, f"the worker was terminated (exit code {proc.exitcode}), not stopped"
