@@ -8,9 +8,9 @@ from setuptools import Extension, setup
 setup(
     ext_modules=[
         Extension(
-            "clearance.server._native",
-            sources=["server/_native.c"],
-            depends=["server/_wire.h", "server/_kinematics.h"],  # included by _native.c
+            "clearance.server.native._native",
+            sources=["server/native/_native.c"],
+            depends=["server/native/_wire.h", "server/native/_kinematics.h"],  # included by _native.c
             extra_compile_args=["-O3", "-std=c99"],
         )
     ]

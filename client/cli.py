@@ -13,20 +13,20 @@ import sys
 
 #: name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "bench": ("clearance.server.bench", "benchmark the distance methods on the paper's scenario"),
-    "serve": ("clearance.server.daemon", "run the collision server daemon"),
+    "bench": ("clearance.server.bench.distance", "benchmark the distance methods on the paper's scenario"),
+    "serve": ("clearance.server.service.daemon", "run the collision server daemon"),
     "query": ("clearance.client.query", "send one distance query to the server"),
     "info": ("clearance.client.info", "list the server's clouds, pairs, robots and stats"),
-    "scan": ("clearance.client.scan", "simulate a rotating 2D laser scan; save, put or stream it"),
-    "upload": ("clearance.client.upload", "put a point file (PLY, PCD, XYZ, CSV, NPY) to the server as a cloud"),
-    "serve-live": ("clearance.server.live_env", "run the server with a live environment rebuilt from streamed scans"),
-    "scan-bench": ("clearance.server.scan_bench", "benchmark the scan pipeline and queries during live updates"),
-    "sim": ("clearance.controller.sim", "run the crane simulator (hydraulic joints, ground truth, watchdog)"),
+    "scan": ("clearance.server.scan.sweep", "simulate a rotating 2D laser scan; save, put or stream it"),
+    "upload": ("clearance.server.scan.upload", "put a point file (PLY, PCD, XYZ, CSV, NPY) to the server as a cloud"),
+    "serve-live": ("clearance.server.service.live_env", "run the server with a live environment rebuilt from streamed scans"),
+    "scan-bench": ("clearance.server.bench.scan", "benchmark the scan pipeline and queries during live updates"),
+    "sim": ("clearance.controller.sim.simulator", "run the crane simulator (hydraulic joints, ground truth, watchdog)"),
     "control": ("clearance.controller.loop", "run the 10 ms collision-avoidance controller"),
-    "demo": ("clearance.controller.demo", "run the paper's experiment end to end and write a report"),
-    "router": ("clearance.server.router", "run a Zenoh router (like zenohd) for server, controller and simulator on different hosts"),
-    "load-bench": ("clearance.server.load_bench", "load test: N client processes at 100 Hz while the environment is replaced"),
-    "secure-init": ("clearance.server.secure", "write passwords, certificates and the access-controlled Zenoh configs"),
+    "demo": ("clearance.controller.experiment.demo", "run the paper's experiment end to end and write a report"),
+    "router": ("clearance.server.ops.router", "run a Zenoh router (like zenohd) for server, controller and simulator on different hosts"),
+    "load-bench": ("clearance.server.bench.load", "load test: N client processes at 100 Hz while the environment is replaced"),
+    "secure-init": ("clearance.server.ops.secure", "write passwords, certificates and the access-controlled Zenoh configs"),
 }
 
 

@@ -8,17 +8,13 @@ Results mirror the engine's (DistanceReply ~ QueryResult, PairResult ~
 PairDistance). Timeouts are in seconds. Errors: ServerError (code, message),
 RequestTimeout, NoServer, all ClientError.
 
-Redundant servers: by default every request goes to every matching server
-(``QueryTarget.ALL``, no consolidation). A read (distance, objects, stats, a
-cloud get) takes the first reply and leaves the rest, so a dead or hung
-server costs nothing while another answers; a write (cloud put / delete)
-waits for every server's reply and succeeds only when all that answered
-applied it. ``target="best_matching"`` sends each request to one server that
-Zenoh picks instead (a hung one then times out until its lease expires).
+Routing (``clearance.proto.rpc``): by default every request goes to every
+matching server; a read takes the first reply, a write waits for every
+server's and succeeds only when all that answered applied it.
+``target="best_matching"`` sends each request to one server that Zenoh picks.
 """
 from __future__ import annotations
 
-import time
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
@@ -36,28 +32,7 @@ from clearance.proto.messages import (
     Pair,
     StatsReply,
 )
-
-from .errors import NoServer, RequestTimeout, ServerError
-
-#: Default timeout of a request, seconds; puts of big clouds get PUT_TIMEOUT_S.
-DEFAULT_TIMEOUT_S = 1.0
-PUT_TIMEOUT_S = 30.0
-#: Which servers a request goes to (see the module docstring).
-TARGETS = ("all", "best_matching")
-
-
-def zenoh_config(tc: TransportConfig, *, role: str = "client") -> Any:
-    """A ``zenoh.Config`` from the transport flags (``--config FILE`` first, flags over it)."""
-    import json
-
-    import zenoh
-
-    if tc.config_file:
-        cfg = zenoh.Config.from_file(tc.config_file)
-        for path, value in tc.zenoh_settings(role=role):
-            cfg.insert_json5(path, json.dumps(value))
-        return cfg
-    return zenoh.Config.from_json5(tc.json5(role=role))
+from clearance.proto.rpc import DEFAULT_TIMEOUT_S, PUT_TIMEOUT_S, Requester
 
 
 class Client:
@@ -84,27 +59,10 @@ class Client:
         use_querier: bool = True,
         target: str = "all",
     ) -> None:
-        import zenoh
-
-        if target not in TARGETS:
-            raise ValueError(f"target: expected one of {TARGETS}, got {target!r}")
-        self.scene = keys.check_name(scene, "scene name")
-        self.timeout_s = float(timeout_s)
-        self.fmt = fmt
-        self.target = target
-        # No consolidation: with the default (AUTO = LATEST for plain keys) Zenoh
-        # holds every reply until all servers have answered, i.e. until the
-        # slowest (or a hung one's timeout).
-        self._route = {
-            "target": zenoh.QueryTarget.ALL if target == "all" else zenoh.QueryTarget.BEST_MATCHING,
-            "consolidation": zenoh.ConsolidationMode.NONE,
-        }
-        self._own = session is None
-        self.session = zenoh.open(zenoh_config(transport or TransportConfig(), role="client")) if session is None else session
-        self._querier = (
-            self.session.declare_querier(keys.distance(self.scene), timeout=self.timeout_s, **self._route)
-            if use_querier else None
-        )
+        self._rpc = Requester(session, transport=transport, scene=scene, timeout_s=timeout_s, fmt=fmt, target=target)
+        self.scene, self.timeout_s, self.fmt, self.target = self._rpc.scene, self._rpc.timeout_s, fmt, target
+        self.session = self._rpc.session
+        self._querier = self._rpc.declare_querier(keys.distance(self.scene)) if use_querier else None
 
     @classmethod
     def open(cls, transport: TransportConfig | None = None, **kw: Any) -> "Client":
@@ -119,8 +77,7 @@ class Client:
         if self._querier is not None:
             self._querier.undeclare()
             self._querier = None
-        if self._own and self.session is not None:
-            self.session.close()
+        self._rpc.close()
         self.session = None
 
     def __enter__(self) -> "Client":
@@ -189,6 +146,10 @@ class Client:
     def stats(self, *, timeout_s: float | None = None) -> StatsReply:
         return StatsReply.decode(self._call(keys.stats(self.scene), Empty().encode(self.fmt), timeout_s), self.fmt_of_reply)
 
+    def wait_for_server(self, within_s: float = 60.0) -> None:
+        """Return once a server answers (a freshly started one builds its indexes first); NoServer after ``within_s``."""
+        self._rpc.wait_for_server(within_s)
+
     def server_alive(self, *, timeout_s: float = 1.0) -> bool:
         """True when a server of this scene holds its liveliness token."""
         replies = self.session.liveliness().get(keys.alive(self.scene), timeout=timeout_s)
@@ -201,61 +162,4 @@ class Client:
 
     def _call(self, key: str, payload: bytes, timeout_s: float | None, querier: Any = None, *,
               write: bool = False) -> bytes:
-        """The payload of the (first) success reply; raises the typed error otherwise.
-
-        A read returns at the first reply. A write collects every server's reply
-        (until Zenoh's final, or the timeout) and fails unless all that answered
-        said yes.
-        """
-        timeout = self.timeout_s if timeout_s is None else float(timeout_s)
-        t0 = time.perf_counter()
-        if querier is not None:
-            replies = querier.get(payload=payload, encoding=self.fmt)
-        else:
-            replies = self.session.get(key, payload=payload, encoding=self.fmt, timeout=timeout, **self._route)
-        if not write:
-            for r in replies:
-                ok = r.ok
-                if ok is not None:
-                    return ok.payload.to_bytes()
-                raise _error_of(r.err, key, timeout, time.perf_counter() - t0)
-            raise self._no_server(key)
-        oks: list[bytes] = []
-        errs: list[Exception] = []
-        for r in replies:
-            if r.ok is not None:
-                oks.append(r.ok.payload.to_bytes())
-            else:
-                errs.append(_error_of(r.err, key, timeout, time.perf_counter() - t0))
-        if errs:
-            first = next((e for e in errs if isinstance(e, ServerError)), errs[0])
-            if oks:  # some servers applied it, another refused or did not answer: say so
-                note = f" ({len(oks)} server(s) applied it, {len(errs)} did not: the servers now differ; retry)"
-                if isinstance(first, ServerError):
-                    err = ServerError(first.code, first.message + note)
-                else:
-                    err = type(first)(str(first) + note)
-                raise err
-            raise first
-        if not oks:
-            raise self._no_server(key)
-        return oks[0]
-
-    def _no_server(self, key: str) -> NoServer:
-        return NoServer(
-            f"no server answered on {key}: not running, wrong key (scene {self.scene!r}, protocol "
-            f"v{keys.PROTOCOL_VERSION}), or denied by access control"
-        )
-
-
-def _error_of(err: Any, key: str, timeout_s: float, elapsed_s: float) -> Exception:
-    raw = err.payload.to_bytes()
-    try:
-        d = codec.loads(raw, codec.format_of(err.encoding))
-        if "code" in d:
-            return ServerError(str(d.get("code")), str(d.get("message", "")))
-    except Exception:
-        pass
-    if raw == b"Timeout":
-        return RequestTimeout(f"no reply on {key} within {timeout_s:g} s (waited {elapsed_s:.3f} s)")
-    return ServerError("error", raw.decode("utf-8", "replace"))
+        return self._rpc.call(key, payload, timeout_s, querier, write=write)

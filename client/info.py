@@ -6,7 +6,7 @@ import math
 import sys
 
 from clearance.proto.config import add_transport_arguments
-from .query import _table
+from clearance.client.query import _table
 
 
 # ---------------------------------------------------------------------- info
@@ -19,8 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from clearance.proto import codec
 
-    from .client import Client
-    from .errors import ClientError
+    from clearance.client.client import Client
+    from clearance.client.errors import ClientError
 
     try:
         with Client.from_args(args, timeout_s=args.timeout_s, use_querier=False) as c:

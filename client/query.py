@@ -50,8 +50,8 @@ def _fmt_m(x: float) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .client import Client
-    from .errors import ClientError
+    from clearance.client.client import Client
+    from clearance.client.errors import ClientError
 
     poses = dict(_parse_pose(p) for p in args.pose)
     q = None if args.q is None else [float(x) for x in args.q.split(",") if x.strip()]

@@ -29,7 +29,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from clearance.controller.kinematics import CraneModel, frame_poses
+from clearance.server.model.kinematics import CraneModel, frame_poses
 
 MODE_AVOID = "avoid"
 MODE_CONVENTIONAL = "conventional"

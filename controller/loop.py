@@ -23,7 +23,6 @@ Keys (clearance.proto.control): subscribes ``state`` and ``goal``; publishes
 from __future__ import annotations
 
 import argparse
-import gc
 import logging
 import math
 import os
@@ -34,7 +33,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from clearance.proto.config import TransportConfig, add_transport_arguments
-from clearance.proto.lifecycle import Lifecycle, configure_logging
+from clearance.proto.lifecycle import Lifecycle, SlackGC, configure_logging
 
 log = logging.getLogger("clearance.control")
 
@@ -63,33 +62,6 @@ class ControlConfig:
     record_path: str | None = None
     law_overrides: tuple[tuple[str, float], ...] = ()
     transport: TransportConfig = field(default_factory=TransportConfig)
-
-
-class SlackGC:
-    """Garbage collection in a loop's slack time instead of at random allocations.
-
-    The automatic collector is disabled; ``idle(time_left_s)`` collects the young
-    generation when at least ``min_slack_s`` remain before the next tick, the
-    middle one every ``mid_every`` such calls. Start-up objects are frozen out
-    of the generations, so nothing old is ever scanned inside the loop.
-    """
-
-    def __init__(self, min_slack_s: float = 0.003, mid_every: int = 50) -> None:
-        gc.collect()
-        gc.freeze()
-        gc.disable()
-        self.min_slack_s = min_slack_s
-        self.mid_every = mid_every
-        self._n = 0
-
-    def idle(self, time_left_s: float) -> None:
-        if time_left_s < self.min_slack_s:
-            return
-        self._n += 1
-        gc.collect(1 if self._n % self.mid_every == 0 else 0)
-
-    def close(self) -> None:
-        gc.enable()
 
 
 class CycleLog:
@@ -145,11 +117,12 @@ class Controller(Lifecycle):
         import numpy as np
         import zenoh
 
-        from clearance.client.client import Client, zenoh_config
+        from clearance.client.client import Client
+        from clearance.proto.config import zenoh_config
         from clearance.proto import control
 
-        from .groundtruth import robot_from_scene, scene_table
-        from .law import ControlLaw, Gains
+        from clearance.server.scene import robot_from_scene, scene_table
+        from clearance.controller.law import ControlLaw, Gains
 
         cfg = self.config
         self._np, self._c = np, control

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InvalidInput
+from clearance.proto.errors import InvalidInput
 
 #: Tolerance on R^T R - I (max abs entry) for a pose's rotation block.
 ORTHONORMAL_TOL = 1e-6

@@ -14,7 +14,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from .errors import DecodeError, InvalidInput
+from clearance.proto.errors import DecodeError, InvalidInput
 
 MSGPACK = "application/msgpack"
 JSON = "application/json"

@@ -1,9 +1,10 @@
 """Transport flags shared by every `clearance` command, and the Zenoh config they make.
 
-No Zenoh import here: ``zenoh_settings()`` gives (key path, value) pairs that
-the Zenoh-facing code inserts into a ``zenoh.Config`` (from ``--config FILE``
-or a default config). Every flag can also come from an environment variable
-``CLEARANCE_<FLAG>`` (e.g. ``CLEARANCE_CONNECT=tcp/10.0.0.2:7447``).
+``zenoh_settings()`` gives (key path, value) pairs; ``zenoh_config()`` puts them
+into a ``zenoh.Config`` (from ``--config FILE`` or a default config) -- the one
+place every process builds its session config. Zenoh is imported only there.
+Every flag can also come from an environment variable ``CLEARANCE_<FLAG>``
+(e.g. ``CLEARANCE_CONNECT=tcp/10.0.0.2:7447``).
 """
 from __future__ import annotations
 
@@ -111,3 +112,19 @@ class TransportConfig:
                 node = node.setdefault(p, {})
             node[parts[-1]] = value
         return json.dumps(root)
+
+
+def zenoh_config(tc: TransportConfig, *, role: str = "client") -> Any:
+    """A ``zenoh.Config`` from the transport flags (``--config FILE`` first, flags over it).
+
+    role : "server" (listens on the default endpoint unless told otherwise) or
+        "client" (connects to it).
+    """
+    import zenoh
+
+    if tc.config_file:
+        cfg = zenoh.Config.from_file(tc.config_file)
+        for path, value in tc.zenoh_settings(role=role):
+            cfg.insert_json5(path, json.dumps(value))
+        return cfg
+    return zenoh.Config.from_json5(tc.json5(role=role))

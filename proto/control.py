@@ -17,9 +17,9 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-from . import codec
-from .errors import InvalidInput
-from .keys import prefix
+from clearance.proto import codec
+from clearance.proto.errors import InvalidInput
+from clearance.proto.keys import prefix
 
 STATE = "state"
 COMMAND = "command"
@@ -42,7 +42,7 @@ IDLE, MOVING, REACHED, STALLED, PROTECTIVE_STOP, ESCAPING = (
 
 def crane_key(scene: str, robot: str, leaf: str) -> str:
     """``clearance/<scene>/v1/crane/<robot>/<leaf>``."""
-    from .checks import check_name
+    from clearance.proto.checks import check_name
 
     if leaf not in LEAVES and leaf != "*":
         raise InvalidInput(f"leaf: expected one of {LEAVES} (or '*'), got {leaf!r}")

@@ -62,6 +62,37 @@ class InternalError(ClearanceError):
     code = "internal"
 
 
+class RequestError(ClearanceError):
+    """Base of what a requester (``proto.rpc``, the Client) raises about one request."""
+
+    code = "client"
+
+
+class ServerError(RequestError):
+    """The server answered with an error reply.
+
+    code : the stable wire code (see CODES), e.g. "invalid_argument",
+        "not_found", "decode_error"; message : its text.
+    """
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"[{code}] {message}")
+        self.code = code
+        self.message = message
+
+
+class RequestTimeout(RequestError):
+    """A server is there but did not answer within the timeout."""
+
+    code = "timeout"
+
+
+class NoServer(RequestError):
+    """No server answered: not running, wrong key (scene name / version), or denied by access control."""
+
+    code = "no_server"
+
+
 #: Every wire code this package emits, for documentation and client-side mapping.
 CODES = {
     cls.code: cls

@@ -6,7 +6,7 @@ PROTOCOL_VERSION (and so every key).
 """
 from __future__ import annotations
 
-from .checks import check_name
+from clearance.proto.checks import check_name
 
 #: The one place the protocol version is written down.
 PROTOCOL_VERSION = 1
@@ -18,6 +18,7 @@ CLOUD = "cloud"  # cloud/<name>: put / delete / get of one cloud
 OBJECTS = "objects"  # list clouds, pairs, robots
 STATS = "stats"  # server counters and latency percentiles
 ALIVE = "alive"  # liveliness token of a running server
+SCAN = "scan"  # scan/<cloud>: scan lines of a live environment (Zenoh put / subscriber, not a query)
 
 
 def prefix(scene: str) -> str:
@@ -46,11 +47,16 @@ def alive(scene: str) -> str:
     return f"{prefix(scene)}/{ALIVE}"
 
 
+def scan(scene: str, cloud: str = "*") -> str:
+    """``.../scan/<cloud>``; the default ``*`` is what a live server subscribes to."""
+    return f"{prefix(scene)}/{SCAN}/{cloud if cloud == '*' else check_name(cloud, 'cloud name')}"
+
+
 def cloud_name_from_key(key: str) -> str:
     """The ``<name>`` of a ``.../cloud/<name>`` key (validated)."""
     head, sep, name = str(key).rpartition(f"/{CLOUD}/")
     if not sep:
-        from .errors import InvalidInput
+        from clearance.proto.errors import InvalidInput
 
         raise InvalidInput(f"key: expected .../{CLOUD}/<name>, got {key!r}")
     return check_name(name, "cloud name (from the key)")

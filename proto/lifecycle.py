@@ -2,7 +2,8 @@
 
 start-up, serve until SIGINT / SIGTERM (the handlers only set a flag), shut
 down; a start-up failure is one log line and exit code 1, never a traceback.
-What start-up built is frozen out of the garbage collector before serving.
+What start-up built is frozen out of the garbage collector before serving;
+a real-time loop collects in its slack time (SlackGC).
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import sys
 import threading
 from typing import Any
 
-from .errors import ClearanceError
+from clearance.proto.errors import ClearanceError
 
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -64,3 +65,30 @@ class Lifecycle:
         finally:
             self.shutdown()  # type: ignore[attr-defined]
         return 0
+
+
+class SlackGC:
+    """Garbage collection in a loop's slack time instead of at random allocations.
+
+    The automatic collector is disabled; ``idle(time_left_s)`` collects the young
+    generation when at least ``min_slack_s`` remain before the next tick, the
+    middle one every ``mid_every`` such calls. Start-up objects are frozen out
+    of the generations, so nothing old is ever scanned inside the loop.
+    """
+
+    def __init__(self, min_slack_s: float = 0.003, mid_every: int = 50) -> None:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        self.min_slack_s = min_slack_s
+        self.mid_every = mid_every
+        self._n = 0
+
+    def idle(self, time_left_s: float) -> None:
+        if time_left_s < self.min_slack_s:
+            return
+        self._n += 1
+        gc.collect(1 if self._n % self.mid_every == 0 else 0)
+
+    def close(self) -> None:
+        gc.enable()

@@ -22,17 +22,22 @@ from typing import Any, ClassVar, Mapping
 
 import numpy as np
 
-from . import codec
-from .checks import check_distance, check_name, check_points
-from .errors import InvalidInput, UnknownObject
+from clearance.proto import codec
+from clearance.proto.checks import check_distance, check_name, check_points, check_pose
+from clearance.proto.errors import InvalidInput, UnknownObject
 
 try:  # the compiled reply reader (built with the package); the Python decoder is the fallback
-    from clearance.server._native import parse_reply as _parse_reply
+    from clearance.server.native._native import parse_reply as _parse_reply
 except ImportError:  # pragma: no cover - a source tree without the built extension
     _parse_reply = None
 
 #: Tolerance on |q| - 1 of a pose quaternion; within it the quaternion is normalized.
 QUAT_NORM_TOL = 1e-3
+#: The frame of static clouds: their points are world coordinates, they need no pose.
+WORLD_FRAME = "world"
+#: A server's range unless its scene says otherwise (the paper's box extension
+#: delta): distances up to it are exact, a pair farther apart is clear (inf).
+DEFAULT_RANGE_M = 1.0
 
 
 # --------------------------------------------------------------------- fields
@@ -169,6 +174,10 @@ class Pair(_Message):
     a: str
     b: str
     margin_m: float = 0.1
+
+    @property
+    def key(self) -> tuple[str, str]:
+        return (self.a, self.b)
 
     def to_wire(self, fmt: str = codec.MSGPACK) -> dict:
         return {"a": self.a, "b": self.b, "margin_m": self.margin_m}
@@ -652,3 +661,90 @@ class ErrorReply(_Message):
     @classmethod
     def from_wire(cls, d: dict) -> "ErrorReply":
         return cls(_str(d.get("code", "error"), "code"), _str(d.get("message", ""), "message"))
+
+
+# ------------------------------------------------------------------ scan lines
+def _line_float(d: Mapping[str, Any], k: str, default: float | None = None) -> float:
+    v = d.get(k, default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise InvalidInput(f"scan line: {k}: expected a finite number, got {v!r}")
+    return float(v)
+
+
+@dataclass(frozen=True, eq=False)
+class ScanLineMessage:
+    """Key ``.../scan/<cloud>`` (a Zenoh put, not a query): one line of a scanner.
+
+    t_s : time stamp of the line, seconds (any epoch, monotonic per scanner).
+    encoder_rad : the shaft's encoder angle of the line.
+    ranges_m : (n_beams,) float32, metres along each beam, NaN = no echo; beam i
+        is at scan angle ``scan_min_rad + i * scan_step_rad`` in the scanner frame.
+    T_world_mount : (4, 4) the scanner mount's pose (scanner.py's frames).
+    robot, q : the robot whose points are filtered out, and its joint state at
+        t_s ((dof,), rad / m); None = no self-filter.
+    points_world : instead of ranges, (m, 3) float64 world points of the line
+        (for scanners that deliver Cartesian points); then the angles and the
+        mount pose are ignored.
+    """
+
+    t_s: float
+    encoder_rad: float
+    ranges_m: np.ndarray | None = None
+    scan_min_rad: float = 0.0
+    scan_step_rad: float = 0.0
+    T_world_mount: np.ndarray | None = None
+    robot: str | None = None
+    q: tuple[float, ...] | None = None
+    points_world: np.ndarray | None = None
+
+    def to_wire(self, fmt: str = codec.MSGPACK) -> dict:
+        d: dict[str, Any] = {"t_s": float(self.t_s), "encoder_rad": float(self.encoder_rad)}
+        if self.points_world is not None:
+            d["points_world"] = codec.array_to_wire(np.asarray(self.points_world, dtype=np.float64), fmt)
+        else:
+            r = np.asarray(self.ranges_m, dtype=np.float32)
+            d["ranges_m"] = codec.array_to_wire(r, fmt) if fmt != codec.JSON else [None if not math.isfinite(x) else x for x in r.tolist()]
+            d["scan_min_rad"] = float(self.scan_min_rad)
+            d["scan_step_rad"] = float(self.scan_step_rad)
+            d["T_world_mount"] = codec.array_to_wire(np.asarray(self.T_world_mount, dtype=np.float64).reshape(4, 4), fmt)
+        if self.robot is not None:
+            d["robot"] = self.robot
+            d["q"] = [float(x) for x in (self.q or ())]
+        return d
+
+    def encode(self, fmt: str = codec.MSGPACK) -> bytes:
+        return codec.dumps(self.to_wire(fmt), fmt)
+
+    @classmethod
+    def decode(cls, data: bytes, fmt: str = codec.MSGPACK) -> "ScanLineMessage":
+        d = codec.loads(data, fmt)
+        t_s, enc = _line_float(d, "t_s"), _line_float(d, "encoder_rad")
+        robot = q = None
+        if d.get("robot") is not None:
+            robot = check_name(d["robot"], "scan line: robot")
+            qv = np.asarray(codec.array_from_wire(d.get("q", []), "scan line: q"), dtype=np.float64).reshape(-1)
+            if not np.isfinite(qv).all():
+                raise InvalidInput(f"scan line: q: expected finite joint values, got {qv.tolist()}")
+            q = tuple(qv.tolist())
+        if "points_world" in d:
+            pts = check_points(codec.array_from_wire(d["points_world"], "scan line: points_world"),
+                               "scan line: points_world", allow_empty=True)
+            return cls(t_s, enc, robot=robot, q=q, points_world=pts)
+        if "ranges_m" not in d:
+            raise InvalidInput("scan line: expected 'ranges_m' (with scan_min_rad, scan_step_rad, T_world_mount) or 'points_world'")
+        raw = d["ranges_m"]
+        if isinstance(raw, list):
+            raw = [math.nan if x is None else x for x in raw]
+        r = np.asarray(codec.array_from_wire(raw, "scan line: ranges_m"), dtype=np.float64)
+        if r.ndim != 1:
+            raise InvalidInput(f"scan line: ranges_m: expected shape (n_beams,), got {r.shape}")
+        step = _line_float(d, "scan_step_rad")
+        if step <= 0.0:
+            raise InvalidInput(f"scan line: scan_step_rad: expected > 0, got {step}")
+        if d.get("T_world_mount") is None:
+            raise InvalidInput("scan line: T_world_mount: missing (the mount pose, 4x4 row-major)")
+        Ta = codec.array_from_wire(d["T_world_mount"], "scan line: T_world_mount")
+        if Ta.size != 16:
+            raise InvalidInput(f"scan line: T_world_mount: expected 16 numbers (4x4 row-major), got shape {Ta.shape}")
+        T = check_pose(Ta.reshape(4, 4), "scan line: T_world_mount")
+        return cls(t_s, enc, r, _line_float(d, "scan_min_rad"), step, T, robot, q)

@@ -23,14 +23,13 @@ try:
 except ImportError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
-from clearance.controller.kinematics import CraneModel, link_poses
+from clearance.server.model.kinematics import CraneModel, link_poses
 from clearance.proto.checks import check_name, check_points
 from clearance.proto.errors import InvalidInput, UnknownObject
 
-from .cloud import WORLD_FRAME
-from .engine import DEFAULT_RANGE_M, DistanceEngine, PairSpec
-from .meshes import MESH_SUFFIXES, load_mesh_cloud
-from .scenario import (
+from clearance.proto.messages import DEFAULT_RANGE_M, WORLD_FRAME, Pair
+from clearance.server.model.meshes import MESH_SUFFIXES, load_mesh_cloud
+from clearance.server.model.scenario import (
     DEFAULT_SCANNER_XYZ_M,
     GRID_SPACING_M,
     BoxObstacle,
@@ -80,7 +79,7 @@ class Scene:
     range_m: float
     robots: Mapping[str, CraneModel]
     clouds: Mapping[str, SceneCloud]
-    pairs: tuple[PairSpec, ...]
+    pairs: tuple[Pair, ...]
     path: str | None = None
     generation_s: float = 0.0
     _by_robot: Mapping[str, tuple[tuple[str, str], ...]] = field(init=False, repr=False, compare=False)
@@ -91,14 +90,6 @@ class Scene:
             if c.robot is not None:
                 by_robot[c.robot].append((c.name, c.link))
         object.__setattr__(self, "_by_robot", {r: tuple(v) for r, v in by_robot.items()})
-
-    def build_engine(self) -> DistanceEngine:
-        """A new DistanceEngine with every cloud of the scene and its pairs."""
-        engine = DistanceEngine(range_m=self.range_m)
-        for c in self.clouds.values():
-            engine.put_cloud(c.name, c.points_local, frame=c.frame)
-        engine.set_pairs(self.pairs)
-        return engine
 
     def poses_from_joints(self, robot: str, q: Any) -> dict[str, np.ndarray]:
         """cloud name -> T_world_<link> (4, 4) for every cloud attached to ``robot``'s links.
@@ -119,23 +110,42 @@ def load_scene(path: str | os.PathLike | None = None) -> Scene:
 
     Raises SceneError (an InvalidInput) naming the file and the field.
     """
+    path, data = _read(path)
+    return _parse(path, data)
+
+
+def scene_table(path: str | os.PathLike | None = None) -> dict:
+    """The raw TOML mapping of a scene file (None: the shipped paper scene); no clouds are built."""
+    return _read(path)[1]
+
+
+def robot_from_scene(table: Mapping[str, Any], robot: str = "crane") -> CraneModel:
+    """The CraneModel of ``[robots.<robot>]`` of a scene table (``scene_table``)."""
+    robots = table.get("robots", {})
+    if robot not in robots:
+        raise UnknownObject(f"scene: no robot named {robot!r}; known: {sorted(robots)}")
+    return CraneModel.from_dict(robots[robot], name=robot, where=f"robots.{robot}")
+
+
+def _read(path: str | os.PathLike | None) -> tuple[str, dict]:
+    """(the file's path, its TOML mapping); SceneError when it cannot be read."""
     if path is None:
         ref = importlib.resources.files("clearance.server").joinpath("scenes", DEFAULT_SCENE)
         with importlib.resources.as_file(ref) as p:
-            return _load(os.fspath(p))
-    return _load(os.fspath(path))
-
-
-def _load(path: str) -> Scene:
+            return _read(p)
+    path = os.fspath(path)
     try:
         with open(path, "rb") as f:
-            data = tomllib.load(f)
+            return path, tomllib.load(f)
     except FileNotFoundError:
         raise SceneError(f"{path}: no such scene file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise SceneError(f"{path}: cannot read the scene file ({exc})") from None
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(f"{path}: not valid TOML ({exc})") from None
+
+
+def _parse(path: str, data: Mapping[str, Any]) -> Scene:
     try:
         return parse_scene(data, base_dir=os.path.dirname(os.path.abspath(path)), path=path)
     except SceneError:
@@ -189,7 +199,7 @@ def parse_scene(data: Mapping[str, Any], *, base_dir: str = ".", path: str | Non
         margin = _num(p, "margin_m", w + ".margin_m", None, positive=False)
         if margin > range_m:
             raise InvalidInput(f"{w}.margin_m: expected <= range_m = {range_m} m, got {margin}")
-        pairs.append(PairSpec(a, b, margin))
+        pairs.append(Pair(a, b, margin))
     return Scene(name, range_m, robots, clouds, tuple(pairs), path, generation_s)
 
 

@@ -18,9 +18,15 @@ def test_every_package_folder_is_installed():
             assert name in listed, f"{init.parent} holds package {name}, missing from [tool.setuptools] packages"
 
 
+def _folder(tool: dict, package: str) -> Path:
+    """The source folder of ``package``: its package-dir entry, or its parent's plus the rest of the name."""
+    top = max((p for p in tool["package-dir"] if package == p or package.startswith(p + ".")), key=len)
+    return ROOT / tool["package-dir"][top] / Path(*package[len(top) + 1:].split(".") if package != top else ())
+
+
 def test_package_data_files_exist():
     tool = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     for package, patterns in tool["package-data"].items():
-        folder = ROOT / tool["package-dir"][package]
+        folder = _folder(tool, package)
         for pattern in patterns:
             assert list(folder.glob(pattern)), f"package data {pattern!r} of {package} matches no file"

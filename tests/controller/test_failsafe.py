@@ -14,8 +14,8 @@ import time
 import numpy as np
 import pytest
 
-from clearance.controller.demo import Proc, free_port
-from clearance.controller.kinematics import DEFAULT_CRANE
+from clearance.controller.experiment.demo import Proc, free_port
+from clearance.server.model.kinematics import DEFAULT_CRANE
 from clearance.controller.law import solve_tcp_ik
 from clearance.proto import control
 
@@ -35,7 +35,7 @@ def _wait(pred, timeout_s: float, what: str) -> None:
 def rig(tmp_path):
     import zenoh
 
-    from clearance.client.client import zenoh_config
+    from clearance.proto.config import zenoh_config
     from clearance.proto.config import TransportConfig
 
     ports = {k: free_port() for k in ("server", "sim", "control")}
@@ -45,10 +45,10 @@ def rig(tmp_path):
     start = (2.5 * math.cos(a), 2.5 * math.sin(a), 1.0)
     q0 = solve_tcp_ik(M, start, (M.lower + M.upper) / 2)
     py = sys.executable
-    server_argv = [py, "-m", "clearance.server.daemon", "--listen", ep["server"], "--scene-name", SCENE]
+    server_argv = [py, "-m", "clearance.server.service.daemon", "--listen", ep["server"], "--scene-name", SCENE]
     procs = {
         "server": Proc("server", server_argv, tmp_path / "server.log"),
-        "sim": Proc("sim", [py, "-m", "clearance.controller.sim", "--listen", ep["sim"], "--connect", ep["server"],
+        "sim": Proc("sim", [py, "-m", "clearance.controller.sim.simulator", "--listen", ep["sim"], "--connect", ep["server"],
                             "--scene-name", SCENE, "--no-truth", "--q0", ",".join(repr(float(x)) for x in q0)],
                     tmp_path / "sim.log"),
         "control": Proc("control", [py, "-m", "clearance.controller.loop", "--listen", ep["control"],

@@ -7,7 +7,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from clearance.controller.kinematics import DEFAULT_CRANE, point_jacobian, tcp_jacobian, tcp_position
+from clearance.server.model.kinematics import DEFAULT_CRANE, point_jacobian, tcp_jacobian, tcp_position
 from clearance.controller.law import (
     ControlLaw,
     Frames,

@@ -13,7 +13,7 @@ import pytest
 
 from clearance.client.client import Client
 from clearance.client.errors import ClientError
-from clearance.server.store import CloudStore, points_sha256
+from clearance.server.service.store import CloudStore, points_sha256
 from integration.conftest import wait_for_server
 
 pytestmark = pytest.mark.timeout(150)
@@ -111,7 +111,7 @@ def test_damage_is_detected_reported_and_skipped(tmp_path, daemon_factory):
     """Each kind of damage, one file each: the daemon starts, names each file and why, serves the rest."""
     store_dir = tmp_path / "store"
     s = CloudStore(store_dir)
-    from clearance.server.store import StoredCloud
+    from clearance.server.service.store import StoredCloud
 
     rng = np.random.default_rng(0)
     good = rng.uniform(-1, 1, (500, 3))

@@ -117,7 +117,7 @@ def test_in_process_server_from_an_engine():
     """Server can also serve an engine built in code (no scene, no subprocess)."""
     from clearance.client.client import Client
     from clearance.proto.config import TransportConfig
-    from clearance.server.daemon import Config, Server
+    from clearance.server.service.daemon import Config, Server
 
     from integration.conftest import free_port, wait_for_server
 

@@ -24,7 +24,7 @@ TOLERATED_MISS_FRACTION = 0.0 if os.environ.get("CLEARANCE_STRICT_DEADLINES") el
 @pytest.mark.timeout(200)
 def test_demo_quick_meets_the_acceptance_figures(tmp_path):
     out = tmp_path / "report"
-    r = subprocess.run([sys.executable, "-m", "clearance.controller.demo", "--quick", "--out", str(out)],
+    r = subprocess.run([sys.executable, "-m", "clearance.controller.experiment.demo", "--quick", "--out", str(out)],
                        capture_output=True, text=True, timeout=180, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     assert r.returncode == 0, f"demo failed ({r.returncode}):\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
     m = json.loads((out / "metrics.json").read_text())

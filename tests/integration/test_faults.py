@@ -120,10 +120,10 @@ def _checksums(c: Client) -> dict:
 def test_controller_stops_and_resumes_across_server_faults(daemon_factory, tmp_path):
     import zenoh
 
-    from clearance.client.client import zenoh_config
-    from clearance.controller.demo import DemoConfig, scenario_of
+    from clearance.proto.config import zenoh_config
+    from clearance.controller.experiment.demo import DemoConfig, scenario_of
     from clearance.proto.config import TransportConfig
-    from clearance.server.scanner import simulated_environment_cloud
+    from clearance.server.scan.scanner import simulated_environment_cloud
     from clearance.server.scene import load_scene
 
     store = tmp_path / "store"
@@ -135,7 +135,7 @@ def test_controller_stops_and_resumes_across_server_faults(daemon_factory, tmp_p
         before = _checksums(c)
     ep_sim, ep_ctl = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
     procs = [
-        Proc(tmp_path / "sim.log", "clearance.controller.sim", "--listen", ep_sim, "--connect", d.endpoint,
+        Proc(tmp_path / "sim.log", "clearance.controller.sim.simulator", "--listen", ep_sim, "--connect", d.endpoint,
              "--scene-name", SCENE, "--q0", ",".join(repr(x) for x in sc.q_start)),
         Proc(tmp_path / "control.log", "clearance.controller.loop", "--listen", ep_ctl, "--connect", d.endpoint,
              "--connect", ep_sim, "--scene-name", SCENE, "--goal", ",".join(repr(x) for x in sc.goal)),

@@ -191,7 +191,7 @@ def cloud_request(draw) -> Req:
         if name in FUZZ_CLOUDS and draw(st.booleans()):
             req["pairs"] = [{"a": name, "b": "env", "margin_m": draw(st.sampled_from([0.1, RANGE_M, 2.0, -1.0]))}]
         if name in FUZZ_CLOUDS and req.get("frame", "world") in ("world", "arm", "fzframe"):
-            from clearance.server.store import points_sha256
+            from clearance.server.service.store import points_sha256
 
             check = ("put", name, points_sha256(pts))
         mode = draw(st.integers(0, 5))

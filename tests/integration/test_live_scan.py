@@ -17,9 +17,12 @@ from scipy.spatial.distance import cdist
 from clearance.proto import codec
 from clearance.proto.errors import InvalidInput
 from clearance.server.engine import DistanceEngine
-from clearance.server.live_env import LiveConfig, LiveEnvironment, ScanLineMessage, scan_key
-from clearance.server.scanner import ScannerParams, SimulatedScanner, SimWorld
-from clearance.server.scenario import BoxObstacle
+from clearance.proto import keys
+from clearance.proto.messages import ScanLineMessage
+from clearance.server.scan.scanner import message_points_world, scan_line_message
+from clearance.server.service.live_env import LiveConfig, LiveEnvironment
+from clearance.server.scan.scanner import ScannerParams, SimulatedScanner, SimWorld
+from clearance.server.model.scenario import BoxObstacle
 from integration.conftest import Daemon, wait_for_server
 
 pytestmark = pytest.mark.timeout(180)
@@ -29,7 +32,7 @@ PARAMS = ScannerParams()
 
 def sweep_messages(world: SimWorld, seed: int = 0, robot: str | None = None) -> list[ScanLineMessage]:
     sc = SimulatedScanner(PARAMS, world, seed)
-    return [ScanLineMessage.of_line(ln, PARAMS, robot) for ln in sc.sweep()]
+    return [scan_line_message(ln, PARAMS, robot) for ln in sc.sweep()]
 
 
 def point_pose(xyz) -> np.ndarray:
@@ -43,11 +46,11 @@ def test_message_round_trip_and_errors():
     m = sweep_messages(SimWorld(crane=None), robot=None)[100]
     for fmt in (codec.MSGPACK, codec.JSON):
         back = ScanLineMessage.decode(m.encode(fmt), fmt)
-        assert np.allclose(back.points(), m.points(), atol=1e-6)
+        assert np.allclose(message_points_world(back), message_points_world(m), atol=1e-6)
     with_q = replace(m, robot="crane", q=(0.1, 0.2, 0.3, 0.4))
     assert ScanLineMessage.decode(with_q.encode()).q == (0.1, 0.2, 0.3, 0.4)
     pts = ScanLineMessage(1.0, 0.0, points_world=np.ones((5, 3)))
-    assert np.array_equal(ScanLineMessage.decode(pts.encode()).points(), np.ones((5, 3)))
+    assert np.array_equal(message_points_world(ScanLineMessage.decode(pts.encode())), np.ones((5, 3)))
     bad = {"t_s": 0.0, "encoder_rad": 0.0}
     with pytest.raises(InvalidInput, match="ranges_m"):
         ScanLineMessage.decode(codec.dumps(bad, codec.MSGPACK))
@@ -82,7 +85,7 @@ def test_live_environment_replaces_lines_by_encoder_bin():
 class LiveDaemon(Daemon):
     """`clearance serve-live` in a subprocess (conftest.Daemon runs `clearance serve`)."""
 
-    command = ("-m", "clearance.server.live_env")
+    command = ("-m", "clearance.server.service.live_env")
 
     def start(self, timeout_s: float = 60.0) -> "LiveDaemon":
         return super().start(timeout_s)
@@ -106,7 +109,7 @@ def live_daemon(tmp_path):
 def _publisher(client):
     import zenoh
 
-    return client.session.declare_publisher(scan_key(client.scene, "environment"), encoding=codec.MSGPACK,
+    return client.session.declare_publisher(keys.scan(client.scene, "environment"), encoding=codec.MSGPACK,
                                             congestion_control=zenoh.CongestionControl.BLOCK)
 
 
@@ -240,7 +243,7 @@ def test_updates_during_queries_never_tear_an_answer(live_daemon):
 def test_close_with_a_full_inbox_stops_the_worker_process_cleanly():
     """The stop sentinel used to be dropped when the inbox was full: the child then sat on
     its inbox until a 5 s join timeout and was terminated (exit code -15)."""
-    from clearance.server.live_env import INBOX_LINES
+    from clearance.server.service.live_env import INBOX_LINES
 
     live = LiveEnvironment(DistanceEngine(1.0), LiveConfig(rate_hz=10.0, worker="process")).start()
     line = codec.dumps({"t_s": "not a line"}, codec.MSGPACK)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from clearance.proto.errors import StoreError
-from clearance.server.store import MAGIC, CloudStore, StoredCloud, points_sha256
+from clearance.server.service.store import MAGIC, CloudStore, StoredCloud, points_sha256
 from clearance.proto.messages import Pair
 from integration.zutil import arm_points, env_points, pose_z, upload_basic
 

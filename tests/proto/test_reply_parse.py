@@ -9,7 +9,7 @@ import pytest
 
 from clearance.proto import codec
 from clearance.proto.messages import DistanceReply, PairResult
-from clearance.server import _native
+from clearance.server.native import _native
 
 FIELDS = ("a", "b", "distance_m", "lower_bound_m", "point_a_world", "point_b_world", "direction_world", "margin_m",
           "within_margin")

@@ -10,16 +10,14 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from clearance.controller.kinematics import DEFAULT_CRANE, is_within_limits, link_poses
+from clearance.server.model.kinematics import DEFAULT_CRANE, link_poses
 from clearance.proto.errors import InvalidInput
-from clearance.server.meshes import load_mesh_cloud, sample_surface_points
-from clearance.server.scenario import (
+from clearance.server.model.meshes import load_mesh_cloud, sample_surface_points
+from clearance.server.model.scenario import (
     PAPER_PAIRS,
     environment_grid_cloud,
-    grabber_cloud,
-    random_configurations,
-    scaled_environment,
 )
+from clearance.server.engine import DistanceEngine
 from clearance.server.scene import SceneError, load_scene
 
 PAPER_TOML = importlib.resources.files("clearance.server").joinpath("scenes", "paper.toml").read_text()
@@ -46,7 +44,7 @@ def test_paper_scene_loads_and_builds(paper):
     assert paper.clouds["environment"].frame == "world"
     assert paper.clouds["jib"].frame == "crane.jib"
     assert paper.pairs == PAPER_PAIRS
-    e = paper.build_engine()
+    e = DistanceEngine.of_scene(paper)
     assert set(e.state.clouds) == set(paper.clouds)
     assert e.state.pairs == PAPER_PAIRS
     assert e.state.version == len(paper.clouds) + 1
@@ -62,7 +60,7 @@ def test_paper_scene_is_reproducible_and_fast():
 
 
 def test_brute_query_through_the_engine(paper):
-    e = paper.build_engine()
+    e = DistanceEngine.of_scene(paper)
     q = np.array([math.radians(40.0), 0.1, -0.9, 0.3])
     poses = paper.poses_from_joints("crane", q)
     assert set(poses) == {"grabber", "base", "column", "boom", "jib", "telescope"}
@@ -100,29 +98,6 @@ def test_environment_geometry():
     assert np.median(nn) == pytest.approx(0.03, abs=0.003)
     full = environment_grid_cloud(scanner_xyz_m=None)
     assert len(full) > len(env)
-
-
-@pytest.mark.parametrize("n", [55_000])
-def test_scaled_environment(n):
-    pts = scaled_environment(n)
-    assert abs(len(pts) - n) / n < 0.05
-    assert np.hypot(pts[:, 0], pts[:, 1]).min() >= 1.8 - 1e-9
-
-
-def test_random_configurations():
-    Q = random_configurations(DEFAULT_CRANE, 100, seed=5)
-    assert Q.shape == (100, 4)
-    assert all(is_within_limits(DEFAULT_CRANE, q) for q in Q)
-    np.testing.assert_array_equal(Q, random_configurations(DEFAULT_CRANE, 100, seed=5))
-    env, g = cKDTree(environment_grid_cloud()), grabber_cloud()
-    d = []
-    for q in Q:
-        T = link_poses(DEFAULT_CRANE, q)["grabber"]
-        d.append(env.query(g @ T[:3, :3].T + T[:3, 3])[0].min())
-    d = np.array(d)
-    assert (d <= 0.03).sum() >= 10  # touching
-    assert (d <= 0.5).sum() >= 50  # near
-    assert (d > 0.5).sum() >= 20  # far
 
 
 # ------------------------------------------------------------------ sampling and mesh files
@@ -192,7 +167,7 @@ link = "grabber"
     assert s.clouds["scan"].points_local.shape == (500, 3)
     assert s.clouds["hook"].frame == "crane.grabber"
     assert "hook" in s.poses_from_joints("crane", np.zeros(4))
-    s.build_engine()
+    DistanceEngine.of_scene(s)
 
 
 @pytest.mark.parametrize(

@@ -1,0 +1,1 @@
+"""The paper's experiment: the demo that runs it end to end and the report it writes."""

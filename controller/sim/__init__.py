@@ -1,0 +1,1 @@
+"""The plant: the crane simulator, its hydraulic joints and the ground truth it reports."""

@@ -1,0 +1,243 @@
+"""`clearance scan-bench`: scan pipeline throughput, 1M-point downsample + index, query latency during live updates.
+
+Three parts, one table (``--json FILE`` writes the figures):
+
+1. Pipeline: a simulated sweep's raw lines (ray casting timed apart) through
+   crop, self-filter and downsampling, line by line; points per second in.
+2. A 1M-point cloud (the paper's floor and box, finer grid, 2 mm noise):
+   downsampling to 3 cm, then ``methods.fast.build_tree`` of the result.
+3. Zenoh round trip of the paper's distance query (robot joints, all pairs,
+   100 Hz) against `clearance serve-live` in a subprocess: blocks with no
+   updates alternate with blocks during which a `clearance scan --stream`
+   subprocess streams lines at 25 Hz and the server swaps the environment in
+   once per second. p50 / p99 of each, and their ratio (target p99 <= 1.2x).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", metavar="FILE", help="write the figures as JSON")
+    parser.add_argument("--block-s", type=float, default=6.0, help="length of one measuring block, seconds")
+    parser.add_argument("--blocks", type=int, default=3, help="blocks of each kind (no updates / updates), alternating")
+    parser.add_argument("--rate-hz", type=float, default=100.0, help="query rate (default 100: the controller's)")
+    parser.add_argument("--worker", choices=("process", "thread"), default="process",
+                        help="the server's live processing: a child process (default) or a thread")
+    parser.add_argument("--skip-zenoh", action="store_true", help="parts 1 and 2 only")
+    parser.add_argument("--points", type=int, default=1_000_000, help="size of the big cloud (default 1M)")
+
+
+def _pct(xs: list[float], p: float) -> float:
+    import numpy as np
+
+    return float(np.percentile(np.asarray(xs), p)) if xs else math.nan
+
+
+# ------------------------------------------------------------------ part 1
+def bench_pipeline() -> dict[str, Any]:
+    from clearance.server.model.kinematics import DEFAULT_CRANE
+
+    from clearance.server.scan.cloudproc import Crop, ScanPipeline, SelfFilter
+    from clearance.server.scan.scanner import SimulatedScanner, simulated_environment_cloud
+
+    sc = SimulatedScanner(seed=0)
+    t0 = time.perf_counter()
+    lines = list(sc.sweep())
+    cast_s = time.perf_counter() - t0
+    out: dict[str, Any] = {"lines": len(lines), "beams": len(lines) * sc.params.n_beams, "cast_line_by_line_s": cast_s}
+    t0 = time.perf_counter()
+    sc.sweep_points()
+    out["cast_batched_s"] = time.perf_counter() - t0
+    sf = SelfFilter(DEFAULT_CRANE)
+    for label, batch in (("batched", 4096), ("per_line", 1)):
+        best = math.inf
+        for _ in range(3):
+            pipe = ScanPipeline(sc.params, Crop(), sf, 0.03, batch_points=batch)
+            t0 = time.perf_counter()
+            for ln in lines:
+                pipe.add_line(ln)
+            cloud = pipe.cloud()
+            best = min(best, time.perf_counter() - t0)
+        out[f"pipeline_{label}_s"] = best
+        out[f"pipeline_{label}_points_per_s"] = out["beams"] / best
+        out[f"pipeline_{label}_kept"] = len(cloud)
+    out["echoes"] = pipe.stats.echoes
+    out["cropped"] = pipe.stats.cropped
+    t0 = time.perf_counter()
+    env = simulated_environment_cloud(None, 0)
+    out["simulated_environment_cloud_s"] = time.perf_counter() - t0
+    out["simulated_environment_points"] = len(env)
+    return out
+
+
+# ------------------------------------------------------------------ part 2
+def bench_big(n: int) -> dict[str, Any]:
+    import numpy as np
+
+    from clearance.server.scan.cloudproc import downsample
+    from clearance.server.engine.methods.fast import build_tree
+    from clearance.server.bench.trajectories import scaled_environment
+
+    pts = scaled_environment(n)
+    pts = pts + np.random.default_rng(0).normal(0.0, 0.002, pts.shape)
+    t0 = time.perf_counter()
+    kept = downsample(pts, 0.03)
+    ds = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    build_tree(np.ascontiguousarray(kept))
+    tree = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    build_tree(np.ascontiguousarray(pts))
+    tree_raw = time.perf_counter() - t0
+    return {"big_points": len(pts), "big_kept": len(kept), "big_downsample_s": ds, "big_tree_s": tree,
+            "big_downsample_and_tree_s": ds + tree, "big_tree_of_raw_s": tree_raw}
+
+
+# ------------------------------------------------------------------ part 3
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_log(path: str, text: str, proc: subprocess.Popen, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with open(path, "rb") as f:
+            if text.encode() in f.read():
+                return
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited ({proc.returncode}); see {path}")
+        time.sleep(0.05)
+    raise RuntimeError(f"server not ready within {timeout_s} s; see {path}")
+
+
+def bench_live(block_s: float, blocks: int, rate_hz: float, worker: str = "process") -> dict[str, Any]:
+    import tempfile
+
+    import numpy as np
+
+    from clearance.proto import keys
+    from clearance.proto.config import TransportConfig
+    from clearance.proto.messages import DistanceReply, DistanceRequest
+    from clearance.proto.rpc import Requester
+
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    scene = "scanbench"
+    tmp = tempfile.mkdtemp(prefix="clearance-scan-bench-")
+    log_path = os.path.join(tmp, "server.log")
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    with open(log_path, "wb") as log:
+        srv = subprocess.Popen([sys.executable, "-m", "clearance.server.service.live_env", "--listen", ep, "--scene-name", scene,
+                                "--live-rate-hz", "1", "--live-worker", worker], stdout=log, stderr=subprocess.STDOUT, env=env)
+    try:
+        _wait_log(log_path, "listening on", srv, 60.0)
+        q = np.array([math.radians(10.0), 0.25, -1.0, 0.3])  # the grabber near the box front
+        with Requester(transport=TransportConfig.client(ep), scene=scene, timeout_s=2.0) as c:
+            c.wait_for_server(10.0)
+            querier = c.declare_querier(keys.distance(scene))
+            payload = DistanceRequest({}, "crane", tuple(q.tolist())).encode()
+
+            def distance() -> DistanceReply:
+                return DistanceReply.decode(c.call(keys.distance(scene), payload, querier=querier))
+
+            for _ in range(200):  # warm up
+                distance()
+            lat: dict[str, list[float]] = {"static": [], "updating": []}
+            versions: dict[str, set[int]] = {"static": set(), "updating": set()}
+            period = 1.0 / rate_hz
+            for k in range(2 * blocks):
+                kind = "static" if k % 2 == 0 else "updating"
+                streamer = None
+                if kind == "updating":
+                    streamer = subprocess.Popen(
+                        [sys.executable, "-m", "clearance.server.scan.sweep", "--simulate", "--stream", "environment", "--realtime",
+                         "--sweeps", "1000", "--connect", ep, "--scene-name", scene, "--spacing-m", "0.03"],
+                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+                    time.sleep(2.5)  # its start-up (imports, session) is not part of the measurement
+                t_next = time.monotonic()
+                t_end = t_next + block_s
+                while t_next < t_end:
+                    time.sleep(max(0.0, t_next - time.monotonic()))
+                    t0 = time.perf_counter()
+                    r = distance()
+                    lat[kind].append(time.perf_counter() - t0)
+                    versions[kind].add(r.scene_version)
+                    t_next += period
+                if streamer is not None:
+                    streamer.terminate()
+                    streamer.wait(10)
+                    time.sleep(2.0)  # the last rebuild, then quiet
+            querier.undeclare()
+    finally:
+        srv.terminate()
+        try:
+            srv.wait(15)
+        except subprocess.TimeoutExpired:
+            srv.kill()
+    out: dict[str, Any] = {}
+    for kind in ("static", "updating"):
+        out[f"query_{kind}_n"] = len(lat[kind])
+        out[f"query_{kind}_p50_ms"] = _pct(lat[kind], 50) * 1e3
+        out[f"query_{kind}_p99_ms"] = _pct(lat[kind], 99) * 1e3
+        out[f"query_{kind}_max_ms"] = max(lat[kind]) * 1e3 if lat[kind] else math.nan
+        out[f"query_{kind}_versions_seen"] = len(versions[kind])
+    out["p99_ratio"] = out["query_updating_p99_ms"] / out["query_static_p99_ms"]
+    out["p50_ratio"] = out["query_updating_p50_ms"] / out["query_static_p50_ms"]
+    return out
+
+
+# ------------------------------------------------------------------ CLI
+def run(args: argparse.Namespace) -> int:
+    res: dict[str, Any] = {}
+    res.update(bench_pipeline())
+    res.update(bench_big(args.points))
+    if not args.skip_zenoh:
+        res.update(bench_live(args.block_s, args.blocks, args.rate_hz, args.worker))
+        res["live_worker"] = args.worker
+    rows = [
+        ("simulated sweep", f"{res['lines']} lines x 761 beams = {res['beams']} rays; cast {res['cast_batched_s']:.3f} s "
+                            f"batched, {res['cast_line_by_line_s']:.3f} s line by line"),
+        ("pipeline, batched 4096", f"{res['pipeline_batched_points_per_s'] / 1e6:.2f} M points/s in "
+                                   f"({res['pipeline_batched_s'] * 1e3:.1f} ms per sweep; {res['echoes']} echoes, "
+                                   f"{res['cropped']} in the crop, {res['pipeline_batched_kept']} kept)"),
+        ("pipeline, per line", f"{res['pipeline_per_line_points_per_s'] / 1e6:.2f} M points/s in "
+                               f"({res['pipeline_per_line_s'] * 1e3:.1f} ms per sweep, {res['pipeline_per_line_kept']} kept)"),
+        ("simulated_environment_cloud", f"{res['simulated_environment_cloud_s']:.3f} s, {res['simulated_environment_points']} points"),
+        (f"{res['big_points']} points", f"downsample 3 cm {res['big_downsample_s']:.3f} s -> {res['big_kept']} points, "
+                                        f"build_tree {res['big_tree_s'] * 1e3:.1f} ms (raw 1M: {res['big_tree_of_raw_s']:.3f} s)"),
+    ]
+    if not args.skip_zenoh:
+        for kind in ("static", "updating"):
+            rows.append((f"query round trip, {'no updates' if kind == 'static' else 'env swapped 1/s (' + args.worker + ')'}",
+                         f"p50 {res[f'query_{kind}_p50_ms']:.3f} ms, p99 {res[f'query_{kind}_p99_ms']:.3f} ms, "
+                         f"max {res[f'query_{kind}_max_ms']:.2f} ms (n {res[f'query_{kind}_n']}, "
+                         f"{res[f'query_{kind}_versions_seen']} scene versions)"))
+        rows.append(("p99 ratio (target <= 1.2)", f"{res['p99_ratio']:.2f} (p50 ratio {res['p50_ratio']:.2f})"))
+    w = max(len(a) for a, _ in rows)
+    for a, b in rows:
+        print(f"{a.ljust(w)}  {b}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="clearance scan-bench", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

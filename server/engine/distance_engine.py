@@ -1,0 +1,394 @@
+"""The distance engine: named clouds, collision pairs with margins, and the distance query.
+
+Frames: a cloud's points are stored in its local frame; a query gives
+``T_world_<object>`` (4x4, metres) for each posed object. Results are in the
+world frame. The state is an immutable snapshot swapped atomically, so a query
+running while a cloud is replaced sees the old scene or the new one, never a mix.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from clearance.proto.checks import MAX_COORD_M, ORTHONORMAL_TOL, check_distance, check_name, check_points, check_pose
+from clearance.proto.errors import InvalidInput, UnknownObject
+# One result type in process and on the wire: the distance of one pair.
+from clearance.proto.messages import DEFAULT_RANGE_M, WORLD_FRAME, Pair, find_pair
+from clearance.proto.messages import PairResult as PairDistance
+
+from clearance.server.native import _native
+from clearance.server.engine import methods
+from clearance.server.engine.cloud import Cloud
+
+#: The methods ``query(method=...)`` accepts; "fast" is the default.
+METHODS = ("fast", "paper", "fcl", "brute")
+#: A monitored collision pair (a, b, margin_m): the wire's Pair, one type in process and on the wire.
+PairSpec = Pair
+
+
+@dataclass(frozen=True)
+class QueryResult:
+    """All pair distances of one query, with the scene version they came from.
+
+    table : (m, 11) float64 rows [distance_m, lower_bound_m, point_a_world (3),
+        point_b_world (3), direction_world (3)], one per pair of ``specs`` (the
+        compact form the server encodes; ``pairs`` gives the same as objects).
+    """
+
+    specs: tuple[PairSpec, ...]
+    table: np.ndarray
+    scene_version: int
+    compute_s: float
+    method: str
+
+    @cached_property
+    def pairs(self) -> tuple[PairDistance, ...]:
+        return tuple(_pair_result(p, row) for p, row in zip(self.specs, self.table))
+
+    def pair(self, a: str, b: str) -> PairDistance:
+        return find_pair(self.pairs, a, b)
+
+    @property
+    def min_distance_m(self) -> float:
+        return float(self.table[:, 0].min()) if len(self.table) else math.inf
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """What a query over a fixed pair selection needs, computed once per scene version.
+
+    posed : names of the posed clouds the pairs use, in pose-stack order; the
+        stack has one more slot at the end, the identity, for world-frame clouds.
+    idx_a, idx_b : (m,) int64 pose-stack slots of each pair's clouds.
+    """
+
+    specs: tuple[PairSpec, ...]
+    clouds_a: tuple[Cloud, ...]
+    clouds_b: tuple[Cloud, ...]
+    posed: tuple[str, ...]
+    idx_a: np.ndarray
+    idx_b: np.ndarray
+    margins: np.ndarray
+    #: World-frame clouds of the pairs (identity pose unless a query gives one).
+    static: tuple[str, ...] = ()
+    #: Warm starts of the fast method, (m, 2) int64: the last closest point
+    #: indices per pair. Shared by concurrent queries on purpose: any value is
+    #: a valid start (out-of-range ones are ignored), so races cost nothing.
+    hints: np.ndarray = field(default=None)
+    #: Per-method prepared inputs (the fast method's tree lists).
+    prepared: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.hints is None:
+            object.__setattr__(self, "hints", np.full((len(self.specs), 2), -1, dtype=np.int64))
+
+
+@dataclass(frozen=True)
+class SceneState:
+    """One immutable version of the scene: clouds by name and the pair list."""
+
+    clouds: Mapping[str, Cloud] = field(default_factory=dict)
+    pairs: tuple[PairSpec, ...] = ()
+    version: int = 0
+    _plans: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def plan(self, specs: tuple[PairSpec, ...], posed_static: tuple[str, ...] = ()) -> _Plan:
+        """The (cached) query plan for a pair selection of this version.
+
+        posed_static : world-frame clouds of the pairs that this query gives a
+            pose for anyway (then that pose is used instead of the identity).
+        """
+        key = (specs, posed_static)
+        got = self._plans.get(key)
+        if got is None:
+            names = tuple(dict.fromkeys(n for p in specs for n in (p.a, p.b)))
+            static = tuple(n for n in names if self.clouds[n].is_static)
+            posed = tuple(n for n in names if n not in static or n in posed_static)
+            slot = {n: i for i, n in enumerate(posed)}
+            world = len(posed)
+            got = _Plan(
+                specs,
+                tuple(self.clouds[p.a] for p in specs),
+                tuple(self.clouds[p.b] for p in specs),
+                posed,
+                np.array([slot.get(p.a, world) for p in specs], dtype=np.int64),
+                np.array([slot.get(p.b, world) for p in specs], dtype=np.int64),
+                np.array([p.margin_m for p in specs], dtype=np.float64),
+                static,
+            )
+            if len(self._plans) > 256:
+                self._plans.clear()
+            self._plans[key] = got
+        return got
+
+
+class DistanceEngine:
+    """Keeps clouds and collision pairs; answers distance queries.
+
+    range_m : distances up to this are reported exactly (the paper's box
+        extension delta); every pair margin must be <= range_m.
+    """
+
+    def __init__(self, range_m: float = DEFAULT_RANGE_M) -> None:
+        self.range_m = check_distance(range_m, "range_m", allow_zero=False)
+        self._state = SceneState()
+        self._write_lock = threading.Lock()
+        # Called as fn(op, args, version) after each change, under the write
+        # lock, in change order (the slow-lane worker mirrors the scene with it).
+        self._listeners: list[Callable[[str, tuple, int], None]] = []
+
+    @classmethod
+    def of_scene(cls, scene: Any) -> "DistanceEngine":
+        """A new engine holding every cloud of ``scene`` and its pairs.
+
+        scene : a loaded scene (clearance.server.scene.Scene): its ``range_m``,
+            ``clouds`` (name -> an object with name, points_local, frame) and
+            ``pairs``.
+        """
+        engine = cls(range_m=scene.range_m)
+        for c in scene.clouds.values():
+            engine.put_cloud(c.name, c.points_local, frame=c.frame)
+        engine.set_pairs(scene.pairs)
+        return engine
+
+    # ---------------------------------------------------------------- state
+    @property
+    def state(self) -> SceneState:
+        """The current snapshot (read it once per operation)."""
+        return self._state
+
+    def put_cloud(
+        self, name: str, points_local: Any, *, frame: str = WORLD_FRAME, pairs: Iterable[PairSpec | tuple] = ()
+    ) -> Cloud:
+        """Add or atomically replace cloud ``name``; returns the new Cloud (version bumped).
+
+        points_local : (n, 3) float, metres, in frame ``frame`` ("world" = static).
+        pairs : collision pairs to add with it (replacing pairs of the same (a, b)),
+            in the same snapshot: no query sees the cloud without them.
+        The default method's index is built before the swap, so the first query
+        after it pays nothing extra.
+        """
+        name = check_name(name, "cloud name")
+        frame = check_name(frame, "frame")
+        pts = check_points(points_local, f"points of cloud {name!r}")
+        with self._write_lock:
+            st = self._state
+            old = st.clouds.get(name)
+            cloud = Cloud(name, pts, frame=frame, version=(old.version + 1) if old else 1)
+            clouds = dict(st.clouds)
+            clouds[name] = cloud
+            new = self._check_pairs(pairs, SceneState(clouds))
+            keys = {p.key for p in new} | {(p.b, p.a) for p in new}
+            specs = tuple(p for p in st.pairs if p.key not in keys) + new
+            methods.fast.tree_of(cloud)
+            self._state = SceneState(clouds, specs, st.version + 1)
+            self._changed("put_cloud", (name, pts, frame, tuple((p.a, p.b, p.margin_m) for p in new)))
+        return cloud
+
+    def delete_cloud(self, name: str) -> None:
+        """Remove cloud ``name`` and every pair that names it."""
+        with self._write_lock:
+            st = self._state
+            if name not in st.clouds:
+                raise UnknownObject(f"no cloud named {name!r}; known: {sorted(st.clouds)}")
+            clouds = {k: v for k, v in st.clouds.items() if k != name}
+            pairs = tuple(p for p in st.pairs if name not in (p.a, p.b))
+            self._state = SceneState(clouds, pairs, st.version + 1)
+            self._changed("delete_cloud", (name,))
+
+    def set_pairs(self, pairs: Iterable[PairSpec | tuple]) -> None:
+        """Replace the collision pair list (each pair's clouds must exist)."""
+        with self._write_lock:
+            st = self._state
+            specs = self._check_pairs(pairs, st)
+            self._state = SceneState(st.clouds, specs, st.version + 1)
+            self._changed("set_pairs", (tuple((p.a, p.b, p.margin_m) for p in specs),))
+
+    def add_pairs(self, pairs: Iterable[PairSpec | tuple]) -> None:
+        """Add pairs (replacing any with the same (a, b))."""
+        with self._write_lock:
+            st = self._state
+            new = self._check_pairs(pairs, st)
+            keys = {p.key for p in new} | {(p.b, p.a) for p in new}
+            specs = tuple(p for p in st.pairs if p.key not in keys) + new
+            self._state = SceneState(st.clouds, specs, st.version + 1)
+            self._changed("add_pairs", (tuple((p.a, p.b, p.margin_m) for p in new),))
+
+    def add_listener(self, fn: Callable[[str, tuple, int], None]) -> None:
+        """Call ``fn(op, args, version)`` after every change: op is the method name
+        ("put_cloud", "delete_cloud", "set_pairs", "add_pairs"), args its
+        positional arguments (pairs as (a, b, margin_m)), version the new one."""
+        self._listeners.append(fn)
+
+    def _changed(self, op: str, args: tuple) -> None:
+        for fn in self._listeners:
+            fn(op, args, self._state.version)
+
+    def snapshot(self) -> tuple[list, list, int]:
+        """The scene as plain data: ([(name, points_local, frame, version)], [(a, b, margin_m)], version)."""
+        st = self._state
+        clouds = [(c.name, c.points_local, c.frame, c.version) for c in st.clouds.values()]
+        return clouds, [(p.a, p.b, p.margin_m) for p in st.pairs], st.version
+
+    def load_snapshot(self, clouds: list, pairs: list, version: int) -> None:
+        """Replace the scene by a ``snapshot()`` of another engine, versions included."""
+        with self._write_lock:
+            built = {n: Cloud(n, check_points(pts, f"points of cloud {n!r}"), frame=f, version=v) for n, pts, f, v in clouds}
+            for c in built.values():
+                methods.fast.tree_of(c)
+            specs = self._check_pairs(pairs, SceneState(built))
+            self._state = SceneState(built, specs, version)
+
+    def _check_pairs(self, pairs: Iterable[PairSpec | tuple], st: SceneState) -> tuple[PairSpec, ...]:
+        out: list[PairSpec] = []
+        seen: set[tuple[str, str]] = set()
+        for p in pairs:
+            spec = p if isinstance(p, PairSpec) else PairSpec(*p)
+            for n in (spec.a, spec.b):
+                if n not in st.clouds:
+                    raise UnknownObject(f"pair ({spec.a!r}, {spec.b!r}): no cloud named {n!r}; known: {sorted(st.clouds)}")
+            if spec.a == spec.b:
+                raise InvalidInput(f"pair ({spec.a!r}, {spec.b!r}): a cloud cannot be paired with itself")
+            margin = check_distance(spec.margin_m, f"margin_m of pair ({spec.a!r}, {spec.b!r})")
+            if margin > self.range_m:
+                raise InvalidInput(
+                    f"margin_m of pair ({spec.a!r}, {spec.b!r}): expected <= the engine range {self.range_m} m "
+                    f"(distances beyond it are not computed), got {margin}"
+                )
+            if spec.key in seen or (spec.b, spec.a) in seen:
+                raise InvalidInput(f"pair ({spec.a!r}, {spec.b!r}) is listed twice")
+            seen.add(spec.key)
+            out.append(PairSpec(spec.a, spec.b, margin))
+        return tuple(out)
+
+    # ---------------------------------------------------------------- query
+    def query(
+        self,
+        poses: Mapping[str, Any],
+        *,
+        pairs: Sequence[tuple[str, str]] | None = None,
+        margin_m: float | None = None,
+        method: str = "fast",
+        exact: bool = False,
+    ) -> QueryResult:
+        """Shortest distance of every monitored pair (or of ``pairs``) at ``poses``.
+
+        poses : name -> T_world_<name>, (4, 4) float, metres. Clouds in the
+            "world" frame may be omitted (identity); a pose given for one is
+            used. Unknown names are refused.
+        pairs : optional subset of the monitored pairs, as (a, b) names.
+        margin_m : overrides every selected pair's margin for this query.
+        method : "fast" (default, compiled dual-tree), "paper" (the paper's
+            Table I: EOBB, SAT, overlap, octree range query), "fcl" (python-fcl
+            BVH distance), "brute" (numpy).
+        exact : report the true distance however far apart (no range cutoff).
+        """
+        t0 = time.perf_counter()
+        st = self._state  # one snapshot for the whole query: no torn reads
+        if method not in METHODS:
+            raise InvalidInput(f"method: expected one of {METHODS}, got {method!r}")
+        if not isinstance(exact, bool):
+            raise InvalidInput(f"exact: expected a bool, got {type(exact).__name__}")
+        if method == "paper" and exact:
+            raise InvalidInput("exact=True is not available with method 'paper' (its boxes are bounded by the range)")
+        specs = self._select_pairs(st, pairs)
+        if margin_m is not None:
+            m = check_distance(margin_m, "margin_m")
+            if m > self.range_m and not exact:
+                raise InvalidInput(f"margin_m: expected <= the engine range {self.range_m} m (or exact=True), got {m}")
+            specs = tuple(PairSpec(p.a, p.b, m) for p in specs)
+        plan = st.plan(specs)
+        if plan.static and isinstance(poses, Mapping) and not poses.keys().isdisjoint(plan.static):
+            plan = st.plan(specs, tuple(n for n in plan.static if n in poses))
+        stack = _pose_stack(st, plan.posed, poses)
+        Ta = stack[plan.idx_a]
+        Tb = stack[plan.idx_b]
+        cutoff = np.full(len(specs), math.inf if exact else self.range_m)
+        if method == "fast":
+            trees = plan.prepared.get("fast")
+            if trees is None:
+                trees = plan.prepared["fast"] = methods.fast.prepare(plan.clouds_a, plan.clouds_b)
+            table = methods.fast.distances_prepared(trees, Ta, Tb, cutoff, plan.hints)
+        else:
+            table = methods.BY_NAME[method].distances(plan.clouds_a, plan.clouds_b, Ta, Tb, cutoff, self.range_m)
+        return QueryResult(specs, table, st.version, time.perf_counter() - t0, method)
+
+    def _select_pairs(self, st: SceneState, pairs: Sequence[tuple[str, str]] | None) -> tuple[PairSpec, ...]:
+        if pairs is None:
+            return st.pairs
+        by_key = {p.key: p for p in st.pairs}
+        out = []
+        for item in pairs:
+            if not (isinstance(item, (tuple, list)) and len(item) == 2 and all(isinstance(x, str) for x in item)):
+                raise InvalidInput(f"pairs: expected (a, b) name pairs, got {item!r}")
+            spec = by_key.get((item[0], item[1]))
+            if spec is None:
+                raise UnknownObject(f"no monitored pair ({item[0]!r}, {item[1]!r}); monitored: {sorted(by_key)}")
+            out.append(spec)
+        return tuple(out)
+
+    def forget_warm_starts(self) -> None:
+        """Make the next fast queries start cold (for benchmarks)."""
+        for plan in self._state._plans.values():
+            plan.hints.fill(-1)
+
+
+_check_rigid = _native.check_rigid
+
+
+def _pose_stack(st: SceneState, posed: tuple[str, ...], poses: Mapping[str, Any]) -> np.ndarray:
+    """Validate the query's poses in one batched pass; (k + 1, 4, 4) with identity last.
+
+    Slot i holds T_world_<posed[i]>; the last slot is the identity for the
+    clouds fixed in the world frame. On any failure the offending pose is
+    re-checked alone for a message naming it.
+    """
+    if not isinstance(poses, Mapping):
+        raise InvalidInput(f"poses: expected a mapping of name -> (4, 4) pose, got {type(poses).__name__}")
+    unknown = poses.keys() - st.clouds.keys()
+    if unknown:
+        raise UnknownObject(f"poses: no cloud named {sorted(map(str, unknown))[0]!r}; known: {sorted(st.clouds)}")
+    missing = [n for n in posed if n not in poses]
+    if missing:
+        raise InvalidInput(f"poses: expected a pose for every posed cloud of the pairs, missing {missing}")
+    stack = np.empty((len(posed) + 1, 4, 4))
+    try:
+        for i, n in enumerate(posed):
+            stack[i] = poses[n]
+    except (ValueError, TypeError):
+        check_pose(poses[posed[i]], f"pose of {posed[i]!r}")  # raises with the details
+        raise
+    stack[-1] = _IDENTITY
+    # One compiled pass over all poses (finite, last row, R^T R = I, det > 0,
+    # translation within MAX_COORD_M);
+    # on a failure the offending pose is re-checked alone for a message naming it.
+    bad = _check_rigid(stack, len(posed), ORTHONORMAL_TOL, MAX_COORD_M)
+    if bad >= 0:
+        check_pose(poses[posed[bad]], f"pose of {posed[bad]!r}")
+        raise InvalidInput(f"pose of {posed[bad]!r}: expected a proper rigid transform")  # not reached
+    return stack
+
+
+_IDENTITY = np.eye(4)
+_IDENTITY.flags.writeable = False
+
+
+def _pair_result(spec: PairSpec, row: np.ndarray) -> PairDistance:
+    d = float(row[0])
+    return PairDistance(
+        a=spec.a,
+        b=spec.b,
+        distance_m=d,
+        lower_bound_m=float(row[1]),
+        point_a_world=row[2:5],
+        point_b_world=row[5:8],
+        direction_world=row[8:11],
+        margin_m=spec.margin_m,
+        within_margin=d <= spec.margin_m,
+    )

@@ -1,0 +1,1 @@
+"""The compiled core (one CPython extension, ``_native``, built from the C units here)."""

@@ -1,0 +1,1 @@
+"""Operations: the Zenoh router, access-controlled configurations (configs/)."""

@@ -1,0 +1,106 @@
+"""`clearance router`: a Zenoh router (what `zenohd` does) for server, controller and simulator on different hosts.
+
+A Python session opened in ``router`` mode is a full Zenoh router: it listens
+on its endpoints, routes queries, replies, puts and liveliness between the
+sessions connected to it, and (with ``--config``) enforces that config's
+authentication and access-control list for everything passing through it.
+Behind a router every other process runs in **client** mode and connects to
+it (two peer-mode sessions that only share a router cannot talk, since Zenoh
+1.9). Multicast scouting stays off: endpoints are explicit.
+
+    clearance router --listen tcp/0.0.0.0:7447
+    clearance serve  --mode client --connect tcp/ROUTER:7447
+    clearance control --mode client --connect tcp/ROUTER:7447 ...
+
+The handlers of SIGINT / SIGTERM only set a flag; the main loop then closes
+the session and exits 0.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+from typing import Any
+
+from clearance.proto.config import DEFAULT_ENDPOINT, TransportConfig, add_transport_arguments
+from clearance.proto.lifecycle import configure_logging
+
+log = logging.getLogger("clearance.router")
+
+
+def router_transport(args: argparse.Namespace) -> TransportConfig:
+    """The transport flags, in router mode; listen on DEFAULT_ENDPOINT and connect nowhere unless told."""
+    tc = TransportConfig.from_args(args)
+    from_file = tc.config_file is not None
+    listen = tc.listen if tc.listen is not None or from_file else (DEFAULT_ENDPOINT,)
+    connect = tc.connect if tc.connect is not None or from_file else ()
+    return TransportConfig(mode="router", listen=listen, connect=connect, config_file=tc.config_file,
+                           scouting=tc.scouting)
+
+
+class Router:
+    """A router-mode Zenoh session with a start-up line and a clean stop."""
+
+    def __init__(self, transport: TransportConfig) -> None:
+        self.transport = transport
+        self.session: Any = None
+        self.should_exit = threading.Event()
+
+    def startup(self) -> None:
+        import zenoh
+
+        from clearance.proto.config import zenoh_config
+
+        self.session = zenoh.open(zenoh_config(self.transport, role="server"))
+        settings = dict(self.transport.zenoh_settings(role="server"))
+        listen = settings.get("listen/endpoints")
+        where = ", ".join(listen) if listen else f"the endpoints of {self.transport.config_file}"
+        connect = settings.get("connect/endpoints") or []
+        log.info("clearance router: zid %s listening on %s%s, pid %d", self.session.info.zid(), where,
+                 f", connected to {', '.join(connect)}" if connect else "", os.getpid())
+
+    def run(self) -> int:
+        def on_signal(signum: int, frame: Any) -> None:
+            log.info("clearance router: %s received, shutting down", signal.Signals(signum).name)
+            self.should_exit.set()
+
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+        try:
+            self.startup()
+        except Exception as exc:  # a taken port, a bad config file...
+            log.error("clearance router: cannot start: %s: %s", type(exc).__name__, exc)
+            return 1
+        try:
+            while not self.should_exit.wait(0.5):
+                pass
+        finally:
+            self.session.close()
+            log.info("clearance router: stopped")
+        return 0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--log-level", default=os.environ.get("CLEARANCE_LOG_LEVEL", "INFO"),
+                        choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_transport_arguments(parser)  # --mode is ignored: always router
+
+
+def run(args: argparse.Namespace) -> int:
+    configure_logging(args.log_level)
+    if args.mode not in (None, "router"):
+        log.warning("clearance router: --mode %s ignored (always router)", args.mode)
+    return Router(router_transport(args)).run()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="clearance router", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

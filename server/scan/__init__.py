@@ -1,0 +1,1 @@
+"""The scan pipeline: the simulated laser scanner, cloud processing, point files, and the scan / upload commands."""

@@ -1,0 +1,171 @@
+"""`clearance upload FILE --as NAME`: a point file (PLY, PCD, XYZ, CSV, NPY) cropped, downsampled and put to the server."""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from typing import Any
+
+from clearance.proto.config import add_transport_arguments
+
+
+def _floats(text: str, n: int, flag: str) -> tuple[float, ...]:
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise SystemExit(f"{flag}: expected {n} comma-separated numbers, got {text!r}") from None
+    if len(v) != n or not all(math.isfinite(x) for x in v):
+        raise SystemExit(f"{flag}: expected {n} comma-separated finite numbers, got {text!r}")
+    return v
+
+
+# ------------------------------------------------------------------ the server, over Zenoh
+def requester_from_args(args: argparse.Namespace) -> Any:
+    """A proto.rpc.Requester from the shared transport flags and --timeout-s (scene: --scene-name or "paper")."""
+    from clearance.proto.config import TransportConfig
+    from clearance.proto.rpc import Requester
+
+    return Requester(transport=TransportConfig.from_args(args), scene=args.scene_name or "paper", timeout_s=args.timeout_s)
+
+
+def put_cloud(requester: Any, name: str, points: Any, *, frame: str = "world", pairs: Any = ()) -> Any:
+    """Put cloud ``name`` ((n, 3) metres in ``frame``; pairs (a, b, margin_m)); its CloudInfo once stored."""
+    from clearance.proto import keys
+    from clearance.proto.messages import CloudReply, CloudRequest, Pair
+
+    req = CloudRequest("put", points, frame, tuple(p if isinstance(p, Pair) else Pair(*p) for p in pairs))
+    data = requester.call(keys.cloud(requester.scene, name), req.encode(requester.fmt), write=True)
+    return CloudReply.decode(data, requester.fmt).cloud
+
+
+# ------------------------------------------------------------------ shared processing flags
+def add_processing_arguments(parser: argparse.ArgumentParser, *, default_area: bool) -> None:
+    """--spacing-m, --area / --no-crop, --crop-box, --z-range (shared with `clearance scan`)."""
+    g = parser.add_argument_group("processing (world frame, metres)")
+    g.add_argument("--spacing-m", type=float, default=0.03 if default_area else None,
+                   help="downsample so that no two points are closer than this (0 = keep all; "
+                        f"default {'0.03, the paper' if default_area else 'keep all'})")
+    g.add_argument("--area", metavar="R_MIN,R_MAX,HALF_DEG", default=None,
+                   help="crop to an annulus sector about the slew axis (world z), +-HALF_DEG about +x"
+                        + (" (default: the paper's 1.8,2.8,45)" if default_area else ""))
+    if default_area:
+        g.add_argument("--no-crop", action="store_true", help="keep the points outside the working area")
+    g.add_argument("--crop-box", metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX", default=None, help="crop to this box")
+    g.add_argument("--z-range", metavar="ZMIN,ZMAX", default=None, help="keep this height band (default -0.1,4.0 with a crop)")
+
+
+def crop_from_args(args: argparse.Namespace, *, default_area: bool) -> Any:
+    """A cloudproc.Crop, or None for no cropping at all."""
+    from clearance.server.scan.cloudproc import Crop
+    from clearance.server.model.scenario import WorkingArea
+
+    area = None
+    if args.area is not None:
+        r0, r1, half = _floats(args.area, 3, "--area")
+        if not 0 <= r0 < r1 or not 0 < half <= 180:
+            raise SystemExit(f"--area: expected 0 <= R_MIN < R_MAX and 0 < HALF_DEG <= 180, got {args.area!r}")
+        area = WorkingArea(r0, r1, math.radians(half))
+    elif default_area and not getattr(args, "no_crop", False):
+        area = WorkingArea()
+    lo = hi = None
+    if args.crop_box is not None:
+        b = _floats(args.crop_box, 6, "--crop-box")
+        lo, hi = b[:3], b[3:]
+    if args.z_range is not None:
+        z0, z1 = _floats(args.z_range, 2, "--z-range")
+    elif area is not None or lo is not None:
+        z0, z1 = -0.10, 4.0
+    else:
+        z0, z1 = -math.inf, math.inf
+    if area is None and lo is None and math.isinf(z0) and math.isinf(z1):
+        return None
+    return Crop(area=area, box_lo_m=lo, box_hi_m=hi, z_min_m=z0, z_max_m=z1)
+
+
+def spacing_from_args(args: argparse.Namespace) -> float | None:
+    s = args.spacing_m
+    if s is None or s == 0:
+        return None
+    if not (math.isfinite(s) and s > 0):
+        raise SystemExit(f"--spacing-m: expected a number of metres >= 0, got {s}")
+    return float(s)
+
+
+def parse_pairs(items: list[str] | None, name: str) -> list[tuple[str, str, float]]:
+    out = []
+    for it in items or []:
+        other, sep, margin = it.partition(":")
+        if not sep:
+            raise SystemExit(f"--pair: expected OTHER:MARGIN_M, got {it!r}")
+        out.append((name, other, float(margin)))
+    return out
+
+
+# ------------------------------------------------------------------ upload
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("file", metavar="FILE", help="point file: .ply .pcd .xyz/.txt/.pts .csv .npy")
+    parser.add_argument("--as", dest="name", required=True, metavar="NAME", help="cloud name on the server")
+    parser.add_argument("--frame", default="world",
+                        help="frame of the points: 'world' (static; default) or the frame the cloud moves with, "
+                             "e.g. crane.grabber (crop and spacing apply in that frame)")
+    parser.add_argument("--format", choices=("ply", "pcd", "xyz", "csv", "npy"), default=None,
+                        help="file format (default: from the suffix)")
+    parser.add_argument("--scale", type=float, default=1.0, help="multiply coordinates by this (0.001: mm -> m)")
+    parser.add_argument("--pair", action="append", metavar="OTHER:MARGIN_M",
+                        help="also monitor (NAME, OTHER) with this margin; repeatable")
+    parser.add_argument("--dry-run", action="store_true", help="read and process only; print the counts")
+    parser.add_argument("--out", metavar="FILE", help="also write the processed cloud to FILE")
+    parser.add_argument("--timeout-s", type=float, default=30.0)
+    add_processing_arguments(parser, default_area=False)
+    add_transport_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    from clearance.proto.checks import check_name
+    from clearance.proto.errors import InvalidInput
+    from clearance.server.scan.cloudproc import process_points
+    from clearance.server.scan.pointfiles import read_points, write_points
+
+    prog = "clearance upload"
+    try:
+        check_name(args.name, "--as")
+        check_name(args.frame, "--frame")
+        t0 = time.perf_counter()
+        raw = read_points(args.file, args.format)
+        if args.scale != 1.0:
+            raw = raw * float(args.scale)
+        crop = crop_from_args(args, default_area=False)
+        pts = process_points(raw, crop=crop, spacing_m=spacing_from_args(args))
+        if not len(pts):
+            raise InvalidInput(f"{args.file}: no points left after cropping ({len(raw)} read)")
+        dt = time.perf_counter() - t0
+        if args.out:
+            write_points(args.out, pts)
+    except InvalidInput as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 1
+    print(f"{args.file}: {len(raw)} points read, {len(pts)} after crop / downsampling ({dt:.3f} s)")
+    if args.dry_run:
+        return 0
+    from clearance.proto.errors import RequestError
+
+    try:
+        with requester_from_args(args) as r:
+            info = put_cloud(r, args.name, pts, frame=args.frame, pairs=parse_pairs(args.pair, args.name))
+    except RequestError as exc:
+        print(f"{prog}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    print(f"cloud {info.name!r}: {info.n_points} points in frame {info.frame!r}, version {info.version}, sha256 {info.sha256[:12]}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="clearance upload", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,348 @@
+"""The collision server daemon (`clearance serve`): Config + Server + lifecycle.
+
+Start-up loads the scene, builds its engine, replays the durable store, opens
+a Zenoh session, declares one queryable per operation and a liveliness token,
+and logs one line saying where it listens. It serves until SIGINT / SIGTERM
+(the handlers only set a flag), then undeclares everything, closes the session
+and exits 0. Any start-up failure (a bad scene or point file, a taken port, a
+bad Zenoh config) is one ``cannot start:`` line naming the file and what is
+wrong, and exit code 1.
+
+Threads: each queryable has a channel and its own receive loop, so a slow
+request of one kind never blocks another kind: the distance loop answers
+ordinary queries inline and hands exact / non-default-method queries to a slow
+lane; cloud puts (big payloads, store writes) have their own loop.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from clearance.proto.config import TransportConfig, add_transport_arguments
+from clearance.proto.errors import Busy, ClearanceError, PayloadTooLarge
+from clearance.proto.lifecycle import Lifecycle, configure_logging
+
+# Heavier modules (numpy, the engine, Zenoh) are imported when the server starts,
+# so that `clearance --help` stays quick.
+
+#: Default cap on a request payload, bytes.
+DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
+
+log = logging.getLogger("clearance.server")
+
+ENV = "CLEARANCE_"
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything `clearance serve` is told.
+
+    scene_path : scene TOML file; None = the shipped paper scene.
+    empty : start with no clouds, pairs or robots (tests, ad-hoc use).
+    scene_name : overrides the scene's name in the key expressions.
+    store_dir : durable cloud store directory; None = run-time clouds are not kept.
+    default_method : distance method of requests that name none.
+    max_payload_bytes : larger requests get a payload_too_large error.
+    distance_ring : capacity of the distance queryable's ring channel (a full
+        ring drops its oldest query: stale answers are useless at 100 Hz).
+    slow_lane : capacity of the queue of exact / non-default-method queries.
+    range_m : engine range for an empty scene, metres.
+    switch_interval_s : Python's GIL switch interval; short, so a busy thread
+        (a big put) yields to the distance loop quickly.
+    slow_lane_process : run queries of the numpy methods (paper, brute, fcl) in a
+        worker process (server/slowlane.py), so their long numpy calls cannot
+        hold this process's GIL.
+    hot_path : answer the common distance requests by one compiled call
+        (server/hotpath.py); False (``--no-hot-path``): all take the Python path.
+    """
+
+    scene_path: str | None = None
+    empty: bool = False
+    scene_name: str | None = None
+    store_dir: str | None = None
+    transport: TransportConfig = field(default_factory=TransportConfig)
+    default_method: str = "fast"
+    max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES
+    distance_ring: int = 16
+    slow_lane: int = 16
+    range_m: float = 1.0
+    switch_interval_s: float = 0.0005
+    slow_lane_process: bool = True
+    hot_path: bool = True
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> "Config":
+        return cls(
+            scene_path=args.scene,
+            empty=args.empty,
+            scene_name=args.scene_name,
+            store_dir=args.store,
+            transport=TransportConfig.from_args(args),
+            default_method=args.default_method,
+            max_payload_bytes=args.max_payload_mib * 1024 * 1024,
+            range_m=args.range_m,
+            slow_lane_process=not args.slow_lane_in_process,
+            hot_path=not args.no_hot_path,
+        )
+
+
+def load_scene(path: str | None) -> Any:
+    """The Scene of ``path`` (None = the shipped paper scene)."""
+    from clearance.server import scene as scene_mod  # the scene loader lives beside the engine
+
+    return scene_mod.load_scene(path)
+
+
+class Server(Lifecycle):
+    """The daemon. Give ``engine`` (and optionally ``scene``) to serve a prepared engine."""
+
+    process_name = "clearance serve"
+    _log = log
+
+    def __init__(self, config: Config, *, engine: Any = None, scene: Any = None) -> None:
+        self.config = config
+        self._engine = engine
+        self._scene = scene
+        self.should_exit = threading.Event()
+        self.started = threading.Event()
+        self.service: Any = None
+        self.session: Any = None
+        self._declared: list[Any] = []
+        self._threads: list[threading.Thread] = []
+        self._slow: queue.Queue = queue.Queue(maxsize=config.slow_lane)
+
+    # -------------------------------------------------------------- startup
+    def _build_service(self) -> Any:
+        from clearance.server.engine import DistanceEngine
+        from clearance.server.service.handlers import Service
+        from clearance.server.service.store import CloudStore
+
+        cfg = self.config
+        scene, engine = self._scene, self._engine
+        if engine is None:
+            if cfg.empty:
+                engine = DistanceEngine(cfg.range_m)
+            else:
+                scene = load_scene(cfg.scene_path)
+                engine = DistanceEngine.of_scene(scene)
+        name = cfg.scene_name or getattr(scene, "name", None) or ("empty" if cfg.empty else "paper")
+        store = CloudStore(cfg.store_dir) if cfg.store_dir else None
+        svc = Service(engine, scene_name=name, scene=scene, store=store, default_method=cfg.default_method,
+                      max_payload_bytes=cfg.max_payload_bytes, hot_path=cfg.hot_path)
+        svc.restore()
+        svc.warm_up(None)  # build every index before the first query
+        return svc
+
+    def startup(self) -> None:
+        import zenoh
+
+        from clearance.proto.config import zenoh_config
+        from clearance.proto import keys
+
+        sys.setswitchinterval(self.config.switch_interval_s)
+        self.service = svc = self._build_service()
+        if self.config.slow_lane_process:
+            from clearance.server.service.slowlane import SlowLane
+
+            svc.slow_engine = SlowLane(svc.engine)  # its worker starts with the first slow query
+        self.session = zenoh.open(zenoh_config(self.config.transport, role="server"))
+        name = svc.scene_name
+        ring = zenoh.handlers.RingChannel
+        fifo = zenoh.handlers.FifoChannel
+        plan = [
+            ("distance", keys.distance(name), ring(self.config.distance_ring)),
+            ("cloud", keys.cloud(name), fifo(64)),
+            ("objects", keys.objects(name), fifo(64)),
+            ("stats", keys.stats(name), fifo(64)),
+        ]
+        for kind, key, handler in plan:
+            qbl = self.session.declare_queryable(key, handler, complete=True)
+            self._declared.append(qbl)
+            loop = self._distance_loop if kind == "distance" else self._loop
+            t = threading.Thread(target=loop, args=(kind, qbl.handler), name=f"clearance-{kind}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        t = threading.Thread(target=self._slow_loop, name="clearance-slow", daemon=True)
+        t.start()
+        self._threads.append(t)
+        self._declared.append(self.session.liveliness().declare_token(keys.alive(name)))
+        st = svc.engine.state
+        settings = dict(self.config.transport.zenoh_settings(role="server"))
+        listen = settings.get("listen/endpoints")
+        where = ", ".join(listen) if listen else f"the endpoints of {self.config.transport.config_file}"
+        if settings.get("connect/endpoints"):  # e.g. client mode behind a router
+            where += f" ({settings.get('mode', 'mode of the config file')} mode, connected to " \
+                     f"{', '.join(settings['connect/endpoints'])})"
+        log.info("clearance serve: scene %r (%d clouds, %d pairs, version %d) listening on %s, keys %s/*, "
+                 "default method %s, store %s, pid %d", name, len(st.clouds), len(st.pairs), st.version, where,
+                 keys.prefix(name), svc.default_method, self.config.store_dir or "none", os.getpid())
+        self.started.set()
+
+    # ---------------------------------------------------------------- loops
+    def _read(self, q: Any) -> tuple[bytes | None, str, Any]:
+        """The query's payload bytes and format; or an error Reply (oversized)."""
+        from clearance.proto import codec
+
+        fmt = codec.format_of(q.encoding)
+        payload = q.payload
+        if payload is None:
+            return b"", fmt, None
+        n = len(payload)
+        if n > self.config.max_payload_bytes:  # refuse before copying it out of Zenoh
+            exc = PayloadTooLarge(f"payload: expected at most {self.config.max_payload_bytes} bytes, got {n}")
+            return None, fmt, self.service._error("request", str(q.key_expr), exc, fmt)
+        return payload.to_bytes(), fmt, None
+
+    @staticmethod
+    def _send_ok(q: Any, payload: bytes, fmt: str) -> None:
+        try:
+            q.reply(q.key_expr, payload, encoding=fmt)
+        except Exception as exc:  # e.g. the querier is gone
+            log.warning("reply on %s failed: %s", q.key_expr, exc)
+
+    @staticmethod
+    def _send(q: Any, rep: Any) -> None:
+        try:
+            if rep.ok:
+                q.reply(q.key_expr, rep.payload, encoding=rep.fmt)
+            else:
+                q.reply_err(rep.payload, encoding=rep.fmt)
+        except Exception as exc:  # e.g. the querier is gone
+            log.warning("reply on %s failed: %s", q.key_expr, exc)
+
+    def _loop(self, kind: str, handler: Any) -> None:
+        svc = self.service
+        while True:
+            try:
+                q = handler.recv()
+            except Exception:  # the channel closed: undeclared at shutdown
+                return
+            with q:  # finalize every query, whatever happens
+                try:
+                    data, fmt, err = self._read(q)
+                    self._send(q, err or svc.handle(kind, str(q.key_expr), data, fmt))
+                except Exception:
+                    log.exception("%s loop", kind)
+
+    def _distance_loop(self, kind: str, handler: Any) -> None:
+        from clearance.proto.messages import DistanceRequest
+
+        svc = self.service
+        while True:
+            try:
+                q = handler.recv()
+            except Exception:
+                return
+            handed_off = False
+            try:
+                t0 = time.perf_counter()
+                data, fmt, err = self._read(q)
+                if err is not None:
+                    self._send(q, err)
+                    continue
+                out = svc.distance_hot(data, fmt, t0)  # the common request, in one compiled call
+                if out is not None:
+                    dt = time.perf_counter() - t0
+                    self._send_ok(q, out, fmt)
+                    svc.stats.ok(kind, dt)  # after the reply: off the round trip
+                    continue
+                try:
+                    req = DistanceRequest.decode(data, fmt)
+                except ClearanceError:
+                    self._send(q, svc.handle(kind, str(q.key_expr), data, fmt, t0))  # the error reply
+                    continue
+                if svc.is_slow(req):
+                    try:
+                        self._slow.put_nowait((q, req, fmt, t0))
+                        handed_off = True
+                    except queue.Full:
+                        exc = Busy(f"busy: {self._slow.maxsize} slow (exact / non-default method) "
+                                   "queries already queued; retry later")
+                        self._send(q, svc._error(kind, str(q.key_expr), exc, fmt))
+                    continue
+                self._send(q, svc.handle(kind, str(q.key_expr), req, fmt, t0))
+            except Exception:
+                log.exception("distance loop")
+            finally:
+                if not handed_off:
+                    q.drop()
+
+    def _slow_loop(self) -> None:
+        svc = self.service
+        while True:
+            item = self._slow.get()
+            if item is None:
+                return
+            q, req, fmt, t0 = item
+            try:
+                self._send(q, svc.handle("distance", str(q.key_expr), req, fmt, t0))
+            except Exception:
+                log.exception("slow lane")
+            finally:
+                q.drop()
+
+    # -------------------------------------------------------------- running
+    def serve_forever(self) -> None:
+        while not self.should_exit.wait(0.5):
+            pass
+
+    def shutdown(self) -> None:
+        for d in reversed(self._declared):  # token first, then queryables (closes their channels)
+            try:
+                d.undeclare()
+            except Exception as exc:
+                log.debug("undeclare: %s", exc)
+        self._declared.clear()
+        self._slow.put(None)
+        for t in self._threads:
+            t.join(timeout=5.0)
+        if self.service is not None and self.service.slow_engine is not None:
+            self.service.slow_engine.close()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        log.info("clearance serve: stopped")
+
+
+# ------------------------------------------------------------------------ CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scene", metavar="SCENE_FILE", default=os.environ.get(ENV + "SCENE"),
+                        help="scene TOML file (default: the shipped paper scene) [env CLEARANCE_SCENE]")
+    parser.add_argument("--empty", action="store_true", help="start with no clouds, pairs or robots")
+    parser.add_argument("--store", metavar="DIR", default=os.environ.get(ENV + "STORE"),
+                        help="durable cloud store directory (clouds put at run time survive restarts) [env CLEARANCE_STORE]")
+    parser.add_argument("--default-method", default=os.environ.get(ENV + "DEFAULT_METHOD", "fast"),
+                        choices=("fast", "paper", "fcl", "brute"), help="method of queries that name none (default fast)")
+    parser.add_argument("--max-payload-mib", type=int, default=int(os.environ.get(ENV + "MAX_PAYLOAD_MIB", "64")),
+                        help="largest request payload accepted, MiB (default 64)")
+    parser.add_argument("--range-m", type=float, default=1.0, help="engine range of an --empty scene, metres")
+    parser.add_argument("--slow-lane-in-process", action="store_true",
+                        help="answer paper / brute / fcl queries in this process (default: a worker process)")
+    parser.add_argument("--no-hot-path", action="store_true",
+                        help="answer every distance request by the Python path (decode, engine, encode), "
+                             "not the compiled one (a baseline, or to rule it out)")
+    parser.add_argument("--log-level", default=os.environ.get(ENV + "LOG_LEVEL", "INFO"),
+                        choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_transport_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    configure_logging(args.log_level)
+    return Server(Config.from_args(args)).run()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="clearance serve", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

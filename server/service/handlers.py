@@ -1,0 +1,353 @@
+"""Request handlers: pure functions of (request bytes, format) -> reply bytes, no Zenoh.
+
+The daemon's receive loops only pull queries off Zenoh and call ``Service``;
+the tests call it directly. Every failure is a ClearanceError carrying its
+wire code; ``Service.handle`` turns any exception into an error reply.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+import weakref
+from collections import Counter, deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from clearance.proto import codec, keys
+from clearance.proto.errors import (
+    ClearanceError,
+    InternalError,
+    InvalidInput,
+    PayloadTooLarge,
+    UnknownObject,
+    Unsupported,
+)
+from clearance.proto.messages import (
+    CloudInfo,
+    CloudReply,
+    CloudRequest,
+    DistanceReply,
+    DistanceRequest,
+    ErrorReply,
+    ObjectsReply,
+    Pair,
+    RobotInfo,
+    StatsReply,
+)
+
+from clearance.server.service import hotpath
+from clearance.server.engine import DistanceEngine
+from clearance.server.service.store import CloudStore, StoredCloud, points_sha256
+
+log = logging.getLogger("clearance.server")
+
+#: Request kinds (the leaf of the key) the service answers.
+KINDS = ("distance", "cloud", "objects", "stats")
+#: Default cap on a request payload, bytes.
+DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
+#: Distance latencies kept for the stats percentiles.
+STATS_WINDOW = 2000
+@dataclass(frozen=True)
+class Reply:
+    """What to send back: ``ok`` -> ``query.reply``, else ``query.reply_err``; payload in ``fmt``."""
+
+    ok: bool
+    payload: bytes
+    fmt: str
+    code: str = ""
+
+
+class Stats:
+    """Counters and a window of distance latencies (thread-safe)."""
+
+    def __init__(self, window: int = STATS_WINDOW) -> None:
+        self.t0 = time.monotonic()
+        self.window = window
+        self.requests: Counter[str] = Counter()
+        self.errors: Counter[str] = Counter()
+        self.latency_s: deque[float] = deque(maxlen=window)
+        self._lock = threading.Lock()
+
+    def ok(self, kind: str, dt_s: float) -> None:
+        with self._lock:
+            self.requests[kind] += 1
+            if kind == "distance":
+                self.latency_s.append(dt_s)
+
+    def error(self, code: str) -> None:
+        with self._lock:
+            self.errors[code] += 1
+
+    def snapshot(self, scene_version: int) -> StatsReply:
+        with self._lock:
+            lat = np.array(self.latency_s)
+            req, err = dict(self.requests), dict(self.errors)
+        p50, p99, mx = (float(np.percentile(lat, 50)), float(np.percentile(lat, 99)), float(lat.max())) if lat.size else (math.nan,) * 3
+        return StatsReply(time.monotonic() - self.t0, scene_version, req, err, int(lat.size), p50, p99, mx)
+
+
+class Service:
+    """Everything a request can touch: the engine, the scene's robot models, the store.
+
+    engine : the DistanceEngine (its snapshot is read once per request).
+    scene : the loaded Scene (robot models for joint queries) or None.
+    store : the durable CloudStore or None (then run-time clouds are not kept).
+    default_method : the method of a request that names none ("fast").
+    hot_path : answer the common distance requests by one compiled call
+        (server/hotpath.py); False: every request takes the Python path.
+    """
+
+    def __init__(
+        self,
+        engine: DistanceEngine,
+        *,
+        scene_name: str,
+        scene: Any = None,
+        store: CloudStore | None = None,
+        default_method: str = "fast",
+        max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES,
+        hot_path: bool = True,
+    ) -> None:
+        self.engine = engine
+        self.scene = scene
+        self.scene_name = keys.check_name(scene_name, "scene name")
+        self.store = store
+        self.default_method = default_method
+        self.max_payload_bytes = max_payload_bytes
+        self.stats = Stats()
+        #: Where slow requests run (a SlowLane worker process, set by the daemon);
+        #: None: in this process.
+        self.slow_engine: Any = None
+        self._write_lock = threading.Lock()
+        self._scene_clouds = set(getattr(scene, "clouds", {}) or {}) if scene is not None else set(engine.state.clouds)
+        self._sha: "weakref.WeakKeyDictionary[Any, str]" = weakref.WeakKeyDictionary()
+        #: The compiled path for the common distance requests (None: all go the Python way).
+        self._hot = hotpath.HotPath(engine, scene) if hot_path else None
+
+    # ------------------------------------------------------------ dispatch
+    def handle(self, kind: str, key: str, data: bytes | DistanceRequest, fmt: str, t0: float | None = None) -> Reply:
+        """Answer one request; never raises. ``kind`` is one of KINDS; a distance
+        request may come already decoded (the daemon decodes to pick its lane)."""
+        t0 = time.perf_counter() if t0 is None else t0
+        try:
+            if isinstance(data, (bytes, bytearray)) and len(data) > self.max_payload_bytes:
+                raise PayloadTooLarge(f"payload: expected at most {self.max_payload_bytes} bytes, got {len(data)}")
+            if kind == "distance":
+                out = self.distance(data, fmt, t0)
+            elif kind == "cloud":
+                out = self.cloud(key, data, fmt)
+            elif kind == "objects":
+                out = self.objects(fmt)
+            elif kind == "stats":
+                out = self.stats_reply(fmt)
+            else:
+                raise InvalidInput(f"key: expected one of {KINDS}, got {kind!r}")
+        except ClearanceError as exc:
+            return self._error(kind, key, exc, fmt)
+        except NotImplementedError as exc:
+            return self._error(kind, key, Unsupported(f"not implemented in this server: {exc}"), fmt)
+        except Exception as exc:  # a bug: report it, keep serving
+            log.exception("internal error on %s", key)
+            return self._error(kind, key, InternalError(f"{type(exc).__name__}: {exc}"), fmt)
+        self.stats.ok(kind, time.perf_counter() - t0)
+        return Reply(True, out, fmt)
+
+    def _error(self, kind: str, key: str, exc: ClearanceError, fmt: str) -> Reply:
+        msg = str(exc)
+        log.warning("%s %s -> error %s: %s", kind, key, exc.code, msg[:300])
+        self.stats.error(exc.code)
+        return Reply(False, ErrorReply(exc.code, msg).encode(fmt), fmt, exc.code)
+
+    # ------------------------------------------------------------- distance
+    def distance_hot(self, data: bytes, fmt: str, t0: float) -> bytes | None:
+        """The reply bytes of a distance request of the common shape, in one compiled
+        call (server/hotpath.py); None: answer it with ``handle`` (any other shape,
+        JSON, a non-fast default method, and every bad request).
+
+        Not counted in the stats: the caller calls ``stats.ok("distance", dt)``
+        once the reply is sent (it costs ~20 us with cold caches; not on the
+        round trip)."""
+        if (self._hot is None or fmt != codec.MSGPACK or self.default_method != "fast" or type(data) is not bytes
+                or len(data) > self.max_payload_bytes):  # handle() refuses that one with its code
+            return None
+        try:
+            return self._hot.reply(data, t0)
+        except Exception:  # a bug: the Python path still answers
+            log.exception("distance hot path")
+            return None
+
+    def is_slow(self, req: DistanceRequest) -> bool:
+        """Requests that may take long go to the slow lane (exact, or a non-default method)."""
+        return req.exact or (req.method is not None and req.method != self.default_method)
+
+    def decode_distance(self, data: bytes, fmt: str) -> DistanceRequest:
+        return DistanceRequest.decode(data, fmt)
+
+    def distance(self, data: bytes | DistanceRequest, fmt: str, t0: float | None = None) -> bytes:
+        t0 = time.perf_counter() if t0 is None else t0
+        req = data if isinstance(data, DistanceRequest) else DistanceRequest.decode(data, fmt)
+        poses: Any = req.poses
+        if req.robot is not None:
+            poses = self._robot_poses(req)
+        # rigidity, finiteness and extent of the poses: the engine, in one compiled pass
+        method = req.method or self.default_method
+        # The numpy methods hold the GIL for long calls: they run in the worker
+        # process. The compiled fast method releases it, even when exact.
+        engine = self.slow_engine if self.slow_engine is not None and method != "fast" else self.engine
+        res = engine.query(poses, pairs=req.pairs, margin_m=req.margin_m, method=method, exact=req.exact)
+        wire = DistanceReply.wire_from_table(res.specs, res.table, res.scene_version, res.compute_s, res.method,
+                                             time.perf_counter() - t0)
+        return codec.dumps(wire, fmt)
+
+    def _robot_poses(self, req: DistanceRequest) -> dict[str, np.ndarray]:
+        robots = getattr(self.scene, "robots", None) or {}
+        if req.robot not in robots:
+            raise UnknownObject(f"robot: no robot model named {req.robot!r}; known: {sorted(robots)}")
+        got = self.scene.poses_from_joints(req.robot, np.asarray(req.q, dtype=np.float64))
+        poses = dict(req.poses)
+        clash = set(poses) & set(got)
+        if clash:
+            raise InvalidInput(f"poses: {sorted(clash)} are posed by robot {req.robot!r}'s joints; give them once")
+        poses.update(got)
+        return poses
+
+    # ---------------------------------------------------------------- cloud
+    def cloud(self, key: str, data: bytes, fmt: str) -> bytes:
+        name = keys.cloud_name_from_key(key)
+        req = CloudRequest.decode(data, fmt)
+        if req.op == "get":
+            c = self.engine.state.clouds.get(name)
+            if c is None:
+                raise UnknownObject(f"no cloud named {name!r}; known: {sorted(self.engine.state.clouds)}")
+            return CloudReply("get", name, self.engine.state.version, self._info(c), np.asarray(c.points_local)).encode(fmt)
+        with self._write_lock:  # one writer: store and engine change in the same order
+            if req.op == "put":
+                return self._put(name, req, fmt)
+            return self._delete(name, fmt)
+
+    def _put(self, name: str, req: CloudRequest, fmt: str) -> bytes:
+        st = self.engine.state
+        new_pairs = self._check_new_pairs(name, req.pairs, st)
+        # The pairs naming this cloud after the put: kept ones, replaced by the new ones.
+        new_keys = {(p.a, p.b) for p in new_pairs} | {(p.b, p.a) for p in new_pairs}
+        kept = [Pair(p.a, p.b, p.margin_m) for p in st.pairs if name in (p.a, p.b) and (p.a, p.b) not in new_keys]
+        if self.store is not None:  # durable before it is visible, and before the reply
+            self.store.put(StoredCloud(name, req.frame, req.points, tuple(kept) + new_pairs))
+        # cloud and its new pairs in one snapshot, its index built before the swap
+        cloud = self.engine.put_cloud(name, req.points, frame=req.frame,
+                                      pairs=[(p.a, p.b, p.margin_m) for p in new_pairs])
+        if self.default_method != "fast":
+            self.warm_up(name)
+        log.info("cloud %r put: %d points in frame %r, version %d, %d new pairs", name, cloud.size, req.frame,
+                 cloud.version, len(new_pairs))
+        return CloudReply("put", name, self.engine.state.version, self._info(cloud)).encode(fmt)
+
+    def _check_new_pairs(self, name: str, pairs: tuple[Pair, ...], st: Any) -> tuple[Pair, ...]:
+        """Check pairs before anything is written, so a refused put changes nothing."""
+        seen = set()
+        existing = {(p.a, p.b) for p in st.pairs}
+        out = []
+        for p in pairs:
+            if (p.b, p.a) in existing:  # keep the monitored orientation, do not add a mirror pair
+                p = Pair(p.b, p.a, p.margin_m)
+            if name not in (p.a, p.b):
+                raise InvalidInput(f"pairs: a put of cloud {name!r} may only add pairs naming it, got ({p.a!r}, {p.b!r})")
+            if p.a == p.b:
+                raise InvalidInput(f"pair ({p.a!r}, {p.b!r}): a cloud cannot be paired with itself")
+            other = p.b if p.a == name else p.a
+            if other not in st.clouds:
+                raise UnknownObject(f"pair ({p.a!r}, {p.b!r}): no cloud named {other!r}; known: {sorted(st.clouds)}")
+            if p.margin_m > self.engine.range_m:
+                raise InvalidInput(f"margin_m of pair ({p.a!r}, {p.b!r}): expected <= the server range "
+                                   f"{self.engine.range_m} m, got {p.margin_m}")
+            k = frozenset((p.a, p.b))
+            if k in seen:
+                raise InvalidInput(f"pair ({p.a!r}, {p.b!r}) is listed twice")
+            seen.add(k)
+            out.append(p)
+        return tuple(out)
+
+    def warm_up(self, name: str | None) -> None:
+        """Build the indexes of cloud ``name`` (None: of every cloud) now, in the
+        writer thread or at start-up, not in the next distance query."""
+        st = self.engine.state
+        specs = [(p.a, p.b) for p in st.pairs if name is None or name in (p.a, p.b)]
+        if not specs:
+            return
+        poses = {n: np.eye(4) for n, c in st.clouds.items() if not c.is_static}
+        try:
+            self.engine.query(poses, pairs=specs, method=self.default_method)
+        except (ClearanceError, NotImplementedError) as exc:
+            log.debug("warm-up of %r skipped: %s", name, exc)
+
+    def _delete(self, name: str, fmt: str) -> bytes:
+        if name not in self.engine.state.clouds:
+            raise UnknownObject(f"no cloud named {name!r}; known: {sorted(self.engine.state.clouds)}")
+        if self.store is not None:
+            self.store.delete(name, tombstone=name in self._scene_clouds)
+        self.engine.delete_cloud(name)
+        log.info("cloud %r deleted", name)
+        return CloudReply("delete", name, self.engine.state.version, None).encode(fmt)
+
+    # --------------------------------------------------------------- listing
+    def _info(self, c: Any) -> CloudInfo:
+        sha = self._sha.get(c)
+        if sha is None:
+            sha = self._sha[c] = points_sha256(c.points_local)
+        return CloudInfo(c.name, c.frame, c.size, c.version, sha)
+
+    def objects_reply(self) -> ObjectsReply:
+        st = self.engine.state
+        robots = []
+        for name, model in (getattr(self.scene, "robots", None) or {}).items():
+            n = getattr(model, "n_joints", None)
+            if n is None:
+                n = len(getattr(model, "joints", ()) or ())
+            try:
+                posed = tuple(self.scene.poses_from_joints(name, np.zeros(int(n))))
+            except Exception:  # informational only
+                posed = ()
+            robots.append(RobotInfo(name, int(n), posed))
+        return ObjectsReply(
+            self.scene_name, st.version, self.engine.range_m, self.default_method,
+            tuple(self._info(c) for c in st.clouds.values()),
+            tuple(Pair(p.a, p.b, p.margin_m) for p in st.pairs),
+            tuple(robots), keys.PROTOCOL_VERSION,
+        )
+
+    def objects(self, fmt: str) -> bytes:
+        return self.objects_reply().encode(fmt)
+
+    def stats_reply(self, fmt: str) -> bytes:
+        return self.stats.snapshot(self.engine.state.version).encode(fmt)
+
+    # --------------------------------------------------------------- restore
+    def restore(self) -> tuple[int, int]:
+        """Replay the store into the engine (at start-up): returns (clouds restored, damaged files)."""
+        if self.store is None:
+            return 0, 0
+        recs, bad = self.store.load_all()
+        for r in recs:
+            if r.deleted:
+                if r.name in self.engine.state.clouds:
+                    self.engine.delete_cloud(r.name)
+            else:
+                self.engine.put_cloud(r.name, r.points_local, frame=r.frame)
+        pairs: dict[frozenset, Pair] = {}
+        for r in recs:
+            for p in r.pairs:
+                if p.a in self.engine.state.clouds and p.b in self.engine.state.clouds:
+                    pairs[frozenset((p.a, p.b))] = p
+                else:
+                    log.warning("store: pair (%r, %r) of cloud %r skipped: a cloud is missing", p.a, p.b, r.name)
+        if pairs:
+            self.engine.add_pairs([(p.a, p.b, p.margin_m) for p in pairs.values()])
+        n = sum(1 for r in recs if not r.deleted)
+        if recs or bad:
+            log.info("store %s: restored %d clouds (%d deletions), skipped %d damaged files", self.store.dir, n,
+                     len(recs) - n, len(bad))
+        return n, len(bad)

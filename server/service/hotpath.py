@@ -1,0 +1,117 @@
+"""The distance hot path: a msgpack request answered in one compiled call.
+
+At 100 Hz every request meets cold caches, and the Python decode, glue and
+encode around the kernel then cost ~3x the kernel itself (README "Figures").
+``reply`` hands the request bytes to a ``_native.WirePlan`` (server/_wire.h)
+built once per scene version: it parses the common request shapes (poses only,
+4x4 float64 array maps, exactly the posed clouds; or the joints of the scene's
+robot, posed by forward kinematics in C), checks the poses, runs the
+monitored pairs with the fast method and writes the reply bytes that the
+Python path would write. Every other request -- and every bad one -- makes it
+return None, and the Python path answers (with its error messages), so the
+two can never disagree on what is valid: tests/server/test_hotpath.py holds
+them byte-equal.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+from clearance.proto.checks import MAX_COORD_M, ORTHONORMAL_TOL
+
+from clearance.server.native import _native
+from clearance.server.engine import methods
+from clearance.server.engine import DistanceEngine
+
+#: Key of the WirePlan in the engine plan's per-method cache.
+_PREPARED_KEY = "wire"
+
+
+def wire_plan(engine: DistanceEngine, scene: Any = None, st: Any = None) -> _native.WirePlan:
+    """The WirePlan of a snapshot (default: the engine's current one), built on first
+    use and cached on its plan.
+
+    scene : the Scene whose robot models joint requests name (None: joint
+        requests take the Python path). One Service passes the same scene always.
+    """
+    st = engine.state if st is None else st
+    plan = st.plan(st.pairs)
+    got = plan.prepared.get(_PREPARED_KEY)
+    if got is not None and got[0] is scene:
+        return got[1]
+    trees = plan.prepared.get("fast")
+    if trees is None:
+        trees = plan.prepared["fast"] = methods.fast.prepare(plan.clouds_a, plan.clouds_b)
+    m = len(plan.specs)
+    # moving clouds no pair uses: a request may pose them; the Python path ignores those poses
+    unused = [n for n, c in st.clouds.items() if not c.is_static and n not in plan.posed]
+    wp = _native.WirePlan(
+        plan.posed, unused, trees[0], trees[1], plan.idx_a.tolist(), plan.idx_b.tolist(), [engine.range_m] * m,
+        plan.hints, plan.margins.tolist(), [p.a for p in plan.specs], [p.b for p in plan.specs],
+        int(st.version), "fast", ORTHONORMAL_TOL, MAX_COORD_M,
+    )
+    robot = _robot_for(st, plan.posed, scene)
+    if robot is not None:
+        wp.set_robot(*robot)
+    # plans are immutable per snapshot; two threads racing here build equal WirePlans
+    plan.prepared[_PREPARED_KEY] = (scene, wp)
+    return wp
+
+
+def _robot_for(st: Any, posed: tuple[str, ...], scene: Any) -> tuple | None:
+    """WirePlan.set_robot's arguments for the scene robot that poses every posed cloud, or None.
+
+    Only when the Python path would give the same answer: every cloud of the
+    robot is in the snapshot and moving (a world-frame one would be posed by the
+    joints there, and a missing one refused).
+    """
+    for name, model in (getattr(scene, "robots", None) or {}).items():
+        clouds = dict(scene._by_robot.get(name, ()))  # cloud -> link
+        if not clouds or not set(posed) <= clouds.keys():
+            continue
+        if any(c not in st.clouds or st.clouds[c].is_static for c in clouds):
+            continue
+        frame_of = dict(model.links)  # link -> DH frame
+        grabber = model.grabber.name if model.grabber is not None else None
+        sources = []
+        for cloud in posed:
+            link = clouds[cloud]
+            if link == grabber:
+                sources.append(-1)
+            elif link in frame_of:
+                sources.append(int(frame_of[link]))
+            else:
+                break
+        else:
+            consts = [[1.0 if rev else 0.0, th, d, a, ca, sa] for rev, th, d, a, ca, sa in model._c.joint_consts]
+            yaw_joint = model.grabber.yaw_joint if model.grabber is not None else 0
+            return (name, model._c.T_world_base.reshape(-1).tolist(), consts, sources, yaw_joint, model.base_yaw_rad)
+    return None
+
+
+class HotPath:
+    """The hot path of one engine and scene: ``reply(data, t0)``.
+
+    Remembers the last snapshot's WirePlan by identity: the plan lookup by pair
+    specs hashes every spec, ~28 us with cold caches, a third of the whole call.
+    """
+
+    def __init__(self, engine: DistanceEngine, scene: Any = None) -> None:
+        self.engine, self.scene = engine, scene
+        self._last: tuple[Any, _native.WirePlan] | None = None
+
+    def reply(self, data: bytes, t0: float) -> bytes | None:
+        """The msgpack reply to ``data`` (a msgpack distance request), or None when the
+        request is not of a common shape (the caller then takes the Python path).
+
+        t0 : time.perf_counter() when the request arrived (the reply's server_s).
+        """
+        st = self.engine.state  # one snapshot for the whole request
+        last = self._last
+        if last is None or last[0] is not st:
+            last = self._last = (st, wire_plan(self.engine, self.scene, st))
+        return last[1].reply(data, t0)
+
+
+def reply(engine: DistanceEngine, data: bytes, t0: float, scene: Any = None) -> bytes | None:
+    """``HotPath(engine, scene).reply(data, t0)`` without the cache (tests, one-off calls)."""
+    return wire_plan(engine, scene).reply(data, t0)
