@@ -30,6 +30,7 @@ from clearance.proto.messages import (
     Empty,
     ObjectsReply,
     Pair,
+    Pose,
     StatsReply,
 )
 from clearance.proto.rpc import DEFAULT_TIMEOUT_S, PUT_TIMEOUT_S, Requester
@@ -106,9 +107,9 @@ class Client:
             its joint vector (rad / m).
         """
         req = DistanceRequest(
-            {k: v if type(v) is np.ndarray and v.dtype == np.float64 else np.asarray(v, dtype=np.float64)
+            {k: Pose(v if type(v) is np.ndarray and v.dtype == np.float64 else np.asarray(v, dtype=np.float64))
              for k, v in (poses or {}).items()},
-            robot, None if q is None else tuple(float(x) for x in q),
+            robot, None if q is None else np.asarray(q, dtype=np.float64),
             None if pairs is None else tuple((a, b) for a, b in pairs), margin_m, exact, method,
         )
         data = self._call(keys.distance(self.scene), req.encode(self.fmt), timeout_s,

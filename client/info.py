@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"clearance info: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     if args.json:
-        print(codec.dumps({"objects": o.to_wire(codec.JSON), "stats": s.to_wire(codec.JSON)}, codec.JSON).decode())
+        print(codec.encode({"objects": o, "stats": s}, codec.JSON).decode())
         return 0
     print(f"scene {o.scene!r} version {o.scene_version}, protocol v{o.protocol_version}, range {o.range_m} m, "
           f"default method {o.default_method}")

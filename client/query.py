@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         from clearance.proto import codec
 
-        print(codec.dumps(r.to_wire(codec.JSON), codec.JSON).decode())
+        print(codec.encode(r, codec.JSON).decode())
         return 0
     print(f"scene version {r.scene_version}, method {r.method}, compute {r.compute_s * 1e3:.3f} ms, "
           f"server {r.server_s * 1e3:.3f} ms")

@@ -74,7 +74,7 @@ def measure(plan: dict[str, Any]) -> dict[str, Any]:
             t0 = time.perf_counter()
             if k % 2 == 0:  # through the client library
                 try:
-                    r = client.distance(req.poses, robot=req.robot, q=req.q)
+                    r = client.distance(req.pose_matrices(), robot=req.robot, q=req.q)
                     dt = time.perf_counter() - t0
                     if measure_it:
                         rtt["client"].append(dt)

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from clearance.proto.config import TransportConfig, add_transport_arguments
-from clearance.proto.errors import Busy, ClearanceError, PayloadTooLarge
+from clearance.proto.errors import Busy, PayloadTooLarge
 from clearance.proto.lifecycle import Lifecycle, configure_logging
 
 # Heavier modules (numpy, the engine, Zenoh) are imported when the server starts,
@@ -255,7 +255,7 @@ class Server(Lifecycle):
                     continue
                 try:
                     req = DistanceRequest.decode(data, fmt)
-                except ClearanceError:
+                except Exception:  # a refusal (or a bug): handle() decodes again and says which, as a reply
                     self._send(q, svc.handle(kind, str(q.key_expr), data, fmt, t0))  # the error reply
                     continue
                 if svc.is_slow(req):

@@ -190,7 +190,7 @@ class Service:
     def distance(self, data: bytes | DistanceRequest, fmt: str, t0: float | None = None) -> bytes:
         t0 = time.perf_counter() if t0 is None else t0
         req = data if isinstance(data, DistanceRequest) else DistanceRequest.decode(data, fmt)
-        poses: Any = req.poses
+        poses: Any = req.pose_matrices()
         if req.robot is not None:
             poses = self._robot_poses(req)
         # rigidity, finiteness and extent of the poses: the engine, in one compiled pass
@@ -199,16 +199,15 @@ class Service:
         # process. The compiled fast method releases it, even when exact.
         engine = self.slow_engine if self.slow_engine is not None and method != "fast" else self.engine
         res = engine.query(poses, pairs=req.pairs, margin_m=req.margin_m, method=method, exact=req.exact)
-        wire = DistanceReply.wire_from_table(res.specs, res.table, res.scene_version, res.compute_s, res.method,
-                                             time.perf_counter() - t0)
-        return codec.dumps(wire, fmt)
+        return DistanceReply.from_table(res.specs, res.table, res.scene_version, res.compute_s, res.method,
+                                        time.perf_counter() - t0).encode(fmt)
 
     def _robot_poses(self, req: DistanceRequest) -> dict[str, np.ndarray]:
         robots = getattr(self.scene, "robots", None) or {}
         if req.robot not in robots:
             raise UnknownObject(f"robot: no robot model named {req.robot!r}; known: {sorted(robots)}")
         got = self.scene.poses_from_joints(req.robot, np.asarray(req.q, dtype=np.float64))
-        poses = dict(req.poses)
+        poses = req.pose_matrices()
         clash = set(poses) & set(got)
         if clash:
             raise InvalidInput(f"poses: {sorted(clash)} are posed by robot {req.robot!r}'s joints; give them once")

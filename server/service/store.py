@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import msgpack
+import msgspec
 import numpy as np
 
 from clearance.proto.checks import check_name, check_points
@@ -63,7 +64,7 @@ class CloudStore:
     def put(self, rec: StoredCloud) -> None:
         """Write ``rec`` durably (atomic replace); raises StoreError on failure."""
         pts = np.zeros((0, 3), "<f8") if rec.deleted else np.ascontiguousarray(rec.points_local, dtype="<f8")
-        header = msgpack.packb({"name": rec.name, "frame": rec.frame, "pairs": [p.to_wire() for p in rec.pairs],
+        header = msgpack.packb({"name": rec.name, "frame": rec.frame, "pairs": [msgspec.to_builtins(p) for p in rec.pairs],
                                 "n_points": int(pts.shape[0]), "dtype": "<f8", "deleted": bool(rec.deleted)},
                                use_bin_type=True)
         head = struct.pack("<Q", len(header)) + header
@@ -142,7 +143,7 @@ class CloudStore:
             if name + SUFFIX != p.name:
                 raise StoreError(f"file holds cloud {name!r}, not {p.stem!r}")
             frame = check_name(body.get("frame", "world"), "frame")
-            pairs = tuple(Pair.from_wire(x) for x in body.get("pairs", []))
+            pairs = tuple(msgspec.convert(x, Pair) for x in body.get("pairs", []))
             if body.get("deleted"):
                 return StoredCloud(name, frame, None, pairs, deleted=True)
             raw = rest[8 + n_head :]

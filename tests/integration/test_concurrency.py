@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.distance import cdist
 
 from clearance.client.client import Client
-from integration.zutil import arm_points, env_points, pose_z, upload_basic
+from integration.zutil import arm_points, pose_z, upload_basic
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -29,7 +29,6 @@ from scipy.spatial.distance import cdist
 
 from clearance.proto import codec, keys
 from clearance.proto.errors import CODES
-from integration.conftest import wait_for_server
 from integration.zutil import arm_points, env_points, pose_z, upload_basic
 
 pytestmark = pytest.mark.timeout(240)

@@ -51,18 +51,20 @@ def test_distance_request_roundtrip(fmt):
     m = DistanceRequest({"boom": T, "jib": np.eye(4)}, None, None, (("boom", "env"),), 0.2, True, "brute")
     got = _rt(m, fmt)
     assert set(got.poses) == {"boom", "jib"}
-    np.testing.assert_array_equal(got.poses["boom"], T)
+    np.testing.assert_array_equal(got.poses["boom"].T, T)
+    np.testing.assert_array_equal(got.pose_matrices()["jib"], np.eye(4))
     assert (got.pairs, got.margin_m, got.exact, got.method) == ((("boom", "env"),), 0.2, True, "brute")
     m2 = DistanceRequest({}, "crane", (0.1, -0.2, 0.3))
     got2 = _rt(m2, fmt)
-    assert (got2.robot, got2.q, got2.pairs, got2.margin_m, got2.exact, got2.method) == ("crane", (0.1, -0.2, 0.3), None, None, False, None)
+    assert (got2.robot, got2.pairs, got2.margin_m, got2.exact, got2.method) == ("crane", None, None, False, None)
+    assert got2.q.tolist() == [0.1, -0.2, 0.3] and got2.q.dtype == np.float64
 
 
 @pytest.mark.parametrize("fmt", FMTS)
 @pytest.mark.parametrize("clear", [False, True])
 def test_distance_reply_roundtrip(fmt, clear):
     p = _pair_result(clear)
-    m = DistanceReply((p, _pair_result()), 7, 1e-4, "fast", 2e-4)
+    m = DistanceReply((p, _pair_result()), 7, 1e-4, 2e-4, "fast")
     got = _rt(m, fmt)
     assert (got.scene_version, got.compute_s, got.method, got.server_s) == (7, 1e-4, "fast", 2e-4)
     g = got.pairs[0]
@@ -74,14 +76,15 @@ def test_distance_reply_roundtrip(fmt, clear):
     assert got.pair("boom", "env") is g
 
 
-def test_reply_from_table_matches_to_wire():
-    """The server's compact encoder writes the same map as DistanceReply.to_wire."""
+def test_reply_from_table_is_the_reply_of_its_pairs():
+    """The server's compact constructor (from the engine's table) writes the same bytes as the reply of its pairs."""
     p, c = _pair_result(), _pair_result(True)
     table = np.array([[x.distance_m, x.lower_bound_m, *x.point_a_world, *x.point_b_world, *x.direction_world] for x in (p, c)])
     specs = [Pair(p.a, p.b, p.margin_m), Pair(c.a, c.b, c.margin_m)]
-    wire = DistanceReply.wire_from_table(specs, table, 3, 1e-4, "fast", 2e-4)
-    ref = DistanceReply((p, c), 3, 1e-4, "fast", 2e-4).to_wire()
-    assert msgpack.packb(wire) == msgpack.packb(ref)
+    got = DistanceReply.from_table(specs, table, 3, 1e-4, "fast", 2e-4)
+    ref = DistanceReply((p, c), 3, 1e-4, 2e-4, "fast")
+    for fmt in FMTS:
+        assert got.encode(fmt) == ref.encode(fmt)
 
 
 @pytest.mark.parametrize("fmt", FMTS)
@@ -159,7 +162,7 @@ def test_pose_forms():
         (msgpack.packb([1, 2]), codec.MSGPACK, DecodeError, "map"),
         (msgpack.packb({}), codec.MSGPACK, InvalidInput, "expected 'poses'"),
         (msgpack.packb({"poses": []}), codec.MSGPACK, InvalidInput, "expected a map"),
-        (msgpack.packb({"poses": {"a": {"T": "x"}}}), codec.MSGPACK, InvalidInput, "poses['a'].T"),
+        (msgpack.packb({"poses": {"a": {"T": "x"}}}), codec.MSGPACK, InvalidInput, "poses[...].T"),
         (msgpack.packb({"poses": {"a": {"T": [1, 2]}}}), codec.MSGPACK, InvalidInput, "16 floats"),
         (msgpack.packb({"poses": {}, "exact": 1}), codec.MSGPACK, InvalidInput, "exact"),
         (msgpack.packb({"poses": {}, "margin_m": -1.0}), codec.MSGPACK, InvalidInput, "margin_m"),
@@ -195,9 +198,9 @@ def test_cloud_request_refusals(body, fragment):
 
 
 def test_unknown_fields_are_ignored():
-    d = DistanceRequest({"a": np.eye(4)}).to_wire()
+    d = msgpack.unpackb(DistanceRequest({"a": np.eye(4)}).encode())
     d["future_field"] = {"x": 1}
-    assert set(DistanceRequest.from_wire(d).poses) == {"a"}
+    assert set(DistanceRequest.decode(msgpack.packb(d)).poses) == {"a"}
 
 
 def test_keys():

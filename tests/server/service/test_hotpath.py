@@ -1,6 +1,6 @@
 """The compiled distance hot path (server/hotpath.py, server/_wire.h) against the Python path.
 
-The Python path (DistanceRequest.decode -> engine.query -> wire_from_table ->
+The Python path (DistanceRequest.decode -> engine.query -> DistanceReply.from_table ->
 msgpack) is the oracle: for every request the hot path answers, its reply
 must be byte-equal to the Python path's (timings aside); every other request
 must come back None, so the Python path answers it with its own error. Brute
@@ -51,9 +51,8 @@ def _poses(e: DistanceEngine, rng: np.random.Generator, scale: float = 0.6) -> d
 def _python_reply(e: DistanceEngine, data: bytes, compute_s: float, server_s: float) -> bytes:
     """The Python path's reply bytes, with the timings the hot path reported."""
     req = DistanceRequest.decode(data, M)
-    res = e.query(req.poses)
-    return codec.dumps(DistanceReply.wire_from_table(res.specs, res.table, res.scene_version, compute_s, res.method,
-                                                     server_s), M)
+    res = e.query(req.pose_matrices())
+    return DistanceReply.from_table(res.specs, res.table, res.scene_version, compute_s, res.method, server_s).encode(M)
 
 
 def _check_equal(e: DistanceEngine, data: bytes) -> dict:
