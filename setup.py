@@ -1,17 +1,20 @@
-"""Build hook for the one compiled module: the dual-tree distance kernel.
+"""Build hook for the one compiled module, clearance.server.native._native (its C units: server/native/*.c).
 
 Everything else about the package lives in pyproject.toml; setuptools reads the
 C extension from here because pyproject ext-modules are still experimental.
 """
+import glob
+
 from setuptools import Extension, setup
 
 setup(
     ext_modules=[
         Extension(
             "clearance.server.native._native",
-            sources=["server/native/_native.c"],
-            depends=["server/native/_wire.h", "server/native/_kinematics.h"],  # included by _native.c
-            extra_compile_args=["-O3", "-std=c99"],
+            sources=sorted(glob.glob("server/native/*.c")),
+            depends=sorted(glob.glob("server/native/*.h")),
+            # hidden: the units share symbols (solve_one, TreeType, ...) that no other module should see
+            extra_compile_args=["-O3", "-std=c99", "-fvisibility=hidden"],
         )
     ]
 )

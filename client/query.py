@@ -7,6 +7,7 @@ import sys
 from typing import Any
 
 from clearance.proto.config import add_transport_arguments
+from clearance.proto.messages import METHODS
 
 
 # --------------------------------------------------------------------- query
@@ -19,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pair", action="append", default=None, metavar="A:B", help="only this pair; repeatable")
     parser.add_argument("--margin-m", type=float, default=None, help="margin override, metres")
     parser.add_argument("--exact", action="store_true", help="true distance however far (no range cutoff)")
-    parser.add_argument("--method", choices=("fast", "paper", "fcl", "brute"), default=None)
+    parser.add_argument("--method", choices=METHODS, default=None)
     parser.add_argument("--timeout-s", type=float, default=2.0)
     parser.add_argument("--json", action="store_true", help="print the reply as JSON")
     add_transport_arguments(parser)

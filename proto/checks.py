@@ -92,28 +92,6 @@ def check_pose(T: Any, what: str = "pose") -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
-def check_poses(T: Any, what: str = "poses") -> np.ndarray:
-    """Batched check_pose for an (n, 4, 4) stack; returns float64 C-contiguous."""
-    arr = np.asarray(T, dtype=np.float64)
-    if arr.ndim != 3 or arr.shape[1:] != (4, 4):
-        raise InvalidInput(f"{what}: expected shape (n, 4, 4), got {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise InvalidInput(f"{what}: expected finite entries")
-    if not np.allclose(arr[:, 3], (0.0, 0.0, 0.0, 1.0), atol=1e-12, rtol=0.0):
-        raise InvalidInput(f"{what}: expected last rows [0, 0, 0, 1]")
-    R = arr[:, :3, :3]
-    err = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
-    det = np.linalg.det(R)
-    bad = np.flatnonzero((err > ORTHONORMAL_TOL) | (det <= 0.0))
-    if bad.size:
-        i = int(bad[0])
-        raise InvalidInput(
-            f"{what}[{i}]: expected a proper rotation (|R^T R - I| <= {ORTHONORMAL_TOL:g}, det > 0), "
-            f"got |R^T R - I| = {err[i]:.3g}, det = {det[i]:.6g}"
-        )
-    return np.ascontiguousarray(arr)
-
-
 def check_distance(value: Any, what: str, *, allow_zero: bool = True, allow_inf: bool = False) -> float:
     """A non-negative distance in metres (finite unless allow_inf)."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):

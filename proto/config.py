@@ -20,15 +20,30 @@ MODES = ("peer", "client", "router")
 ENV_PREFIX = "CLEARANCE_"
 
 
+#: The choices of every long-running command's --log-level.
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+
+
+def env(name: str, default: str | None = None) -> str | None:
+    """The environment's value of flag ``--<name>``: ``CLEARANCE_<NAME>`` (dashes as underscores), or ``default``."""
+    return os.environ.get(ENV_PREFIX + name.upper().replace("-", "_"), default)
+
+
 def _env_list(name: str) -> list[str] | None:
-    v = os.environ.get(ENV_PREFIX + name)
+    v = env(name)
     return [e for e in v.split(",") if e] if v else None
+
+
+def add_log_level_argument(parser: argparse.ArgumentParser, default: str = "INFO") -> None:
+    """--log-level [env CLEARANCE_LOG_LEVEL]."""
+    parser.add_argument("--log-level", default=env("log-level", default), choices=LOG_LEVELS,
+                        help=f"log threshold (default {default}) [env CLEARANCE_LOG_LEVEL]")
 
 
 def add_transport_arguments(parser: argparse.ArgumentParser) -> None:
     """--mode / --listen / --connect / --config / --scouting (the zenoh-python example set)."""
     g = parser.add_argument_group("Zenoh transport")
-    g.add_argument("--mode", choices=MODES, default=os.environ.get(ENV_PREFIX + "MODE"),
+    g.add_argument("--mode", choices=MODES, default=env("mode"),
                    help="Zenoh session mode (default peer) [env CLEARANCE_MODE]")
     g.add_argument("--listen", "-l", action="append", metavar="ENDPOINT", default=None,
                    help=f"endpoint to listen on, repeatable (server default {DEFAULT_ENDPOINT}; "
@@ -36,11 +51,11 @@ def add_transport_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--connect", "-e", action="append", metavar="ENDPOINT", default=None,
                    help=f"endpoint to connect to, repeatable (client default {DEFAULT_ENDPOINT}; "
                         "the server connects nowhere) [env CLEARANCE_CONNECT, comma-separated]")
-    g.add_argument("--config", "-c", metavar="FILE", default=os.environ.get(ENV_PREFIX + "CONFIG"),
+    g.add_argument("--config", "-c", metavar="FILE", default=env("config"),
                    help="Zenoh JSON5 config file; the flags above override it [env CLEARANCE_CONFIG]")
-    g.add_argument("--scouting", action="store_true", default=bool(os.environ.get(ENV_PREFIX + "SCOUTING")),
+    g.add_argument("--scouting", action="store_true", default=bool(env("scouting")),
                    help="enable multicast scouting (off by default: explicit endpoints only)")
-    g.add_argument("--scene-name", metavar="NAME", default=os.environ.get(ENV_PREFIX + "SCENE_NAME"),
+    g.add_argument("--scene-name", metavar="NAME", default=env("scene-name"),
                    help="scene name in the key expressions (clients: default 'paper'; the server: its scene's name)")
 
 

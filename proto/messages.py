@@ -40,6 +40,10 @@ WORLD_FRAME = "world"
 #: A server's range unless its scene says otherwise (the paper's box extension
 #: delta): distances up to it are exact, a pair farther apart is clear (inf).
 DEFAULT_RANGE_M = 1.0
+#: The distance methods a request may name (DistanceRequest.method); "fast" is every server's default.
+METHODS = ("fast", "paper", "fcl", "brute")
+#: A server's cap on a request's payload unless configured otherwise, bytes.
+DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 
 
 class Message(Struct, frozen=True):

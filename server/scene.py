@@ -28,6 +28,7 @@ from clearance.proto.checks import check_name, check_points
 from clearance.proto.errors import InvalidInput, UnknownObject
 
 from clearance.proto.messages import DEFAULT_RANGE_M, WORLD_FRAME, Pair
+from clearance.server.model import tables
 from clearance.server.model.meshes import MESH_SUFFIXES, load_mesh_cloud
 from clearance.server.model.scenario import (
     DEFAULT_SCANNER_XYZ_M,
@@ -156,11 +157,11 @@ def _parse(path: str, data: Mapping[str, Any]) -> Scene:
 
 def parse_scene(data: Mapping[str, Any], *, base_dir: str = ".", path: str | None = None) -> Scene:
     """Build a Scene from an already parsed TOML mapping (errors name the field)."""
-    _keys(data, {"name", "range_m", "robots", "clouds", "pairs"}, "the scene")
-    name = _req(data, "name", "name")
+    tables.check_keys(data, {"name", "range_m", "robots", "clouds", "pairs"}, "the scene")
+    name = tables.required(data, "name", "")
     if not isinstance(name, str) or not _SCENE_NAME_RE.match(name):
         raise InvalidInput(f"name: expected 1-64 characters of [A-Za-z0-9_-] (it becomes part of Zenoh keys), got {name!r}")
-    range_m = _num(data, "range_m", "range_m", DEFAULT_RANGE_M, positive=True)
+    range_m = tables.number(data, "range_m", "", DEFAULT_RANGE_M, sign="> 0")
 
     robots: dict[str, CraneModel] = {}
     raw_robots = data.get("robots", {})
@@ -171,7 +172,7 @@ def parse_scene(data: Mapping[str, Any], *, base_dir: str = ".", path: str | Non
         robots[rname] = CraneModel.from_dict(table, name=rname, where=f"robots.{rname}")
 
     t0 = time.perf_counter()
-    raw_clouds = _req(data, "clouds", "clouds")
+    raw_clouds = tables.required(data, "clouds", "")
     if not isinstance(raw_clouds, Mapping) or not raw_clouds:
         raise InvalidInput("clouds: expected at least one [clouds.<name>] table")
     clouds = {cname: _cloud(cname, table, robots, base_dir) for cname, table in raw_clouds.items()}
@@ -186,8 +187,8 @@ def parse_scene(data: Mapping[str, Any], *, base_dir: str = ".", path: str | Non
         w = f"pairs[{i}]"
         if not isinstance(p, Mapping):
             raise InvalidInput(f"{w}: expected a table with a, b, margin_m, got {p!r}")
-        _keys(p, {"a", "b", "margin_m"}, w)
-        a, b = _req(p, "a", w + ".a"), _req(p, "b", w + ".b")
+        tables.check_keys(p, {"a", "b", "margin_m"}, w)
+        a, b = tables.required(p, "a", w), tables.required(p, "b", w)
         for key, v in (("a", a), ("b", b)):
             if v not in clouds:
                 raise InvalidInput(f"{w}.{key}: no cloud named {v!r}; known: {sorted(clouds)}")
@@ -196,7 +197,7 @@ def parse_scene(data: Mapping[str, Any], *, base_dir: str = ".", path: str | Non
         if frozenset((a, b)) in seen:
             raise InvalidInput(f"{w}: pair ({a!r}, {b!r}) is listed twice")
         seen.add(frozenset((a, b)))
-        margin = _num(p, "margin_m", w + ".margin_m", None, positive=False)
+        margin = tables.number(p, "margin_m", w, sign=">= 0")
         if margin > range_m:
             raise InvalidInput(f"{w}.margin_m: expected <= range_m = {range_m} m, got {margin}")
         pairs.append(Pair(a, b, margin))
@@ -239,7 +240,7 @@ def _cloud(cname: str, t: Any, robots: Mapping[str, CraneModel], base_dir: str) 
         raise InvalidInput(f"{w}.frame: expected 'world' (or robot + link), got {frame!r}")
 
     if fname is not None:
-        _keys(t, {"file", "points", "seed", "robot", "link", "frame"}, w)
+        tables.check_keys(t, {"file", "points", "seed", "robot", "link", "frame"}, w)
         pts, source = _file_cloud(t, w, base_dir)
     else:
         pts, source = _generated_cloud(t, w, gen, model, link), f"generate:{gen}"
@@ -253,12 +254,12 @@ def _generated_cloud(t: Mapping[str, Any], w: str, gen: Any, model: CraneModel |
         raise InvalidInput(f"{w}.generate: expected one of {GENERATORS}, got {gen!r}")
     common = {"generate", "robot", "link", "frame"}
     if gen == "grabber":
-        _keys(t, common | {"points", "seed"}, w)
+        tables.check_keys(t, common | {"points", "seed"}, w)
         if model is not None and (model.grabber is None or link != model.grabber.name):
             raise InvalidInput(f"{w}.link: the grabber cloud belongs on the robot's grabber link, got {link!r}")
-        return grabber_cloud(_int(t, "points", w, 1000), _int(t, "seed", w, 1, minimum=0))
+        return grabber_cloud(tables.integer(t, "points", w, 1000), tables.integer(t, "seed", w, 1, minimum=0))
     if gen.startswith("link:"):
-        _keys(t, common | {"points", "seed", "width_m"}, w)
+        tables.check_keys(t, common | {"points", "seed", "width_m"}, w)
         gen_link = gen[len("link:"):]
         if model is None:
             raise InvalidInput(f"{w}.robot: generate = {gen!r} needs robot = '<name>'")
@@ -266,11 +267,11 @@ def _generated_cloud(t: Mapping[str, Any], w: str, gen: Any, model: CraneModel |
             raise InvalidInput(f"{w}.generate: robot {model.name!r} has no link {gen_link!r}; known: {list(model.link_names)}")
         if link != gen_link:
             raise InvalidInput(f"{w}.link: expected {gen_link!r} for generate = {gen!r}, got {link!r}")
-        width = _num(t, "width_m", w + ".width_m", None, positive=True) if "width_m" in t else None
-        n = _int(t, "points", w, None) if "points" in t else None
-        return link_cloud(model, gen_link, n, _int(t, "seed", w, 2, minimum=0), width_m=width)
+        width = tables.number(t, "width_m", w, sign="> 0") if "width_m" in t else None
+        n = tables.integer(t, "points", w) if "points" in t else None
+        return link_cloud(model, gen_link, n, tables.integer(t, "seed", w, 2, minimum=0), width_m=width)
     if gen == "environment_grid":
-        _keys(
+        tables.check_keys(
             t,
             common | {"spacing_m", "box_centre_xy_m", "box_size_m", "area_r_min_m", "area_r_max_m",
                       "area_half_angle_deg", "scanner_xyz_m"},
@@ -280,22 +281,22 @@ def _generated_cloud(t: Mapping[str, Any], w: str, gen: Any, model: CraneModel |
             raise InvalidInput(f"{w}.robot: the environment is a world cloud (frame = 'world')")
         box0, area0 = BoxObstacle(), WorkingArea()
         box = BoxObstacle(
-            tuple(_vec(t, "box_centre_xy_m", w, 2, box0.centre_xy_m)),  # type: ignore[arg-type]
-            tuple(_vec(t, "box_size_m", w, 3, box0.size_m, positive=True)),  # type: ignore[arg-type]
+            tables.vector(t, "box_centre_xy_m", w, 2, box0.centre_xy_m),  # type: ignore[arg-type]
+            tables.vector(t, "box_size_m", w, 3, box0.size_m, sign="> 0"),  # type: ignore[arg-type]
         )
         area = WorkingArea(
-            _num(t, "area_r_min_m", f"{w}.area_r_min_m", area0.r_min_m),
-            _num(t, "area_r_max_m", f"{w}.area_r_max_m", area0.r_max_m, positive=True),
-            math.radians(_num(t, "area_half_angle_deg", f"{w}.area_half_angle_deg", math.degrees(area0.half_angle_rad), positive=True)),
+            tables.number(t, "area_r_min_m", w, area0.r_min_m, sign=">= 0"),
+            tables.number(t, "area_r_max_m", w, area0.r_max_m, sign="> 0"),
+            math.radians(tables.number(t, "area_half_angle_deg", w, math.degrees(area0.half_angle_rad), sign="> 0")),
         )
         if not area.r_min_m < area.r_max_m:
             raise InvalidInput(f"{w}.area_r_max_m: expected > area_r_min_m = {area.r_min_m}, got {area.r_max_m}")
         scanner = t.get("scanner_xyz_m", list(DEFAULT_SCANNER_XYZ_M))
         if scanner is not False:
-            scanner = _vec(t, "scanner_xyz_m", w, 3, DEFAULT_SCANNER_XYZ_M)
+            scanner = tables.vector(t, "scanner_xyz_m", w, 3, DEFAULT_SCANNER_XYZ_M)
         else:
             scanner = None
-        spacing = _num(t, "spacing_m", f"{w}.spacing_m", GRID_SPACING_M, positive=True)
+        spacing = tables.number(t, "spacing_m", w, GRID_SPACING_M, sign="> 0")
         if spacing < 0.001:
             raise InvalidInput(f"{w}.spacing_m: expected >= 0.001 m (finer grids are too large), got {spacing}")
         return environment_grid_cloud(spacing_m=spacing, box=box, area=area, scanner_xyz_m=scanner)
@@ -308,9 +309,9 @@ def _file_cloud(t: Mapping[str, Any], w: str, base_dir: str) -> tuple[np.ndarray
         raise InvalidInput(f"{w}.file: expected a path string, got {fname!r}")
     p = fname if os.path.isabs(fname) else os.path.normpath(os.path.join(base_dir, fname))
     suffix = os.path.splitext(p)[1].lower()
-    seed = _int(t, "seed", w, 0, minimum=0)
+    seed = tables.integer(t, "seed", w, 0, minimum=0)
     if suffix == ".npy":
-        n = _int(t, "points", w, None) if "points" in t else None
+        n = tables.integer(t, "points", w) if "points" in t else None
         if not os.path.isfile(p):
             raise InvalidInput(f"{w}.file: {p}: no such file")
         try:
@@ -323,55 +324,8 @@ def _file_cloud(t: Mapping[str, Any], w: str, base_dir: str) -> tuple[np.ndarray
         return arr, p
     if suffix not in MESH_SUFFIXES:
         raise InvalidInput(f"{w}.file: {p}: expected a file ending in one of {MESH_SUFFIXES + ('.npy',)}")
-    n = _int(t, "points", w, None)
+    n = tables.integer(t, "points", w)
     try:
         return load_mesh_cloud(p, n, seed), p
     except InvalidInput as exc:
         raise InvalidInput(f"{w}.file: {exc}") from None
-
-
-# ------------------------------------------------------------------ field helpers
-def _keys(t: Mapping[str, Any], allowed: set[str], where: str) -> None:
-    extra = sorted(set(t) - allowed)
-    if extra:
-        raise InvalidInput(f"{where}: unknown field(s) {extra}; allowed: {sorted(allowed)}")
-
-
-def _req(t: Mapping[str, Any], key: str, where: str) -> Any:
-    if key not in t:
-        raise InvalidInput(f"{where}: missing")
-    return t[key]
-
-
-def _num(t: Mapping[str, Any], key: str, where: str, default: float | None, *, positive: bool = False) -> float:
-    if key not in t:
-        if default is None:
-            raise InvalidInput(f"{where}: missing (expected a number)")
-        return float(default)
-    v = t[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (positive and v == 0):
-        raise InvalidInput(f"{where}: expected a finite number {'> 0' if positive else '>= 0'}, got {v!r}")
-    return float(v)
-
-
-def _int(t: Mapping[str, Any], key: str, where: str, default: int | None, *, minimum: int = 1) -> int:
-    if key not in t:
-        if default is None:
-            raise InvalidInput(f"{where}.{key}: missing (expected an integer >= {minimum})")
-        return default
-    v = t[key]
-    if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
-        raise InvalidInput(f"{where}.{key}: expected an integer >= {minimum}, got {v!r}")
-    return v
-
-
-def _vec(t: Mapping[str, Any], key: str, where: str, n: int, default: Any, *, positive: bool = False) -> list[float]:
-    v = t.get(key, list(default))
-    if not isinstance(v, list) or len(v) != n:
-        raise InvalidInput(f"{where}.{key}: expected a list of {n} numbers, got {v!r}")
-    out = []
-    for x in v:
-        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) or (positive and x <= 0):
-            raise InvalidInput(f"{where}.{key}: expected {n} finite numbers{' > 0' if positive else ''}, got {v!r}")
-        out.append(float(x))
-    return out

@@ -61,7 +61,7 @@ class DemoConfig:
     progress: bool = True
     extra_control_args: tuple[str, ...] = ()
     #: "scan": the environment cloud the server uses is a simulated laser scan
-    #: (server/scanner.py: real occlusion, density falling with distance),
+    #: (server/scan/scanner.py: real occlusion, density falling with distance),
     #: put to the server before the run; "grid": the scene file's own cloud.
     environment: str = "scan"
 

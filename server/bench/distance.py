@@ -209,9 +209,9 @@ def print_report(fig: dict[str, Any]) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.e2e:
-        from clearance.server.bench import e2e as e2e_bench
+        from clearance.server.bench import e2e
 
-        return e2e_bench.run_e2e(args)
+        return e2e.run_e2e(args)
     from clearance.server.scene import load_scene
 
     scene = load_scene(args.scene)

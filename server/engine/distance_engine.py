@@ -19,15 +19,13 @@ import numpy as np
 from clearance.proto.checks import MAX_COORD_M, ORTHONORMAL_TOL, check_distance, check_name, check_points, check_pose
 from clearance.proto.errors import InvalidInput, UnknownObject
 # One result type in process and on the wire: the distance of one pair.
-from clearance.proto.messages import DEFAULT_RANGE_M, WORLD_FRAME, Pair, find_pair
+from clearance.proto.messages import DEFAULT_RANGE_M, METHODS, WORLD_FRAME, Pair, find_pair
 from clearance.proto.messages import PairResult as PairDistance
 
 from clearance.server.native import _native
 from clearance.server.engine import methods
 from clearance.server.engine.cloud import Cloud
 
-#: The methods ``query(method=...)`` accepts; "fast" is the default.
-METHODS = ("fast", "paper", "fcl", "brute")
 #: A monitored collision pair (a, b, margin_m): the wire's Pair, one type in process and on the wire.
 PairSpec = Pair
 
@@ -183,7 +181,7 @@ class DistanceEngine:
             cloud = Cloud(name, pts, frame=frame, version=(old.version + 1) if old else 1)
             clouds = dict(st.clouds)
             clouds[name] = cloud
-            new = self._check_pairs(pairs, SceneState(clouds))
+            new = self.check_pairs(pairs, clouds)
             keys = {p.key for p in new} | {(p.b, p.a) for p in new}
             specs = tuple(p for p in st.pairs if p.key not in keys) + new
             methods.fast.tree_of(cloud)
@@ -206,7 +204,7 @@ class DistanceEngine:
         """Replace the collision pair list (each pair's clouds must exist)."""
         with self._write_lock:
             st = self._state
-            specs = self._check_pairs(pairs, st)
+            specs = self.check_pairs(pairs, st.clouds)
             self._state = SceneState(st.clouds, specs, st.version + 1)
             self._changed("set_pairs", (tuple((p.a, p.b, p.margin_m) for p in specs),))
 
@@ -214,7 +212,7 @@ class DistanceEngine:
         """Add pairs (replacing any with the same (a, b))."""
         with self._write_lock:
             st = self._state
-            new = self._check_pairs(pairs, st)
+            new = self.check_pairs(pairs, st.clouds)
             keys = {p.key for p in new} | {(p.b, p.a) for p in new}
             specs = tuple(p for p in st.pairs if p.key not in keys) + new
             self._state = SceneState(st.clouds, specs, st.version + 1)
@@ -242,17 +240,20 @@ class DistanceEngine:
             built = {n: Cloud(n, check_points(pts, f"points of cloud {n!r}"), frame=f, version=v) for n, pts, f, v in clouds}
             for c in built.values():
                 methods.fast.tree_of(c)
-            specs = self._check_pairs(pairs, SceneState(built))
+            specs = self.check_pairs(pairs, built)
             self._state = SceneState(built, specs, version)
 
-    def _check_pairs(self, pairs: Iterable[PairSpec | tuple], st: SceneState) -> tuple[PairSpec, ...]:
+    def check_pairs(self, pairs: Iterable[PairSpec | tuple], clouds: Iterable[str]) -> tuple[PairSpec, ...]:
+        """The pairs as PairSpecs, checked against cloud names ``clouds``: both clouds exist, not a
+        cloud with itself, a margin >= 0 and <= the range, no pair twice (in either order)."""
         out: list[PairSpec] = []
         seen: set[tuple[str, str]] = set()
+        names = clouds if isinstance(clouds, (set, frozenset, dict)) else set(clouds)
         for p in pairs:
             spec = p if isinstance(p, PairSpec) else PairSpec(*p)
             for n in (spec.a, spec.b):
-                if n not in st.clouds:
-                    raise UnknownObject(f"pair ({spec.a!r}, {spec.b!r}): no cloud named {n!r}; known: {sorted(st.clouds)}")
+                if n not in names:
+                    raise UnknownObject(f"pair ({spec.a!r}, {spec.b!r}): no cloud named {n!r}; known: {sorted(names)}")
             if spec.a == spec.b:
                 raise InvalidInput(f"pair ({spec.a!r}, {spec.b!r}): a cloud cannot be paired with itself")
             margin = check_distance(spec.margin_m, f"margin_m of pair ({spec.a!r}, {spec.b!r})")

@@ -34,6 +34,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from clearance.proto.errors import InvalidInput, UnknownObject
+from clearance.server.model import tables
 from clearance.server.native import _native
 
 REVOLUTE = "revolute"
@@ -208,71 +209,19 @@ class _Derived:
 
 
 # ------------------------------------------------------------------ parsing
-def _field(where: str, key: str) -> str:
-    return f"{where}.{key}"
-
-
-def _number(table: Mapping[str, Any], key: str, where: str, default: float | None = None) -> float:
-    if key not in table:
-        if default is None:
-            raise InvalidInput(f"{_field(where, key)}: missing (expected a number)")
-        return default
-    v = table[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise InvalidInput(f"{_field(where, key)}: expected a finite number, got {v!r}")
-    return float(v)
-
-
-def _angle(table: Mapping[str, Any], base: str, where: str, default: float | None = None) -> float:
-    """Read ``<base>_rad`` or ``<base>_deg`` (exactly one), as radians."""
-    has_r, has_d = f"{base}_rad" in table, f"{base}_deg" in table
-    if has_r and has_d:
-        raise InvalidInput(f"{_field(where, base + '_rad')}: give either {base}_rad or {base}_deg, not both")
-    if has_d:
-        return math.radians(_number(table, f"{base}_deg", where))
-    if has_r or default is None:
-        return _number(table, f"{base}_rad", where, default)
-    return default
-
-
-def _pair(table: Mapping[str, Any], key: str, where: str) -> tuple[float, float]:
-    v = table[key]
-    if not (isinstance(v, (list, tuple)) and len(v) == 2):
-        raise InvalidInput(f"{_field(where, key)}: expected [lower, upper], got {v!r}")
-    lo, hi = (_number({key: x}, key, where) for x in v)
-    if not lo <= hi:
-        raise InvalidInput(f"{_field(where, key)}: expected lower <= upper, got {v!r}")
-    return lo, hi
-
-
-def _vec3(table: Mapping[str, Any], key: str, where: str, default: tuple[float, float, float]) -> tuple[float, float, float]:
-    if key not in table:
-        return default
-    v = table[key]
-    if not (isinstance(v, (list, tuple)) and len(v) == 3):
-        raise InvalidInput(f"{_field(where, key)}: expected [x, y, z] in metres, got {v!r}")
-    return tuple(_number({key: x}, key, where) for x in v)  # type: ignore[return-value]
-
-
-def _check_keys(table: Mapping[str, Any], allowed: set[str], where: str) -> None:
-    extra = sorted(set(table) - allowed)
-    if extra:
-        raise InvalidInput(f"{where}: unknown field(s) {extra}; allowed: {sorted(allowed)}")
-
-
 def _model_from_dict(data: Mapping[str, Any], name: str, where: str) -> CraneModel:
     if not isinstance(data, Mapping):
         raise InvalidInput(f"{where}: expected a table, got {type(data).__name__}")
-    _check_keys(data, {"joints", "links", "grabber", "base_xyz_m", "base_yaw_deg", "base_yaw_rad"}, where)
+    tables.check_keys(data, {"joints", "links", "grabber", "base_xyz_m", "base_yaw_deg", "base_yaw_rad"}, where)
     raw_joints = data.get("joints")
     if not isinstance(raw_joints, list) or not raw_joints:
-        raise InvalidInput(f"{_field(where, 'joints')}: missing or empty (expected a list of joint tables)")
+        raise InvalidInput(f"{tables.path(where, 'joints')}: missing or empty (expected a list of joint tables)")
     joints = []
     for i, jt in enumerate(raw_joints):
         w = f"{where}.joints[{i}]"
         if not isinstance(jt, Mapping):
             raise InvalidInput(f"{w}: expected a table, got {jt!r}")
-        _check_keys(
+        tables.check_keys(
             jt,
             {"name", "type", "theta_deg", "theta_rad", "d_m", "a_m", "alpha_deg", "alpha_rad",
              "limits_deg", "limits_rad", "limits_m", "v_max", "a_max"},
@@ -287,7 +236,7 @@ def _model_from_dict(data: Mapping[str, Any], name: str, where: str) -> CraneMod
         lim_keys = [k for k in ("limits_deg", "limits_rad", "limits_m") if k in jt]
         if len(lim_keys) != 1:
             raise InvalidInput(f"{w}.limits_deg: expected exactly one of limits_deg / limits_rad / limits_m, got {lim_keys or 'none'}")
-        lo, hi = _pair(jt, lim_keys[0], w)
+        lo, hi = tables.interval(jt, lim_keys[0], w)
         if lim_keys[0] == "limits_deg":
             if kind != REVOLUTE:
                 raise InvalidInput(f"{w}.limits_deg: degrees only for a revolute joint; use limits_m")
@@ -298,19 +247,19 @@ def _model_from_dict(data: Mapping[str, Any], name: str, where: str) -> CraneMod
             Joint(
                 name=jname,
                 kind=kind,
-                theta_rad=_angle(jt, "theta", w, 0.0),
-                d_m=_number(jt, "d_m", w, 0.0),
-                a_m=_number(jt, "a_m", w, 0.0),
-                alpha_rad=_angle(jt, "alpha", w, 0.0),
+                theta_rad=tables.angle(jt, "theta", w, 0.0),
+                d_m=tables.number(jt, "d_m", w, 0.0),
+                a_m=tables.number(jt, "a_m", w, 0.0),
+                alpha_rad=tables.angle(jt, "alpha", w, 0.0),
                 lower=lo,
                 upper=hi,
-                v_max=_positive(jt, "v_max", w),
-                a_max=_positive(jt, "a_max", w),
+                v_max=tables.number(jt, "v_max", w, sign="> 0"),
+                a_max=tables.number(jt, "a_max", w, sign="> 0"),
             )
         )
     raw_links = data.get("links")
     if not isinstance(raw_links, Mapping) or not raw_links:
-        raise InvalidInput(f"{_field(where, 'links')}: missing or empty (expected a table link name -> DH frame index)")
+        raise InvalidInput(f"{tables.path(where, 'links')}: missing or empty (expected a table link name -> DH frame index)")
     links = []
     for lname, k in raw_links.items():
         if isinstance(k, bool) or not isinstance(k, int) or not 0 <= k <= len(joints):
@@ -322,14 +271,14 @@ def _model_from_dict(data: Mapping[str, Any], name: str, where: str) -> CraneMod
         grabber = None
     elif isinstance(g, Mapping):
         wg = f"{where}.grabber"
-        _check_keys(g, {"name", "yaw_joint", "centre_m"}, wg)
+        tables.check_keys(g, {"name", "yaw_joint", "centre_m"}, wg)
         gname = g.get("name", "grabber")
         yaw = g.get("yaw_joint", 0)
         if isinstance(yaw, bool) or not isinstance(yaw, int) or not 0 <= yaw < len(joints):
             raise InvalidInput(f"{wg}.yaw_joint: expected a joint index 0..{len(joints) - 1}, got {yaw!r}")
         if not isinstance(gname, str):
             raise InvalidInput(f"{wg}.name: expected a string, got {gname!r}")
-        grabber = Grabber(gname, yaw, _vec3(g, "centre_m", wg, (0.0, 0.0, -0.35)))
+        grabber = Grabber(gname, yaw, tables.vector(g, "centre_m", wg, 3, (0.0, 0.0, -0.35), what="[x, y, z] in metres"))
     else:
         raise InvalidInput(f"{where}.grabber: expected a table or false, got {g!r}")
     return CraneModel(
@@ -337,16 +286,9 @@ def _model_from_dict(data: Mapping[str, Any], name: str, where: str) -> CraneMod
         joints=tuple(joints),
         links=tuple(links),
         grabber=grabber,
-        base_xyz_m=_vec3(data, "base_xyz_m", where, (0.0, 0.0, 0.0)),
-        base_yaw_rad=_angle(data, "base_yaw", where, 0.0),
+        base_xyz_m=tables.vector(data, "base_xyz_m", where, 3, (0.0, 0.0, 0.0), what="[x, y, z] in metres"),
+        base_yaw_rad=tables.angle(data, "base_yaw", where, 0.0),
     )
-
-
-def _positive(table: Mapping[str, Any], key: str, where: str) -> float:
-    v = _number(table, key, where)
-    if v <= 0.0:
-        raise InvalidInput(f"{_field(where, key)}: expected a number > 0, got {v!r}")
-    return v
 
 
 #: The DH table of control.md (Hiab XS 033 type, [proposal] numbers), as scene-file data.
@@ -431,7 +373,7 @@ def frame_poses(model: CraneModel, q: Any) -> list[np.ndarray]:
     q : (dof,) joint values, rad / m.
     """
     vals = _q_list(model, q)
-    # T_i = T_{i-1} A_i, A_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i), in C (server/_kinematics.h)
+    # T_i = T_{i-1} A_i, A_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i), in C (server/native/kinematics.c)
     F = np.frombuffer(model._c.chain.frames(vals), dtype=np.float64).reshape(-1, 4, 4)  # writable: a bytearray
     return list(F)
 

@@ -20,13 +20,12 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import sys
 import threading
 from typing import Any
 
-from clearance.proto.config import DEFAULT_ENDPOINT, TransportConfig, add_transport_arguments
-from clearance.proto.lifecycle import configure_logging
+from clearance.proto.config import DEFAULT_ENDPOINT, TransportConfig, add_log_level_argument, add_transport_arguments
+from clearance.proto.lifecycle import Lifecycle, configure_logging
 
 log = logging.getLogger("clearance.router")
 
@@ -41,8 +40,11 @@ def router_transport(args: argparse.Namespace) -> TransportConfig:
                            scouting=tc.scouting)
 
 
-class Router:
-    """A router-mode Zenoh session with a start-up line and a clean stop."""
+class Router(Lifecycle):
+    """A router-mode Zenoh session on the shared lifecycle: a start-up line, serve until a signal, a clean stop."""
+
+    process_name = "clearance router"
+    _log = log
 
     def __init__(self, transport: TransportConfig) -> None:
         self.transport = transport
@@ -62,30 +64,19 @@ class Router:
         log.info("clearance router: zid %s listening on %s%s, pid %d", self.session.info.zid(), where,
                  f", connected to {', '.join(connect)}" if connect else "", os.getpid())
 
-    def run(self) -> int:
-        def on_signal(signum: int, frame: Any) -> None:
-            log.info("clearance router: %s received, shutting down", signal.Signals(signum).name)
-            self.should_exit.set()
+    def serve_forever(self) -> None:
+        while not self.should_exit.wait(0.5):
+            pass
 
-        signal.signal(signal.SIGINT, on_signal)
-        signal.signal(signal.SIGTERM, on_signal)
-        try:
-            self.startup()
-        except Exception as exc:  # a taken port, a bad config file...
-            log.error("clearance router: cannot start: %s: %s", type(exc).__name__, exc)
-            return 1
-        try:
-            while not self.should_exit.wait(0.5):
-                pass
-        finally:
+    def shutdown(self) -> None:
+        if self.session is not None:
             self.session.close()
+            self.session = None
             log.info("clearance router: stopped")
-        return 0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--log-level", default=os.environ.get("CLEARANCE_LOG_LEVEL", "INFO"),
-                        choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_log_level_argument(parser)
     add_transport_arguments(parser)  # --mode is ignored: always router
 
 

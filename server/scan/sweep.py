@@ -1,8 +1,8 @@
 """`clearance scan --simulate`: a simulated rotating 2D laser scan of the paper's scene, processed, saved or sent.
 
-The scanner (server/scanner.py) ray casts the scene's true geometry, line by
+The scanner (server/scan/scanner.py) ray casts the scene's true geometry, line by
 line; the lines are cropped, self-filtered and downsampled as they come
-(server/cloudproc.py). Outputs: a point file (--out, --raw-out), a cloud put
+(server/scan/cloudproc.py). Outputs: a point file (--out, --raw-out), a cloud put
 to the server after each sweep (--put NAME), or the raw lines streamed to a
 server's live environment (--stream NAME; `clearance serve-live`).
 """

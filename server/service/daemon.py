@@ -25,19 +25,18 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from clearance.proto.config import TransportConfig, add_transport_arguments
+from clearance.proto.config import TransportConfig, add_log_level_argument, add_transport_arguments, env
 from clearance.proto.errors import Busy, PayloadTooLarge
 from clearance.proto.lifecycle import Lifecycle, configure_logging
+from clearance.proto.messages import DEFAULT_MAX_PAYLOAD_BYTES, METHODS
 
 # Heavier modules (numpy, the engine, Zenoh) are imported when the server starts,
 # so that `clearance --help` stays quick.
 
 #: Default cap on a request payload, bytes.
-DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 
 log = logging.getLogger("clearance.server")
 
-ENV = "CLEARANCE_"
 
 
 @dataclass(frozen=True)
@@ -57,10 +56,10 @@ class Config:
     switch_interval_s : Python's GIL switch interval; short, so a busy thread
         (a big put) yields to the distance loop quickly.
     slow_lane_process : run queries of the numpy methods (paper, brute, fcl) in a
-        worker process (server/slowlane.py), so their long numpy calls cannot
+        worker process (server/service/slowlane.py), so their long numpy calls cannot
         hold this process's GIL.
     hot_path : answer the common distance requests by one compiled call
-        (server/hotpath.py); False (``--no-hot-path``): all take the Python path.
+        (server/service/hotpath.py); False (``--no-hot-path``): all take the Python path.
     """
 
     scene_path: str | None = None
@@ -313,23 +312,22 @@ class Server(Lifecycle):
 
 # ------------------------------------------------------------------------ CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scene", metavar="SCENE_FILE", default=os.environ.get(ENV + "SCENE"),
+    parser.add_argument("--scene", metavar="SCENE_FILE", default=env("scene"),
                         help="scene TOML file (default: the shipped paper scene) [env CLEARANCE_SCENE]")
     parser.add_argument("--empty", action="store_true", help="start with no clouds, pairs or robots")
-    parser.add_argument("--store", metavar="DIR", default=os.environ.get(ENV + "STORE"),
+    parser.add_argument("--store", metavar="DIR", default=env("store"),
                         help="durable cloud store directory (clouds put at run time survive restarts) [env CLEARANCE_STORE]")
-    parser.add_argument("--default-method", default=os.environ.get(ENV + "DEFAULT_METHOD", "fast"),
-                        choices=("fast", "paper", "fcl", "brute"), help="method of queries that name none (default fast)")
-    parser.add_argument("--max-payload-mib", type=int, default=int(os.environ.get(ENV + "MAX_PAYLOAD_MIB", "64")),
-                        help="largest request payload accepted, MiB (default 64)")
+    parser.add_argument("--default-method", default=env("default-method", "fast"),
+                        choices=METHODS, help="method of queries that name none (default fast)")
+    parser.add_argument("--max-payload-mib", type=int, default=int(env("max-payload-mib", str(DEFAULT_MAX_PAYLOAD_BYTES >> 20))),
+                        help=f"largest request payload accepted, MiB (default {DEFAULT_MAX_PAYLOAD_BYTES >> 20})")
     parser.add_argument("--range-m", type=float, default=1.0, help="engine range of an --empty scene, metres")
     parser.add_argument("--slow-lane-in-process", action="store_true",
                         help="answer paper / brute / fcl queries in this process (default: a worker process)")
     parser.add_argument("--no-hot-path", action="store_true",
                         help="answer every distance request by the Python path (decode, engine, encode), "
                              "not the compiled one (a baseline, or to rule it out)")
-    parser.add_argument("--log-level", default=os.environ.get(ENV + "LOG_LEVEL", "INFO"),
-                        choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_log_level_argument(parser)
     add_transport_arguments(parser)
 
 

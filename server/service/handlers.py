@@ -27,6 +27,7 @@ from clearance.proto.errors import (
     Unsupported,
 )
 from clearance.proto.messages import (
+    DEFAULT_MAX_PAYLOAD_BYTES,
     CloudInfo,
     CloudReply,
     CloudRequest,
@@ -47,8 +48,6 @@ log = logging.getLogger("clearance.server")
 
 #: Request kinds (the leaf of the key) the service answers.
 KINDS = ("distance", "cloud", "objects", "stats")
-#: Default cap on a request payload, bytes.
-DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 #: Distance latencies kept for the stats percentiles.
 STATS_WINDOW = 2000
 @dataclass(frozen=True)
@@ -98,7 +97,7 @@ class Service:
     store : the durable CloudStore or None (then run-time clouds are not kept).
     default_method : the method of a request that names none ("fast").
     hot_path : answer the common distance requests by one compiled call
-        (server/hotpath.py); False: every request takes the Python path.
+        (server/service/hotpath.py); False: every request takes the Python path.
     """
 
     def __init__(
@@ -165,7 +164,7 @@ class Service:
     # ------------------------------------------------------------- distance
     def distance_hot(self, data: bytes, fmt: str, t0: float) -> bytes | None:
         """The reply bytes of a distance request of the common shape, in one compiled
-        call (server/hotpath.py); None: answer it with ``handle`` (any other shape,
+        call (server/service/hotpath.py); None: answer it with ``handle`` (any other shape,
         JSON, a non-fast default method, and every bad request).
 
         Not counted in the stats: the caller calls ``stats.ok("distance", dt)``
@@ -246,8 +245,8 @@ class Service:
         return CloudReply("put", name, self.engine.state.version, self._info(cloud)).encode(fmt)
 
     def _check_new_pairs(self, name: str, pairs: tuple[Pair, ...], st: Any) -> tuple[Pair, ...]:
-        """Check pairs before anything is written, so a refused put changes nothing."""
-        seen = set()
+        """Check pairs before anything is written, so a refused put changes nothing: each names the
+        cloud put, keeps the orientation of a pair it replaces, and passes the engine's pair check."""
         existing = {(p.a, p.b) for p in st.pairs}
         out = []
         for p in pairs:
@@ -255,20 +254,8 @@ class Service:
                 p = Pair(p.b, p.a, p.margin_m)
             if name not in (p.a, p.b):
                 raise InvalidInput(f"pairs: a put of cloud {name!r} may only add pairs naming it, got ({p.a!r}, {p.b!r})")
-            if p.a == p.b:
-                raise InvalidInput(f"pair ({p.a!r}, {p.b!r}): a cloud cannot be paired with itself")
-            other = p.b if p.a == name else p.a
-            if other not in st.clouds:
-                raise UnknownObject(f"pair ({p.a!r}, {p.b!r}): no cloud named {other!r}; known: {sorted(st.clouds)}")
-            if p.margin_m > self.engine.range_m:
-                raise InvalidInput(f"margin_m of pair ({p.a!r}, {p.b!r}): expected <= the server range "
-                                   f"{self.engine.range_m} m, got {p.margin_m}")
-            k = frozenset((p.a, p.b))
-            if k in seen:
-                raise InvalidInput(f"pair ({p.a!r}, {p.b!r}) is listed twice")
-            seen.add(k)
             out.append(p)
-        return tuple(out)
+        return self.engine.check_pairs(out, set(st.clouds) | {name})
 
     def warm_up(self, name: str | None) -> None:
         """Build the indexes of cloud ``name`` (None: of every cloud) now, in the

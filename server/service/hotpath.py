@@ -2,7 +2,7 @@
 
 At 100 Hz every request meets cold caches, and the Python decode, glue and
 encode around the kernel then cost ~3x the kernel itself (README "Figures").
-``reply`` hands the request bytes to a ``_native.WirePlan`` (server/_wire.h)
+``reply`` hands the request bytes to a ``_native.WirePlan`` (server/native/wire.c)
 built once per scene version: it parses the common request shapes (poses only,
 4x4 float64 array maps, exactly the posed clouds; or the joints of the scene's
 robot, posed by forward kinematics in C), checks the poses, runs the
@@ -24,6 +24,10 @@ from clearance.server.engine import DistanceEngine
 
 #: Key of the WirePlan in the engine plan's per-method cache.
 _PREPARED_KEY = "wire"
+#: The DistanceRequest fields the compiled path leaves to the Python path: a request
+#: that sets one goes there. With _native.WIRE_REQUEST_KEYS (the ones it reads) they
+#: are every field of the schema (tests/server/service/test_hotpath.py).
+FALLS_BACK = ("pairs", "margin_m", "exact", "method")
 
 
 def wire_plan(engine: DistanceEngine, scene: Any = None, st: Any = None) -> _native.WirePlan:

@@ -1,4 +1,4 @@
-"""The demo report's attribution of deadline misses to machine stalls (controller/report.py)."""
+"""The demo report's attribution of deadline misses to machine stalls (controller/experiment/report.py)."""
 from __future__ import annotations
 
 from types import SimpleNamespace

@@ -208,7 +208,7 @@ def test_unknown_link_and_bad_point():
         (lambda t: t["joints"][1].update(type="spherical"), r"joints\[1\]\.type"),
         (lambda t: t["joints"][0].update(d_m="0.9"), r"joints\[0\]\.d_m: expected a finite number"),
         (lambda t: t["joints"][3].update(limits_m=[1.0, 0.0]), r"joints\[3\]\.limits_m: expected lower <= upper"),
-        (lambda t: t["joints"][0].update(v_max=0), r"joints\[0\]\.v_max: expected a number > 0"),
+        (lambda t: t["joints"][0].update(v_max=0), r"joints\[0\]\.v_max: expected a finite number > 0"),
         (lambda t: t["links"].update(hook=9), r"links\.hook: expected a DH frame index"),
         (lambda t: t.update(colour="red"), r"unknown field"),
     ],
@@ -231,7 +231,7 @@ def test_model_is_data():
 
 
 def test_the_compiled_chain_equals_the_dh_product_in_numpy():
-    """frame_poses runs server/_kinematics.h; the reference is T_i = T_{i-1} A_i in numpy."""
+    """frame_poses runs server/native/kinematics.c; the reference is T_i = T_{i-1} A_i in numpy."""
     m = DEFAULT_CRANE
     rng = np.random.default_rng(0)
     for _ in range(100):

@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from clearance.server.native import _native
 from clearance.server.engine.methods import fast
+from helpers import random_pose
 from clearance.server.engine.methods.brute import closest_pair
 from clearance.server.engine.methods.common import to_world
 
@@ -475,3 +476,38 @@ def test_engine_fast_equals_brute():
                     assert pf.within_margin == pb.within_margin
                 else:
                     assert pf.clear and eng.range_m < pf.lower_bound_m <= pb.lower_bound_m + TOL
+
+
+def test_the_compiled_pose_check_agrees_with_check_pose():
+    """Two rigid-transform checks (the engine's batched C pass, proto's check_pose at the boundary) are one rule."""
+    from clearance.proto.checks import MAX_COORD_M, ORTHONORMAL_TOL, check_pose
+    from clearance.proto.errors import InvalidInput
+
+    rng = np.random.default_rng(5)
+    cases = []
+    for _ in range(400):
+        T = random_pose(rng, 2.0)
+        kind = rng.integers(0, 8)
+        if kind == 1:
+            T[:3, :3] *= 1.0 + rng.choice([-1, 1]) * rng.choice([0.2e-6, 0.8e-6, 2e-6, 1e-3])  # around the tolerance
+        elif kind == 2:
+            T[rng.integers(0, 4), rng.integers(0, 4)] = rng.choice([np.nan, np.inf, -np.inf])
+        elif kind == 3:
+            T[3, rng.integers(0, 4)] += rng.choice([1e-13, 1e-11, 1.0])
+        elif kind == 4:
+            T[:3, 0] *= -1.0  # a reflection: det -1
+        elif kind == 5:
+            T[rng.integers(0, 3), 3] = rng.choice([0.999999, 1.000001]) * MAX_COORD_M
+        cases.append(T)
+    bad_c = bad_py = 0
+    for T in cases:
+        c_bad = _native.check_rigid(np.ascontiguousarray(T[None]), 1, ORTHONORMAL_TOL, MAX_COORD_M) == 0
+        try:
+            check_pose(T)
+            py_bad = False
+        except InvalidInput:
+            py_bad = True
+        assert c_bad == py_bad, T
+        bad_c += c_bad
+        bad_py += py_bad
+    assert 100 < bad_c < 350  # both kinds of case were there

@@ -1,4 +1,4 @@
-"""The compiled distance hot path (server/hotpath.py, server/_wire.h) against the Python path.
+"""The compiled distance hot path (server/service/hotpath.py, server/native/wire.c) against the Python path.
 
 The Python path (DistanceRequest.decode -> engine.query -> DistanceReply.from_table ->
 msgpack) is the oracle: for every request the hot path answers, its reply
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from clearance.proto import codec
-from clearance.proto.messages import DistanceReply, DistanceRequest
+from clearance.proto.messages import DistanceReply, DistanceRequest, PairResult
 from clearance.server.native import _native
 from clearance.server.service import hotpath
 from clearance.server.engine import DistanceEngine, PairSpec
@@ -272,7 +272,7 @@ def paper():
 
 def _assert_same_answer(py: dict, c: dict) -> None:
     """The same reply, timings aside: both paths pose the links by the one C forward
-    kinematics (server/_kinematics.h), so even joint requests are byte-equal."""
+    kinematics (server/native/kinematics.c), so even joint requests are byte-equal."""
     py, c = dict(py), dict(c)
     for d in (py, c):
         d.pop("compute_s")
@@ -370,3 +370,25 @@ def test_a_failed_constructor_leaves_an_unusable_plan_not_a_crash():
         w.set_robot("r", [0.0] * 16, [[1, 0, 0, 0, 1, 0]], [0], 0, 0.0)
     with pytest.raises(RuntimeError, match="already"):  # and it cannot be re-initialised over the debris
         w.__init__(("link0",), (), [t], [t], [0], [1], [1.0], plan.hints[:1], [0.1], ["a"], ["b"], 0, "fast", 1e-6, 1e6)
+
+
+FALLBACK_EXAMPLES = {"pairs": [["link0", "environment"]], "margin_m": 0.2, "exact": True, "method": "brute"}
+
+
+def test_the_hot_path_knows_every_field_of_the_schema():
+    """A field added to the distance messages that the compiled path does not know fails here (it would
+    otherwise send every request off the hot path, or write a reply without it)."""
+    handled, falls_back = set(_native.WIRE_REQUEST_KEYS), set(hotpath.FALLS_BACK)
+    assert handled | falls_back == set(DistanceRequest.__struct_fields__) and not handled & falls_back
+    assert _native.WIRE_REPLY_KEYS == DistanceReply.__struct_fields__  # in the schema's (= the wire's) order
+    assert _native.WIRE_PAIR_KEYS == PairResult.__struct_fields__
+    assert set(FALLBACK_EXAMPLES) == falls_back
+    e = _engine(2)
+    svc = Service(e, scene_name="paper")
+    poses = {n: np.eye(4) for n in ("link0", "link1")}
+    base = msgpack.unpackb(DistanceRequest(poses).encode())
+    assert svc.distance_hot(msgpack.packb(base), M, time.perf_counter()) is not None
+    for field, value in FALLBACK_EXAMPLES.items():  # each one really goes the Python way, which answers it
+        data = msgpack.packb({**base, field: value})
+        assert svc.distance_hot(data, M, time.perf_counter()) is None, field
+        assert svc.handle("distance", "k", data, M).ok, field

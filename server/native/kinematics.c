@@ -1,6 +1,6 @@
 /*
- * DHChain -- the standard-DH forward kinematics of controller/kinematics.py, in C.
- * Included by _native.c. One implementation serves the controller, the simulator,
+ * DHChain -- the standard-DH forward kinematics of server/model/kinematics.py, in C.
+ * One C unit of clearance.server.native._native. One implementation serves the controller, the simulator,
  * the scene's joint-to-pose mapping and the server's hot path (WirePlan), so a
  * joint request gets bit-identical poses on every path.
  *
@@ -11,10 +11,10 @@
  *   DHChain.frames(q) -> bytearray
  *       T_world_<frame i>, i = 0..dof, as (dof + 1) x 16 float64 (row-major).
  */
-#define DH_MAX_DOF 32
+#include "kinematics.h"
 
 /* F: (dof + 1) x 16 doubles; frame 0 is T_base, frame i = frame i-1 @ A_i */
-static void dh_frames(const double *T_base, const double *jc, Py_ssize_t dof, const double *q, double *F) {
+void dh_frames(const double *T_base, const double *jc, Py_ssize_t dof, const double *q, double *F) {
     memcpy(F, T_base, 16 * sizeof(double));
     for (Py_ssize_t j = 0; j < dof; j++) {
         const double *c = jc + 6 * j;
@@ -117,8 +117,8 @@ static PyMethodDef DHChain_methods[] = {
     {NULL, NULL, 0, NULL},
 };
 
-static PyTypeObject DHChainType = {
-    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "clearance.server._native.DHChain",
+PyTypeObject DHChainType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "clearance.server.native._native.DHChain",
     .tp_basicsize = sizeof(DHChainObject),
     .tp_flags = Py_TPFLAGS_DEFAULT,
     .tp_doc = "DHChain(T_world_base, joint_consts): a standard-DH serial chain (see frames).",

@@ -1,12 +1,12 @@
 /*
  * WirePlan -- the collision server's distance hot path in one call.
- * Included by _native.c (it needs Tree, solve_one and rigid_ok).
+ * One C unit of clearance.server.native._native (it uses Tree, solve_one and rigid_ok).
  *
  *   WirePlan(posed, unused, trees_a, trees_b, idx_a, idx_b, cutoff, hints, margins,
  *            names_a, names_b, scene_version, method, tol, max_t)
  *       One scene version's default query (the monitored pairs with their
  *       margins, method "fast") ready to run; built once per scene version by
- *       server/hotpath.py.
+ *       server/service/hotpath.py.
  *
  *   WirePlan.reply(data, t0) -> bytes | None
  *       data: a msgpack distance request. When it has the common shape
@@ -17,7 +17,7 @@
  *       poses then by forward kinematics in C --, every pose passes the rigid check and
  *       nothing else is in the map, the pairs are run and the msgpack reply is
  *       returned: byte for byte what the Python path writes
- *       (DistanceReply.wire_from_table, then msgpack.packb). Anything else --
+ *       (DistanceReply.from_table(...).encode()). Anything else --
  *       other keys (pairs, margin_m, exact, method), other array forms, another robot,
  *       a pose for a world-frame cloud, an unknown or missing name, a bad pose,
  *       malformed or trailing bytes -- returns None and the Python path answers
@@ -29,9 +29,40 @@
  * glue and encode around the kernel cost ~3x the kernel itself (README
  * "Figures", e2e profile). One call touches far less memory.
  */
+#include "kinematics.h" /* first: Python.h before any system header */
+#include "rigid.h"
+#include "search.h"
+#include "wire.h"
+
 #include <time.h>
 
 #define WIRE_SMALL 32 /* posed clouds / pairs handled with stack scratch */
+
+/* The message schema's keys (proto/messages.py: DistanceRequest, DistanceReply, PairResult), in its
+ * field order, which is the order the reply is written in; tests hold these equal to the schema. */
+const char *const WIRE_REQUEST_KEYS[] = {"poses", "robot", "q", NULL};
+const char *const WIRE_REPLY_KEYS[] = {"pairs", "scene_version", "compute_s", "server_s", "method", "min_distance_m", NULL};
+const char *const WIRE_PAIR_KEYS[] = {"a", "b", "distance_m", "lower_bound_m", "point_a_world", "point_b_world",
+                                      "direction_world", "margin_m", "within_margin", NULL};
+enum { RQ_POSES, RQ_ROBOT, RQ_Q };
+enum { RP_PAIRS, RP_VERSION, RP_COMPUTE, RP_SERVER, RP_METHOD, RP_MIN, RP_COUNT };
+enum { PR_A, PR_B, PR_D, PR_LB, PR_PA, PR_PB, PR_DIR, PR_MARGIN, PR_WITHIN, PR_COUNT };
+
+PyObject *wire_keys(const char *const *keys) {
+    Py_ssize_t n = 0;
+    while (keys[n]) n++;
+    PyObject *t = PyTuple_New(n);
+    if (!t) return NULL;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *s = PyUnicode_FromString(keys[i]);
+        if (!s) {
+            Py_DECREF(t);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(t, i, s);
+    }
+    return t;
+}
 
 typedef struct {
     const char *s;
@@ -228,10 +259,10 @@ static int rd_poses(const WirePlanObject *self, Rd *r, double *stack, unsigned c
 }
 
 /* Forward kinematics of the plan's robot into stack[0..k): dh_frames, as
- * controller/kinematics.py's frame_poses calls it, and its _grabber_pose. */
+ * server/model/kinematics.py's frame_poses calls it, and its _grabber_pose. */
 static void robot_poses(const WirePlanObject *self, const double *q, double *stack) {
     double F[16 * (WIRE_SMALL + 1)]; /* DH frames 0..dof (set_robot bounds dof) */
-    dh_frames(self->T_base, self->jc, self->dof, q, F); /* the one FK of every path (_kinematics.h) */
+    dh_frames(self->T_base, self->jc, self->dof, q, F); /* the one FK of every path (kinematics.c) */
     for (Py_ssize_t i = 0; i < self->k; i++) {
         double *out = stack + 16 * i;
         if (self->src[i] >= 0) {
@@ -256,7 +287,7 @@ static int rd_request(const WirePlanObject *self, Rd *r, double *stack, unsigned
     const unsigned char *poses_at = NULL; /* set when the poses map is a full pose set */
     for (uint64_t i = 0; i < n; i++) {
         if (rd_str(r, &s, &len) < 0) return -1;
-        if (str_is(s, len, "poses")) {
+        if (str_is(s, len, WIRE_REQUEST_KEYS[RQ_POSES])) {
             if (seen_poses++) return -1;
             poses_at = r->p;
             if (rd_poses(self, r, stack, have, 1) < 0) { /* not a full pose set: maybe empty (joints) */
@@ -265,11 +296,11 @@ static int rd_request(const WirePlanObject *self, Rd *r, double *stack, unsigned
                 r->p = again.p;
                 poses_at = NULL; /* empty */
             }
-        } else if (str_is(s, len, "robot")) {
+        } else if (str_is(s, len, WIRE_REQUEST_KEYS[RQ_ROBOT])) {
             if (seen_robot++ || rd_str(r, &s, &len) < 0 || !self->has_robot || (uint64_t)self->robot.n != len ||
                 memcmp(self->robot.s, s, (size_t)len) != 0)
                 return -1;
-        } else if (str_is(s, len, "q")) {
+        } else if (str_is(s, len, WIRE_REQUEST_KEYS[RQ_Q])) {
             if (seen_q++ || rd_head(r, 0, &nq) < 0 || !self->has_robot || nq != (uint64_t)self->dof) return -1;
             for (uint64_t j = 0; j < nq; j++)
                 if (rd_number(r, q + j) < 0 || !isfinite(q[j])) return -1;
@@ -325,7 +356,7 @@ static unsigned char *w_str(unsigned char *p, const char *s, Py_ssize_t n) {
     return p + n;
 }
 
-#define W_LIT(p, lit) w_str((p), (lit), (Py_ssize_t)(sizeof(lit) - 1))
+#define W_KEY(p, keys, i) w_str((p), (keys)[i], (Py_ssize_t)strlen((keys)[i]))
 
 static unsigned char *w_f64(unsigned char *p, double x) {
     uint64_t bits;
@@ -574,42 +605,41 @@ static PyObject *WirePlan_reply(WirePlanObject *self, PyObject *const *args, Py_
     if (!result) goto done;
     unsigned char *p = (unsigned char *)PyBytes_AS_STRING(result);
     double dmin = INFINITY;
-    p = w_head(p, 1, 6);
-    p = W_LIT(p, "pairs");
+    p = w_head(p, 1, RP_COUNT);
+    p = W_KEY(p, WIRE_REPLY_KEYS, RP_PAIRS);
     p = w_head(p, 0, (uint64_t)m);
     for (Py_ssize_t i = 0; i < m; i++) {
         const double *o = out + 11 * i;
         double d = o[0];
         if (d < dmin) dmin = d;
-        p = w_head(p, 1, 9);
-        p = W_LIT(p, "a");
+        p = w_head(p, 1, PR_COUNT);
+        p = W_KEY(p, WIRE_PAIR_KEYS, PR_A);
         p = w_str(p, self->name_a[i].s, self->name_a[i].n);
-        p = W_LIT(p, "b");
+        p = W_KEY(p, WIRE_PAIR_KEYS, PR_B);
         p = w_str(p, self->name_b[i].s, self->name_b[i].n);
-        p = W_LIT(p, "distance_m");
+        p = W_KEY(p, WIRE_PAIR_KEYS, PR_D);
         p = w_f64(p, d);
-        p = W_LIT(p, "lower_bound_m");
+        p = W_KEY(p, WIRE_PAIR_KEYS, PR_LB);
         p = w_f64(p, o[1]);
-        static const char *vec[3] = {"point_a_world", "point_b_world", "direction_world"};
-        for (int v = 0; v < 3; v++) {
-            p = w_str(p, vec[v], (Py_ssize_t)strlen(vec[v]));
+        for (int v = 0; v < 3; v++) { /* point_a_world, point_b_world, direction_world */
+            p = W_KEY(p, WIRE_PAIR_KEYS, PR_PA + v);
             p = w_head(p, 0, 3);
             for (int c = 0; c < 3; c++) p = w_f64(p, o[2 + 3 * v + c]);
         }
-        p = W_LIT(p, "margin_m");
+        p = W_KEY(p, WIRE_PAIR_KEYS, PR_MARGIN);
         p = w_f64(p, self->margins[i]);
-        p = W_LIT(p, "within_margin");
+        p = W_KEY(p, WIRE_PAIR_KEYS, PR_WITHIN);
         *p++ = d <= self->margins[i] ? 0xc3 : 0xc2;
     }
-    p = W_LIT(p, "scene_version");
+    p = W_KEY(p, WIRE_REPLY_KEYS, RP_VERSION);
     p = w_uint(p, self->version);
-    p = W_LIT(p, "compute_s");
+    p = W_KEY(p, WIRE_REPLY_KEYS, RP_COMPUTE);
     p = w_f64(p, t1 - tc);
-    p = W_LIT(p, "server_s");
+    p = W_KEY(p, WIRE_REPLY_KEYS, RP_SERVER);
     p = w_f64(p, mono_s() - t0);
-    p = W_LIT(p, "method");
+    p = W_KEY(p, WIRE_REPLY_KEYS, RP_METHOD);
     p = w_str(p, self->method.s, self->method.n);
-    p = W_LIT(p, "min_distance_m");
+    p = W_KEY(p, WIRE_REPLY_KEYS, RP_MIN);
     p = w_f64(p, dmin);
     {
         Py_ssize_t used = (Py_ssize_t)(p - (unsigned char *)PyBytes_AS_STRING(result));
@@ -722,93 +752,6 @@ out:
     return ret;
 }
 
-/* ------------------------------------------------------------ reply parsing (clients) */
-static int rd_f64(Rd *r, double *x) {
-    uint64_t v;
-    if (r->p >= r->end || *r->p != 0xcb) return -1;
-    r->p++;
-    if (rd_be(r, 8, &v) < 0) return -1;
-    memcpy(x, &v, 8);
-    return 0;
-}
-
-static int rd_key(Rd *r, const char *lit) {
-    const unsigned char *s;
-    uint64_t n;
-    return rd_str(r, &s, &n) < 0 || !str_is(s, n, lit) ? -1 : 0;
-}
-
-static PyObject *rd_pystr(Rd *r) {
-    const unsigned char *s;
-    uint64_t n;
-    if (rd_str(r, &s, &n) < 0) return NULL;
-    PyObject *o = PyUnicode_DecodeUTF8((const char *)s, (Py_ssize_t)n, "strict");
-    if (!o) PyErr_Clear();
-    return o;
-}
-
-PyDoc_STRVAR(parse_reply_doc,
-             "parse_reply(data) -> (names_a, names_b, rows, scene_version, compute_s, server_s, method) | None\n\n"
-             "A msgpack distance reply in the layout this server writes (the keys in\n"
-             "DistanceReply.wire_from_table's order, float64 numbers), read in one call: names\n"
-             "as two tuples of str, rows a bytearray of m x 13 float64 [distance, lower_bound,\n"
-             "point_a (3), point_b (3), direction (3), margin, within (0 / 1)]. None for any\n"
-             "other bytes: the Python decoder then reads (or refuses) them.");
-
-static PyObject *parse_reply(PyObject *mod, PyObject *arg) {
-    if (!PyBytes_Check(arg)) Py_RETURN_NONE;
-    Rd r = {(const unsigned char *)PyBytes_AS_STRING(arg),
-            (const unsigned char *)PyBytes_AS_STRING(arg) + PyBytes_GET_SIZE(arg)};
-    uint64_t n, m, k;
-    PyObject *na = NULL, *nb = NULL, *rows = NULL, *method = NULL, *out = NULL;
-    if (rd_head(&r, 1, &n) < 0 || n != 6 || rd_key(&r, "pairs") < 0 || rd_head(&r, 0, &m) < 0) Py_RETURN_NONE;
-    /* a pair takes >= 150 bytes (9 keys, 11 float64, 2 names): bound m before allocating */
-    if (m > (uint64_t)(r.end - r.p) / 150) Py_RETURN_NONE;
-    if (!(na = PyTuple_New((Py_ssize_t)m)) || !(nb = PyTuple_New((Py_ssize_t)m)) ||
-        !(rows = PyByteArray_FromStringAndSize(NULL, (Py_ssize_t)(13 * m * sizeof(double)))))
-        goto error;
-    double *row = (double *)PyByteArray_AS_STRING(rows);
-    static const char *vec[3] = {"point_a_world", "point_b_world", "direction_world"};
-    for (uint64_t i = 0; i < m; i++, row += 13) {
-        PyObject *o;
-        if (rd_head(&r, 1, &k) < 0 || k != 9 || rd_key(&r, "a") < 0 || !(o = rd_pystr(&r))) goto fallback;
-        PyTuple_SET_ITEM(na, (Py_ssize_t)i, o);
-        if (rd_key(&r, "b") < 0 || !(o = rd_pystr(&r))) goto fallback;
-        PyTuple_SET_ITEM(nb, (Py_ssize_t)i, o);
-        if (rd_key(&r, "distance_m") < 0 || rd_f64(&r, row) < 0 || rd_key(&r, "lower_bound_m") < 0 ||
-            rd_f64(&r, row + 1) < 0)
-            goto fallback;
-        for (int v = 0; v < 3; v++) {
-            if (rd_key(&r, vec[v]) < 0 || rd_head(&r, 0, &k) < 0 || k != 3) goto fallback;
-            for (int c = 0; c < 3; c++)
-                if (rd_f64(&r, row + 2 + 3 * v + c) < 0) goto fallback;
-        }
-        if (rd_key(&r, "margin_m") < 0 || rd_f64(&r, row + 11) < 0 || rd_key(&r, "within_margin") < 0) goto fallback;
-        if (r.p >= r.end || (*r.p != 0xc2 && *r.p != 0xc3)) goto fallback;
-        row[12] = *r.p++ == 0xc3 ? 1.0 : 0.0;
-    }
-    uint64_t version;
-    double compute_s, server_s, dmin;
-    if (rd_key(&r, "scene_version") < 0 || rd_uint(&r, &version) < 0 || rd_key(&r, "compute_s") < 0 ||
-        rd_f64(&r, &compute_s) < 0 || rd_key(&r, "server_s") < 0 || rd_f64(&r, &server_s) < 0 ||
-        rd_key(&r, "method") < 0 || !(method = rd_pystr(&r)) || rd_key(&r, "min_distance_m") < 0 ||
-        rd_f64(&r, &dmin) < 0 || r.p != r.end)
-        goto fallback;
-    out = Py_BuildValue("(NNNKddN)", na, nb, rows, (unsigned long long)version, compute_s, server_s, method);
-    return out; /* Py_BuildValue stole (N) the four objects, also on failure */
-fallback:
-    Py_XDECREF(na);
-    Py_XDECREF(nb);
-    Py_XDECREF(rows);
-    Py_XDECREF(method);
-    Py_RETURN_NONE;
-error:
-    Py_XDECREF(na);
-    Py_XDECREF(nb);
-    Py_XDECREF(rows);
-    return NULL;
-}
-
 static PyObject *WirePlan_get_robot(WirePlanObject *self, void *c) {
     if (!self->has_robot) Py_RETURN_NONE;
     return PyUnicode_FromStringAndSize(self->robot.s, self->robot.n);
@@ -832,8 +775,8 @@ static PyMethodDef WirePlan_methods[] = {
     {NULL, NULL, 0, NULL},
 };
 
-static PyTypeObject WirePlanType = {
-    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "clearance.server._native.WirePlan",
+PyTypeObject WirePlanType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "clearance.server.native._native.WirePlan",
     .tp_basicsize = sizeof(WirePlanObject),
     .tp_dealloc = (destructor)WirePlan_dealloc,
     .tp_flags = Py_TPFLAGS_DEFAULT,

@@ -1,0 +1,64 @@
+/*
+ * clearance.server.native._native -- the compiled core, one extension module built from C units of one concept each:
+ *
+ *   tree.c        Tree: the bounding-volume index over one point cloud
+ *   search.c      query_pairs: exact closest pairs of posed trees (dual-tree branch and bound)
+ *   rigid.c       check_rigid: the batched rigid-transform check of query poses
+ *   kinematics.c  DHChain: the standard-DH forward kinematics every path calls
+ *   wire.c        WirePlan: the server's distance hot path, msgpack request to msgpack reply
+ *   buffers.c     the buffer-protocol checks they share
+ *
+ * This unit only registers them.
+ */
+#include "kinematics.h"
+#include "rigid.h"
+#include "search.h"
+#include "wire.h"
+
+static PyMethodDef methods[] = {
+    {"query_pairs", (PyCFunction)query_pairs, METH_VARARGS, query_pairs_doc},
+    {"check_rigid", (PyCFunction)check_rigid, METH_VARARGS, check_rigid_doc},
+#ifdef CLEARANCE_STATS
+    {"_stats", (PyCFunction)search_stats, METH_NOARGS, "debug counters since the last call (reset)"},
+#endif
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef mod = {
+    PyModuleDef_HEAD_INIT, "_native",
+    "The compiled core of clearance: the dual-tree kernel (Tree, query_pairs), the pose check (check_rigid),\n"
+    "forward kinematics (DHChain) and the server's distance hot path (WirePlan).",
+    -1, methods,
+};
+
+static int add_type(PyObject *m, const char *name, PyTypeObject *type) {
+    if (PyType_Ready(type) < 0) return -1;
+    Py_INCREF(type);
+    if (PyModule_AddObject(m, name, (PyObject *)type) < 0) {
+        Py_DECREF(type);
+        return -1;
+    }
+    return 0;
+}
+
+static int add_keys(PyObject *m, const char *name, const char *const *keys) {
+    PyObject *t = wire_keys(keys);
+    if (!t) return -1;
+    if (PyModule_AddObject(m, name, t) < 0) {
+        Py_DECREF(t);
+        return -1;
+    }
+    return 0;
+}
+
+PyMODINIT_FUNC PyInit__native(void) {
+    PyObject *m = PyModule_Create(&mod);
+    if (!m) return NULL;
+    if (add_type(m, "Tree", &TreeType) < 0 || add_type(m, "DHChain", &DHChainType) < 0 ||
+        add_type(m, "WirePlan", &WirePlanType) < 0 || add_keys(m, "WIRE_REQUEST_KEYS", WIRE_REQUEST_KEYS) < 0 ||
+        add_keys(m, "WIRE_REPLY_KEYS", WIRE_REPLY_KEYS) < 0 || add_keys(m, "WIRE_PAIR_KEYS", WIRE_PAIR_KEYS) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

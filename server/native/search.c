@@ -1,0 +1,436 @@
+/*
+ * query_pairs(trees_a, trees_b, T_world_a, T_world_b, cutoff, hints, out)
+ *     Exact closest pair of m cloud pairs by dual-tree branch and bound over
+ *     Trees (tree.c). See query_pairs_doc below for the contract.
+ *
+ * Exactness. A node-pair lower bound is the maximum of valid bounds on the
+ * distance between any point of node a and any point of node b, with
+ * T_a_b = inv(T_world_a) T_world_b (rotation transposed, not inverted):
+ *   sphere (a's frame): dist(c_b', box_a) - r_b
+ *   box    (a's frame): per-axis gap between box_a and the axis-aligned box
+ *           enclosing the rotated box_b (half extents |R_a_b| h_b)
+ *   box    (b's frame): the same with the roles swapped (skipped when the
+ *           others already prune); it is what makes a flat floor patch vs a
+ *           tilted link tight
+ *   parent: the bound of the parent pair (a child pair is a subset).
+ * Traversal is depth-first with an explicit stack, nearer child pair first,
+ * splitting the node with the larger sphere. Bounds are reduced by a tiny
+ * slack (1e-12 relative to the coordinates' and translations' magnitudes)
+ * that covers floating-point rounding, so pruning never discards the true
+ * closest pair. The cutoff is inflated by a relative 1e-12 internally
+ * (plus the slack), so a pair whose distance equals the cutoff is reported
+ * even when rounding puts it a hair above; such a reported distance may exceed
+ * the cutoff by that margin (~1e-12 relative). When clear, the lower bound is
+ * > the inflated cutoff.
+ */
+#include "search.h"
+
+/* Each pop pushes at most 2, one level deeper in one tree, so the stack holds
+ * at most depth_a + depth_b + 1 <= 2 * 31 + 1 items (n <= 2^30, median split). */
+#define STACK_MAX 512
+#define REL_EPS 1e-12
+
+typedef struct {
+    double R[9]; /* R_a_b, row-major */
+    double A[9]; /* |R_a_b| */
+    double t[3]; /* t_a_b */
+    double tb[3]; /* t_b_a = -R_a_b^T t_a_b */
+    double slack;
+} Rel;
+
+#ifdef CLEARANCE_STATS
+static long long st_bounds, st_leafpairs, st_pointpairs, st_pops;
+#define STAT(x) (x)++
+#else
+#define STAT(x) ((void)0)
+#endif
+
+/* Bound computed in b's frame: box b vs the enclosing box of rotated box a. */
+static inline double node_lb2_in_b(const Node *na, const Node *nb, const Rel *T) {
+    const double *R = T->R, *A = T->A;
+    const double ax = na->c[0], ay = na->c[1], az = na->c[2];
+    const double hx = na->h[0], hy = na->h[1], hz = na->h[2];
+    /* c_a in b = R^T c_a + t_b_a; |R^T| h_a uses columns of A */
+    double e0 = fabs(R[0] * ax + R[3] * ay + R[6] * az + T->tb[0] - nb->c[0]) - nb->h[0] -
+                (A[0] * hx + A[3] * hy + A[6] * hz) - T->slack;
+    double e1 = fabs(R[1] * ax + R[4] * ay + R[7] * az + T->tb[1] - nb->c[1]) - nb->h[1] -
+                (A[1] * hx + A[4] * hy + A[7] * hz) - T->slack;
+    double e2 = fabs(R[2] * ax + R[5] * ay + R[8] * az + T->tb[2] - nb->c[2]) - nb->h[2] -
+                (A[2] * hx + A[5] * hy + A[8] * hz) - T->slack;
+    e0 = e0 > 0.0 ? e0 : 0.0;
+    e1 = e1 > 0.0 ? e1 : 0.0;
+    e2 = e2 > 0.0 ? e2 : 0.0;
+    return e0 * e0 + e1 * e1 + e2 * e2;
+}
+
+/* Squared lower bound on the distance between any point of na and any of nb,
+ * at least `floor2` (the parent pair's bound: a child pair is a subset); the
+ * second (b-frame) bound is skipped when the first already reaches `prune2`. */
+static inline double node_lb2(const Node *na, const Node *nb, const Rel *T, double floor2, double prune2) {
+    STAT(st_bounds);
+    const double *R = T->R, *A = T->A;
+    const double bx = nb->c[0], by = nb->c[1], bz = nb->c[2];
+    const double hx = nb->h[0], hy = nb->h[1], hz = nb->h[2];
+    double d0 = fabs(R[0] * bx + R[1] * by + R[2] * bz + T->t[0] - na->c[0]) - na->h[0];
+    double d1 = fabs(R[3] * bx + R[4] * by + R[5] * bz + T->t[1] - na->c[1]) - na->h[1];
+    double d2 = fabs(R[6] * bx + R[7] * by + R[8] * bz + T->t[2] - na->c[2]) - na->h[2];
+    /* box of b (rotated, enclosed axis-aligned) vs box of a */
+    double e0 = d0 - (A[0] * hx + A[1] * hy + A[2] * hz) - T->slack;
+    double e1 = d1 - (A[3] * hx + A[4] * hy + A[5] * hz) - T->slack;
+    double e2 = d2 - (A[6] * hx + A[7] * hy + A[8] * hz) - T->slack;
+    e0 = e0 > 0.0 ? e0 : 0.0;
+    e1 = e1 > 0.0 ? e1 : 0.0;
+    e2 = e2 > 0.0 ? e2 : 0.0;
+    double lbb = e0 * e0 + e1 * e1 + e2 * e2;
+    /* sphere of b vs box of a */
+    d0 = d0 > 0.0 ? d0 : 0.0;
+    d1 = d1 > 0.0 ? d1 : 0.0;
+    d2 = d2 > 0.0 ? d2 : 0.0;
+    double s2 = d0 * d0 + d1 * d1 + d2 * d2;
+    double rr = nb->r + T->slack;
+    if (s2 > rr * rr) {
+        double s = sqrt(s2) - rr;
+        s *= s;
+        if (s > lbb) lbb = s;
+    }
+    if (floor2 > lbb) lbb = floor2;
+    if (lbb >= prune2) return lbb;
+    double lb2 = node_lb2_in_b(na, nb, T);
+    return lb2 > lbb ? lb2 : lbb;
+}
+
+typedef struct {
+    int32_t a, b;
+    double lb2;
+} Item;
+
+typedef struct {
+    double best2;  /* squared distance of the best pair so far (or the cutoff) */
+    double lbmin2; /* min bound / distance of everything pruned or evaluated and rejected */
+    int32_t bi, bj;
+    int found;
+} Search;
+
+static inline void leaf_leaf(const TreeObject *TA, const TreeObject *TB, const Node *na, const Node *nb,
+                             const Rel *T, Search *S) {
+    const double *pa = TA->pts + 3 * (size_t)na->start;
+    const double *pb = TB->pts + 3 * (size_t)nb->start;
+    const int ca = na->count, cb = nb->count;
+    const double *R = T->R;
+    const double cx = na->c[0], cy = na->c[1], cz = na->c[2];
+    const double hx = na->h[0] + T->slack, hy = na->h[1] + T->slack, hz = na->h[2] + T->slack;
+    double best2 = S->best2, lbmin2 = S->lbmin2;
+    int32_t bi = -1, bj = -1;
+    for (int j = 0; j < cb; j++) {
+        const double x = pb[3 * j], y = pb[3 * j + 1], z = pb[3 * j + 2];
+        const double qx = R[0] * x + R[1] * y + R[2] * z + T->t[0];
+        const double qy = R[3] * x + R[4] * y + R[5] * z + T->t[1];
+        const double qz = R[6] * x + R[7] * y + R[8] * z + T->t[2];
+        double gx = fabs(qx - cx) - hx, gy = fabs(qy - cy) - hy, gz = fabs(qz - cz) - hz;
+        gx = gx > 0.0 ? gx : 0.0;
+        gy = gy > 0.0 ? gy : 0.0;
+        gz = gz > 0.0 ? gz : 0.0;
+        double g2 = gx * gx + gy * gy + gz * gz;
+        if (g2 >= best2) {
+            if (g2 < lbmin2) lbmin2 = g2;
+            continue;
+        }
+        for (int i = 0; i < ca; i++) {
+            double dx = pa[3 * i] - qx, dy = pa[3 * i + 1] - qy, dz = pa[3 * i + 2] - qz;
+            double d2 = dx * dx + dy * dy + dz * dz;
+            STAT(st_pointpairs);
+            if (d2 < best2) {
+                best2 = d2;
+                bi = i;
+                bj = j;
+            } else if (d2 < lbmin2) {
+                lbmin2 = d2;
+            }
+        }
+    }
+    S->lbmin2 = lbmin2;
+    if (bi >= 0) {
+        S->best2 = best2;
+        S->bi = na->start + bi;
+        S->bj = nb->start + bj;
+        S->found = 1;
+    }
+}
+
+static void search_pair(const TreeObject *TA, const TreeObject *TB, const Rel *T, Search *S) {
+    Item stack[STACK_MAX];
+    int sp = 0;
+    const Node *NA = TA->nodes, *NB = TB->nodes;
+    double lb = node_lb2(&NA[0], &NB[0], T, 0.0, INFINITY);
+    if (lb >= S->best2) {
+        if (lb < S->lbmin2) S->lbmin2 = lb;
+        return;
+    }
+    stack[sp].a = 0;
+    stack[sp].b = 0;
+    stack[sp].lb2 = lb;
+    sp++;
+    while (sp > 0) {
+        Item it = stack[--sp];
+        if (it.lb2 >= S->best2) {
+            if (it.lb2 < S->lbmin2) S->lbmin2 = it.lb2;
+            continue;
+        }
+        const Node *na = &NA[it.a], *nb = &NB[it.b];
+        const int leafa = na->right < 0, leafb = nb->right < 0;
+        STAT(st_pops);
+        if (leafa && leafb) {
+            STAT(st_leafpairs);
+            leaf_leaf(TA, TB, na, nb, T, S);
+            continue;
+        }
+        int32_t a1, a2, b1, b2;
+        if (!leafa && (leafb || na->r >= nb->r)) {
+            a1 = it.a + 1;
+            a2 = na->right;
+            b1 = b2 = it.b;
+        } else {
+            a1 = a2 = it.a;
+            b1 = it.b + 1;
+            b2 = nb->right;
+        }
+        const double best2 = S->best2;
+        double l1 = node_lb2(&NA[a1], &NB[b1], T, it.lb2, best2);
+        double l2 = node_lb2(&NA[a2], &NB[b2], T, it.lb2, best2);
+        /* push the farther first so the nearer is popped first */
+        if (l1 > l2) {
+            double tl = l1;
+            l1 = l2;
+            l2 = tl;
+            int32_t t = a1;
+            a1 = a2;
+            a2 = t;
+            t = b1;
+            b1 = b2;
+            b2 = t;
+        }
+        if (l2 >= best2) {
+            if (l2 < S->lbmin2) S->lbmin2 = l2;
+        } else {
+            stack[sp].a = a2;
+            stack[sp].b = b2;
+            stack[sp].lb2 = l2;
+            sp++;
+        }
+        if (l1 >= best2) {
+            if (l1 < S->lbmin2) S->lbmin2 = l1;
+        } else {
+            stack[sp].a = a1;
+            stack[sp].b = b1;
+            stack[sp].lb2 = l1;
+            sp++;
+        }
+    }
+}
+
+typedef struct {
+    Py_buffer Ta, Tb, cut, hints, out;
+    int have[5];
+} Bufs;
+
+static void release_bufs(Bufs *B) {
+    Py_buffer *all[5] = {&B->Ta, &B->Tb, &B->cut, &B->hints, &B->out};
+    for (int i = 0; i < 5; i++)
+        if (B->have[i]) PyBuffer_Release(all[i]);
+}
+
+static const double NaN_ = NAN;
+
+void solve_one(const TreeObject *TA, const TreeObject *TB, const double *Ta, const double *Tb,
+                      double cutoff, int64_t *hint, double *out) {
+    /* T_a_b = inv(T_world_a) T_world_b: R = Ra^T Rb, t = Ra^T (tb - ta) */
+    Rel T;
+    double dt[3] = {Tb[3] - Ta[3], Tb[7] - Ta[7], Tb[11] - Ta[11]};
+    for (int i = 0; i < 3; i++) {
+        for (int j = 0; j < 3; j++) {
+            double s = Ta[0 * 4 + i] * Tb[0 * 4 + j] + Ta[1 * 4 + i] * Tb[1 * 4 + j] + Ta[2 * 4 + i] * Tb[2 * 4 + j];
+            T.R[3 * i + j] = s;
+            T.A[3 * i + j] = fabs(s);
+        }
+        T.t[i] = Ta[0 * 4 + i] * dt[0] + Ta[1 * 4 + i] * dt[1] + Ta[2 * 4 + i] * dt[2];
+    }
+    for (int j = 0; j < 3; j++) /* t_b_a = -R^T t_a_b = Rb^T (ta - tb) */
+        T.tb[j] = -(Tb[0 * 4 + j] * dt[0] + Tb[1 * 4 + j] * dt[1] + Tb[2 * 4 + j] * dt[2]);
+    double tn = fabs(T.t[0]) + fabs(T.t[1]) + fabs(T.t[2]);
+    double tw = fabs(Ta[3]) + fabs(Ta[7]) + fabs(Ta[11]) + fabs(Tb[3]) + fabs(Tb[7]) + fabs(Tb[11]);
+    T.slack = REL_EPS * (1.0 + TA->scale + TB->scale + tn + tw);
+
+    Search S;
+    double cut_in = isinf(cutoff) ? INFINITY : cutoff + REL_EPS * (1.0 + cutoff) + T.slack;
+    S.best2 = isinf(cut_in) ? INFINITY : cut_in * cut_in;
+    S.lbmin2 = INFINITY;
+    S.bi = S.bj = -1;
+    S.found = 0;
+
+    /* warm start: the last closest pair under the new poses */
+    int64_t hi_ = hint[0], hj = hint[1];
+    if (hi_ >= 0 && hj >= 0 && hi_ < TA->n && hj < TB->n) {
+        int32_t pi = TA->iperm[hi_], pj = TB->iperm[hj];
+        const double *p = TA->pts + 3 * (size_t)pi, *q = TB->pts + 3 * (size_t)pj;
+        const double *R = T.R;
+        double qx = R[0] * q[0] + R[1] * q[1] + R[2] * q[2] + T.t[0];
+        double qy = R[3] * q[0] + R[4] * q[1] + R[5] * q[2] + T.t[1];
+        double qz = R[6] * q[0] + R[7] * q[1] + R[8] * q[2] + T.t[2];
+        double dx = p[0] - qx, dy = p[1] - qy, dz = p[2] - qz;
+        double d2 = dx * dx + dy * dy + dz * dz;
+        if (d2 < S.best2) {
+            S.best2 = d2;
+            S.bi = pi;
+            S.bj = pj;
+            S.found = 1;
+        }
+    }
+
+    search_pair(TA, TB, &T, &S);
+
+    if (S.found) {
+        const double *p = TA->pts + 3 * (size_t)S.bi, *q = TB->pts + 3 * (size_t)S.bj;
+        double pa[3], pb[3], v[3];
+        for (int k = 0; k < 3; k++) {
+            pa[k] = Ta[4 * k] * p[0] + Ta[4 * k + 1] * p[1] + Ta[4 * k + 2] * p[2] + Ta[4 * k + 3];
+            pb[k] = Tb[4 * k] * q[0] + Tb[4 * k + 1] * q[1] + Tb[4 * k + 2] * q[2] + Tb[4 * k + 3];
+            v[k] = pa[k] - pb[k];
+        }
+        double d = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+        /* d <= cutoff, or above it by no more than the rounding margin: the
+         * true distance may be <= cutoff, so never call such a pair clear */
+        if (d <= cut_in) {
+            out[0] = d;
+            out[1] = d;
+            for (int k = 0; k < 3; k++) {
+                out[2 + k] = pa[k];
+                out[5 + k] = pb[k];
+                out[8 + k] = d > 0.0 ? v[k] / d : 0.0;
+            }
+            hint[0] = TA->perm[S.bi];
+            hint[1] = TB->perm[S.bj];
+            return;
+        }
+        /* (not reached in practice: local and world distances differ by less
+         * than the margin) the exact minimum d is the tightest lower bound */
+        S.lbmin2 = d * d;
+    }
+    out[0] = INFINITY;
+    {
+        double lb = sqrt(S.lbmin2);
+        out[1] = lb > cutoff ? lb : nextafter(cutoff, INFINITY);
+    }
+    for (int k = 2; k < 8; k++) out[k] = NaN_;
+    out[8] = out[9] = out[10] = 0.0;
+    hint[0] = -1;
+    hint[1] = -1;
+}
+
+const char query_pairs_doc[] = 
+             "query_pairs(trees_a, trees_b, T_world_a, T_world_b, cutoff, hints, out) -> None\n\n"
+             "Exact closest pair of m cloud pairs (dual-tree branch and bound).\n\n"
+             "trees_a, trees_b : lists or tuples of m Tree.\n"
+             "T_world_a, T_world_b : C-contiguous float64 (m, 4, 4), world <- local.\n"
+             "cutoff : float64 (m,), metres, >= 0; inf = exact however far.\n"
+             "hints : int64 (m, 2), read and written: original indices (i in a, j in b)\n"
+             "    of the last closest pair, -1 = none. Indices out of range are ignored\n"
+             "    (treated as no hint). On return: the new closest pair, or -1, -1 when\n"
+             "    nothing lies within the cutoff.\n"
+             "out : float64 (m, 11), written: [distance, lower_bound, pa_world(3),\n"
+             "    pb_world(3), dir_world(3)]. Within cutoff: distance = lower_bound = d\n"
+             "    = |pa - pb|, dir = (pa - pb) / d (zeros if d == 0). Beyond: distance\n"
+             "    inf, points NaN, dir 0, lower_bound a proven bound > cutoff.\n"
+             "The GIL is released during the computation.";
+
+PyObject *query_pairs(PyObject *mod, PyObject *args) {
+    PyObject *la, *lb, *oTa, *oTb, *ocut, *ohint, *oout;
+    if (!PyArg_ParseTuple(args, "OOOOOOO:query_pairs", &la, &lb, &oTa, &oTb, &ocut, &ohint, &oout)) return NULL;
+    if (!(PyList_Check(la) || PyTuple_Check(la)) || !(PyList_Check(lb) || PyTuple_Check(lb))) {
+        PyErr_Format(PyExc_TypeError, "query_pairs: trees_a, trees_b: expected lists or tuples of Tree, got %.100s and %.100s",
+                     Py_TYPE(la)->tp_name, Py_TYPE(lb)->tp_name);
+        return NULL;
+    }
+    Py_ssize_t m = PySequence_Fast_GET_SIZE(la);
+    if (PySequence_Fast_GET_SIZE(lb) != m) {
+        PyErr_Format(PyExc_ValueError, "query_pairs: trees_b: expected %zd trees (as many as trees_a), got %zd", m,
+                     PySequence_Fast_GET_SIZE(lb));
+        return NULL;
+    }
+    Bufs B;
+    memset(&B, 0, sizeof B);
+    static const Py_ssize_t t44[2] = {4, 4}, t2[1] = {2}, t11[1] = {11};
+    if (get_array(oTa, &B.Ta, &B.have[0], "T_world_a", 0, 0, 3, t44, m) < 0 ||
+        get_array(oTb, &B.Tb, &B.have[1], "T_world_b", 0, 0, 3, t44, m) < 0 ||
+        get_array(ocut, &B.cut, &B.have[2], "cutoff", 0, 0, 1, NULL, m) < 0 ||
+        get_array(ohint, &B.hints, &B.have[3], "hints", 1, 1, 2, t2, m) < 0 ||
+        get_array(oout, &B.out, &B.have[4], "out", 0, 1, 2, t11, m) < 0) {
+        release_bufs(&B);
+        return NULL;
+    }
+    const double *Ta = B.Ta.buf, *Tb = B.Tb.buf, *cut = B.cut.buf;
+    for (Py_ssize_t k = 0; k < m; k++) {
+        for (int e = 0; e < 16; e++) {
+            if (!isfinite(Ta[16 * k + e]) || !isfinite(Tb[16 * k + e])) {
+                PyErr_Format(PyExc_ValueError, "query_pairs: T_world_%c[%zd]: expected finite entries, got a non-finite value",
+                             isfinite(Ta[16 * k + e]) ? 'b' : 'a', k);
+                release_bufs(&B);
+                return NULL;
+            }
+        }
+        if (!(cut[k] >= 0.0)) {
+            char *txt = PyOS_double_to_string(cut[k], 'r', 0, 0, NULL);
+            PyErr_Format(PyExc_ValueError, "query_pairs: cutoff[%zd]: expected a number >= 0 (inf allowed), got %s", k,
+                         txt ? txt : "?");
+            PyMem_Free(txt);
+            release_bufs(&B);
+            return NULL;
+        }
+    }
+    TreeObject *small[16];
+    TreeObject **trees = small;
+    if (2 * m > 16) {
+        trees = PyMem_Malloc(sizeof(TreeObject *) * 2 * (size_t)m);
+        if (!trees) {
+            release_bufs(&B);
+            return PyErr_NoMemory();
+        }
+    }
+    PyObject **ia = PySequence_Fast_ITEMS(la), **ib = PySequence_Fast_ITEMS(lb);
+    for (Py_ssize_t k = 0; k < m; k++) {
+        PyObject *x = ia[k], *y = ib[k];
+        if (!PyObject_TypeCheck(x, &TreeType) || !PyObject_TypeCheck(y, &TreeType) ||
+            ((TreeObject *)x)->nodes == NULL || ((TreeObject *)y)->nodes == NULL) {
+            int bad_a = !PyObject_TypeCheck(x, &TreeType) || ((TreeObject *)x)->nodes == NULL;
+            PyErr_Format(PyExc_TypeError, "query_pairs: trees_%c[%zd]: expected an initialised Tree, got %.100s",
+                         bad_a ? 'a' : 'b', k, Py_TYPE(bad_a ? x : y)->tp_name);
+            for (Py_ssize_t q = 0; q < 2 * k; q++) Py_DECREF(trees[q]);
+            if (trees != small) PyMem_Free(trees);
+            release_bufs(&B);
+            return NULL;
+        }
+        Py_INCREF(x);
+        Py_INCREF(y);
+        trees[2 * k] = (TreeObject *)x;
+        trees[2 * k + 1] = (TreeObject *)y;
+    }
+    int64_t *hints = B.hints.buf;
+    double *out = B.out.buf;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t k = 0; k < m; k++)
+        solve_one(trees[2 * k], trees[2 * k + 1], Ta + 16 * k, Tb + 16 * k, cut[k], hints + 2 * k, out + 11 * k);
+    Py_END_ALLOW_THREADS
+    for (Py_ssize_t q = 0; q < 2 * m; q++) Py_DECREF(trees[q]);
+    if (trees != small) PyMem_Free(trees);
+    release_bufs(&B);
+    Py_RETURN_NONE;
+}
+
+
+#ifdef CLEARANCE_STATS
+PyObject *search_stats(PyObject *mod, PyObject *noargs) {
+    PyObject *r = Py_BuildValue("{sLsLsLsL}", "bounds", st_bounds, "pops", st_pops, "leaf_pairs", st_leafpairs,
+                                "point_pairs", st_pointpairs);
+    st_bounds = st_pops = st_leafpairs = st_pointpairs = 0;
+    return r;
+}
+#endif

@@ -1,0 +1,17 @@
+/* The kernel's query: exact closest pairs of posed trees by dual-tree branch and bound (see search.c). */
+#ifndef CLEARANCE_SEARCH_H
+#define CLEARANCE_SEARCH_H
+#include "tree.h"
+
+/* One pair: T_world_a, T_world_b row-major 4x4; cutoff (inf = exact); hint (2,) read and
+ * written; out (11,) [distance, lower_bound, pa_world (3), pb_world (3), dir_world (3)]. */
+void solve_one(const TreeObject *TA, const TreeObject *TB, const double *Ta, const double *Tb, double cutoff,
+               int64_t *hint, double *out);
+
+PyObject *query_pairs(PyObject *mod, PyObject *args);
+extern const char query_pairs_doc[];
+#ifdef CLEARANCE_STATS
+PyObject *search_stats(PyObject *mod, PyObject *noargs);
+#endif
+
+#endif

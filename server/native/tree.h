@@ -1,0 +1,32 @@
+/* The kernel's index: a bounding-volume tree over one point cloud (see tree.c). */
+#ifndef CLEARANCE_TREE_H
+#define CLEARANCE_TREE_H
+#include "common.h"
+
+typedef struct {
+    double c[3];   /* box centre = sphere centre */
+    double h[3];   /* box half extents */
+    double r;      /* sphere radius about c */
+    int32_t start; /* first point (in the reordered array) */
+    int32_t count; /* number of points */
+    int32_t right; /* right child, -1 for a leaf; left child is self + 1 */
+    int32_t depth;
+} Node;
+
+typedef struct {
+    PyObject_HEAD
+    Py_ssize_t n;
+    int leaf_size;
+    int32_t node_count;
+    int32_t depth;     /* levels (a single leaf: 1) */
+    double scale;      /* max |coordinate| + max radius, for the rounding slack */
+    Node *nodes;
+    double *pts;       /* (n, 3) reordered */
+    int64_t *perm;     /* reordered position -> original index */
+    int32_t *iperm;    /* original index -> reordered position */
+    int building;      /* __init__ in progress (the GIL is released while building) */
+} TreeObject;
+
+extern PyTypeObject TreeType;
+
+#endif
