@@ -25,7 +25,6 @@ import sys
 import time
 from typing import Any
 
-import msgpack
 import zenoh
 
 from clearance.client.client import Client
@@ -122,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         print("usage: python -m clearance.client.roundtrip PLAN.msgpack", file=sys.stderr)
         return 2
     with open(argv[0], "rb") as f:
-        plan = msgpack.unpackb(f.read(), raw=False)
+        plan = codec.loads(f.read(), codec.MSGPACK)
     json.dump(measure(plan), sys.stdout)
     return 0
 

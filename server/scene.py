@@ -29,16 +29,10 @@ from clearance.proto.errors import InvalidInput, UnknownObject
 
 from clearance.proto.messages import DEFAULT_RANGE_M, WORLD_FRAME, Pair
 from clearance.server.model import tables
-from clearance.server.model.meshes import MESH_SUFFIXES, load_mesh_cloud
-from clearance.server.model.scenario import (
-    DEFAULT_SCANNER_XYZ_M,
-    GRID_SPACING_M,
-    BoxObstacle,
-    WorkingArea,
-    environment_grid_cloud,
-    grabber_cloud,
-    link_cloud,
-)
+
+# Cloud generation and mesh sampling (server.model.scenario / meshes: trimesh, the
+# [server] extra) are imported where a cloud is made, so that reading a scene's robot
+# (scene_table, robot_from_scene: the controller's) needs numpy only.
 
 #: The generators a cloud's ``generate`` field may name ("link:<name>" for any link).
 GENERATORS = ("grabber", "link:<name>", "environment_grid")
@@ -250,6 +244,16 @@ def _cloud(cname: str, t: Any, robots: Mapping[str, CraneModel], base_dir: str) 
 
 
 def _generated_cloud(t: Mapping[str, Any], w: str, gen: Any, model: CraneModel | None, link: str | None) -> np.ndarray:
+    from clearance.server.model.scenario import (
+        DEFAULT_SCANNER_XYZ_M,
+        GRID_SPACING_M,
+        BoxObstacle,
+        WorkingArea,
+        environment_grid_cloud,
+        grabber_cloud,
+        link_cloud,
+    )
+
     if not isinstance(gen, str):
         raise InvalidInput(f"{w}.generate: expected one of {GENERATORS}, got {gen!r}")
     common = {"generate", "robot", "link", "frame"}
@@ -304,6 +308,8 @@ def _generated_cloud(t: Mapping[str, Any], w: str, gen: Any, model: CraneModel |
 
 
 def _file_cloud(t: Mapping[str, Any], w: str, base_dir: str) -> tuple[np.ndarray, str]:
+    from clearance.server.model.meshes import MESH_SUFFIXES, load_mesh_cloud
+
     fname = t["file"]
     if not isinstance(fname, str) or not fname:
         raise InvalidInput(f"{w}.file: expected a path string, got {fname!r}")

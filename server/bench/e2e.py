@@ -89,9 +89,7 @@ def _free_port() -> int:
 def run_e2e(args: argparse.Namespace) -> int:
     import tempfile
 
-    import msgpack
-
-    from clearance.proto import keys
+    from clearance.proto import codec, keys
     from clearance.proto.config import TransportConfig
     from clearance.proto.messages import DistanceRequest
     from clearance.proto.rpc import Requester
@@ -146,7 +144,7 @@ def run_e2e(args: argparse.Namespace) -> int:
                 "requests": payloads, "warmup": args.warmup, "rate_hz": args.rate_hz, "timeout_s": timeout_s,
             }
             with tempfile.NamedTemporaryFile(suffix=".msgpack", delete=False) as f:
-                f.write(msgpack.packb(plan, use_bin_type=True))
+                f.write(codec.dumps(plan, codec.MSGPACK))
             try:
                 # the measuring client is a process of its own, as the controller is
                 out = subprocess.run([sys.executable, "-m", "clearance.client.roundtrip", f.name],
