@@ -239,7 +239,7 @@ def _cloud(cname: str, t: Any, robots: Mapping[str, CraneModel], base_dir: str) 
         raise InvalidInput(f"{w}.frame: expected 'world' (or robot + link), got {frame!r}")
 
     if fname is not None:
-        _keys(t, {"file", "points", "seed", "robot", "link", "frame"}, w)
+        _keys(t, {"file", "points", "seed", "robot", "link", "frame"} | _POINT_FILE_FIELDS, w)
         pts, source = _file_cloud(t, w, base_dir)
     else:
         pts, source = _generated_cloud(t, w, gen, model, link), f"generate:{gen}"
@@ -302,6 +302,12 @@ def _generated_cloud(t: Mapping[str, Any], w: str, gen: Any, model: CraneModel |
     raise InvalidInput(f"{w}.generate: unknown generator {gen!r}; expected one of {GENERATORS}")
 
 
+#: Point-file suffixes a scene's ``file`` may name (read through scan/pointfiles.py; meshes are the others).
+POINT_FILE_SUFFIXES = (".npy", ".las", ".laz", ".e57")
+#: The fields of a point-file cloud beyond the common ones.
+_POINT_FILE_FIELDS = {"offset_m", "las_classes", "spacing_m"}
+
+
 def _file_cloud(t: Mapping[str, Any], w: str, base_dir: str) -> tuple[np.ndarray, str]:
     fname = t["file"]
     if not isinstance(fname, str) or not fname:
@@ -309,25 +315,54 @@ def _file_cloud(t: Mapping[str, Any], w: str, base_dir: str) -> tuple[np.ndarray
     p = fname if os.path.isabs(fname) else os.path.normpath(os.path.join(base_dir, fname))
     suffix = os.path.splitext(p)[1].lower()
     seed = _int(t, "seed", w, 0, minimum=0)
-    if suffix == ".npy":
-        n = _int(t, "points", w, None) if "points" in t else None
-        if not os.path.isfile(p):
-            raise InvalidInput(f"{w}.file: {p}: no such file")
-        try:
-            arr = np.load(p, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise InvalidInput(f"{w}.file: {p}: cannot read the .npy file ({exc})") from None
-        arr = check_points(arr, f"{w}.file: {p}")
-        if n is not None and len(arr) > n:
-            arr = arr[np.sort(np.random.default_rng(seed).choice(len(arr), size=n, replace=False))]
-        return arr, p
+    if suffix in POINT_FILE_SUFFIXES:
+        return _point_file_cloud(t, w, p, seed), p
     if suffix not in MESH_SUFFIXES:
-        raise InvalidInput(f"{w}.file: {p}: expected a file ending in one of {MESH_SUFFIXES + ('.npy',)}")
+        raise InvalidInput(f"{w}.file: {p}: expected a file ending in one of {MESH_SUFFIXES + POINT_FILE_SUFFIXES}")
+    extra = sorted(set(t) & _POINT_FILE_FIELDS)
+    if extra:
+        raise InvalidInput(f"{w}: {extra} apply to point files ({', '.join(POINT_FILE_SUFFIXES)}), not to the mesh {p}")
     n = _int(t, "points", w, None)
     try:
         return load_mesh_cloud(p, n, seed), p
     except InvalidInput as exc:
         raise InvalidInput(f"{w}.file: {exc}") from None
+
+
+def _point_file_cloud(t: Mapping[str, Any], w: str, p: str, seed: int) -> np.ndarray:
+    """A point file's points: origin offset_m subtracted (float64, first), LAS classes kept, spacing, then a count.
+
+    offset_m = [x, y, z] (the file's units), las_classes = [2, 6], spacing_m
+    (minimum spacing, cloudproc.downsample), points (at most this many, drawn
+    without replacement after the spacing).
+    """
+    from clearance.server.scan.cloudproc import process_chunks
+    from clearance.server.scan.pointfiles import open_points
+
+    n = _int(t, "points", w, None) if "points" in t else None
+    options: dict[str, Any] = {}
+    if "offset_m" in t:
+        v = t["offset_m"]
+        if not (isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                            and math.isfinite(x) for x in v)):
+            raise InvalidInput(f"{w}.offset_m: expected [x, y, z], 3 finite numbers, got {v!r}")
+        options["offset_m"] = [float(x) for x in v]
+    if "las_classes" in t:
+        v = t["las_classes"]
+        if not (isinstance(v, list) and v and all(isinstance(c, int) and not isinstance(c, bool) and 0 <= c <= 255
+                                                  for c in v)):
+            raise InvalidInput(f"{w}.las_classes: expected a list of classification codes 0-255, got {v!r}")
+        options["las_classes"] = v
+    spacing = _num(t, "spacing_m", f"{w}.spacing_m", None, positive=True) if "spacing_m" in t else None
+    try:
+        with open_points(p, **options) as stream:
+            arr = process_chunks(stream, crop=None, spacing_m=spacing)
+    except InvalidInput as exc:
+        raise InvalidInput(f"{w}.file: {exc}") from None
+    arr = check_points(arr, f"{w}.file: {p}")
+    if n is not None and len(arr) > n:
+        arr = arr[np.sort(np.random.default_rng(seed).choice(len(arr), size=n, replace=False))]
+    return arr
 
 
 # ------------------------------------------------------------------ field helpers

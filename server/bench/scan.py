@@ -11,6 +11,13 @@ Three parts, one table (``--json FILE`` writes the figures):
    updates alternate with blocks during which a `clearance scan --stream`
    subprocess streams lines at 25 Hz and the server swaps the environment in
    once per second. p50 / p99 of each, and their ratio (target p99 <= 1.2x).
+
+``--las-points N`` is a mode of its own: a synthetic N-point site survey
+(LAS 1.4, UTM coordinates, scale 1 mm, classes) is written, then read and
+downsampled to 3 cm in a fresh process streamed in chunks (laspy's chunk
+iterator -> pointfiles -> cloudproc.process_chunks), and, as the baseline in
+the same run, in another fresh process whole (laspy.read, then downsample):
+points per second and peak memory (VmHWM) of each.
 """
 from __future__ import annotations
 
@@ -33,6 +40,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the server's live processing: a child process (default) or a thread")
     parser.add_argument("--skip-zenoh", action="store_true", help="parts 1 and 2 only")
     parser.add_argument("--points", type=int, default=1_000_000, help="size of the big cloud (default 1M)")
+    g = parser.add_argument_group("LAS mode")
+    g.add_argument("--las-points", type=int, default=None, metavar="N",
+                   help="instead: read and downsample an N-point LAS survey, streamed and whole (e.g. 10000000)")
+    g.add_argument("--las-file", default=None, metavar="FILE",
+                   help="with --las-points: use this LAS / LAZ file instead of writing one (--las-points ignored)")
+    g.add_argument("--las-chunk-points", type=int, default=1_000_000, help="points per chunk (default 1M)")
+    g.add_argument("--las-spacing-m", type=float, default=0.03, help="downsampling spacing (default 0.03)")
+    g.add_argument("--las-no-baseline", action="store_true", help="skip the whole-file baseline")
 
 
 def _pct(xs: list[float], p: float) -> float:
@@ -197,8 +212,150 @@ def bench_live(block_s: float, blocks: int, rate_hz: float, worker: str = "proce
     return out
 
 
+# ------------------------------------------------------------------ LAS mode
+#: The synthetic survey's origin in UTM (zone 35N-like easting, northing; height), metres.
+SITE_UTM_M = (389_500.0, 6_700_100.0, 112.0)
+
+
+def write_site_las(path: str, n_points: int, *, seed: int = 0, chunk_points: int = 1_000_000) -> dict[str, Any]:
+    """A synthetic terrestrial survey of a 20 x 20 m crane site as LAS 1.4 (point format 6), written in chunks.
+
+    Ground (class 2, a gentle slope, 5 mm noise; 60 % of the points), two
+    buildings (class 6: walls and roofs, 30 %) and vegetation (class 5: blobs
+    around ten stems, 10 %), in UTM coordinates about SITE_UTM_M; scale 1 mm,
+    header offset at SITE_UTM_M. Points in random order across the site.
+    """
+    import laspy
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    e0, n0, h0 = SITE_UTM_M
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.scales = np.array([0.001, 0.001, 0.001])
+    header.offsets = np.array(SITE_UTM_M)
+    buildings = [((-8.0, 3.0), (6.0, 4.0, 5.0)), ((4.0, -7.0), (5.0, 5.0, 7.0))]  # (x0, y0), (dx, dy, h)
+    stems = rng.uniform(-9.0, 9.0, (10, 2))
+    t0 = time.perf_counter()
+    with laspy.open(path, mode="w", header=header) as w:
+        left = n_points
+        while left > 0:
+            m = min(chunk_points, left)
+            left -= m
+            kind = rng.choice(3, size=m, p=(0.6, 0.3, 0.1))
+            xyz = np.empty((m, 3))
+            cls = np.empty(m, dtype=np.uint8)
+            g = kind == 0
+            k = int(g.sum())
+            xyz[g, :2] = rng.uniform(-10.0, 10.0, (k, 2))
+            xyz[g, 2] = 0.02 * xyz[g, 0] + rng.normal(0.0, 0.005, k)
+            cls[g] = 2
+            b = np.flatnonzero(kind == 1)
+            which = rng.integers(0, len(buildings), len(b))
+            for i, ((x0, y0), (dx, dy, hgt)) in enumerate(buildings):
+                idx = b[which == i]
+                u = rng.uniform(0.0, 1.0, (len(idx), 3))
+                face = rng.integers(0, 5, len(idx))  # 4 walls, the roof
+                px = np.where(face == 0, 0.0, np.where(face == 1, dx, u[:, 0] * dx))
+                py = np.where(face == 2, 0.0, np.where(face == 3, dy, u[:, 1] * dy))
+                px = np.where(face >= 2, u[:, 0] * dx, px)
+                py = np.where(face < 2, u[:, 1] * dy, py)
+                pz = np.where(face == 4, hgt, u[:, 2] * hgt)
+                xyz[idx] = np.column_stack([x0 + px, y0 + py, pz])
+            cls[b] = 6
+            v = np.flatnonzero(kind == 2)
+            s = stems[rng.integers(0, len(stems), len(v))]
+            xyz[v] = np.column_stack([s, rng.uniform(2.0, 5.0, len(v))]) + rng.normal(0.0, 0.6, (len(v), 3))
+            cls[v] = 5
+            rec = laspy.ScaleAwarePointRecord.zeros(m, header=header)
+            rec.x, rec.y, rec.z = xyz[:, 0] + e0, xyz[:, 1] + n0, xyz[:, 2] + h0
+            rec.classification = cls
+            w.write_points(rec)
+    return {"las_write_s": time.perf_counter() - t0, "las_bytes": os.path.getsize(path)}
+
+
+def _vm_kib(field: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    return -1
+
+
+def _las_child(path: str, mode: str, spacing_m: float, chunk_points: int, out: Any) -> None:
+    """In a fresh process: read ``path`` and downsample it, streamed or whole; figures into the queue ``out``."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from clearance.server.scan.cloudproc import downsample, process_chunks
+    from clearance.server.scan.pointfiles import open_points
+
+    import laspy  # noqa: F401  (imported before the baseline RSS is taken, in both modes)
+
+    base_kib = _vm_kib("VmRSS")
+    t0 = time.perf_counter()
+    if mode == "stream":
+        with open_points(path, origin="auto", chunk_points=chunk_points) as s:
+            kept = process_chunks(s, spacing_m=spacing_m)
+        n = s.n_points
+    else:  # the baseline: the whole file at once, laspy's scaled float64 coordinates
+        las = laspy.read(path)
+        o = np.array([round((las.header.mins[i] + las.header.maxs[i]) / 2) for i in range(2)] + [math.floor(las.header.mins[2])])
+        pts = np.column_stack([np.asarray(las.x) - o[0], np.asarray(las.y) - o[1], np.asarray(las.z) - o[2]])
+        n = len(pts)
+        del las
+        kept = downsample(pts, spacing_m)
+    dt = time.perf_counter() - t0
+    peak_kib = _vm_kib("VmHWM")
+    d, _ = cKDTree(kept).query(kept, k=2)
+    out.put({"mode": mode, "points": int(n), "kept": len(kept), "s": dt, "points_per_s": n / dt,
+             "base_rss_mib": base_kib / 1024, "peak_rss_mib": peak_kib / 1024,
+             "peak_over_base_mib": (peak_kib - base_kib) / 1024, "min_spacing_m": float(d[:, 1].min())})
+
+
+def bench_las(args: argparse.Namespace) -> dict[str, Any]:
+    import multiprocessing as mp
+    import tempfile
+
+    res: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="clearance-las-") as tmp:
+        path = args.las_file
+        if path is None:
+            path = os.path.join(tmp, "site.las")
+            res.update(write_site_las(path, args.las_points, chunk_points=args.las_chunk_points))
+        ctx = mp.get_context("spawn")
+        for mode in ("stream",) + (() if args.las_no_baseline else ("whole",)):
+            q = ctx.Queue()
+            proc = ctx.Process(target=_las_child, args=(path, mode, args.las_spacing_m, args.las_chunk_points, q))
+            proc.start()
+            got = q.get(timeout=3600)
+            proc.join()
+            res[mode] = got
+    return res
+
+
+def run_las(args: argparse.Namespace) -> int:
+    res = bench_las(args)
+    if "las_write_s" in res:
+        print(f"wrote a {args.las_points}-point LAS 1.4 ({res['las_bytes'] / 2**20:.0f} MiB) in {res['las_write_s']:.1f} s")
+    for mode in ("stream", "whole"):
+        if mode not in res:
+            continue
+        r = res[mode]
+        label = f"streamed, {args.las_chunk_points} points a chunk" if mode == "stream" else "whole file (laspy.read; baseline)"
+        print(f"{label}: {r['points']} points -> {r['kept']} at {args.las_spacing_m} m in {r['s']:.2f} s "
+              f"({r['points_per_s'] / 1e6:.2f} M points/s); peak RSS {r['peak_rss_mib']:.0f} MiB "
+              f"({r['peak_over_base_mib']:.0f} MiB over the {r['base_rss_mib']:.0f} MiB after imports); "
+              f"min spacing kept {r['min_spacing_m'] * 1e3:.2f} mm")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2)
+    return 0
+
+
 # ------------------------------------------------------------------ CLI
 def run(args: argparse.Namespace) -> int:
+    if args.las_points is not None or args.las_file is not None:
+        return run_las(args)
     res: dict[str, Any] = {}
     res.update(bench_pipeline())
     res.update(bench_big(args.points))

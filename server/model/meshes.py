@@ -15,6 +15,7 @@ import numpy as np
 import trimesh
 
 from clearance.server.model.kinematics import PRISMATIC, CraneModel
+from clearance.server.model.ply import read_ply_mesh
 from clearance.proto.errors import InvalidInput
 
 #: Mesh file types load_mesh accepts (by suffix).
@@ -165,6 +166,15 @@ def sample_surface_points(mesh: trimesh.Trimesh, n_points: int, seed: int) -> np
 
 
 # ------------------------------------------------------------------ files
+def _load_ply(path: str) -> trimesh.Trimesh | trimesh.PointCloud:
+    """A PLY mesh (faces fanned into triangles) or, for vertices only, a point cloud."""
+    vertices, faces = read_ply_mesh(path)
+    if faces is None:
+        return trimesh.PointCloud(vertices)
+    with _quiet_trimesh():
+        return trimesh.Trimesh(vertices=vertices, faces=faces, process=True)
+
+
 def load_mesh(path: str | os.PathLike) -> trimesh.Trimesh | trimesh.PointCloud:
     """Load an STL / OBJ / PLY file as one mesh (or a point cloud for a PLY of vertices only).
 
@@ -178,8 +188,13 @@ def load_mesh(path: str | os.PathLike) -> trimesh.Trimesh | trimesh.PointCloud:
     if not os.path.isfile(p):
         raise InvalidInput(f"{p}: no such mesh file")
     try:
-        with _quiet_trimesh():
-            geom = trimesh.load(p, force="mesh", process=True)
+        if suffix == ".ply":  # the project's one PLY reader (model/ply.py, plyfile), the point files' too
+            geom = _load_ply(p)
+        else:
+            with _quiet_trimesh():
+                geom = trimesh.load(p, force="mesh", process=True)
+    except InvalidInput:
+        raise
     except ModuleNotFoundError:
         # trimesh falls back to guessing a text encoding (with an optional
         # module) only for a file that is neither valid binary nor ASCII

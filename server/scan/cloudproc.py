@@ -238,14 +238,41 @@ def process_points(
 
     crop None keeps everything; spacing_m None keeps every point.
     """
-    p = np.ascontiguousarray(points_world, dtype=np.float64)
-    if crop is not None:
-        p = crop.apply(p)
-    if self_filter is not None and q is not None:
-        p = self_filter.apply(p, q)
-    if spacing_m is not None and len(p):
-        p = downsample(p, spacing_m)
-    return p
+    return process_chunks((points_world,), crop=crop, spacing_m=spacing_m, self_filter=self_filter, q=q)
+
+
+def process_chunks(
+    chunks: Iterable[np.ndarray],
+    *,
+    crop: Crop | None = None,
+    spacing_m: float | None = GRID_SPACING_M,
+    self_filter: SelfFilter | None = None,
+    q: Sequence[float] | None = None,
+) -> np.ndarray:
+    """process_points over a cloud that comes in chunks ((m_i, 3) each; a point file read in parts), (k, 3) float64.
+
+    Each chunk is cropped and self-filtered on its own and fed to one
+    SpacingFilter, so the result has the downsampling guarantees over all the
+    chunks together while only one chunk (and the kept points) is in memory.
+    A single chunk gives exactly ``downsample`` of it.
+    """
+    sf = SpacingFilter(spacing_m) if spacing_m is not None else None
+    kept: list[np.ndarray] = []
+    for chunk in chunks:
+        p = np.ascontiguousarray(chunk, dtype=np.float64)
+        if crop is not None:
+            p = crop.apply(p)
+        if self_filter is not None and q is not None:
+            p = self_filter.apply(p, q)
+        if not len(p):
+            continue
+        if sf is not None:
+            sf.add(p)
+        else:
+            kept.append(p)
+    if sf is not None:
+        return sf.points().copy()
+    return np.concatenate(kept) if kept else np.zeros((0, 3))
 
 
 # ------------------------------------------------------------------ streaming

@@ -1,26 +1,48 @@
-"""Point cloud files: read and write PLY (ASCII / binary), PCD (ASCII / binary), XYZ, CSV and NPY.
+"""Point cloud files: PLY, PCD, XYZ, CSV, NPY (read and written), LAS / LAZ and E57 (read).
 
-``read_points(path) -> (n, 3) float64`` picks the reader by suffix (or ``fmt``);
-only the x, y, z coordinates are kept (other fields are skipped). Every
-failure is a PointFileError (an InvalidInput) whose message names the file
-and what is wrong with it. ``write_points`` writes the same formats (round
-trips, test data, `clearance scan --out`).
+``open_points(path) -> PointStream`` yields (m, 3) float64 chunks of the file's
+points; ``read_points(path) -> (n, 3) float64`` is all of them at once. The
+reader is picked by suffix (or ``fmt``); only the x, y, z coordinates are kept
+(other fields are skipped). LAS / LAZ and E57 are read chunk by chunk
+(surveyfiles.py), the other formats whole, as one chunk.
+
+Survey coordinates (UTM eastings ~1e5-1e6 m, northings up to 1e7 m) are moved
+to the site's frame by an origin subtracted in float64 before anything else:
+``offset_m`` (3,) given, or ``origin="auto"`` (the file's bounding box: x, y
+centre and z minimum, rounded to whole metres; for LAS / LAZ from the header,
+for the other formats from the first chunk read). ``las_classes`` keeps only
+the LAS points of those classification codes.
+
+Every failure is a PointFileError (an InvalidInput) whose message names the
+file and what is wrong with it. ``write_points`` writes the first five
+formats (round trips, test data, `clearance scan --out`).
 """
 from __future__ import annotations
 
 import io
+import math
 import os
 import re
-from typing import Any
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 
-from clearance.proto.checks import check_points
+from clearance.proto.checks import MAX_COORD_M, check_points
 from clearance.proto.errors import InvalidInput
+from clearance.server.model.ply import read_ply_points, write_ply_points
 
 #: Suffix -> format name.
-SUFFIXES = {".ply": "ply", ".pcd": "pcd", ".xyz": "xyz", ".txt": "xyz", ".pts": "xyz", ".csv": "csv", ".npy": "npy"}
-FORMATS = ("ply", "pcd", "xyz", "csv", "npy")
+SUFFIXES = {".ply": "ply", ".pcd": "pcd", ".xyz": "xyz", ".txt": "xyz", ".pts": "xyz", ".csv": "csv", ".npy": "npy",
+            ".las": "las", ".laz": "las", ".e57": "e57"}
+FORMATS = ("ply", "pcd", "xyz", "csv", "npy", "las", "e57")
+#: The formats write_points writes.
+WRITE_FORMATS = ("ply", "pcd", "xyz", "csv", "npy")
+#: The formats read chunk by chunk (the others are read whole).
+STREAMED_FORMATS = ("las", "e57")
+#: Points per chunk of the streamed formats: ~100 MB of working memory at most.
+CHUNK_POINTS = 1_000_000
+#: ``origin=`` value that picks the origin from the file's bounding box.
+ORIGIN_AUTO = "auto"
 
 
 class PointFileError(InvalidInput):
@@ -44,118 +66,178 @@ def format_of(path: str | os.PathLike, fmt: str | None = None) -> str:
     return SUFFIXES[suffix]
 
 
-def read_points(path: str | os.PathLike, fmt: str | None = None) -> np.ndarray:
-    """points : (n, 3) float64, metres (as stored), the file's own frame; n >= 1, all finite."""
-    p = os.fspath(path)
-    kind = format_of(p, fmt)
-    if not os.path.isfile(p):
-        raise _fail(p, "no such file")
+def auto_origin(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The ``origin="auto"`` of a bounding box (lo, hi (3,)): x, y centre and z minimum, whole metres, (3,) float64."""
+    return np.array([round((lo[0] + hi[0]) / 2.0), round((lo[1] + hi[1]) / 2.0), math.floor(lo[2])], dtype=np.float64)
+
+
+def _check_classes(classes: Iterable[int] | None) -> frozenset[int] | None:
+    if classes is None:
+        return None
+    out = frozenset(classes)
+    if not out or any(isinstance(c, bool) or not isinstance(c, (int, np.integer)) or not 0 <= c <= 255 for c in out):
+        raise InvalidInput(f"LAS classes: expected integer codes 0-255, got {sorted(out, key=str)}")
+    return frozenset(int(c) for c in out)
+
+
+def _check_offset(offset_m: Any) -> np.ndarray:
     try:
-        with open(p, "rb") as f:
-            data = f.read()
-    except OSError as exc:
-        raise _fail(p, f"cannot read the file ({exc.strerror or exc})") from None
-    reader = {"ply": _read_ply, "pcd": _read_pcd, "xyz": _read_xyz, "csv": _read_csv, "npy": _read_npy}[kind]
-    try:
-        pts = reader(data, p)
-    except PointFileError:
-        raise
-    except (ValueError, IndexError, TypeError, UnicodeDecodeError) as exc:
-        raise _fail(p, f"malformed {kind.upper()} file ({type(exc).__name__}: {exc})") from None
+        v = np.asarray(offset_m, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InvalidInput(f"offset: expected 3 numbers (x, y, z), got {offset_m!r}") from None
+    if v.shape != (3,) or not np.isfinite(v).all():
+        raise InvalidInput(f"offset: expected 3 finite numbers (x, y, z), got {offset_m!r}")
+    return v
+
+
+class PointStream:
+    """One point file's points as (m, 3) float64 chunks in local coordinates (file minus ``origin_m``).
+
+    Iterate once (``with open_points(...) as s: for chunk in s: ...``). After the
+    first chunk: ``origin_m`` (3,) the origin subtracted (zeros when none was
+    asked). After the last: ``n_read`` the points read (before the class filter),
+    ``n_points`` the points yielded (n_points >= 1, or the iteration raised).
+    Chunks may be empty (every point of a chunk filtered out).
+    """
+
+    def __init__(self, path: str | os.PathLike, fmt: str | None = None, *, offset_m: Any = None,
+                 origin: str | None = None, las_classes: Iterable[int] | None = None,
+                 chunk_points: int = CHUNK_POINTS) -> None:
+        p = os.fspath(path)
+        self.path, self.fmt = p, format_of(p, fmt)
+        if offset_m is not None and origin is not None:
+            raise _fail(p, "give an offset or origin='auto', not both")
+        if origin not in (None, ORIGIN_AUTO):
+            raise _fail(p, f"origin: expected {ORIGIN_AUTO!r} or None, got {origin!r}")
+        try:
+            self.classes = _check_classes(las_classes)
+            self._offset = None if offset_m is None else _check_offset(offset_m)
+        except InvalidInput as exc:
+            raise _fail(p, str(exc)) from None
+        if self.classes is not None and self.fmt != "las":
+            raise _fail(p, f"a LAS classification filter applies to LAS / LAZ files, not {self.fmt.upper()}")
+        self.auto = origin == ORIGIN_AUTO
+        self.origin_m: np.ndarray | None = self._offset
+        self.n_read = self.n_points = 0
+        self.n_declared: int | None = None
+        self._source: Any = None
+        if not os.path.isfile(p):
+            raise _fail(p, "no such file")
+        if self.fmt == "las":
+            from clearance.server.scan.surveyfiles import LasSource
+
+            self._source = LasSource(p, lambda what: _fail(p, what), self.classes, chunk_points)
+            if self.auto:
+                box = self._source.bounds()
+                if box is not None:
+                    self.origin_m = auto_origin(*box)
+        elif self.fmt == "e57":
+            from clearance.server.scan.surveyfiles import E57Source
+
+            self._source = E57Source(p, lambda what: _fail(p, what), chunk_points)
+        if self._source is not None:
+            self.n_declared = self._source.n_declared
+
+    def __enter__(self) -> "PointStream":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._source is not None:
+            self._source.close()
+
+    def _raw(self) -> Iterator[np.ndarray]:
+        """Chunks minus self.origin_m when it is known at the start, else as in the file."""
+        if self._source is not None:
+            yield from self._source.chunks(self.origin_m if self.origin_m is not None else np.zeros(3))
+            self.n_read = self._source.n_read
+            return
+        pts = _read_whole(self.path, self.fmt)
+        self.n_read = len(pts)
+        yield pts if self.origin_m is None else pts - self.origin_m
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        # origin="auto" without a header box: found from the first chunk, which (like
+        # the rest) then comes unshifted and is shifted here, still in float64.
+        late = self.origin_m is None and self.auto
+        if self.origin_m is None and not self.auto:
+            self.origin_m = np.zeros(3)
+        for chunk in self._raw():
+            if late:
+                if self.origin_m is None and len(chunk):
+                    self.origin_m = auto_origin(chunk.min(axis=0), chunk.max(axis=0))
+                if self.origin_m is not None:
+                    chunk = chunk - self.origin_m
+            chunk = self._checked(chunk)
+            self.n_points += len(chunk)
+            yield chunk
+        if self.n_points == 0:
+            raise self._empty()
+
+    def _checked(self, p: np.ndarray) -> np.ndarray:
+        if not len(p):
+            return p
+        fin = np.isfinite(p).all(axis=1)
+        if not fin.all():
+            bad = int(np.flatnonzero(~fin)[0])
+            raise _fail(self.path, f"points: expected finite coordinates, got {p[bad].tolist()} at row "
+                                   f"{self.n_points + bad}")
+        extent = float(np.abs(p).max())
+        if extent > MAX_COORD_M:
+            raise _fail(self.path, f"points: expected coordinates within +-{MAX_COORD_M:g} m, got |{extent:.6g}| m: "
+                                   "survey (e.g. UTM) coordinates need moving to the site's frame with an offset "
+                                   "(upload --offset X,Y,Z or --origin auto; offset_m in a scene file)")
+        return p
+
+    def _empty(self) -> PointFileError:
+        if self.classes is not None and self.n_read:
+            return _fail(self.path, f"no points of class(es) {sorted(self.classes)} among the {self.n_read} read "
+                                    f"(the file's classes and counts: {self._source.present_classes()})")
+        return _fail(self.path, "the file holds no points")
+
+
+def open_points(path: str | os.PathLike, fmt: str | None = None, **options: Any) -> PointStream:
+    """A PointStream over ``path`` (options: offset_m, origin, las_classes, chunk_points)."""
+    return PointStream(path, fmt, **options)
+
+
+def read_points(path: str | os.PathLike, fmt: str | None = None, **options: Any) -> np.ndarray:
+    """points : (n, 3) float64, metres (as stored, minus the origin), the file's own frame; n >= 1, all finite.
+
+    options: offset_m, origin, las_classes (see PointStream).
+    """
+    with open_points(path, fmt, **options) as s:
+        chunks = [c for c in s if len(c)]
+    return chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
+
+
+def _read_whole(p: str, kind: str) -> np.ndarray:
+    """A file of one of the formats read whole: (n, 3) float64, n >= 1."""
+    if kind == "ply":
+        try:
+            pts = read_ply_points(p)
+        except InvalidInput as exc:
+            raise PointFileError(str(exc)) from None
+    else:
+        try:
+            with open(p, "rb") as f:
+                data = f.read()
+        except OSError as exc:
+            raise _fail(p, f"cannot read the file ({exc.strerror or exc})") from None
+        reader = {"pcd": _read_pcd, "xyz": _read_xyz, "csv": _read_csv, "npy": _read_npy}[kind]
+        try:
+            pts = reader(data, p)
+        except PointFileError:
+            raise
+        except (ValueError, IndexError, TypeError, UnicodeDecodeError) as exc:
+            raise _fail(p, f"malformed {kind.upper()} file ({type(exc).__name__}: {exc})") from None
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise _fail(p, f"expected x, y, z columns, got shape {pts.shape}")
     if len(pts) == 0:
         raise _fail(p, "the file holds no points")
-    try:
-        return check_points(pts, f"{p}: points")
-    except InvalidInput as exc:
-        raise PointFileError(str(exc)) from None
-
-
-# ------------------------------------------------------------------ PLY
-_PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-}
-
-
-def _header(data: bytes, end_marker: bytes, path: str, what: str, limit: int = 65536) -> tuple[list[str], int]:
-    """The header lines (decoded) and the offset of the body."""
-    i = data.find(end_marker, 0, limit)
-    if i < 0:
-        raise _fail(path, f"no {end_marker.decode().strip()!r} line within the first {limit} bytes: not a {what} file or a damaged header")
-    j = data.find(b"\n", i)
-    body = len(data) if j < 0 else j + 1
-    return data[:body].decode("ascii", errors="replace").splitlines(), body
-
-
-def _read_ply(data: bytes, path: str) -> np.ndarray:
-    if not data.startswith(b"ply"):
-        raise _fail(path, "not a PLY file (it does not start with 'ply')")
-    lines, body = _header(data, b"end_header", path, "PLY")
-    fmt = None
-    elements: list[tuple[str, int, list[tuple[str, str, str | None]]]] = []  # name, count, [(name, type, list count type)]
-    for ln in lines[1:]:
-        t = ln.split()
-        if not t or t[0] in ("comment", "obj_info"):
-            continue
-        if t[0] == "format":
-            fmt = t[1] if len(t) > 1 else ""
-        elif t[0] == "element":
-            if len(t) != 3:
-                raise _fail(path, f"bad PLY header line {ln!r} (expected 'element NAME COUNT')")
-            elements.append((t[1], int(t[2]), []))
-        elif t[0] == "property":
-            if not elements:
-                raise _fail(path, f"PLY property before any element: {ln!r}")
-            if len(t) >= 5 and t[1] == "list":
-                elements[-1][2].append((t[4], t[3], t[2]))
-            elif len(t) == 3:
-                elements[-1][2].append((t[2], t[1], None))
-            else:
-                raise _fail(path, f"bad PLY header line {ln!r}")
-    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise _fail(path, f"PLY format expected ascii, binary_little_endian or binary_big_endian, got {fmt!r}")
-    names = [e[0] for e in elements]
-    if "vertex" not in names:
-        raise _fail(path, f"PLY file has no 'vertex' element (elements: {names})")
-    for e_name, _, props in elements:
-        for pn, pt, lt in props:
-            if pt not in _PLY_TYPES or (lt is not None and lt not in _PLY_TYPES):
-                raise _fail(path, f"PLY element {e_name!r} property {pn!r}: unknown type {lt or pt!r}")
-    vi = names.index("vertex")
-    _, n, props = elements[vi]
-    pnames = [p[0] for p in props]
-    missing = [c for c in "xyz" if c not in pnames]
-    if missing:
-        raise _fail(path, f"PLY vertex element lacks propert{'ies' if len(missing) > 1 else 'y'} {missing} (has {pnames})")
-    if any(p[2] is not None for p in props):
-        raise _fail(path, "PLY vertex element with list properties is not supported")
-    if n == 0:
-        raise _fail(path, "the file holds no points (vertex count 0)")
-    if fmt == "ascii":
-        text = data[body:].decode("ascii").split("\n")
-        line_no = sum(count for _, count, _ in elements[:vi])  # earlier elements: one line per item
-        vals = text[line_no : line_no + n]
-        if len(vals) < n:
-            raise _fail(path, f"PLY vertex element declares {n} vertices, the file holds {len(vals)}")
-        arr = np.loadtxt(io.StringIO("\n".join(vals)), dtype=np.float64, ndmin=2)
-        if arr.shape != (n, len(props)):
-            raise _fail(path, f"PLY vertex rows: expected {len(props)} values each, got shape {arr.shape}")
-        return np.column_stack([arr[:, pnames.index(c)] for c in "xyz"])
-    endian = "<" if fmt == "binary_little_endian" else ">"
-    off = body
-    for e_name, count, eprops in elements[:vi]:
-        if any(p[2] is not None for p in eprops):
-            raise _fail(path, f"PLY element {e_name!r} with list properties before the vertices is not supported")
-        off += count * sum(np.dtype(_PLY_TYPES[p[1]]).itemsize for p in eprops)
-    dt = np.dtype([(p[0], endian + _PLY_TYPES[p[1]]) for p in props])
-    need = off + n * dt.itemsize
-    if len(data) < need:
-        raise _fail(path, f"PLY file truncated: {n} vertices of {dt.itemsize} bytes need {need} bytes, the file has {len(data)}")
-    v = np.frombuffer(data, dtype=dt, count=n, offset=off)
-    return np.column_stack([v[c].astype(np.float64) for c in "xyz"])
+    return np.ascontiguousarray(pts, dtype=np.float64)
 
 
 def _write_with_header(path: str, head: str, pts: np.ndarray, binary: bool) -> None:
@@ -166,12 +248,6 @@ def _write_with_header(path: str, head: str, pts: np.ndarray, binary: bool) -> N
             f.write(np.ascontiguousarray(pts, dtype="<f8").tobytes())
         else:
             np.savetxt(f, pts, fmt="%.17g")
-
-
-def _write_ply(path: str, pts: np.ndarray, binary: bool) -> None:
-    head = (f"ply\nformat {'binary_little_endian' if binary else 'ascii'} 1.0\ncomment clearance point cloud\n"
-            f"element vertex {len(pts)}\nproperty double x\nproperty double y\nproperty double z\nend_header\n")
-    _write_with_header(path, head, pts, binary)
 
 
 # ------------------------------------------------------------------ PCD
@@ -312,9 +388,11 @@ def write_points(path: str | os.PathLike, points: Any, fmt: str | None = None, *
     """
     p = os.fspath(path)
     kind = format_of(p, fmt)
+    if kind not in WRITE_FORMATS:
+        raise _fail(p, f"writing {kind.upper()} is not supported; write one of {WRITE_FORMATS}")
     pts = check_points(points, "points")
     if kind == "ply":
-        _write_ply(p, pts, binary)
+        write_ply_points(p, pts, binary=binary)
     elif kind == "pcd":
         _write_pcd(p, pts, binary)
     elif kind == "xyz":

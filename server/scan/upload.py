@@ -1,4 +1,10 @@
-"""`clearance upload FILE --as NAME`: a point file (PLY, PCD, XYZ, CSV, NPY) cropped, downsampled and put to the server."""
+"""`clearance upload FILE --as NAME`: a point file (PLY, PCD, XYZ, CSV, NPY, LAS / LAZ, E57) cropped, downsampled and put to the server.
+
+LAS / LAZ and E57 files are read in chunks (pointfiles.PointStream), each
+moved by the origin (``--offset`` / ``--origin auto``, float64, first), scaled,
+cropped and fed to one streaming spacing filter (cloudproc.process_chunks):
+a survey of any size costs one chunk of memory plus the kept points.
+"""
 from __future__ import annotations
 
 import argparse
@@ -91,6 +97,21 @@ def spacing_from_args(args: argparse.Namespace) -> float | None:
     return float(s)
 
 
+def stream_options_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """open_points options from --offset, --origin, --las-classes."""
+    out: dict[str, Any] = {}
+    if getattr(args, "offset", None) is not None:
+        out["offset_m"] = _floats(args.offset, 3, "--offset")
+    if getattr(args, "origin", None) is not None:
+        out["origin"] = args.origin
+    if getattr(args, "las_classes", None) is not None:
+        try:
+            out["las_classes"] = [int(c) for c in args.las_classes.split(",")]
+        except ValueError:
+            raise SystemExit(f"--las-classes: expected comma-separated integer codes, got {args.las_classes!r}") from None
+    return out
+
+
 def parse_pairs(items: list[str] | None, name: str) -> list[tuple[str, str, float]]:
     out = []
     for it in items or []:
@@ -103,14 +124,27 @@ def parse_pairs(items: list[str] | None, name: str) -> list[tuple[str, str, floa
 
 # ------------------------------------------------------------------ upload
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("file", metavar="FILE", help="point file: .ply .pcd .xyz/.txt/.pts .csv .npy")
+    from clearance.server.scan.pointfiles import FORMATS
+
+    parser.add_argument("file", metavar="FILE", help="point file: .ply .pcd .xyz/.txt/.pts .csv .npy .las .laz .e57")
     parser.add_argument("--as", dest="name", required=True, metavar="NAME", help="cloud name on the server")
     parser.add_argument("--frame", default="world",
                         help="frame of the points: 'world' (static; default) or the frame the cloud moves with, "
                              "e.g. crane.grabber (crop and spacing apply in that frame)")
-    parser.add_argument("--format", choices=("ply", "pcd", "xyz", "csv", "npy"), default=None,
-                        help="file format (default: from the suffix)")
-    parser.add_argument("--scale", type=float, default=1.0, help="multiply coordinates by this (0.001: mm -> m)")
+    parser.add_argument("--format", choices=FORMATS, default=None, help="file format (default: from the suffix)")
+    parser.add_argument("--scale", type=float, default=1.0,
+                        help="multiply coordinates by this, after the offset (0.001: mm -> m)")
+    g = parser.add_argument_group("survey coordinates (LAS / LAZ, E57; any format)")
+    o = g.add_mutually_exclusive_group()
+    o.add_argument("--offset", metavar="X,Y,Z", default=None,
+                   help="subtract this point (the file's units, e.g. UTM easting, northing, height) from every "
+                        "point, in float64, before anything else: the site's frame origin in survey coordinates")
+    o.add_argument("--origin", choices=("auto",), default=None,
+                   help="auto: subtract the file's bounding-box centre (x, y) and bottom (z), rounded to whole "
+                        "metres (LAS: the header's box; other formats: the first chunk's); printed, for reuse "
+                        "as --offset")
+    g.add_argument("--las-classes", metavar="C1,C2,...", default=None,
+                   help="keep only LAS points of these classification codes (e.g. 2,6: ground, building)")
     parser.add_argument("--pair", action="append", metavar="OTHER:MARGIN_M",
                         help="also monitor (NAME, OTHER) with this margin; repeatable")
     parser.add_argument("--dry-run", action="store_true", help="read and process only; print the counts")
@@ -125,28 +159,36 @@ def run(args: argparse.Namespace) -> int:
 
     from clearance.proto.checks import check_name
     from clearance.proto.errors import InvalidInput
-    from clearance.server.scan.cloudproc import process_points
-    from clearance.server.scan.pointfiles import read_points, write_points
+    from clearance.server.scan.cloudproc import process_chunks
+    from clearance.server.scan.pointfiles import open_points, write_points
 
     prog = "clearance upload"
     try:
         check_name(args.name, "--as")
         check_name(args.frame, "--frame")
-        t0 = time.perf_counter()
-        raw = read_points(args.file, args.format)
-        if args.scale != 1.0:
-            raw = raw * float(args.scale)
+        scale = float(args.scale)
+        if not (math.isfinite(scale) and scale > 0):
+            raise InvalidInput(f"--scale: expected a finite number > 0, got {args.scale}")
+        options = stream_options_from_args(args)
         crop = crop_from_args(args, default_area=False)
-        pts = process_points(raw, crop=crop, spacing_m=spacing_from_args(args))
+        t0 = time.perf_counter()
+        with open_points(args.file, args.format, **options) as stream:
+            chunks = stream if scale == 1.0 else (c * scale for c in stream)
+            pts = process_chunks(chunks, crop=crop, spacing_m=spacing_from_args(args))
         if not len(pts):
-            raise InvalidInput(f"{args.file}: no points left after cropping ({len(raw)} read)")
+            raise InvalidInput(f"{args.file}: no points left after cropping ({stream.n_points} read)")
         dt = time.perf_counter() - t0
         if args.out:
             write_points(args.out, pts)
     except InvalidInput as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 1
-    print(f"{args.file}: {len(raw)} points read, {len(pts)} after crop / downsampling ({dt:.3f} s)")
+    read = f"{stream.n_points} points read" + (f" ({stream.n_read} before the class filter)"
+                                               if stream.classes is not None else "")
+    print(f"{args.file}: {read}, {len(pts)} after crop / downsampling ({dt:.3f} s)")
+    if options.get("origin") == "auto":
+        o = stream.origin_m
+        print(f"origin auto: subtracted {o[0]:.0f},{o[1]:.0f},{o[2]:.0f} (reuse with --offset {o[0]:.0f},{o[1]:.0f},{o[2]:.0f})")
     if args.dry_run:
         return 0
     from clearance.proto.errors import RequestError

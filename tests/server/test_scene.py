@@ -170,6 +170,54 @@ link = "grabber"
     DistanceEngine.of_scene(s)
 
 
+def test_survey_point_files_in_a_scene(tmp_path):
+    """A LAS (classes, offset, spacing) and an E57 named by a scene; checked against the points written."""
+    import laspy
+    import pye57
+
+    utm = np.array([389_512.0, 6_700_345.0, 112.0])
+    rng = np.random.default_rng(9)
+    local = rng.uniform([1.8, -1.0, 0.0], [2.8, 1.0, 1.0], (4000, 3))
+    cls = rng.choice(np.array([2, 5, 6], dtype=np.uint8), len(local))
+    h = laspy.LasHeader(point_format=6, version="1.4")
+    h.scales, h.offsets = np.array([0.001] * 3), np.array([389_000.0, 6_700_000.0, 100.0])
+    las = laspy.LasData(h)
+    las.x, las.y, las.z = (utm + local).T
+    las.classification = cls
+    las.write(str(tmp_path / "site.laz"))
+    q, t = np.array([np.cos(0.4), 0.0, 0.0, np.sin(0.4)]), utm + [0.5, 0.0, 0.0]
+    with pye57.E57(str(tmp_path / "station.e57"), mode="w") as e:
+        e.write_scan_raw({"cartesianX": local[:, 0], "cartesianY": local[:, 1], "cartesianZ": local[:, 2]},
+                         rotation=q, translation=t)
+    text = PAPER_TOML + f"""
+[clouds.site]
+file = "site.laz"
+offset_m = [{utm[0]}, {utm[1]}, {utm[2]}]
+las_classes = [2, 6]
+spacing_m = 0.05
+
+[clouds.station]
+file = "station.e57"
+offset_m = [{utm[0]}, {utm[1]}, {utm[2]}]
+"""
+    sc = load_scene(write_scene(tmp_path, text))
+    site = sc.clouds["site"].points_local
+    want = local[np.isin(cls, [2, 6])]
+    tree = cKDTree(site)
+    assert not tree.query_pairs(0.05 * (1 - 1e-12))
+    assert tree.query(want)[0].max() < 0.05 + 0.001  # covered (0.5 mm quantisation)
+    c, s_ = math.cos(0.8), math.sin(0.8)  # the quaternion's rotation: 0.8 rad about z
+    R = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(sc.clouds["station"].points_local,
+                               local.astype(np.float32).astype(np.float64) @ R.T + t - utm, rtol=0, atol=1e-6)
+    bad = text.replace("las_classes = [2, 6]", "las_classes = [2, 600]")
+    with pytest.raises(SceneError, match=r"clouds\.site\.las_classes: expected a list of classification codes"):
+        load_scene(write_scene(tmp_path, bad, "bad.toml"))
+    far = text.replace(f"offset_m = [{utm[0]}, {utm[1]}, {utm[2]}]\nlas_classes", "las_classes")
+    with pytest.raises(SceneError, match=r"clouds\.site\.file: .*site\.laz: points: expected coordinates within"):
+        load_scene(write_scene(tmp_path, far, "far.toml"))
+
+
 @pytest.mark.parametrize(
     "old, new, match",
     [

@@ -19,6 +19,7 @@ from clearance.server.scan.cloudproc import (
     SpacingFilter,
     downsample,
     downsample_indices,
+    process_chunks,
     process_points,
 )
 from clearance.server.scan.scanner import ScannerParams, SimulatedScanner, SimWorld
@@ -76,6 +77,21 @@ def test_spacing_filter_streaming_keeps_the_guarantees_over_everything_added():
         assert len(new) <= len(b)
     assert_spacing_and_coverage(np.concatenate(batches), f.points(), 0.03)
     assert len(f) == len(f.points())
+
+
+def test_process_chunks_crops_each_chunk_and_keeps_the_guarantees_over_all():
+    rng = np.random.default_rng(11)
+    pts = np.c_[rng.uniform(-3, 3, (30_000, 2)), rng.normal(0, 0.01, 30_000)]
+    crop = Crop(area=None, box_lo_m=(-2.0, -2.0, -1.0), box_hi_m=(2.0, 1.0, 1.0))
+    inside = crop.apply(pts)
+    chunks = np.array_split(pts, 7)
+    kept = process_chunks(iter(chunks), crop=crop, spacing_m=0.05)
+    assert crop.mask(kept).all()
+    assert_spacing_and_coverage(inside, kept, 0.05)
+    # one chunk: exactly the whole-cloud answer; no spacing: every cropped point, in order
+    np.testing.assert_array_equal(process_chunks([pts], crop=crop, spacing_m=0.05), downsample(inside, 0.05))
+    np.testing.assert_array_equal(process_chunks(chunks, crop=crop, spacing_m=None), inside)
+    assert process_chunks([], spacing_m=0.05).shape == (0, 3)
 
 
 def test_bad_spacing():

@@ -101,7 +101,9 @@ BAD = {
     "obj.npy": (None, "cannot read the .npy"),
     "shape.npy": (None, "expected an (n, 3) array"),
     "junk.npy": (b"not numpy", "cannot read the .npy"),
-    "a.las": (b"LASF", "cannot tell the format"),
+    "a.ptx": (b"1 2 3\n", "cannot tell the format"),
+    "a.las": (b"LASF", "not a readable LAS / LAZ file"),
+    "a.e57": (b"ASTM-E57" + bytes(100), "not a readable E57 file"),
 }
 
 
@@ -125,4 +127,4 @@ def test_explicit_format(tmp_path, pts):
     p = write_points(tmp_path / "cloud.dat", pts, fmt="xyz")
     assert np.array_equal(read_points(p, fmt="xyz"), pts)
     with pytest.raises(PointFileError, match="format expected one of"):
-        read_points(p, fmt="las")
+        read_points(p, fmt="ptx")
