@@ -164,12 +164,19 @@ def test_two_scan_e57_each_by_its_pose(tmp_path):
                            for local, inv, q, t in scans])
     assert got.shape == want.shape and s.n_points == len(want)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+    # origin auto: the first chunk's box, rounded to metres, then the same points
+    with open_points(path, origin="auto", chunk_points=400) as s2:
+        auto = np.concatenate(list(s2))
+    assert (s2.origin_m == np.round(s2.origin_m)).all() and np.abs(s2.origin_m - UTM).max() < 40
+    np.testing.assert_allclose(auto + s2.origin_m - offset, got, rtol=0, atol=1e-6)
     # each scan really moved: without poses the two would not match
     assert np.abs(got[: (scans[0][1] == 0).sum()] - (scans[0][0][scans[0][1] == 0] - offset)).max() > 1.0
 
 
-def _raw_scan(e: pye57.E57, fields: dict[str, np.ndarray], pose=None, ints: tuple[str, ...] = ()) -> None:
-    """A scan with exactly these point fields (doubles; ``ints`` as integers), written with libE57Format's nodes."""
+def _raw_scan(e: pye57.E57, fields: dict[str, np.ndarray], pose=None, ints: tuple[str, ...] = (),
+              scaled: dict[str, float] | None = None) -> None:
+    """A scan with exactly these point fields (doubles; ``ints`` as integers; ``scaled`` as scaled integers of
+    that scale, as many scanners store coordinates), written with libE57Format's nodes."""
     imf = e.image_file
     scan = libe57.StructureNode(imf)
     scan.set("guid", libe57.StringNode(imf, "{%s}" % uuid.uuid4()))
@@ -185,8 +192,14 @@ def _raw_scan(e: pye57.E57, fields: dict[str, np.ndarray], pose=None, ints: tupl
         scan.set("pose", node)
     proto = libe57.StructureNode(imf)
     for name, arr in fields.items():
-        proto.set(name, libe57.IntegerNode(imf, 0, int(arr.min()), int(arr.max())) if name in ints
-                  else libe57.FloatNode(imf, 0.0, libe57.E57_DOUBLE))
+        if name in (scaled or {}):
+            k = scaled[name]
+            proto.set(name, libe57.ScaledIntegerNode(imf, 0, int(np.floor(arr.min() / k)) - 1,
+                                                     int(np.ceil(arr.max() / k)) + 1, k, 0.0))
+        elif name in ints:
+            proto.set(name, libe57.IntegerNode(imf, 0, int(arr.min()), int(arr.max())))
+        else:
+            proto.set(name, libe57.FloatNode(imf, 0.0, libe57.E57_DOUBLE))
     points = libe57.CompressedVectorNode(imf, proto, libe57.VectorNode(imf, True))
     scan.set("points", points)
     e.data3d.append(scan)
@@ -209,6 +222,21 @@ def test_spherical_e57_scan(tmp_path):
         _raw_scan(e, {"sphericalRange": r, "sphericalAzimuth": az, "sphericalElevation": el}, pose=(q, t))
     local = np.column_stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)])
     np.testing.assert_allclose(read_points(path, offset_m=UTM), local @ _quat_matrix(q).T + t - UTM, rtol=0, atol=1e-9)
+
+
+def test_scaled_integer_e57_scan_with_invalid_points(tmp_path):
+    rng = np.random.default_rng(7)
+    k = 1e-4  # 0.1 mm steps, as scanners store them
+    xyz = np.round(rng.uniform(-30.0, 30.0, (1200, 3)) / k) * k
+    state = rng.choice(np.array([0, 0, 0, 1, 2]), len(xyz))  # 1: direction only, 2: no point
+    path = str(tmp_path / "scaled.e57")
+    q, t = np.array([np.cos(1.0), np.sin(1.0), 0.0, 0.0]), UTM
+    with pye57.E57(path, mode="w") as e:
+        _raw_scan(e, {"cartesianX": xyz[:, 0], "cartesianY": xyz[:, 1], "cartesianZ": xyz[:, 2],
+                      "cartesianInvalidState": state}, pose=(q, t), ints=("cartesianInvalidState",),
+                  scaled={"cartesianX": k, "cartesianY": k, "cartesianZ": k})
+    got = read_points(path, offset_m=UTM)
+    np.testing.assert_allclose(got, (xyz @ _quat_matrix(q).T + t - UTM)[state == 0], rtol=0, atol=1e-9)
 
 
 def test_bad_e57_files(tmp_path):
@@ -280,6 +308,17 @@ def test_upload_streams_a_laz_to_a_guaranteed_spacing(tmp_path):
     assert d[:, 1].min() >= s  # spacing
     d, _ = cKDTree(kept).query(inside, k=1)
     assert d.max() <= s + 0.001  # coverage of every cropped input point (0.5 mm quantisation)
+
+
+def test_upload_origin_auto_prints_the_offset(tmp_path):
+    xyz, cls = _site(20_000, seed=9)
+    las = write_las(tmp_path / "site.las", xyz, cls)
+    out = tmp_path / "out.npy"
+    r = _upload(las, "--origin", "auto", "--spacing-m", "0", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    # the header box of a uniform 30 m site about UTM: centre within 0.5 m of UTM, bottom 1 m under it
+    assert "origin auto: subtracted 389512,6700345,111 (reuse with --offset 389512,6700345,111)" in r.stdout, r.stdout
+    assert (np.abs(np.load(out) - (xyz - [389512.0, 6700345.0, 111.0])) <= 0.0005 + 1e-9).all()
 
 
 def test_upload_one_line_errors(tmp_path):
