@@ -11,6 +11,8 @@ import argparse
 import importlib
 import sys
 
+from clearance.proto.config import HelpFormatter
+
 #: name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("clearance.server.bench.distance", "benchmark the distance methods on the paper's scenario"),
@@ -35,7 +37,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="clearance", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_) in SUBCOMMANDS.items():
-        p = sub.add_parser(name, help=help_, description=help_)
+        p = sub.add_parser(name, help=help_, description=help_, formatter_class=HelpFormatter)
         p.set_defaults(_module=module)
         if only is None or name == only:
             importlib.import_module(module).add_arguments(p)

@@ -5,8 +5,8 @@ import argparse
 import math
 import sys
 
-from clearance.proto.config import add_transport_arguments
 from clearance.client.query import _table
+from clearance.proto.config import add_transport_arguments
 
 
 # ---------------------------------------------------------------------- info
@@ -17,10 +17,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from clearance.proto import codec
-
     from clearance.client.client import Client
     from clearance.client.errors import ClientError
+    from clearance.proto import codec
 
     try:
         with Client.from_args(args, timeout_s=args.timeout_s, use_querier=False) as c:

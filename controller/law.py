@@ -28,7 +28,6 @@ from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
-
 from clearance.server.model.kinematics import CraneModel, frame_poses
 
 MODE_AVOID = "avoid"

@@ -32,7 +32,11 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from clearance.proto.config import TransportConfig, add_transport_arguments
+from clearance.proto.config import (
+    TransportConfig,
+    add_transport_arguments,
+    command_main,
+)
 from clearance.proto.lifecycle import Lifecycle, SlackGC, configure_logging
 
 log = logging.getLogger("clearance.control")
@@ -116,13 +120,11 @@ class Controller(Lifecycle):
     def startup(self) -> None:
         import numpy as np
         import zenoh
-
         from clearance.client.client import Client
-        from clearance.proto.config import zenoh_config
-        from clearance.proto import control
-
-        from clearance.server.scene import robot_from_scene, scene_table
         from clearance.controller.law import ControlLaw, Gains
+        from clearance.proto import control
+        from clearance.proto.config import zenoh_config
+        from clearance.server.scene import robot_from_scene, scene_table
 
         cfg = self.config
         self._np, self._c = np, control
@@ -330,9 +332,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="clearance control", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return command_main("clearance control", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

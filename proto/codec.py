@@ -20,7 +20,6 @@ from typing import Any, TypeVar
 
 import msgspec
 import numpy as np
-
 from clearance.proto.errors import DecodeError, InvalidInput
 
 MSGPACK = "application/msgpack"
@@ -115,9 +114,16 @@ def encode(msg: Any, fmt: str = MSGPACK) -> bytes:
         raise InvalidInput(f"format: expected {MSGPACK!r} or {JSON!r}, got {fmt!r}") from None
 
 
+#: The one rule for an empty payload, on every key: it is the empty map.
+EMPTY = {MSGPACK: b"\x80", JSON: b"{}"}
+
+
 def decode(data: bytes, type_: type[M], fmt: str = MSGPACK) -> M:
     """A message of ``type_`` from bytes: DecodeError when they are not a map of
-    ``fmt``, InvalidInput naming the field when a field is wrong."""
+    ``fmt``, InvalidInput naming the field when a field is wrong. No bytes at
+    all are the empty map (``{}``)."""
+    if len(data) == 0:
+        data = EMPTY.get(fmt, data)
     dec = _DECODERS.get((type_, fmt))
     if dec is None:
         mod = msgspec.json if fmt == JSON else msgspec.msgpack

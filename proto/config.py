@@ -34,6 +34,28 @@ def _env_list(name: str) -> list[str] | None:
     return [e for e in v.split(",") if e] if v else None
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every flag's help says its default: appended unless the text already says it ("default ...")."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text or action.default is argparse.SUPPRESS or not action.option_strings:
+            return text
+        if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
+            return f"{text} (default: {'on' if action.default else 'off'})".strip()
+        if action.default is None or action.default == []:
+            return f"{text} (default: none)".strip()
+        return f"{text} (default: %(default)s)".strip()
+
+
+def command_main(prog: str, doc: str | None, add_arguments: Any, run: Any, argv: list[str] | None = None) -> int:
+    """``main(argv)`` of a command module run on its own (``python -m ...``): the parser ``clearance <command>`` builds."""
+    parser = argparse.ArgumentParser(prog=prog, description=(doc or prog).strip().splitlines()[0],
+                                     formatter_class=HelpFormatter)
+    add_arguments(parser)
+    return int(run(parser.parse_args(argv)) or 0)
+
+
 def add_log_level_argument(parser: argparse.ArgumentParser, default: str = "INFO") -> None:
     """--log-level [env CLEARANCE_LOG_LEVEL]."""
     parser.add_argument("--log-level", default=env("log-level", default), choices=LOG_LEVELS,

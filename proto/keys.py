@@ -14,7 +14,7 @@ ROOT = "clearance"
 
 #: Leaf names under the prefix (queryables unless noted).
 DISTANCE = "distance"  # distance query (hot path)
-CLOUD = "cloud"  # cloud/<name>: put / delete / get of one cloud
+CLOUD = "cloud"  # cloud/<name>: put / delete / get of one cloud (the server answers cloud/**)
 OBJECTS = "objects"  # list clouds, pairs, robots
 STATS = "stats"  # server counters and latency percentiles
 ALIVE = "alive"  # liveliness token of a running server
@@ -30,9 +30,10 @@ def distance(scene: str) -> str:
     return f"{prefix(scene)}/{DISTANCE}"
 
 
-def cloud(scene: str, name: str = "*") -> str:
-    """``.../cloud/<name>``; the default ``*`` is the wildcard the server declares."""
-    return f"{prefix(scene)}/{CLOUD}/{name if name == '*' else check_name(name, 'cloud name')}"
+def cloud(scene: str, name: str = "**") -> str:
+    """``.../cloud/<name>``; the default ``**`` is what the server declares: it answers every key
+    below, so a name that breaks the rules (``a/b``) gets invalid_argument, not silence."""
+    return f"{prefix(scene)}/{CLOUD}/{name if name == '**' else check_name(name, 'cloud name')}"
 
 
 def objects(scene: str) -> str:

@@ -16,7 +16,6 @@ from typing import Any
 
 from clearance.proto.errors import ClearanceError
 
-
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 

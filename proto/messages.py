@@ -26,12 +26,11 @@ from typing import Any, ClassVar, Optional
 
 import msgspec
 import numpy as np
-from msgspec import UNSET, Struct, UnsetType
-from msgspec.structs import force_setattr
-
 from clearance.proto import codec
 from clearance.proto.checks import check_distance, check_name, check_points, check_pose
 from clearance.proto.errors import InvalidInput, UnknownObject
+from msgspec import UNSET, Struct, UnsetType
+from msgspec.structs import force_setattr
 
 #: Tolerance on |q| - 1 of a pose quaternion; within it the quaternion is normalized.
 QUAT_NORM_TOL = 1e-3
@@ -231,13 +230,22 @@ class PairResult(Message, frozen=True):
     def clear(self) -> bool:
         return math.isinf(self.distance_m)
 
+    def mirrored(self) -> "PairResult":
+        """The same answer seen from b: a and b, their points swapped, the direction reversed."""
+        return PairResult(self.b, self.a, self.distance_m, self.lower_bound_m, self.point_b_world, self.point_a_world,
+                          -self.direction_world + 0.0, self.margin_m, self.within_margin)  # + 0.0: no -0.0
+
 
 def find_pair(pairs: Any, a: str, b: str) -> PairResult:
-    """The result of pair (a, b) among ``pairs`` (a reply's or the engine's); UnknownObject if absent."""
+    """The result of pair (a, b) among ``pairs`` (a reply's or the engine's), in either order: a pair is
+    unordered, and (b, a) of a result for (a, b) is its mirror. UnknownObject if absent."""
     for p in pairs:
         if p.a == a and p.b == b:
             return p
-    raise UnknownObject(f"no pair ({a!r}, {b!r}) in this result")
+    for p in pairs:
+        if p.a == b and p.b == a:
+            return p.mirrored()
+    raise UnknownObject(f"no pair ({a!r}, {b!r}) in this result, in either order")
 
 
 class DistanceReply(Message, frozen=True):

@@ -23,12 +23,11 @@ try:
 except ImportError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
-from clearance.server.model.kinematics import CraneModel, link_poses
 from clearance.proto.checks import check_name, check_points
 from clearance.proto.errors import InvalidInput, UnknownObject
-
 from clearance.proto.messages import DEFAULT_RANGE_M, WORLD_FRAME, Pair
 from clearance.server.model import tables
+from clearance.server.model.kinematics import CraneModel, link_poses
 
 # Cloud generation and mesh sampling (server.model.scenario / meshes: trimesh, the
 # [server] extra) are imported where a cloud is made, so that reading a scene's robot

@@ -30,3 +30,36 @@ def test_package_data_files_exist():
         folder = _folder(tool, package)
         for pattern in patterns:
             assert list(folder.glob(pattern)), f"package data {pattern!r} of {package} matches no file"
+
+
+def test_a_wheel_builds_out_of_tree_and_writes_nothing_into_the_checkout(tmp_path):
+    """README "Installing from a read-only checkout": with DIST_EXTRA_CONFIG pointing setuptools' build and
+    egg-info folders elsewhere, a non-editable build leaves the source tree as it was, and the wheel is whole."""
+    import os
+    import subprocess
+    import sys
+    import zipfile
+
+    src = tmp_path / "src"
+    files = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True).stdout.split(b"\0")
+    for f in filter(None, files):
+        rel = f.decode()
+        if not (ROOT / rel).is_file():  # deleted in the working tree
+            continue
+        (src / rel).parent.mkdir(parents=True, exist_ok=True)
+        (src / rel).write_bytes((ROOT / rel).read_bytes())
+    before = sorted(p.relative_to(src) for p in src.rglob("*"))
+    build = tmp_path / "build"
+    build.mkdir()
+    cfg = tmp_path / "out-of-tree.cfg"
+    cfg.write_text(f"[egg_info]\negg_base = {build}\n[build]\nbuild_base = {build / 'build'}\n")
+    wheels = tmp_path / "wheels"
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(wheels),
+                        str(src)], env=dict(os.environ, DIST_EXTRA_CONFIG=str(cfg)), capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert sorted(p.relative_to(src) for p in src.rglob("*")) == before  # no build/, no *.egg-info
+    (wheel,) = wheels.glob("clearance-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    assert any(n.startswith("clearance/server/native/_native") and n.endswith(".so") for n in names)
+    assert "clearance/server/scenes/paper.toml" in names and "clearance/server/ops/configs/secure/server.json5" in names

@@ -31,6 +31,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from clearance.proto.config import command_main
+
 #: The legs: (controller mode, leg name, "goal" | "start").
 FULL_LEGS = (("avoid", "forward", "goal"), ("avoid", "return", "start"),
              ("conventional", "forward", "goal"), ("conventional", "return", "start"))
@@ -246,10 +248,9 @@ class Scenario:
 
 def scenario_of(cfg: DemoConfig) -> Scenario:
     import numpy as np
-
+    from clearance.controller.law import solve_tcp_ik
     from clearance.controller.sim.groundtruth import ENVIRONMENT
     from clearance.server.scene import robot_from_scene, scene_table
-    from clearance.controller.law import solve_tcp_ik
 
     table = scene_table(cfg.scene_path)
     model = robot_from_scene(table, "crane")
@@ -270,7 +271,6 @@ def _put_scanned_environment(cfg: DemoConfig, server_ep: str, out: Path) -> None
     folder (environment.npy) for the plots.
     """
     import numpy as np
-
     from clearance.client.client import Client
     from clearance.proto.config import TransportConfig
     from clearance.server.scan.scanner import simulated_environment_cloud
@@ -288,12 +288,9 @@ def _put_scanned_environment(cfg: DemoConfig, server_ep: str, out: Path) -> None
 def run_demo(cfg: DemoConfig) -> dict:
     """Run the experiment; returns the metrics (also written to cfg.out_dir/metrics.json)."""
     import zenoh
-
-    from clearance.proto.config import zenoh_config
-    from clearance.proto import control
-    from clearance.proto.config import TransportConfig
-
     from clearance.controller.experiment import report
+    from clearance.proto import control
+    from clearance.proto.config import TransportConfig, zenoh_config
 
     out = Path(cfg.out_dir)
     (out / "logs").mkdir(parents=True, exist_ok=True)
@@ -474,9 +471,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="clearance demo", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return command_main("clearance demo", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

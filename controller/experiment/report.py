@@ -306,9 +306,7 @@ def write_plots(out: Path, data: dict, runs: Sequence[Any], sc: Any, cfg: Any) -
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from clearance.server.scene import robot_from_scene, scene_table
-    from clearance.server.scene import load_scene
+    from clearance.server.scene import load_scene, robot_from_scene, scene_table
 
     model = robot_from_scene(scene_table(cfg.scene_path), "crane")
     scanned = out / "environment.npy"  # the demo's simulated scan, when it used one

@@ -19,7 +19,6 @@ from typing import Any, Sequence
 
 import fcl
 import numpy as np
-
 from clearance.server.model.kinematics import CraneModel, link_poses
 
 #: Name of the world-frame environment in pair names (the scene's cloud name).
@@ -161,7 +160,6 @@ def truth_from_scene(table: dict, robot: str = "crane") -> GroundTruth:
     are left out (no true geometry known for them).
     """
     from clearance.server.model.scenario import BoxObstacle
-
     from clearance.server.scene import robot_from_scene
 
     model = robot_from_scene(table, robot)

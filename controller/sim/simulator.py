@@ -22,7 +22,11 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from clearance.proto.config import TransportConfig, add_transport_arguments
+from clearance.proto.config import (
+    TransportConfig,
+    add_transport_arguments,
+    command_main,
+)
 from clearance.proto.lifecycle import Lifecycle, configure_logging
 
 log = logging.getLogger("clearance.sim")
@@ -69,14 +73,15 @@ class Simulator(Lifecycle):
     def startup(self) -> None:
         import numpy as np
         import zenoh
-
-        from clearance.proto.config import zenoh_config
-        from clearance.proto import control
-
-        from clearance.controller.sim.groundtruth import ContactTracker, truth_from_scene
-        from clearance.server.scene import robot_from_scene, scene_table
-        from clearance.controller.sim.hydraulics import HydraulicCrane, HydraulicParams
         from clearance.controller.law import solve_tcp_ik
+        from clearance.controller.sim.groundtruth import (
+            ContactTracker,
+            truth_from_scene,
+        )
+        from clearance.controller.sim.hydraulics import HydraulicCrane, HydraulicParams
+        from clearance.proto import control
+        from clearance.proto.config import zenoh_config
+        from clearance.server.scene import robot_from_scene, scene_table
 
         cfg = self.config
         table = scene_table(cfg.scene_path)
@@ -221,9 +226,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="clearance sim", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return command_main("clearance sim", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

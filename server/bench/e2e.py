@@ -219,7 +219,10 @@ def _print(fig: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="clearance bench --e2e", description=__doc__.splitlines()[0])
+    from clearance.proto.config import HelpFormatter
+
+    p = argparse.ArgumentParser(prog="clearance bench --e2e", description=__doc__.splitlines()[0],
+                                formatter_class=HelpFormatter)
     p.add_argument("--scene", default=None, help="scene file (default: the shipped paper scene)")
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--json", metavar="FILE", help="also write the figures as JSON")

@@ -26,12 +26,14 @@ import multiprocessing as mp
 import os
 import socket
 import subprocess
-import tempfile
 import sys
+import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
+
+from clearance.proto.config import command_main
 
 SCENE = "load"
 
@@ -76,7 +78,6 @@ def arm_cloud(n: int) -> Any:
 def worker(idx: int, endpoint: str, cfg: LoadConfig, start_at: float, out: Any) -> None:
     """One client process: its own session (opened after the fork), queries on a fixed schedule."""
     import numpy as np
-
     from clearance.proto import keys
     from clearance.proto.config import TransportConfig
     from clearance.proto.errors import NoServer, RequestTimeout, ServerError
@@ -148,7 +149,6 @@ def start_server(log_path: Path, scene: str) -> tuple[subprocess.Popen, str]:
 
 def run_load(cfg: LoadConfig, *, log_dir: str | os.PathLike | None = None) -> dict[str, Any]:
     import numpy as np
-
     from clearance.proto import keys
     from clearance.proto.config import TransportConfig
     from clearance.proto.messages import Empty, StatsReply
@@ -261,9 +261,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="clearance load-bench", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return command_main("clearance load-bench", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

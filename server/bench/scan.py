@@ -30,6 +30,8 @@ import sys
 import time
 from typing import Any
 
+from clearance.proto.config import command_main
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="FILE", help="write the figures as JSON")
@@ -59,9 +61,11 @@ def _pct(xs: list[float], p: float) -> float:
 # ------------------------------------------------------------------ part 1
 def bench_pipeline() -> dict[str, Any]:
     from clearance.server.model.kinematics import DEFAULT_CRANE
-
     from clearance.server.scan.cloudproc import Crop, ScanPipeline, SelfFilter
-    from clearance.server.scan.scanner import SimulatedScanner, simulated_environment_cloud
+    from clearance.server.scan.scanner import (
+        SimulatedScanner,
+        simulated_environment_cloud,
+    )
 
     sc = SimulatedScanner(seed=0)
     t0 = time.perf_counter()
@@ -96,10 +100,9 @@ def bench_pipeline() -> dict[str, Any]:
 # ------------------------------------------------------------------ part 2
 def bench_big(n: int) -> dict[str, Any]:
     import numpy as np
-
-    from clearance.server.scan.cloudproc import downsample
-    from clearance.server.engine.methods.fast import build_tree
     from clearance.server.bench.trajectories import scaled_environment
+    from clearance.server.engine.methods.fast import build_tree
+    from clearance.server.scan.cloudproc import downsample
 
     pts = scaled_environment(n)
     pts = pts + np.random.default_rng(0).normal(0.0, 0.002, pts.shape)
@@ -141,7 +144,6 @@ def bench_live(block_s: float, blocks: int, rate_hz: float, worker: str = "proce
     import tempfile
 
     import numpy as np
-
     from clearance.proto import keys
     from clearance.proto.config import TransportConfig
     from clearance.proto.messages import DistanceReply, DistanceRequest
@@ -283,13 +285,11 @@ def _vm_kib(field: str) -> int:
 
 def _las_child(path: str, mode: str, spacing_m: float, chunk_points: int, out: Any) -> None:
     """In a fresh process: read ``path`` and downsample it, streamed or whole; figures into the queue ``out``."""
+    import laspy  # noqa: F401  (imported before the baseline RSS is taken, in both modes)
     import numpy as np
-    from scipy.spatial import cKDTree
-
     from clearance.server.scan.cloudproc import downsample, process_chunks
     from clearance.server.scan.pointfiles import open_points
-
-    import laspy  # noqa: F401  (imported before the baseline RSS is taken, in both modes)
+    from scipy.spatial import cKDTree
 
     base_kib = _vm_kib("VmRSS")
     t0 = time.perf_counter()
@@ -391,9 +391,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="clearance scan-bench", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return command_main("clearance scan-bench", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

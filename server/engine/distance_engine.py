@@ -15,16 +15,28 @@ from functools import cached_property
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
-
-from clearance.proto.checks import MAX_COORD_M, ORTHONORMAL_TOL, check_distance, check_name, check_points, check_pose
+from clearance.proto.checks import (
+    MAX_COORD_M,
+    ORTHONORMAL_TOL,
+    check_distance,
+    check_name,
+    check_points,
+    check_pose,
+)
 from clearance.proto.errors import InvalidInput, UnknownObject
-# One result type in process and on the wire: the distance of one pair.
-from clearance.proto.messages import DEFAULT_RANGE_M, METHODS, WORLD_FRAME, Pair, find_pair
-from clearance.proto.messages import PairResult as PairDistance
 
-from clearance.server.native import _native
+# One result type in process and on the wire: the distance of one pair.
+from clearance.proto.messages import (
+    DEFAULT_RANGE_M,
+    METHODS,
+    WORLD_FRAME,
+    Pair,
+    find_pair,
+)
+from clearance.proto.messages import PairResult as PairDistance
 from clearance.server.engine import methods
 from clearance.server.engine.cloud import Cloud
+from clearance.server.native import _native
 
 #: A monitored collision pair (a, b, margin_m): the wire's Pair, one type in process and on the wire.
 PairSpec = Pair
@@ -321,6 +333,8 @@ class DistanceEngine:
         return QueryResult(specs, table, st.version, time.perf_counter() - t0, method)
 
     def _select_pairs(self, st: SceneState, pairs: Sequence[tuple[str, str]] | None) -> tuple[PairSpec, ...]:
+        """The monitored pairs named by ``pairs`` (all when None). A pair is unordered: (b, a) names the
+        monitored (a, b), and is answered as asked -- a and b, their points and the direction swapped."""
         if pairs is None:
             return st.pairs
         by_key = {p.key: p for p in st.pairs}
@@ -328,9 +342,13 @@ class DistanceEngine:
         for item in pairs:
             if not (isinstance(item, (tuple, list)) and len(item) == 2 and all(isinstance(x, str) for x in item)):
                 raise InvalidInput(f"pairs: expected (a, b) name pairs, got {item!r}")
-            spec = by_key.get((item[0], item[1]))
+            a, b = item
+            spec = by_key.get((a, b))
             if spec is None:
-                raise UnknownObject(f"no monitored pair ({item[0]!r}, {item[1]!r}); monitored: {sorted(by_key)}")
+                mirror = by_key.get((b, a))
+                if mirror is None:
+                    raise UnknownObject(f"no monitored pair ({a!r}, {b!r}) in either order; monitored: {sorted(by_key)}")
+                spec = PairSpec(a, b, mirror.margin_m)  # computed from b's side: a's points, the direction from b to a
             out.append(spec)
         return tuple(out)
 

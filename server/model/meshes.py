@@ -13,10 +13,9 @@ from typing import Sequence
 
 import numpy as np
 import trimesh
-
+from clearance.proto.errors import InvalidInput
 from clearance.server.model.kinematics import PRISMATIC, CraneModel
 from clearance.server.model.ply import read_ply_mesh
-from clearance.proto.errors import InvalidInput
 
 #: Mesh file types load_mesh accepts (by suffix).
 MESH_SUFFIXES = (".stl", ".obj", ".ply")

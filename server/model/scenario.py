@@ -16,11 +16,9 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-
-from clearance.server.model.kinematics import CraneModel
 from clearance.proto.errors import InvalidInput
-
 from clearance.proto.messages import Pair
+from clearance.server.model.kinematics import CraneModel
 from clearance.server.model.meshes import grabber_mesh, link_mesh, sample_surface_points
 
 #: Points per robot part (the paper's CAD clouds) and for the small base pedestal.

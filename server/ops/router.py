@@ -24,7 +24,13 @@ import sys
 import threading
 from typing import Any
 
-from clearance.proto.config import DEFAULT_ENDPOINT, TransportConfig, add_log_level_argument, add_transport_arguments
+from clearance.proto.config import (
+    DEFAULT_ENDPOINT,
+    TransportConfig,
+    add_log_level_argument,
+    add_transport_arguments,
+    command_main,
+)
 from clearance.proto.lifecycle import Lifecycle, configure_logging
 
 log = logging.getLogger("clearance.router")
@@ -53,7 +59,6 @@ class Router(Lifecycle):
 
     def startup(self) -> None:
         import zenoh
-
         from clearance.proto.config import zenoh_config
 
         self.session = zenoh.open(zenoh_config(self.transport, role="server"))
@@ -88,9 +93,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="clearance router", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return command_main("clearance router", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from clearance.proto.config import DEFAULT_ENDPOINT
+from clearance.proto.config import DEFAULT_ENDPOINT, command_main
 
 TEMPLATES = ("server.json5", "router.json5", "client.json5")
 SERVER_USER = "server"
@@ -230,9 +230,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="clearance secure-init", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return command_main("clearance secure-init", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

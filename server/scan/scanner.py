@@ -31,11 +31,9 @@ from dataclasses import dataclass, field, replace
 from typing import Callable, Iterator, Sequence
 
 import numpy as np
-
-from clearance.server.model.kinematics import CraneModel, DEFAULT_CRANE, link_poses
 from clearance.proto.errors import InvalidInput
 from clearance.proto.messages import ScanLineMessage
-
+from clearance.server.model.kinematics import DEFAULT_CRANE, CraneModel, link_poses
 from clearance.server.model.scenario import BoxObstacle
 
 #: Beams closer than this to a surface's plane are treated as grazing misses.

@@ -14,8 +14,7 @@ import sys
 import time
 from typing import Any
 
-from clearance.proto.config import add_transport_arguments
-
+from clearance.proto.config import add_transport_arguments, command_main
 from clearance.server.scan.upload import (
     _floats,
     add_processing_arguments,
@@ -61,8 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def build_scanner(args: argparse.Namespace) -> Any:
     from dataclasses import replace
 
-    from clearance.server.scan.scanner import ScannerParams, SimulatedScanner, SimWorld
     from clearance.server.model.scenario import BoxObstacle
+    from clearance.server.scan.scanner import ScannerParams, SimulatedScanner, SimWorld
 
     params = ScannerParams()
     if args.mount_xyz is not None:
@@ -94,9 +93,9 @@ def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from clearance.proto.errors import InvalidInput, RequestError
+    from clearance.server.model.scenario import BoxObstacle
     from clearance.server.scan.cloudproc import ScanPipeline, SelfFilter
     from clearance.server.scan.pointfiles import write_points
-    from clearance.server.model.scenario import BoxObstacle
 
     prog = "clearance scan"
     try:
@@ -112,7 +111,6 @@ def run(args: argparse.Namespace) -> int:
     requester = pub = None
     if args.put or args.stream:
         import zenoh
-
         from clearance.proto import keys
         from clearance.server.scan.scanner import scan_line_message
 
@@ -193,9 +191,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="clearance scan", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return command_main("clearance scan", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ import math
 import sys
 from typing import Any
 
-from clearance.proto.config import add_transport_arguments
+from clearance.proto.config import add_transport_arguments, command_main
 
 
 def _floats(text: str, n: int, flag: str) -> tuple[float, ...]:
@@ -62,8 +62,8 @@ def add_processing_arguments(parser: argparse.ArgumentParser, *, default_area: b
 
 def crop_from_args(args: argparse.Namespace, *, default_area: bool) -> Any:
     """A cloudproc.Crop, or None for no cropping at all."""
-    from clearance.server.scan.cloudproc import Crop
     from clearance.server.model.scenario import WorkingArea
+    from clearance.server.scan.cloudproc import Crop
 
     area = None
     if args.area is not None:
@@ -204,9 +204,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="clearance upload", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return command_main("clearance upload", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

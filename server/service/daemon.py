@@ -25,7 +25,13 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from clearance.proto.config import TransportConfig, add_log_level_argument, add_transport_arguments, env
+from clearance.proto.config import (
+    TransportConfig,
+    add_log_level_argument,
+    add_transport_arguments,
+    command_main,
+    env,
+)
 from clearance.proto.errors import Busy, PayloadTooLarge
 from clearance.proto.lifecycle import Lifecycle, configure_logging
 from clearance.proto.messages import DEFAULT_MAX_PAYLOAD_BYTES, METHODS
@@ -94,7 +100,9 @@ class Config:
 
 def load_scene(path: str | None) -> Any:
     """The Scene of ``path`` (None = the shipped paper scene)."""
-    from clearance.server import scene as scene_mod  # the scene loader lives beside the engine
+    from clearance.server import (
+        scene as scene_mod,  # the scene loader lives beside the engine
+    )
 
     return scene_mod.load_scene(path)
 
@@ -141,9 +149,8 @@ class Server(Lifecycle):
 
     def startup(self) -> None:
         import zenoh
-
-        from clearance.proto.config import zenoh_config
         from clearance.proto import keys
+        from clearance.proto.config import zenoh_config
 
         sys.setswitchinterval(self.config.switch_interval_s)
         self.service = svc = self._build_service()
@@ -337,9 +344,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="clearance serve", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return command_main("clearance serve", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
 from clearance.proto import codec, keys
 from clearance.proto.errors import (
     ClearanceError,
@@ -33,15 +32,15 @@ from clearance.proto.messages import (
     CloudRequest,
     DistanceReply,
     DistanceRequest,
+    Empty,
     ErrorReply,
     ObjectsReply,
     Pair,
     RobotInfo,
     StatsReply,
 )
-
-from clearance.server.service import hotpath
 from clearance.server.engine import DistanceEngine
+from clearance.server.service import hotpath
 from clearance.server.service.store import CloudStore, StoredCloud, points_sha256
 
 log = logging.getLogger("clearance.server")
@@ -140,8 +139,10 @@ class Service:
             elif kind == "cloud":
                 out = self.cloud(key, data, fmt)
             elif kind == "objects":
+                Empty.decode(data, fmt)  # one rule for every key: a map (no bytes = {}), or decode_error
                 out = self.objects(fmt)
             elif kind == "stats":
+                Empty.decode(data, fmt)
                 out = self.stats_reply(fmt)
             else:
                 raise InvalidInput(f"key: expected one of {KINDS}, got {kind!r}")

@@ -17,10 +17,8 @@ from __future__ import annotations
 from typing import Any
 
 from clearance.proto.checks import MAX_COORD_M, ORTHONORMAL_TOL
-
+from clearance.server.engine import DistanceEngine, methods
 from clearance.server.native import _native
-from clearance.server.engine import methods
-from clearance.server.engine import DistanceEngine
 
 #: Key of the WirePlan in the engine plan's per-method cache.
 _PREPARED_KEY = "wire"

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable, Mapping
 
 from clearance.proto import keys
+from clearance.proto.config import command_main
 from clearance.proto.errors import ClearanceError, InvalidInput
 from clearance.proto.lifecycle import configure_logging
 from clearance.proto.messages import ScanLineMessage
@@ -357,8 +358,8 @@ def _process_main(inbox: Any, outbox: Any, config: LiveConfig, robots: Mapping[s
 
 # ------------------------------------------------------------------ the daemon with the hook
 def live_config_from_args(args: argparse.Namespace) -> LiveConfig:
-    from clearance.server.scan.cloudproc import Crop
     from clearance.server.model.scenario import WorkingArea
+    from clearance.server.scan.cloudproc import Crop
 
     crop = Crop() if not args.live_no_crop else Crop(area=None)
     if args.live_area is not None:
@@ -417,9 +418,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="clearance serve-live", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return command_main("clearance serve-live", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

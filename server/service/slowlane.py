@@ -19,7 +19,6 @@ import time
 from typing import Any
 
 from clearance.proto.errors import ClearanceError, InternalError
-
 from clearance.server.engine import DistanceEngine, PairSpec, QueryResult
 
 log = logging.getLogger("clearance.server")

@@ -23,8 +23,8 @@ def _mp(obj) -> bytes:
 # (label, key leaf, payload, encoding, expected code, fragment of the message)
 CASES = [
     ("garbage bytes", "distance", b"\xc1\x00\xff\xfe garbage", None, "decode_error", "undecodable"),
-    ("empty payload", "distance", b"", codec.MSGPACK, "decode_error", "undecodable"),
-    ("not a map", "distance", _mp([1, 2, 3]), codec.MSGPACK, "decode_error", "expected a"),
+    ("empty payload", "distance", b"", codec.MSGPACK, "invalid_argument", "expected 'poses'"),  # no bytes = {}
+    ("not a map", "distance", _mp([1, 2, 3]), codec.MSGPACK, "decode_error", "expected a map (application/msgpack), got a list"),
     ("bad json", "distance", b"{poses: ", codec.JSON, "decode_error", "undecodable"),
     ("json NaN", "distance", b'{"poses": {"arm": {"T": [NaN]}}}', codec.JSON, "decode_error", "NaN"),
     ("missing poses", "distance", _mp({"margin_m": 0.1}), codec.MSGPACK, "invalid_argument", "expected 'poses'"),
@@ -47,6 +47,11 @@ CASES = [
     ("cloud pair unknown", "cloud/newcloud", _mp({"op": "put", "points": [[0.0, 1.0, 2.0]], "pairs": [{"a": "newcloud", "b": "ghost"}]}), codec.MSGPACK, "not_found", "ghost"),
     ("cloud pair margin", "cloud/newcloud", _mp({"op": "put", "points": [[0.0, 1.0, 2.0]], "pairs": [{"a": "newcloud", "b": "env", "margin_m": 5.0}]}), codec.MSGPACK, "invalid_argument", "range"),
     ("cloud delete unknown", "cloud/ghost", _mp({"op": "delete"}), codec.MSGPACK, "not_found", "ghost"),
+    ("cloud empty payload", "cloud/newcloud", b"", codec.MSGPACK, "invalid_argument", "missing field 'op'"),
+    ("cloud name with a slash", "cloud/a/b", _mp({"op": "get"}), codec.MSGPACK, "invalid_argument", "cloud name"),
+    ("cloud name wildcard", "cloud/*", _mp({"op": "get"}), codec.MSGPACK, "invalid_argument", "cloud name"),
+    ("objects garbage", "objects", b"\xc1\x00garbage", None, "decode_error", "undecodable"),
+    ("stats not a map", "stats", _mp([1]), codec.MSGPACK, "decode_error", "expected a map"),
     ("oversized", "distance", b"\x00" * (1024 * 1024 + 1), None, "payload_too_large", "at most"),
     ("oversized put", "cloud/big", _mp({"op": "put", "points": {"dtype": "<f8", "shape": [50000, 3], "data": bytes(1_200_000)}}), codec.MSGPACK, "payload_too_large", "at most"),
 ]

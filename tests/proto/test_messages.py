@@ -206,7 +206,7 @@ def test_unknown_fields_are_ignored():
 def test_keys():
     assert keys.distance("paper") == "clearance/paper/v1/distance"
     assert keys.cloud("paper", "env") == "clearance/paper/v1/cloud/env"
-    assert keys.cloud("paper") == "clearance/paper/v1/cloud/*"
+    assert keys.cloud("paper") == "clearance/paper/v1/cloud/**"
     assert keys.cloud_name_from_key("clearance/paper/v1/cloud/env") == "env"
     assert keys.alive("paper") == "clearance/paper/v1/alive"
     with pytest.raises(InvalidInput):

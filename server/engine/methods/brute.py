@@ -2,9 +2,8 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.distance import cdist
-
 from clearance.server.engine.methods.common import empty_rows, to_world, write_row
+from scipy.spatial.distance import cdist
 
 #: Rows of a processed per block, to bound memory at |block| x |b| doubles.
 _BLOCK = 2048

@@ -14,9 +14,8 @@ out of range for the cloud are ignored (treated as no hint).
 from __future__ import annotations
 
 import numpy as np
-
-from clearance.server.native import _native
 from clearance.server.engine.methods.common import N_COLS
+from clearance.server.native import _native
 
 #: The Cloud.index kind under which the tree is cached.
 INDEX_KIND = "native"
