@@ -1,41 +1,132 @@
-"""The paper's avoidance law (eqs. 3-11) with control.md's pitfalls handled; pure numpy, no Zenoh.
+"""The avoidance laws: the paper's (eqs. 3-11) as written, the full APF law, and the certified filter.
 
-One control step (``ControlLaw.step``), all vectors in the world frame, metres:
+One control step (``ControlLaw.step``), all vectors in the world frame, metres;
+the robot is anything with point Jacobians (controller.robot), the crane today.
+Every pair of the server's answer is checked first (controller.trust): NaN, a
+bad direction, points that disagree, a margin that is not a distance, a missing
+pair: ``UntrustedDistance``, a protective stop in the loop.
 
-1. attraction pdot_G = k_v (p_d - p), its magnitude capped at pdot_max       (3)
-2. per end-effector (grabber) pair, Khatib's repulsion pdot_Oi from the pair's
-   closest points, filtered per pair (tau ~ 40 ms)                          (4-5)
-3. tangential sliding and a vortex term: the attraction's component into an
-   obstacle is turned sideways (smooth activation h(d)), so a wall across the
-   line to the goal is gone around instead of stalling in front of it
-4. pdot = pdot_G + sum pdot_Oi (6), bounded by pdot_max (7), and rate limited
-   (TCP acceleration, grabber sway)
-5. qdot = J~+_G pdot + N sum_i J~+_Oi pdot_Oi + N W k_p (q_c - q)            (8-11)
-   with J~+ Chiaverini-damped and N = I - J+_G J_G from the SVD-truncated
-   (undamped) pseudo-inverse, so body avoidance and the posture term do not
-   move the TCP
-6. uniform scaling to the joint velocity limits; a guard at the position limits.
+Modes (``set_goal(p, mode)``):
 
-Pairs whose ``a`` is the grabber are end-effector points (6); pairs whose ``a``
-is a crane link are body points (11) with the point Jacobian of point_a on that
-link. The conventional controller (MODE_CONVENTIONAL) is steps 1, 4, 5 without
-the repulsion and null-space terms.
+``paper`` -- the paper's equations as written: pdot_G = k_v (p_d - p) (3);
+    Khatib's pdot_Oi per pair (4-5); end-effector pairs added to the TCP
+    velocity (6); the bound (7); qdot = J~+_G pdot + sum_i (I - J~+_G J_G) J~+_Oi
+    pdot_Oi (11) with the damped J~+ in the projector too. Nothing else: no
+    filter, no sliding, no posture, no joint scaling, no acceleration limit.
+``avoid`` -- the full law: the paper's plus each addition (``Features``):
+    cap      the attraction capped at pdot_max (far from the goal it cannot
+             overpower the repulsion);
+    sliding  the attraction's component into an obstacle turned sideways
+             (tangential sliding, a vortex sense locked per approach), and a
+             via-point above on a stall (local minima);
+    filter   a first-order filter on each pdot_Oi (tau ~ 40 ms);
+    centring a weak joint-centring term in the null space (repeatable return);
+    limits   joint speeds scaled by one factor, the task before the posture
+             term; a guard and a push at the position limits; joint and TCP
+             acceleration limits on the final command (what is really sent);
+    exact  the projector N = I - J+ J from the truncated (undamped)
+             pseudo-inverse, and the body term as a damped least-squares
+             solution of the pairs' distance rates *inside* the null space:
+             z = (A)~+ r, A_i = g_i^T N (see ``body_term``). The paper's
+             sum_i N J~+_Oi pdot_Oi is not that: N J~+_O is not positive
+             semi-definite through J_O, so the projected motion can move the
+             point towards the obstacle (1,346 of 9,000 random cases);
+    budget   the final command closes no pair faster than the crane can stop
+             from before the pair's safety distance (controller.budget);
+    pair_margins  each pair's safety distance is its scene margin (the server
+             echoes it): eta is sized there, the budget and the filter use it;
+    receding a pair's repulsion only tops up what the rest of the command does
+             not already give: a receding pair adds nothing and slows nothing.
+``cbf`` -- the nominal command of ``avoid`` without the repulsion terms
+    (attraction, sliding, posture, limits) through the safety filter
+    (controller.safety_filter): a QP keeps every pair's distance shrinking at
+    most exponentially towards its safety distance and within the budget; the
+    TCP task gives way, never the constraint. No feasible command: NoSafeCommand.
+``conventional`` -- attraction, bound, task, limits: no avoidance at all
+    (the demo's baseline).
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, Sequence
 
 import numpy as np
 
-from clearance.server.model.kinematics import CraneModel, frame_poses
+from clearance.controller.budget import allowed_closing_speed, budget_scale
+from clearance.controller.fields import (  # noqa: F401  (re-exported: the paper's pieces)
+    activation,
+    attraction,
+    bound_velocity,
+    eta_for,
+    khatib_magnitude,
+    potential,
+    repulsion,
+)
+from clearance.controller.linalg import (  # noqa: F401  (re-exported)
+    common_scale,
+    damped_from_svd,
+    damped_lstsq,
+    damped_pinv,
+    null_projector,
+    saturate_priority,
+    scale_to_limits,
+    truncated_pinv,
+)
+from clearance.controller.robot import Frames, RobotKinematics, as_kinematics, distance_gradient  # noqa: F401
+from clearance.controller.trust import NoSafeCommand, PairView, ProtectiveStop, UntrustedDistance, check_pairs  # noqa: F401
 
 MODE_AVOID = "avoid"
 MODE_CONVENTIONAL = "conventional"
+MODE_PAPER = "paper"
+MODE_CBF = "cbf"
+#: Every mode a goal may ask for (the same strings as clearance.proto.control.MODES).
+MODES = (MODE_AVOID, MODE_CONVENTIONAL, MODE_PAPER, MODE_CBF)
 
 #: States a step reports (the same strings as clearance.proto.control).
 IDLE, MOVING, REACHED, STALLED, ESCAPING = "idle", "moving", "reached", "stalled", "escaping"
+
+
+@dataclass(frozen=True)
+class Features:
+    """The additions to the paper's law (module docstring); all True is the full law."""
+
+    cap: bool = True
+    sliding: bool = True
+    filter: bool = True
+    centring: bool = True
+    limits: bool = True
+    exact: bool = True
+    budget: bool = True
+    pair_margins: bool = True
+    receding: bool = True
+
+    @classmethod
+    def paper(cls) -> "Features":
+        """None of them: the paper's equations as written."""
+        return cls(**{f.name: False for f in fields(cls)})
+
+    @classmethod
+    def conventional(cls) -> "Features":
+        """The baseline without avoidance: capped attraction, exact task inverse, limits."""
+        return cls.paper().with_(cap=True, limits=True, exact=True)
+
+    def with_(self, **kw: bool) -> "Features":
+        return replace(self, **kw)
+
+    def names_on(self) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(self) if getattr(self, f.name))
+
+
+def features_for(mode: str) -> Features:
+    """The features a mode runs with (cbf: the full nominal; its repulsion is the filter)."""
+    if mode == MODE_PAPER:
+        return Features.paper()
+    if mode == MODE_CONVENTIONAL:
+        return Features.conventional()
+    if mode in (MODE_AVOID, MODE_CBF):
+        return Features()
+    raise ValueError(f"law mode: expected one of {MODES}, got {mode!r}")
 
 
 @dataclass(frozen=True)
@@ -43,12 +134,12 @@ class Gains:
     """Tunables of the law, SI units in the names (1/s, m, m/s, s).
 
     k_v : attraction gain (3), 1/s. pdot_max_m_s : TCP speed bound (7); the
-        attraction alone is capped at it too, so far from the goal it cannot
-        overpower the repulsion.
-    rho_0_m : influence distance of (4-5); must be <= the server's range.
-    safety_m : eta is sized so that |pdot_O| = eta_gain * pdot_max at this
-        distance (control.md: "size eta so that |pdot_O| equals pdot_max at
-        the safety distance").
+        attraction alone is capped at it too (feature cap).
+    rho_0_m : influence distance of (4-5); must be <= the server's range (a clear
+        pair proven only beyond less than rho_0 is untrusted).
+    safety_m : the safety distance of every pair when the scene's per-pair margins
+        are not used (paper mode); eta of a pair is sized so that
+        |pdot_O| = eta_gain * pdot_max at its safety distance (control.md).
     rho_min_m : (5) is evaluated at max(rho, rho_min): finite at contact.
     filter_tau_s : first-order filter of every pdot_Oi.
     lambda_max_m, eps_m : Chiaverini damping of J~+ (lambda^2 = (1 - (s_min/eps)^2) lambda_max^2).
@@ -56,16 +147,24 @@ class Gains:
         the projector's pseudo-inverse.
     k_posture : joint-centring gain in the null space, 1/s; posture_weights per
         joint (the slew has 0: the task fixes it); q_centre None = mid-range.
-    tcp_acc_max_m_s2 : rate limit of the commanded TCP velocity.
+    tcp_acc_max_m_s2 : acceleration limit of the commanded TCP velocity (grabber sway).
     slide_full_m, slide_start_m : the sliding / vortex activation h(d) is 1
         below slide_full_m and fades to 0 at slide_start_m (cosine).
     goal_tol_m : REACHED below this goal error (and slow).
-    stall_* : a stall is |pdot| < stall_speed while |e| > stall_error for stall_time.
+    stall_* : a stall is a commanded TCP speed < stall_speed while |e| > stall_error
+        for stall_time.
     via_rise_m : on a stall the TCP is first sent this far up (a via-point;
         vertical is nearly always free for a crane); a second stall is reported.
     limit_margin : joints slow down within this fraction of their range of a limit.
     limit_zone, k_limit : within limit_zone (fraction of the range) of a limit a
         null-space term pushes the joint back, up to k_limit * v_max.
+    latency_s : the safety budget's latency: the state's age (<= 10 ms), the query
+        (<= 5 ms), the period (10 ms) and the valve lag (10 ms), rounded up.
+    brake_m_s2 : the deceleration the budget counts on (<= tcp_acc_max_m_s2: the
+        law's own acceleration limit must allow it).
+    cbf_gamma : the filter's rate, 1/s: d' >= -gamma (d - d_safe).
+    cbf_w_task, cbf_w_reg : weights of the TCP task and of the nominal joint
+        velocity in the filter's objective.
     """
 
     k_v: float = 0.8
@@ -95,170 +194,38 @@ class Gains:
     limit_margin: float = 0.03
     limit_zone: float = 0.15
     k_limit: float = 1.0
+    latency_s: float = 0.04
+    brake_m_s2: float = 0.4
+    cbf_gamma: float = 2.0
+    cbf_w_task: float = 1.0
+    cbf_w_reg: float = 1e-3
 
     @property
     def eta(self) -> float:
-        """eta of the end-effector repulsion, m^4/s."""
-        return self.eta_gain * eta_for(self.pdot_max_m_s, self.safety_m, self.rho_0_m)
+        """eta of the end-effector repulsion at the common safety distance, m^4/s."""
+        return self.eta_at(self.safety_m)
 
     @property
     def eta_body(self) -> float:
-        """eta of the body repulsion, m^4/s."""
+        """eta of the body repulsion at the common safety distance, m^4/s."""
         return self.eta_body_gain * eta_for(self.pdot_max_m_s, self.safety_m, self.rho_0_m)
 
-
-# ------------------------------------------------------------------ the paper's pieces
-def attraction(p_world: np.ndarray, p_goal_world: np.ndarray, k_v: float, cap_m_s: float = math.inf) -> np.ndarray:
-    """(3): pdot_G = k_v (p_d - p), (3,) m/s; its magnitude capped at ``cap_m_s``."""
-    v = k_v * (np.asarray(p_goal_world, dtype=float) - np.asarray(p_world, dtype=float))
-    n = float(np.linalg.norm(v))
-    return v * (cap_m_s / n) if n > cap_m_s else v
+    def eta_at(self, safe_m: float, body: bool = False) -> float:
+        """eta sized so that |pdot_O| = gain * pdot_max at ``safe_m`` (kept below rho_0)."""
+        s = min(max(safe_m, 1e-3), 0.9 * self.rho_0_m)
+        return (self.eta_body_gain if body else self.eta_gain) * eta_for(self.pdot_max_m_s, s, self.rho_0_m)
 
 
-def khatib_magnitude(rho_m: float, eta: float, rho_0_m: float, rho_min_m: float = 0.0) -> float:
-    """|pdot_O| of (5): eta (1/rho - 1/rho_0) / rho^2 for rho <= rho_0, else 0 (m/s).
-
-    rho is clamped to ``rho_min_m`` from below (contact gives a finite value).
-    """
-    if not rho_m <= rho_0_m:  # also inf / NaN: clear
-        return 0.0
-    r = max(rho_m, rho_min_m)
-    return eta * (1.0 / r - 1.0 / rho_0_m) / (r * r)
-
-
-def repulsion(rho_m: float, n_world: np.ndarray, eta: float, rho_0_m: float, rho_min_m: float = 0.0) -> np.ndarray:
-    """(5): pdot_Oi = eta (1/rho - 1/rho_0) (1/rho^2) n, (3,) m/s; n from obstacle to robot."""
-    return khatib_magnitude(rho_m, eta, rho_0_m, rho_min_m) * np.asarray(n_world, dtype=float)
-
-
-def potential(rho_m: float, eta: float, rho_0_m: float) -> float:
-    """(4): U = 1/2 eta (1/rho - 1/rho_0)^2 for rho <= rho_0, else 0."""
-    if not rho_m <= rho_0_m:
-        return 0.0
-    return 0.5 * eta * (1.0 / rho_m - 1.0 / rho_0_m) ** 2
-
-
-def eta_for(pdot_m_s: float, rho_m: float, rho_0_m: float) -> float:
-    """The eta (m^4/s) for which (5) has magnitude ``pdot_m_s`` at distance ``rho_m``."""
-    return pdot_m_s * rho_m * rho_m / (1.0 / rho_m - 1.0 / rho_0_m)
-
-
-def bound_velocity(pdot: np.ndarray, pdot_max: float) -> np.ndarray:
-    """(7): scale ``pdot`` (3,) uniformly so that |pdot| <= pdot_max (direction kept)."""
-    n = float(np.linalg.norm(pdot))
-    return pdot * (pdot_max / n) if n > pdot_max else pdot
-
-
-def activation(d_m: float, d_full_m: float, d_start_m: float) -> float:
-    """Smooth gain h(d): 1 below d_full, 0.5 (1 + cos(pi (d - d_full)/(d_start - d_full))) up to d_start, 0 beyond."""
-    if not d_m < d_start_m:
-        return 0.0
-    if d_m <= d_full_m:
-        return 1.0
-    return 0.5 * (1.0 + math.cos(math.pi * (d_m - d_full_m) / (d_start_m - d_full_m)))
-
-
-def damped_pinv(J: np.ndarray, lambda_max: float, eps: float) -> np.ndarray:
-    """J~+ : (n, m) Chiaverini's singular-value-damped right pseudo-inverse of J (m, n).
-
-    lambda^2 = (1 - (s_min/eps)^2) lambda_max^2 when s_min < eps, else 0 (then J~+ = J+).
-    """
-    U, s, Vt = np.linalg.svd(J, full_matrices=False)
-    return _damped_from_svd(U, s, Vt, lambda_max, eps)
-
-
-def _damped_from_svd(U: np.ndarray, s: np.ndarray, Vt: np.ndarray, lambda_max: float, eps: float) -> np.ndarray:
-    s_min = s[-1]
-    lam2 = (1.0 - (s_min / eps) ** 2) * lambda_max ** 2 if s_min < eps else 0.0
-    return (Vt.T * (s / (s * s + lam2))) @ U.T
-
-
-def truncated_pinv(J: np.ndarray, rel_tol: float = 1e-6) -> np.ndarray:
-    """J+ : (n, m), the SVD pseudo-inverse with singular values below rel_tol * s_max dropped."""
-    U, s, Vt = np.linalg.svd(J, full_matrices=False)
-    keep = s > rel_tol * (s[0] if len(s) else 0.0)
-    return (Vt[keep].T / s[keep]) @ U[:, keep].T
-
-
-def null_projector(J: np.ndarray, rel_tol: float = 1e-6) -> np.ndarray:
-    """N = I - J+ J : (n, n), built from the truncated (undamped) pseudo-inverse.
-
-    A projector (N N = N, J N = 0), unlike I - J~+ J with a damped J~+, which
-    leaks secondary motion into the task (control.md).
-    """
-    _, s, Vt = np.linalg.svd(J, full_matrices=True)
-    r = int(np.sum(s > rel_tol * (s[0] if len(s) else 0.0)))
-    V = Vt[:r]
-    return np.eye(J.shape[1]) - V.T @ V
-
-
-def scale_to_limits(qdot: np.ndarray, v_max: np.ndarray) -> tuple[np.ndarray, float]:
-    """qdot scaled by one factor s = min(1, min_j v_max_j/|qdot_j|) (direction kept); returns (qdot, s)."""
-    a = np.abs(qdot)
-    with np.errstate(divide="ignore"):
-        s = float(min(1.0, np.min(np.where(a > 0.0, v_max / np.where(a > 0.0, a, 1.0), np.inf))))
-    return qdot * s, s
-
-
-# ------------------------------------------------------------------ Jacobians from one FK pass
-class Frames:
-    """One forward-kinematics pass and the Jacobians it gives (computed once per cycle).
-
-    T : list of n + 1 (4, 4) T_world_<DH frame i>. Z, O : (3, n) joint axes
-    z_{j} and origins o_{j} of frames 0..n-1, world frame.
-    """
-
-    __slots__ = ("model", "T", "Z", "O", "p_tcp", "_rev", "_pris")
-
-    def __init__(self, model: CraneModel, q: Sequence[float]) -> None:
-        self.model = model
-        self.T = frame_poses(model, q)
-        n = model.dof
-        F = np.array(self.T[:n])  # (n, 4, 4)
-        self.Z = F[:, :3, 2].T.copy()
-        self.O = F[:, :3, 3].T.copy()
-        self.p_tcp = self.T[-1][:3, 3].copy()
-        rev = model._c.revolute
-        self._rev = rev
-        self._pris = ~rev
-
-    def jacobian(self, point_world: np.ndarray, k: int) -> np.ndarray:
-        """(3, dof) position Jacobian of a point fixed to DH frame k (columns j >= k zero)."""
-        J = np.zeros((3, self.model.dof))
-        Z, O = self.Z[:, :k], self.O[:, :k]
-        r = point_world[:, None] - O
-        cross = np.empty_like(r)
-        cross[0] = Z[1] * r[2] - Z[2] * r[1]
-        cross[1] = Z[2] * r[0] - Z[0] * r[2]
-        cross[2] = Z[0] * r[1] - Z[1] * r[0]
-        J[:, :k] = np.where(self._rev[:k], cross, Z)
-        return J
-
-    def tcp_jacobian(self) -> np.ndarray:
-        return self.jacobian(self.p_tcp, self.model.dof)
-
-    def link_point_jacobian(self, link: str, point_world: np.ndarray) -> np.ndarray:
-        """As kinematics.point_jacobian (the grabber: J_TCP plus z0 x (c - p_TCP) in the yaw column)."""
-        m = self.model
-        if m.grabber is not None and link == m.grabber.name:
-            J = self.jacobian(self.p_tcp, m.dof)
-            r = point_world - self.p_tcp
-            J[0, m.grabber.yaw_joint] -= r[1]
-            J[1, m.grabber.yaw_joint] += r[0]
-            return J
-        return self.jacobian(point_world, m.link_frame(link))
-
-
-# ------------------------------------------------------------------ the law
 @dataclass
 class LawOutput:
     """One step's result.
 
-    qdot : (dof,) joint velocity command, rad/s / m/s. pdot : (3,) commanded TCP
-    velocity (after (7) and the rate limit). p_tcp : (3,) world. error_m : |p_d - p|
-    to the final goal. state : IDLE | MOVING | ESCAPING | REACHED | STALLED.
-    d_min_m : smallest pair distance seen (inf: all clear). scale : the joint
-    limit scale factor. terms : a few named intermediate vectors (for tests and plots).
+    qdot : (dof,) joint velocity command, rad/s / m/s: what is sent. pdot : (3,)
+    the TCP velocity it commands (J_G qdot). p_tcp : (3,) world. error_m :
+    |p_d - p| to the final goal. state : IDLE | MOVING | ESCAPING | REACHED |
+    STALLED. d_min_m : smallest pair distance seen (inf: all clear). scale : the
+    command's overall reduction by the joint speed limits and the budget.
+    terms : named intermediate values (for tests and plots).
     """
 
     qdot: np.ndarray
@@ -271,25 +238,46 @@ class LawOutput:
     terms: dict = field(default_factory=dict)
 
 
-class ControlLaw:
-    """The stateful law: per-pair filters, vortex senses, TCP rate limit, stall detection.
+@dataclass
+class _Pair:
+    """A checked pair within reach of the law: its view, direction, gradient, safety distance."""
 
-    model : the crane. gains : Gains. grabber : the end-effector link name.
+    view: PairView
+    n: np.ndarray
+    grad: np.ndarray
+    safe_m: float
+
+
+class ControlLaw:
+    """The stateful law: per-pair filters and directions, vortex senses, the previous
+    command (acceleration limits), stall detection.
+
+    model : a CraneModel or any RobotKinematics (controller.robot). gains : Gains.
+    features : the additions the ``avoid`` mode runs with (None: all; the ablation
+    varies them). grabber : the end-effector link (default the model's).
+    solver : the safety filter's QP backend (qpsolvers name).
     """
 
-    def __init__(self, model: CraneModel, gains: Gains = Gains(), *, grabber: str | None = None) -> None:
+    def __init__(self, model: Any, gains: Gains = Gains(), *, features: Features | None = None,
+                 grabber: str | None = None, solver: str = "daqp") -> None:
+        self.kin: RobotKinematics = as_kinematics(model)
         self.model = model
         self.g = gains
-        self.grabber = grabber or (model.grabber.name if model.grabber else "")
-        self.v_max = model.v_max
-        self.lower, self.upper = model.lower, model.upper
+        self.grabber = grabber or self.kin.ee_link
+        self.v_max = np.asarray(self.kin.v_max, dtype=float)
+        self.a_max = np.asarray(self.kin.a_max, dtype=float)
+        self.lower, self.upper = np.asarray(self.kin.lower, dtype=float), np.asarray(self.kin.upper, dtype=float)
+        dof = self.kin.dof
         qc = gains.q_centre if gains.q_centre is not None else (self.lower + self.upper) / 2.0
         self.q_centre = np.asarray(qc, dtype=float)
         self.W = np.asarray(gains.posture_weights, dtype=float)
-        if self.W.shape != (model.dof,) or self.q_centre.shape != (model.dof,):
-            raise ValueError(f"posture_weights and q_centre: expected {model.dof} values each")
+        if self.W.shape != (dof,) or self.q_centre.shape != (dof,):
+            raise ValueError(f"posture_weights and q_centre: expected {dof} values each")
+        self._features_avoid = features
+        self._solver = solver
+        self._filter: Any = None
         self.goal: np.ndarray | None = None
-        self.mode = MODE_AVOID
+        self.set_goal(None)
         self.reset()
 
     # ------------------------------------------------------------ state
@@ -298,110 +286,250 @@ class ControlLaw:
         self._filt: dict[tuple[str, str], np.ndarray] = {}
         self._last_n: dict[tuple[str, str], np.ndarray] = {}
         self._sense: dict[tuple[str, str], float] = {}
-        self._pdot_prev = np.zeros(3)
+        self._qdot_prev = np.zeros(self.kin.dof)
         self._slow_s = 0.0
 
     def set_goal(self, p_goal_world: Sequence[float] | None, mode: str = MODE_AVOID) -> None:
-        """A new TCP goal (3,) world frame, metres (None: hold still); resets the stall logic."""
+        """A new TCP goal (3,) world frame, metres (None: hold still), and the law's mode; resets the stall logic."""
+        self.features = features_for(mode)
+        if mode == MODE_AVOID and self._features_avoid is not None:
+            self.features = self._features_avoid
         self.goal = None if p_goal_world is None else np.asarray(p_goal_world, dtype=float).copy()
         self.mode = mode
         self._via: np.ndarray | None = None
         self._stalls = 0
         self._slow_s = 0.0
         self._stalled = False
+        if mode == MODE_CBF and self._filter is None:
+            from clearance.controller.safety_filter import SafetyFilter
+
+            self._filter = SafetyFilter(self._solver)
+
+    @property
+    def stalled(self) -> bool:
+        return self._stalled
 
     # ------------------------------------------------------------ one step
     def step(self, q: np.ndarray, pairs: Sequence[Any], dt: float) -> LawOutput:
         """One control period: q (dof,) measured joints; pairs: the server's answer (objects
-        with a, b, distance_m, point_a_world, direction_world); dt: the period, s."""
-        g = self.g
-        fr = Frames(self.model, q)
+        with a, b, distance_m, lower_bound_m, point_a_world, point_b_world, direction_world,
+        margin_m); dt: the period, s. Raises ProtectiveStop (UntrustedDistance, NoSafeCommand)
+        when no command can be trusted."""
+        g, F = self.g, self.features
+        views = check_pairs(pairs, seen_range_m=g.rho_0_m)
+        q = np.asarray(q, dtype=float)
+        fr = self.kin.frames(q)
         p = fr.p_tcp
         J_G = fr.tcp_jacobian()
-        dof = self.model.dof
-        avoid = self.mode == MODE_AVOID
-        d_min = min((pr.distance_m for pr in pairs), default=math.inf)
-
+        dof = self.kin.dof
+        d_min = min((v.distance_m for v in views), default=math.inf)
         if self.goal is None:
-            self._pdot_prev = np.zeros(3)
+            self._qdot_prev = np.zeros(dof)
             return LawOutput(np.zeros(dof), np.zeros(3), p, math.nan, IDLE, d_min)
+        avoid = self.mode != MODE_CONVENTIONAL
+        near = self._near_pairs(views, fr, avoid)
         target = self._via if self._via is not None else self.goal
         error = float(np.linalg.norm(self.goal - p))
 
-        # (3) attraction, capped
-        pdot_G = attraction(p, target, g.k_v, g.pdot_max_m_s)
-        ee_sum = np.zeros(3)
-        body: list[tuple[str, np.ndarray, np.ndarray]] = []
-        seen = set()
-        if avoid:
-            alpha = dt / (g.filter_tau_s + dt)
-            for pr in pairs:
-                key = (pr.a, pr.b)
-                seen.add(key)
-                rho = pr.distance_m
-                active = rho <= g.rho_0_m
-                n = self._direction(key, pr) if active else None
-                if n is None:
-                    v = np.zeros(3)
-                    self._sense.pop(key, None)
-                else:
-                    v = repulsion(rho, n, g.eta if pr.a == self.grabber else g.eta_body, g.rho_0_m, g.rho_min_m)
-                vf = self._filt.get(key)
-                vf = v * alpha if vf is None else vf + alpha * (v - vf)  # (5), filtered
-                self._filt[key] = vf
-                if pr.a == self.grabber:
-                    ee_sum += vf  # (6)
-                    if n is not None:
-                        pdot_G = self._slide(key, pdot_G, n, rho, p)
-                elif n is not None or float(vf @ vf) > 1e-12:
-                    point = np.asarray(pr.point_a_world, dtype=float)
-                    if np.isfinite(point).all():
-                        body.append((pr.a, point, vf))
-            for key in list(self._filt):
-                if key not in seen:
-                    del self._filt[key]
-
-        pdot = bound_velocity(pdot_G + ee_sum, g.pdot_max_m_s)  # (6), (7)
-        dv = pdot - self._pdot_prev
-        dv_max = g.tcp_acc_max_m_s2 * dt
-        ndv = float(np.linalg.norm(dv))
-        if ndv > dv_max:
-            pdot = self._pdot_prev + dv * (dv_max / ndv)
-        self._pdot_prev = pdot
-
-        # (8)-(11): TCP task with the damped inverse, the rest in the exact null space
+        # (8)-(11): the TCP task with the damped inverse, the rest in the null space
         U, s, Vt = np.linalg.svd(J_G, full_matrices=True)
-        Jd = _damped_from_svd(U[:, :3], s, Vt[:3], g.lambda_max_m, g.eps_m)
-        r = int(np.sum(s > g.svd_rel_tol * s[0]))
-        N = np.eye(dof) - Vt[:r].T @ Vt[:r]
-        qdot = Jd @ pdot
-        z = np.zeros(dof)
-        for link, point, vf in body:
-            J_O = fr.link_point_jacobian(link, point)
-            z += damped_pinv(J_O, g.lambda_max_m, g.eps_m) @ vf  # (11)
-        if avoid:
-            qa = np.asarray(q, dtype=float)
-            z += g.k_posture * self.W * (self.q_centre - qa)
-            z += self._limit_push(qa)
-        qdot_task = qdot.copy()
-        qdot = qdot + N @ z
-        qdot = self._limit_guard(np.asarray(q, dtype=float), qdot)
-        qdot, scale = scale_to_limits(qdot, self.v_max)
+        m = J_G.shape[0]
+        Jd = damped_from_svd(U[:, :m], s, Vt[:m], g.lambda_max_m, g.eps_m)
+        if F.exact:
+            r = int(np.sum(s > g.svd_rel_tol * s[0]))
+            N = np.eye(dof) - Vt[:r].T @ Vt[:r]
+        else:
+            N = np.eye(dof) - Jd @ J_G  # the paper's projector (leaks into the task when damped)
 
-        state = self._state(pdot, error, dt, p)
-        return LawOutput(qdot, pdot, p, error, state, d_min, scale,
-                         {"pdot_G": pdot_G, "ee_sum": ee_sum, "N": N, "z": z, "qdot_task": qdot_task, "J_G": J_G})
+        pdot_G = attraction(p, target, g.k_v, g.pdot_max_m_s if F.cap else math.inf)  # (3)
+        ee_sum, body = np.zeros(3), []
+        if avoid:
+            pdot_G, ee, body = self._repulsion(near, pdot_G, p, dt, filter_only=self.mode == MODE_CBF)
+            ee_sum = self._ee_term(ee, Jd, pdot_G)
+        pdot = bound_velocity(pdot_G + ee_sum, g.pdot_max_m_s)  # (6), (7)
+        qdot_task = Jd @ pdot
+        z_body = self._body_term(body, fr, N, qdot_task)
+        z_post = np.zeros(dof)
+        if avoid and F.centring:
+            z_post += g.k_posture * self.W * (self.q_centre - q)
+        if avoid and F.limits:
+            z_post += self._limit_push(q)
+        z_post = N @ z_post
+
+        terms: dict = {"pdot_G": pdot_G, "ee_sum": ee_sum, "N": N, "z_body": z_body, "z_post": z_post,
+                       "qdot_task": qdot_task, "J_G": J_G, "pdot_task": pdot}
+        if F.limits:
+            qdot, beta, s_v = saturate_priority(qdot_task + z_body, z_post, self.v_max)
+            qdot = self._limit_guard(q, qdot)
+            terms.update(beta_posture=beta, joint_scale=s_v)
+        else:
+            qdot, s_v = qdot_task + z_body + z_post, 1.0
+        scale = s_v
+        if self.mode == MODE_CBF:
+            qdot = self._filtered(qdot, pdot, J_G, q, near, dt, terms)
+        else:
+            if F.limits:
+                qdot = self._accel_limit(qdot, J_G, dt, terms)
+            if avoid and F.budget and near:
+                s_b, which = budget_scale(qdot, [c.grad for c in near], [c.view.distance_m for c in near],
+                                          [c.safe_m for c in near], g.latency_s, min(g.brake_m_s2, g.tcp_acc_max_m_s2))
+                qdot = qdot * s_b
+                scale *= s_b
+                terms.update(budget_scale=s_b, budget_pair=near[which].view.key if which >= 0 else None)
+        if not np.all(np.isfinite(qdot)):
+            raise NoSafeCommand(f"the law produced a non-finite command {qdot.tolist()}")
+        self._qdot_prev = qdot.copy()
+        pdot_cmd = J_G @ qdot
+        terms["pairs"] = near
+        state = self._state(pdot_cmd, error, dt, p)
+        return LawOutput(qdot, pdot_cmd, p, error, state, d_min, scale, terms)
 
     # ------------------------------------------------------------ pieces
-    def _direction(self, key: tuple[str, str], pr: Any) -> np.ndarray | None:
-        """The pair's unit direction (b to a); at contact (zeros) the last one seen."""
-        n = np.asarray(pr.direction_world, dtype=float)
-        nn = float(n @ n)
-        if nn > 0.25 and math.isfinite(nn):
-            n = n / math.sqrt(nn)
-            self._last_n[key] = n
-            return n
-        return self._last_n.get(key)
+    def _near_pairs(self, views: Sequence[PairView], fr: Any, avoid: bool) -> list[_Pair]:
+        """The pairs with a finite distance, each with its direction, distance gradient and
+        safety distance. At contact (distance 0, no direction in the answer) the pair's last
+        direction is used; a contact first seen without one is a protective stop."""
+        out = []
+        live = set()
+        for v in views:
+            live.add(v.key)
+            if v.clear:
+                continue
+            n = v.n if v.n is not None else self._last_n.get(v.key)
+            if n is None:
+                if not avoid:
+                    continue
+                raise UntrustedDistance(f"pair ({v.a}, {v.b}): contact (distance 0) first seen with no direction: "
+                                        "no known way out")
+            self._last_n[v.key] = n
+            safe = v.margin_m if self.features.pair_margins else self.g.safety_m
+            grad = distance_gradient(fr, self.kin.links, v.a, v.b, v.point_a, v.point_b, n)
+            out.append(_Pair(v, n, grad, safe))
+        for key in [k for k in self._last_n if k not in live]:
+            del self._last_n[key]
+        return out
+
+    def _repulsion(self, near: Sequence[_Pair], pdot_G: np.ndarray, p: np.ndarray, dt: float,
+                   *, filter_only: bool) -> tuple[np.ndarray, np.ndarray, list]:
+        """(4)-(5) per pair, filtered; sliding of the attraction. Returns (pdot_G after sliding,
+        end-effector pairs and body pairs, each [(pair, filtered pdot_Oi)]). filter_only (cbf):
+        the sliding only, no repulsion (the QP keeps the distances)."""
+        g, F = self.g, self.features
+        alpha = dt / (g.filter_tau_s + dt) if F.filter else 1.0
+        ee: list = []
+        body: list = []
+        seen = set()
+        for c in near:
+            key, rho = c.view.key, c.view.distance_m
+            seen.add(key)
+            is_ee = c.view.a == self.grabber
+            if is_ee and F.sliding:
+                pdot_G = self._slide(key, pdot_G, c.n, rho, p)
+            if filter_only:
+                continue
+            safe = c.safe_m if F.pair_margins else g.safety_m
+            v = repulsion(rho, c.n, g.eta_at(safe, body=not is_ee), g.rho_0_m, g.rho_min_m)  # (5)
+            vf = self._filt.get(key)
+            vf = v * alpha if vf is None else vf + alpha * (v - vf)
+            self._filt[key] = vf
+            if float(vf @ vf) > 0.0:
+                (ee if is_ee else body).append((c, vf))
+        for key in [k for k in self._filt if k not in seen]:
+            del self._filt[key]  # clear or gone: its filter starts from zero next time
+        return pdot_G, ee, body
+
+    def _ee_term(self, ee: Sequence[tuple[_Pair, np.ndarray]], Jd: np.ndarray, pdot_G: np.ndarray) -> np.ndarray:
+        """(6), the end-effector pairs' repulsion added to the TCP velocity.
+
+        Paper: sum_i pdot_Oi. exact: the pair's point is not the TCP (the grabber
+        hangs 0.5 m below it and turns with the slew), so each pair gets the TCP
+        velocity u_i = r_i w_i / |w_i|^2 along w_i = Jd^T g_i, the TCP direction that
+        grows its distance fastest: its distance rate through the task is exactly
+        r_i = |pdot_Oi| (receding: less what the attraction already gives).
+        """
+        out = np.zeros(3)
+        if not self.features.exact:
+            for _, vf in ee:
+                out += vf
+            return out
+        for c, vf in ee:
+            w = Jd.T @ c.grad
+            ww = float(w @ w)
+            if ww < 1e-12:
+                continue  # the task cannot move this point away (left to the budget and the stall logic)
+            r = float(np.linalg.norm(vf))
+            if self.features.receding:
+                r = max(0.0, r - max(0.0, float(w @ pdot_G)))
+            out += (r / ww) * w
+        return out
+
+    def _body_term(self, body: Sequence[tuple[_Pair, np.ndarray]], fr: Any, N: np.ndarray,
+                   qdot_task: np.ndarray) -> np.ndarray:
+        """(11), the body points' repulsion in the null space of the TCP task.
+
+        exact: z = A~+ r with rows A_i = g_i^T N (the pair's distance rate
+        through null-space motion) and r_i = |pdot_Oi| (receding: less what the task
+        motion already gives). z lies in range(N), so J_G z = 0, and r^T A z >= 0:
+        the term never shortens the pairs' distances as a whole, nor a lone pair's
+        (a damped least-squares solution never opposes its right-hand side).
+        Paper: sum_i N J~+_Oi pdot_Oi, which may (N J~+_O is not PSD through J_O).
+        """
+        dof = self.kin.dof
+        if not body:
+            return np.zeros(dof)
+        g = self.g
+        if not self.features.exact:
+            z = np.zeros(dof)
+            for c, vf in body:
+                J_O = fr.point_jacobian(c.view.a, c.view.point_a)
+                z += N @ (damped_pinv(J_O, g.lambda_max_m, g.eps_m) @ vf)  # (11)
+            return z
+        A = np.array([c.grad @ N for c, _ in body])
+        r = np.array([float(np.linalg.norm(vf)) for _, vf in body])
+        if self.features.receding:
+            r = np.maximum(0.0, r - np.maximum(0.0, np.array([float(c.grad @ qdot_task) for c, _ in body])))
+        return damped_lstsq(A, r, g.lambda_max_m, g.eps_m)
+
+    def _accel_limit(self, qdot: np.ndarray, J_G: np.ndarray, dt: float, terms: dict) -> np.ndarray:
+        """The final command's change limited by one factor: |dq_j| <= a_max_j dt and
+        |J_G dq| <= tcp_acc_max dt (the direction of the change is kept)."""
+        dq = qdot - self._qdot_prev
+        s = common_scale(dq, self.a_max * dt)
+        dp = float(np.linalg.norm(J_G @ dq))
+        lim = self.g.tcp_acc_max_m_s2 * dt
+        if dp > lim:
+            s = min(s, lim / dp)
+        terms["acc_scale"] = s
+        return self._qdot_prev + s * dq
+
+    def _filtered(self, qdot_nom: np.ndarray, pdot_nom: np.ndarray, J_G: np.ndarray, q: np.ndarray,
+                  near: Sequence[_Pair], dt: float, terms: dict) -> np.ndarray:
+        """The cbf mode: the nominal command through the safety filter's QP."""
+        g = self.g
+        decel = min(g.brake_m_s2, g.tcp_acc_max_m_s2)
+        alpha = []
+        for c in near:
+            h = c.view.distance_m - c.safe_m
+            a = g.cbf_gamma * h
+            if h > 0.0:
+                a = min(a, allowed_closing_speed(c.view.distance_m, c.safe_m, g.latency_s, decel))
+            alpha.append(a)
+        span = self.upper - self.lower
+        m = g.limit_margin * span
+        ub = self.v_max * np.clip((self.upper - q) / m, 0.0, 1.0)
+        lb = -self.v_max * np.clip((q - self.lower) / m, 0.0, 1.0)
+        grads = np.array([c.grad for c in near]).reshape(-1, self.kin.dof)
+        res = self._filter.solve(J_G, pdot_nom, qdot_nom, grads, np.array(alpha), lb, ub, qdot_prev=self._qdot_prev,
+                                 dq_max=self.a_max * dt, dp_max=g.tcp_acc_max_m_s2 * dt, w_task=g.cbf_w_task,
+                                 w_reg=g.cbf_w_reg)
+        terms.update(filter_solve_s=res.solve_s, filter_active=res.active, filter_relaxed=res.relaxed,
+                     filter_residual_m_s=res.residual_m_s, qdot_nominal=qdot_nom)
+        if res.qdot is None:
+            worst = min(near, key=lambda c: c.view.distance_m - c.safe_m) if near else None
+            raise NoSafeCommand("safety filter infeasible" + (
+                f": pair ({worst.view.a}, {worst.view.b}) at {worst.view.distance_m:.3f} m, safety distance "
+                f"{worst.safe_m:.3f} m" if worst is not None else ""))
+        return res.qdot
 
     def _slide(self, key: tuple[str, str], pdot_G: np.ndarray, n: np.ndarray, rho: float, p: np.ndarray) -> np.ndarray:
         """Turn the attraction's component into the obstacle sideways (sliding + vortex).
@@ -469,7 +597,7 @@ class ControlLaw:
             if self._slow_s >= g.stall_time_s:
                 self._slow_s = 0.0
                 self._stalls += 1
-                if self._stalls == 1 and self.mode == MODE_AVOID:
+                if self._stalls == 1 and self.features.sliding and self.mode != MODE_CONVENTIONAL:
                     self._via = p + np.array([0.0, 0.0, g.via_rise_m])
                 else:
                     self._stalled = True
@@ -478,13 +606,9 @@ class ControlLaw:
             self._slow_s = 0.0
         return ESCAPING if self._via is not None else MOVING
 
-    @property
-    def stalled(self) -> bool:
-        return self._stalled
-
 
 # ------------------------------------------------------------------ helpers for set-up
-def solve_tcp_ik(model: CraneModel, p_world: Sequence[float], q_seed: Sequence[float], gains: Gains = Gains(),
+def solve_tcp_ik(model: Any, p_world: Sequence[float], q_seed: Sequence[float], gains: Gains = Gains(),
                  *, tol_m: float = 1e-6, max_iter: int = 2000) -> np.ndarray:
     """q (dof,) with the TCP at ``p_world`` (3,), the redundancy resolved by the posture term.
 
@@ -492,16 +616,16 @@ def solve_tcp_ik(model: CraneModel, p_world: Sequence[float], q_seed: Sequence[f
     ValueError when it does not converge (unreachable target).
     """
     law = ControlLaw(model, gains)
-    lo, hi = model.lower, model.upper
+    lo, hi = law.lower, law.upper
     q = np.clip(np.asarray(q_seed, dtype=float), lo, hi)
     target = np.asarray(p_world, dtype=float)
     dq_prev = None
     for _ in range(max_iter):
-        fr = Frames(model, q)
+        fr = law.kin.frames(q)
         J = fr.tcp_jacobian()
         e = target - fr.p_tcp
-        free = np.ones(model.dof, dtype=bool)
-        for _ in range(model.dof):  # active set: joints at a limit pushed outward are locked
+        free = np.ones(law.kin.dof, dtype=bool)
+        for _ in range(law.kin.dof):  # active set: joints at a limit pushed outward are locked
             Jf = J * free
             N = null_projector(Jf) * free[:, None] * free[None, :]
             dq = damped_pinv(Jf, 1e-3, 1e-2) @ (0.5 * e) + N @ (0.5 * law.W * (law.q_centre - q))
@@ -513,7 +637,7 @@ def solve_tcp_ik(model: CraneModel, p_world: Sequence[float], q_seed: Sequence[f
         if float(np.linalg.norm(e)) < tol_m and (dq_prev is not None and float(np.linalg.norm(dq)) < 1e-7):
             return q
         dq_prev = dq
-    fr = Frames(model, q)
+    fr = law.kin.frames(q)
     err = float(np.linalg.norm(target - fr.p_tcp))
     if err < 1e-4:
         return q

@@ -8,31 +8,20 @@ import numpy as np
 import pytest
 
 from clearance.server.model.kinematics import DEFAULT_CRANE, point_jacobian, tcp_jacobian, tcp_position
-from clearance.controller.law import (
-    ControlLaw,
-    Frames,
-    Gains,
-    activation,
-    attraction,
-    bound_velocity,
-    damped_pinv,
-    eta_for,
-    khatib_magnitude,
-    null_projector,
-    potential,
-    repulsion,
-    scale_to_limits,
-    solve_tcp_ik,
-    truncated_pinv,
-)
+from clearance.controller.fields import activation, attraction, bound_velocity, eta_for, khatib_magnitude, potential, repulsion
+from clearance.controller.law import ControlLaw, Gains, solve_tcp_ik
+from clearance.controller.linalg import damped_pinv, null_projector, saturate_priority, scale_to_limits, truncated_pinv
+from clearance.controller.robot import Frames
 
 M = DEFAULT_CRANE
 Q_MID = np.array([math.radians(20), math.radians(30), math.radians(-60), 0.4])
 
 
-def pair(a, b, d, point_a, n):
-    return SimpleNamespace(a=a, b=b, distance_m=d, point_a_world=np.asarray(point_a, float),
-                           direction_world=np.asarray(n, float))
+def pair(a, b, d, point_a, n, margin=0.1):
+    """A pair result as the server gives it (point_b = point_a - d n)."""
+    pa, n = np.asarray(point_a, float), np.asarray(n, float)
+    return SimpleNamespace(a=a, b=b, distance_m=d, lower_bound_m=d, point_a_world=pa, point_b_world=pa - d * n,
+                           direction_world=n, margin_m=margin)
 
 
 # ------------------------------------------------------------------ (3), (4), (5), (7)
@@ -88,6 +77,16 @@ def test_activation_is_smooth_and_bounded():
     assert np.all(np.diff(hs) <= 1e-12) and np.max(np.abs(np.diff(hs))) < 0.01
 
 
+def test_saturate_priority_gives_way_on_the_extra_first():
+    v = np.array([0.3, 0.2, 0.25, 0.2])
+    qdot, beta, s = saturate_priority(np.array([0.1, 0.0, 0.0, 0.0]), np.array([0.4, 0.1, 0.0, 0.0]), v)
+    assert s == 1.0 and beta == pytest.approx(0.5)
+    np.testing.assert_allclose(qdot, [0.3, 0.05, 0.0, 0.0])
+    qdot, beta, s = saturate_priority(np.array([0.6, 0.0, 0.0, 0.0]), np.array([0.0, 0.1, 0.0, 0.0]), v)
+    assert beta == 0.0 and s == pytest.approx(0.5)
+    np.testing.assert_allclose(qdot, [0.3, 0.0, 0.0, 0.0])
+
+
 def test_scale_to_limits_keeps_direction():
     qdot, s = scale_to_limits(np.array([0.6, -0.1, 0.0, 0.05]), np.array([0.3, 0.2, 0.25, 0.2]))
     assert s == pytest.approx(0.5)
@@ -139,15 +138,22 @@ def test_frames_jacobians_match_kinematics(link):
         q = M.lower + rng.random(4) * (M.upper - M.lower)
         c = tcp_position(M, q) + rng.normal(scale=0.3, size=3)
         fr = Frames(M, q)
-        np.testing.assert_allclose(fr.link_point_jacobian(link, c), point_jacobian(M, q, link, c), atol=1e-12)
+        np.testing.assert_allclose(fr.point_jacobian(link, c), point_jacobian(M, q, link, c), atol=1e-12)
         np.testing.assert_allclose(fr.tcp_jacobian(), tcp_jacobian(M, q), atol=1e-12)
 
 
 # ------------------------------------------------------------------ the law
 def _law(**kw) -> ControlLaw:
-    g = Gains(tcp_acc_max_m_s2=1e9, filter_tau_s=1e-9, **kw)  # no rate limit, no filter: one-step values
+    g = Gains(filter_tau_s=1e-9, **kw)  # no filter: the repulsion's own value
     law = ControlLaw(M, g)
     return law
+
+
+def steady(law: ControlLaw, q, pairs, steps: int = 400):
+    """The command once the acceleration limits have ramped it up (q held: the law's fixed point)."""
+    for _ in range(steps):
+        out = law.step(q, pairs, 0.01)
+    return out
 
 
 def test_body_avoidance_does_not_move_the_tcp():
@@ -155,13 +161,13 @@ def test_body_avoidance_does_not_move_the_tcp():
     law = _law()
     p = tcp_position(M, Q_MID)
     law.set_goal(p + np.array([0.0, -0.2, 0.0]))
-    free = law.step(Q_MID, [], 0.01)
+    free = steady(law, Q_MID, [])
     # a jib point 0.15 m above an obstacle: strong repulsion upward
     c = Frames(M, Q_MID).T[3][:3, 3] + 0.3 * Frames(M, Q_MID).T[3][:3, 2]
     law2 = _law()
     law2.set_goal(p + np.array([0.0, -0.2, 0.0]))
-    out = law2.step(Q_MID, [pair("jib", "environment", 0.15, c, [0.0, 0.0, 1.0])], 0.01)
-    assert np.linalg.norm(out.terms["z"]) > 0.05  # the body term is really there
+    out = steady(law2, Q_MID, [pair("jib", "environment", 0.15, c, [0.0, 0.0, 1.0])])
+    assert np.linalg.norm(out.terms["z_body"]) > 0.05  # the body term is really there
     J = tcp_jacobian(M, Q_MID)
     # The TCP velocity is that of the free case (both scaled alike if limits bite).
     np.testing.assert_allclose(J @ out.qdot / out.scale, J @ free.qdot / free.scale, atol=1e-9)
@@ -175,12 +181,12 @@ def test_end_effector_repulsion_adds_to_the_tcp_velocity():
     p = tcp_position(M, Q_MID)
     law.set_goal(p)  # no attraction
     g = law.g
-    out = law.step(Q_MID, [pair("grabber", "environment", 0.2, p, [1.0, 0.0, 0.0])], 0.01)
+    out = steady(law, Q_MID, [pair("grabber", "environment", 0.2, p, [1.0, 0.0, 0.0])])
     expect = khatib_magnitude(0.2, g.eta, g.rho_0_m)
     np.testing.assert_allclose(out.pdot, [expect, 0.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(tcp_jacobian(M, Q_MID) @ out.qdot / out.scale, out.pdot, atol=1e-9)
     law.reset()
-    out = law.step(Q_MID, [pair("grabber", "environment", 0.7, p, [1.0, 0.0, 0.0])], 0.01)
+    out = steady(law, Q_MID, [pair("grabber", "environment", 0.7, p, [1.0, 0.0, 0.0])])
     np.testing.assert_allclose(out.pdot, 0.0, atol=1e-12)
 
 
@@ -200,7 +206,7 @@ def test_conventional_mode_ignores_obstacles():
     law = _law()
     p = tcp_position(M, Q_MID)
     law.set_goal(p + np.array([0.0, -0.1, 0.0]), "conventional")
-    out = law.step(Q_MID, [pair("grabber", "environment", 0.05, p, [0.0, 1.0, 0.0])], 0.01)
+    out = steady(law, Q_MID, [pair("grabber", "environment", 0.05, p, [0.0, 1.0, 0.0])])
     np.testing.assert_allclose(out.pdot, [0.0, -0.08, 0.0], atol=1e-12)
 
 

@@ -1,0 +1,96 @@
+"""Pseudo-inverses, the null-space projector and a damped least-squares solve; pure numpy.
+
+control.md's pitfalls: the task uses Chiaverini's singular-value-damped inverse
+J~+ (bounded near singularities); the projector N = I - J+ J is built from the
+SVD-truncated (undamped) inverse, so it is a true projector (N N = N, J N = 0)
+and secondary motion cannot leak into the task.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def damped_pinv(J: np.ndarray, lambda_max: float, eps: float) -> np.ndarray:
+    """J~+ : (n, m) Chiaverini's singular-value-damped right pseudo-inverse of J (m, n).
+
+    lambda^2 = (1 - (s_min/eps)^2) lambda_max^2 when s_min < eps, else 0 (then J~+ = J+).
+    """
+    U, s, Vt = np.linalg.svd(J, full_matrices=False)
+    return damped_from_svd(U, s, Vt, lambda_max, eps)
+
+
+def damped_from_svd(U: np.ndarray, s: np.ndarray, Vt: np.ndarray, lambda_max: float, eps: float) -> np.ndarray:
+    """J~+ from a thin SVD J = U diag(s) Vt (as damped_pinv)."""
+    if not len(s):
+        return np.zeros((Vt.shape[1], U.shape[0]))
+    s_min = s[-1]
+    lam2 = (1.0 - (s_min / eps) ** 2) * lambda_max ** 2 if s_min < eps else 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        gain = np.where(s * s + lam2 > 0.0, s / (s * s + lam2), 0.0)
+    return (Vt.T * gain) @ U.T
+
+
+def truncated_pinv(J: np.ndarray, rel_tol: float = 1e-6) -> np.ndarray:
+    """J+ : (n, m), the SVD pseudo-inverse with singular values below rel_tol * s_max dropped."""
+    U, s, Vt = np.linalg.svd(J, full_matrices=False)
+    keep = s > rel_tol * (s[0] if len(s) else 0.0)
+    return (Vt[keep].T / s[keep]) @ U[:, keep].T
+
+
+def null_projector(J: np.ndarray, rel_tol: float = 1e-6) -> np.ndarray:
+    """N = I - J+ J : (n, n), built from the truncated (undamped) pseudo-inverse.
+
+    A projector (N N = N, J N = 0), unlike I - J~+ J with a damped J~+, which
+    leaks secondary motion into the task (control.md).
+    """
+    _, s, Vt = np.linalg.svd(J, full_matrices=True)
+    r = int(np.sum(s > rel_tol * (s[0] if len(s) else 0.0)))
+    V = Vt[:r]
+    return np.eye(J.shape[1]) - V.T @ V
+
+
+def damped_lstsq(A: np.ndarray, r: np.ndarray, lambda_max: float, eps: float) -> np.ndarray:
+    """x = A~+ r : (n,), the Chiaverini-damped least-squares solution of A x = r (A (m, n), r (m,)).
+
+    A A~+ = U diag(s^2 / (s^2 + lambda^2)) U^T is positive semi-definite, so
+    r^T A x >= 0: the solution never works against the requested rates as a whole
+    (and for one row, a x has the sign of r).
+    """
+    if A.shape[0] == 0:
+        return np.zeros(A.shape[1])
+    U, s, Vt = np.linalg.svd(A, full_matrices=False)
+    return damped_from_svd(U, s, Vt, lambda_max, eps) @ r
+
+
+def scale_to_limits(qdot: np.ndarray, v_max: np.ndarray) -> tuple[np.ndarray, float]:
+    """qdot scaled by one factor s = min(1, min_j v_max_j/|qdot_j|) (direction kept); returns (qdot, s)."""
+    s = common_scale(qdot, v_max)
+    return qdot * s, s
+
+
+def common_scale(x: np.ndarray, bound: np.ndarray) -> float:
+    """The largest s in [0, 1] with |s x_j| <= bound_j for every j."""
+    a = np.abs(x)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(a > 0.0, bound / np.where(a > 0.0, a, 1.0), np.inf)
+    return float(min(1.0, float(np.min(r)) if len(r) else 1.0))
+
+
+def saturate_priority(base: np.ndarray, extra: np.ndarray, v_max: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """base + beta * extra within |qdot_j| <= v_max_j, giving way on ``extra`` first.
+
+    beta is the largest value in [0, 1] keeping base + beta extra within the box;
+    when base alone is outside, beta = 0 and base is scaled by one common factor
+    (direction kept). Returns (qdot, beta, s_base).
+    """
+    s_base = common_scale(base, v_max)
+    if s_base < 1.0:
+        return base * s_base, 0.0, s_base
+    beta = 1.0
+    for j in range(len(base)):
+        e = extra[j]
+        if e == 0.0:
+            continue
+        room = (v_max[j] - base[j]) if e > 0.0 else (v_max[j] + base[j])
+        beta = min(beta, max(0.0, room / abs(e)))
+    return base + beta * extra, beta, 1.0

@@ -1,0 +1,137 @@
+"""What the control law needs from a robot: limits, and per cycle the TCP and point Jacobians.
+
+The law (controller.law) is written against this small interface, not against the
+crane: any serial robot whose model gives, for a joint vector q,
+
+- ``p_tcp`` (3,) world, ``tcp_jacobian()`` (3, dof), and
+- ``point_jacobian(link, point_world)`` (3, dof) of a point fixed to a link
+  (world frame, the closest point of a collision pair),
+
+plus ``dof``, ``lower`` / ``upper`` / ``v_max`` / ``a_max`` (dof,) and the names
+of its links (``links``; the end-effector link ``ee_link``) can be steered by
+the same three laws. ``CraneKinematics`` is that interface for the crane model
+(clearance.server.model.kinematics.CraneModel): one forward-kinematics pass per
+cycle, Jacobians from it.
+"""
+from __future__ import annotations
+
+from typing import Any, Protocol, Sequence
+
+import numpy as np
+
+from clearance.server.model.kinematics import CraneModel, frame_poses
+
+
+class RobotFrames(Protocol):
+    """One cycle's kinematics of a robot at joints q."""
+
+    p_tcp: np.ndarray
+
+    def tcp_jacobian(self) -> np.ndarray: ...
+
+    def point_jacobian(self, link: str, point_world: np.ndarray) -> np.ndarray: ...
+
+
+class RobotKinematics(Protocol):
+    """A robot model as the law sees it (see the module docstring)."""
+
+    dof: int
+    lower: np.ndarray
+    upper: np.ndarray
+    v_max: np.ndarray
+    a_max: np.ndarray
+    links: frozenset
+    ee_link: str
+
+    def frames(self, q: Sequence[float]) -> RobotFrames: ...
+
+
+class Frames:
+    """One crane forward-kinematics pass and the Jacobians it gives (computed once per cycle).
+
+    T : list of n + 1 (4, 4) T_world_<DH frame i>. Z, O : (3, n) joint axes
+    z_{j} and origins o_{j} of frames 0..n-1, world frame.
+    """
+
+    __slots__ = ("model", "T", "Z", "O", "p_tcp", "_rev", "_pris")
+
+    def __init__(self, model: CraneModel, q: Sequence[float]) -> None:
+        self.model = model
+        self.T = frame_poses(model, q)
+        n = model.dof
+        F = np.array(self.T[:n])  # (n, 4, 4)
+        self.Z = F[:, :3, 2].T.copy()
+        self.O = F[:, :3, 3].T.copy()
+        self.p_tcp = self.T[-1][:3, 3].copy()
+        rev = model._c.revolute
+        self._rev = rev
+        self._pris = ~rev
+
+    def jacobian(self, point_world: np.ndarray, k: int) -> np.ndarray:
+        """(3, dof) position Jacobian of a point fixed to DH frame k (columns j >= k zero)."""
+        J = np.zeros((3, self.model.dof))
+        Z, O = self.Z[:, :k], self.O[:, :k]
+        r = np.asarray(point_world, dtype=float)[:, None] - O
+        cross = np.empty_like(r)
+        cross[0] = Z[1] * r[2] - Z[2] * r[1]
+        cross[1] = Z[2] * r[0] - Z[0] * r[2]
+        cross[2] = Z[0] * r[1] - Z[1] * r[0]
+        J[:, :k] = np.where(self._rev[:k], cross, Z)
+        return J
+
+    def tcp_jacobian(self) -> np.ndarray:
+        return self.jacobian(self.p_tcp, self.model.dof)
+
+    def point_jacobian(self, link: str, point_world: np.ndarray) -> np.ndarray:
+        """As kinematics.point_jacobian (the grabber: J_TCP plus z0 x (c - p_TCP) in the yaw column)."""
+        m = self.model
+        if m.grabber is not None and link == m.grabber.name:
+            J = self.jacobian(self.p_tcp, m.dof)
+            r = np.asarray(point_world, dtype=float) - self.p_tcp
+            J[0, m.grabber.yaw_joint] -= r[1]
+            J[1, m.grabber.yaw_joint] += r[0]
+            return J
+        return self.jacobian(point_world, m.link_frame(link))
+
+    link_point_jacobian = point_jacobian
+
+
+class CraneKinematics:
+    """The crane model (server.model.kinematics.CraneModel) behind the RobotKinematics interface."""
+
+    def __init__(self, model: CraneModel) -> None:
+        self.model = model
+        self.dof = model.dof
+        self.lower, self.upper = model.lower, model.upper
+        self.v_max, self.a_max = model.v_max, model.a_max
+        self.links = frozenset(model.link_names)
+        self.ee_link = model.grabber.name if model.grabber is not None else model.links[-1][0]
+
+    def frames(self, q: Sequence[float]) -> Frames:
+        return Frames(self.model, q)
+
+
+def as_kinematics(model: Any) -> RobotKinematics:
+    """A CraneModel wrapped in CraneKinematics; anything with ``frames`` is taken as it is."""
+    if isinstance(model, CraneModel):
+        return CraneKinematics(model)
+    if not callable(getattr(model, "frames", None)):
+        raise TypeError(f"expected a CraneModel or a RobotKinematics (with frames(q)), got {type(model).__name__}")
+    return model
+
+
+def distance_gradient(fr: RobotFrames, robot_links: frozenset, a: str, b: str, point_a: np.ndarray,
+                      point_b: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """g (dof,): the first-order rate of a pair's distance, d' = g . qdot.
+
+    n : the pair's unit direction from point_b to point_a. point_a moves with
+    link a; point_b with link b when b is a robot link (self-collision pairs),
+    else it is fixed in the world: d' = n^T (J_a(point_a) - J_b(point_b)) qdot.
+    """
+    g = n @ fr.point_jacobian(a, point_a) if a in robot_links else None
+    if b in robot_links:
+        gb = n @ fr.point_jacobian(b, point_b)
+        g = -gb if g is None else g - gb
+    if g is None:
+        raise ValueError(f"pair ({a!r}, {b!r}) names no link of the robot")
+    return g
