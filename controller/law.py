@@ -253,8 +253,8 @@ class ControlLaw:
     command (acceleration limits), stall detection.
 
     model : a CraneModel or any RobotKinematics (controller.robot). gains : Gains.
-    features : the additions the ``avoid`` mode runs with (None: all; the ablation
-    varies them). grabber : the end-effector link (default the model's).
+    features : the additions the ``avoid`` mode (and the ``cbf`` nominal) runs with
+    (None: all; the ablation varies them). grabber : the end-effector link (default the model's).
     solver : the safety filter's QP backend (qpsolvers name).
     """
 
@@ -292,7 +292,7 @@ class ControlLaw:
     def set_goal(self, p_goal_world: Sequence[float] | None, mode: str = MODE_AVOID) -> None:
         """A new TCP goal (3,) world frame, metres (None: hold still), and the law's mode; resets the stall logic."""
         self.features = features_for(mode)
-        if mode == MODE_AVOID and self._features_avoid is not None:
+        if mode in (MODE_AVOID, MODE_CBF) and self._features_avoid is not None:
             self.features = self._features_avoid
         self.goal = None if p_goal_world is None else np.asarray(p_goal_world, dtype=float).copy()
         self.mode = mode

@@ -11,11 +11,16 @@ One cycle, at absolute deadlines tick_k = t0 + k period (time.perf_counter):
    minus tick_k + period; > 0 is a deadline miss).
 
 Fail-safe: a cycle without a fresh distance answer (server gone, erroring,
-or answering after the query timeout) or without a fresh joint state
-(older than ``state_timeout_s``) commands zero velocity with the
-``stop`` flag at once and reports PROTECTIVE_STOP; motion resumes only after
-``resume_after`` consecutive fresh answers, from rest. The controller never
-moves on stale distances.
+or answering after the query timeout), with an answer that cannot be trusted
+(controller.trust: a NaN or negative distance, a bad direction, closest
+points that disagree with it, a bad margin, a monitored pair missing, a clear
+pair not proven beyond the law's influence distance), without a fresh joint
+state (older than ``state_timeout_s``), or for which the law has no safe
+command (a contact first seen without a direction; the safety filter
+infeasible) commands zero velocity with the ``stop`` flag at once and reports
+PROTECTIVE_STOP; motion resumes only after ``resume_after`` consecutive fresh,
+trusted answers, from rest. The controller never moves on stale or untrusted
+distances.
 
 Keys (clearance.proto.control): subscribes ``state`` and ``goal``; publishes
 ``command``, ``status``, ``telemetry``.
@@ -126,8 +131,13 @@ class Controller(Lifecycle):
 
         cfg = self.config
         self._np, self._c = np, control
-        self.model = robot_from_scene(scene_table(cfg.scene_path), cfg.robot)
+        table = scene_table(cfg.scene_path)
+        self.model = robot_from_scene(table, cfg.robot)
         self.law = ControlLaw(self.model, Gains(**dict(cfg.law_overrides)))
+        links = set(self.model.link_names)
+        #: the scene's monitored pairs of this robot: each must be in every answer
+        self.expected_pairs = tuple((p["a"], p["b"]) for p in table.get("pairs", [])
+                                    if p.get("a") in links or p.get("b") in links)
         self.session = zenoh.open(zenoh_config(cfg.transport, role="client"))
         self.client = Client(self.session, scene=cfg.scene_name, timeout_s=cfg.query_timeout_s, use_querier=True)
         key = lambda leaf: control.crane_key(cfg.scene_name, cfg.robot, leaf)  # noqa: E731
@@ -159,6 +169,7 @@ class Controller(Lifecycle):
     # -------------------------------------------------------------- the loop
     def serve_forever(self) -> None:
         from clearance.client.errors import ClientError
+        from clearance.controller.trust import ProtectiveStop, check_pairs
 
         np, c, cfg = self._np, self._c, self.config
         law, client = self.law, self.client
@@ -207,14 +218,23 @@ class Controller(Lifecycle):
                 except ClientError as exc:
                     rtt = pc() - tq
                     reason = f"no fresh distance answer ({type(exc).__name__}: {exc})"
+            tc = pc()
+            out = None
+            if reply is not None:
+                try:  # an answer that cannot be trusted is no answer (controller.trust)
+                    views = check_pairs(reply.pairs, seen_range_m=law.g.rho_0_m, expected=self.expected_pairs)
+                    if not stopped or fresh_run + 1 >= cfg.resume_after:
+                        out = law.step(np.asarray(st.q), views, period)
+                except ProtectiveStop as exc:
+                    reply = None
+                    reason = f"{type(exc).__name__}: {exc}"
             fresh = reply is not None
             fresh_run = fresh_run + 1 if fresh else 0
-            tc = pc()
-            if not fresh or (stopped and fresh_run < cfg.resume_after):
+            if out is None:
                 if not stopped:
                     self.protective_stops += 1
                     log.warning("clearance control: protective stop: %s", reason)
-                    law.reset()
+                law.reset()  # from rest when it resumes
                 stopped = True
                 qdot = zeros
                 self.pub_cmd.put(c.JointCommand(seq, time.monotonic(), qdot, True).encode())
@@ -230,7 +250,6 @@ class Controller(Lifecycle):
                     log.info("clearance control: resuming after %d fresh answers", fresh_run)
                     stopped = False
                     reason = ""
-                out = law.step(np.asarray(st.q), reply.pairs, period)
                 qdot = tuple(out.qdot.tolist())
                 compute = pc() - tc
                 self.pub_cmd.put(c.JointCommand(seq, time.monotonic(), qdot, False).encode())
@@ -299,8 +318,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="distance query timeout, inside the period (default 0.005 s)")
     parser.add_argument("--resume-after", type=int, default=2, help="fresh answers needed to resume (default 2)")
     parser.add_argument("--goal", help="initial TCP goal x,y,z (metres, world frame); else wait for one on Zenoh")
-    parser.add_argument("--law", choices=("avoid", "conventional"), default="avoid",
-                        help="law of the --goal: with avoidance, or the conventional one (default avoid)")
+    parser.add_argument("--law", choices=("avoid", "cbf", "paper", "conventional"), default="avoid",
+                        help="law of the --goal: avoid (the full APF law), cbf (the safety filter), paper (the "
+                             "paper's equations as written) or conventional (no avoidance); default avoid")
     parser.add_argument("--record", metavar="FILE.npz", help="write every cycle's record here at exit")
     parser.add_argument("--gain", action="append", default=[], metavar="NAME=VALUE",
                         help="override a law gain (controller.law.Gains field), repeatable")

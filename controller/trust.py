@@ -68,12 +68,10 @@ class PairView:
 
 
 def _number(x: Any) -> float:
-    if isinstance(x, bool):
+    """A real number as float; anything else (a string, None, a bool) as NaN: refused."""
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, float, np.integer, np.floating)):
         return math.nan
-    try:
-        return float(x)
-    except (TypeError, ValueError):
-        return math.nan
+    return float(x)
 
 
 def check_pair(pr: Any, *, seen_range_m: float) -> PairView:
@@ -119,9 +117,9 @@ def check_pair(pr: Any, *, seen_range_m: float) -> PairView:
 
 def check_pairs(pairs: Iterable[Any], *, seen_range_m: float,
                 expected: Sequence[tuple[str, str]] | None = None) -> list[PairView]:
-    """Every pair of an answer checked (check_pair); with ``expected``, a monitored pair
-    missing from the answer is untrusted too."""
-    out = [check_pair(pr, seen_range_m=seen_range_m) for pr in pairs]
+    """Every pair of an answer checked (check_pair; a PairView is already checked); with
+    ``expected``, a monitored pair missing from the answer is untrusted too."""
+    out = [pr if type(pr) is PairView else check_pair(pr, seen_range_m=seen_range_m) for pr in pairs]
     if expected:
         have = {p.key for p in out}
         missing = [f"({a}, {b})" for a, b in expected if (a, b) not in have]

@@ -30,10 +30,13 @@ TRUTH = "truth"
 EVENTS = "events"
 LEAVES = (STATE, COMMAND, GOAL, STATUS, TELEMETRY, TRUTH, EVENTS)
 
-#: Controller modes: the paper's law with avoidance, or the conventional one (attraction only).
+#: Controller modes (controller.law): the full avoidance law, the conventional one (attraction
+#: only), the paper's equations as written, and the certified safety filter.
 MODE_AVOID = "avoid"
 MODE_CONVENTIONAL = "conventional"
-MODES = (MODE_AVOID, MODE_CONVENTIONAL)
+MODE_PAPER = "paper"
+MODE_CBF = "cbf"
+MODES = (MODE_AVOID, MODE_CONVENTIONAL, MODE_PAPER, MODE_CBF)
 
 #: Controller states reported in Status.state.
 IDLE, MOVING, REACHED, STALLED, PROTECTIVE_STOP, ESCAPING = (
@@ -147,7 +150,7 @@ class JointCommand(_Msg):
 class Goal(_Msg):
     """Anyone -> controller: move the TCP to ``p_world`` (3,), metres, world frame.
 
-    mode : MODE_AVOID or MODE_CONVENTIONAL. leg : a free label echoed in status
+    mode : one of MODES. leg : a free label echoed in status
     and telemetry (the demo's leg name). An empty p_world cancels (hold still).
     """
 

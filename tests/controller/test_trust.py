@@ -1,0 +1,112 @@
+"""Fail-open cases of issue 13 at the law's boundary: every untrusted answer is a protective stop."""
+from __future__ import annotations
+
+import math
+import re
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from clearance.controller.fields import khatib_magnitude
+from clearance.controller.law import ControlLaw, Gains
+from clearance.controller.trust import UntrustedDistance, check_pair, check_pairs
+from clearance.server.model.kinematics import DEFAULT_CRANE, tcp_position
+
+M = DEFAULT_CRANE
+Q = np.array([math.radians(20), math.radians(30), math.radians(-60), 0.4])
+P = tcp_position(M, Q)
+
+
+def pair(d=0.3, n=(1.0, 0.0, 0.0), a="grabber", b="environment", margin=0.1, lower=None, pa=None, pb=None):
+    pa = np.asarray(P if pa is None else pa, float)
+    n = np.asarray(n, float)
+    pb = (pa - (d if math.isfinite(d) else 0.0) * n) if pb is None else np.asarray(pb, float)
+    if not math.isfinite(d) and not math.isnan(d):
+        pa = pb = np.full(3, math.nan)
+        n = np.zeros(3)
+    return SimpleNamespace(a=a, b=b, distance_m=d, lower_bound_m=d if lower is None else lower, point_a_world=pa,
+                           point_b_world=pb, direction_world=n, margin_m=margin)
+
+
+def stepping_law():
+    law = ControlLaw(M, Gains())
+    law.set_goal(P + [0.0, -1.0, 0.0])
+    return law
+
+
+@pytest.mark.parametrize("bad, what", [
+    (pair(d=math.nan), "distance nan"),
+    (pair(d=-0.01), "distance -0.01"),
+    (SimpleNamespace(**{**vars(pair()), "distance_m": "0.3"}), "distance '0.3'"),  # a string is not a number
+    (pair(d=math.inf, lower=0.3), "only proven beyond 0.3"),
+    (pair(d=math.inf, lower=math.nan), "only proven beyond nan"),
+    (pair(n=(0.0, 0.0, 0.0)), "direction of length 0"),
+    (pair(n=(2.0, 0.0, 0.0)), "direction of length 2"),
+    (pair(n=(math.nan, 0.0, 0.0)), "non-finite"),
+    (pair(pb=P + [0.0, 0.0, 1.0]), "disagree"),
+    (pair(margin=math.nan), "margin nan"),
+    (pair(margin=-0.1), "margin -0.1"),
+    (pair(margin=math.inf), "margin inf"),
+])
+def test_untrusted_pairs_are_refused_and_the_law_does_not_step(bad, what):
+    with pytest.raises(UntrustedDistance, match=re.escape(what)):
+        check_pair(bad, seen_range_m=0.6)
+    law = stepping_law()
+    with pytest.raises(UntrustedDistance):
+        law.step(Q, [pair(), bad], 0.01)
+
+
+def test_nan_never_counts_as_clear():
+    """The issue: `not rho <= rho_0` made NaN "clear". Now a NaN anywhere stops."""
+    with pytest.raises(ValueError):
+        khatib_magnitude(math.nan, 1e-3, 0.6)
+    law = stepping_law()
+    with pytest.raises(UntrustedDistance, match="nan"):
+        law.step(Q, [pair(d=math.nan, n=(math.nan,) * 3, pa=[math.nan] * 3, pb=[math.nan] * 3)], 0.01)
+
+
+def test_good_answers_pass_clear_and_touching_included():
+    views = check_pairs([pair(), pair(d=math.inf, lower=1.0), pair(d=0.0, n=(0.0, 0.0, 0.0))], seen_range_m=0.6)
+    assert views[0].n is not None and views[1].clear and views[2].n is None
+
+
+def test_a_missing_monitored_pair_is_untrusted():
+    with pytest.raises(UntrustedDistance, match=r"missing.*\(jib, environment\)"):
+        check_pairs([pair()], seen_range_m=0.6, expected=[("grabber", "environment"), ("jib", "environment")])
+
+
+def test_a_contact_first_seen_without_a_direction_is_a_stop_and_later_uses_the_last_one():
+    law = stepping_law()
+    with pytest.raises(UntrustedDistance, match="no direction"):
+        law.step(Q, [pair(d=0.0, n=(0.0, 0.0, 0.0))], 0.01)
+    # the same contact after the pair was seen approaching along +x: pushed out along +x
+    law = ControlLaw(M, Gains(filter_tau_s=1e-9))
+    law.set_goal(P)
+    law.step(Q, [pair(d=0.05, n=(1.0, 0.0, 0.0))], 0.01)
+    out = law.step(Q, [pair(d=0.0, n=(0.0, 0.0, 0.0))], 0.01)
+    assert out.terms["pairs"][0].n.tolist() == [1.0, 0.0, 0.0]
+    assert out.pdot[0] > 0.0 and out.terms["pairs"][0].grad @ out.qdot > 0.0
+    # conventional mode ignores obstacles: a contact does not stop it
+    law = ControlLaw(M, Gains())
+    law.set_goal(P + [0.0, -1.0, 0.0], "conventional")
+    assert np.any(law.step(Q, [pair(d=0.0, n=(0.0, 0.0, 0.0))], 0.01).qdot != 0.0)
+
+
+def test_per_pair_margins_are_read_eta_and_budget_use_them():
+    """A pair with a 0.3 m margin: its repulsion is pdot_max at 0.3 m (not at the common
+    0.10 m), and the budget lets nothing close it below 0.3 m."""
+    g = Gains(filter_tau_s=1e-9)
+    law = ControlLaw(M, g)
+    law.set_goal(P)
+    for _ in range(300):
+        out = law.step(Q, [pair(d=0.3, margin=0.3)], 0.01)
+    assert float(np.linalg.norm(out.terms["pdot_task"])) == pytest.approx(g.pdot_max_m_s, rel=1e-6)
+    # the goal straight through it, sliding off: the budget holds the grabber at 0.3 m
+    from clearance.controller.law import Features
+
+    law = ControlLaw(M, g, features=Features().with_(sliding=False))
+    law.set_goal(P + [-2.0, 0.0, 0.0])
+    for _ in range(50):
+        out = law.step(Q, [pair(d=0.3, margin=0.3)], 0.01)
+        assert out.terms["pairs"][0].grad @ out.qdot >= -1e-12
