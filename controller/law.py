@@ -289,6 +289,10 @@ class ControlLaw:
         self._qdot_prev = np.zeros(self.kin.dof)
         self._slow_s = 0.0
 
+    def hold(self) -> None:
+        """The robot is held at rest (a protective stop): the next command starts from zero."""
+        self._qdot_prev = np.zeros(self.kin.dof)
+
     def set_goal(self, p_goal_world: Sequence[float] | None, mode: str = MODE_AVOID) -> None:
         """A new TCP goal (3,) world frame, metres (None: hold still), and the law's mode; resets the stall logic."""
         self.features = features_for(mode)

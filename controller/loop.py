@@ -223,18 +223,20 @@ class Controller(Lifecycle):
             if reply is not None:
                 try:  # an answer that cannot be trusted is no answer (controller.trust)
                     views = check_pairs(reply.pairs, seen_range_m=law.g.rho_0_m, expected=self.expected_pairs)
-                    if not stopped or fresh_run + 1 >= cfg.resume_after:
-                        out = law.step(np.asarray(st.q), views, period)
+                    out = law.step(np.asarray(st.q), views, period)  # stepped while stopped too: its checks count
                 except ProtectiveStop as exc:
                     reply = None
                     reason = f"{type(exc).__name__}: {exc}"
             fresh = reply is not None
             fresh_run = fresh_run + 1 if fresh else 0
+            if out is not None and stopped and fresh_run < cfg.resume_after:
+                out = None  # hold the stop until resume_after fresh, trusted answers in a row
             if out is None:
                 if not stopped:
                     self.protective_stops += 1
                     log.warning("clearance control: protective stop: %s", reason)
-                law.reset()  # from rest when it resumes
+                    law.reset()
+                law.hold()  # at rest: the command after the stop ramps up from zero
                 stopped = True
                 qdot = zeros
                 self.pub_cmd.put(c.JointCommand(seq, time.monotonic(), qdot, True).encode())
