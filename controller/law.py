@@ -73,7 +73,7 @@ from clearance.controller.linalg import (  # noqa: F401  (re-exported)
     scale_to_limits,
     truncated_pinv,
 )
-from clearance.controller.robot import Frames, RobotKinematics, as_kinematics, distance_gradient  # noqa: F401
+from clearance.controller.robot import Frames, RobotKinematics, as_kinematics, distance_gradient, relative_jacobian  # noqa: F401
 from clearance.controller.trust import NoSafeCommand, PairView, ProtectiveStop, UntrustedDistance, check_pairs  # noqa: F401
 
 MODE_AVOID = "avoid"
@@ -163,6 +163,8 @@ class Gains:
     brake_m_s2 : the deceleration the budget counts on (<= tcp_acc_max_m_s2: the
         law's own acceleration limit must allow it).
     cbf_gamma : the filter's rate, 1/s: d' >= -gamma (d - d_safe).
+    cbf_slide_reserve_s : the filter keeps this many seconds of the closest points'
+        sliding speed as extra distance (closest-point switching of discrete clouds).
     cbf_w_task, cbf_w_reg : weights of the TCP task and of the nominal joint
         velocity in the filter's objective.
     """
@@ -197,6 +199,7 @@ class Gains:
     latency_s: float = 0.04
     brake_m_s2: float = 0.4
     cbf_gamma: float = 2.0
+    cbf_slide_reserve_s: float = 0.25
     cbf_w_task: float = 1.0
     cbf_w_reg: float = 1e-3
 
@@ -240,10 +243,12 @@ class LawOutput:
 
 @dataclass
 class _Pair:
-    """A checked pair within reach of the law: its view, direction, gradient, safety distance."""
+    """A checked pair within reach of the law: its view, direction, the relative point
+    Jacobian J_rel (3, dof), the distance gradient g = n^T J_rel, the safety distance."""
 
     view: PairView
     n: np.ndarray
+    J_rel: np.ndarray
     grad: np.ndarray
     safe_m: float
 
@@ -407,8 +412,8 @@ class ControlLaw:
                                         "no known way out")
             self._last_n[v.key] = n
             safe = v.margin_m if self.features.pair_margins else self.g.safety_m
-            grad = distance_gradient(fr, self.kin.links, v.a, v.b, v.point_a, v.point_b, n)
-            out.append(_Pair(v, n, grad, safe))
+            J_rel = relative_jacobian(fr, self.kin.links, v.a, v.b, v.point_a, v.point_b)
+            out.append(_Pair(v, n, J_rel, n @ J_rel, safe))
         for key in [k for k in self._last_n if k not in live]:
             del self._last_n[key]
         return out
@@ -513,7 +518,16 @@ class ControlLaw:
         decel = min(g.brake_m_s2, g.tcp_acc_max_m_s2)
         alpha = []
         for c in near:
-            h = c.view.distance_m - c.safe_m
+            # Reserves, from the command already in force (the valves and the driver lag it):
+            # what the pair still closes during the latency; and the closest points sliding
+            # along each other: the server's closest pair then switches to another point
+            # pair, whose distance may shrink faster than the one the gradient describes
+            # (discrete clouds, a grabber turning with the slew).
+            v_rel = c.J_rel @ self._qdot_prev
+            v_n = float(c.n @ v_rel)
+            v_t = float(np.linalg.norm(v_rel - v_n * c.n))
+            h = c.view.distance_m - c.safe_m - g.latency_s * max(0.0, -v_n)
+            h -= g.cbf_slide_reserve_s * v_t
             a = g.cbf_gamma * h
             if h > 0.0:
                 a = min(a, allowed_closing_speed(c.view.distance_m, c.safe_m, g.latency_s, decel))

@@ -120,6 +120,19 @@ def as_kinematics(model: Any) -> RobotKinematics:
     return model
 
 
+def relative_jacobian(fr: RobotFrames, robot_links: frozenset, a: str, b: str, point_a: np.ndarray,
+                      point_b: np.ndarray) -> np.ndarray:
+    """J_a(point_a) - J_b(point_b) (3, dof): the velocity of point_a relative to point_b (a world
+    point when b is not a robot link)."""
+    J = fr.point_jacobian(a, point_a) if a in robot_links else None
+    if b in robot_links:
+        Jb = fr.point_jacobian(b, point_b)
+        J = -Jb if J is None else J - Jb
+    if J is None:
+        raise ValueError(f"pair ({a!r}, {b!r}) names no link of the robot")
+    return J
+
+
 def distance_gradient(fr: RobotFrames, robot_links: frozenset, a: str, b: str, point_a: np.ndarray,
                       point_b: np.ndarray, n: np.ndarray) -> np.ndarray:
     """g (dof,): the first-order rate of a pair's distance, d' = g . qdot.

@@ -14,7 +14,8 @@ below it (there the pair must recede): the distance may shrink at most
 exponentially towards the safety distance, and never faster than the budget
 (controller.budget) allows. The TCP task is a soft objective (its residual is the
 slack): the TCP gives way, never a constraint. When the acceleration rows make
-the program infeasible (braking harder than the limits) they are dropped; when it
+the program infeasible (braking harder than the limits) they are dropped, the
+TCP's first, then the joints' (the crane brakes as hard as it can); when it
 is still infeasible (a pair below its safety distance that cannot recede, a
 joint beyond a limit) there is no safe command and the law stops
 (``NoSafeCommand``). Every solution is checked against the constraints before use.
@@ -36,12 +37,12 @@ CHECK_TOL = 1e-7
 
 @dataclass
 class FilterResult:
-    """qdot (dof,): the filtered command (None when infeasible). relaxed: the acceleration
-    rows were dropped. active: constraints within 1e-9 of their bound. residual_m_s:
+    """qdot (dof,): the filtered command (None when infeasible). relaxed: 0 all rows held,
+    1 the TCP acceleration rows dropped, 2 the joint acceleration bounds too. active: constraints within 1e-9 of their bound. residual_m_s:
     |J_G qdot - pdot_nom|. solve_s: time in the solver(s)."""
 
     qdot: np.ndarray | None
-    relaxed: bool
+    relaxed: int
     active: int
     residual_m_s: float
     solve_s: float
@@ -70,17 +71,15 @@ class SafetyFilter:
         G0 = -np.asarray(grads, dtype=float).reshape(-1, dof)
         h0 = np.asarray(alpha, dtype=float).reshape(-1)
         t0 = time.perf_counter()
-        tries = []
+        tries = []  # strictest first: joint and TCP acceleration rows; then joint rows only; then neither
         if qdot_prev is not None and dq_max is not None:
             lb_a, ub_a = np.maximum(lb, qdot_prev - dq_max), np.minimum(ub, qdot_prev + dq_max)
             if np.all(lb_a <= ub_a):
-                G, h = G0, h0
                 if dp_max is not None:
                     off = J_G @ qdot_prev
-                    G = np.vstack([G0, J_G, -J_G])
-                    h = np.r_[h0, dp_max + off, dp_max - off]
-                tries.append((G, h, lb_a, ub_a, False))
-        tries.append((G0, h0, lb, ub, True))
+                    tries.append((np.vstack([G0, J_G, -J_G]), np.r_[h0, dp_max + off, dp_max - off], lb_a, ub_a, 0))
+                tries.append((G0, h0, lb_a, ub_a, 1))
+        tries.append((G0, h0, lb, ub, 2))
         for G, h, lo, hi, relaxed in tries:
             x = self._solve_qp(P, c, G if len(h) else None, h if len(h) else None, lb=lo, ub=hi, solver=self.solver)
             if x is None or not np.all(np.isfinite(x)):
@@ -89,6 +88,5 @@ class SafetyFilter:
             if viol > CHECK_TOL:
                 continue
             active = int(np.sum(np.abs(G0 @ x - h0) < 1e-9)) if len(h0) else 0
-            return FilterResult(x, relaxed and len(tries) > 1, active, float(np.linalg.norm(J_G @ x - pdot_nom)),
-                                time.perf_counter() - t0)
-        return FilterResult(None, True, 0, float("nan"), time.perf_counter() - t0)
+            return FilterResult(x, relaxed, active, float(np.linalg.norm(J_G @ x - pdot_nom)), time.perf_counter() - t0)
+        return FilterResult(None, 2, 0, float("nan"), time.perf_counter() - t0)

@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-#: The legs: (controller mode, leg name, "goal" | "start").
+#: The legs: (controller role, leg name, "goal" | "start"); the "avoid" legs run DemoConfig.law.
 FULL_LEGS = (("avoid", "forward", "goal"), ("avoid", "return", "start"),
              ("conventional", "forward", "goal"), ("conventional", "return", "start"))
 QUICK_LEGS = FULL_LEGS[:3]
@@ -60,6 +60,11 @@ class DemoConfig:
     plots: bool = True
     progress: bool = True
     extra_control_args: tuple[str, ...] = ()
+    #: the law of the avoidance legs (controller.law modes: avoid, cbf, paper)
+    law: str = "avoid"
+    #: after the real-time legs, the laws side by side in lockstep (experiment.comparison):
+    #: "full" (every scenario, the ablation), "quick" (three modes, one leg), "off"
+    comparison: str = "full"
     #: "scan": the environment cloud the server uses is a simulated laser scan
     #: (server/scanner.py: real occlusion, density falling with distance),
     #: put to the server before the run; "grid": the scene file's own cloud.
@@ -369,11 +374,22 @@ def run_demo(cfg: DemoConfig) -> dict:
     except (OSError, ValueError):
         probe = None
     metrics["run"]["scheduler_probe"] = probe
+    metrics["run"]["law"] = cfg.law
     metrics["totals"].update(report.misses_during_stalls(data, runs, (probe or {}).get("stalls_over_2ms")))
     report.save_recording(out / "recording.npz", data)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default))
     if cfg.plots:
         report.write_plots(out, data, runs, sc, cfg)
+    if cfg.comparison != "off":
+        from clearance.controller.experiment.comparison import run_comparison
+        from clearance.controller.experiment.comparison_report import markdown_tables
+
+        comp = run_comparison(out, quick=cfg.comparison == "quick", plots=cfg.plots,
+                              say=(lambda t: _say(cfg, t)))
+        metrics["comparison"] = {"file": "comparison.json", "table": "ablation.md", "figure": "modes.png",
+                                 "wall_s": comp["wall_s"], "scenarios": comp["scenarios"]}
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default))
+        _say(cfg, markdown_tables(comp))
     _say(cfg, report.summary_table(metrics))
     return metrics
 
@@ -396,7 +412,7 @@ def _run_leg(cfg: DemoConfig, rec: Recorder, pub_goal: Any, sc: Scenario, mode: 
     start = sc.start if target == "goal" else sc.goal
     name = f"{mode}-{leg}"
     run = LegRun(mode, leg, goal, start, time.monotonic())
-    pub_goal.put(control.Goal(goal, mode, name).encode())
+    pub_goal.put(control.Goal(goal, cfg.law if mode == "avoid" else mode, name).encode())
     last_print = 0.0
     hold_until = None
     tty = sys.stdout.isatty()
@@ -456,6 +472,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-plots", action="store_true", help="metrics only")
     parser.add_argument("--strict", action="store_true",
                         help="exit with code 3 when an acceptance criterion fails (default: 0 once the report is written)")
+    parser.add_argument("--law", choices=("avoid", "cbf", "paper"), default="avoid",
+                        help="law of the avoidance legs (default avoid: the full APF law; see README)")
+    parser.add_argument("--comparison", choices=("full", "quick", "off"), default=None,
+                        help="the laws side by side in lockstep after the real-time legs: every scenario and the "
+                             "ablation (full, the default), three modes on one leg (quick, the default with --quick), off")
     parser.add_argument("--control-arg", action="append", default=[], metavar="ARG",
                         help="extra argument for `clearance control` (e.g. --control-arg=--gain=k_v=1.0)")
 
@@ -464,7 +485,8 @@ def run(args: argparse.Namespace) -> int:
     hold = args.hold_s if args.hold_s is not None else (0.5 if args.quick else 2.0)
     cfg = DemoConfig(out_dir=args.out, scene_path=args.scene, environment=args.environment, radius_m=args.radius_m, slew_deg=args.slew_deg,
                      height_m=args.height_m, hold_s=hold, leg_timeout_s=args.leg_timeout_s, quick=args.quick,
-                     realtime=args.realtime, plots=not args.no_plots, extra_control_args=tuple(args.control_arg))
+                     realtime=args.realtime, plots=not args.no_plots, extra_control_args=tuple(args.control_arg),
+                     law=args.law, comparison=args.comparison or ("quick" if args.quick else "full"))
     try:
         metrics = run_demo(cfg)
     except RuntimeError as exc:
