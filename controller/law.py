@@ -526,8 +526,9 @@ class ControlLaw:
             v_rel = c.J_rel @ self._qdot_prev
             v_n = float(c.n @ v_rel)
             v_t = float(np.linalg.norm(v_rel - v_n * c.n))
-            h = c.view.distance_m - c.safe_m - g.latency_s * max(0.0, -v_n)
-            h -= g.cbf_slide_reserve_s * v_t
+            h_raw = c.view.distance_m - c.safe_m
+            h = h_raw - g.latency_s * max(0.0, -v_n) - g.cbf_slide_reserve_s * v_t
+            h = max(h, min(h_raw, 0.0))  # the reserves may forbid closing, never demand more than h_raw does
             a = g.cbf_gamma * h
             if h > 0.0:
                 a = min(a, allowed_closing_speed(c.view.distance_m, c.safe_m, g.latency_s, decel))
