@@ -163,8 +163,8 @@ class Gains:
     brake_m_s2 : the deceleration the budget counts on (<= tcp_acc_max_m_s2: the
         law's own acceleration limit must allow it).
     cbf_gamma : the filter's rate, 1/s: d' >= -gamma (d - d_safe).
-    cbf_slide_reserve_s : the filter keeps this many seconds of the closest points'
-        sliding speed as extra distance (closest-point switching of discrete clouds).
+    cbf_slide_reserve_s : the filter takes this many seconds of the closest points' sliding
+        speed off the distance (closest-point switching of discrete clouds).
     cbf_w_task, cbf_w_reg : weights of the TCP task and of the nominal joint
         velocity in the filter's objective.
     """
@@ -522,13 +522,13 @@ class ControlLaw:
             # what the pair still closes during the latency; and the closest points sliding
             # along each other: the server's closest pair then switches to another point
             # pair, whose distance may shrink faster than the one the gradient describes
-            # (discrete clouds, a grabber turning with the slew).
+            # (discrete clouds, a grabber turning with the slew). Both come off the distance
+            # the barrier sees; when they exceed it, the pair must recede (or, when it
+            # cannot, there is no safe command: a protective stop).
             v_rel = c.J_rel @ self._qdot_prev
             v_n = float(c.n @ v_rel)
             v_t = float(np.linalg.norm(v_rel - v_n * c.n))
-            h_raw = c.view.distance_m - c.safe_m
-            h = h_raw - g.latency_s * max(0.0, -v_n) - g.cbf_slide_reserve_s * v_t
-            h = max(h, min(h_raw, 0.0))  # the reserves may forbid closing, never demand more than h_raw does
+            h = c.view.distance_m - c.safe_m - g.latency_s * max(0.0, -v_n) - g.cbf_slide_reserve_s * v_t
             a = g.cbf_gamma * h
             if h > 0.0:
                 a = min(a, allowed_closing_speed(c.view.distance_m, c.safe_m, g.latency_s, decel))

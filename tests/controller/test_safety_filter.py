@@ -59,18 +59,24 @@ def test_the_qp_agrees_with_quadprog():
 def test_cbf_command_satisfies_every_constraint_over_random_states():
     rng = np.random.default_rng(1)
     g = Gains()
+    stops = 0
     for _ in range(500):
         q = M.lower + (0.05 + 0.9 * rng.random(4)) * (M.upper - M.lower)
         law = ControlLaw(M, g)
         law.set_goal(tcp_position(M, q) + rng.normal(scale=1.0, size=3), "cbf")
         law._qdot_prev = rng.uniform(-0.5, 0.5, size=4) * M.v_max
         pairs = _random_pairs(rng, q, rng.integers(1, 6))
-        out = law.step(q, pairs, 0.01)
+        try:
+            out = law.step(q, pairs, 0.01)
+        except NoSafeCommand:  # moving fast near an obstacle, the reserves demand more than the joints give
+            stops += 1
+            continue
         for c in out.terms["pairs"]:
             h = c.view.distance_m - c.safe_m
             bound = min(g.cbf_gamma * h, allowed_closing_speed(c.view.distance_m, c.safe_m, g.latency_s, g.brake_m_s2))
             assert -float(c.grad @ out.qdot) <= bound + 1e-7
         assert np.all(np.abs(out.qdot) <= M.v_max + 1e-9)
+    assert stops < 50, stops
 
 
 def test_cbf_follows_the_nominal_when_it_is_safe_and_gives_way_on_the_task_when_not():

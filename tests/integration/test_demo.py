@@ -21,11 +21,11 @@ import pytest
 TOLERATED_MISS_FRACTION = 0.0 if os.environ.get("CLEARANCE_STRICT_DEADLINES") else 0.005
 
 
-@pytest.mark.timeout(200)
+@pytest.mark.timeout(260)
 def test_demo_quick_meets_the_acceptance_figures(tmp_path):
     out = tmp_path / "report"
     r = subprocess.run([sys.executable, "-m", "clearance.controller.experiment.demo", "--quick", "--out", str(out)],
-                       capture_output=True, text=True, timeout=180, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                       capture_output=True, text=True, timeout=240, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     assert r.returncode == 0, f"demo failed ({r.returncode}):\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
     m = json.loads((out / "metrics.json").read_text())
     legs = {(x["controller"], x["leg"]): x for x in m["legs"]}
@@ -50,6 +50,16 @@ def test_demo_quick_meets_the_acceptance_figures(tmp_path):
     assert misses <= TOLERATED_MISS_FRACTION * cycles, f"{misses} deadline misses in {cycles} cycles"
     rtt = m["totals"]["server_rtt_ms"]
     assert rtt["p50"] < 3.0
-    for name in ("paths.png", "clearance.png", "joints.png", "timing.png", "recording.npz"):
+    for name in ("paths.png", "clearance.png", "joints.png", "timing.png", "recording.npz", "modes.png"):
         assert (out / name).stat().st_size > 10_000, name
     assert "acceptance:" in r.stdout
+    # the quick comparison (lockstep, real server): the three modes on the paper's forward leg
+    comp = json.loads((out / "comparison.json").read_text())
+    runs = {x["variant"]: x for x in comp["scenarios"][0]["runs"]}
+    assert set(runs) == {"paper", "full APF (avoid)", "safety filter (cbf)"}
+    for law in ("full APF (avoid)", "safety filter (cbf)"):
+        x = runs[law]
+        assert x["reached"] and x["goal_error_m"] <= 0.02, (law, x)
+        assert x["below_safety_distance_steps"] == 0 and x["contact_steps"] == 0, (law, x)
+    assert runs["safety filter (cbf)"]["filter_solve_ms"]["p50"] < 5.0
+    assert "| safety filter (cbf) | forward |" in (out / "ablation.md").read_text()
