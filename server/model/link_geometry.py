@@ -45,7 +45,7 @@ class LinkMesh:
 
 def _cylinder_sections(radius_m: float) -> int:
     # chord error of an N-gon: r (1 - cos(pi / N))
-    return max(16, int(math.ceil(math.pi / math.acos(max(1.0 - PRIMITIVE_CHORD_M / radius_m, -1.0)))))
+    return max(16, math.ceil(math.pi / math.acos(max(1.0 - PRIMITIVE_CHORD_M / radius_m, -1.0))))
 
 
 @functools.lru_cache(maxsize=None)

@@ -120,6 +120,6 @@ def poisson_disk_surface(
     if not len(tri) or not total > 0.0:
         raise InvalidInput("triangles: no surface to sample (no triangle has an area)")
     rng = np.random.default_rng(seed)
-    n = int(math.ceil(oversample * total / spacing_m**2)) + 16
+    n = math.ceil(oversample * total / spacing_m**2) + 16
     points = _dart_throwing(sample_triangles(tri, n, rng), spacing_m)
     return np.ascontiguousarray(_fill_holes(tri, points, float(spacing_m), fill))

@@ -154,8 +154,9 @@ def adjacent_pairs(robot: Robot, with_geometry: set[str]) -> set[tuple[str, str]
 
 def default_configuration(tree: KinematicTree) -> np.ndarray:
     """(dof,) MoveIt's setToDefaultValues: 0, or mid-range where 0 is outside the limits."""
-    inside = (tree.lower <= 0.0) & (0.0 <= tree.upper)
-    return np.where(inside, 0.0, (tree.lower + tree.upper) / 2.0)
+    inside = (tree.lower <= 0.0) & (0.0 <= tree.upper)  # always for continuous joints (-inf, inf)
+    lo, hi = tree.sampling_bounds()
+    return np.where(inside, 0.0, (lo + hi) / 2.0)
 
 
 def compute_self_collision_pairs(
@@ -182,7 +183,7 @@ def compute_self_collision_pairs(
     if not (isinstance(always_fraction, (int, float)) and 0.0 < always_fraction <= 1.0):
         raise InvalidInput(f"always_fraction: expected a number in (0, 1], got {always_fraction!r}")
     meshes = link_meshes(robot) if meshes is None else meshes
-    params = dict(samples=int(samples), seed=int(seed), margin_m=float(margin_m), always_fraction=float(always_fraction))
+    params = {"samples": int(samples), "seed": int(seed), "margin_m": float(margin_m), "always_fraction": float(always_fraction)}
     key = _cache_key(robot, meshes, params) if cache_dir is not None else None
     if key is not None:
         cached = _read_cache(cache_dir, key, robot.name, params)

@@ -24,7 +24,7 @@ import numpy as np
 
 from clearance.proto.checks import check_pose
 from clearance.proto.errors import InvalidInput, UnknownObject
-from clearance.server.model.urdf import CONTINUOUS, FIXED, PRISMATIC, Robot
+from clearance.server.model.urdf import FIXED, PRISMATIC, Robot
 
 #: Joint type codes of the flat arrays.
 JOINT_FIXED, JOINT_REVOLUTE, JOINT_PRISMATIC = 0, 1, 2
