@@ -2,7 +2,7 @@
 
 A link's shape is its ``<collision>`` geometry, or its ``<visual>`` geometry when it
 has no collision element (said in the log); every element's ``<origin>`` and mesh
-``scale`` applied. Meshes load through trimesh (STL, OBJ, DAE, PLY, ...; a file of
+``scale`` applied. Meshes load through trimesh (STL, OBJ, DAE, ...; PLY through model/ply.py; a file of
 several objects becomes one mesh); boxes, cylinders (along z) and spheres are
 tessellated finely enough that the chord error is at most PRIMITIVE_CHORD_M
 (spheres up to 1.4 m radius; a larger one gets the finest icosphere, 327,680 faces). A
@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from clearance.server.model.ply import read_ply_mesh
 from clearance.server.model.urdf import EmptyMesh, Geometry, Robot, URDFMeshError
 
 log = logging.getLogger(__name__)
@@ -65,7 +66,11 @@ def _icosphere_subdivisions(radius_m: float) -> int:
 def _load_mesh_file(g: Geometry, file: str) -> trimesh.Trimesh:
     where = f"{g.element} <mesh filename={g.mesh_uri!r}>"
     try:
-        loaded = trimesh.load(g.mesh_path, force="mesh", process=True)
+        if g.mesh_path.lower().endswith(".ply"):  # the project's one PLY reader (model/ply.py)
+            vertices, faces = read_ply_mesh(g.mesh_path)
+            loaded = trimesh.Trimesh(vertices=vertices, faces=np.empty((0, 3), dtype=np.int64) if faces is None else faces, process=True)
+        else:
+            loaded = trimesh.load(g.mesh_path, force="mesh", process=True)
     except Exception as exc:  # trimesh raises many types for a corrupt or unreadable file
         raise URDFMeshError(file, where, f"cannot read {g.mesh_path} ({type(exc).__name__}: {exc})") from None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0 or not loaded.area > 0.0:
