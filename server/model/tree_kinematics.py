@@ -70,6 +70,10 @@ class KinematicTree:
     _link_index: Mapping[str, int] = field(init=False, repr=False)
     _joint_index: Mapping[str, int] = field(init=False, repr=False)
     _ancestors: tuple[np.ndarray, ...] = field(init=False, repr=False)
+    _skew: np.ndarray = field(init=False, repr=False)
+    _outer: np.ndarray = field(init=False, repr=False)
+    _revolute: np.ndarray = field(init=False, repr=False)
+    _prismatic: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_link_index", {n: i for i, n in enumerate(self.link_names)})
@@ -83,6 +87,14 @@ class KinematicTree:
                 k = int(self.parent[k])
             chains.append(_ro(np.array(chain[::-1], dtype=np.int64)))
         object.__setattr__(self, "_ancestors", tuple(chains))
+        a = self.axis
+        skew = np.zeros((len(a), 3, 3))
+        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -a[:, 2], a[:, 1], -a[:, 0]
+        skew -= skew.transpose(0, 2, 1)
+        object.__setattr__(self, "_skew", _ro(skew))
+        object.__setattr__(self, "_outer", _ro(a[:, :, None] * a[:, None, :]))
+        object.__setattr__(self, "_revolute", _ro(self.joint_type == JOINT_REVOLUTE))
+        object.__setattr__(self, "_prismatic", _ro(self.joint_type == JOINT_PRISMATIC))
 
     # -------------------------------------------------------------- building
     @classmethod
@@ -231,19 +243,23 @@ class KinematicTree:
         return self._frames(Q)
 
     def _frames(self, Q: np.ndarray) -> np.ndarray:
-        B, n = Q.shape[0], len(self.link_names)
-        V = self.joint_values(Q)
-        F = np.empty((B, n, 4, 4))
-        F[:, 0] = self.T_parent_origin[0]
-        for i in range(1, n):
-            T = F[:, self.parent[i]] @ self.T_parent_origin[i]
-            kind = self.joint_type[i]
-            if kind == JOINT_REVOLUTE:
-                T[:, :3, :3] = T[:, :3, :3] @ _rotations(self.axis[i], V[:, i])
-            elif kind == JOINT_PRISMATIC:
-                T[:, :3, 3] += (T[:, :3, :3] @ self.axis[i]) * V[:, i, None]
-            F[:, i] = T
+        # every link's local transform T_parent_origin @ M(v) at once (B, n, 4, 4), then the chain, parents first
+        L = self.T_parent_origin @ self._joint_motions(self.joint_values(Q))
+        F = np.empty_like(L)
+        F[:, 0] = L[:, 0]
+        for i in range(1, len(self.link_names)):
+            np.matmul(F[:, self.parent[i]], L[:, i], out=F[:, i])
         return F
+
+    def _joint_motions(self, V: np.ndarray) -> np.ndarray:
+        """M_i(v_i) for every link: (B, n, 4, 4) from V (B, n); Rodrigues for revolute joints."""
+        theta = np.where(self._revolute, V, 0.0)[..., None, None]
+        c, s = np.cos(theta), np.sin(theta)
+        M = np.zeros(V.shape + (4, 4))
+        M[..., :3, :3] = c * np.eye(3) + s * self._skew + (1.0 - c) * self._outer
+        M[..., :3, 3] = np.where(self._prismatic, V, 0.0)[..., None] * self.axis
+        M[..., 3, 3] = 1.0
+        return M
 
     def link_frames(self, q: Any) -> np.ndarray:
         """T_world_link (n, 4, 4) for one configuration (a vector or a name map; limits checked)."""
@@ -269,18 +285,14 @@ class KinematicTree:
             raise InvalidInput(f"point_world: expected a finite (3,) point, got {point_world!r}")
         i = self.link_index(link)
         F = self.link_frames(q)
+        k = self._ancestors[i]
         J = np.zeros((3, self.dof))
-        for k in self._ancestors[i]:
-            a = F[k, :3, :3] @ self.axis[k]
-            col = np.cross(a, p - F[k, :3, 3]) if self.joint_type[k] == JOINT_REVOLUTE else a
-            J[:, self.q_index[k]] += self.multiplier[k] * col
+        if not len(k):
+            return J
+        a = np.einsum("kij,kj->ki", F[k, :3, :3], self.axis[k])  # the joint axes in the world
+        cols = np.where(self._revolute[k, None], np.cross(a, p - F[k, :3, 3]), a) * self.multiplier[k, None]
+        np.add.at(J.T, self.q_index[k], cols)  # add: a mimic joint and its source may both move the link
         return J
 
-
-def _rotations(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """Rodrigues: (B, 3, 3) rotations by theta (B,) about the unit ``axis`` (3,)."""
-    c, s = np.cos(theta)[:, None, None], np.sin(theta)[:, None, None]
-    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    return c * np.eye(3) + s * K + (1.0 - c) * np.outer(axis, axis)
 
 
