@@ -27,8 +27,8 @@ from clearance.server.model.urdf import Robot, URDFError
 
 #: Default spacing of link clouds, metres (about 1000 points per link of a 7-DOF arm).
 DEFAULT_LINK_SPACING_M = 0.009
-#: Refuse clouds larger than this (a spacing far too fine for the link), points.
-MAX_POINTS_PER_LINK = 2_000_000
+#: Refuse clouds larger than this (a spacing far too fine for the link; sampling takes ~33 candidates per point), points.
+MAX_POINTS_PER_LINK = 200_000
 
 
 @dataclass(frozen=True, eq=False)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any, Mapping
 
 import numpy as np
@@ -48,6 +49,7 @@ class KinematicTree:
     joint_names : (dof,) the actuated joints, the order of q. joint_types : (dof,) their URDF types.
     lower, upper : (dof,) position limits (rad or m; -inf / inf for continuous joints).
     velocity_max, effort_max : (dof,) from the URDF (inf where it gives none).
+    mimic_joints : mimic joint name -> the actuated joint it follows (through any chain of mimics).
     """
 
     name: str
@@ -141,7 +143,7 @@ class KinematicTree:
             upper=_ro(np.array([j.upper for j in joints], dtype=np.float64)),
             velocity_max=_ro(np.array([j.velocity_max for j in joints], dtype=np.float64)),
             effort_max=_ro(np.array([j.effort_max for j in joints], dtype=np.float64)),
-            mimic_joints=mimics,
+            mimic_joints=MappingProxyType(mimics),
         )
 
     @property
