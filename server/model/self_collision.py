@@ -28,8 +28,11 @@ self-collision margin) pads the test.
 Cost: each (pair, configuration) test is prefiltered by the links' bounding
 spheres (vectorised over all configurations); contact is one ``fcl.collide``
 (about 5 µs on the iiwa's meshes), a margin one ``fcl.distance`` more when
-the meshes do not touch (about 0.4 ms). ``cache_dir`` keeps results keyed by
-the URDF's and meshes' content and every parameter.
+the meshes do not touch (about 0.4 ms). The iiwa at 10,000 samples: 0.2-0.5 s
+for contact (margin 0), 6-14 s with a 0.05 m margin (links two apart hover
+within centimetres of each other, so most of their samples need a distance);
+``cache_dir`` keeps results keyed by the URDF's and meshes' content and every
+parameter (a hit reads one small JSON file, ~1 ms).
 """
 from __future__ import annotations
 
