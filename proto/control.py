@@ -9,17 +9,20 @@ queries: the simulator publishes ``state`` (100 Hz), ``truth`` (100 Hz) and
 
 Times: ``stamp_s`` is ``time.monotonic()`` of the sender (CLOCK_MONOTONIC, the
 same clock in every process of one machine); ``t_s`` is simulated time.
-Arrays are short and travel as plain lists of floats (msgpack).
+Arrays are short and travel as plain lists of floats (msgpack). The messages are
+msgspec Structs like those of proto.messages: one declaration each, the codec's
+encode / decode; inf and NaN travel as such in msgpack (null in JSON).
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Optional
 
-from clearance.proto import codec
+from msgspec.structs import force_setattr
+
 from clearance.proto.errors import InvalidInput
 from clearance.proto.keys import prefix
+from clearance.proto.messages import Message
 
 STATE = "state"
 COMMAND = "command"
@@ -53,40 +56,18 @@ def crane_key(scene: str, robot: str, leaf: str) -> str:
 
 
 # --------------------------------------------------------------------- helpers
-def _floats(v: Any, what: str, n: int | None = None) -> tuple[float, ...]:
-    if not isinstance(v, (list, tuple)):
-        raise InvalidInput(f"{what}: expected a list of numbers, got {type(v).__name__}")
-    out = []
-    for x in v:
-        if x is None:
-            out.append(math.nan)
-        elif isinstance(x, bool) or not isinstance(x, (int, float)):
-            raise InvalidInput(f"{what}: expected numbers, got {x!r}")
-        else:
-            out.append(float(x))
-    if n is not None and len(out) != n:
-        raise InvalidInput(f"{what}: expected {n} numbers, got {len(out)}")
-    return tuple(out)
+def _or(v: float | None, missing: float) -> float:
+    """JSON's null as the float it stands for."""
+    return missing if v is None else v
 
 
-def _get(d: Mapping[str, Any], key: str, what: str) -> Any:
-    if key not in d:
-        raise InvalidInput(f"{what}: missing field {key!r}")
-    return d[key]
-
-
-class _Msg:
-    def encode(self, fmt: str = codec.MSGPACK) -> bytes:
-        return codec.dumps(self.to_wire(), fmt)  # type: ignore[attr-defined]
-
-    @classmethod
-    def decode(cls, data: bytes, fmt: str = codec.MSGPACK):
-        return cls.from_wire(codec.loads(data, fmt))  # type: ignore[attr-defined]
+def _finite_all(v: tuple[float, ...], what: str) -> None:
+    if not all(math.isfinite(x) for x in v):
+        raise InvalidInput(f"{what}: expected finite numbers, got {list(v)}")
 
 
 # --------------------------------------------------------------------- messages
-@dataclass(frozen=True)
-class JointState(_Msg):
+class JointState(Message, frozen=True):
     """Simulator -> all: measured joints at simulated time t_s.
 
     q : (dof,) rad / m (quantised like a sensor); qdot : (dof,) rad/s / m/s.
@@ -101,29 +82,18 @@ class JointState(_Msg):
     stamp_s: float
     q: tuple[float, ...]
     qdot: tuple[float, ...]
-    cmd_age_s: float = math.inf
+    cmd_age_s: Optional[float] = math.inf
     watchdog: bool = False
-    rest_since_stamp_s: float = math.nan
+    rest_since_stamp_s: Optional[float] = math.nan
 
-    def to_wire(self) -> dict:
-        return {"seq": self.seq, "t_s": self.t_s, "stamp_s": self.stamp_s, "q": list(self.q),
-                "qdot": list(self.qdot), "cmd_age_s": self.cmd_age_s if math.isfinite(self.cmd_age_s) else -1.0,
-                "watchdog": self.watchdog,
-                "rest_since_stamp_s": None if math.isnan(self.rest_since_stamp_s) else self.rest_since_stamp_s}
-
-    @classmethod
-    def from_wire(cls, d: dict) -> "JointState":
-        w = "joint state"
-        q = _floats(_get(d, "q", w), "q")
-        age = float(d.get("cmd_age_s", -1.0))
-        rest = d.get("rest_since_stamp_s")
-        return cls(int(_get(d, "seq", w)), float(_get(d, "t_s", w)), float(_get(d, "stamp_s", w)), q,
-                   _floats(_get(d, "qdot", w), "qdot", len(q)), math.inf if age < 0 else age,
-                   bool(d.get("watchdog", False)), math.nan if rest is None else float(rest))
+    def __post_init__(self) -> None:
+        if len(self.qdot) != len(self.q):
+            raise InvalidInput(f"qdot: expected {len(self.q)} numbers (as q), got {len(self.qdot)}")
+        force_setattr(self, "cmd_age_s", _or(self.cmd_age_s, math.inf))
+        force_setattr(self, "rest_since_stamp_s", _or(self.rest_since_stamp_s, math.nan))
 
 
-@dataclass(frozen=True)
-class JointCommand(_Msg):
+class JointCommand(Message, frozen=True):
     """Controller -> simulator: joint velocity command, rad/s / m/s.
 
     stop : a protective stop: close the valves at once (no ramp).
@@ -134,20 +104,11 @@ class JointCommand(_Msg):
     qdot: tuple[float, ...]
     stop: bool = False
 
-    def to_wire(self) -> dict:
-        return {"seq": self.seq, "stamp_s": self.stamp_s, "qdot": list(self.qdot), "stop": self.stop}
-
-    @classmethod
-    def from_wire(cls, d: dict) -> "JointCommand":
-        w = "joint command"
-        qdot = _floats(_get(d, "qdot", w), "qdot")
-        if not all(math.isfinite(x) for x in qdot):
-            raise InvalidInput(f"qdot: expected finite numbers, got {qdot}")
-        return cls(int(_get(d, "seq", w)), float(_get(d, "stamp_s", w)), qdot, bool(d.get("stop", False)))
+    def __post_init__(self) -> None:
+        _finite_all(self.qdot, "qdot")
 
 
-@dataclass(frozen=True)
-class Goal(_Msg):
+class Goal(Message, frozen=True):
     """Anyone -> controller: move the TCP to ``p_world`` (3,), metres, world frame.
 
     mode : one of MODES. leg : a free label echoed in status
@@ -158,22 +119,14 @@ class Goal(_Msg):
     mode: str = MODE_AVOID
     leg: str = ""
 
-    def to_wire(self) -> dict:
-        return {"p_world": list(self.p_world), "mode": self.mode, "leg": self.leg}
-
-    @classmethod
-    def from_wire(cls, d: dict) -> "Goal":
-        p = _floats(_get(d, "p_world", "goal"), "p_world")
-        if len(p) not in (0, 3) or not all(math.isfinite(x) for x in p):
-            raise InvalidInput(f"p_world: expected 3 finite numbers (or none to cancel), got {p}")
-        mode = d.get("mode", MODE_AVOID)
-        if mode not in MODES:
-            raise InvalidInput(f"mode: expected one of {MODES}, got {mode!r}")
-        return cls(p, mode, str(d.get("leg", "")))
+    def __post_init__(self) -> None:
+        if len(self.p_world) not in (0, 3) or not all(math.isfinite(x) for x in self.p_world):
+            raise InvalidInput(f"p_world: expected 3 finite numbers (or none to cancel), got {list(self.p_world)}")
+        if self.mode not in MODES:
+            raise InvalidInput(f"mode: expected one of {MODES}, got {self.mode!r}")
 
 
-@dataclass(frozen=True)
-class Status(_Msg):
+class Status(Message, frozen=True):
     """Controller -> all: what the controller is doing.
 
     state : IDLE | MOVING | ESCAPING | REACHED | STALLED | PROTECTIVE_STOP.
@@ -184,24 +137,14 @@ class Status(_Msg):
     state: str
     leg: str = ""
     mode: str = MODE_AVOID
-    error_m: float = math.nan
+    error_m: Optional[float] = math.nan
     reason: str = ""
     cycles: int = 0
     deadline_misses: int = 0
     protective_stops: int = 0
 
-    def to_wire(self) -> dict:
-        return {"stamp_s": self.stamp_s, "state": self.state, "leg": self.leg, "mode": self.mode,
-                "error_m": None if math.isnan(self.error_m) else self.error_m, "reason": self.reason,
-                "cycles": self.cycles, "deadline_misses": self.deadline_misses,
-                "protective_stops": self.protective_stops}
-
-    @classmethod
-    def from_wire(cls, d: dict) -> "Status":
-        e = d.get("error_m")
-        return cls(float(_get(d, "stamp_s", "status")), str(_get(d, "state", "status")), str(d.get("leg", "")),
-                   str(d.get("mode", MODE_AVOID)), math.nan if e is None else float(e), str(d.get("reason", "")),
-                   int(d.get("cycles", 0)), int(d.get("deadline_misses", 0)), int(d.get("protective_stops", 0)))
+    def __post_init__(self) -> None:
+        force_setattr(self, "error_m", _or(self.error_m, math.nan))
 
 
 #: Telemetry row fields, in order (one float each; see Telemetry).
@@ -213,8 +156,7 @@ TELEMETRY_FIELDS = (
 STATE_CODES = {IDLE: 0, MOVING: 1, ESCAPING: 2, REACHED: 3, STALLED: 4, PROTECTIVE_STOP: 5}
 
 
-@dataclass(frozen=True)
-class Telemetry(_Msg):
+class Telemetry(Message, frozen=True):
     """Controller -> recorder: one control cycle.
 
     row : floats in TELEMETRY_FIELDS order: the cycle's tick (its absolute
@@ -222,34 +164,28 @@ class Telemetry(_Msg):
     law compute, whole work (tick to command sent), lateness (work end minus
     tick + period; > 0 is a deadline miss), fresh (1: a fresh distance answer),
     state code, p_TCP and commanded TCP velocity, goal error and the server's
-    smallest distance (inf: all clear). q, qdot_cmd : (dof,).
+    smallest distance (inf: all clear; NaN: null in JSON). q, qdot_cmd : (dof,).
     distances_m : per monitored pair, the server's distance (inf: clear).
     """
 
     seq: int
     leg: str
     mode: str
-    row: tuple[float, ...]
+    row: tuple[Optional[float], ...]
     q: tuple[float, ...]
     qdot_cmd: tuple[float, ...]
-    distances_m: tuple[float, ...] = ()
+    distances_m: tuple[Optional[float], ...] = ()
 
-    def to_wire(self) -> dict:
-        return {"seq": self.seq, "leg": self.leg, "mode": self.mode, "row": list(self.row), "q": list(self.q),
-                "qdot_cmd": list(self.qdot_cmd),
-                "distances_m": [x if math.isfinite(x) else -1.0 for x in self.distances_m]}
-
-    @classmethod
-    def from_wire(cls, d: dict) -> "Telemetry":
-        row = _floats(_get(d, "row", "telemetry"), "row", len(TELEMETRY_FIELDS))
-        dist = tuple(math.inf if x < 0 else x for x in _floats(d.get("distances_m", []), "distances_m"))
-        return cls(int(_get(d, "seq", "telemetry")), str(d.get("leg", "")), str(d.get("mode", MODE_AVOID)), row,
-                   _floats(_get(d, "q", "telemetry"), "q"), _floats(_get(d, "qdot_cmd", "telemetry"), "qdot_cmd"),
-                   dist)
+    def __post_init__(self) -> None:
+        if len(self.row) != len(TELEMETRY_FIELDS):
+            raise InvalidInput(f"row: expected {len(TELEMETRY_FIELDS)} numbers, got {len(self.row)}")
+        if None in self.row:
+            force_setattr(self, "row", tuple(_or(x, math.nan) for x in self.row))
+        if None in self.distances_m:
+            force_setattr(self, "distances_m", tuple(_or(x, math.inf) for x in self.distances_m))
 
 
-@dataclass(frozen=True)
-class Truth(_Msg):
+class Truth(Message, frozen=True):
     """Simulator -> recorder: ground-truth clearance per monitored pair at t_s.
 
     pairs : ("a:b", ...) names; clearance_m : signed distance between the true
@@ -262,19 +198,12 @@ class Truth(_Msg):
     pairs: tuple[str, ...]
     clearance_m: tuple[float, ...]
 
-    def to_wire(self) -> dict:
-        return {"seq": self.seq, "t_s": self.t_s, "stamp_s": self.stamp_s, "pairs": list(self.pairs),
-                "clearance_m": list(self.clearance_m)}
-
-    @classmethod
-    def from_wire(cls, d: dict) -> "Truth":
-        pairs = tuple(str(p) for p in _get(d, "pairs", "truth"))
-        return cls(int(_get(d, "seq", "truth")), float(_get(d, "t_s", "truth")), float(_get(d, "stamp_s", "truth")),
-                   pairs, _floats(_get(d, "clearance_m", "truth"), "clearance_m", len(pairs)))
+    def __post_init__(self) -> None:
+        if len(self.clearance_m) != len(self.pairs):
+            raise InvalidInput(f"clearance_m: expected {len(self.pairs)} numbers (one per pair), got {len(self.clearance_m)}")
 
 
-@dataclass(frozen=True)
-class Event(_Msg):
+class Event(Message, frozen=True):
     """Simulator -> all: a ground-truth event.
 
     kind : "contact_start" | "contact_end" | "watchdog_stop" | "watchdog_clear".
@@ -287,13 +216,4 @@ class Event(_Msg):
     kind: str
     pair: str = ""
     depth_m: float = 0.0
-    info: Mapping[str, Any] = field(default_factory=dict)
-
-    def to_wire(self) -> dict:
-        return {"stamp_s": self.stamp_s, "t_s": self.t_s, "kind": self.kind, "pair": self.pair,
-                "depth_m": self.depth_m, "info": dict(self.info)}
-
-    @classmethod
-    def from_wire(cls, d: dict) -> "Event":
-        return cls(float(_get(d, "stamp_s", "event")), float(_get(d, "t_s", "event")), str(_get(d, "kind", "event")),
-                   str(d.get("pair", "")), float(d.get("depth_m", 0.0)), dict(d.get("info", {})))
+    info: dict[str, Any] = {}

@@ -27,10 +27,11 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgspec
 from clearance.proto.config import command_main
 
 #: The legs: (controller role, leg name, "goal" | "start"); the "avoid" legs run DemoConfig.law.
@@ -226,7 +227,7 @@ class Recorder:
         from clearance.proto.control import Event
 
         m = Event.decode(sample.payload.to_bytes())
-        self.events.append(asdict(m) | {"info": dict(m.info)})
+        self.events.append(msgspec.structs.asdict(m) | {"info": dict(m.info)})
 
 
 @dataclass
