@@ -65,6 +65,7 @@ from clearance.controller.fields import (  # noqa: F401  (re-exported: the paper
 )
 from clearance.controller.linalg import (  # noqa: F401  (re-exported)
     common_scale,
+    rotation_log,
     damped_from_svd,
     damped_lstsq,
     damped_pinv,
@@ -146,7 +147,11 @@ class Gains:
     svd_rel_tol : singular values below this times the largest are dropped in
         the projector's pseudo-inverse.
     k_posture : joint-centring gain in the null space, 1/s; posture_weights per
-        joint (the slew has 0: the task fixes it); q_centre None = mid-range.
+        joint (None: the robot's, ``kin.posture_weights`` -- the crane's slew has 0:
+        the task fixes it -- else ones); q_centre None = the robot's
+        ``kin.q_centre``, else mid-range.
+    k_w : the orientation gain of the pose task, 1/s (omega = k_w rotvec(R_d R^T),
+        capped at w_max_rad_s); orientation_tol_rad : REACHED also needs this.
     tcp_acc_max_m_s2 : acceleration limit of the commanded TCP velocity (grabber sway).
     slide_full_m, slide_start_m : the sliding / vortex activation h(d) is 1
         below slide_full_m and fades to 0 at slide_start_m (cosine).
@@ -181,7 +186,7 @@ class Gains:
     eps_m: float = 0.08
     svd_rel_tol: float = 1e-6
     k_posture: float = 0.3
-    posture_weights: tuple[float, ...] = (0.0, 1.0, 1.0, 1.0)
+    posture_weights: tuple[float, ...] | None = None
     q_centre: tuple[float, ...] | None = None
     tcp_acc_max_m_s2: float = 0.4
     slide_full_m: float = 0.12
@@ -202,6 +207,9 @@ class Gains:
     cbf_slide_reserve_s: float = 0.25
     cbf_w_task: float = 1.0
     cbf_w_reg: float = 1e-3
+    k_w: float = 0.8
+    w_max_rad_s: float = 0.5
+    orientation_tol_rad: float = 0.02
 
     @property
     def eta(self) -> float:
@@ -259,7 +267,9 @@ class ControlLaw:
 
     model : a CraneModel or any RobotKinematics (controller.robot). gains : Gains.
     features : the additions the ``avoid`` mode (and the ``cbf`` nominal) runs with
-    (None: all; the ablation varies them). grabber : the end-effector link (default the model's).
+    (None: all; the ablation varies them). grabber : the end-effector link (default: the model's
+    ``ee_links``, the links rigidly attached to the TCP, or its ``ee_link``); pairs whose
+    ``a`` is one of them are end-effector pairs (6), the rest body pairs (11).
     solver : the safety filter's QP backend (qpsolvers name).
     """
 
@@ -269,19 +279,28 @@ class ControlLaw:
         self.model = model
         self.g = gains
         self.grabber = grabber or self.kin.ee_link
+        self.ee_links = frozenset((grabber,)) if grabber else frozenset(getattr(self.kin, "ee_links", None) or
+                                                                         (self.kin.ee_link,))
         self.v_max = np.asarray(self.kin.v_max, dtype=float)
         self.a_max = np.asarray(self.kin.a_max, dtype=float)
         self.lower, self.upper = np.asarray(self.kin.lower, dtype=float), np.asarray(self.kin.upper, dtype=float)
         dof = self.kin.dof
-        qc = gains.q_centre if gains.q_centre is not None else (self.lower + self.upper) / 2.0
-        self.q_centre = np.asarray(qc, dtype=float)
-        self.W = np.asarray(gains.posture_weights, dtype=float)
+        qc = gains.q_centre if gains.q_centre is not None else getattr(self.kin, "q_centre", None)
+        self.q_centre = np.asarray((self.lower + self.upper) / 2.0 if qc is None else qc, dtype=float)
+        w = gains.posture_weights if gains.posture_weights is not None else getattr(self.kin, "posture_weights", None)
+        self.W = np.ones(dof) if w is None else np.asarray(w, dtype=float)
         if self.W.shape != (dof,) or self.q_centre.shape != (dof,):
-            raise ValueError(f"posture_weights and q_centre: expected {dof} values each")
+            raise ValueError(f"posture_weights and q_centre: expected {dof} values each, got "
+                             f"{self.W.shape[0] if self.W.ndim else 1} and {self.q_centre.shape[0] if self.q_centre.ndim else 1}")
+        #: where the robot stands (the vortex's "inward" sense points at its vertical axis)
+        self.base_world = np.asarray(getattr(self.kin, "base_world", np.zeros(3)), dtype=float)
+        #: the task: the TCP's position (3 rows) or its pose (6 rows; the orientation held, see set_goal)
+        self.task_rows = 6 if getattr(self.kin, "task", "position") == "pose" else 3
         self._features_avoid = features
         self._solver = solver
         self._filter: Any = None
         self.goal: np.ndarray | None = None
+        self.R_goal: np.ndarray | None = None
         self.set_goal(None)
         self.reset()
 
@@ -293,13 +312,27 @@ class ControlLaw:
         self._sense: dict[tuple[str, str], float] = {}
         self._qdot_prev = np.zeros(self.kin.dof)
         self._slow_s = 0.0
+        self._rot_err = 0.0
 
     def hold(self) -> None:
         """The robot is held at rest (a protective stop): the next command starts from zero."""
         self._qdot_prev = np.zeros(self.kin.dof)
 
-    def set_goal(self, p_goal_world: Sequence[float] | None, mode: str = MODE_AVOID) -> None:
-        """A new TCP goal (3,) world frame, metres (None: hold still), and the law's mode; resets the stall logic."""
+    def set_goal(self, p_goal_world: Sequence[float] | None, mode: str = MODE_AVOID,
+                 R_goal_world: Any = None) -> None:
+        """A new TCP goal (3,) world frame, metres (None: hold still), and the law's mode; resets the stall logic.
+
+        A goal the robot cannot reach (``kin.check_goal``: farther than its reach) raises
+        a ValueError saying so, and the law holds still. Pose task: R_goal_world (3, 3) the
+        TCP's goal orientation; None keeps the orientation it has at the next step.
+        """
+        if p_goal_world is not None and callable(getattr(self.kin, "check_goal", None)):
+            try:
+                self.kin.check_goal(p_goal_world)
+            except ValueError:
+                self.set_goal(None, mode)
+                raise
+        self.R_goal = None if R_goal_world is None else np.asarray(R_goal_world, dtype=float).reshape(3, 3).copy()
         self.features = features_for(mode)
         if mode in (MODE_AVOID, MODE_CBF) and self._features_avoid is not None:
             self.features = self._features_avoid
@@ -330,6 +363,7 @@ class ControlLaw:
         fr = self.kin.frames(q)
         p = fr.p_tcp
         J_G = fr.tcp_jacobian()
+        J_T = J_G if self.task_rows == 3 else np.vstack([J_G, fr.angular_jacobian()])  # the task's rows
         dof = self.kin.dof
         d_min = min((v.distance_m for v in views), default=math.inf)
         if self.goal is None:
@@ -341,22 +375,29 @@ class ControlLaw:
         error = float(np.linalg.norm(self.goal - p))
 
         # (8)-(11): the TCP task with the damped inverse, the rest in the null space
-        U, s, Vt = np.linalg.svd(J_G, full_matrices=True)
-        m = J_G.shape[0]
+        U, s, Vt = np.linalg.svd(J_T, full_matrices=True)
+        m = J_T.shape[0]
         Jd = damped_from_svd(U[:, :m], s, Vt[:m], g.lambda_max_m, g.eps_m)
         if F.exact:
             r = int(np.sum(s > g.svd_rel_tol * s[0]))
             N = np.eye(dof) - Vt[:r].T @ Vt[:r]
         else:
-            N = np.eye(dof) - Jd @ J_G  # the paper's projector (leaks into the task when damped)
+            N = np.eye(dof) - Jd @ J_T  # the paper's projector (leaks into the task when damped)
 
         pdot_G = attraction(p, target, g.k_v, g.pdot_max_m_s if F.cap else math.inf)  # (3)
         ee_sum, body = np.zeros(3), []
         if avoid:
             pdot_G, ee, body = self._repulsion(near, pdot_G, p, dt, filter_only=self.mode == MODE_CBF)
-            ee_sum = self._ee_term(ee, Jd, pdot_G)
+            ee_sum = self._ee_term(ee, Jd[:, :3], pdot_G)
         pdot = bound_velocity(pdot_G + ee_sum, g.pdot_max_m_s)  # (6), (7)
-        qdot_task = Jd @ pdot
+        v_task = pdot
+        if m == 6:  # the pose task: the orientation held by omega = k_w rotvec(R_d R^T), capped
+            if self.R_goal is None:
+                self.R_goal = fr.R_tcp.copy()
+            e_R = rotation_log(self.R_goal @ fr.R_tcp.T)
+            self._rot_err = float(np.linalg.norm(e_R))
+            v_task = np.r_[pdot, bound_velocity(g.k_w * e_R, g.w_max_rad_s)]
+        qdot_task = Jd @ v_task
         z_body = self._body_term(body, fr, N, qdot_task)
         z_post = np.zeros(dof)
         if avoid and F.centring:
@@ -366,7 +407,7 @@ class ControlLaw:
         z_post = N @ z_post
 
         terms: dict = {"pdot_G": pdot_G, "ee_sum": ee_sum, "N": N, "z_body": z_body, "z_post": z_post,
-                       "qdot_task": qdot_task, "J_G": J_G, "pdot_task": pdot}
+                       "qdot_task": qdot_task, "J_G": J_G, "J_task": J_T, "pdot_task": pdot, "v_task": v_task}
         if F.limits:
             qdot, beta, s_v = saturate_priority(qdot_task + z_body, z_post, self.v_max)
             qdot = self._limit_guard(q, qdot)
@@ -375,7 +416,7 @@ class ControlLaw:
             qdot, s_v = qdot_task + z_body + z_post, 1.0
         scale = s_v
         if self.mode == MODE_CBF:
-            qdot = self._filtered(qdot, pdot, J_G, q, near, dt, terms)
+            qdot = self._filtered(qdot, v_task, J_T, q, near, dt, terms)
         else:
             if F.limits:
                 qdot = self._accel_limit(qdot, J_G, dt, terms)
@@ -431,7 +472,7 @@ class ControlLaw:
         for c in near:
             key, rho = c.view.key, c.view.distance_m
             seen.add(key)
-            is_ee = c.view.a == self.grabber
+            is_ee = c.view.a in self.ee_links
             if is_ee and F.sliding:
                 pdot_G = self._slide(key, pdot_G, c.n, rho, p)
             if filter_only:
@@ -489,9 +530,8 @@ class ControlLaw:
         g = self.g
         if not self.features.exact:
             z = np.zeros(dof)
-            for c, vf in body:
-                J_O = fr.point_jacobian(c.view.a, c.view.point_a)
-                z += N @ (damped_pinv(J_O, g.lambda_max_m, g.eps_m) @ vf)  # (11)
+            for c, vf in body:  # J_O: point a's Jacobian, relative to point b's for a pair of two links
+                z += N @ (damped_pinv(c.J_rel, g.lambda_max_m, g.eps_m) @ vf)  # (11)
             return z
         A = np.array([c.grad @ N for c, _ in body])
         r = np.array([float(np.linalg.norm(vf)) for _, vf in body])
@@ -555,8 +595,9 @@ class ControlLaw:
 
         h(rho) fades the term in; the vortex direction is t = s (z x n), horizontal,
         with the sense s chosen once per approach (toward the goal side when the
-        attraction has a tangential part, else toward the slew axis: the free
-        side for a crane) and kept until the pair leaves the activation range.
+        attraction has a tangential part, else toward the robot's vertical axis
+        through its base: the slew axis, the free side for a crane) and kept until
+        the pair leaves the activation range.
         """
         g = self.g
         h = activation(rho, g.slide_full_m, g.slide_start_m)
@@ -577,7 +618,8 @@ class ControlLaw:
         if s is None:
             tu = t / tn
             a_t = pdot_G + into * n  # the attraction's tangential part
-            inward = -(p[0] * tu[0] + p[1] * tu[1]) / max(math.hypot(p[0], p[1]), 1e-9)
+            r = p - self.base_world
+            inward = -(r[0] * tu[0] + r[1] * tu[1]) / max(math.hypot(r[0], r[1]), 1e-9)
             score = float(a_t @ tu) / max(float(np.linalg.norm(pdot_G)), 1e-9) + 0.3 * inward
             s = 1.0 if score >= 0.0 else -1.0
             self._sense[key] = s
@@ -606,7 +648,8 @@ class ControlLaw:
         if self._via is not None and float(np.linalg.norm(self._via - p)) < 0.05:
             self._via = None  # via-point passed: on to the goal
             self._slow_s = 0.0
-        if error < g.goal_tol_m and speed < g.reached_speed_m_s:
+        if error < g.goal_tol_m and speed < g.reached_speed_m_s and (
+                self.task_rows == 3 or self._rot_err < g.orientation_tol_rad):
             self._slow_s = 0.0
             return REACHED
         if self._stalled:

@@ -94,3 +94,25 @@ def saturate_priority(base: np.ndarray, extra: np.ndarray, v_max: np.ndarray) ->
         room = (v_max[j] - base[j]) if e > 0.0 else (v_max[j] + base[j])
         beta = min(beta, max(0.0, room / abs(e)))
     return base + beta * extra, beta, 1.0
+
+
+def rotation_log(R: np.ndarray) -> np.ndarray:
+    """The rotation vector (3,) of a rotation matrix R (3, 3): axis * angle, angle in [0, pi] (the log map).
+
+    R = R_goal R^T gives the world-frame orientation error of the pose task.
+    """
+    R = np.asarray(R, dtype=float)
+    c = max(-1.0, min(1.0, (float(np.trace(R)) - 1.0) / 2.0))
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    angle = float(np.arccos(c))
+    if angle < 1e-6:
+        return 0.5 * w  # sin(angle) ~ angle
+    if np.pi - angle > 1e-4:
+        return w * (angle / (2.0 * np.sin(angle)))
+    # near pi: the axis from the symmetric part, R = 2 a a^T - I (its sign from w)
+    B = (R + np.eye(3)) / 2.0
+    k = int(np.argmax(np.diag(B)))
+    a = B[:, k] / np.sqrt(max(B[k, k], 1e-12))
+    if float(a @ w) < 0.0:
+        a = -a
+    return a * angle

@@ -5,7 +5,9 @@ One cycle, at absolute deadlines tick_k = t0 + k period (time.perf_counter):
 1. take the latest joint state (subscriber, 100 Hz from `clearance sim`);
 2. ask the collision server for every monitored pair's distance at those
    joints (``Client.distance(robot=..., q=...)``, a declared querier whose
-   timeout ends inside the period);
+   timeout ends inside the period; for a URDF arm the poses of its link clouds
+   from the controller's own model, ``Client.distance(poses=...)``, until the
+   server poses URDF robots from joints itself);
 3. the law (controller.law) -> joint velocity command -> publish;
 4. record the cycle: server round trip, compute, work, lateness (work end
    minus tick_k + period; > 0 is a deadline miss).
@@ -21,6 +23,13 @@ infeasible) commands zero velocity with the ``stop`` flag at once and reports
 PROTECTIVE_STOP; motion resumes only after ``resume_after`` consecutive fresh,
 trusted answers, from rest. The controller never moves on stale or untrusted
 distances.
+
+A goal the robot cannot reach (farther than its reach: controller.arm) is
+refused: the controller says so in its log and status, and holds still.
+
+The robot: the scene's crane (its DH model), or a URDF arm of the scene
+(controller.arm_scene: the chain to its TCP link, the limits, the law's settings
+from ``[control.<robot>]``); one law and one loop for both.
 
 Keys (clearance.proto.control): subscribes ``state`` and ``goal``; publishes
 ``command``, ``status``, ``telemetry``.
@@ -129,17 +138,31 @@ class Controller(Lifecycle):
         from clearance.controller.law import ControlLaw, Gains
         from clearance.proto import control
         from clearance.proto.config import zenoh_config
+        from clearance.controller.arm_scene import is_urdf_robot, resolve_scene
         from clearance.server.scene import robot_from_scene, scene_table
 
         cfg = self.config
         self._np, self._c = np, control
-        table = scene_table(cfg.scene_path)
-        self.model = robot_from_scene(table, cfg.robot)
-        self.law = ControlLaw(self.model, Gains(**dict(cfg.law_overrides)))
-        links = set(self.model.link_names)
-        #: the scene's monitored pairs of this robot: each must be in every answer
-        self.expected_pairs = tuple((p["a"], p["b"]) for p in table.get("pairs", [])
-                                    if p.get("a") in links or p.get("b") in links)
+        scene_path = resolve_scene(cfg.scene_path) if cfg.scene_path else None
+        table = scene_table(scene_path)
+        if is_urdf_robot(table, cfg.robot):
+            from clearance.controller.arm_scene import cloud_poses, load_arm
+
+            setup = load_arm(table, cfg.robot, scene_path)
+            self.model = setup.kin
+            self.law = ControlLaw(self.model, Gains(**{**setup.gains, **dict(cfg.law_overrides)}))
+            #: the arm's monitored pairs (the scene's rules: controller.arm_scene): each must be in every answer
+            self.expected_pairs = tuple((a, b) for a, b, _ in setup.pairs)
+            clouds = setup.link_clouds_names
+            self._ask = lambda q: self.client.distance(poses=cloud_poses(setup, q, clouds))  # noqa: E731
+        else:
+            self.model = robot_from_scene(table, cfg.robot)
+            self.law = ControlLaw(self.model, Gains(**dict(cfg.law_overrides)))
+            links = set(self.model.link_names)
+            #: the scene's monitored pairs of this robot: each must be in every answer
+            self.expected_pairs = tuple((p["a"], p["b"]) for p in table.get("pairs", [])
+                                        if p.get("a") in links or p.get("b") in links)
+            self._ask = lambda q: self.client.distance(robot=cfg.robot, q=q)  # noqa: E731
         self.session = zenoh.open(zenoh_config(cfg.transport, role="client"))
         self.client = Client(self.session, scene=cfg.scene_name, timeout_s=cfg.query_timeout_s, use_querier=True)
         key = lambda leaf: control.crane_key(cfg.scene_name, cfg.robot, leaf)  # noqa: E731
@@ -174,11 +197,10 @@ class Controller(Lifecycle):
         from clearance.controller.trust import ProtectiveStop, check_pairs
 
         np, c, cfg = self._np, self._c, self.config
-        law, client = self.law, self.client
+        law, ask = self.law, self._ask
         period = cfg.period_s
         dof = self.model.dof
         zeros = (0.0,) * dof
-        robot = cfg.robot
         codes = c.STATE_CODES
         leg, mode = "", c.MODE_AVOID
         fresh_run = 0
@@ -186,6 +208,7 @@ class Controller(Lifecycle):
         reason = ""
         last_state = c.IDLE
         last_status_t = 0.0
+        refused = ""
         seq = 0
         pc = time.perf_counter
         slack_gc = SlackGC()
@@ -200,8 +223,13 @@ class Controller(Lifecycle):
             if goal is not None:
                 self._goal_pending = None
                 leg, mode = goal.leg, goal.mode
-                law.set_goal(goal.p_world if len(goal.p_world) == 3 else None, goal.mode)
-                log.info("clearance control: goal %s (%s, leg %r)", list(goal.p_world), goal.mode, leg)
+                try:
+                    law.set_goal(goal.p_world if len(goal.p_world) == 3 else None, goal.mode)
+                    log.info("clearance control: goal %s (%s, leg %r)", list(goal.p_world), goal.mode, leg)
+                    refused = ""
+                except ValueError as exc:  # out of reach: say so and hold still (the law has no goal now)
+                    refused = f"goal refused: {exc}"
+                    log.warning("clearance control: %s", refused)
             st = self._state
             now_mono = time.monotonic()
             state_age = math.inf if st is None else now_mono - st.stamp_s
@@ -212,7 +240,7 @@ class Controller(Lifecycle):
             else:
                 tq = pc()
                 try:
-                    reply = client.distance(robot=robot, q=st.q)
+                    reply = ask(st.q)
                     rtt = pc() - tq
                     if rtt > cfg.query_timeout_s:  # arrived, but too late to act on within this period
                         reply = None
@@ -274,7 +302,7 @@ class Controller(Lifecycle):
             self.log.add(row, q_rec, qdot)
             self.pub_tel.put(c.Telemetry(seq, leg, mode, row, tuple(q_rec), qdot, dists).encode())
             if state_name != last_state or now_mono - last_status_t > 0.1:
-                self.pub_status.put(c.Status(now_mono, state_name, leg, mode, err, reason if stopped else "",
+                self.pub_status.put(c.Status(now_mono, state_name, leg, mode, err, reason if stopped else refused,
                                              seq, self.misses, self.protective_stops).encode())
                 if state_name != last_state:
                     log.info("clearance control: %s -> %s (leg %r, error %.3f m)", last_state, state_name, leg, err)
@@ -315,8 +343,10 @@ class Controller(Lifecycle):
 # ------------------------------------------------------------------------ CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene", metavar="SCENE_FILE", default=os.environ.get("CLEARANCE_SCENE"),
-                        help="scene TOML the server runs (for the robot model; default the paper scene)")
-    parser.add_argument("--robot", default="crane", help="robot to control (default crane)")
+                        help="scene TOML the server runs, or the name of a shipped one (for the robot model; default "
+                             "the paper scene)")
+    parser.add_argument("--robot", default="crane", help="robot to control: the crane, or a URDF arm of the scene "
+                                                         "(default crane)")
     parser.add_argument("--period-s", type=float, default=0.01, help="control period (default 0.01 s)")
     parser.add_argument("--query-timeout-s", type=float, default=0.005,
                         help="distance query timeout, inside the period (default 0.005 s)")
@@ -342,7 +372,10 @@ def config_from_args(args: argparse.Namespace) -> ControlConfig:
         if not sep:
             raise SystemExit(f"--gain: expected NAME=VALUE, got {g!r}")
         overrides.append((name.strip(), float(value)))
-    return ControlConfig(scene_path=args.scene, scene_name=args.scene_name or "paper", robot=args.robot,
+    from clearance.controller.arm_scene import default_scene_name
+
+    return ControlConfig(scene_path=args.scene, scene_name=args.scene_name or default_scene_name(args.scene),
+                         robot=args.robot,
                          period_s=args.period_s, query_timeout_s=args.query_timeout_s, resume_after=args.resume_after,
                          goal=goal, mode=args.law, record_path=args.record, law_overrides=tuple(overrides),
                          transport=TransportConfig.from_args(args))

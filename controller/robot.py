@@ -9,9 +9,14 @@ crane: any serial robot whose model gives, for a joint vector q,
 
 plus ``dof``, ``lower`` / ``upper`` / ``v_max`` / ``a_max`` (dof,) and the names
 of its links (``links``; the end-effector link ``ee_link``) can be steered by
-the same three laws. ``CraneKinematics`` is that interface for the crane model
-(clearance.server.model.kinematics.CraneModel): one forward-kinematics pass per
-cycle, Jacobians from it.
+the same three laws. Optional: ``ee_links`` (every link rigidly attached to the
+TCP), ``posture_weights`` and ``q_centre`` (the law's joint-centring defaults),
+``base_world`` (3,), ``task`` ("position" or "pose": then the frames give
+``angular_jacobian()`` and ``R_tcp`` too) and ``check_goal(p)`` (raises a
+ValueError for a goal out of reach). ``CraneKinematics`` is that interface for
+the crane model (clearance.server.model.kinematics.CraneModel): one
+forward-kinematics pass per cycle, Jacobians from it; controller.arm's
+``ArmKinematics`` for any URDF robot's chain.
 """
 from __future__ import annotations
 
@@ -106,6 +111,10 @@ class CraneKinematics:
         self.v_max, self.a_max = model.v_max, model.a_max
         self.links = frozenset(model.link_names)
         self.ee_link = model.grabber.name if model.grabber is not None else model.links[-1][0]
+        self.ee_links = frozenset((self.ee_link,))
+        #: the law's joint-centring weights: the slew has none (the TCP task fixes it)
+        self.posture_weights = np.r_[0.0, np.ones(model.dof - 1)]
+        self.base_world = np.asarray(model.base_xyz_m, dtype=float)
 
     def frames(self, q: Sequence[float]) -> Frames:
         return Frames(self.model, q)

@@ -403,11 +403,15 @@ def _say(cfg: DemoConfig, text: str) -> None:
         print(text, flush=True)
 
 
-def _run_leg(cfg: DemoConfig, rec: Recorder, pub_goal: Any, sc: Scenario, mode: str, leg: str, target: str) -> LegRun:
+def _run_leg(cfg: DemoConfig, rec: Recorder, pub_goal: Any, sc: Scenario, mode: str, leg: str, target: str, *,
+             stall_ends: bool = True, timeout_s: float | None = None) -> LegRun:
+    """One leg: the goal sent, then wait for REACHED (and hold), a STALLED state (when stall_ends; a
+    leg that may wait for the way to clear goes on) or the timeout."""
     from clearance.proto import control
 
     goal = sc.goal if target == "goal" else sc.start
     start = sc.start if target == "goal" else sc.goal
+    timeout_s = cfg.leg_timeout_s if timeout_s is None else timeout_s
     name = f"{mode}-{leg}"
     run = LegRun(mode, leg, goal, start, time.monotonic())
     pub_goal.put(control.Goal(goal, cfg.law if mode == "avoid" else mode, name).encode())
@@ -422,12 +426,12 @@ def _run_leg(cfg: DemoConfig, rec: Recorder, pub_goal: Any, sc: Scenario, mode: 
             if st.state == control.REACHED and run.t_reached is None:
                 run.t_reached = now
                 hold_until = now + cfg.hold_s
-            elif st.state == control.STALLED and not run.outcome:
+            elif st.state == control.STALLED and not run.outcome and stall_ends:
                 run.outcome = "stalled"
                 hold_until = now + cfg.hold_s
         if hold_until is not None and now >= hold_until:
             break
-        if now - run.t_start > cfg.leg_timeout_s and hold_until is None:
+        if now - run.t_start > timeout_s and hold_until is None:
             run.outcome = "timeout"
             break
         if cfg.progress and now - last_print > (0.5 if tty else 5.0):
@@ -455,7 +459,9 @@ def _run_leg(cfg: DemoConfig, rec: Recorder, pub_goal: Any, sc: Scenario, mode: 
 # ------------------------------------------------------------------------ CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="report", help="report folder (default ./report)")
-    parser.add_argument("--scene", metavar="SCENE_FILE", default=None, help="scene TOML (default the paper scene)")
+    parser.add_argument("--scene", metavar="SCENE_FILE", default=None,
+                        help="scene TOML, or a shipped scene's name (default the paper scene: the crane; iiwa_table: "
+                             "the 7-DOF arm at a table, controller/experiment/arm_demo.py)")
     parser.add_argument("--environment", choices=("scan", "grid"), default="scan",
                         help="the server's environment cloud: a simulated laser scan (default) or the scene file's own")
     parser.add_argument("--quick", action="store_true",
@@ -486,7 +492,9 @@ def run(args: argparse.Namespace) -> int:
                      realtime=args.realtime, plots=not args.no_plots, extra_control_args=tuple(args.control_arg),
                      law=args.law, comparison=args.comparison or ("quick" if args.quick else "full"))
     try:
-        metrics = run_demo(cfg)
+        from clearance.controller.experiment.arm_demo import is_arm_scene, run_arm_demo
+
+        metrics = run_arm_demo(cfg) if is_arm_scene(cfg.scene_path) else run_demo(cfg)
     except RuntimeError as exc:
         print(f"clearance demo: {exc}", file=sys.stderr)
         return 1

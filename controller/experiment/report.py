@@ -63,14 +63,21 @@ def _pct(x: np.ndarray) -> dict:
 
 # ------------------------------------------------------------------ metrics
 def tcp_path(model: Any, Q: np.ndarray) -> np.ndarray:
-    """(n, 3) TCP positions, world frame, of joint rows Q (n, dof)."""
-    from clearance.server.model.kinematics import tcp_position
+    """(n, 3) TCP positions, world frame, of joint rows Q (n, dof): a crane model, or anything with tcp_position(q)."""
+    f = getattr(model, "tcp_position", None)
+    if f is None:
+        from clearance.server.model.kinematics import tcp_position
 
-    return np.array([tcp_position(model, q) for q in Q]).reshape(-1, 3)
+        return np.array([tcp_position(model, q) for q in Q]).reshape(-1, 3)
+    return np.array([f(q) for q in Q]).reshape(-1, 3)
 
 
-def leg_metrics(data: dict, run: Any, model: Any, margins: dict) -> dict:
-    """Metrics of one leg (window [t_start, t_end]; the path up to t_reached)."""
+def leg_metrics(data: dict, run: Any, model: Any, margins: dict, *, world: Sequence[str] = ("environment",),
+                goal_tol_m: float = GOAL_TOL_M) -> dict:
+    """Metrics of one leg (window [t_start, t_end]; the path up to t_reached).
+
+    world : the world clouds' names (pairs naming one are environment pairs). goal_tol_m : "reached" within it.
+    """
     dof = _dof(data)
     S = data["state"]
     t1 = run.t_end
@@ -100,7 +107,7 @@ def leg_metrics(data: dict, run: Any, model: Any, margins: dict) -> dict:
             contacts.append({"pair": p, "t_first_s": float(T[wt][s, 0] - run.t_start),
                              "duration_s": float(T[wt][e, 0] - T[wt][s, 0]),
                              "max_penetration_m": float(-C[s:e + 1, i].min())})
-    env_pairs = [p for p in pairs if p.endswith(":environment")]
+    env_pairs = [p for p in pairs if any(n in world for n in p.split(":"))]
 
     tel = data["tel"]
     wtel = _window(tel[:, 0], run.t_start, t1)
@@ -117,12 +124,12 @@ def leg_metrics(data: dict, run: Any, model: Any, margins: dict) -> dict:
     chatter = [int(np.sum(np.abs(np.diff(np.sign(np.where(np.abs(qcmd[:, j]) > 0.01 * v_max[j], qcmd[:, j], 0.0)))) > 1))
                for j in range(dof)] if len(qcmd) else [0] * dof
     acc = np.abs(np.diff(V, axis=0) / np.maximum(np.diff(ts), 1e-6)[:, None]) if len(V) > 1 else np.zeros((0, dof))
-    names = [j.name for j in model.joints]
+    names = list(getattr(model, "joint_names", None) or [j.name for j in model.joints])
     out = {
         "controller": run.controller,
         "leg": run.leg,
         "outcome": run.outcome,
-        "reached": bool(run.t_reached is not None and goal_err <= GOAL_TOL_M),
+        "reached": bool(run.t_reached is not None and goal_err <= goal_tol_m),
         "goal_error_m": goal_err,
         "duration_s": (run.t_reached - run.t_start) if run.t_reached is not None else None,
         "window_s": t1 - run.t_start,

@@ -1,11 +1,15 @@
-"""`clearance sim`: the crane simulator process (hydraulic joints, 100 Hz state, ground truth, watchdog).
+"""`clearance sim`: the simulator process of a crane or an arm (joints, 100 Hz state, ground truth, watchdog).
 
-Every ``period_s`` (10 ms, absolute deadlines) it integrates the hydraulic
-dynamics (controller.hydraulics, 1 ms sub-steps) up to now, each command acting
-from the moment it arrived; publishes the joint state; computes the
-ground-truth clearance of every monitored pair against the true geometry
-(controller.groundtruth) and publishes it, with contact events. Commands
-older than 100 ms trip the watchdog: the joints are stopped.
+Every ``period_s`` (10 ms, absolute deadlines) it integrates the joints up to
+now in 1 ms sub-steps, each command acting from the moment it arrived:
+the crane's hydraulics (controller.sim.hydraulics), or for a URDF arm
+(``--robot <name>`` of a scene whose robot has ``urdf``) velocity drives with a
+first-order lag and the URDF's limits (controller.sim.arm_joints); publishes the
+joint state; computes the ground-truth clearance of every monitored pair
+against the true geometry (controller.sim.groundtruth: the crane's meshes, box
+and floor; controller.sim.arm_truth: the URDF's collision shapes and the
+scene's solids, link–environment and link–link) and publishes it, with contact
+events. Commands older than 100 ms trip the watchdog: the joints are stopped.
 
 Keys (clearance.proto.control): subscribes ``.../crane/<robot>/command``;
 publishes ``state``, ``truth``, ``events``.
@@ -72,19 +76,58 @@ class Simulator(Lifecycle):
 
     def startup(self) -> None:
         import numpy as np
-        import zenoh
+        from clearance.controller.arm_scene import is_urdf_robot, resolve_scene
+        from clearance.proto import control
+        from clearance.server.scene import scene_table
+
+        cfg = self.config
+        scene_path = resolve_scene(cfg.scene_path) if cfg.scene_path else None
+        table = scene_table(scene_path)
+        if is_urdf_robot(table, cfg.robot):
+            self._startup_arm(table, scene_path)
+        else:
+            self._startup_crane(table)
+        self._np = np
+        self._control = control
+        self._open_session()
+
+    def _startup_arm(self, table: dict, scene_path: str) -> None:
+        import numpy as np
+        from clearance.controller.arm_scene import load_arm
+        from clearance.controller.law import solve_tcp_ik
+        from clearance.controller.sim.arm_joints import ArmJointParams, KinematicArm
+        from clearance.controller.sim.arm_truth import arm_truth
+        from clearance.controller.sim.groundtruth import ContactTracker
+
+        cfg = self.config
+        setup = load_arm(table, cfg.robot, scene_path)
+        self.model = kin = setup.kin
+        centre = kin.q_centre if kin.q_centre is not None else (kin.lower + kin.upper) / 2.0
+        if cfg.q0 is not None:
+            q0 = np.asarray(cfg.q0, dtype=float)
+        elif cfg.tcp0 is not None:
+            q0 = solve_tcp_ik(kin, cfg.tcp0, centre)
+        else:
+            q0 = np.clip(centre, kin.lower, kin.upper)
+        if q0.shape != (kin.dof,):
+            raise ValueError(f"q0: expected {kin.dof} joint values ({', '.join(kin.joint_names)}), got {q0.shape[0]}")
+        self.t_origin = time.monotonic()
+        self.crane = KinematicArm.for_model(kin, q0, ArmJointParams(watchdog_s=cfg.watchdog_s), t0_s=0.0)
+        self.truth = arm_truth(setup) if cfg.truth else None
+        self.contacts = ContactTracker(self.truth.pair_names) if self.truth else None
+        self._q0 = q0
+
+    def _startup_crane(self, table: dict) -> None:
+        import numpy as np
         from clearance.controller.law import solve_tcp_ik
         from clearance.controller.sim.groundtruth import (
             ContactTracker,
             truth_from_scene,
         )
         from clearance.controller.sim.hydraulics import HydraulicCrane, HydraulicParams
-        from clearance.proto import control
-        from clearance.proto.config import zenoh_config
-        from clearance.server.scene import robot_from_scene, scene_table
+        from clearance.server.scene import robot_from_scene
 
         cfg = self.config
-        table = scene_table(cfg.scene_path)
         self.model = model = robot_from_scene(table, cfg.robot)
         if cfg.q0 is not None:
             q0 = np.asarray(cfg.q0, dtype=float)
@@ -101,9 +144,14 @@ class Simulator(Lifecycle):
         self.crane = HydraulicCrane.for_model(model, q0, params, t0_s=0.0)
         self.truth = truth_from_scene(table, cfg.robot) if cfg.truth else None
         self.contacts = ContactTracker(self.truth.pair_names) if self.truth else None
-        self._np = np
-        self._control = control
+        self._q0 = q0
 
+    def _open_session(self) -> None:
+        import zenoh
+        from clearance.proto import control
+        from clearance.proto.config import zenoh_config
+
+        cfg = self.config
         self.session = zenoh.open(zenoh_config(cfg.transport, role="client"))
         key = lambda leaf: control.crane_key(cfg.scene_name, cfg.robot, leaf)  # noqa: E731
         self.pub_state = self.session.declare_publisher(key(control.STATE))
@@ -113,7 +161,7 @@ class Simulator(Lifecycle):
         self._declared.append(self.session.declare_subscriber(key(control.COMMAND), self._on_command))
         self._bad_commands = 0
         log.info("clearance sim: robot %r of scene %r, q0 %s, keys %s, period %.1f ms, pid %d", cfg.robot,
-                 cfg.scene_name, [round(float(x), 4) for x in q0], key("*"), cfg.period_s * 1e3, os.getpid())
+                 cfg.scene_name, [round(float(x), 4) for x in self._q0], key("*"), cfg.period_s * 1e3, os.getpid())
 
     def _on_command(self, sample: Any) -> None:
         t = time.monotonic() - self.t_origin  # arrival time on the simulator's clock
@@ -193,8 +241,10 @@ def _floats(text: str | None) -> tuple[float, ...] | None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene", metavar="SCENE_FILE", default=os.environ.get("CLEARANCE_SCENE"),
-                        help="scene TOML (robot model, pairs, true box; default the paper scene)")
-    parser.add_argument("--robot", default="crane", help="robot of the scene to simulate (default crane)")
+                        help="scene TOML, or the name of a shipped one (robot model, pairs, true geometry; default "
+                             "the paper scene)")
+    parser.add_argument("--robot", default="crane",
+                        help="robot of the scene to simulate: the crane, or a URDF arm of the scene (default crane)")
     g = parser.add_mutually_exclusive_group()
     g.add_argument("--q0", help="initial joints, comma-separated (rad / m)")
     g.add_argument("--tcp0", help="initial TCP position x,y,z (metres, world frame)")
@@ -210,9 +260,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> SimConfig:
+    from clearance.controller.arm_scene import default_scene_name
+
     tcp0 = _floats(args.tcp0)
     return SimConfig(
-        scene_path=args.scene, scene_name=args.scene_name or "paper", robot=args.robot, q0=_floats(args.q0),
+        scene_path=args.scene, scene_name=args.scene_name or default_scene_name(args.scene), robot=args.robot,
+        q0=_floats(args.q0),
         tcp0=tcp0 if tcp0 is None else tuple(tcp0),  # type: ignore[arg-type]
         period_s=args.period_s, tau_valve_s=args.tau_valve_s, deadband=args.deadband,
         deadband_comp=args.deadband_comp, watchdog_s=args.watchdog_s, truth=not args.no_truth,
