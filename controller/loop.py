@@ -41,6 +41,7 @@ from clearance.proto.config import (
     TransportConfig,
     add_transport_arguments,
     command_main,
+    env,
 )
 from clearance.proto.lifecycle import Lifecycle, SlackGC, configure_logging
 
@@ -314,7 +315,7 @@ class Controller(Lifecycle):
 
 # ------------------------------------------------------------------------ CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scene", metavar="SCENE_FILE", default=os.environ.get("CLEARANCE_SCENE"),
+    parser.add_argument("--scene", metavar="SCENE_FILE", default=env("scene"),
                         help="scene TOML the server runs (for the robot model; default the paper scene)")
     parser.add_argument("--robot", default="crane", help="robot to control (default crane)")
     parser.add_argument("--period-s", type=float, default=0.01, help="control period (default 0.01 s)")

@@ -48,6 +48,20 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         return f"{text} (default: %(default)s)".strip()
 
 
+def floats_arg(text: str, n: int | None, flag: str) -> tuple[float, ...]:
+    """A flag's comma-separated finite numbers (``n`` of them, or any count when None); SystemExit saying which flag."""
+    import math
+
+    want = f"{n} " if n is not None else ""
+    try:
+        v = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise SystemExit(f"{flag}: expected {want}comma-separated numbers, got {text!r}") from None
+    if (n is not None and len(v) != n) or not all(math.isfinite(x) for x in v):
+        raise SystemExit(f"{flag}: expected {want}comma-separated finite numbers, got {text!r}")
+    return v
+
+
 def command_main(prog: str, doc: str | None, add_arguments: Any, run: Any, argv: list[str] | None = None) -> int:
     """``main(argv)`` of a command module run on its own (``python -m ...``): the parser ``clearance <command>`` builds."""
     parser = argparse.ArgumentParser(prog=prog, description=(doc or prog).strip().splitlines()[0],

@@ -26,6 +26,8 @@ from clearance.proto.config import (
     TransportConfig,
     add_transport_arguments,
     command_main,
+    env,
+    floats_arg,
 )
 from clearance.proto.lifecycle import Lifecycle, configure_logging
 
@@ -187,12 +189,12 @@ class Simulator(Lifecycle):
 
 
 # ------------------------------------------------------------------------ CLI
-def _floats(text: str | None) -> tuple[float, ...] | None:
-    return None if text is None else tuple(float(x) for x in text.split(",") if x.strip())
+def _floats(text: str | None, flag: str) -> tuple[float, ...] | None:
+    return None if text is None else floats_arg(text, None, flag)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scene", metavar="SCENE_FILE", default=os.environ.get("CLEARANCE_SCENE"),
+    parser.add_argument("--scene", metavar="SCENE_FILE", default=env("scene"),
                         help="scene TOML (robot model, pairs, true box; default the paper scene)")
     parser.add_argument("--robot", default="crane", help="robot of the scene to simulate (default crane)")
     g = parser.add_mutually_exclusive_group()
@@ -210,9 +212,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> SimConfig:
-    tcp0 = _floats(args.tcp0)
+    tcp0 = _floats(args.tcp0, "--tcp0")
     return SimConfig(
-        scene_path=args.scene, scene_name=args.scene_name or "paper", robot=args.robot, q0=_floats(args.q0),
+        scene_path=args.scene, scene_name=args.scene_name or "paper", robot=args.robot, q0=_floats(args.q0, "--q0"),
         tcp0=tcp0 if tcp0 is None else tuple(tcp0),  # type: ignore[arg-type]
         period_s=args.period_s, tau_valve_s=args.tau_valve_s, deadband=args.deadband,
         deadband_comp=args.deadband_comp, watchdog_s=args.watchdog_s, truth=not args.no_truth,

@@ -13,16 +13,7 @@ import sys
 from typing import Any
 
 from clearance.proto.config import add_transport_arguments, command_main
-
-
-def _floats(text: str, n: int, flag: str) -> tuple[float, ...]:
-    try:
-        v = tuple(float(x) for x in text.split(","))
-    except ValueError:
-        raise SystemExit(f"{flag}: expected {n} comma-separated numbers, got {text!r}") from None
-    if len(v) != n or not all(math.isfinite(x) for x in v):
-        raise SystemExit(f"{flag}: expected {n} comma-separated finite numbers, got {text!r}")
-    return v
+from clearance.proto.config import floats_arg as _floats
 
 
 # ------------------------------------------------------------------ the server, over Zenoh
