@@ -18,6 +18,7 @@ from __future__ import annotations
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
+
 from clearance.proto import codec, keys
 from clearance.proto.config import TransportConfig
 from clearance.proto.messages import (

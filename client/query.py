@@ -28,6 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _parse_pose(text: str) -> tuple[str, Any]:
     import numpy as np
+
     from clearance.proto.messages import quat_xyzw_to_matrix
 
     name, sep, nums = text.partition("=")

@@ -26,6 +26,7 @@ import time
 from typing import Any
 
 import zenoh
+
 from clearance.client.client import Client
 from clearance.client.errors import ClientError
 from clearance.proto import codec, keys

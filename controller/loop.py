@@ -126,6 +126,7 @@ class Controller(Lifecycle):
     def startup(self) -> None:
         import numpy as np
         import zenoh
+
         from clearance.client.client import Client
         from clearance.controller.law import ControlLaw, Gains
         from clearance.proto import control

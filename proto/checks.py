@@ -9,6 +9,7 @@ import re
 from typing import Any
 
 import numpy as np
+
 from clearance.proto.errors import InvalidInput
 
 #: Tolerance on R^T R - I (max abs entry) for a pose's rotation block.

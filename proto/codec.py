@@ -20,6 +20,7 @@ from typing import Any, TypeVar
 
 import msgspec
 import numpy as np
+
 from clearance.proto.errors import DecodeError, InvalidInput
 
 MSGPACK = "application/msgpack"
@@ -142,6 +143,14 @@ def decode(data: bytes, type_: type[M], fmt: str = MSGPACK) -> M:
         raise InvalidInput(_readable(text)) from None
     except (msgspec.DecodeError, RecursionError) as exc:  # RecursionError: nested too deeply
         raise _undecodable(data, fmt, exc) from None
+
+
+def convert(obj: Any, type_: type[M]) -> M:
+    """A message of ``type_`` from already decoded builtins (a map of lists, numbers, ...); InvalidInput naming the field."""
+    try:
+        return msgspec.convert(obj, type_, dec_hook=_dec_hook)
+    except msgspec.ValidationError as exc:
+        raise InvalidInput(_readable(str(exc))) from None
 
 
 def _undecodable(data: bytes, fmt: str, exc: Exception) -> DecodeError:

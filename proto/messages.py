@@ -24,13 +24,13 @@ from __future__ import annotations
 import math
 from typing import Any, ClassVar, Optional
 
-import msgspec
 import numpy as np
+from msgspec import UNSET, Struct, UnsetType
+from msgspec.structs import force_setattr
+
 from clearance.proto import codec
 from clearance.proto.checks import check_distance, check_name, check_points, check_pose
 from clearance.proto.errors import InvalidInput, UnknownObject
-from msgspec import UNSET, Struct, UnsetType
-from msgspec.structs import force_setattr
 
 #: Tolerance on |q| - 1 of a pose quaternion; within it the quaternion is normalized.
 QUAT_NORM_TOL = 1e-3
@@ -128,9 +128,9 @@ def pose_from_wire(v: Any, what: str = "pose") -> np.ndarray:
     if not isinstance(v, dict):
         raise InvalidInput(f"{what}: expected a map, got {type(v).__name__}")
     try:
-        return msgspec.convert(v, Pose, dec_hook=codec._dec_hook).T
-    except (msgspec.ValidationError, InvalidInput) as exc:
-        raise InvalidInput(f"{what}: {codec._readable(str(exc))}") from None
+        return codec.convert(v, Pose).T
+    except InvalidInput as exc:
+        raise InvalidInput(f"{what}: {exc}") from None
 
 
 # ------------------------------------------------------------------- messages

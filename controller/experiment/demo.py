@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import msgspec
+
 from clearance.proto.config import command_main
 
 #: The legs: (controller role, leg name, "goal" | "start"); the "avoid" legs run DemoConfig.law.
@@ -254,6 +255,7 @@ class Scenario:
 
 def scenario_of(cfg: DemoConfig) -> Scenario:
     import numpy as np
+
     from clearance.controller.law import solve_tcp_ik
     from clearance.controller.sim.groundtruth import ENVIRONMENT
     from clearance.server.scene import robot_from_scene, scene_table
@@ -277,6 +279,7 @@ def _put_scanned_environment(cfg: DemoConfig, server_ep: str, out: Path) -> None
     folder (environment.npy) for the plots.
     """
     import numpy as np
+
     from clearance.client.client import Client
     from clearance.proto.config import TransportConfig
     from clearance.server.scan.scanner import simulated_environment_cloud
@@ -294,6 +297,7 @@ def _put_scanned_environment(cfg: DemoConfig, server_ep: str, out: Path) -> None
 def run_demo(cfg: DemoConfig) -> dict:
     """Run the experiment; returns the metrics (also written to cfg.out_dir/metrics.json)."""
     import zenoh
+
     from clearance.controller.experiment import report
     from clearance.proto import control
     from clearance.proto.config import TransportConfig, zenoh_config

@@ -306,6 +306,7 @@ def write_plots(out: Path, data: dict, runs: Sequence[Any], sc: Any, cfg: Any) -
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     from clearance.server.scene import load_scene, robot_from_scene, scene_table
 
     model = robot_from_scene(scene_table(cfg.scene_path), "crane")

@@ -19,6 +19,7 @@ from typing import Any, Sequence
 
 import fcl
 import numpy as np
+
 from clearance.server.model.kinematics import CraneModel, link_poses
 
 #: Name of the world-frame environment in pair names (the scene's cloud name).

@@ -17,6 +17,7 @@ import time
 from typing import Any
 
 import numpy as np
+
 from clearance.server.bench.trajectories import scaled_environment, trajectory
 from clearance.server.engine import DistanceEngine
 

@@ -78,6 +78,7 @@ def arm_cloud(n: int) -> Any:
 def worker(idx: int, endpoint: str, cfg: LoadConfig, start_at: float, out: Any) -> None:
     """One client process: its own session (opened after the fork), queries on a fixed schedule."""
     import numpy as np
+
     from clearance.proto import keys
     from clearance.proto.config import TransportConfig
     from clearance.proto.errors import NoServer, RequestTimeout, ServerError
@@ -149,6 +150,7 @@ def start_server(log_path: Path, scene: str) -> tuple[subprocess.Popen, str]:
 
 def run_load(cfg: LoadConfig, *, log_dir: str | os.PathLike | None = None) -> dict[str, Any]:
     import numpy as np
+
     from clearance.proto import keys
     from clearance.proto.config import TransportConfig
     from clearance.proto.messages import Empty, StatsReply

@@ -100,6 +100,7 @@ def bench_pipeline() -> dict[str, Any]:
 # ------------------------------------------------------------------ part 2
 def bench_big(n: int) -> dict[str, Any]:
     import numpy as np
+
     from clearance.server.bench.trajectories import scaled_environment
     from clearance.server.engine.methods.fast import build_tree
     from clearance.server.scan.cloudproc import downsample
@@ -144,6 +145,7 @@ def bench_live(block_s: float, blocks: int, rate_hz: float, worker: str = "proce
     import tempfile
 
     import numpy as np
+
     from clearance.proto import keys
     from clearance.proto.config import TransportConfig
     from clearance.proto.messages import DistanceReply, DistanceRequest
@@ -287,9 +289,10 @@ def _las_child(path: str, mode: str, spacing_m: float, chunk_points: int, out: A
     """In a fresh process: read ``path`` and downsample it, streamed or whole; figures into the queue ``out``."""
     import laspy  # noqa: F401  (imported before the baseline RSS is taken, in both modes)
     import numpy as np
+    from scipy.spatial import cKDTree
+
     from clearance.server.scan.cloudproc import downsample, process_chunks
     from clearance.server.scan.pointfiles import open_points
-    from scipy.spatial import cKDTree
 
     base_kib = _vm_kib("VmRSS")
     t0 = time.perf_counter()

@@ -5,6 +5,8 @@ import math
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
+
 from clearance.proto.errors import InvalidInput
 from clearance.server.model.kinematics import DEFAULT_CRANE, CraneModel, frame_poses
 from clearance.server.model.scenario import (
@@ -13,7 +15,6 @@ from clearance.server.model.scenario import (
     environment_grid_cloud,
     grabber_cloud,
 )
-from scipy.spatial import cKDTree
 
 
 def scaled_environment(n_points: int, **kwargs) -> np.ndarray:

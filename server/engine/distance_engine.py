@@ -15,6 +15,7 @@ from functools import cached_property
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
+
 from clearance.proto.checks import (
     MAX_COORD_M,
     ORTHONORMAL_TOL,

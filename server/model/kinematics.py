@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+
 from clearance.proto.errors import InvalidInput, UnknownObject
 from clearance.server.model import tables
 from clearance.server.native import _native

@@ -13,6 +13,7 @@ from typing import Sequence
 
 import numpy as np
 import trimesh
+
 from clearance.proto.errors import InvalidInput
 from clearance.server.model.kinematics import PRISMATIC, CraneModel
 from clearance.server.model.ply import read_ply_mesh

@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 
 import numpy as np
+
 from clearance.proto.errors import InvalidInput
 
 #: The PLY encodings (the header's ``format`` line).

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+
 from clearance.proto.errors import InvalidInput
 from clearance.proto.messages import Pair
 from clearance.server.model.kinematics import CraneModel

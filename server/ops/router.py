@@ -59,6 +59,7 @@ class Router(Lifecycle):
 
     def startup(self) -> None:
         import zenoh
+
         from clearance.proto.config import zenoh_config
 
         self.session = zenoh.open(zenoh_config(self.transport, role="server"))

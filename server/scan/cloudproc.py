@@ -24,10 +24,11 @@ from dataclasses import dataclass, field
 from typing import Iterable, Sequence
 
 import numpy as np
+from scipy.spatial import cKDTree
+
 from clearance.proto.errors import InvalidInput
 from clearance.server.model.kinematics import CraneModel, link_poses
 from clearance.server.model.scenario import GRID_SPACING_M, WorkingArea
-from scipy.spatial import cKDTree
 
 #: Default padding around each crane link's box for the self-filter, metres
 #: (covers the grabber's free swing, range noise and the coarse link meshes).

@@ -26,6 +26,7 @@ import re
 from typing import Any, Iterable, Iterator
 
 import numpy as np
+
 from clearance.proto.checks import MAX_COORD_M, check_points
 from clearance.proto.errors import InvalidInput
 from clearance.server.model.ply import read_ply_points, write_ply_points

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field, replace
 from typing import Callable, Iterator, Sequence
 
 import numpy as np
+
 from clearance.proto.errors import InvalidInput
 from clearance.proto.messages import ScanLineMessage
 from clearance.server.model.kinematics import DEFAULT_CRANE, CraneModel, link_poses

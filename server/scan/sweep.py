@@ -111,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
     requester = pub = None
     if args.put or args.stream:
         import zenoh
+
         from clearance.proto import keys
         from clearance.server.scan.scanner import scan_line_message
 

@@ -149,6 +149,7 @@ class Server(Lifecycle):
 
     def startup(self) -> None:
         import zenoh
+
         from clearance.proto import keys
         from clearance.proto.config import zenoh_config
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
 from clearance.proto import codec, keys
 from clearance.proto.errors import (
     ClearanceError,

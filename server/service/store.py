@@ -21,6 +21,7 @@ from pathlib import Path
 import msgpack
 import msgspec
 import numpy as np
+
 from clearance.proto.checks import check_name, check_points
 from clearance.proto.errors import StoreError
 from clearance.proto.messages import Pair

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from clearance.controller.experiment.demo import Proc, free_port
-from clearance.server.model.kinematics import DEFAULT_CRANE
 from clearance.controller.law import solve_tcp_ik
 from clearance.proto import control
+from clearance.server.model.kinematics import DEFAULT_CRANE
 
 SCENE = "failsafe"
 PERIOD_S = 0.01
@@ -35,8 +35,7 @@ def _wait(pred, timeout_s: float, what: str) -> None:
 def rig(tmp_path):
     import zenoh
 
-    from clearance.proto.config import zenoh_config
-    from clearance.proto.config import TransportConfig
+    from clearance.proto.config import TransportConfig, zenoh_config
 
     ports = {k: free_port() for k in ("server", "sim", "control")}
     ep = {k: f"tcp/127.0.0.1:{p}" for k, p in ports.items()}

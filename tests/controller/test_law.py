@@ -7,11 +7,19 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from clearance.server.model.kinematics import DEFAULT_CRANE, point_jacobian, tcp_jacobian, tcp_position
-from clearance.controller.fields import activation, attraction, bound_velocity, eta_for, khatib_magnitude, potential, repulsion
+from clearance.controller.fields import (
+    activation,
+    attraction,
+    bound_velocity,
+    eta_for,
+    khatib_magnitude,
+    potential,
+    repulsion,
+)
 from clearance.controller.law import ControlLaw, Gains, solve_tcp_ik
 from clearance.controller.linalg import damped_pinv, null_projector, saturate_priority, scale_to_limits, truncated_pinv
 from clearance.controller.robot import Frames
+from clearance.server.model.kinematics import DEFAULT_CRANE, point_jacobian, tcp_jacobian, tcp_position
 
 M = DEFAULT_CRANE
 Q_MID = np.array([math.radians(20), math.radians(30), math.radians(-60), 0.4])

@@ -12,15 +12,15 @@ import time
 
 import numpy as np
 import pytest
+from integration.conftest import Daemon, free_port, wait_for_server
+from integration.test_router import RouterProc, router_factory  # noqa: F401  (fixture)
+from integration.zutil import pose_z, upload_basic
 
 from clearance.client.client import Client
 from clearance.client.errors import NoServer
 from clearance.proto import keys
 from clearance.proto.config import TransportConfig
 from clearance.server.ops.secure import load_template, secure_init
-from integration.conftest import Daemon, free_port, wait_for_server
-from integration.test_router import RouterProc, router_factory  # noqa: F401  (fixture)
-from integration.zutil import pose_z, upload_basic
 
 pytestmark = pytest.mark.timeout(120)
 

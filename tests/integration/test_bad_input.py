@@ -1,14 +1,13 @@
 """Bad input never hurts the server: each kind gets an error reply with a code, one log line, and serving goes on."""
 from __future__ import annotations
 
-
 import msgpack
 import numpy as np
 import pytest
+from integration.zutil import pose_z, upload_basic
 
 from clearance.client.errors import ServerError
 from clearance.proto import codec, keys
-from integration.zutil import pose_z, upload_basic
 
 pytestmark = pytest.mark.timeout(90)
 

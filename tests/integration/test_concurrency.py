@@ -6,10 +6,10 @@ import time
 
 import numpy as np
 import pytest
+from integration.zutil import arm_points, pose_z, upload_basic
 from scipy.spatial.distance import cdist
 
 from clearance.client.client import Client
-from integration.zutil import arm_points, pose_z, upload_basic
 
 pytestmark = pytest.mark.timeout(120)
 

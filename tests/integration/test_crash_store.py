@@ -10,11 +10,11 @@ import threading
 
 import numpy as np
 import pytest
+from integration.conftest import wait_for_server
 
 from clearance.client.client import Client
 from clearance.client.errors import ClientError
 from clearance.server.service.store import CloudStore, points_sha256
-from integration.conftest import wait_for_server
 
 pytestmark = pytest.mark.timeout(150)
 

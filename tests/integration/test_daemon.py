@@ -9,10 +9,10 @@ import time
 
 import numpy as np
 import pytest
+from integration.zutil import arm_points, env_points, pose_z, upload_basic
 
 from clearance.proto import codec, keys
 from clearance.server.engine import DistanceEngine
-from integration.zutil import arm_points, env_points, pose_z, upload_basic
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -115,11 +115,11 @@ def test_cli_query_and_info(daemon_factory, client_factory):
 
 def test_in_process_server_from_an_engine():
     """Server can also serve an engine built in code (no scene, no subprocess)."""
+    from integration.conftest import free_port, wait_for_server
+
     from clearance.client.client import Client
     from clearance.proto.config import TransportConfig
     from clearance.server.service.daemon import Config, Server
-
-    from integration.conftest import free_port, wait_for_server
 
     e = DistanceEngine(1.0)
     e.put_cloud("env", env_points())

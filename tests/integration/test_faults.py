@@ -13,10 +13,10 @@ import time
 from pathlib import Path
 
 import pytest
+from integration.conftest import free_port, wait_for_server
 
 from clearance.client.client import Client
 from clearance.proto import control
-from integration.conftest import free_port, wait_for_server
 
 pytestmark = pytest.mark.timeout(150)
 
@@ -120,9 +120,8 @@ def _checksums(c: Client) -> dict:
 def test_controller_stops_and_resumes_across_server_faults(daemon_factory, tmp_path):
     import zenoh
 
-    from clearance.proto.config import zenoh_config
     from clearance.controller.experiment.demo import DemoConfig, scenario_of
-    from clearance.proto.config import TransportConfig
+    from clearance.proto.config import TransportConfig, zenoh_config
     from clearance.server.scan.scanner import simulated_environment_cloud
     from clearance.server.scene import load_scene
 

@@ -25,11 +25,11 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
+from integration.zutil import arm_points, env_points, pose_z, upload_basic
 from scipy.spatial.distance import cdist
 
 from clearance.proto import codec, keys
 from clearance.proto.errors import CODES
-from integration.zutil import arm_points, env_points, pose_z, upload_basic
 
 pytestmark = pytest.mark.timeout(240)
 

@@ -8,22 +8,26 @@ from __future__ import annotations
 
 import threading
 import time
-from msgspec.structs import replace
 
 import numpy as np
 import pytest
+from integration.conftest import Daemon, wait_for_server
+from msgspec.structs import replace
 from scipy.spatial.distance import cdist
 
-from clearance.proto import codec
+from clearance.proto import codec, keys
 from clearance.proto.errors import InvalidInput
-from clearance.server.engine import DistanceEngine
-from clearance.proto import keys
 from clearance.proto.messages import ScanLineMessage
-from clearance.server.scan.scanner import message_points_world, scan_line_message
-from clearance.server.service.live_env import LiveConfig, LiveEnvironment
-from clearance.server.scan.scanner import ScannerParams, SimulatedScanner, SimWorld
+from clearance.server.engine import DistanceEngine
 from clearance.server.model.scenario import BoxObstacle
-from integration.conftest import Daemon, wait_for_server
+from clearance.server.scan.scanner import (
+    ScannerParams,
+    SimulatedScanner,
+    SimWorld,
+    message_points_world,
+    scan_line_message,
+)
+from clearance.server.service.live_env import LiveConfig, LiveEnvironment
 
 pytestmark = pytest.mark.timeout(180)
 

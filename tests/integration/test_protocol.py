@@ -13,11 +13,11 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from integration.zutil import arm_points, env_points, pose_z, upload_basic
 from scipy.spatial.distance import cdist
 
 from clearance.client.errors import ServerError
 from clearance.proto import codec, keys
-from integration.zutil import arm_points, env_points, pose_z, upload_basic
 
 pytestmark = pytest.mark.timeout(120)
 

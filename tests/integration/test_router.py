@@ -10,12 +10,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from integration.conftest import free_port, wait_for_server
+from integration.zutil import arm_points, env_points, pose_z, upload_basic
 
 from clearance.client.client import Client
 from clearance.client.errors import NoServer
 from clearance.proto.config import TransportConfig
-from integration.conftest import free_port, wait_for_server
-from integration.zutil import arm_points, env_points, pose_z, upload_basic
 
 pytestmark = pytest.mark.timeout(90)
 

@@ -5,11 +5,11 @@ import hashlib
 
 import numpy as np
 import pytest
+from integration.zutil import arm_points, env_points, pose_z, upload_basic
 
 from clearance.proto.errors import StoreError
-from clearance.server.service.store import MAGIC, CloudStore, StoredCloud, points_sha256
 from clearance.proto.messages import Pair
-from integration.zutil import arm_points, env_points, pose_z, upload_basic
+from clearance.server.service.store import MAGIC, CloudStore, StoredCloud, points_sha256
 
 pytestmark = pytest.mark.timeout(90)
 

@@ -15,7 +15,6 @@ import sys
 import threading
 import time
 
-import numpy as np
 import pytest
 
 from clearance.controller.experiment.demo import Proc, free_port

@@ -6,6 +6,7 @@ import math
 import msgpack
 import numpy as np
 import pytest
+from helpers import random_pose
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -27,7 +28,6 @@ from clearance.proto.messages import (
     pose_from_wire,
     quat_xyzw_to_matrix,
 )
-from helpers import random_pose
 
 FMTS = [codec.MSGPACK, codec.JSON]
 

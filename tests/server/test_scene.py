@@ -10,14 +10,14 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from clearance.server.model.kinematics import DEFAULT_CRANE, link_poses
 from clearance.proto.errors import InvalidInput
+from clearance.server.engine import DistanceEngine
+from clearance.server.model.kinematics import DEFAULT_CRANE, link_poses
 from clearance.server.model.meshes import load_mesh_cloud, sample_surface_points
 from clearance.server.model.scenario import (
     PAPER_PAIRS,
     environment_grid_cloud,
 )
-from clearance.server.engine import DistanceEngine
 from clearance.server.scene import SceneError, load_scene
 
 PAPER_TOML = importlib.resources.files("clearance.server").joinpath("scenes", "paper.toml").read_text()

@@ -2,8 +2,9 @@
 from __future__ import annotations
 
 import numpy as np
-from clearance.server.engine.methods.common import empty_rows, to_world, write_row
 from scipy.spatial.distance import cdist
+
+from clearance.server.engine.methods.common import empty_rows, to_world, write_row
 
 #: Rows of a processed per block, to bound memory at |block| x |b| doubles.
 _BLOCK = 2048

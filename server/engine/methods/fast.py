@@ -14,6 +14,7 @@ out of range for the cloud are ignored (treated as no hint).
 from __future__ import annotations
 
 import numpy as np
+
 from clearance.server.engine.methods.common import N_COLS
 from clearance.server.native import _native
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import fcl
 import numpy as np
+
 from clearance.server.engine.methods.common import empty_rows, write_row
 
 

@@ -17,10 +17,11 @@ tight boxes are then more than 2 delta apart), delta otherwise.
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
+
 from clearance.server.engine.boxes import eobb, obbs_intersect, overlap_box_local
 from clearance.server.engine.methods.common import empty_rows, to_world, write_row
 from clearance.server.engine.octree import Octree
-from scipy.spatial import cKDTree
 
 
 def _octree(cloud) -> Octree:

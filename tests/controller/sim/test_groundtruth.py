@@ -6,13 +6,13 @@ import math
 import numpy as np
 import pytest
 
-from clearance.controller.sim.groundtruth import ContactTracker, GroundTruth, truth_from_scene
-from clearance.server.scene import scene_table
-from clearance.server.model.kinematics import DEFAULT_CRANE, link_poses
 from clearance.controller.law import solve_tcp_ik
+from clearance.controller.sim.groundtruth import ContactTracker, GroundTruth, truth_from_scene
 from clearance.proto import control
+from clearance.server.model.kinematics import DEFAULT_CRANE, link_poses
 from clearance.server.model.meshes import grabber_mesh
 from clearance.server.model.scenario import BoxObstacle
+from clearance.server.scene import scene_table
 
 M = DEFAULT_CRANE
 BOX = BoxObstacle()  # x 2.2..2.6, y -0.6..0.6, z 0..1.3

@@ -6,7 +6,13 @@ import math
 import numpy as np
 import pytest
 
-from clearance.controller.sim.hydraulics import HydraulicCrane, HydraulicParams, deadband, driver_command, valve_lag_step
+from clearance.controller.sim.hydraulics import (
+    HydraulicCrane,
+    HydraulicParams,
+    deadband,
+    driver_command,
+    valve_lag_step,
+)
 from clearance.server.model.kinematics import DEFAULT_CRANE
 
 M = DEFAULT_CRANE

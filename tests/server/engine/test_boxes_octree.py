@@ -3,13 +3,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import random_pose
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog
 
 from clearance.server.engine.boxes import eobb, obbs_intersect, overlap_box_local
 from clearance.server.engine.octree import Octree
-from helpers import random_pose
 
 
 def _box_constraints(c, R, h):

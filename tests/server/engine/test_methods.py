@@ -1,15 +1,14 @@
 """Every distance method against brute force, through the engine's public query."""
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
+from helpers import random_pose
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from clearance.server.engine import DistanceEngine, PairSpec
 from clearance.server.engine.methods.brute import closest_pair
-from helpers import random_pose
 
 RANGE_M = 0.5
 KINDS = ["uniform", "plane", "line", "duplicates", "single", "clustered"]

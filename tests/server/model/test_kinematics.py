@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from clearance.proto.errors import InvalidInput, UnknownObject
 from clearance.server.model.kinematics import (
     DEFAULT_CRANE,
     DEFAULT_CRANE_TABLE,
@@ -23,7 +24,6 @@ from clearance.server.model.kinematics import (
     tcp_jacobian,
     tcp_position,
 )
-from clearance.proto.errors import InvalidInput, UnknownObject
 
 M = DEFAULT_CRANE
 H = 1e-6

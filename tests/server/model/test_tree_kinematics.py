@@ -19,7 +19,19 @@ import pinocchio as pin
 import pytest
 import yourdfpy
 from scipy.spatial.transform import Rotation
-from urdf_helpers import FK_ROBOTS, IIWA, PANDA, R2D2, XARM6, XARM6_GRIPPER, joint, link, random_configurations, robot, write
+from urdf_helpers import (
+    FK_ROBOTS,
+    IIWA,
+    PANDA,
+    R2D2,
+    XARM6,
+    XARM6_GRIPPER,
+    joint,
+    link,
+    random_configurations,
+    robot,
+    write,
+)
 
 from clearance.proto.errors import InvalidInput, UnknownObject
 from clearance.server.model.tree_kinematics import JOINT_FIXED, JOINT_PRISMATIC, JOINT_REVOLUTE, KinematicTree

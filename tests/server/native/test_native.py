@@ -10,15 +10,15 @@ import threading
 
 import numpy as np
 import pytest
+from helpers import random_pose
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from clearance.server.native import _native
 from clearance.server.engine.methods import fast
-from helpers import random_pose
 from clearance.server.engine.methods.brute import closest_pair
 from clearance.server.engine.methods.common import to_world
+from clearance.server.native import _native
 
 TOL = 1e-9
 

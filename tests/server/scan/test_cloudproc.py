@@ -9,8 +9,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
-from clearance.server.model.kinematics import DEFAULT_CRANE, link_poses
 from clearance.proto.errors import InvalidInput
+from clearance.server.bench.trajectories import scaled_environment
+from clearance.server.model.kinematics import DEFAULT_CRANE, link_poses
+from clearance.server.model.scenario import WorkingArea
 from clearance.server.scan.cloudproc import (
     NO_CROP,
     Crop,
@@ -23,8 +25,6 @@ from clearance.server.scan.cloudproc import (
     process_points,
 )
 from clearance.server.scan.scanner import ScannerParams, SimulatedScanner, SimWorld
-from clearance.server.bench.trajectories import scaled_environment
-from clearance.server.model.scenario import WorkingArea
 
 
 def assert_spacing_and_coverage(points: np.ndarray, kept: np.ndarray, s: float) -> None:

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from clearance.server.model.kinematics import DEFAULT_CRANE
 from clearance.proto.errors import InvalidInput
+from clearance.server.model.kinematics import DEFAULT_CRANE
+from clearance.server.model.scenario import BoxObstacle, _segment_hits_box
 from clearance.server.scan.cloudproc import Crop, SelfFilter
 from clearance.server.scan.scanner import (
     Box,
@@ -24,7 +25,6 @@ from clearance.server.scan.scanner import (
     ranges_to_points,
     simulated_environment_cloud,
 )
-from clearance.server.model.scenario import BoxObstacle, _segment_hits_box
 
 FLOOR_ONLY = SimWorld(boxes=(), crane=None)
 

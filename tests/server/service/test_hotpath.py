@@ -14,14 +14,14 @@ import time
 import msgpack
 import numpy as np
 import pytest
+from helpers import random_pose
 
 from clearance.proto import codec
 from clearance.proto.messages import DistanceReply, DistanceRequest, PairResult
+from clearance.server.engine import DistanceEngine, PairSpec
 from clearance.server.native import _native
 from clearance.server.service import hotpath
-from clearance.server.engine import DistanceEngine, PairSpec
 from clearance.server.service.handlers import Service
-from helpers import random_pose
 
 M = codec.MSGPACK
 
