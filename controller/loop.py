@@ -50,6 +50,7 @@ from clearance.proto.config import (
     TransportConfig,
     add_transport_arguments,
     command_main,
+    env,
 )
 from clearance.proto.lifecycle import Lifecycle, SlackGC, configure_logging
 
@@ -134,6 +135,7 @@ class Controller(Lifecycle):
     def startup(self) -> None:
         import numpy as np
         import zenoh
+
         from clearance.client.client import Client
         from clearance.controller.law import ControlLaw, Gains
         from clearance.proto import control
@@ -342,7 +344,7 @@ class Controller(Lifecycle):
 
 # ------------------------------------------------------------------------ CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scene", metavar="SCENE_FILE", default=os.environ.get("CLEARANCE_SCENE"),
+    parser.add_argument("--scene", metavar="SCENE_FILE", default=env("scene"),
                         help="scene TOML the server runs, or the name of a shipped one (for the robot model; default "
                              "the paper scene)")
     parser.add_argument("--robot", default="crane", help="robot to control: the crane, or a URDF arm of the scene "
