@@ -65,11 +65,11 @@ from clearance.controller.fields import (  # noqa: F401  (re-exported: the paper
 )
 from clearance.controller.linalg import (  # noqa: F401  (re-exported)
     common_scale,
-    rotation_log,
     damped_from_svd,
     damped_lstsq,
     damped_pinv,
     null_projector,
+    rotation_log,
     saturate_priority,
     scale_to_limits,
     truncated_pinv,

@@ -137,10 +137,10 @@ class Controller(Lifecycle):
         import zenoh
 
         from clearance.client.client import Client
+        from clearance.controller.arm_scene import is_urdf_robot, resolve_scene
         from clearance.controller.law import ControlLaw, Gains
         from clearance.proto import control
         from clearance.proto.config import zenoh_config
-        from clearance.controller.arm_scene import is_urdf_robot, resolve_scene
         from clearance.server.scene import robot_from_scene, scene_table
 
         cfg = self.config

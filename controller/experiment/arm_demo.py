@@ -204,6 +204,7 @@ class _Rig:
 def run_arm_demo(cfg: DemoConfig) -> dict:
     """Run the arm scene's experiment; returns the metrics (also written to cfg.out_dir/metrics.json)."""
     import zenoh
+
     from clearance.controller.arm_scene import link_clouds, load_arm, resolve_scene
     from clearance.controller.experiment import arm_report
     from clearance.proto import control

@@ -78,6 +78,7 @@ class Simulator(Lifecycle):
 
     def startup(self) -> None:
         import numpy as np
+
         from clearance.controller.arm_scene import is_urdf_robot, resolve_scene
         from clearance.proto import control
         from clearance.server.scene import scene_table
@@ -95,6 +96,7 @@ class Simulator(Lifecycle):
 
     def _startup_arm(self, table: dict, scene_path: str) -> None:
         import numpy as np
+
         from clearance.controller.arm_scene import load_arm
         from clearance.controller.law import solve_tcp_ik
         from clearance.controller.sim.arm_joints import ArmJointParams, KinematicArm
@@ -121,6 +123,7 @@ class Simulator(Lifecycle):
 
     def _startup_crane(self, table: dict) -> None:
         import numpy as np
+
         from clearance.controller.law import solve_tcp_ik
         from clearance.controller.sim.groundtruth import (
             ContactTracker,
@@ -150,6 +153,7 @@ class Simulator(Lifecycle):
 
     def _open_session(self) -> None:
         import zenoh
+
         from clearance.proto import control
         from clearance.proto.config import zenoh_config
 

@@ -3,8 +3,8 @@
 A solid is a box (centre, size, a yaw about z) or an upright cylinder (centre,
 radius, height), world frame, metres. The same description gives the server
 its cloud (``solids_cloud``: each surface sampled on a grid of ``spacing_m``,
-points inside another solid of the list dropped, so a post standing on a table
-shows no table points under its foot) and the simulator its true geometry (the
+points inside another solid of the list or on its surface dropped, so a post
+standing on a table shows no table points under its foot, nor its own sole) and the simulator its true geometry (the
 controller's ground truth builds python-fcl shapes from it).
 
 In a scene file (``generate = "solids"``)::
@@ -60,7 +60,7 @@ class Solid:
         return T
 
     def contains(self, points_world: np.ndarray, tol_m: float = 1e-9) -> np.ndarray:
-        """(n,) bool: the points strictly inside the solid (deeper than tol_m)."""
+        """(n,) bool: the points inside the solid deeper than tol_m (a negative tol_m takes in its surface too)."""
         T = self.T_world_solid
         local = (np.asarray(points_world, dtype=float) - T[:3, 3]) @ T[:3, :3]
         if self.kind == BOX:
@@ -115,15 +115,15 @@ def _cylinder_surface(radius: float, height: float, spacing: float) -> np.ndarra
 
 
 def solids_cloud(solids: Sequence[Solid], spacing_m: float) -> np.ndarray:
-    """(n, 3) the surfaces of every solid, points inside another solid of the list dropped."""
+    """(n, 3) the surfaces of every solid, points inside (or on) another solid of the list dropped."""
     if not (math.isfinite(spacing_m) and spacing_m >= MIN_SPACING_M):
         raise InvalidInput(f"spacing_m: expected >= {MIN_SPACING_M} m, got {spacing_m!r}")
     out = []
     for i, s in enumerate(solids):
         pts = s.surface_points(spacing_m)
         for j, other in enumerate(solids):
-            if j != i:
-                pts = pts[~other.contains(pts)]
+            if j != i:  # inside another solid, or on its surface (faces in contact: a foot on the table)
+                pts = pts[~other.contains(pts, tol_m=-1e-9)]
         out.append(pts)
     return np.vstack(out) if out else np.zeros((0, 3))
 

@@ -1,0 +1,57 @@
+"""`clearance demo --scene iiwa_table --quick` end to end: the 7-DOF arm with real server, simulator and controller.
+
+Checks the acceptance figures of the metrics file: with avoidance both legs
+reach the goal within 1 cm without contact (environment and self), keeping
+>= 0.9 x the safety distance over every pair, the return path <= 1.15 x the
+forward path; the conventional controller hits the box; in the elbow run the
+conventional arm's body hits the pole while with avoidance the elbow goes
+another way and the TCP path stays within 5 mm of the conventional one; the
+moving obstacle, put by a second process at 10 Hz, is waited for without a
+contact; deadline misses as the crane's demo test tolerates them.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+TOLERATED_MISS_FRACTION = 0.0 if os.environ.get("CLEARANCE_STRICT_DEADLINES") else 0.005
+
+
+@pytest.mark.timeout(400)
+def test_arm_demo_quick_meets_the_acceptance_figures(tmp_path):
+    out = tmp_path / "report"
+    r = subprocess.run([sys.executable, "-m", "clearance.controller.experiment.demo", "--scene", "iiwa_table", "--quick",
+                        "--out", str(out)], capture_output=True, text=True, timeout=380,
+                       env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    assert r.returncode == 0, f"demo failed ({r.returncode}):\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+    m = json.loads((out / "metrics.json").read_text())
+    crit = {c["criterion"]: c for c in m["acceptance"]["criteria"]}
+    legs = {(x["controller"], x["leg"]): x for x in m["legs"]}
+    assert set(legs) == {("avoid", "forward"), ("avoid", "return"), ("conventional", "forward"),
+                         ("conventional", "elbow"), ("avoid", "elbow"), ("avoid", "moving")}
+    for name, c in crit.items():  # every criterion but the deadline verdict, which the machine decides
+        if not name.startswith("deadline"):
+            assert c["pass"], (name, c)
+    for leg in (("avoid", "forward"), ("avoid", "return"), ("avoid", "elbow"), ("avoid", "moving")):
+        x = legs[leg]
+        assert x["reached"] and x["goal_error_m"] <= 0.01 and x["contacts"]["count"] == 0, (leg, x["contacts"])
+        assert x["protective_stops"] <= 5, (leg, x["protective_stops"])  # late answers on a shared machine
+    assert legs[("avoid", "return")]["tcp_path_m"] <= 1.15 * legs[("avoid", "forward")]["tcp_path_m"]
+    assert legs[("conventional", "forward")]["contacts"]["max_penetration_m"] > 0.02
+    e = m["elbow"]
+    assert e["tcp_path_deviation_m"] <= 0.005 and e["elbow_path_deviation_m"] > 0.05
+    assert e["pole_min_clearance_m"]["conventional"] < 0.0 <= e["pole_min_clearance_m"]["avoid"]
+    mv = legs[("avoid", "moving")]
+    assert mv["intruder_puts"]["count"] > 50 and mv["intruder_puts"]["failed"] == 0
+    assert 8.0 <= mv["intruder_puts"]["rate_hz"] <= 10.5
+    assert mv["intruder_min_clearance_m"] >= 0.9 * m["scenario"]["run_time_cloud_margin_m"]
+    misses, cycles = m["totals"]["deadline_misses"], m["totals"]["cycles_in_legs"]
+    assert cycles > 3000
+    assert misses <= TOLERATED_MISS_FRACTION * cycles, f"{misses} deadline misses in {cycles} cycles"
+    for name in ("paths.png", "clearance.png", "joints.png", "timing.png", "elbow.png", "moving.png", "recording.npz"):
+        assert (out / name).stat().st_size > 10_000, name
+    assert "acceptance:" in r.stdout
