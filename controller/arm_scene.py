@@ -4,15 +4,15 @@ A scene file's robot is a URDF arm when its table has ``urdf`` (the crane's has
 DH ``joints``). The fields this module reads (the shipped example:
 ``server/scenes/iiwa_table.toml``)::
 
-    [robots.<name>]
+    [robots.<name>]                    # the fields the server reads too (server.scene's URDF robots)
     urdf = "iiwa14/iiwa14.urdf"        # relative to the scene file
     base_xyz_m = [0, 0, 0]             # T_world_base: translation ...
     base_rpy_deg = [0, 0, 0]           # ... and fixed-axis roll, pitch, yaw
     package_paths = []                 # folders for package:// mesh URIs
-    link_spacing_m = 0.009             # the link clouds' spacing
-    environment_margin_m = 0.05        # every link with geometry against every world cloud
+    spacing_m = 0.009                  # the link clouds' spacing
+    env_margin_m = 0.05                # every moving link with geometry against every world cloud
     self_margin_m = 0.03               # the self-collision pairs (MoveIt's rule, server.model.self_collision)
-    disable_pairs = [["iiwa_link_0", "table"]]   # pairs not to monitor (either order)
+    disable_pairs = [["iiwa_link_1", "table"]]   # generated pairs not to monitor (either order)
 
     [control.<name>]                   # the controller's side (a URDF has no acceleration limits)
     tcp_link = "iiwa_tool"
@@ -46,12 +46,15 @@ from clearance.controller.arm import TASK_POSITION, ArmKinematics
 from clearance.proto.errors import InvalidInput, UnknownObject
 from clearance.server.model import tables
 
-ROBOT_FIELDS = {"urdf", "base_xyz_m", "base_rpy_deg", "package_paths", "link_spacing_m", "environment_margin_m",
-                "self_margin_m", "disable_pairs", "self_collision_samples"}
+#: The robot table's fields: the server's (server.scene's URDF robots), read alike here.
+ROBOT_FIELDS = {"urdf", "base_xyz_m", "base_rpy_deg", "package_paths", "spacing_m", "seed", "cloud_prefix",
+                "env_margin_m", "env_clouds", "self_margin_m", "disable_pairs", "self_collision_samples",
+                "self_collision_margin_m", "self_collision_cache"}
 CONTROL_FIELDS = {"tcp_link", "tcp_offset_m", "task", "a_max", "v_max", "velocity_scale", "q_centre_deg",
                   "posture_weights", "gains", "q_hold"}
-DEFAULT_ENVIRONMENT_MARGIN_M = 0.05
-DEFAULT_SELF_MARGIN_M = 0.03
+#: The server's defaults of the generated pairs' margins (server.scene).
+DEFAULT_ENV_MARGIN_M = 0.10
+DEFAULT_SELF_MARGIN_M = 0.05
 
 
 def is_urdf_robot(table: Mapping[str, Any], robot: str) -> bool:
@@ -113,7 +116,20 @@ class ArmSetup:
 
     @property
     def link_clouds_names(self) -> tuple[str, ...]:
+        """The robot's link clouds in the monitored pairs (the clouds the server must hold and pose)."""
         return tuple(sorted({n for a, b, _ in self.pairs for n in (a, b) if n in self.kin.links}))
+
+    @property
+    def moving_links(self) -> tuple[str, ...]:
+        """The link clouds that a joint moves (the base's never comes closer to anything: nothing to watch)."""
+        tree = self.kin.tree
+        return tuple(n for n in self.link_clouds_names if np.any(tree.q_index[_ancestor_links(tree, n)] >= 0))
+
+    @property
+    def env_margin_m(self) -> float:
+        """The environment pairs' margin (of the robot table; the one a run-time world cloud's pairs get)."""
+        return tables.number(self.table["robots"][self.robot], "env_margin_m", f"robots.{self.robot}",
+                             DEFAULT_ENV_MARGIN_M, sign=">= 0")
 
 
 def load_arm(table: Mapping[str, Any], robot: str, scene_path: str, *, with_self_pairs: bool = True) -> ArmSetup:
@@ -140,12 +156,15 @@ def load_arm(table: Mapping[str, Any], robot: str, scene_path: str, *, with_self
     if not (isinstance(pkg, list) and all(isinstance(x, str) for x in pkg)):
         raise InvalidInput(f"{w}.package_paths: expected a list of folder paths, got {pkg!r}")
     pkg = tuple(x if os.path.isabs(x) else os.path.normpath(os.path.join(base_dir, x)) for x in pkg)
+    if rt.get("cloud_prefix", ""):
+        raise InvalidInput(f"{w}.cloud_prefix: the controller names link clouds after their links; a prefix "
+                           f"({rt['cloud_prefix']!r}) is not supported for a robot it drives")
     model = load_urdf(urdf_path, package_paths=pkg)
     tree = KinematicTree.from_robot(model, T_world_base=_base_pose(rt, w), name=robot)
     kin = _kinematics(table, robot, tree)
-    spacing = tables.number(rt, "link_spacing_m", w, 0.009, sign="> 0")
+    spacing = tables.number(rt, "spacing_m", w, 0.009, sign="> 0")
     world, world_spacing = _world_solids(table)
-    pairs = _pairs(table, robot, kin, model, rt, w, with_self_pairs)
+    pairs = _pairs(table, robot, kin, model, rt, w, with_self_pairs, base_dir)
     gains = dict(table.get("control", {}).get(robot, {}).get("gains", {}))
     return ArmSetup(robot, str(table.get("name", "")), float(table.get("range_m", 1.0)), kin, urdf_path, pkg, world,
                     world_spacing, pairs, gains, spacing, os.path.abspath(scene_path), table)
@@ -213,33 +232,43 @@ def world_cloud_names(table: Mapping[str, Any]) -> tuple[str, ...]:
 
 
 def _pairs(table: Mapping[str, Any], robot: str, kin: ArmKinematics, model: Any, rt: Mapping[str, Any], w: str,
-           with_self: bool) -> tuple[tuple[str, str, float], ...]:
-    """Environment pairs (every link with geometry x every world cloud), self pairs (MoveIt's rule at margin 0),
-    minus disable_pairs, plus / overridden by the top-level [[pairs]] naming a link."""
-    env_m = tables.number(rt, "environment_margin_m", w, DEFAULT_ENVIRONMENT_MARGIN_M, sign=">= 0")
+           with_self: bool, base_dir: str) -> tuple[tuple[str, str, float], ...]:
+    """The server's rules (server.scene): environment pairs (every link with geometry that a joint moves x every
+    world cloud, or env_clouds), self pairs (MoveIt's, server.model.self_collision), minus disable_pairs
+    (which must name generated pairs); then the top-level [[pairs]] naming a link are added or override."""
+    env_m = tables.number(rt, "env_margin_m", w, DEFAULT_ENV_MARGIN_M, sign=">= 0")
     self_m = tables.number(rt, "self_margin_m", w, DEFAULT_SELF_MARGIN_M, sign=">= 0")
     geom = [l.name for l in model.links if l.collisions or l.visuals]
+    tree = kin.tree
+    moving = [n for n in geom if np.any(tree.q_index[_ancestor_links(tree, n)] >= 0)]
+    world = world_cloud_names(table)
+    env = rt.get("env_clouds")
+    if env is not None:
+        if not (isinstance(env, list) and all(c in world for c in env)):
+            raise InvalidInput(f"{w}.env_clouds: expected a list of world clouds ({', '.join(world)}), got {env!r}")
+        world = tuple(env)
     out: dict[frozenset, tuple[str, str, float]] = {}
-    for cloud in world_cloud_names(table):
-        for link in geom:
+    for cloud in world:
+        for link in moving:
             out[frozenset((link, cloud))] = (link, cloud, env_m)
     if with_self:
         from clearance.server.model.self_collision import compute_self_collision_pairs
 
-        samples = tables.integer(rt, "self_collision_samples", w, 10_000)
-        sc = compute_self_collision_pairs(model, margin_m=0.0, samples=samples, seed=0, cache_dir=_cache_dir())
+        sc = compute_self_collision_pairs(
+            model, margin_m=tables.number(rt, "self_collision_margin_m", w, 0.0, sign=">= 0"),
+            samples=tables.integer(rt, "self_collision_samples", w, 10_000), seed=tables.integer(rt, "seed", w, 0, minimum=0),
+            cache_dir=_cache_dir(rt.get("self_collision_cache", False), w, base_dir))
         for a, b in sc.checked:
             out[frozenset((a, b))] = (a, b, self_m)
     dis = rt.get("disable_pairs", [])
     if not (isinstance(dis, list) and all(isinstance(p, list) and len(p) == 2 and all(isinstance(x, str) for x in p)
                                           for p in dis)):
         raise InvalidInput(f"{w}.disable_pairs: expected a list of [a, b] name pairs, got {dis!r}")
-    known = set(geom) | set(world_cloud_names(table))
-    for a, b in dis:
-        for x in (a, b):
-            if x not in known:
-                raise InvalidInput(f"{w}.disable_pairs: no link or world cloud named {x!r}; known: {sorted(known)}")
-        out.pop(frozenset((a, b)), None)
+    for i, (a, b) in enumerate(dis):
+        if frozenset((a, b)) not in out:
+            raise InvalidInput(f"{w}.disable_pairs[{i}]: ({a!r}, {b!r}) is not a generated pair of robot {robot!r} "
+                               "(name two of its links, or a link and a world cloud)")
+        out.pop(frozenset((a, b)))
     for i, p in enumerate(table.get("pairs", [])):
         a, b = p.get("a"), p.get("b")
         if a in kin.links or b in kin.links:
@@ -247,9 +276,25 @@ def _pairs(table: Mapping[str, Any], robot: str, kin: ArmKinematics, model: Any,
     return tuple(out.values())
 
 
-def _cache_dir() -> str:
-    """Where self-collision results are kept between starts ($CLEARANCE_CACHE, else ~/.cache/clearance)."""
-    return os.environ.get("CLEARANCE_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "clearance")
+def _ancestor_links(tree: Any, link: str) -> list[int]:
+    """The link and every link above it (indices of the tree)."""
+    out, k = [], tree.link_index(link)
+    while k >= 0:
+        out.append(k)
+        k = int(tree.parent[k])
+    return out
+
+
+def _cache_dir(v: Any, w: str, base_dir: str) -> str | None:
+    """The self-collision cache (the server's option): false none, true $XDG_CACHE_HOME/clearance, or a folder."""
+    if v is False:
+        return None
+    if v is True:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        return os.path.join(base, "clearance")
+    if isinstance(v, str) and v:
+        return v if os.path.isabs(v) else os.path.normpath(os.path.join(base_dir, v))
+    raise InvalidInput(f"{w}.self_collision_cache: expected true, false or a folder path, got {v!r}")
 
 
 # ------------------------------------------------------------------ what the server must hold

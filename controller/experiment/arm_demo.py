@@ -104,7 +104,7 @@ def plan_of(setup: Any, table: dict) -> ArmPlan:
     centre = kin.q_centre if kin.q_centre is not None else (kin.lower + kin.upper) / 2.0
     q0 = solve_tcp_ik(kin, start, centre, g)
     qe = solve_tcp_ik(kin, e_start, centre, g)
-    env_m = float(table["robots"][setup.robot].get("environment_margin_m", 0.05))
+    env_m = setup.env_margin_m
     margins = {f"{a}:{b}": m for a, b, m in setup.pairs}
     return ArmPlan(setup.robot, start, goal, tuple(q0.tolist()), e_start, e_goal, tuple(qe.tolist()), pole, moving,  # type: ignore[arg-type]
                    env_m, margins)
@@ -228,7 +228,7 @@ def run_arm_demo(cfg: DemoConfig) -> dict:
     session = None
     runs: list[LegRun] = []
     intruder_log: dict | None = None
-    links = [n for n in setup.link_clouds_names if n in setup.kin.links]
+    links = list(setup.moving_links)
     try:
         rig.start_server(_server_scene(setup, out))
         clouds = link_clouds(setup)

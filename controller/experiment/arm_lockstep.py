@@ -132,7 +132,7 @@ def compare(scene: str, *, laws: Sequence[str] = ("avoid", "paper", "cbf", "conv
     results: dict = {"scene": path, "legs": []}
     try:
         _put_robot(setup, ep, link_clouds(setup))
-        links = [n for n in setup.link_clouds_names if n in setup.kin.links]
+        links = list(setup.moving_links)
         with Client.open(TransportConfig.client(ep), scene=setup.scene_name, timeout_s=1.0) as c:
             names = setup.link_clouds_names
             query = lambda P: c.distance(poses=P)  # noqa: E731

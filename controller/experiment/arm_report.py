@@ -143,7 +143,7 @@ def compute_arm_metrics(data: dict, runs: Sequence[Any], setup: Any, plan: Any, 
 
     kin = setup.kin
     world = tuple(setup.world) + (POLE, INTRUDER)
-    links = [n for n in setup.link_clouds_names if n in kin.links]
+    links = list(setup.moving_links)
     margins = dict(plan.margins)
     legs = []
     for r in runs:
@@ -469,7 +469,7 @@ def _plot_elbow(plt: Any, out: Path, data: dict, runs: Sequence[Any], setup: Any
 
     kin = setup.kin
     elbow_link = "iiwa_link_4" if "iiwa_link_4" in kin.links else kin.tcp_link
-    links = [n for n in setup.link_clouds_names if n in kin.links]
+    links = list(setup.moving_links)
     fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(17, 5.5), gridspec_kw={"width_ratios": [1.1, 1.0, 1.0]})
     _solid_outline(ax1, plt, plan.pole, "top", ec="k", lw=1.5)
     ax1.add_patch(plt.Circle(plan.pole.centre_m[:2], plan.pole.radius_m, color="0.3", alpha=0.6, label="pole"))
@@ -524,7 +524,7 @@ def _plot_moving(plt: Any, out: Path, data: dict, runs: Sequence[Any], setup: An
     from clearance.controller.experiment.arm_demo import INTRUDER
 
     kin = setup.kin
-    links = [n for n in setup.link_clouds_names if n in kin.links]
+    links = list(setup.moving_links)
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(15, 5.5))
     r = next((x for x in runs if x.leg == "moving"), None)
     try:

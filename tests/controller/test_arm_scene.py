@@ -56,8 +56,8 @@ def test_pairs_every_link_with_geometry_against_the_world_and_the_self_pairs():
     s = _setup()
     env = {(a, b): m for a, b, m in s.pairs if b in ("table", "obstacles")}
     links = [f"iiwa_link_{i}" for i in range(8)] + ["iiwa_tool"]  # iiwa_link_ee has no geometry
-    assert set(env) == {(l, w) for l in links for w in ("table", "obstacles")} - {("iiwa_link_0", "table"),
-                                                                                  ("iiwa_link_1", "table")}
+    moving = [x for x in links if x != "iiwa_link_0"]  # the base is fixed: its distances never change
+    assert set(env) == {(l, w) for l in moving for w in ("table", "obstacles")} - {("iiwa_link_1", "table")}
     assert set(env.values()) == {0.05}
     self_pairs = {(a, b): m for a, b, m in s.pairs if b not in ("table", "obstacles")}
     assert ("iiwa_link_0", "iiwa_link_5") in self_pairs and ("iiwa_link_5", "iiwa_link_7") in self_pairs
@@ -88,7 +88,8 @@ def test_the_world_clouds_and_the_link_clouds_the_server_gets():
     ({"control__iiwa__a_max": [1.0, 2.0]}, InvalidInput, r"control\.iiwa\.a_max: expected a list of 7 numbers"),
     ({"control__iiwa__speed": 1.0}, InvalidInput, r"control\.iiwa: unknown field\(s\) \['speed'\]"),
     ({"robots__iiwa__disable_pairs": [["iiwa_link_9", "table"]]}, InvalidInput,
-     r"robots\.iiwa\.disable_pairs: no link or world cloud named 'iiwa_link_9'"),
+     r"robots\.iiwa\.disable_pairs\[0\]: \('iiwa_link_9', 'table'\) is not a generated pair of robot 'iiwa'"),
+    ({"robots__iiwa__cloud_prefix": "arm_"}, InvalidInput, r"robots\.iiwa\.cloud_prefix: .* not supported"),
     ({"robots__iiwa__urdf": "missing.urdf"}, InvalidInput, r"missing\.urdf: file: cannot read"),
 ])
 def test_bad_scene_input_is_one_line_naming_the_field(edit, exc, msg):

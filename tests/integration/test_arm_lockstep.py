@@ -80,7 +80,7 @@ def test_every_mode_on_the_forward_leg(world):
 @pytest.mark.timeout(300)
 def test_the_elbow_moves_away_while_the_tcp_keeps_its_path(world):
     setup, plan, c, ep = world
-    links = [n for n in setup.link_clouds_names if n in setup.kin.links]
+    links = list(setup.moving_links)
     _put_extra(setup, ep, POLE, plan.pole, links, plan.margin_m)
     try:
         pairs = [(l, POLE) for l in links]
@@ -104,7 +104,7 @@ def test_the_elbow_moves_away_while_the_tcp_keeps_its_path(world):
 @pytest.mark.timeout(300)
 def test_a_moving_obstacle_is_waited_for_and_never_touched(world):
     setup, plan, c, ep = world
-    links = [n for n in setup.link_clouds_names if n in setup.kin.links]
+    links = list(setup.moving_links)
     spec = plan.moving
     truth = arm_truth(setup, extra_world={INTRUDER: [spec.solid(0.0)]}, pairs=[(l, INTRUDER) for l in links])
     puts = []
