@@ -23,7 +23,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "upload": ("clearance.server.scan.upload", "put a point file (PLY, PCD, XYZ, CSV, NPY, LAS / LAZ, E57) to the server as a cloud"),
     "serve-live": ("clearance.server.service.live_env", "run the server with a live environment rebuilt from streamed scans"),
     "scan-bench": ("clearance.server.bench.scan", "benchmark the scan pipeline and queries during live updates"),
-    "sim": ("clearance.controller.sim.simulator", "run the crane simulator (hydraulic joints, ground truth, watchdog)"),
+    "sim": ("clearance.controller.sim.simulator", "run the simulator of the crane or a URDF arm (joints, ground truth, watchdog)"),
     "control": ("clearance.controller.loop", "run the 10 ms collision-avoidance controller"),
     "demo": ("clearance.controller.experiment.demo", "run the paper's experiment end to end and write a report"),
     "router": ("clearance.server.ops.router", "run a Zenoh router (like zenohd) for server, controller and simulator on different hosts"),
