@@ -130,3 +130,27 @@ def test_a_moving_obstacle_is_waited_for_and_never_touched(world):
     reached_at = t[[i for i, s in enumerate(rec.state) if s == "reached"][0]]
     assert reached_at > spec.delay_s + spec.travel_s + spec.dwell_s  # only once the way was clear
     assert len(puts) > 50
+
+
+@pytest.mark.timeout(300)
+def test_the_pose_task_goes_round_the_box_holding_the_tool_orientation(world):
+    """task = "pose": 6 rows, 1 redundant joint; the TCP goes round the box and the tool keeps its orientation."""
+    from scipy.spatial.transform import Rotation
+
+    setup0, plan, c, _ = world
+    table = scene_table(setup0.scene_path)
+    table["control"]["iiwa"]["task"] = "pose"
+    setup = load_arm(table, "iiwa", setup0.scene_path)
+    assert setup.kin.task == "pose" and setup.pairs == setup0.pairs
+    truth = arm_truth(setup)
+    law = ControlLaw(setup.kin, Gains(**setup.gains))
+    names = setup.link_clouds_names
+    rec = arm_lockstep.run_leg(setup.kin, law, plan.q_start, plan.goal, "avoid", lambda P: c.distance(poses=P),
+                               lambda q: cloud_poses(setup, q, names), truth=truth)
+    assert rec.outcome == "reached" and rec.stops == 0
+    assert _worst_over_margin(rec, truth, plan.margins) >= 0.9
+    R0 = setup.kin.frames(plan.q_start).R_tcp
+    turned = max(Rotation.from_matrix(setup.kin.frames(q).R_tcp @ R0.T).magnitude() for q in rec.q)
+    assert np.degrees(turned) < 5.0
+    path = float(np.sum(np.linalg.norm(np.diff(np.asarray(rec.tcp), axis=0), axis=1)))
+    assert path > 1.2 * np.linalg.norm(np.subtract(plan.goal, plan.start))  # it went round
