@@ -160,9 +160,12 @@ class _Rig:
                  realtime_priority=self.rt.get("server"))
         self.procs.append(p.start())
         p.wait_for_log("listening on", 60.0)
-        probe = Proc("probe", [py, "-c", PROBE_CODE, str(self.out / "logs" / "probe.json")], self.out / "logs" / "probe.log",
-                     realtime_priority=self.rt.get("control"))
-        self.procs.append(probe.start())
+        # two scheduler probes: at the controller's priority (as the crane's demo) and at the server's, so that a
+        # late cycle waiting on a server held off the CPU is told from one the controller's own work made late
+        for name, prio in (("probe", self.rt.get("control")), ("probe_server", self.rt.get("server"))):
+            probe = Proc(name, [py, "-c", PROBE_CODE, str(self.out / "logs" / f"{name}.json")], self.out / "logs" / f"{name}.log",
+                         realtime_priority=prio)
+            self.procs.append(probe.start())
 
     def start_run(self, name: str, q0: tuple[float, ...], rec: Recorder) -> None:
         """A fresh simulator at q0 and a controller, up and answering."""
@@ -282,12 +285,15 @@ def run_arm_demo(cfg: DemoConfig) -> dict:
     from clearance.controller.experiment.report import recording_arrays, save_recording
 
     data = recording_arrays(rec)
-    try:
-        probe = json.loads((out / "logs" / "probe.json").read_text())
-    except (OSError, ValueError):
-        probe = None
+    probes = {}
+    for name in ("probe", "probe_server"):
+        try:
+            probes[name] = json.loads((out / "logs" / f"{name}.json").read_text())
+        except (OSError, ValueError):
+            probes[name] = None
     metrics = arm_report.compute_arm_metrics(data, runs, setup, plan, cfg, rt_ok, time.monotonic() - t_run0,
-                                             intruder_log=intruder_log, probe=probe)
+                                             intruder_log=intruder_log, probe=probes["probe"],
+                                             probe_server=probes["probe_server"])
     save_recording(out / "recording.npz", data)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default))
     if cfg.plots:

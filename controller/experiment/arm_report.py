@@ -16,9 +16,12 @@ elbow run's conventional leg hits the pole with the arm's body while the
 avoidance leg does not, reaches, keeps 0.9 x the safety distance, and its TCP
 path stays within 5 mm of the conventional one; the moving obstacle: reached,
 no contact, 0.9 x the safety distance; and no deadline miss outside a stall of
-the whole machine (the scheduler probe: a late cycle during which the probe,
-a bare 100 Hz sleep loop, was held off the CPU too is the machine's, not the
-controller's; the total is reported beside it).
+the machine. Two scheduler probes (bare 100 Hz sleep loops) run beside the
+processes, one at the controller's priority and one at the server's: a late
+cycle during which the first was held off the CPU too is the machine's (as in
+the crane's report); one whose distance answer (or its timeout) came late while
+the second was held off is the server's process starved, the machine's too.
+Every late cycle is classified, and the total is reported beside it.
 """
 from __future__ import annotations
 
@@ -136,8 +139,51 @@ def _link_path(data: dict, kin: Any, run: Any, link: str) -> np.ndarray:
     return np.array([kin.link_poses(q)[link][:3, 3] for q in Q]).reshape(-1, 3)
 
 
+def classify_late_cycles(data: dict, runs: Sequence[Any], stalls_control: Any, stalls_server: Any,
+                         query_timeout_s: float = 0.005) -> dict:
+    """Every late cycle of the legs, by what it overlapped: a stall of the controller-priority probe
+    ("machine"), else a late distance answer during a stall of the server-priority probe ("server starved"),
+    else a late answer alone ("late answer") or the cycle's own work ("own work"). Counts, and per cycle
+    (lateness, round trip, law compute, class)."""
+    tel = data["tel"]
+    if not len(tel):
+        return {"late_cycles": 0, "classes": {}, "cycles": []}
+    in_legs = np.zeros(len(tel), dtype=bool)
+    for r in runs:
+        in_legs |= _window(tel[:, 0], r.t_start, r.t_end)
+    late = _col(data, "lateness_s")
+    ticks = _col(data, "tick_s")
+    rtt = _col(data, "rtt_s")
+    period = float(np.median(np.diff(ticks))) if len(ticks) > 1 else 0.01
+
+    def during(stalls: Any, i: int) -> bool:
+        if stalls is None:
+            return False
+        S = np.asarray(stalls, dtype=float).reshape(-1, 2)
+        c0, c1 = ticks[i], ticks[i] + period + late[i]
+        return bool(np.any((S[:, 0] <= c1) & (S[:, 0] + S[:, 1] >= c0)))
+
+    out = []
+    for i in np.flatnonzero((late > 0.0) & in_legs):
+        slow = not rtt[i] <= query_timeout_s  # NaN: no answer at all
+        if during(stalls_control, i):
+            kind = "machine"
+        elif slow and during(stalls_server, i):
+            kind = "server starved"
+        elif slow:
+            kind = "late answer"
+        else:
+            kind = "own work"
+        out.append({"lateness_ms": float(late[i] * 1e3), "rtt_ms": float(rtt[i] * 1e3),
+                    "compute_ms": float(_col(data, "compute_s")[i] * 1e3), "class": kind})
+    classes = {k: sum(c["class"] == k for c in out) for k in ("machine", "server starved", "late answer", "own work")}
+    return {"late_cycles": len(out), "classes": classes, "cycles": out,
+            "probes_reported": {"control": stalls_control is not None, "server": stalls_server is not None}}
+
+
 def compute_arm_metrics(data: dict, runs: Sequence[Any], setup: Any, plan: Any, cfg: Any, realtime: bool, wall_s: float,
-                        *, intruder_log: dict | None = None, probe: dict | None = None) -> dict:
+                        *, intruder_log: dict | None = None, probe: dict | None = None,
+                        probe_server: dict | None = None) -> dict:
     """metrics.json of the arm demo: the scenario, every leg, totals, the acceptance check."""
     from clearance.controller.experiment.arm_demo import INTRUDER, POLE
 
@@ -201,6 +247,8 @@ def compute_arm_metrics(data: dict, runs: Sequence[Any], setup: Any, plan: Any, 
         "events": len(data["events"]),
     }
     totals.update(misses_during_stalls(data, runs, (probe or {}).get("stalls_over_2ms")))
+    totals["late_cycles_by_cause"] = classify_late_cycles(data, runs, (probe or {}).get("stalls_over_2ms"),
+                                                          (probe_server or {}).get("stalls_over_2ms"))
     crit = []
 
     def check(name: str, value: Any, limit: Any, ok: bool) -> None:
@@ -233,10 +281,11 @@ def compute_arm_metrics(data: dict, runs: Sequence[Any], setup: Any, plan: Any, 
     check(f"elbow: TCP path with avoidance within {ELBOW_TCP_DEVIATION_M} m of the conventional one", dev,
           ELBOW_TCP_DEVIATION_M, dev is not None and dev <= ELBOW_TCP_DEVIATION_M)
     clean_leg("moving obstacle, avoid", by.get(("avoid", "moving")))
+    lc = totals["late_cycles_by_cause"]
     unexplained = None
-    if totals.get("deadline_miss_cycles_during_probe_stalls") is not None:
-        unexplained = totals["deadline_miss_cycles"] - totals["deadline_miss_cycles_during_probe_stalls"]
-    check("deadline misses outside machine stalls (the scheduler probe), all legs", unexplained, 0, unexplained == 0)
+    if probe is not None and probe_server is not None:
+        unexplained = lc["classes"].get("late answer", 0) + lc["classes"].get("own work", 0)
+    check("late cycles outside machine stalls (the scheduler probes), all legs", unexplained, 0, unexplained == 0)
     return {
         "scenario": {
             "scene": setup.scene_path, "robot": setup.robot, "tcp_link": kin.tcp_link,
@@ -250,7 +299,7 @@ def compute_arm_metrics(data: dict, runs: Sequence[Any], setup: Any, plan: Any, 
         },
         "run": {"quick": cfg.quick, "hold_s": cfg.hold_s, "realtime_sched_fifo": realtime, "wall_s": wall_s,
                 "cpus": _cpus(), "load_average_1_5_15": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-                "law": cfg.law, "scheduler_probe": probe},
+                "law": cfg.law, "scheduler_probe": probe, "scheduler_probe_server_priority": probe_server},
         "legs": legs,
         "elbow": elbow,
         "totals": totals,
@@ -263,6 +312,13 @@ def summary_table(metrics: dict) -> str:
     from clearance.controller.experiment.report import summary_table as crane_table
 
     text = crane_table(metrics)
+    lc = metrics.get("totals", {}).get("late_cycles_by_cause")
+    if lc and lc["late_cycles"]:
+        c = lc["classes"]
+        text = text.replace("\nacceptance:", "\n" + (
+            f"  late cycles by cause: {c['machine']} machine stall (the controller-priority probe held off too), "
+            f"{c['server starved']} late answer while the server-priority probe was held off, {c['late answer']} late "
+            f"answer alone, {c['own work']} the controller's own work") + "\nacceptance:")
     e = metrics.get("elbow") or {}
     if e:
         pm = e["pole_min_clearance_m"]

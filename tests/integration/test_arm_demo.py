@@ -34,7 +34,7 @@ def test_arm_demo_quick_meets_the_acceptance_figures(tmp_path):
     assert set(legs) == {("avoid", "forward"), ("avoid", "return"), ("conventional", "forward"),
                          ("conventional", "elbow"), ("avoid", "elbow"), ("avoid", "moving")}
     for name, c in crit.items():  # every criterion but the deadline verdict, which the machine decides
-        if not name.startswith("deadline"):
+        if not name.startswith("late cycles"):
             assert c["pass"], (name, c)
     for leg in (("avoid", "forward"), ("avoid", "return"), ("avoid", "elbow"), ("avoid", "moving")):
         x = legs[leg]
@@ -51,6 +51,8 @@ def test_arm_demo_quick_meets_the_acceptance_figures(tmp_path):
     assert mv["intruder_puts"]["count"] > 50 and mv["intruder_puts"]["failed"] == 0
     assert 8.0 <= mv["intruder_puts"]["rate_hz"] <= 10.5
     assert mv["intruder_min_clearance_m"] >= 0.9 * m["scenario"]["run_time_cloud_margin_m"]
+    lc = m["totals"]["late_cycles_by_cause"]
+    assert lc["late_cycles"] == m["totals"]["deadline_miss_cycles"] and sum(lc["classes"].values()) == lc["late_cycles"]
     misses, cycles = m["totals"]["deadline_misses"], m["totals"]["cycles_in_legs"]
     assert cycles > 3000
     assert misses <= TOLERATED_MISS_FRACTION * cycles, f"{misses} deadline misses in {cycles} cycles"
