@@ -29,6 +29,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "router": ("clearance.server.ops.router", "run a Zenoh router (like zenohd) for server, controller and simulator on different hosts"),
     "load-bench": ("clearance.server.bench.load", "load test: N client processes at 100 Hz while the environment is replaced"),
     "secure-init": ("clearance.server.ops.secure", "write passwords, certificates and the access-controlled Zenoh configs"),
+    "ros2": ("clearance.server.ros2.bridge", "bridge a ROS 2 graph over Zenoh (rmw_zenoh): point clouds and joint states in, distances and markers out"),
+    "ros2-bench": ("clearance.server.bench.ros2", "benchmark `clearance ros2`: a 300k-point PointCloud2 at 10 Hz against query latency"),
 }
 
 

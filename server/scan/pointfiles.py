@@ -1,10 +1,13 @@
-"""Point cloud files: PLY, PCD, XYZ, CSV, NPY (read and written), LAS / LAZ and E57 (read).
+"""Point cloud files: PLY, PCD, XYZ, CSV, NPY (read and written), LAS / LAZ, E57 and ROS 2 bags (read).
 
 ``open_points(path) -> PointStream`` yields (m, 3) float64 chunks of the file's
 points; ``read_points(path) -> (n, 3) float64`` is all of them at once. The
 reader is picked by suffix (or ``fmt``); only the x, y, z coordinates are kept
 (other fields are skipped). LAS / LAZ and E57 are read chunk by chunk
-(surveyfiles.py), the other formats whole, as one chunk.
+(surveyfiles.py), the other formats whole, as one chunk. A ROS 2 bag (rosbag2:
+a folder with metadata.yaml, or one .mcap / .db3 file) gives the points of one
+sensor_msgs/msg/PointCloud2 message of a topic (rosbag.py; ``topic``,
+``message`` and ``frames`` pick and place it).
 
 Survey coordinates (UTM eastings ~1e5-1e6 m, northings up to 1e7 m) are moved
 to the site's frame by an origin subtracted in float64 before anything else:
@@ -32,8 +35,8 @@ from clearance.server.model.ply import read_ply_points, write_ply_points
 
 #: Suffix -> format name.
 SUFFIXES = {".ply": "ply", ".pcd": "pcd", ".xyz": "xyz", ".txt": "xyz", ".pts": "xyz", ".csv": "csv", ".npy": "npy",
-            ".las": "las", ".laz": "las", ".e57": "e57"}
-FORMATS = ("ply", "pcd", "xyz", "csv", "npy", "las", "e57")
+            ".las": "las", ".laz": "las", ".e57": "e57", ".mcap": "rosbag", ".db3": "rosbag"}
+FORMATS = ("ply", "pcd", "xyz", "csv", "npy", "las", "e57", "rosbag")
 #: The formats write_points writes.
 WRITE_FORMATS = ("ply", "pcd", "xyz", "csv", "npy")
 #: The formats read chunk by chunk (the others are read whole).
@@ -59,6 +62,8 @@ def format_of(path: str | os.PathLike, fmt: str | None = None) -> str:
             raise PointFileError(f"{p}: format expected one of {FORMATS}, got {fmt!r}")
         return fmt
     suffix = os.path.splitext(p)[1].lower()
+    if os.path.isdir(p) and os.path.isfile(os.path.join(p, "metadata.yaml")):
+        return "rosbag"
     if suffix not in SUFFIXES:
         raise _fail(p, f"cannot tell the format from the suffix {suffix or '(none)'!r}; expected one of "
                        f"{sorted(SUFFIXES)} (or give the format)")
@@ -101,7 +106,8 @@ class PointStream:
 
     def __init__(self, path: str | os.PathLike, fmt: str | None = None, *, offset_m: Any = None,
                  origin: str | None = None, las_classes: Iterable[int] | None = None,
-                 chunk_points: int = CHUNK_POINTS) -> None:
+                 chunk_points: int = CHUNK_POINTS, topic: str | None = None, message: int = 0,
+                 frames: Any = None) -> None:
         p = os.fspath(path)
         self.path, self.fmt = p, format_of(p, fmt)
         if offset_m is not None and origin is not None:
@@ -120,7 +126,9 @@ class PointStream:
         self.n_read = self.n_points = 0
         self.n_declared: int | None = None
         self._source: Any = None
-        if not os.path.isfile(p):
+        if (topic is not None or message or frames is not None) and self.fmt != "rosbag":
+            raise _fail(p, f"a topic, message index or frame pose applies to ROS 2 bags, not {self.fmt.upper()} files")
+        if not (os.path.isfile(p) or (self.fmt == "rosbag" and os.path.isdir(p))):
             raise _fail(p, "no such file")
         if self.fmt == "las":
             from clearance.server.scan.surveyfiles import LasSource
@@ -134,6 +142,10 @@ class PointStream:
             from clearance.server.scan.surveyfiles import E57Source
 
             self._source = E57Source(p, lambda what: _fail(p, what), chunk_points)
+        elif self.fmt == "rosbag":
+            from clearance.server.scan.rosbag import BagSource
+
+            self._source = BagSource(p, lambda what: _fail(p, what), topic, message, frames)
         if self._source is not None:
             self.n_declared = self._source.n_declared
 

@@ -1,9 +1,14 @@
-"""`clearance upload FILE --as NAME`: a point file (PLY, PCD, XYZ, CSV, NPY, LAS / LAZ, E57) cropped, downsampled and put to the server.
+"""`clearance upload FILE --as NAME`: a point file (PLY, PCD, XYZ, CSV, NPY, LAS / LAZ, E57, a ROS 2 bag) cropped, downsampled and put to the server.
 
 LAS / LAZ and E57 files are read in chunks (pointfiles.PointStream), each
 moved by the origin (``--offset`` / ``--origin auto``, float64, first), scaled,
 cropped and fed to one streaming spacing filter (cloudproc.process_chunks):
 a survey of any size costs one chunk of memory plus the kept points.
+
+A ROS 2 bag (``recording.mcap``, ``recording.db3`` or the bag's folder) gives
+one sensor_msgs/msg/PointCloud2 message of ``--topic`` (``--message`` picks
+which; rosbag.py): its x, y, z in the message's frame, or placed in the world
+by ``--frame-pose FRAME=x,y,z[,qx,qy,qz,qw]``.
 """
 from __future__ import annotations
 
@@ -100,6 +105,14 @@ def spacing_from_args(args: argparse.Namespace) -> float | None:
 def stream_options_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """open_points options from --offset, --origin, --las-classes."""
     out: dict[str, Any] = {}
+    if getattr(args, "topic", None) is not None:
+        out["topic"] = args.topic
+    if getattr(args, "message", 0):
+        out["message"] = args.message
+    if getattr(args, "frame_pose", None):
+        from clearance.server.scan.pointcloud2 import FrameTable
+
+        out["frames"] = FrameTable.parse(args.frame_pose, world_frame=args.world_frame)
     if getattr(args, "offset", None) is not None:
         out["offset_m"] = _floats(args.offset, 3, "--offset")
     if getattr(args, "origin", None) is not None:
@@ -126,7 +139,8 @@ def parse_pairs(items: list[str] | None, name: str) -> list[tuple[str, str, floa
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from clearance.server.scan.pointfiles import FORMATS
 
-    parser.add_argument("file", metavar="FILE", help="point file: .ply .pcd .xyz/.txt/.pts .csv .npy .las .laz .e57")
+    parser.add_argument("file", metavar="FILE", help="point file: .ply .pcd .xyz/.txt/.pts .csv .npy .las .laz .e57, "
+                                                     "or a ROS 2 bag (.mcap, .db3, or its folder)")
     parser.add_argument("--as", dest="name", required=True, metavar="NAME", help="cloud name on the server")
     parser.add_argument("--frame", default="world",
                         help="frame of the points: 'world' (static; default) or the frame the cloud moves with, "
@@ -145,6 +159,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "as --offset")
     g.add_argument("--las-classes", metavar="C1,C2,...", default=None,
                    help="keep only LAS points of these classification codes (e.g. 2,6: ground, building)")
+    b = parser.add_argument_group("ROS 2 bags (rosbag2: MCAP or sqlite3; needs the [ros2] extra)")
+    b.add_argument("--topic", default=None,
+                   help="the sensor_msgs/msg/PointCloud2 topic to read (default: the bag's only one)")
+    b.add_argument("--message", type=int, default=0,
+                   help="which message of the topic, by its index in time order (0 the first, -1 the last)")
+    b.add_argument("--frame-pose", action="append", metavar="FRAME=x,y,z[,qx,qy,qz,qw]", default=None,
+                   help="place the message's frame_id in the world (metres; quaternion scalar last); repeatable; "
+                        "without it the points stay in the message's own frame")
+    b.add_argument("--world-frame", default="world", help="the frame_id that needs no --frame-pose")
     parser.add_argument("--pair", action="append", metavar="OTHER:MARGIN_M",
                         help="also monitor (NAME, OTHER) with this margin; repeatable")
     parser.add_argument("--dry-run", action="store_true", help="read and process only; print the counts")
@@ -186,6 +209,11 @@ def run(args: argparse.Namespace) -> int:
     read = f"{stream.n_points} points read" + (f" ({stream.n_read} before the class filter)"
                                                if stream.classes is not None else "")
     print(f"{args.file}: {read}, {len(pts)} after crop / downsampling ({dt:.3f} s)")
+    bag = getattr(stream, "_source", None)
+    if stream.fmt == "rosbag" and bag is not None:
+        placed = "placed by --frame-pose" if options.get("frames") else "kept in that frame (no --frame-pose)"
+        print(f"  topic {bag.topic!r} message {bag.message} of {bag.n_messages}: frame_id {bag.frame_id!r} {placed}, "
+              f"stamp {bag.stamp_ns / 1e9:.9f} s, {bag.n_dropped} non-finite points dropped")
     if options.get("origin") == "auto":
         o = stream.origin_m
         print(f"origin auto: subtracted {o[0]:.0f},{o[1]:.0f},{o[2]:.0f} (reuse with --offset {o[0]:.0f},{o[1]:.0f},{o[2]:.0f})")

@@ -1,0 +1,483 @@
+"""`clearance ros2`: the collision server as a citizen of a ROS 2 graph over Zenoh (rmw_zenoh), no ROS installed.
+
+In:
+- ``sensor_msgs/msg/PointCloud2`` on ``--cloud-topic``: each message becomes the
+  server's live environment cloud (``--cloud``, world frame). x, y, z of any
+  layout (pointcloud2.py), NaN points dropped, placed in the world by
+  ``--frame-pose FRAME=...`` (frame_id -> T_world_frame), cropped, the robot's
+  own points removed at the latest joint state, downsampled to ``--spacing-m``,
+  and put to the server (an atomic replace: queries see the old cloud or the
+  new one). Only the newest message waits: one that arrives while the last is
+  still being processed replaces the waiting one (counted as superseded).
+- ``sensor_msgs/msg/JointState`` on ``--joint-topic``: the robot's joints by
+  name (several publishers of subsets are merged); they pose the robot's
+  clouds for the monitoring and place its self-filter.
+
+Out, at ``--rate-hz``: the server's answer for the robot at the latest joint
+state, as ``visualization_msgs/msg/MarkerArray`` (``--markers-topic``) and
+``diagnostic_msgs/msg/DiagnosticArray`` (``--distances-topic``); see messages.py.
+
+A bad message (a PointCloud2 without x / y / z, an inconsistent row_step,
+truncated data, an unknown frame_id, undecodable CDR, a JointState without the
+robot's joints ...) is dropped and logged once per cause, saying what was
+wrong; the server keeps the previous environment. The bridge talks to the
+server through proto.rpc like any client; the ROS side is rmw.py.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from clearance.proto.config import (TransportConfig, add_log_level_argument, add_transport_arguments, command_main,
+                                    zenoh_config)
+from clearance.proto.errors import ClearanceError, InvalidInput, RequestError
+from clearance.proto.lifecycle import Lifecycle, configure_logging
+from clearance.server.ros2 import messages as rmsg
+from clearance.server.ros2.rmw import STYLES, Ros2Node, SampleInfo
+
+log = logging.getLogger("clearance.server.ros2")
+
+#: Environment ages (stamp to swap) and timings kept for the percentiles.
+WINDOW = 10_000
+
+
+@dataclass
+class CauseLog:
+    """Bad input logged once per cause (with what was wrong), then only counted."""
+
+    counts: dict[str, int] = field(default_factory=dict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def report(self, cause: str, message: str) -> None:
+        with self.lock:
+            n = self.counts.get(cause, 0) + 1
+            self.counts[cause] = n
+        if n == 1:
+            log.warning("%s: dropped (%s; further ones of this cause are counted, not logged)", message, cause)
+
+
+@dataclass
+class BridgeStats:
+    clouds_in: int = 0
+    clouds_superseded: int = 0
+    clouds_swapped: int = 0
+    clouds_dropped: int = 0
+    points_in: int = 0
+    points_nonfinite: int = 0
+    points_kept_last: int = 0
+    joint_states_in: int = 0
+    ticks: int = 0
+    ticks_answered: int = 0
+    ages_s: deque = field(default_factory=lambda: deque(maxlen=WINDOW))  # stamp -> swap acknowledged
+    process_s: deque = field(default_factory=lambda: deque(maxlen=WINDOW))  # receipt -> swap acknowledged
+    query_s: deque = field(default_factory=lambda: deque(maxlen=WINDOW))
+
+    def summary(self, causes: dict[str, int]) -> dict[str, Any]:
+        def pct(xs: deque, p: float) -> float | None:
+            return float(np.percentile(np.asarray(xs), p)) if xs else None
+
+        out: dict[str, Any] = {k: v for k, v in self.__dict__.items() if isinstance(v, int)}
+        for name, xs in (("age", self.ages_s), ("process", self.process_s), ("query", self.query_s)):
+            for p in (50, 90, 99):
+                out[f"{name}_p{p}_s"] = pct(xs, p)
+            out[f"{name}_max_s"] = max(xs) if xs else None
+            out[f"{name}_n"] = len(xs)
+        out["dropped_by_cause"] = dict(causes)
+        return out
+
+
+class JointStates:
+    """The robot's latest joint positions, merged from every JointState by name; thread-safe."""
+
+    def __init__(self, joints: tuple[str, ...], rename: dict[str, str]) -> None:
+        self.map = rmsg.JointMap(joints, rename)
+        self._pos: dict[str, tuple[float, float, int]] = {}  # joint -> (position, monotonic receipt, stamp ns)
+        self._lock = threading.Lock()
+
+    def update(self, msg: Any) -> list[str]:
+        """Merge a JointState; the robot's joints still never seen. InvalidInput for a malformed message."""
+        names = [self.map.rename.get(n, n) for n in msg.name]
+        pos = np.asarray(msg.position, dtype=np.float64).reshape(-1)
+        if len(pos) != len(names):
+            raise InvalidInput(f"JointState: expected one position per name, got {len(names)} names and "
+                               f"{len(pos)} positions")
+        now = time.monotonic()
+        stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+        mine = {n: float(p) for n, p in zip(names, pos.tolist()) if n in self.map.joints}
+        bad = {n: p for n, p in mine.items() if not math.isfinite(p)}
+        if bad:
+            raise InvalidInput(f"JointState: expected finite positions, got {bad}")
+        with self._lock:
+            for n, p in mine.items():
+                self._pos[n] = (p, now, stamp)
+            return [j for j in self.map.joints if j not in self._pos]
+
+    def latest(self, max_age_s: float) -> tuple[np.ndarray, int] | None:
+        """(q (dof,), the oldest joint's stamp ns) when every joint came within max_age_s; else None."""
+        with self._lock:
+            if len(self._pos) < len(self.map.joints):
+                return None
+            vals = [self._pos[j] for j in self.map.joints]
+        if time.monotonic() - min(v[1] for v in vals) > max_age_s:
+            return None
+        return np.array([v[0] for v in vals]), min(v[2] for v in vals)
+
+
+class Bridge(Lifecycle):
+    """The `clearance ros2` process: a Requester to the server, a ROS 2 node on Zenoh, two worker threads."""
+
+    process_name = "clearance ros2"
+    _log = log
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.should_exit = threading.Event()
+        self.causes = CauseLog()
+        self.stats = BridgeStats()
+        self.requester: Any = None
+        self._ros_session: Any = None
+        self.node: Ros2Node | None = None
+        self._threads: list[threading.Thread] = []
+        self._latest: tuple[bytes, SampleInfo] | None = None
+        self._latest_lock = threading.Lock()
+        self._cloud_ready = threading.Event()
+        self.joints: JointStates | None = None
+        self.model: Any = None
+        self.self_filter: Any = None
+        self.specs: list[tuple[str, str, float]] = []
+
+    # -------------------------------------------------------------- start-up
+    def startup(self) -> None:
+        from clearance.proto import keys
+        from clearance.proto.messages import Empty, ObjectsReply
+        from clearance.proto.rpc import Requester
+        from clearance.server.scan.pointcloud2 import FrameTable
+        from clearance.server.scan.upload import crop_from_args, parse_pairs, spacing_from_args
+
+        a = self.args
+        configure_logging(a.log_level)
+        if a.nice:
+            os.nice(a.nice)
+        self.frames = FrameTable.parse(a.frame_pose or (), world_frame=a.world_frame)
+        self.crop = crop_from_args(a, default_area=True)
+        self.spacing_m = spacing_from_args(a)
+        self.put_pairs = parse_pairs(a.pair, a.cloud)
+        if not (math.isfinite(a.rate_hz) and a.rate_hz > 0):
+            raise InvalidInput(f"--rate-hz: expected a number > 0, got {a.rate_hz}")
+        self.requester = Requester(transport=TransportConfig.from_args(a), scene=a.scene_name or "paper",
+                                   timeout_s=a.timeout_s)
+        self.requester.wait_for_server(a.wait_s)
+        objs = ObjectsReply.decode(self.requester.call(keys.objects(self.requester.scene), Empty().encode()))
+        self.specs = [(p.a, p.b, p.margin_m) for p in objs.pairs]
+        if a.robot:
+            self._load_robot(objs)
+        self.node = Ros2Node(self._ros_side(), node=a.node_name, namespace=a.ros_namespace, domain_id=a.domain_id,
+                             style=a.key_style, distro=a.ros_distro)
+        self._declare()
+        for target, name in ((self._ingest_loop, "clearance-ros2-ingest"), (self._monitor_loop, "clearance-ros2-monitor")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        log.info("clearance ros2: node %s%s (%s, domain %d) bridging to scene %r: %s -> cloud %r; %s; %s at %g Hz; ready",
+                 self.node.namespace.rstrip("/") + "/", self.node.node, a.key_style, a.domain_id, self.requester.scene,
+                 a.cloud_topic or "(no cloud topic)", a.cloud, a.joint_topic or "(no joint topic)",
+                 f"{a.markers_topic} + {a.distances_topic}", a.rate_hz)
+
+    def _load_robot(self, objs: Any) -> None:
+        from clearance.server.scan.cloudproc import SelfFilter
+        from clearance.server.scene import robot_from_scene, scene_table
+
+        a = self.args
+        self.model = robot_from_scene(scene_table(a.scene), a.robot)
+        served = {r.name: r for r in objs.robots}
+        if a.robot not in served:
+            raise InvalidInput(f"--robot {a.robot!r}: the server holds no such robot; it has {sorted(served)}")
+        if served[a.robot].n_joints != self.model.dof:
+            raise InvalidInput(f"--robot {a.robot!r}: the scene file's model has {self.model.dof} joints, the "
+                               f"server's {served[a.robot].n_joints}: give the server's scene file with --scene")
+        rename = {}
+        for item in a.joint_name or ():
+            ros, sep, mine = item.partition("=")
+            if not sep:
+                raise InvalidInput(f"--joint-name: expected ROS_NAME=MODEL_JOINT, got {item!r}")
+            rename[ros] = mine
+        self.joints = JointStates(tuple(j.name for j in self.model.joints), rename)
+        self.self_filter = None if a.no_self_filter else SelfFilter(self.model, padding_m=a.self_padding_m)
+
+    def _ros_side(self) -> Any:
+        """The Zenoh session of the ROS graph: its own when a --ros-* transport flag is given, else the server's."""
+        import zenoh
+
+        a = self.args
+        if not (a.ros_connect or a.ros_listen or a.ros_mode or a.ros_config):
+            return self.requester.session
+        from_file = a.ros_config is not None
+        tc = TransportConfig(mode=a.ros_mode, config_file=a.ros_config,
+                             listen=tuple(a.ros_listen) if a.ros_listen else (None if from_file else ()),
+                             connect=tuple(a.ros_connect) if a.ros_connect else (None if from_file else ()))
+        self._ros_session = zenoh.open(zenoh_config(tc, role="client"))
+        return self._ros_session
+
+    def _declare(self) -> None:
+        a, node = self.args, self.node
+        mismatch = lambda what: self.causes.report("type_hash", what)  # noqa: E731
+        if a.cloud_topic:
+            # Best effort, depth 1: the newest cloud is all the bridge uses (and it matches any publisher).
+            node.subscription(a.cloud_topic, rmsg.POINTCLOUD2, self._on_cloud, reliable=False, depth=1,
+                              on_type_mismatch=mismatch)
+        if a.joint_topic:
+            if self.joints is None:
+                raise InvalidInput("--joint-topic needs --robot (whose joints it carries); give --joint-topic '' for none")
+            node.subscription(a.joint_topic, rmsg.JOINT_STATE, self._on_joints, on_type_mismatch=mismatch)
+        self.markers = node.publisher(a.markers_topic, rmsg.MARKER_ARRAY)
+        self.distances = node.publisher(a.distances_topic, rmsg.DIAGNOSTIC_ARRAY)
+
+    # -------------------------------------------------------------- input
+    def _on_cloud(self, raw: bytes, info: SampleInfo) -> None:
+        with self._latest_lock:
+            if self._latest is not None:
+                self.stats.clouds_superseded += 1
+            self._latest = (raw, info)
+            self.stats.clouds_in += 1
+        self._cloud_ready.set()
+
+    def _on_joints(self, raw: bytes, info: SampleInfo) -> None:
+        try:
+            msg = self.node.decode(raw, rmsg.JOINT_STATE)
+        except Exception as exc:
+            self.causes.report("joint_state_cdr", f"{self.args.joint_topic}: not a decodable JointState ({type(exc).__name__}: {exc})")
+            return
+        try:
+            missing = self.joints.update(msg)
+        except InvalidInput as exc:
+            self.causes.report("joint_state", f"{self.args.joint_topic}: {exc}")
+            return
+        self.stats.joint_states_in += 1
+        if missing and self.stats.joint_states_in > 10:
+            self.causes.report("joint_state_incomplete", f"{self.args.joint_topic}: expected the joints "
+                               f"{list(self.joints.map.joints)}, never got {missing} (got {list(msg.name)})")
+
+    def _ingest_loop(self) -> None:
+        while not self.should_exit.is_set():
+            if not self._cloud_ready.wait(0.2):
+                continue
+            with self._latest_lock:
+                item, self._latest = self._latest, None
+                self._cloud_ready.clear()
+            if item is None:
+                continue
+            try:
+                self.ingest(*item)
+            except Exception:  # a bug: say so, keep serving the previous environment
+                self.stats.clouds_dropped += 1
+                log.exception("clearance ros2: a cloud failed")
+
+    def ingest(self, raw: bytes, info: SampleInfo) -> bool:
+        """Decode, place, process and put one PointCloud2; False when it was dropped (its cause logged)."""
+        from clearance.server.scan.cloudproc import process_points
+        from clearance.server.scan.pointcloud2 import CloudMessageError, points_world, stamp_ns
+        from clearance.server.scan.upload import put_cloud
+
+        a = self.args
+        try:
+            msg = self.node.decode(raw, rmsg.POINTCLOUD2)
+        except Exception as exc:
+            return self._drop("cdr", f"{a.cloud_topic}: not a decodable PointCloud2 ({len(raw)} bytes; "
+                                     f"{type(exc).__name__}: {exc})")
+        try:
+            pts, n_bad = points_world(msg, self.frames)
+        except CloudMessageError as exc:
+            return self._drop(exc.cause, f"{a.cloud_topic}: {exc}")
+        self.stats.points_in += len(pts) + n_bad
+        self.stats.points_nonfinite += n_bad
+        q = None
+        if self.joints is not None and self.self_filter is not None:
+            got = self.joints.latest(a.joint_timeout_s)
+            if got is None:
+                self.causes.report("self_filter_off", f"{a.cloud_topic}: no recent joint state: this cloud is not "
+                                                      "self-filtered (the robot's own points stay in it)")
+            else:
+                q = got[0]
+        kept = process_points(pts, crop=self.crop, spacing_m=self.spacing_m,
+                              self_filter=self.self_filter if q is not None else None, q=q)
+        if not len(kept):
+            return self._drop("empty_after_crop", f"{a.cloud_topic}: no points left after the crop and the "
+                                                  f"self-filter (of {len(pts)}): the environment is kept as it was")
+        try:
+            put_cloud(self.requester, a.cloud, kept, frame="world", pairs=self.put_pairs)
+        except (RequestError, ClearanceError) as exc:
+            return self._drop("server", f"{a.cloud_topic}: the server refused the cloud ({type(exc).__name__}: {exc})")
+        done_ns = time.time_ns()
+        st = self.stats
+        st.clouds_swapped += 1
+        st.points_kept_last = len(kept)
+        st.ages_s.append((done_ns - stamp_ns(msg)) * 1e-9)
+        st.process_s.append((done_ns - info.received_ns) * 1e-9)
+        return True
+
+    def _drop(self, cause: str, message: str) -> bool:
+        self.stats.clouds_dropped += 1
+        self.causes.report(cause, message)
+        return False
+
+    # -------------------------------------------------------------- output
+    def _monitor_loop(self) -> None:
+        period = 1.0 / self.args.rate_hz
+        next_t = time.monotonic()
+        while not self.should_exit.is_set():
+            next_t += period
+            now = time.monotonic()
+            if next_t < now:  # fell behind: no burst
+                next_t = now + period
+            try:
+                self.tick()
+            except Exception:
+                log.exception("clearance ros2: a monitoring tick failed")
+            self.should_exit.wait(max(0.0, next_t - time.monotonic()))
+
+    def tick(self) -> None:
+        """One distance answer of the server, published as markers and diagnostics."""
+        from clearance.proto import keys
+        from clearance.proto.messages import DistanceReply, DistanceRequest
+
+        a, types = self.args, self.node.types
+        self.stats.ticks += 1
+        now_ns = time.time_ns()
+        if self.joints is not None:
+            got = self.joints.latest(a.joint_timeout_s)
+            if got is None:
+                self._publish_none(now_ns, rmsg.STALE, f"no joint state of robot {a.robot!r} within "
+                                                       f"{a.joint_timeout_s:g} s on {a.joint_topic}")
+                return
+            q, stamp = got
+            req = DistanceRequest({}, a.robot, tuple(q.tolist()))
+        else:
+            stamp, req = now_ns, DistanceRequest({})
+        t0 = time.perf_counter()
+        try:
+            reply = DistanceReply.decode(self.requester.call(keys.distance(self.requester.scene), req.encode(),
+                                                             timeout_s=a.query_timeout_s))
+        except (RequestError, ClearanceError) as exc:
+            self.causes.report(f"query:{type(exc).__name__}", f"distance query: {exc}")
+            self._publish_none(now_ns, rmsg.ERROR, f"no answer from the server: {type(exc).__name__}: {exc}")
+            return
+        self.stats.query_s.append(time.perf_counter() - t0)
+        self.stats.ticks_answered += 1
+        pairs = list(reply.pairs)
+        self.specs = [(p.a, p.b, p.margin_m) for p in pairs]
+        t_ns = stamp if stamp > 0 else now_ns
+        self.markers.publish(rmsg.marker_array(types, pairs, len(pairs), t_ns, a.world_frame,
+                                               lifetime_s=a.marker_lifetime_s))
+        self.distances.publish(rmsg.diagnostic_array(types, self.specs, pairs, t_ns, scene=self.requester.scene,
+                                                     scene_version=reply.scene_version))
+
+    def _publish_none(self, t_ns: int, level: int, message: str) -> None:
+        types = self.node.types
+        self.markers.publish(rmsg.marker_array(types, None, len(self.specs), t_ns, self.args.world_frame))
+        self.distances.publish(rmsg.diagnostic_array(types, self.specs, None, t_ns, scene=self.requester.scene,
+                                                     level=level, message=message))
+
+    # -------------------------------------------------------------- running
+    def serve_forever(self) -> None:
+        while not self.should_exit.wait(0.5):
+            pass
+
+    def shutdown(self) -> None:
+        self.should_exit.set()
+        for t in self._threads:
+            t.join(timeout=10.0)
+        if self.node is not None:
+            self.node.close()
+        for s in (self._ros_session,):
+            if s is not None:
+                s.close()
+        if self.requester is not None:
+            self.requester.close()
+        summary = self.stats.summary(self.causes.counts)
+        if self.node is not None:
+            log.info("clearance ros2: %s", json.dumps({k: v for k, v in summary.items() if not k.endswith("_n")}))
+        if self.args.stats_out:
+            with open(self.args.stats_out, "w") as f:
+                json.dump(summary, f, indent=1)
+
+
+# ------------------------------------------------------------------ the command
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from clearance.server.scan.cloudproc import SELF_PADDING_M
+    from clearance.server.scan.upload import add_processing_arguments
+
+    t = parser.add_argument_group("ROS 2 topics")
+    t.add_argument("--cloud-topic", default="/points", help="sensor_msgs/msg/PointCloud2 in ('' for none)")
+    t.add_argument("--joint-topic", default="/joint_states", help="sensor_msgs/msg/JointState in ('' for none)")
+    t.add_argument("--markers-topic", default="/clearance/markers", help="visualization_msgs/msg/MarkerArray out")
+    t.add_argument("--distances-topic", default="/clearance/distances", help="diagnostic_msgs/msg/DiagnosticArray out")
+    r = parser.add_argument_group("ROS 2 graph (rmw_zenoh)")
+    r.add_argument("--domain-id", type=int, default=int(os.environ.get("ROS_DOMAIN_ID") or 0),
+                   help="ROS_DOMAIN_ID, the first chunk of every key (default: $ROS_DOMAIN_ID or 0)")
+    r.add_argument("--key-style", choices=STYLES, default="rmw_zenoh",
+                   help="rmw_zenoh: ROS 2 nodes on rmw_zenoh_cpp (keys, liveliness, attachments); "
+                        "ros2dds: through zenoh-bridge-ros2dds (key = topic name)")
+    r.add_argument("--ros-distro", choices=("jazzy", "kilted"), default="kilted",
+                   help="message definitions (type hashes) of this distribution")
+    r.add_argument("--node-name", default="clearance", help="the node's name in `ros2 node list`")
+    r.add_argument("--ros-namespace", default="/", help="the node's namespace (relative topics resolve in it)")
+    r.add_argument("--ros-mode", choices=("peer", "client"), default=None,
+                   help="a separate Zenoh session for the ROS graph, in this mode (default: the server's session)")
+    r.add_argument("--ros-connect", action="append", metavar="ENDPOINT", default=None,
+                   help="the ROS graph's session connects here (e.g. rmw_zenohd's tcp/HOST:7447); repeatable")
+    r.add_argument("--ros-listen", action="append", metavar="ENDPOINT", default=None,
+                   help="the ROS graph's session listens here; repeatable")
+    r.add_argument("--ros-config", metavar="FILE", default=None, help="Zenoh JSON5 config of the ROS graph's session")
+    c = parser.add_argument_group("the environment cloud")
+    c.add_argument("--cloud", default="environment", help="the server's cloud the point clouds replace")
+    c.add_argument("--pair", action="append", metavar="OTHER:MARGIN_M",
+                   help="monitor (CLOUD, OTHER) with this margin (put with the cloud); repeatable")
+    c.add_argument("--frame-pose", action="append", metavar="FRAME=x,y,z[,qx,qy,qz,qw]", default=None,
+                   help="T_world_FRAME of a frame_id the clouds come in (metres; quaternion scalar last); repeatable")
+    c.add_argument("--world-frame", default="world", help="the frame_id of the world (no pose needed; the markers' frame)")
+    add_processing_arguments(parser, default_area=True)
+    rb = parser.add_argument_group("the robot")
+    rb.add_argument("--robot", default="crane", help="the server's robot the joint states pose ('' for none)")
+    rb.add_argument("--scene", default=None, help="the scene file with the robot's model (default: the shipped paper scene)")
+    rb.add_argument("--joint-name", action="append", metavar="ROS_NAME=MODEL_JOINT", default=None,
+                    help="a JointState name that differs from the model's joint name; repeatable")
+    rb.add_argument("--joint-timeout-s", type=float, default=0.5,
+                    help="joint states older than this are stale (no distances; no self-filter)")
+    rb.add_argument("--no-self-filter", action="store_true", help="keep the robot's own points in the cloud")
+    rb.add_argument("--self-padding-m", type=float, default=SELF_PADDING_M, help="padding of the self-filter's link boxes")
+    o = parser.add_argument_group("monitoring")
+    o.add_argument("--rate-hz", type=float, default=10.0, help="distance answers published per second")
+    o.add_argument("--marker-lifetime-s", type=float, default=0.5, help="markers vanish this long after the last tick")
+    o.add_argument("--query-timeout-s", type=float, default=0.5, help="a distance query's timeout")
+    parser.add_argument("--timeout-s", type=float, default=10.0, help="timeout of a cloud put")
+    parser.add_argument("--wait-s", type=float, default=30.0, help="wait this long for the server at start")
+    parser.add_argument("--nice", type=int, default=0, help="lower this process's CPU priority by this much")
+    parser.add_argument("--stats-out", metavar="FILE", default=None, help="write the counters and percentiles here at exit")
+    add_log_level_argument(parser)
+    add_transport_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    if not args.robot:
+        args.robot = None
+        args.joint_topic = ""
+    return Bridge(args).run()
+
+
+def main(argv: list[str] | None = None) -> int:
+    return command_main("clearance ros2", __doc__, add_arguments, run, argv)
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
