@@ -130,7 +130,7 @@ def diagnostic_array(types: Any, specs: Sequence[tuple[str, str, float]], pairs:
 
 
 class JointMap:
-    """sensor_msgs/msg/JointState -> a robot's joint vector, by joint name.
+    """The names of sensor_msgs/msg/JointState for a robot's joint vector.
 
     joints : the model's joint names in order. rename : ROS joint name -> model joint name (for robots whose
     URDF names differ). Names the robot does not have are ignored (a JointState may carry several robots).
@@ -142,20 +142,3 @@ class JointMap:
         if unknown:
             raise InvalidInput(f"joint names: {unknown} are not joints of the robot; its joints: {list(self.joints)}")
         self.rename = dict(rename or {})
-
-    def q(self, msg: Any) -> np.ndarray:
-        """(dof,) float64 positions, rad / m, in the model's order; InvalidInput naming what is missing or wrong."""
-        names = [self.rename.get(n, n) for n in msg.name]
-        pos = np.asarray(msg.position, dtype=np.float64).reshape(-1)
-        if len(pos) != len(names):
-            raise InvalidInput(f"JointState: expected one position per name, got {len(names)} names and "
-                               f"{len(pos)} positions")
-        where = {n: i for i, n in enumerate(names)}
-        missing = [j for j in self.joints if j not in where]
-        if missing:
-            raise InvalidInput(f"JointState: expected the joints {list(self.joints)}, missing {missing} "
-                               f"(got {list(msg.name)})")
-        q = pos[[where[j] for j in self.joints]]
-        if not np.isfinite(q).all():
-            raise InvalidInput(f"JointState: expected finite positions, got {dict(zip(self.joints, q.tolist()))}")
-        return q

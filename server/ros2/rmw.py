@@ -252,7 +252,10 @@ class Publisher:
 
     def publish(self, msg: Any) -> int:
         """Serialise and put ``msg``; the number of CDR bytes sent."""
-        payload = bytes(self.node.types.serialize_cdr(msg, self.ros_type))
+        return self.publish_cdr(bytes(self.node.types.serialize_cdr(msg, self.ros_type)))
+
+    def publish_cdr(self, payload: bytes | bytearray) -> int:
+        """Put an already serialised message (CDR with its encapsulation header, of this publisher's type)."""
         self.seq += 1  # rmw_zenoh's first sample carries 1
         if self.node.style == "ros2dds":
             self._pub.put(payload)

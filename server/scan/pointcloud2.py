@@ -188,6 +188,24 @@ class FrameTable:
         return T
 
 
+def transform_points(T_world_frame: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(n, 3) world points of (n, 3) points in a frame: R p + t, row-wise.
+
+    Column by column rather than ``points @ R.T``: a BLAS call for an (n, 3) x (3, 3)
+    product spins up its threads, which on a loaded 2-core machine cost 10-100x the
+    arithmetic (measured: 80-660 ms for 143k points, against 2 ms this way).
+    """
+    R, t = T_world_frame[:3, :3], T_world_frame[:3, 3]
+    out = np.empty_like(points, dtype=np.float64)
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    for k in range(3):
+        np.multiply(x, R[k, 0], out=out[:, k])
+        out[:, k] += y * R[k, 1]
+        out[:, k] += z * R[k, 2]
+        out[:, k] += t[k]
+    return out
+
+
 def points_world(msg: Any, frames: FrameTable) -> tuple[np.ndarray, int]:
     """(points (n, 3) float64 in the world frame, points dropped as non-finite) of a PointCloud2.
 
@@ -197,7 +215,7 @@ def points_world(msg: Any, frames: FrameTable) -> tuple[np.ndarray, int]:
     T = frames.T_world(str(msg.header.frame_id))
     p, n_bad = xyz_local(msg)
     if not np.array_equal(T, np.eye(4)):
-        p = p @ T[:3, :3].T + T[:3, 3]
+        p = transform_points(T, p)
     extent = float(np.abs(p).max())
     if extent > MAX_COORD_M:
         raise CloudMessageError("coordinates", f"PointCloud2: expected coordinates within +-{MAX_COORD_M:g} m of the "
