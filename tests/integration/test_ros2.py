@@ -363,3 +363,27 @@ def test_the_ros2dds_key_style(tmp_path):
             s.close()
             bridge.stop()
             daemon.stop()
+
+
+def test_the_bench_runs(tmp_path):
+    """`clearance ros2-bench`, small and short (the figures come from the full run, see the README)."""
+    out = tmp_path / "b.json"
+    r = subprocess.run([sys.executable, "-m", "clearance.client.cli", "ros2-bench", "--rings", "16", "--columns", "512",
+                        "--frames", "2", "--block-s", "2", "--blocks", "1", "--query-hz", "50", "--json", str(out)],
+                       capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stdout + r.stderr
+    b = json.loads(out.read_text())
+    assert b["points_per_cloud"] == 16 * 512 and b["clouds_swapped"] >= 5 and b["clouds_dropped"] == 0
+    assert b["query_idle_n"] == b["query_clouds_n"] == 100 and b["query_clouds_versions_seen"] >= 5
+    assert b["query_idle_versions_seen"] == 1  # no cloud, no swap
+    assert 0 < b["age_p50_ms"] <= b["age_p99_ms"] < 5000
+
+
+def test_without_a_server_the_bridge_says_so_and_exits_1():
+    r = subprocess.run([sys.executable, "-m", "clearance.client.cli", "ros2", "--connect", f"tcp/127.0.0.1:{free_port()}",
+                        "--wait-s", "1", "--ros-listen", f"tcp/127.0.0.1:{free_port()}"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "cannot start: no server answered" in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run([sys.executable, "-m", "clearance.client.cli", "ros2", "--frame-pose", "lidar=1,2"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "frame pose 'lidar': expected 3 or 7" in r.stderr
