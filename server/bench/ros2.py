@@ -59,8 +59,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--columns", type=int, default=2344, help="LiDAR columns (width; 128 x 2344 = 300,032 points)")
     parser.add_argument("--cloud-hz", type=float, default=10.0, help="point clouds per second")
     parser.add_argument("--frames", type=int, default=8, help="distinct frames (noise draws) the stand-in cycles through")
-    parser.add_argument("--block-s", type=float, default=8.0, help="length of one measuring block, seconds")
-    parser.add_argument("--blocks", type=int, default=3, help="blocks of each kind (no clouds / clouds), alternating")
+    parser.add_argument("--block-s", type=float, default=6.0, help="length of one measuring block, seconds")
+    parser.add_argument("--blocks", type=int, default=6,
+                        help="blocks of each kind (no clouds / clouds), alternating (short and many: the machine's "
+                             "own noise falls on both kinds alike)")
     parser.add_argument("--query-hz", type=float, default=100.0, help="distance queries per second")
     parser.add_argument("--bridge-nice", type=int, default=0, help="the bridge's `--nice`")
     parser.add_argument("--keep", action="store_true", help="keep the logs' folder (printed)")
@@ -240,6 +242,8 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
     versions: dict[str, set[int]] = {"idle": set(), "clouds": set()}
     cpu: dict[str, dict[str, float]] = {"idle": {}, "clouds": {}}
     wall: dict[str, float] = {"idle": 0.0, "clouds": 0.0}
+    block_p99: dict[str, list[float]] = {"idle": [], "clouds": []}
+    load = [os.getloadavg()[0]]
     try:
         start("server", [*me, "serve", "--listen", ep, "--scene-name", scene])
         _wait_log(logs["server"], "listening on", procs["server"], 60.0)
@@ -280,10 +284,12 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
                     versions[kind].add(r.scene_version)
                     t_next += period
                 wall[kind] += time.monotonic() - w0
+                block_p99[kind].append(round(_pct(lat[kind][-int(args.block_s * args.query_hz):], 99) * 1e3, 3))
                 c1 = {n: _cpu_s(p.pid) for n, p in procs.items()} | {"bench": time.process_time()}
                 for n in c0:
                     cpu[kind][n] = cpu[kind].get(n, 0.0) + c1[n] - c0[n]
             querier.undeclare()
+        load.append(os.getloadavg()[0])
         lidar.stdin.write("quit\n")
         lidar.stdin.flush()
         lidar.wait(30)
@@ -308,7 +314,9 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
         out[f"query_{kind}_max_ms"] = max(xs) * 1e3 if xs else math.nan
         out[f"query_{kind}_versions_seen"] = len(versions[kind])
         out[f"cpu_{kind}_percent"] = {n: round(100.0 * v / wall[kind], 1) for n, v in cpu[kind].items()}
+        out[f"query_{kind}_p99_ms_per_block"] = block_p99[kind]
     out["p99_ratio"] = out["query_clouds_p99_ms"] / out["query_idle_p99_ms"]
+    out["load_average_1min_start_end"] = load
     out["p50_ratio"] = out["query_clouds_p50_ms"] / out["query_idle_p50_ms"]
     out["clouds_in"], out["clouds_swapped"] = bridge["clouds_in"], bridge["clouds_swapped"]
     out["clouds_superseded"], out["clouds_dropped"] = bridge["clouds_superseded"], bridge["clouds_dropped"]

@@ -82,8 +82,8 @@ def _as_bytes(data: Any) -> np.ndarray:
     return arr
 
 
-def xyz_local(msg: Any) -> tuple[np.ndarray, int]:
-    """(points (n, 3) float64 in the message's frame, finite; the number of points dropped as non-finite).
+def finite_columns(msg: Any) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], int]:
+    """((x, y, z) each (n,) float64 contiguous, in the message's frame, finite; the points dropped as non-finite).
 
     Raises CloudMessageError (cause "fields", "layout", "row_step", "truncated", "empty").
     """
@@ -104,19 +104,30 @@ def xyz_local(msg: Any) -> tuple[np.ndarray, int]:
         cause = "truncated" if len(data) < h * row else "layout"
         raise CloudMessageError(cause, f"PointCloud2: data: expected height x row_step = {h} x {row} = {h * row} bytes, "
                                        f"got {len(data)}{' (truncated)' if cause == 'truncated' else ''}")
-    # One strided view per coordinate: no copy of the point records, any offsets and padding.
-    cols = [np.ndarray((h, w), dtype=dt, buffer=data, offset=off, strides=(row, step)) for off, dt in fields]
-    pts = np.empty((h * w, 3), dtype=np.float64)
-    grid = pts.reshape(h, w, 3)
-    for k, c in enumerate(cols):
-        grid[:, :, k] = c  # converted (byte order, float32 -> float64) in the one pass
-    finite = np.isfinite(pts).all(axis=1)
-    n_bad = int(len(pts) - np.count_nonzero(finite))
-    if n_bad:
-        pts = pts[finite]
-    if not len(pts):
+    # One strided view per coordinate over the records (any offsets, padding, byte order), each
+    # converted to a contiguous float64 column in one pass: no per-point Python, no record copy.
+    cols = [np.ndarray((h, w), dtype=dt, buffer=data, offset=off, strides=(row, step)).astype(np.float64).reshape(-1)
+            for off, dt in fields]
+    s = cols[0] + cols[1]
+    s += cols[2]
+    # NaN or inf in any coordinate makes the sum non-finite (float32 sums cannot overflow; float64
+    # coordinates beyond ~6e307 would, and are dropped like no returns: far past any valid point anyway).
+    finite = np.isfinite(s)
+    n_bad = int(len(s) - np.count_nonzero(finite))
+    if n_bad == len(s):
         raise CloudMessageError("empty", f"PointCloud2: all {h * w} points have non-finite coordinates (no returns)")
-    return pts, n_bad
+    if n_bad:
+        cols = [c[finite] for c in cols]
+    return (cols[0], cols[1], cols[2]), n_bad
+
+
+def xyz_local(msg: Any) -> tuple[np.ndarray, int]:
+    """(points (n, 3) float64 in the message's frame, finite; the number of points dropped as non-finite).
+
+    Raises CloudMessageError (cause "fields", "layout", "row_step", "truncated", "empty").
+    """
+    cols, n_bad = finite_columns(msg)
+    return np.stack(cols, axis=1), n_bad
 
 
 # ------------------------------------------------------------------ frames
@@ -189,20 +200,25 @@ class FrameTable:
 
 
 def transform_points(T_world_frame: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(n, 3) world points of (n, 3) points in a frame: R p + t, row-wise.
+    """(n, 3) world points of (n, 3) points in a frame: R p + t, row-wise."""
+    return _transform_columns(T_world_frame, (points[:, 0], points[:, 1], points[:, 2]))
 
-    Column by column rather than ``points @ R.T``: a BLAS call for an (n, 3) x (3, 3)
-    product spins up its threads, which on a loaded 2-core machine cost 10-100x the
-    arithmetic (measured: 80-660 ms for 143k points, against 2 ms this way).
+
+def _transform_columns(T: np.ndarray, cols: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """(n, 3) of R [x y z] + t from the columns x, y, z ((n,) each).
+
+    Element-wise, not ``points @ R.T``: numpy hands an (n, 3) x (3, 3) product to
+    BLAS, whose threads, on a loaded 2-core machine, cost many times the arithmetic.
     """
-    R, t = T_world_frame[:3, :3], T_world_frame[:3, 3]
-    out = np.empty_like(points, dtype=np.float64)
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    R, t = T[:3, :3], T[:3, 3]
+    x, y, z = cols
+    out = np.empty((len(x), 3), dtype=np.float64)
     for k in range(3):
-        np.multiply(x, R[k, 0], out=out[:, k])
-        out[:, k] += y * R[k, 1]
-        out[:, k] += z * R[k, 2]
-        out[:, k] += t[k]
+        c = x * R[k, 0]
+        c += y * R[k, 1]
+        c += z * R[k, 2]
+        c += t[k]
+        out[:, k] = c
     return out
 
 
@@ -213,9 +229,8 @@ def points_world(msg: Any, frames: FrameTable) -> tuple[np.ndarray, int]:
     CloudMessageError; coordinates beyond +-1e6 m (the server's limit) are cause "coordinates".
     """
     T = frames.T_world(str(msg.header.frame_id))
-    p, n_bad = xyz_local(msg)
-    if not np.array_equal(T, np.eye(4)):
-        p = transform_points(T, p)
+    cols, n_bad = finite_columns(msg)
+    p = np.stack(cols, axis=1) if np.array_equal(T, np.eye(4)) else _transform_columns(T, cols)
     extent = float(np.abs(p).max())
     if extent > MAX_COORD_M:
         raise CloudMessageError("coordinates", f"PointCloud2: expected coordinates within +-{MAX_COORD_M:g} m of the "
