@@ -65,6 +65,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "own noise falls on both kinds alike)")
     parser.add_argument("--query-hz", type=float, default=100.0, help="distance queries per second")
     parser.add_argument("--bridge-nice", type=int, default=0, help="the bridge's `--nice`")
+    parser.add_argument("--pin", action="store_true",
+                        help="CPU affinity: the server and this process on core 0, the bridge and the LiDAR on core 1")
     parser.add_argument("--keep", action="store_true", help="keep the logs' folder (printed)")
     g = parser.add_argument_group("the LiDAR stand-in (run by the bench itself)")
     g.add_argument("--lidar-child", action="store_true", help=argparse.SUPPRESS)
@@ -171,7 +173,7 @@ def run_lidar_child(args: argparse.Namespace) -> int:
         if on.is_set() and now >= next_cloud:
             f = frames[sent % len(frames)]
             restamp(f, time.time_ns())
-            clouds.publish_cdr(bytes(f))
+            clouds.publish_cdr(f)
             sent += 1
             next_cloud = max(next_cloud + 1.0 / args.cloud_hz, now)
         elif not on.is_set():
@@ -202,6 +204,12 @@ def _wait_log(path: str, text: str, proc: subprocess.Popen, timeout_s: float) ->
             raise RuntimeError(f"{proc.args[3:5]} exited ({proc.returncode}); see {path}")
         time.sleep(0.05)
     raise RuntimeError(f"not ready within {timeout_s} s; see {path}")
+
+
+def _pin(pid: int, core: int) -> None:
+    """Every thread of a process onto one core (sched_setaffinity is per thread)."""
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        os.sched_setaffinity(int(tid), {core})
 
 
 def _cpu_s(pid: int) -> float:
@@ -255,11 +263,15 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
                                 "--rings", str(args.rings), "--columns", str(args.columns), "--cloud-hz", str(args.cloud_hz),
                                 "--frames", str(args.frames)], stdin=subprocess.PIPE, text=True)
         _wait_log(logs["lidar"], "; ready", lidar, 300.0)
+        if args.pin:
+            for name, core in (("server", 0), ("bridge", 1), ("lidar", 1)):
+                _pin(procs[name].pid, core)
+            os.sched_setaffinity(0, {0})
         q = np.asarray(BENCH_Q)
         with Requester(transport=TransportConfig.client(ep), scene=scene, timeout_s=2.0) as c:
             c.wait_for_server(10.0)
             querier = c.declare_querier(keys.distance(scene))
-            payload = DistanceRequest({}, "crane", tuple(q.tolist())).encode()
+            payload = DistanceRequest(poses={}, robot="crane", q=tuple(q.tolist())).encode()
 
             def distance() -> DistanceReply:
                 return DistanceReply.decode(c.call(keys.distance(scene), payload, querier=querier))
@@ -317,6 +329,7 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
         out[f"query_{kind}_p99_ms_per_block"] = block_p99[kind]
     out["p99_ratio"] = out["query_clouds_p99_ms"] / out["query_idle_p99_ms"]
     out["load_average_1min_start_end"] = load
+    out["pinned"] = bool(args.pin)
     out["p50_ratio"] = out["query_clouds_p50_ms"] / out["query_idle_p50_ms"]
     out["clouds_in"], out["clouds_swapped"] = bridge["clouds_in"], bridge["clouds_swapped"]
     out["clouds_superseded"], out["clouds_dropped"] = bridge["clouds_superseded"], bridge["clouds_dropped"]

@@ -359,9 +359,9 @@ class Bridge(Lifecycle):
                                                        f"{a.joint_timeout_s:g} s on {a.joint_topic}")
                 return
             q, stamp = got
-            req = DistanceRequest({}, a.robot, tuple(q.tolist()))
+            req = DistanceRequest(poses={}, robot=a.robot, q=tuple(q.tolist()))
         else:
-            stamp, req = now_ns, DistanceRequest({})
+            stamp, req = now_ns, DistanceRequest(poses={})
         t0 = time.perf_counter()
         try:
             reply = DistanceReply.decode(self.requester.call(keys.distance(self.requester.scene), req.encode(),
