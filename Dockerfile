@@ -14,7 +14,7 @@ COPY proto ./proto
 COPY server ./server
 COPY client ./client
 COPY controller ./controller
-RUN pip install --no-cache-dir '.[server]' \
+RUN pip install --no-cache-dir '.[server,ros2]' \
  && apt-get purge -y build-essential && apt-get autoremove -y
 
 # Clouds put at run time are stored here; mount a volume to keep them.

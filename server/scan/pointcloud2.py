@@ -207,8 +207,8 @@ def transform_points(T_world_frame: np.ndarray, points: np.ndarray) -> np.ndarra
 def _transform_columns(T: np.ndarray, cols: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
     """(n, 3) of R [x y z] + t from the columns x, y, z ((n,) each).
 
-    Element-wise, not ``points @ R.T``: numpy hands an (n, 3) x (3, 3) product to
-    BLAS, whose threads, on a loaded 2-core machine, cost many times the arithmetic.
+    Element-wise on the decoded columns: no (n, 3) array is built first, and no BLAS
+    call (``points @ R.T``) starts threads that compete with the server's on a small machine.
     """
     R, t = T[:3, :3], T[:3, 3]
     x, y, z = cols
