@@ -1,6 +1,6 @@
 """A client or controller host with only the base install (zenoh, numpy, msgspec) talks to a real server.
 
-The child process blocks every package of the extras ([server], [demo]) before
+The child process blocks every package of the extras ([server], [demo], [ros2]) before
 anything is imported, as a machine without them would; it then queries a real
 `clearance serve` over Zenoh, reads the robot model of the shipped scene and runs
 the control law on the answer.
@@ -17,7 +17,7 @@ pytestmark = pytest.mark.timeout(120)
 
 CHILD = textwrap.dedent(r"""
     import importlib.abc, sys
-    BLOCKED = {"scipy", "fcl", "trimesh", "matplotlib", "msgpack"}
+    BLOCKED = {"scipy", "fcl", "trimesh", "matplotlib", "msgpack", "rosbags", "xxhash"}
 
     class Block(importlib.abc.MetaPathFinder):
         def find_spec(self, name, path=None, target=None):
