@@ -54,6 +54,7 @@ static int add_keys(PyObject *m, const char *name, const char *const *keys) {
 PyMODINIT_FUNC PyInit__native(void) {
     PyObject *m = PyModule_Create(&mod);
     if (!m) return NULL;
+    search_init();
     if (add_type(m, "Tree", &TreeType) < 0 || add_type(m, "DHChain", &DHChainType) < 0 ||
         add_type(m, "WirePlan", &WirePlanType) < 0 || add_keys(m, "WIRE_REQUEST_KEYS", WIRE_REQUEST_KEYS) < 0 ||
         add_keys(m, "WIRE_REPLY_KEYS", WIRE_REPLY_KEYS) < 0 || add_keys(m, "WIRE_PAIR_KEYS", WIRE_PAIR_KEYS) < 0) {

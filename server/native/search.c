@@ -29,6 +29,12 @@
  * at most depth_a + depth_b + 1 <= 2 * 31 + 1 items (n <= 2^30, median split). */
 #define STACK_MAX 512
 #define REL_EPS 1e-12
+#ifndef BRUTE_MAX
+#define BRUTE_MAX 32
+#endif
+#ifndef BRUTE_RATIO
+#define BRUTE_RATIO 2.0
+#endif
 
 typedef struct {
     double R[9]; /* R_a_b, row-major */
@@ -41,8 +47,10 @@ typedef struct {
 #ifdef CLEARANCE_STATS
 static long long st_bounds, st_leafpairs, st_pointpairs, st_pops;
 #define STAT(x) (x)++
+#define STAT_ADD(x, v) (x) += (v)
 #else
 #define STAT(x) ((void)0)
+#define STAT_ADD(x, v) ((void)0)
 #endif
 
 /* Bound computed in b's frame: box b vs the enclosing box of rotated box a. */
@@ -111,40 +119,150 @@ typedef struct {
     int found;
 } Search;
 
-static inline void leaf_leaf(const TreeObject *TA, const TreeObject *TB, const Node *na, const Node *nb,
-                             const Rel *T, Search *S) {
-    const double *pa = TA->pts + 3 * (size_t)na->start;
-    const double *pb = TB->pts + 3 * (size_t)nb->start;
-    const int ca = na->count, cb = nb->count;
-    const double *R = T->R;
-    const double cx = na->c[0], cy = na->c[1], cz = na->c[2];
-    const double hx = na->h[0] + T->slack, hy = na->h[1] + T->slack, hz = na->h[2] + T->slack;
-    double best2 = S->best2, lbmin2 = S->lbmin2;
-    int32_t bi = -1, bj = -1;
-    for (int j = 0; j < cb; j++) {
-        const double x = pb[3 * j], y = pb[3 * j + 1], z = pb[3 * j + 2];
-        const double qx = R[0] * x + R[1] * y + R[2] * z + T->t[0];
-        const double qy = R[3] * x + R[4] * y + R[5] * z + T->t[1];
-        const double qz = R[6] * x + R[7] * y + R[8] * z + T->t[2];
-        double gx = fabs(qx - cx) - hx, gy = fabs(qy - cy) - hy, gz = fabs(qz - cz) - hz;
+/* min over the points i of leaf a (SoA: x, y, z) of |p_i - q|^2; the same arithmetic in
+ * every version (no contraction: the AVX2 one uses separate multiplies and adds), so a
+ * rescan finds the minimising index bit-exactly. */
+/* Pose n points of b (SoA) into a's frame, q = R p + t, and bound each by a's leaf box:
+ * g2 = squared distance from q to the box. P: R (9), t (3), box centre (3), half extents (3). */
+typedef void (*PoseScreenFn)(const double *bx, const double *by, const double *bz, int n, const double *P,
+                             double *qx, double *qy, double *qz, double *g2);
+
+static void pose_screen_scalar(const double *bx, const double *by, const double *bz, int n, const double *P,
+                               double *qx, double *qy, double *qz, double *g2) {
+    for (int j = 0; j < n; j++) {
+        const double x = bx[j], y = by[j], z = bz[j];
+        const double px = P[0] * x + P[1] * y + P[2] * z + P[9];
+        const double py = P[3] * x + P[4] * y + P[5] * z + P[10];
+        const double pz = P[6] * x + P[7] * y + P[8] * z + P[11];
+        double gx = fabs(px - P[12]) - P[15], gy = fabs(py - P[13]) - P[16], gz = fabs(pz - P[14]) - P[17];
         gx = gx > 0.0 ? gx : 0.0;
         gy = gy > 0.0 ? gy : 0.0;
         gz = gz > 0.0 ? gz : 0.0;
-        double g2 = gx * gx + gy * gy + gz * gz;
-        if (g2 >= best2) {
-            if (g2 < lbmin2) lbmin2 = g2;
-            continue;
-        }
-        for (int i = 0; i < ca; i++) {
-            double dx = pa[3 * i] - qx, dy = pa[3 * i + 1] - qy, dz = pa[3 * i + 2] - qz;
-            double d2 = dx * dx + dy * dy + dz * dz;
-            STAT(st_pointpairs);
-            if (d2 < best2) {
-                best2 = d2;
-                bi = i;
-                bj = j;
-            } else if (d2 < lbmin2) {
-                lbmin2 = d2;
+        qx[j] = px;
+        qy[j] = py;
+        qz[j] = pz;
+        g2[j] = gx * gx + gy * gy + gz * gz;
+    }
+}
+
+typedef double (*MinD2Fn)(const double *ax, const double *ay, const double *az, int ca, double qx, double qy,
+                          double qz);
+
+static double min_d2_scalar(const double *ax, const double *ay, const double *az, int ca, double qx, double qy,
+                            double qz) {
+    double m = INFINITY;
+    for (int i = 0; i < ca; i++) {
+        double dx = ax[i] - qx, dy = ay[i] - qy, dz = az[i] - qz;
+        double d2 = dx * dx + dy * dy + dz * dz;
+        m = d2 < m ? d2 : m;
+    }
+    return m;
+}
+
+#if defined(__x86_64__) && defined(__GNUC__)
+#include <immintrin.h>
+__attribute__((target("avx2"))) static double min_d2_avx2(const double *ax, const double *ay, const double *az,
+                                                          int ca, double qx, double qy, double qz) {
+    const __m256d vx = _mm256_set1_pd(qx), vy = _mm256_set1_pd(qy), vz = _mm256_set1_pd(qz);
+    __m256d m = _mm256_set1_pd(INFINITY);
+    int i = 0;
+    for (; i + 4 <= ca; i += 4) {
+        __m256d dx = _mm256_sub_pd(_mm256_loadu_pd(ax + i), vx);
+        __m256d dy = _mm256_sub_pd(_mm256_loadu_pd(ay + i), vy);
+        __m256d dz = _mm256_sub_pd(_mm256_loadu_pd(az + i), vz);
+        __m256d d2 = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy)), _mm256_mul_pd(dz, dz));
+        m = _mm256_min_pd(m, d2);
+    }
+    __m128d h = _mm_min_pd(_mm256_castpd256_pd128(m), _mm256_extractf128_pd(m, 1));
+    h = _mm_min_sd(h, _mm_unpackhi_pd(h, h));
+    double r = _mm_cvtsd_f64(h);
+    for (; i < ca; i++) {
+        double dx = ax[i] - qx, dy = ay[i] - qy, dz = az[i] - qz;
+        double d2 = dx * dx + dy * dy + dz * dz;
+        r = d2 < r ? d2 : r;
+    }
+    return r;
+}
+__attribute__((target("avx2"))) static void pose_screen_avx2(const double *bx, const double *by, const double *bz,
+                                                             int n, const double *P, double *qx, double *qy,
+                                                             double *qz, double *g2) {
+    const __m256d zero = _mm256_setzero_pd(), sign = _mm256_set1_pd(-0.0);
+    __m256d r[18];
+    for (int k = 0; k < 18; k++) r[k] = _mm256_set1_pd(P[k]);
+    int j = 0;
+    for (; j + 4 <= n; j += 4) {
+        const __m256d x = _mm256_loadu_pd(bx + j), y = _mm256_loadu_pd(by + j), z = _mm256_loadu_pd(bz + j);
+        /* ((R0 x + R1 y) + R2 z) + t0: the scalar version's order, no fused multiply-add */
+        __m256d px = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[0], x), _mm256_mul_pd(r[1], y)),
+                                                 _mm256_mul_pd(r[2], z)), r[9]);
+        __m256d py = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[3], x), _mm256_mul_pd(r[4], y)),
+                                                 _mm256_mul_pd(r[5], z)), r[10]);
+        __m256d pz = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[6], x), _mm256_mul_pd(r[7], y)),
+                                                 _mm256_mul_pd(r[8], z)), r[11]);
+        __m256d gx = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(px, r[12])), r[15]), zero);
+        __m256d gy = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(py, r[13])), r[16]), zero);
+        __m256d gz = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(pz, r[14])), r[17]), zero);
+        _mm256_storeu_pd(qx + j, px);
+        _mm256_storeu_pd(qy + j, py);
+        _mm256_storeu_pd(qz + j, pz);
+        _mm256_storeu_pd(g2 + j, _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(gx, gx), _mm256_mul_pd(gy, gy)),
+                                               _mm256_mul_pd(gz, gz)));
+    }
+    if (j < n) pose_screen_scalar(bx + j, by + j, bz + j, n - j, P, qx + j, qy + j, qz + j, g2 + j);
+}
+#endif
+
+static MinD2Fn min_d2 = min_d2_scalar;
+static PoseScreenFn pose_screen = pose_screen_scalar;
+
+void search_init(void) {
+#if defined(__x86_64__) && defined(__GNUC__)
+    __builtin_cpu_init();
+    if (__builtin_cpu_supports("avx2")) {
+        min_d2 = min_d2_avx2;
+        pose_screen = pose_screen_avx2;
+    }
+#endif
+}
+
+/* b's points of a leaf are posed into a's frame a chunk at a time */
+#define CHUNK 32
+
+static inline void leaf_leaf(const TreeObject *TA, const TreeObject *TB, const Node *na, const Node *nb,
+                             const Rel *T, Search *S) {
+    const Py_ssize_t nA = TA->n, nB = TB->n;
+    const double *ax = TA->soa + na->start, *ay = ax + nA, *az = ay + nA;
+    const double *bx = TB->soa + nb->start, *by = bx + nB, *bz = by + nB;
+    const int ca = na->count, cb = nb->count;
+    /* R_a_b, t_a_b, a's leaf box centre and half extents (+ slack) */
+    const double P[18] = {T->R[0], T->R[1], T->R[2], T->R[3], T->R[4], T->R[5], T->R[6], T->R[7], T->R[8],
+                          T->t[0], T->t[1], T->t[2], na->c[0], na->c[1], na->c[2],
+                          na->h[0] + T->slack, na->h[1] + T->slack, na->h[2] + T->slack};
+    double best2 = S->best2, lbmin2 = S->lbmin2;
+    int32_t bi = -1, bj = -1;
+    double qx[CHUNK], qy[CHUNK], qz[CHUNK], g2[CHUNK];
+    for (int j0 = 0; j0 < cb; j0 += CHUNK) {
+        const int nj = cb - j0 < CHUNK ? cb - j0 : CHUNK;
+        pose_screen(bx + j0, by + j0, bz + j0, nj, P, qx, qy, qz, g2);
+        for (int j = 0; j < nj; j++) {
+            if (g2[j] >= best2) {
+                if (g2[j] < lbmin2) lbmin2 = g2[j];
+                continue;
+            }
+            STAT_ADD(st_pointpairs, ca);
+            const double m = min_d2(ax, ay, az, ca, qx[j], qy[j], qz[j]);
+            if (m < best2) {
+                for (int i = 0; i < ca; i++) { /* the minimiser: same arithmetic, first index */
+                    double dx = ax[i] - qx[j], dy = ay[i] - qy[j], dz = az[i] - qz[j];
+                    if (dx * dx + dy * dy + dz * dz == m) {
+                        bi = i;
+                        break;
+                    }
+                }
+                best2 = m;
+                bj = j0 + j;
+            } else if (m < lbmin2) {
+                lbmin2 = m;
             }
         }
     }
@@ -179,7 +297,11 @@ static void search_pair(const TreeObject *TA, const TreeObject *TB, const Rel *T
         const Node *na = &NA[it.a], *nb = &NB[it.b];
         const int leafa = na->right < 0, leafb = nb->right < 0;
         STAT(st_pops);
-        if (leafa && leafb) {
+        /* Brute force once both nodes are small and of about the same size: fewer bounds
+         * than descending to the 4-point leaves, while a small link face over a dense
+         * environment (node radii far apart) still descends to the tight leaf boxes. */
+        if ((leafa && leafb) || (na->count <= BRUTE_MAX && nb->count <= BRUTE_MAX && na->r <= BRUTE_RATIO * nb->r &&
+                                 nb->r <= BRUTE_RATIO * na->r)) {
             STAT(st_leafpairs);
             leaf_leaf(TA, TB, na, nb, T, S);
             continue;

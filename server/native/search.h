@@ -8,6 +8,9 @@
 void solve_one(const TreeObject *TA, const TreeObject *TB, const double *Ta, const double *Tb, double cutoff,
                int64_t *hint, double *out);
 
+/* Picks the leaf kernel for this CPU (AVX2 or portable); called once at module init. */
+void search_init(void);
+
 PyObject *query_pairs(PyObject *mod, PyObject *args);
 extern const char query_pairs_doc[];
 #ifdef CLEARANCE_STATS

@@ -137,6 +137,7 @@ static int32_t build_node(Builder *B, Py_ssize_t start, Py_ssize_t count, int32_
 static void Tree_dealloc(TreeObject *self) {
     PyMem_RawFree(self->nodes);
     PyMem_RawFree(self->pts);
+    PyMem_RawFree(self->soa);
     PyMem_RawFree(self->perm);
     PyMem_RawFree(self->iperm);
     Py_TYPE(self)->tp_free((PyObject *)self);
@@ -199,12 +200,14 @@ static int Tree_init(TreeObject *self, PyObject *args, PyObject *kwds) {
     BPt *bp = PyMem_RawMalloc(sizeof(BPt) * (size_t)n);
     Node *nodes = PyMem_RawMalloc(sizeof(Node) * (size_t)nn);
     double *pts = PyMem_RawMalloc(sizeof(double) * 3 * (size_t)n);
+    double *soa = PyMem_RawMalloc(sizeof(double) * 3 * (size_t)n);
     int64_t *perm = PyMem_RawMalloc(sizeof(int64_t) * (size_t)n);
     int32_t *iperm = PyMem_RawMalloc(sizeof(int32_t) * (size_t)n);
-    if (!bp || !nodes || !pts || !perm || !iperm) {
+    if (!bp || !nodes || !pts || !soa || !perm || !iperm) {
         PyMem_RawFree(bp);
         PyMem_RawFree(nodes);
         PyMem_RawFree(pts);
+        PyMem_RawFree(soa);
         PyMem_RawFree(perm);
         PyMem_RawFree(iperm);
         PyBuffer_Release(&v);
@@ -234,6 +237,9 @@ static int Tree_init(TreeObject *self, PyObject *args, PyObject *kwds) {
         pts[3 * i] = bp[i].p[0];
         pts[3 * i + 1] = bp[i].p[1];
         pts[3 * i + 2] = bp[i].p[2];
+        soa[i] = bp[i].p[0];
+        soa[n + i] = bp[i].p[1];
+        soa[2 * n + i] = bp[i].p[2];
         perm[i] = bp[i].idx;
         iperm[bp[i].idx] = (int32_t)i;
     }
@@ -248,6 +254,7 @@ static int Tree_init(TreeObject *self, PyObject *args, PyObject *kwds) {
     self->scale = maxabs + B.maxr;
     self->nodes = nodes;
     self->pts = pts;
+    self->soa = soa;
     self->perm = perm;
     self->iperm = iperm;
     return 0;
@@ -258,7 +265,7 @@ static PyObject *Tree_get_node_count(TreeObject *self, void *c) { return PyLong_
 static PyObject *Tree_get_depth(TreeObject *self, void *c) { return PyLong_FromLong(self->depth); }
 static PyObject *Tree_get_leaf_size(TreeObject *self, void *c) { return PyLong_FromLong(self->leaf_size); }
 static PyObject *Tree_get_nbytes(TreeObject *self, void *c) {
-    size_t b = sizeof(Node) * (size_t)self->node_count + (3 * sizeof(double) + sizeof(int64_t) + sizeof(int32_t)) * (size_t)self->n;
+    size_t b = sizeof(Node) * (size_t)self->node_count + (6 * sizeof(double) + sizeof(int64_t) + sizeof(int32_t)) * (size_t)self->n;
     return PyLong_FromSize_t(b);
 }
 

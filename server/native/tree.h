@@ -22,6 +22,7 @@ typedef struct {
     double scale;      /* max |coordinate| + max radius, for the rounding slack */
     Node *nodes;
     double *pts;       /* (n, 3) reordered */
+    double *soa;       /* (3, n) the same points by coordinate (x block, y block, z block): the leaf kernels' */
     int64_t *perm;     /* reordered position -> original index */
     int32_t *iperm;    /* original index -> reordered position */
     int building;      /* __init__ in progress (the GIL is released while building) */
