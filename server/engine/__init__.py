@@ -6,6 +6,7 @@ The public names live in ``distance_engine``; the indexes and the methods
 from clearance.server.engine.distance_engine import (  # noqa: F401
     DEFAULT_RANGE_M,
     METHODS,
+    BatchResult,
     DistanceEngine,
     PairSpec,
     QueryResult,

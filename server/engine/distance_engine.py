@@ -58,6 +58,55 @@ class QueryResult:
 
 
 @dataclass(frozen=True)
+class BatchResult:
+    """The pair distances of k configurations (``DistanceEngine.query_batch``).
+
+    table : (k, m, 2) [distance_m, lower_bound_m] or, with points, (k, m, 11)
+        rows as in QueryResult.table; pair p of ``specs`` at configuration c is
+        table[c, p]. distance_m is inf where the pair is clear (beyond the range).
+    """
+
+    specs: tuple[PairSpec, ...]
+    table: np.ndarray
+    scene_version: int
+    compute_s: float
+
+    @property
+    def distance_m(self) -> np.ndarray:
+        """(k, m) metres, inf beyond the range."""
+        return self.table[:, :, 0]
+
+    @property
+    def lower_bound_m(self) -> np.ndarray:
+        """(k, m) a distance each pair is proven to be at least."""
+        return self.table[:, :, 1]
+
+    @property
+    def within_margin(self) -> np.ndarray:
+        """(k, m) bool: distance_m <= the pair's margin."""
+        return self.table[:, :, 0] <= np.array([p.margin_m for p in self.specs])
+
+    def _cols(self, lo: int) -> np.ndarray:
+        if self.table.shape[2] != 11:
+            raise InvalidInput("closest points were not requested (query_batch(..., points=True))")
+        return self.table[:, :, lo:lo + 3]
+
+    @property
+    def point_a_world(self) -> np.ndarray:
+        """(k, m, 3) closest point on a, world frame (NaN where clear)."""
+        return self._cols(2)
+
+    @property
+    def point_b_world(self) -> np.ndarray:
+        return self._cols(5)
+
+    @property
+    def direction_world(self) -> np.ndarray:
+        """(k, m, 3) unit vector from point_b_world to point_a_world (0 where clear or touching)."""
+        return self._cols(8)
+
+
+@dataclass(frozen=True)
 class _Plan:
     """What a query over a fixed pair selection needs, computed once per scene version.
 
@@ -320,6 +369,50 @@ class DistanceEngine:
             table = methods.BY_NAME[method].distances(plan.clouds_a, plan.clouds_b, Ta, Tb, cutoff, self.range_m)
         return QueryResult(specs, table, st.version, time.perf_counter() - t0, method)
 
+    def query_batch(
+        self,
+        poses: Mapping[str, Any],
+        *,
+        pairs: Sequence[tuple[str, str]] | None = None,
+        margin_m: float | None = None,
+        exact: bool = False,
+        points: bool = False,
+    ) -> "BatchResult":
+        """``query`` for k configurations at once, the fast method, in one compiled call.
+
+        poses : name -> T_world_<name> as a (k, 4, 4) array (one pose per
+            configuration) or a (4, 4) one (the same in all); every batched pose
+            has the same k >= 1. World-frame clouds may be omitted (identity).
+        pairs, margin_m, exact : as in ``query``.
+        points : also return the closest points and directions ((k, m, 3) each).
+        Answers equal k single ``query`` calls (tests hold them equal), warm
+        starts chained from one configuration to the next.
+        """
+        t0 = time.perf_counter()
+        st = self._state
+        if not isinstance(exact, bool):
+            raise InvalidInput(f"exact: expected a bool, got {type(exact).__name__}")
+        specs = self._select_pairs(st, pairs)
+        if margin_m is not None:
+            m = check_distance(margin_m, "margin_m")
+            if m > self.range_m and not exact:
+                raise InvalidInput(f"margin_m: expected <= the engine range {self.range_m} m (or exact=True), got {m}")
+            specs = tuple(PairSpec(p.a, p.b, m) for p in specs)
+        plan = st.plan(specs)
+        if plan.static and isinstance(poses, Mapping) and not poses.keys().isdisjoint(plan.static):
+            plan = st.plan(specs, tuple(n for n in plan.static if n in poses))
+        stack = _batch_stack(st, plan.posed, poses)
+        k, slots = stack.shape[0], stack.shape[1]
+        trees = plan.prepared.get("fast")
+        if trees is None:
+            trees = plan.prepared["fast"] = methods.fast.prepare(plan.clouds_a, plan.clouds_b)
+        cutoff = np.full(len(specs), math.inf if exact else self.range_m)
+        out = np.empty((k * len(specs), methods.common.N_COLS if points else 2))
+        _native.query_batch(trees[0], trees[1], stack.reshape(-1, 4, 4), slots, plan.idx_a, plan.idx_b, cutoff,
+                            plan.hints, out)
+        out = out.reshape(k, len(specs), -1)
+        return BatchResult(specs, out, st.version, time.perf_counter() - t0)
+
     def _select_pairs(self, st: SceneState, pairs: Sequence[tuple[str, str]] | None) -> tuple[PairSpec, ...]:
         if pairs is None:
             return st.pairs
@@ -373,6 +466,51 @@ def _pose_stack(st: SceneState, posed: tuple[str, ...], poses: Mapping[str, Any]
     if bad >= 0:
         check_pose(poses[posed[bad]], f"pose of {posed[bad]!r}")
         raise InvalidInput(f"pose of {posed[bad]!r}: expected a proper rigid transform")  # not reached
+    return stack
+
+
+def _batch_stack(st: SceneState, posed: tuple[str, ...], poses: Mapping[str, Any]) -> np.ndarray:
+    """(k, len(posed) + 1, 4, 4) poses of a batch, identity in the last slot, checked rigid.
+
+    Each pose is (k, 4, 4) or (4, 4) (broadcast); the batch size k comes from the
+    batched ones (all equal, >= 1; a batch of only (4, 4) poses has k = 1).
+    """
+    if not isinstance(poses, Mapping):
+        raise InvalidInput(f"poses: expected a mapping of name -> (k, 4, 4) poses, got {type(poses).__name__}")
+    unknown = poses.keys() - st.clouds.keys()
+    if unknown:
+        raise UnknownObject(f"poses: no cloud named {sorted(map(str, unknown))[0]!r}; known: {sorted(st.clouds)}")
+    missing = [n for n in posed if n not in poses]
+    if missing:
+        raise InvalidInput(f"poses: expected a pose for every posed cloud of the pairs, missing {missing}")
+    arrays, shapes = [], {}
+    for n in posed:
+        try:
+            a = np.asarray(poses[n], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InvalidInput(f"poses[{n!r}]: expected a (k, 4, 4) or (4, 4) array of floats") from None
+        if a.shape != (4, 4) and (a.ndim != 3 or a.shape[1:] != (4, 4)):
+            raise InvalidInput(f"poses[{n!r}]: expected shape (k, 4, 4) or (4, 4), got {a.shape}")
+        arrays.append(a)
+        if a.ndim == 3:
+            shapes[n] = a.shape
+    ks = {s[0] for s in shapes.values()}
+    if len(ks) > 1:
+        raise InvalidInput(f"poses: expected the same batch size k in every (k, 4, 4) pose, got {shapes}")
+    k = ks.pop() if ks else 1
+    if k == 0:
+        raise InvalidInput(f"poses: expected a batch of k >= 1 configurations, got {shapes}")
+    stack = np.empty((k, len(posed) + 1, 4, 4))
+    for i, a in enumerate(arrays):
+        stack[:, i] = a
+    stack[:, -1] = _IDENTITY
+    flat = stack.reshape(-1, 4, 4)
+    bad = _check_rigid(flat, len(flat), ORTHONORMAL_TOL, MAX_COORD_M)
+    if bad >= 0:
+        c, i = divmod(bad, len(posed) + 1)
+        where = f"poses[{posed[i]!r}][{c}]" if posed[i] in shapes else f"poses[{posed[i]!r}]"
+        check_pose(flat[bad], where)  # raises with the details
+        raise InvalidInput(f"{where}: expected a proper rigid transform")  # not reached
     return stack
 
 

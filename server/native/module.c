@@ -2,7 +2,8 @@
  * clearance.server.native._native -- the compiled core, one extension module built from C units of one concept each:
  *
  *   tree.c        Tree: the bounding-volume index over one point cloud
- *   search.c      query_pairs: exact closest pairs of posed trees (dual-tree branch and bound)
+ *   search.c      query_pairs, query_batch: exact closest pairs of posed trees (dual-tree branch and bound)
+ *   pool.c        the worker threads that share one query's pairs
  *   rigid.c       check_rigid: the batched rigid-transform check of query poses
  *   kinematics.c  DHChain: the standard-DH forward kinematics every path calls
  *   wire.c        WirePlan: the server's distance hot path, msgpack request to msgpack reply
@@ -12,11 +13,15 @@
  */
 #include "kinematics.h"
 #include "rigid.h"
+#include "pool.h"
 #include "search.h"
 #include "wire.h"
 
 static PyMethodDef methods[] = {
     {"query_pairs", (PyCFunction)query_pairs, METH_VARARGS, query_pairs_doc},
+    {"query_batch", (PyCFunction)query_batch, METH_VARARGS, query_batch_doc},
+    {"set_threads", (PyCFunction)set_threads, METH_VARARGS, set_threads_doc},
+    {"get_threads", (PyCFunction)get_threads, METH_NOARGS, "get_threads() -> int: the kernel's threads (see set_threads)"},
     {"check_rigid", (PyCFunction)check_rigid, METH_VARARGS, check_rigid_doc},
 #ifdef CLEARANCE_STATS
     {"_stats", (PyCFunction)search_stats, METH_NOARGS, "debug counters since the last call (reset)"},

@@ -24,6 +24,7 @@
  * > the inflated cutoff.
  */
 #include "search.h"
+#include "pool.h"
 
 /* Each pop pushes at most 2, one level deeper in one tree, so the stack holds
  * at most depth_a + depth_b + 1 <= 2 * 31 + 1 items (n <= 2^30, median split). */
@@ -448,6 +449,175 @@ void solve_one(const TreeObject *TA, const TreeObject *TB, const double *Ta, con
     hint[1] = -1;
 }
 
+typedef struct {
+    TreeObject *const *trees;
+    const double *Ta, *Tb;
+    Py_ssize_t sa, sb;
+    const double *cut;
+    int64_t *hints;
+    double *out;
+} PairsJob;
+
+static void pair_task(void *ctx, Py_ssize_t k) {
+    const PairsJob *J = ctx;
+    solve_one(J->trees[2 * k], J->trees[2 * k + 1], J->Ta + J->sa * k, J->Tb + J->sb * k, J->cut[k],
+              J->hints + 2 * k, J->out + 11 * k);
+}
+
+void solve_pairs(TreeObject *const *trees, const double *Ta, Py_ssize_t stride_a, const double *Tb,
+                 Py_ssize_t stride_b, const double *cut, int64_t *hints, double *out, Py_ssize_t m) {
+    PairsJob J = {trees, Ta, Tb, stride_a, stride_b, cut, hints, out};
+    pool_run(pair_task, &J, m);
+}
+
+/* ---------------------------------------------------------------- batches */
+typedef struct {
+    TreeObject *const *trees;
+    const double *stack; /* (k, S, 4, 4) */
+    Py_ssize_t S, k, m, cols, blocks;
+    const int64_t *ia, *ib;
+    const double *cut;
+    const int64_t *hints0; /* (m, 2) warm starts of every block's first configuration */
+    int64_t *hints_last;   /* (m, 2) written by the block holding the last configuration */
+    double *out;           /* (k, m, cols) */
+} BatchJob;
+
+static void batch_task(void *ctx, Py_ssize_t blk) {
+    const BatchJob *J = ctx;
+    Py_ssize_t c0 = J->k * blk / J->blocks, c1 = J->k * (blk + 1) / J->blocks;
+    int64_t small_h[64];
+    int64_t *h = 2 * J->m <= 64 ? small_h : malloc(sizeof(int64_t) * 2 * (size_t)J->m);
+    if (!h) h = J->hints_last; /* out of memory: share (any hint is valid, races cost nothing) */
+    if (h != J->hints_last) memcpy(h, J->hints0, sizeof(int64_t) * 2 * (size_t)J->m);
+    double row[11];
+    for (Py_ssize_t c = c0; c < c1; c++) { /* consecutive configurations warm-start each other */
+        const double *T = J->stack + 16 * J->S * c;
+        for (Py_ssize_t p = 0; p < J->m; p++) {
+            double *o = J->out + J->cols * (J->m * c + p);
+            double *dst = J->cols == 11 ? o : row;
+            solve_one(J->trees[2 * p], J->trees[2 * p + 1], T + 16 * J->ia[p], T + 16 * J->ib[p], J->cut[p], h + 2 * p,
+                      dst);
+            if (dst == row) memcpy(o, row, sizeof(double) * (size_t)J->cols);
+        }
+    }
+    if (c1 == J->k && h != J->hints_last) memcpy(J->hints_last, h, sizeof(int64_t) * 2 * (size_t)J->m);
+    if (h != small_h && h != J->hints_last) free(h);
+}
+
+const char query_batch_doc[] =
+    "query_batch(trees_a, trees_b, stack, slots, idx_a, idx_b, cutoff, hints, out) -> None\n\n"
+    "query_pairs for k configurations of the same m pairs in one call.\n\n"
+    "stack : C-contiguous float64 (k * slots, 4, 4): configuration c's poses are rows\n"
+    "    c * slots ... (c + 1) * slots - 1 (T_world_<slot>); checked by the caller.\n"
+    "idx_a, idx_b : int64 (m,), each pair's slots, 0 <= idx < slots.\n"
+    "cutoff : float64 (m,) as in query_pairs.\n"
+    "hints : int64 (m, 2): warm starts of the first configuration, written with the last\n"
+    "    configuration's closest pairs. Each block of consecutive configurations starts\n"
+    "    from them and then warm-starts from its previous configuration.\n"
+    "out : float64 (k * m, cols), cols 11 (query_pairs' rows) or 2 ([distance,\n"
+    "    lower_bound]); row c * m + p is pair p at configuration c.\n"
+    "The GIL is released; configurations are shared by the kernel's threads.";
+
+PyObject *query_batch(PyObject *mod, PyObject *args) {
+    PyObject *la, *lb, *ost, *oia, *oib, *ocut, *ohint, *oout;
+    Py_ssize_t S;
+    if (!PyArg_ParseTuple(args, "OOOnOOOOO:query_batch", &la, &lb, &ost, &S, &oia, &oib, &ocut, &ohint, &oout))
+        return NULL;
+    if (!(PyList_Check(la) || PyTuple_Check(la)) || !(PyList_Check(lb) || PyTuple_Check(lb))) {
+        PyErr_SetString(PyExc_TypeError, "query_batch: trees_a, trees_b: expected lists or tuples of Tree");
+        return NULL;
+    }
+    Py_ssize_t m = PySequence_Fast_GET_SIZE(la);
+    if (PySequence_Fast_GET_SIZE(lb) != m || S < 1) {
+        PyErr_SetString(PyExc_ValueError, "query_batch: expected as many trees_b as trees_a, and slots >= 1");
+        return NULL;
+    }
+    Py_buffer bst, bia, bib, bcut, bh, bout;
+    int have[6] = {0};
+    Py_buffer *all[6] = {&bst, &bia, &bib, &bcut, &bh, &bout};
+    static const Py_ssize_t t2[1] = {2};
+    PyObject *result = NULL;
+    TreeObject **trees = NULL;
+    if (PyObject_GetBuffer(ost, &bst, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return NULL;
+    have[0] = 1;
+    if (!format_is(bst.format, 'd', 0) || bst.itemsize != 8 || bst.ndim != 3 || bst.shape[1] != 4 ||
+        bst.shape[2] != 4 || bst.shape[0] % S != 0) {
+        PyErr_Format(PyExc_ValueError, "query_batch: stack: expected float64 (k * %zd, 4, 4)", S);
+        goto done;
+    }
+    Py_ssize_t k = bst.shape[0] / S;
+    Py_ssize_t cols = -1;
+    if (get_array(oia, &bia, &have[1], "idx_a", 1, 0, 1, NULL, m) < 0 ||
+        get_array(oib, &bib, &have[2], "idx_b", 1, 0, 1, NULL, m) < 0 ||
+        get_array(ocut, &bcut, &have[3], "cutoff", 0, 0, 1, NULL, m) < 0 ||
+        get_array(ohint, &bh, &have[4], "hints", 1, 1, 2, t2, m) < 0)
+        goto done;
+    if (PyObject_GetBuffer(oout, &bout, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) < 0) goto done;
+    have[5] = 1;
+    if (format_is(bout.format, 'd', 0) && bout.itemsize == 8 && bout.ndim == 2 && bout.shape[0] == k * m)
+        cols = bout.shape[1];
+    if (cols != 11 && cols != 2) {
+        PyErr_Format(PyExc_ValueError, "query_batch: out: expected a writable float64 (%zd, 11) or (%zd, 2) array",
+                     k * m, k * m);
+        goto done;
+    }
+    const int64_t *ia = bia.buf, *ib = bib.buf;
+    const double *cut = bcut.buf;
+    for (Py_ssize_t p = 0; p < m; p++) {
+        if (ia[p] < 0 || ia[p] >= S || ib[p] < 0 || ib[p] >= S) {
+            PyErr_Format(PyExc_ValueError, "query_batch: idx_a / idx_b[%zd]: expected 0..%zd", p, S - 1);
+            goto done;
+        }
+        if (!(cut[p] >= 0.0)) {
+            PyErr_Format(PyExc_ValueError, "query_batch: cutoff[%zd]: expected a number >= 0 (inf allowed)", p);
+            goto done;
+        }
+    }
+    trees = PyMem_Malloc(sizeof(TreeObject *) * (2 * (size_t)m + 1));
+    if (!trees) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    PyObject **xa = PySequence_Fast_ITEMS(la), **xb = PySequence_Fast_ITEMS(lb);
+    for (Py_ssize_t p = 0; p < m; p++) {
+        PyObject *x = xa[p], *y = xb[p];
+        if (!PyObject_TypeCheck(x, &TreeType) || !PyObject_TypeCheck(y, &TreeType) ||
+            ((TreeObject *)x)->nodes == NULL || ((TreeObject *)y)->nodes == NULL) {
+            PyErr_Format(PyExc_TypeError, "query_batch: trees[%zd]: expected initialised Trees", p);
+            for (Py_ssize_t q = 0; q < 2 * p; q++) Py_DECREF(trees[q]);
+            goto done;
+        }
+        Py_INCREF(x);
+        Py_INCREF(y);
+        trees[2 * p] = (TreeObject *)x;
+        trees[2 * p + 1] = (TreeObject *)y;
+    }
+    int64_t *h = bh.buf;
+    int64_t *h0 = PyMem_Malloc(sizeof(int64_t) * (2 * (size_t)m + 1));
+    if (!h0) {
+        PyErr_NoMemory();
+    } else {
+        memcpy(h0, h, sizeof(int64_t) * 2 * (size_t)m);
+        /* a few blocks per thread balance the load; one thread: one block (one warm-start chain) */
+        int threads_n = pool_threads();
+        Py_ssize_t blocks = threads_n <= 1 ? 1 : 4 * threads_n;
+        if (blocks > k) blocks = k;
+        BatchJob J = {trees, bst.buf, S, k, m, cols, blocks > 0 ? blocks : 1, ia, ib, cut, h0, h, bout.buf};
+        Py_BEGIN_ALLOW_THREADS
+        if (k > 0) pool_run(batch_task, &J, J.blocks);
+        Py_END_ALLOW_THREADS
+        PyMem_Free(h0);
+        result = Py_None;
+        Py_INCREF(result);
+    }
+    for (Py_ssize_t q = 0; q < 2 * m; q++) Py_DECREF(trees[q]);
+done:
+    PyMem_Free(trees);
+    for (int i = 0; i < 6; i++)
+        if (have[i]) PyBuffer_Release(all[i]);
+    return result;
+}
+
 const char query_pairs_doc[] = 
              "query_pairs(trees_a, trees_b, T_world_a, T_world_b, cutoff, hints, out) -> None\n\n"
              "Exact closest pair of m cloud pairs (dual-tree branch and bound).\n\n"
@@ -538,8 +708,7 @@ PyObject *query_pairs(PyObject *mod, PyObject *args) {
     int64_t *hints = B.hints.buf;
     double *out = B.out.buf;
     Py_BEGIN_ALLOW_THREADS
-    for (Py_ssize_t k = 0; k < m; k++)
-        solve_one(trees[2 * k], trees[2 * k + 1], Ta + 16 * k, Tb + 16 * k, cut[k], hints + 2 * k, out + 11 * k);
+    solve_pairs(trees, Ta, 16, Tb, 16, cut, hints, out, m);
     Py_END_ALLOW_THREADS
     for (Py_ssize_t q = 0; q < 2 * m; q++) Py_DECREF(trees[q]);
     if (trees != small) PyMem_Free(trees);

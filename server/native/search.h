@@ -11,6 +11,13 @@ void solve_one(const TreeObject *TA, const TreeObject *TB, const double *Ta, con
 /* Picks the leaf kernel for this CPU (AVX2 or portable); called once at module init. */
 void search_init(void);
 
+/* solve_one for m pairs, shared by the kernel's threads: pair k's poses at Ta + stride_a * k and
+ * Tb + stride_b * k, hints + 2k, out + 11k. Call with the GIL released. */
+void solve_pairs(TreeObject *const *trees, const double *Ta, Py_ssize_t stride_a, const double *Tb,
+                 Py_ssize_t stride_b, const double *cut, int64_t *hints, double *out, Py_ssize_t m);
+
+PyObject *query_batch(PyObject *mod, PyObject *args);
+extern const char query_batch_doc[];
 PyObject *query_pairs(PyObject *mod, PyObject *args);
 extern const char query_pairs_doc[];
 #ifdef CLEARANCE_STATS

@@ -595,9 +595,7 @@ static PyObject *WirePlan_reply(WirePlanObject *self, PyObject *const *args, Py_
     }
     int64_t *hints = self->hints.buf;
     Py_BEGIN_ALLOW_THREADS
-    for (Py_ssize_t i = 0; i < m; i++)
-        solve_one(self->trees[2 * i], self->trees[2 * i + 1], T + 32 * i, T + 32 * i + 16, self->cutoff[i],
-                  hints + 2 * i, out + 11 * i);
+    solve_pairs(self->trees, T, 32, T + 16, 32, self->cutoff, hints, out, m);
     Py_END_ALLOW_THREADS
     double t1 = mono_s();
 
