@@ -35,6 +35,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scaling-queries", type=int, default=500, help="queries per environment size (default 500)")
     p.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
     p.add_argument("--e2e", action="store_true", help="measure the round trip through a server over Zenoh instead")
+    p.add_argument("--robot", action="append", metavar="NAME",
+                   help="also bench a real-CAD arm from pybullet_data (iiwa, panda, xarm6; repeatable; the [bench] extra)")
+    p.add_argument("--arm-queries", type=int, default=2000, help="queries per method and view of an arm (default 2000)")
+    p.add_argument("--threads", type=int, default=2, help="also time the fast method with this many kernel threads (default 2)")
+    p.add_argument("--batch", action="store_true",
+                   help="batch queries instead: configurations per second of one query_batch call (the scene, --robot arms)")
+    p.add_argument("--batch-size", type=int, default=20000, help="configurations per batch (default 20000)")
+    p.add_argument("--only-robots", action="store_true", help="skip the crane scene's tables (with --robot)")
     from clearance.server.bench import e2e
 
     e2e.add_e2e_arguments(p)
@@ -212,14 +220,28 @@ def run(args: argparse.Namespace) -> int:
         from clearance.server.bench import e2e
 
         return e2e.run_e2e(args)
+    from clearance.server.bench import arm
     from clearance.server.scene import load_scene
 
     scene = load_scene(args.scene)
     fig: dict[str, Any] = {"machine": machine(), "seed": args.seed}
-    fig["scenario"] = run_methods(scene, args.queries, min(args.oracle_queries, args.queries), args.seed)
-    if not args.no_scaling:
-        fig["scaling"] = run_scaling(scene, args.scaling_queries, args.seed)
-    print_report(fig)
+    if args.batch:
+        print(f"machine: {fig['machine']['cpu']}, {fig['machine']['cores']} cores, Python {fig['machine']['python']}")
+        fig["batch"] = arm.run_batches(scene, args.robot or ["iiwa"], args.batch_size, args.seed)
+        arm.print_batches(fig["batch"])
+    else:
+        if not args.only_robots:
+            fig["scenario"] = run_methods(scene, args.queries, min(args.oracle_queries, args.queries), args.seed)
+            if not args.no_scaling:
+                fig["scaling"] = run_scaling(scene, args.scaling_queries, args.seed)
+            print_report(fig)
+        else:
+            print(f"machine: {fig['machine']['cpu']}, {fig['machine']['cores']} cores, Python {fig['machine']['python']}")
+        fig["robots"] = {}
+        for name in args.robot or []:
+            fig["robots"][name] = arm.run_arm(name, args.arm_queries, min(args.oracle_queries, args.arm_queries),
+                                              args.seed, args.threads)
+            arm.print_arm(fig["robots"][name])
     if args.json:
         with open(args.json, "w") as f:
             json.dump(fig, f, indent=2)
