@@ -26,10 +26,15 @@
 #include "search.h"
 #include "pool.h"
 
+#include <stdlib.h>
+
 /* Each pop pushes at most 2, one level deeper in one tree, so the stack holds
  * at most depth_a + depth_b + 1 <= 2 * 31 + 1 items (n <= 2^30, median split). */
 #define STACK_MAX 512
 #define REL_EPS 1e-12
+#ifndef USE_SPHERE
+#define USE_SPHERE 1
+#endif
 #ifndef BRUTE_MAX
 #define BRUTE_MAX 32
 #endif
@@ -54,58 +59,147 @@ static long long st_bounds, st_leafpairs, st_pointpairs, st_pops;
 #define STAT_ADD(x, v) ((void)0)
 #endif
 
-/* Bound computed in b's frame: box b vs the enclosing box of rotated box a. */
-static inline double node_lb2_in_b(const Node *na, const Node *nb, const Rel *T) {
-    const double *R = T->R, *A = T->A;
-    const double ax = na->c[0], ay = na->c[1], az = na->c[2];
-    const double hx = na->h[0], hy = na->h[1], hz = na->h[2];
-    /* c_a in b = R^T c_a + t_b_a; |R^T| h_a uses columns of A */
-    double e0 = fabs(R[0] * ax + R[3] * ay + R[6] * az + T->tb[0] - nb->c[0]) - nb->h[0] -
-                (A[0] * hx + A[3] * hy + A[6] * hz) - T->slack;
-    double e1 = fabs(R[1] * ax + R[4] * ay + R[7] * az + T->tb[1] - nb->c[1]) - nb->h[1] -
-                (A[1] * hx + A[4] * hy + A[7] * hz) - T->slack;
-    double e2 = fabs(R[2] * ax + R[5] * ay + R[8] * az + T->tb[2] - nb->c[2]) - nb->h[2] -
-                (A[2] * hx + A[5] * hy + A[8] * hz) - T->slack;
-    e0 = e0 > 0.0 ? e0 : 0.0;
-    e1 = e1 > 0.0 ? e1 : 0.0;
-    e2 = e2 > 0.0 ? e2 : 0.0;
-    return e0 * e0 + e1 * e1 + e2 * e2;
+/* Per-thread scratch of one pair search: node boxes posed into the other cloud's frame and
+ * b's points posed into a's frame, each computed on first use (stamped with the search's
+ * generation). A node meets many nodes of the other tree; posing it once per search instead
+ * of once per node pair halves the cost of a bound. */
+typedef struct {
+    double *pa;         /* a's nodes in b's frame: (node_count_a, 6) [R^T c_a + t_b, |R^T| h_a] */
+    double *pb;         /* b's nodes in a's frame: (node_count_b, 6) [R c_b + t, |R| h_b] */
+    double *qb;         /* b's points in a's frame, SoA (3, n_b) */
+    uint32_t *sa, *sb;  /* node stamps of pa, pb */
+    uint32_t *sq;       /* node stamps of qb (a node's points were posed) */
+    size_t cap_na, cap_nb, cap_pb;
+    uint32_t gen;
+} Scratch;
+
+static __thread Scratch scratch;
+
+/* The calling thread's scratch. Not inlined: the compiler would otherwise recompute the
+ * thread-local address (a __tls_get_addr call in a shared object) at every use. */
+static __attribute__((noinline)) Scratch *thread_scratch(void) { return &scratch; }
+
+/* Room for this pair's trees; 0 on failure (out of memory: the caller poses without a cache). */
+static int scratch_ready(Scratch *W, const TreeObject *TA, const TreeObject *TB) {
+    size_t na = (size_t)TA->node_count, nb = (size_t)TB->node_count, npb = (size_t)TB->n;
+    if (na > W->cap_na) {
+        free(W->pa);
+        free(W->sa);
+        W->pa = malloc(sizeof(double) * 6 * na);
+        W->sa = calloc(na, sizeof(uint32_t));
+        W->cap_na = (W->pa && W->sa) ? na : 0;
+        if (!W->cap_na) return 0;
+        W->gen = 0;
+        if (W->sb) memset(W->sb, 0, sizeof(uint32_t) * W->cap_nb);
+        if (W->sq) memset(W->sq, 0, sizeof(uint32_t) * W->cap_nb);
+    }
+    if (nb > W->cap_nb || npb > W->cap_pb) {
+        free(W->pb);
+        free(W->sb);
+        free(W->sq);
+        free(W->qb);
+        size_t cn = nb > W->cap_nb ? nb : W->cap_nb, cp = npb > W->cap_pb ? npb : W->cap_pb;
+        W->pb = malloc(sizeof(double) * 6 * cn);
+        W->sb = calloc(cn, sizeof(uint32_t));
+        W->sq = calloc(cn, sizeof(uint32_t));
+        W->qb = malloc(sizeof(double) * 3 * cp);
+        W->cap_nb = (W->pb && W->sb && W->sq && W->qb) ? cn : 0;
+        W->cap_pb = W->cap_nb ? cp : 0;
+        if (!W->cap_nb) return 0;
+        W->gen = 0;
+        memset(W->sa, 0, sizeof(uint32_t) * W->cap_na);
+    }
+    if (++W->gen == 0) { /* wrapped: clear every stamp */
+        memset(W->sa, 0, sizeof(uint32_t) * W->cap_na);
+        memset(W->sb, 0, sizeof(uint32_t) * W->cap_nb);
+        memset(W->sq, 0, sizeof(uint32_t) * W->cap_nb);
+        W->gen = 1;
+    }
+    return 1;
 }
 
-/* Squared lower bound on the distance between any point of na and any of nb,
+/* b's node ib posed into a's frame: [R c_b + t (3), |R| h_b (3)] */
+static inline const double *posed_b(const Node *nb, int32_t ib, const Rel *T, Scratch *W) {
+    double *q = W->pb + 6 * (size_t)ib;
+    if (W->sb[ib] != W->gen) {
+        const double *R = T->R, *A = T->A;
+        const double bx = nb->c[0], by = nb->c[1], bz = nb->c[2];
+        const double hx = nb->h[0], hy = nb->h[1], hz = nb->h[2];
+        q[0] = R[0] * bx + R[1] * by + R[2] * bz + T->t[0];
+        q[1] = R[3] * bx + R[4] * by + R[5] * bz + T->t[1];
+        q[2] = R[6] * bx + R[7] * by + R[8] * bz + T->t[2];
+        q[3] = A[0] * hx + A[1] * hy + A[2] * hz;
+        q[4] = A[3] * hx + A[4] * hy + A[5] * hz;
+        q[5] = A[6] * hx + A[7] * hy + A[8] * hz;
+        W->sb[ib] = W->gen;
+    }
+    return q;
+}
+
+/* a's node ia posed into b's frame: [R^T c_a + t_b (3), |R^T| h_a (3)] */
+static inline const double *posed_a(const Node *na, int32_t ia, const Rel *T, Scratch *W) {
+    double *q = W->pa + 6 * (size_t)ia;
+    if (W->sa[ia] != W->gen) {
+        const double *R = T->R, *A = T->A;
+        const double ax = na->c[0], ay = na->c[1], az = na->c[2];
+        const double hx = na->h[0], hy = na->h[1], hz = na->h[2];
+        q[0] = R[0] * ax + R[3] * ay + R[6] * az + T->tb[0];
+        q[1] = R[1] * ax + R[4] * ay + R[7] * az + T->tb[1];
+        q[2] = R[2] * ax + R[5] * ay + R[8] * az + T->tb[2];
+        q[3] = A[0] * hx + A[3] * hy + A[6] * hz;
+        q[4] = A[1] * hx + A[4] * hy + A[7] * hz;
+        q[5] = A[2] * hx + A[5] * hy + A[8] * hz;
+        W->sa[ia] = W->gen;
+    }
+    return q;
+}
+
+/* Squared lower bound on the distance between any point of node ia and any of node ib,
  * at least `floor2` (the parent pair's bound: a child pair is a subset); the
  * second (b-frame) bound is skipped when the first already reaches `prune2`. */
-static inline double node_lb2(const Node *na, const Node *nb, const Rel *T, double floor2, double prune2) {
+static inline __attribute__((always_inline)) double node_lb2(const Node *NA, const Node *NB, int32_t ia, int32_t ib,
+                                                              const Rel *T, Scratch *W, double floor2, double prune2) {
     STAT(st_bounds);
-    const double *R = T->R, *A = T->A;
-    const double bx = nb->c[0], by = nb->c[1], bz = nb->c[2];
-    const double hx = nb->h[0], hy = nb->h[1], hz = nb->h[2];
-    double d0 = fabs(R[0] * bx + R[1] * by + R[2] * bz + T->t[0] - na->c[0]) - na->h[0];
-    double d1 = fabs(R[3] * bx + R[4] * by + R[5] * bz + T->t[1] - na->c[1]) - na->h[1];
-    double d2 = fabs(R[6] * bx + R[7] * by + R[8] * bz + T->t[2] - na->c[2]) - na->h[2];
+    const Node *na = NA + ia, *nb = NB + ib;
+    const double *q = posed_b(nb, ib, T, W);
+    double d0 = fabs(q[0] - na->c[0]) - na->h[0];
+    double d1 = fabs(q[1] - na->c[1]) - na->h[1];
+    double d2 = fabs(q[2] - na->c[2]) - na->h[2];
     /* box of b (rotated, enclosed axis-aligned) vs box of a */
-    double e0 = d0 - (A[0] * hx + A[1] * hy + A[2] * hz) - T->slack;
-    double e1 = d1 - (A[3] * hx + A[4] * hy + A[5] * hz) - T->slack;
-    double e2 = d2 - (A[6] * hx + A[7] * hy + A[8] * hz) - T->slack;
+    double e0 = d0 - q[3] - T->slack;
+    double e1 = d1 - q[4] - T->slack;
+    double e2 = d2 - q[5] - T->slack;
     e0 = e0 > 0.0 ? e0 : 0.0;
     e1 = e1 > 0.0 ? e1 : 0.0;
     e2 = e2 > 0.0 ? e2 : 0.0;
     double lbb = e0 * e0 + e1 * e1 + e2 * e2;
+    if (floor2 > lbb) lbb = floor2;
+    /* each further bound only when the ones so far do not prune: the returned value is
+     * then still a valid bound, just not the tightest (it is >= prune2 anyway) */
+    if (lbb >= prune2) return lbb;
+    /* box of b vs the enclosing box of rotated box a, in b's frame */
+    const double *p = posed_a(na, ia, T, W);
+    e0 = fabs(p[0] - nb->c[0]) - nb->h[0] - p[3] - T->slack;
+    e1 = fabs(p[1] - nb->c[1]) - nb->h[1] - p[4] - T->slack;
+    e2 = fabs(p[2] - nb->c[2]) - nb->h[2] - p[5] - T->slack;
+    e0 = e0 > 0.0 ? e0 : 0.0;
+    e1 = e1 > 0.0 ? e1 : 0.0;
+    e2 = e2 > 0.0 ? e2 : 0.0;
+    double lb2 = e0 * e0 + e1 * e1 + e2 * e2;
+    if (lb2 > lbb) lbb = lb2;
+    if (lbb >= prune2) return lbb;
     /* sphere of b vs box of a */
     d0 = d0 > 0.0 ? d0 : 0.0;
     d1 = d1 > 0.0 ? d1 : 0.0;
     d2 = d2 > 0.0 ? d2 : 0.0;
     double s2 = d0 * d0 + d1 * d1 + d2 * d2;
     double rr = nb->r + T->slack;
-    if (s2 > rr * rr) {
+    if (USE_SPHERE && s2 > rr * rr) {
         double s = sqrt(s2) - rr;
         s *= s;
         if (s > lbb) lbb = s;
     }
-    if (floor2 > lbb) lbb = floor2;
-    if (lbb >= prune2) return lbb;
-    double lb2 = node_lb2_in_b(na, nb, T);
-    return lb2 > lbb ? lb2 : lbb;
+    return lbb;
 }
 
 typedef struct {
@@ -120,34 +214,38 @@ typedef struct {
     int found;
 } Search;
 
-/* min over the points i of leaf a (SoA: x, y, z) of |p_i - q|^2; the same arithmetic in
- * every version (no contraction: the AVX2 one uses separate multiplies and adds), so a
- * rescan finds the minimising index bit-exactly. */
-/* Pose n points of b (SoA) into a's frame, q = R p + t, and bound each by a's leaf box:
- * g2 = squared distance from q to the box. P: R (9), t (3), box centre (3), half extents (3). */
-typedef void (*PoseScreenFn)(const double *bx, const double *by, const double *bz, int n, const double *P,
-                             double *qx, double *qy, double *qz, double *g2);
+/* The leaf kernels, in a portable and an AVX2 version each (picked at module init); both do
+ * the same arithmetic in the same order (separate multiplies and adds, no fused ones), so
+ * results do not depend on the CPU and a rescan finds a minimiser bit-exactly.
+ *
+ * pose:   q = R p + t for n points of b (SoA), into a's frame. P: R (9), t (3).
+ * screen: g2 = squared distance from each q to a's box. B: centre (3), half extents + slack (3).
+ * min_d2: min over a's points (SoA) of |p - q|^2. */
+typedef void (*PoseFn)(const double *bx, const double *by, const double *bz, int n, const double *P, double *qx,
+                       double *qy, double *qz);
+typedef void (*ScreenFn)(const double *qx, const double *qy, const double *qz, int n, const double *B, double *g2);
+typedef double (*MinD2Fn)(const double *ax, const double *ay, const double *az, int ca, double qx, double qy,
+                          double qz);
 
-static void pose_screen_scalar(const double *bx, const double *by, const double *bz, int n, const double *P,
-                               double *qx, double *qy, double *qz, double *g2) {
+static void pose_scalar(const double *bx, const double *by, const double *bz, int n, const double *P, double *qx,
+                        double *qy, double *qz) {
     for (int j = 0; j < n; j++) {
         const double x = bx[j], y = by[j], z = bz[j];
-        const double px = P[0] * x + P[1] * y + P[2] * z + P[9];
-        const double py = P[3] * x + P[4] * y + P[5] * z + P[10];
-        const double pz = P[6] * x + P[7] * y + P[8] * z + P[11];
-        double gx = fabs(px - P[12]) - P[15], gy = fabs(py - P[13]) - P[16], gz = fabs(pz - P[14]) - P[17];
-        gx = gx > 0.0 ? gx : 0.0;
-        gy = gy > 0.0 ? gy : 0.0;
-        gz = gz > 0.0 ? gz : 0.0;
-        qx[j] = px;
-        qy[j] = py;
-        qz[j] = pz;
-        g2[j] = gx * gx + gy * gy + gz * gz;
+        qx[j] = P[0] * x + P[1] * y + P[2] * z + P[9];
+        qy[j] = P[3] * x + P[4] * y + P[5] * z + P[10];
+        qz[j] = P[6] * x + P[7] * y + P[8] * z + P[11];
     }
 }
 
-typedef double (*MinD2Fn)(const double *ax, const double *ay, const double *az, int ca, double qx, double qy,
-                          double qz);
+static void screen_scalar(const double *qx, const double *qy, const double *qz, int n, const double *B, double *g2) {
+    for (int j = 0; j < n; j++) {
+        double gx = fabs(qx[j] - B[0]) - B[3], gy = fabs(qy[j] - B[1]) - B[4], gz = fabs(qz[j] - B[2]) - B[5];
+        gx = gx > 0.0 ? gx : 0.0;
+        gy = gy > 0.0 ? gy : 0.0;
+        gz = gz > 0.0 ? gz : 0.0;
+        g2[j] = gx * gx + gy * gy + gz * gz;
+    }
+}
 
 static double min_d2_scalar(const double *ax, const double *ay, const double *az, int ca, double qx, double qy,
                             double qz) {
@@ -162,8 +260,9 @@ static double min_d2_scalar(const double *ax, const double *ay, const double *az
 
 #if defined(__x86_64__) && defined(__GNUC__)
 #include <immintrin.h>
-__attribute__((target("avx2"))) static double min_d2_avx2(const double *ax, const double *ay, const double *az,
-                                                          int ca, double qx, double qy, double qz) {
+#define AVX2 __attribute__((target("avx2")))
+AVX2 static double min_d2_avx2(const double *ax, const double *ay, const double *az, int ca, double qx, double qy,
+                               double qz) {
     const __m256d vx = _mm256_set1_pd(qx), vy = _mm256_set1_pd(qy), vz = _mm256_set1_pd(qz);
     __m256d m = _mm256_set1_pd(INFINITY);
     int i = 0;
@@ -184,77 +283,93 @@ __attribute__((target("avx2"))) static double min_d2_avx2(const double *ax, cons
     }
     return r;
 }
-__attribute__((target("avx2"))) static void pose_screen_avx2(const double *bx, const double *by, const double *bz,
-                                                             int n, const double *P, double *qx, double *qy,
-                                                             double *qz, double *g2) {
-    const __m256d zero = _mm256_setzero_pd(), sign = _mm256_set1_pd(-0.0);
-    __m256d r[18];
-    for (int k = 0; k < 18; k++) r[k] = _mm256_set1_pd(P[k]);
+
+AVX2 static void pose_avx2(const double *bx, const double *by, const double *bz, int n, const double *P, double *qx,
+                           double *qy, double *qz) {
+    __m256d r[12];
+    for (int k = 0; k < 12; k++) r[k] = _mm256_set1_pd(P[k]);
     int j = 0;
     for (; j + 4 <= n; j += 4) {
         const __m256d x = _mm256_loadu_pd(bx + j), y = _mm256_loadu_pd(by + j), z = _mm256_loadu_pd(bz + j);
-        /* ((R0 x + R1 y) + R2 z) + t0: the scalar version's order, no fused multiply-add */
-        __m256d px = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[0], x), _mm256_mul_pd(r[1], y)),
-                                                 _mm256_mul_pd(r[2], z)), r[9]);
-        __m256d py = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[3], x), _mm256_mul_pd(r[4], y)),
-                                                 _mm256_mul_pd(r[5], z)), r[10]);
-        __m256d pz = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[6], x), _mm256_mul_pd(r[7], y)),
-                                                 _mm256_mul_pd(r[8], z)), r[11]);
-        __m256d gx = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(px, r[12])), r[15]), zero);
-        __m256d gy = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(py, r[13])), r[16]), zero);
-        __m256d gz = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(pz, r[14])), r[17]), zero);
-        _mm256_storeu_pd(qx + j, px);
-        _mm256_storeu_pd(qy + j, py);
-        _mm256_storeu_pd(qz + j, pz);
+        /* ((R0 x + R1 y) + R2 z) + t0: the portable version's order */
+        _mm256_storeu_pd(qx + j, _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[0], x), _mm256_mul_pd(r[1], y)),
+                                                             _mm256_mul_pd(r[2], z)), r[9]));
+        _mm256_storeu_pd(qy + j, _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[3], x), _mm256_mul_pd(r[4], y)),
+                                                             _mm256_mul_pd(r[5], z)), r[10]));
+        _mm256_storeu_pd(qz + j, _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[6], x), _mm256_mul_pd(r[7], y)),
+                                                             _mm256_mul_pd(r[8], z)), r[11]));
+    }
+    if (j < n) pose_scalar(bx + j, by + j, bz + j, n - j, P, qx + j, qy + j, qz + j);
+}
+
+AVX2 static void screen_avx2(const double *qx, const double *qy, const double *qz, int n, const double *B, double *g2) {
+    const __m256d zero = _mm256_setzero_pd(), sign = _mm256_set1_pd(-0.0);
+    const __m256d cx = _mm256_set1_pd(B[0]), cy = _mm256_set1_pd(B[1]), cz = _mm256_set1_pd(B[2]);
+    const __m256d hx = _mm256_set1_pd(B[3]), hy = _mm256_set1_pd(B[4]), hz = _mm256_set1_pd(B[5]);
+    int j = 0;
+    for (; j + 4 <= n; j += 4) {
+        __m256d gx = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(_mm256_loadu_pd(qx + j), cx)), hx), zero);
+        __m256d gy = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(_mm256_loadu_pd(qy + j), cy)), hy), zero);
+        __m256d gz = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(_mm256_loadu_pd(qz + j), cz)), hz), zero);
         _mm256_storeu_pd(g2 + j, _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(gx, gx), _mm256_mul_pd(gy, gy)),
                                                _mm256_mul_pd(gz, gz)));
     }
-    if (j < n) pose_screen_scalar(bx + j, by + j, bz + j, n - j, P, qx + j, qy + j, qz + j, g2 + j);
+    if (j < n) screen_scalar(qx + j, qy + j, qz + j, n - j, B, g2 + j);
 }
 #endif
 
 static MinD2Fn min_d2 = min_d2_scalar;
-static PoseScreenFn pose_screen = pose_screen_scalar;
+static PoseFn pose_pts = pose_scalar;
+static ScreenFn screen = screen_scalar;
 
 void search_init(void) {
 #if defined(__x86_64__) && defined(__GNUC__)
     __builtin_cpu_init();
     if (__builtin_cpu_supports("avx2")) {
         min_d2 = min_d2_avx2;
-        pose_screen = pose_screen_avx2;
+        pose_pts = pose_avx2;
+        screen = screen_avx2;
     }
 #endif
 }
 
-/* b's points of a leaf are posed into a's frame a chunk at a time */
-#define CHUNK 32
+/* b's points screened against a's box a chunk at a time */
+#define CHUNK 64
 
-static inline void leaf_leaf(const TreeObject *TA, const TreeObject *TB, const Node *na, const Node *nb,
-                             const Rel *T, Search *S) {
+/* Every point of node ia against every point of node ib (leaves, or small nodes of about the same size). */
+static void leaf_leaf(const TreeObject *TA, const TreeObject *TB, int32_t ia, int32_t ib, const Rel *T, Scratch *W,
+                      Search *S) {
+    const Node *na = TA->nodes + ia, *nb = TB->nodes + ib;
     const Py_ssize_t nA = TA->n, nB = TB->n;
     const double *ax = TA->soa + na->start, *ay = ax + nA, *az = ay + nA;
-    const double *bx = TB->soa + nb->start, *by = bx + nB, *bz = by + nB;
     const int ca = na->count, cb = nb->count;
-    /* R_a_b, t_a_b, a's leaf box centre and half extents (+ slack) */
-    const double P[18] = {T->R[0], T->R[1], T->R[2], T->R[3], T->R[4], T->R[5], T->R[6], T->R[7], T->R[8],
-                          T->t[0], T->t[1], T->t[2], na->c[0], na->c[1], na->c[2],
-                          na->h[0] + T->slack, na->h[1] + T->slack, na->h[2] + T->slack};
+    /* b's points in a's frame: posed once per search and node */
+    double *qx = W->qb + nb->start, *qy = qx + nB, *qz = qy + nB;
+    if (W->sq[ib] != W->gen) {
+        const double P[12] = {T->R[0], T->R[1], T->R[2], T->R[3], T->R[4], T->R[5],
+                              T->R[6], T->R[7], T->R[8], T->t[0], T->t[1], T->t[2]};
+        const double *bx = TB->soa + nb->start;
+        pose_pts(bx, bx + nB, bx + 2 * nB, cb, P, qx, qy, qz);
+        W->sq[ib] = W->gen;
+    }
+    const double B[6] = {na->c[0], na->c[1], na->c[2], na->h[0] + T->slack, na->h[1] + T->slack, na->h[2] + T->slack};
     double best2 = S->best2, lbmin2 = S->lbmin2;
     int32_t bi = -1, bj = -1;
-    double qx[CHUNK], qy[CHUNK], qz[CHUNK], g2[CHUNK];
+    double g2[CHUNK];
     for (int j0 = 0; j0 < cb; j0 += CHUNK) {
         const int nj = cb - j0 < CHUNK ? cb - j0 : CHUNK;
-        pose_screen(bx + j0, by + j0, bz + j0, nj, P, qx, qy, qz, g2);
+        screen(qx + j0, qy + j0, qz + j0, nj, B, g2);
         for (int j = 0; j < nj; j++) {
             if (g2[j] >= best2) {
                 if (g2[j] < lbmin2) lbmin2 = g2[j];
                 continue;
             }
             STAT_ADD(st_pointpairs, ca);
-            const double m = min_d2(ax, ay, az, ca, qx[j], qy[j], qz[j]);
+            const double x = qx[j0 + j], y = qy[j0 + j], z = qz[j0 + j];
+            const double m = min_d2(ax, ay, az, ca, x, y, z);
             if (m < best2) {
                 for (int i = 0; i < ca; i++) { /* the minimiser: same arithmetic, first index */
-                    double dx = ax[i] - qx[j], dy = ay[i] - qy[j], dz = az[i] - qz[j];
+                    double dx = ax[i] - x, dy = ay[i] - y, dz = az[i] - z;
                     if (dx * dx + dy * dy + dz * dz == m) {
                         bi = i;
                         break;
@@ -276,11 +391,40 @@ static inline void leaf_leaf(const TreeObject *TA, const TreeObject *TB, const N
     }
 }
 
+/* Every point pair, no index: the fallback when the scratch cannot be allocated (exact, slow). */
+static void brute_pair(const TreeObject *TA, const TreeObject *TB, const Rel *T, Search *S) {
+    const double *R = T->R;
+    for (Py_ssize_t j = 0; j < TB->n; j++) {
+        const double *q = TB->pts + 3 * j;
+        double x = R[0] * q[0] + R[1] * q[1] + R[2] * q[2] + T->t[0];
+        double y = R[3] * q[0] + R[4] * q[1] + R[5] * q[2] + T->t[1];
+        double z = R[6] * q[0] + R[7] * q[1] + R[8] * q[2] + T->t[2];
+        for (Py_ssize_t i = 0; i < TA->n; i++) {
+            const double *p = TA->pts + 3 * i;
+            double dx = p[0] - x, dy = p[1] - y, dz = p[2] - z;
+            double d2 = dx * dx + dy * dy + dz * dz;
+            if (d2 < S->best2) {
+                S->best2 = d2;
+                S->bi = (int32_t)i;
+                S->bj = (int32_t)j;
+                S->found = 1;
+            } else if (d2 < S->lbmin2) {
+                S->lbmin2 = d2;
+            }
+        }
+    }
+}
+
 static void search_pair(const TreeObject *TA, const TreeObject *TB, const Rel *T, Search *S) {
+    Scratch *W = thread_scratch();
+    if (!scratch_ready(W, TA, TB)) {
+        brute_pair(TA, TB, T, S);
+        return;
+    }
     Item stack[STACK_MAX];
     int sp = 0;
     const Node *NA = TA->nodes, *NB = TB->nodes;
-    double lb = node_lb2(&NA[0], &NB[0], T, 0.0, INFINITY);
+    double lb = node_lb2(NA, NB, 0, 0, T, W, 0.0, INFINITY);
     if (lb >= S->best2) {
         if (lb < S->lbmin2) S->lbmin2 = lb;
         return;
@@ -304,7 +448,7 @@ static void search_pair(const TreeObject *TA, const TreeObject *TB, const Rel *T
         if ((leafa && leafb) || (na->count <= BRUTE_MAX && nb->count <= BRUTE_MAX && na->r <= BRUTE_RATIO * nb->r &&
                                  nb->r <= BRUTE_RATIO * na->r)) {
             STAT(st_leafpairs);
-            leaf_leaf(TA, TB, na, nb, T, S);
+            leaf_leaf(TA, TB, it.a, it.b, T, W, S);
             continue;
         }
         int32_t a1, a2, b1, b2;
@@ -318,8 +462,8 @@ static void search_pair(const TreeObject *TA, const TreeObject *TB, const Rel *T
             b2 = nb->right;
         }
         const double best2 = S->best2;
-        double l1 = node_lb2(&NA[a1], &NB[b1], T, it.lb2, best2);
-        double l2 = node_lb2(&NA[a2], &NB[b2], T, it.lb2, best2);
+        double l1 = node_lb2(NA, NB, a1, b1, T, W, it.lb2, best2);
+        double l2 = node_lb2(NA, NB, a2, b2, T, W, it.lb2, best2);
         /* push the farther first so the nearer is popped first */
         if (l1 > l2) {
             double tl = l1;
