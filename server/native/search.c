@@ -32,6 +32,9 @@
  * at most depth_a + depth_b + 1 <= 2 * 31 + 1 items (n <= 2^30, median split). */
 #define STACK_MAX 512
 #define REL_EPS 1e-12
+#ifndef SPLIT_BOTH
+#define SPLIT_BOTH 1
+#endif
 #ifndef USE_SPHERE
 #define USE_SPHERE 1
 #endif
@@ -322,16 +325,6 @@ static MinD2Fn min_d2 = min_d2_scalar;
 static PoseFn pose_pts = pose_scalar;
 static ScreenFn screen = screen_scalar;
 
-void search_init(void) {
-#if defined(__x86_64__) && defined(__GNUC__)
-    __builtin_cpu_init();
-    if (__builtin_cpu_supports("avx2")) {
-        min_d2 = min_d2_avx2;
-        pose_pts = pose_avx2;
-        screen = screen_avx2;
-    }
-#endif
-}
 
 /* b's points screened against a's box a chunk at a time */
 #define CHUNK 64
@@ -415,6 +408,85 @@ static void brute_pair(const TreeObject *TA, const TreeObject *TB, const Rel *T,
     }
 }
 
+/* The bounds of the four child pairs (ca[i], cb[j]) -> l[2 i + j]: node_lb2 four times, or
+ * (AVX2) the same three bounds in four lanes at once. */
+typedef void (*Bound4Fn)(const Node *NA, const Node *NB, const int32_t *ca, const int32_t *cb, const Rel *T,
+                         Scratch *W, double floor2, double prune2, double *l);
+
+static void bound4_scalar(const Node *NA, const Node *NB, const int32_t *ca, const int32_t *cb, const Rel *T,
+                          Scratch *W, double floor2, double prune2, double *l) {
+    for (int q = 0; q < 4; q++) l[q] = node_lb2(NA, NB, ca[q >> 1], cb[q & 1], T, W, floor2, prune2);
+}
+
+#if defined(__x86_64__) && defined(__GNUC__)
+AVX2 static void bound4_avx2(const Node *NA, const Node *NB, const int32_t *ca, const int32_t *cb, const Rel *T,
+                             Scratch *W, double floor2, double prune2, double *l) {
+    (void)prune2;
+    STAT_ADD(st_bounds, 4);
+    const Node *a0 = NA + ca[0], *a1 = NA + ca[1], *b0 = NB + cb[0], *b1 = NB + cb[1];
+    const double *q0 = posed_b(b0, cb[0], T, W), *q1 = posed_b(b1, cb[1], T, W);
+    const double *p0 = posed_a(a0, ca[0], T, W), *p1 = posed_a(a1, ca[1], T, W);
+    /* lanes (low to high): (a0, b0), (a0, b1), (a1, b0), (a1, b1) */
+#define LA(f) _mm256_set_pd(a1->f, a1->f, a0->f, a0->f)
+#define LB(f) _mm256_set_pd(b1->f, b0->f, b1->f, b0->f)
+#define QB(k) _mm256_set_pd(q1[k], q0[k], q1[k], q0[k])
+#define PA(k) _mm256_set_pd(p1[k], p1[k], p0[k], p0[k])
+    const __m256d zero = _mm256_setzero_pd(), sign = _mm256_set1_pd(-0.0), slack = _mm256_set1_pd(T->slack);
+    __m256d lbb = _mm256_set1_pd(floor2), s2 = zero;
+    __m256d d, e;
+    /* a's frame: b's posed box against a's box; b's sphere against a's box */
+    d = _mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(QB(0), LA(c[0]))), LA(h[0]));
+    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(d, QB(3)), slack), zero);
+    __m256d box = _mm256_mul_pd(e, e);
+    d = _mm256_max_pd(d, zero);
+    s2 = _mm256_mul_pd(d, d);
+    d = _mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(QB(1), LA(c[1]))), LA(h[1]));
+    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(d, QB(4)), slack), zero);
+    box = _mm256_add_pd(box, _mm256_mul_pd(e, e));
+    d = _mm256_max_pd(d, zero);
+    s2 = _mm256_add_pd(s2, _mm256_mul_pd(d, d));
+    d = _mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(QB(2), LA(c[2]))), LA(h[2]));
+    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(d, QB(5)), slack), zero);
+    box = _mm256_add_pd(box, _mm256_mul_pd(e, e));
+    d = _mm256_max_pd(d, zero);
+    s2 = _mm256_add_pd(s2, _mm256_mul_pd(d, d));
+    lbb = _mm256_max_pd(lbb, box);
+    /* b's frame: a's posed box against b's box */
+    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(PA(0), LB(c[0]))),
+                                                                LB(h[0])), PA(3)), slack), zero);
+    box = _mm256_mul_pd(e, e);
+    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(PA(1), LB(c[1]))),
+                                                                LB(h[1])), PA(4)), slack), zero);
+    box = _mm256_add_pd(box, _mm256_mul_pd(e, e));
+    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(PA(2), LB(c[2]))),
+                                                                LB(h[2])), PA(5)), slack), zero);
+    box = _mm256_add_pd(box, _mm256_mul_pd(e, e));
+    lbb = _mm256_max_pd(lbb, box);
+    /* sphere: (|gap| - r)^2 where |gap| > r */
+    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sqrt_pd(s2), _mm256_add_pd(LB(r), slack)), zero);
+    lbb = _mm256_max_pd(lbb, _mm256_mul_pd(e, e));
+    _mm256_storeu_pd(l, lbb);
+#undef LA
+#undef LB
+#undef QB
+#undef PA
+}
+#endif
+
+static Bound4Fn bound4 = bound4_scalar;
+
+void search_init(void) {
+#if defined(__x86_64__) && defined(__GNUC__)
+    __builtin_cpu_init();
+    if (__builtin_cpu_supports("avx2")) {
+        min_d2 = min_d2_avx2;
+        pose_pts = pose_avx2;
+        screen = screen_avx2;
+        bound4 = bound4_avx2;
+    }
+#endif
+}
+
 static void search_pair(const TreeObject *TA, const TreeObject *TB, const Rel *T, Search *S) {
     Scratch *W = thread_scratch();
     if (!scratch_ready(W, TA, TB)) {
@@ -449,6 +521,32 @@ static void search_pair(const TreeObject *TA, const TreeObject *TB, const Rel *T
                                  nb->r <= BRUTE_RATIO * na->r)) {
             STAT(st_leafpairs);
             leaf_leaf(TA, TB, it.a, it.b, T, W, S);
+            continue;
+        }
+        if (SPLIT_BOTH && !leafa && !leafb && na->r <= BRUTE_RATIO * nb->r && nb->r <= BRUTE_RATIO * na->r) {
+            /* both nodes about the same size: split both, the four child pairs bounded at once */
+            const int32_t ca[2] = {it.a + 1, na->right}, cb[2] = {it.b + 1, nb->right};
+            double l[4];
+            const double best2 = S->best2;
+            bound4(NA, NB, ca, cb, T, W, it.lb2, best2, l);
+            Item kids[4];
+            int nk = 0;
+            for (int q = 0; q < 4; q++) {
+                if (l[q] >= best2) {
+                    if (l[q] < S->lbmin2) S->lbmin2 = l[q];
+                    continue;
+                }
+                /* insertion by bound, farthest first: the nearest is pushed last, popped first */
+                int w = nk++;
+                while (w > 0 && kids[w - 1].lb2 < l[q]) {
+                    kids[w] = kids[w - 1];
+                    w--;
+                }
+                kids[w].a = ca[q >> 1];
+                kids[w].b = cb[q & 1];
+                kids[w].lb2 = l[q];
+            }
+            for (int q = 0; q < nk; q++) stack[sp++] = kids[q];
             continue;
         }
         int32_t a1, a2, b1, b2;
