@@ -12,7 +12,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from collections.abc import Mapping
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -151,28 +152,38 @@ class SceneState:
         posed_static : world-frame clouds of the pairs that this query gives a
             pose for anyway (then that pose is used instead of the identity).
         """
+        if specs is self.pairs and not posed_static:
+            # the common query (every monitored pair): no tuple-of-pairs hash per query
+            got = self._plans.get(_ALL)
+            if got is not None:
+                return got
+            got = self._plans[_ALL] = self._make_plan(specs, ())
+            return got
         key = (specs, posed_static)
         got = self._plans.get(key)
         if got is None:
-            names = tuple(dict.fromkeys(n for p in specs for n in (p.a, p.b)))
-            static = tuple(n for n in names if self.clouds[n].is_static)
-            posed = tuple(n for n in names if n not in static or n in posed_static)
-            slot = {n: i for i, n in enumerate(posed)}
-            world = len(posed)
-            got = _Plan(
-                specs,
-                tuple(self.clouds[p.a] for p in specs),
-                tuple(self.clouds[p.b] for p in specs),
-                posed,
-                np.array([slot.get(p.a, world) for p in specs], dtype=np.int64),
-                np.array([slot.get(p.b, world) for p in specs], dtype=np.int64),
-                np.array([p.margin_m for p in specs], dtype=np.float64),
-                static,
-            )
+            got = self._make_plan(specs, posed_static)
             if len(self._plans) > 256:
                 self._plans.clear()
             self._plans[key] = got
         return got
+
+    def _make_plan(self, specs: tuple[PairSpec, ...], posed_static: tuple[str, ...]) -> _Plan:
+        names = tuple(dict.fromkeys(n for p in specs for n in (p.a, p.b)))
+        static = tuple(n for n in names if self.clouds[n].is_static)
+        posed = tuple(n for n in names if n not in static or n in posed_static)
+        slot = {n: i for i, n in enumerate(posed)}
+        world = len(posed)
+        return _Plan(
+            specs,
+            tuple(self.clouds[p.a] for p in specs),
+            tuple(self.clouds[p.b] for p in specs),
+            posed,
+            np.array([slot.get(p.a, world) for p in specs], dtype=np.int64),
+            np.array([slot.get(p.b, world) for p in specs], dtype=np.int64),
+            np.array([p.margin_m for p in specs], dtype=np.float64),
+            static,
+        )
 
 
 class DistanceEngine:
@@ -354,18 +365,21 @@ class DistanceEngine:
                 raise InvalidInput(f"margin_m: expected <= the engine range {self.range_m} m (or exact=True), got {m}")
             specs = tuple(PairSpec(p.a, p.b, m) for p in specs)
         plan = st.plan(specs)
-        if plan.static and isinstance(poses, Mapping) and not poses.keys().isdisjoint(plan.static):
+        if plan.static and (type(poses) is dict or isinstance(poses, Mapping)) and not poses.keys().isdisjoint(plan.static):
             plan = st.plan(specs, tuple(n for n in plan.static if n in poses))
         stack = _pose_stack(st, plan.posed, poses)
-        Ta = stack[plan.idx_a]
-        Tb = stack[plan.idx_b]
-        cutoff = np.full(len(specs), math.inf if exact else self.range_m)
+        cutoff = plan.prepared.get(("cutoff", exact))
+        if cutoff is None:
+            cutoff = plan.prepared[("cutoff", exact)] = np.full(len(specs), math.inf if exact else self.range_m)
         if method == "fast":
             trees = plan.prepared.get("fast")
             if trees is None:
                 trees = plan.prepared["fast"] = methods.fast.prepare(plan.clouds_a, plan.clouds_b)
-            table = methods.fast.distances_prepared(trees, Ta, Tb, cutoff, plan.hints)
+            # the pose stack and each pair's slots go to C as they are (a batch of one): no gather
+            table = _empty((len(specs), _N_COLS))
+            _query_batch(trees[0], trees[1], stack, len(stack), plan.idx_a, plan.idx_b, cutoff, plan.hints, table)
         else:
+            Ta, Tb = stack[plan.idx_a], stack[plan.idx_b]
             table = methods.BY_NAME[method].distances(plan.clouds_a, plan.clouds_b, Ta, Tb, cutoff, self.range_m)
         return QueryResult(specs, table, st.version, time.perf_counter() - t0, method)
 
@@ -399,7 +413,7 @@ class DistanceEngine:
                 raise InvalidInput(f"margin_m: expected <= the engine range {self.range_m} m (or exact=True), got {m}")
             specs = tuple(PairSpec(p.a, p.b, m) for p in specs)
         plan = st.plan(specs)
-        if plan.static and isinstance(poses, Mapping) and not poses.keys().isdisjoint(plan.static):
+        if plan.static and (type(poses) is dict or isinstance(poses, Mapping)) and not poses.keys().isdisjoint(plan.static):
             plan = st.plan(specs, tuple(n for n in plan.static if n in poses))
         stack = _batch_stack(st, plan.posed, poses)
         k, slots = stack.shape[0], stack.shape[1]
@@ -434,6 +448,9 @@ class DistanceEngine:
 
 
 _check_rigid = _native.check_rigid
+_query_batch = _native.query_batch
+_empty = np.empty
+_N_COLS = methods.common.N_COLS
 
 
 def _pose_stack(st: SceneState, posed: tuple[str, ...], poses: Mapping[str, Any]) -> np.ndarray:
@@ -443,7 +460,7 @@ def _pose_stack(st: SceneState, posed: tuple[str, ...], poses: Mapping[str, Any]
     clouds fixed in the world frame. On any failure the offending pose is
     re-checked alone for a message naming it.
     """
-    if not isinstance(poses, Mapping):
+    if type(poses) is not dict and not isinstance(poses, Mapping):
         raise InvalidInput(f"poses: expected a mapping of name -> (4, 4) pose, got {type(poses).__name__}")
     unknown = poses.keys() - st.clouds.keys()
     if unknown:
@@ -515,6 +532,8 @@ def _batch_stack(st: SceneState, posed: tuple[str, ...], poses: Mapping[str, Any
 
 
 _IDENTITY = np.eye(4)
+#: SceneState._plans key of the plan over every monitored pair.
+_ALL = object()
 _IDENTITY.flags.writeable = False
 
 
