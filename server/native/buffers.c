@@ -26,29 +26,36 @@ int get_array(PyObject *obj, Py_buffer *v, int *have, const char *name, int want
                      int ndim, const Py_ssize_t *tail, Py_ssize_t m) {
     int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
     const char *kind = want_int ? "int64" : "float64";
-    char want[64];
-    if (ndim == 1) snprintf(want, sizeof want, "(%zd,)", m);
-    else if (ndim == 2) snprintf(want, sizeof want, "(%zd, %zd)", m, tail[0]);
-    else snprintf(want, sizeof want, "(%zd, %zd, %zd)", m, tail[0], tail[1]);
+    char want[64]; /* formatted only for an error message */
+#define WANT()                                                                        \
+    do {                                                                              \
+        if (ndim == 1) snprintf(want, sizeof want, "(%zd,)", m);                      \
+        else if (ndim == 2) snprintf(want, sizeof want, "(%zd, %zd)", m, tail[0]);    \
+        else snprintf(want, sizeof want, "(%zd, %zd, %zd)", m, tail[0], tail[1]);     \
+    } while (0)
     if (PyObject_GetBuffer(obj, v, flags) < 0) {
         PyErr_Clear();
+        WANT();
         PyErr_Format(PyExc_TypeError, "query_pairs: %s: expected a C-contiguous%s %s buffer of shape %s, got %.100s",
                      name, writable ? " writable" : "", kind, want, Py_TYPE(obj)->tp_name);
         return -1;
     }
     *have = 1;
-    char desc[256];
-    describe_buffer(v, desc, sizeof desc);
+    char desc[256]; /* described only for an error: formatting it costs more than the check */
     int okfmt = want_int ? format_is(v->format, 'l', 'q') : format_is(v->format, 'd', 0);
     if (!okfmt || v->itemsize != 8) {
+        describe_buffer(v, desc, sizeof desc);
         PyErr_Format(PyExc_TypeError, "query_pairs: %s: expected %s, got %s", name, kind, desc);
         return -1;
     }
     int ok = v->ndim == ndim && v->shape[0] == m;
     for (int i = 1; ok && i < ndim; i++) ok = v->shape[i] == tail[i - 1];
     if (!ok) {
+        describe_buffer(v, desc, sizeof desc);
+        WANT();
         PyErr_Format(PyExc_ValueError, "query_pairs: %s: expected shape %s, got %s", name, want, desc);
         return -1;
     }
     return 0;
+#undef WANT
 }

@@ -426,50 +426,78 @@ AVX2 static void bound4_avx2(const Node *NA, const Node *NB, const int32_t *ca, 
     const Node *a0 = NA + ca[0], *a1 = NA + ca[1], *b0 = NB + cb[0], *b1 = NB + cb[1];
     const double *q0 = posed_b(b0, cb[0], T, W), *q1 = posed_b(b1, cb[1], T, W);
     const double *p0 = posed_a(a0, ca[0], T, W), *p1 = posed_a(a1, ca[1], T, W);
-    /* lanes (low to high): (a0, b0), (a0, b1), (a1, b0), (a1, b1) */
-#define LA(f) _mm256_set_pd(a1->f, a1->f, a0->f, a0->f)
-#define LB(f) _mm256_set_pd(b1->f, b0->f, b1->f, b0->f)
-#define QB(k) _mm256_set_pd(q1[k], q0[k], q1[k], q0[k])
-#define PA(k) _mm256_set_pd(p1[k], p1[k], p0[k], p0[k])
+    /* lanes (low to high): (a0, b0), (a0, b1), (a1, b0), (a1, b1). Fields are moved into
+     * lanes from 4-double loads (a Node starts c[3], h[3], r; a posed record has 6 doubles):
+     * "A" layout [x0, x0, x1, x1] for a's side, "B" layout [y0, y1, y0, y1] for b's. */
+    __m256d A_[6], B_[7], Q_[6], P_[6];
+    {
+        const __m256d u0 = _mm256_loadu_pd(a0->c), u1 = _mm256_loadu_pd(a1->c);      /* c0 c1 c2 h0 */
+        const __m256d w0 = _mm256_loadu_pd(a0->h + 1), w1 = _mm256_loadu_pd(a1->h + 1); /* h1 h2 r . */
+        __m256d lo = _mm256_permute2f128_pd(u0, u1, 0x20), hi = _mm256_permute2f128_pd(u0, u1, 0x31);
+        A_[0] = _mm256_unpacklo_pd(lo, lo), A_[1] = _mm256_unpackhi_pd(lo, lo);
+        A_[2] = _mm256_unpacklo_pd(hi, hi), A_[3] = _mm256_unpackhi_pd(hi, hi);
+        lo = _mm256_permute2f128_pd(w0, w1, 0x20);
+        A_[4] = _mm256_unpacklo_pd(lo, lo), A_[5] = _mm256_unpackhi_pd(lo, lo);
+        const __m256d x0 = _mm256_loadu_pd(p0), x1 = _mm256_loadu_pd(p1);
+        const __m256d y0 = _mm256_loadu_pd(p0 + 2), y1 = _mm256_loadu_pd(p1 + 2); /* p2 p3 p4 p5 */
+        lo = _mm256_permute2f128_pd(x0, x1, 0x20), hi = _mm256_permute2f128_pd(x0, x1, 0x31);
+        P_[0] = _mm256_unpacklo_pd(lo, lo), P_[1] = _mm256_unpackhi_pd(lo, lo);
+        P_[2] = _mm256_unpacklo_pd(hi, hi), P_[3] = _mm256_unpackhi_pd(hi, hi);
+        hi = _mm256_permute2f128_pd(y0, y1, 0x31); /* p4 p5 of each */
+        P_[4] = _mm256_unpacklo_pd(hi, hi), P_[5] = _mm256_unpackhi_pd(hi, hi);
+    }
+    {
+        const __m256d u0 = _mm256_loadu_pd(b0->c), u1 = _mm256_loadu_pd(b1->c);
+        const __m256d w0 = _mm256_loadu_pd(b0->h + 1), w1 = _mm256_loadu_pd(b1->h + 1);
+        __m256d l = _mm256_unpacklo_pd(u0, u1), h = _mm256_unpackhi_pd(u0, u1); /* [y0 y1 | y0' y1'] */
+        B_[0] = _mm256_permute4x64_pd(l, 0x44), B_[2] = _mm256_permute4x64_pd(l, 0xEE);
+        B_[1] = _mm256_permute4x64_pd(h, 0x44), B_[3] = _mm256_permute4x64_pd(h, 0xEE);
+        l = _mm256_unpacklo_pd(w0, w1), h = _mm256_unpackhi_pd(w0, w1);
+        B_[4] = _mm256_permute4x64_pd(l, 0x44), B_[6] = _mm256_permute4x64_pd(l, 0xEE); /* h1, r */
+        B_[5] = _mm256_permute4x64_pd(h, 0x44);                                          /* h2 */
+        const __m256d x0 = _mm256_loadu_pd(q0), x1 = _mm256_loadu_pd(q1);
+        const __m256d y0 = _mm256_loadu_pd(q0 + 2), y1 = _mm256_loadu_pd(q1 + 2);
+        l = _mm256_unpacklo_pd(x0, x1), h = _mm256_unpackhi_pd(x0, x1);
+        Q_[0] = _mm256_permute4x64_pd(l, 0x44), Q_[2] = _mm256_permute4x64_pd(l, 0xEE);
+        Q_[1] = _mm256_permute4x64_pd(h, 0x44), Q_[3] = _mm256_permute4x64_pd(h, 0xEE);
+        l = _mm256_unpacklo_pd(y0, y1), h = _mm256_unpackhi_pd(y0, y1);
+        Q_[4] = _mm256_permute4x64_pd(l, 0xEE), Q_[5] = _mm256_permute4x64_pd(h, 0xEE);
+    }
     const __m256d zero = _mm256_setzero_pd(), sign = _mm256_set1_pd(-0.0), slack = _mm256_set1_pd(T->slack);
     __m256d lbb = _mm256_set1_pd(floor2), s2 = zero;
     __m256d d, e;
     /* a's frame: b's posed box against a's box; b's sphere against a's box */
-    d = _mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(QB(0), LA(c[0]))), LA(h[0]));
-    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(d, QB(3)), slack), zero);
+    d = _mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(Q_[0], A_[0])), A_[3]);
+    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(d, Q_[3]), slack), zero);
     __m256d box = _mm256_mul_pd(e, e);
     d = _mm256_max_pd(d, zero);
     s2 = _mm256_mul_pd(d, d);
-    d = _mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(QB(1), LA(c[1]))), LA(h[1]));
-    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(d, QB(4)), slack), zero);
+    d = _mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(Q_[1], A_[1])), A_[4]);
+    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(d, Q_[4]), slack), zero);
     box = _mm256_add_pd(box, _mm256_mul_pd(e, e));
     d = _mm256_max_pd(d, zero);
     s2 = _mm256_add_pd(s2, _mm256_mul_pd(d, d));
-    d = _mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(QB(2), LA(c[2]))), LA(h[2]));
-    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(d, QB(5)), slack), zero);
+    d = _mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(Q_[2], A_[2])), A_[5]);
+    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(d, Q_[5]), slack), zero);
     box = _mm256_add_pd(box, _mm256_mul_pd(e, e));
     d = _mm256_max_pd(d, zero);
     s2 = _mm256_add_pd(s2, _mm256_mul_pd(d, d));
     lbb = _mm256_max_pd(lbb, box);
     /* b's frame: a's posed box against b's box */
-    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(PA(0), LB(c[0]))),
-                                                                LB(h[0])), PA(3)), slack), zero);
+    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(P_[0], B_[0])),
+                                                                B_[3]), P_[3]), slack), zero);
     box = _mm256_mul_pd(e, e);
-    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(PA(1), LB(c[1]))),
-                                                                LB(h[1])), PA(4)), slack), zero);
+    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(P_[1], B_[1])),
+                                                                B_[4]), P_[4]), slack), zero);
     box = _mm256_add_pd(box, _mm256_mul_pd(e, e));
-    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(PA(2), LB(c[2]))),
-                                                                LB(h[2])), PA(5)), slack), zero);
+    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(P_[2], B_[2])),
+                                                                B_[5]), P_[5]), slack), zero);
     box = _mm256_add_pd(box, _mm256_mul_pd(e, e));
     lbb = _mm256_max_pd(lbb, box);
     /* sphere: (|gap| - r)^2 where |gap| > r */
-    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sqrt_pd(s2), _mm256_add_pd(LB(r), slack)), zero);
+    e = _mm256_max_pd(_mm256_sub_pd(_mm256_sqrt_pd(s2), _mm256_add_pd(B_[6], slack)), zero);
     lbb = _mm256_max_pd(lbb, _mm256_mul_pd(e, e));
     _mm256_storeu_pd(l, lbb);
-#undef LA
-#undef LB
-#undef QB
-#undef PA
 }
 #endif
 
