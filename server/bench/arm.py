@@ -73,11 +73,11 @@ def _time(fn, items, warm: int = 5) -> tuple[list[float], list]:
     return times, results
 
 
-def errors(dists: list[np.ndarray], oracle: list[np.ndarray], range_m: float) -> dict[str, Any]:
-    """Largest |d - d_brute| over pairs within range; pairs within range reported clear (missed)."""
+def errors(dists: list[np.ndarray], oracle: list[np.ndarray], cutoff) -> dict[str, Any]:
+    """Largest |d - d_brute| over pairs within their range (cutoff: (m,) or a number); such pairs reported clear (missed)."""
     err, missed, within = 0.0, 0, 0
     for d, o in zip(dists, oracle):
-        fin = o <= range_m
+        fin = o <= cutoff
         within += int(fin.sum())
         missed += int((~np.isfinite(d[fin])).sum())
         ok = fin & np.isfinite(d)
@@ -96,30 +96,36 @@ def with_threads(n: int, fn, *args, **kwargs):
 
 
 # ------------------------------------------------------------------ the arm run
-def run_view(case, engine, coal_pairs, Q: np.ndarray, n_oracle: int, threads: int) -> dict[str, Any]:
-    """Every method over the configurations Q (n, dof) of one view."""
+def run_view(case, engine, flat, coal_pairs, Q: np.ndarray, n_oracle: int, threads: int) -> dict[str, Any]:
+    """Every method over the configurations Q (n, dof) of one view.
+
+    engine : the arm scene (self pairs at their own range); flat : the same with
+    every pair at the engine's range, for comparison (None: skipped).
+    """
     poses = [case.poses(q) for q in Q]
     oracle_poses = poses[:n_oracle]
     oracle_rows = [engine.query(p, method="brute", exact=True).table[:, 0] for p in oracle_poses]
-    rng = engine.range_m
-    within = [np.where(o <= rng, o, math.inf) for o in oracle_rows]
     specs = engine.state.pairs
+    cut = engine.cutoffs(engine.state, specs)
+    within = [np.where(o <= cut, o, math.inf) for o in oracle_rows]
     self_idx = [i for i, p in enumerate(specs) if arm_case.ENVIRONMENT not in (p.a, p.b)]
     env_idx = [i for i, p in enumerate(specs) if i not in self_idx]
     out: dict[str, Any] = {"queries": len(Q), "oracle_queries": len(oracle_poses),
                            "pairs_within_range_per_query": float(np.mean([np.isfinite(w).sum() for w in within]))}
     rows: dict[str, Any] = {}
 
-    def fast_run(label, th, exact=False, pairs=None, cold=False):
+    def fast_run(label, th, exact=False, pairs=None, cold=False, eng=engine):
         def one(p):
             if cold:
-                engine.forget_warm_starts()
-            return engine.query(p, exact=exact, pairs=pairs).table[:, 0]
+                eng.forget_warm_starts()
+            return eng.query(p, exact=exact, pairs=pairs).table[:, 0]
+        eng.forget_warm_starts()
         times, _ = with_threads(th, _time, one, poses)
         _, checked = with_threads(th, _time, one, oracle_poses, 0)
         if pairs is None:
-            ref = [o if exact else w for o, w in zip(oracle_rows, within)]
-            rows[label] = {**stats_ms(times), **errors(checked, ref, math.inf if exact else rng)}
+            c = eng.cutoffs(eng.state, eng.state.pairs)
+            ref = [o if exact else np.where(o <= c, o, math.inf) for o in oracle_rows]
+            rows[label] = {**stats_ms(times), **errors(checked, ref, math.inf if exact else c)}
         else:
             rows[label] = stats_ms(times)
 
@@ -130,11 +136,13 @@ def run_view(case, engine, coal_pairs, Q: np.ndarray, n_oracle: int, threads: in
     fast_run("fast, exact=True", 1, exact=True)
     fast_run("fast, self pairs", 1, pairs=[specs[i].key for i in self_idx])
     fast_run("fast, environment pairs", 1, pairs=[specs[i].key for i in env_idx])
+    if flat is not None:
+        fast_run(f"fast, every pair at {flat.range_m} m", 1, eng=flat)
     for label, method in (("fcl", "fcl"), ("paper", "paper")):
         sub = poses if method == "fcl" else oracle_poses
         times, res = _time(lambda p: engine.query(p, method=method).table[:, 0], sub)
         _, checked = _time(lambda p: engine.query(p, method=method).table[:, 0], oracle_poses, 0)
-        rows[label] = {**stats_ms(times), **errors(checked, within, rng)}
+        rows[label] = {**stats_ms(times), **errors(checked, within, cut)}
     if coal_pairs is not None:
         times, _ = _time(coal_pairs.distances, poses)
         _, checked = _time(coal_pairs.distances, oracle_poses, 0)
@@ -153,7 +161,8 @@ def run_arm(name: str, n_queries: int, n_oracle: int, seed: int, threads: int = 
     t0 = time.perf_counter()
     case = arm_case.load_arm(name, seed=seed)
     build_s = time.perf_counter() - t0
-    engine = arm_case.engine_of(case)
+    engine = arm_case.engine_of(case, self_range_m=arm_case.SELF_RANGE_M)
+    flat = arm_case.engine_of(case)
     try:
         coal_pairs = CoalPairs(case.clouds, case.pairs)
     except ImportError:
@@ -163,13 +172,13 @@ def run_arm(name: str, n_queries: int, n_oracle: int, seed: int, threads: int = 
         "robot": name, "urdf": case.urdf_path.split("pybullet_data/")[-1], "dof": case.dof,
         "links": len(case.links), "cloud_points": {n: len(p) for n, p in case.clouds.items()},
         "pairs": len(case.pairs), "self_pairs": n_self, "environment_pairs": len(case.pairs) - n_self,
-        "range_m": engine.range_m, "case_build_s": build_s, "views": {},
+        "range_m": engine.range_m, "self_range_m": arm_case.SELF_RANGE_M, "case_build_s": build_s, "views": {},
     }
     views = (("trajectory, 100 Hz", case.trajectory(n_queries, seed + 1)),
              ("random configurations", case.random_configurations(n_queries, seed + 2)))
     for label, Q in views:
         engine.forget_warm_starts()
-        fig["views"][label] = run_view(case, engine, coal_pairs, Q, min(n_oracle, n_queries), threads)
+        fig["views"][label] = run_view(case, engine, flat, coal_pairs, Q, min(n_oracle, n_queries), threads)
     return fig
 
 
@@ -177,46 +186,51 @@ def print_arm(fig: dict[str, Any]) -> None:
     print(f"\n{fig['robot']} ({fig['urdf']}): {fig['dof']} DOF, {fig['links']} link clouds "
           f"({sum(v for k, v in fig['cloud_points'].items() if k != arm_case.ENVIRONMENT)} points), environment "
           f"{fig['cloud_points'][arm_case.ENVIRONMENT]} points; {fig['pairs']} pairs ({fig['environment_pairs']} "
-          f"link-environment, {fig['self_pairs']} self); range {fig['range_m']} m")
+          f"link-environment, {fig['self_pairs']} self); range {fig['range_m']} m, self pairs {fig['self_range_m']} m")
     for view, v in fig["views"].items():
         print(f"  {view}: {v['queries']} queries, {v['pairs_within_range_per_query']:.1f} pairs within range per "
               f"query; brute-force checked over {v['oracle_queries']}")
-        hdr = f"    {'method':<26} {'p50':>8} {'p99':>8} {'max':>8} {'max err m':>10} {'missed':>6}"
+        hdr = f"    {'method':<30} {'p50':>8} {'p99':>8} {'max':>8} {'max err m':>10} {'missed':>6}"
         print(hdr + "\n    " + "-" * (len(hdr) - 4))
         for name, s in v["methods"].items():
             err = f"{s['max_error_m']:10.1e} {s['missed_within_range']:>6}" if "max_error_m" in s else ""
-            print(f"    {name:<26} {s['p50_ms']:8.4f} {s['p99_ms']:8.4f} {s['max_ms']:8.4f} {err}")
+            print(f"    {name:<30} {s['p50_ms']:8.4f} {s['p99_ms']:8.4f} {s['max_ms']:8.4f} {err}")
         if "coal_over_fast_p50" in v:
             print(f"    coal / fast at p50: {v['coal_over_fast_p50']:.1f}x; coal / fast exact=True: "
                   f"{v['coal_over_fast_exact_p50']:.1f}x")
 
 
 # ------------------------------------------------------------------ batches
-def run_batch(engine, poses_of, Q: np.ndarray, coal_pairs, n_coal: int, n_check: int) -> dict[str, Any]:
+def run_batch(engine, poses_of, Q: np.ndarray, coal_pairs, n_coal: int, n_check: int,
+              range_m: float | None = None) -> dict[str, Any]:
     """Configurations per second of one query_batch call over Q (k, dof), one core; coal's loop beside it.
 
     poses_of : q (dof,) -> name -> (4, 4). The poses are made before the clock
     starts (forward kinematics timed apart); answers checked equal to single queries.
+    range_m : the batch's own range (0: each pair's margin, a planner's question), None: the engine's.
     """
+    rq = None if range_m is None else max(range_m, 1e-9)
     per = [poses_of(q) for q in Q]
     t0 = time.perf_counter()
     batch = {n: np.stack([p[n] for p in per]) for n in per[0]}
     stack_s = time.perf_counter() - t0
     engine.forget_warm_starts()
-    with_threads(1, engine.query_batch, {n: v[:50] for n, v in batch.items()})  # warm: trees, plan
+    with_threads(1, engine.query_batch, {n: v[:50] for n, v in batch.items()}, range_m=rq)  # warm: trees, plan
     engine.forget_warm_starts()
     times = []
     for _ in range(3):
         engine.forget_warm_starts()
         t0 = time.perf_counter()
-        res = with_threads(1, engine.query_batch, batch)
+        res = with_threads(1, engine.query_batch, batch, range_m=rq)
         times.append(time.perf_counter() - t0)
     t0 = time.perf_counter()
-    with_threads(1, engine.query_batch, batch, points=True)
+    with_threads(1, engine.query_batch, batch, points=True, range_m=rq)
     pts_s = time.perf_counter() - t0
     worst = 0.0
     for c in range(0, len(Q), max(1, len(Q) // n_check)):
         single = engine.query(per[c]).table[:, 0]
+        if rq is not None:  # the batch computed up to the margins only
+            single = np.where(single <= engine.cutoffs(engine.state, res.specs, rq), single, math.inf)
         both = np.isfinite(single) | np.isfinite(res.distance_m[c])
         worst = max(worst, float(np.abs(single[both] - res.distance_m[c][both]).max()) if both.any() else 0.0)
     out = {"configurations": len(Q), "pairs": len(res.specs), "batch_s": min(times),
@@ -251,9 +265,11 @@ def run_batches(scene, arms: list[str], k: int, seed: int) -> dict[str, Any]:
     fk_s = (time.perf_counter() - t0) / 1000
     fig[f"{scene.name} ({robot}), random configurations"] = {
         **run_batch(engine, poses_of, Q, coal_pairs, 1000, 200), "fk_per_configuration_us": fk_s * 1e6}
+    fig[f"{scene.name} ({robot}), random, up to the margins"] = {
+        **run_batch(engine, poses_of, Q, None, 0, 200, range_m=0.0), "fk_per_configuration_us": fk_s * 1e6}
     for name in arms:
         case = arm_case.load_arm(name, seed=seed)
-        engine = arm_case.engine_of(case)
+        engine = arm_case.engine_of(case, self_range_m=arm_case.SELF_RANGE_M)
         coal_pairs = CoalPairs(case.clouds, case.pairs) if coal_pairs is not None else None
         for label, Qa in (("random configurations", case.random_configurations(k, seed + 2)),
                           ("trajectory, 100 Hz", case.trajectory(k, seed + 1))):

@@ -32,9 +32,12 @@ ARMS = {
     "panda": "franka_panda/panda.urdf",
     "xarm6": "xarm/xarm6_robot.urdf",
 }
-#: The controller's influence distance of the arm scenes (rho_0 of eqs 4-5):
-#: the engine's range, so every distance the controller uses is exact.
+#: The controller's influence distance of the arm scenes (rho_0 of eqs 4-5) for
+#: link-environment pairs: the engine's range, so every distance the controller uses is exact.
 ARM_RANGE_M = 0.3
+#: The influence distance of the self pairs (links of one arm, 2 cm margin): each
+#: self pair's own range (DistanceEngine.set_pair_ranges).
+SELF_RANGE_M = 0.1
 #: Safety distances: link-environment and link-link.
 ENV_MARGIN_M = 0.05
 SELF_MARGIN_M = 0.02
@@ -384,12 +387,18 @@ def load_arm(name: str = "iiwa", *, points_per_link: int = LINK_POINTS, env_spac
     )
 
 
-def engine_of(case: ArmCase, range_m: float | None = None):
-    """A DistanceEngine holding the case's clouds (links posed, the environment static) and pairs."""
+def engine_of(case: ArmCase, range_m: float | None = None, self_range_m: float | None = None):
+    """A DistanceEngine holding the case's clouds (links posed, the environment static) and pairs.
+
+    range_m : the engine's range (default the case's, ARM_RANGE_M); self_range_m :
+    the self pairs' own range (None: the engine's).
+    """
     from clearance.server.engine import DistanceEngine
 
     engine = DistanceEngine(range_m=case.range_m if range_m is None else range_m)
     for n, pts in case.clouds.items():
         engine.put_cloud(n, pts, frame="world" if n == ENVIRONMENT else n)
     engine.set_pairs(case.pairs)
+    if self_range_m is not None:
+        engine.set_pair_ranges([(a, b, self_range_m) for a, b, _ in case.pairs if ENVIRONMENT not in (a, b)])
     return engine

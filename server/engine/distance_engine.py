@@ -144,6 +144,9 @@ class SceneState:
     clouds: Mapping[str, Cloud] = field(default_factory=dict)
     pairs: tuple[PairSpec, ...] = ()
     version: int = 0
+    #: Per-pair ranges (a, b) -> metres, below the engine's: distances beyond a pair's
+    #: range are not computed (clear, with a proven lower bound). Keys are monitored pairs.
+    ranges: Mapping[tuple[str, str], float] = field(default_factory=dict)
     _plans: dict = field(default_factory=dict, repr=False, compare=False)
 
     def plan(self, specs: tuple[PairSpec, ...], posed_static: tuple[str, ...] = ()) -> _Plan:
@@ -245,7 +248,7 @@ class DistanceEngine:
             keys = {p.key for p in new} | {(p.b, p.a) for p in new}
             specs = tuple(p for p in st.pairs if p.key not in keys) + new
             methods.fast.tree_of(cloud)
-            self._state = SceneState(clouds, specs, st.version + 1)
+            self._state = SceneState(clouds, specs, st.version + 1, _kept(st.ranges, specs))
             self._changed("put_cloud", (name, pts, frame, tuple((p.a, p.b, p.margin_m) for p in new)))
         return cloud
 
@@ -257,7 +260,7 @@ class DistanceEngine:
                 raise UnknownObject(f"no cloud named {name!r}; known: {sorted(st.clouds)}")
             clouds = {k: v for k, v in st.clouds.items() if k != name}
             pairs = tuple(p for p in st.pairs if name not in (p.a, p.b))
-            self._state = SceneState(clouds, pairs, st.version + 1)
+            self._state = SceneState(clouds, pairs, st.version + 1, _kept(st.ranges, pairs))
             self._changed("delete_cloud", (name,))
 
     def set_pairs(self, pairs: Iterable[PairSpec | tuple]) -> None:
@@ -265,7 +268,7 @@ class DistanceEngine:
         with self._write_lock:
             st = self._state
             specs = self.check_pairs(pairs, st.clouds)
-            self._state = SceneState(st.clouds, specs, st.version + 1)
+            self._state = SceneState(st.clouds, specs, st.version + 1, _kept(st.ranges, specs))
             self._changed("set_pairs", (tuple((p.a, p.b, p.margin_m) for p in specs),))
 
     def add_pairs(self, pairs: Iterable[PairSpec | tuple]) -> None:
@@ -275,8 +278,43 @@ class DistanceEngine:
             new = self.check_pairs(pairs, st.clouds)
             keys = {p.key for p in new} | {(p.b, p.a) for p in new}
             specs = tuple(p for p in st.pairs if p.key not in keys) + new
-            self._state = SceneState(st.clouds, specs, st.version + 1)
+            self._state = SceneState(st.clouds, specs, st.version + 1, _kept(st.ranges, specs))
             self._changed("add_pairs", (tuple((p.a, p.b, p.margin_m) for p in new),))
+
+    def set_pair_ranges(self, ranges: Iterable[tuple[str, str, float]]) -> None:
+        """Give pairs ranges of their own, below the engine's (replacing any set before).
+
+        ranges : (a, b, range_m) of monitored pairs (either order). A pair farther
+            apart than its range is clear (distance inf, a proven lower bound), as
+            beyond the engine's range: a self pair of an arm needs distances only
+            up to its own influence distance, and the distances in between are
+            most of a query's cost. A pair's range is never below its margin (the
+            larger is used), nor above the engine's. Pairs that go away lose theirs.
+        """
+        with self._write_lock:
+            st = self._state
+            by_key = {p.key: p for p in st.pairs}
+            out: dict[tuple[str, str], float] = {}
+            for item in ranges:
+                if not (isinstance(item, (tuple, list)) and len(item) == 3):
+                    raise InvalidInput(f"pair ranges: expected (a, b, range_m) items, got {item!r}")
+                a, b, r = item
+                key = (a, b) if (a, b) in by_key else (b, a)
+                if key not in by_key:
+                    raise UnknownObject(f"pair ranges: no monitored pair ({a!r}, {b!r}); monitored: {sorted(by_key)}")
+                r = check_distance(r, f"range_m of pair ({a!r}, {b!r})", allow_zero=False)
+                if r > self.range_m:
+                    raise InvalidInput(f"range_m of pair ({a!r}, {b!r}): expected <= the engine range {self.range_m} m, got {r}")
+                out[key] = r
+            self._state = SceneState(st.clouds, st.pairs, st.version + 1, out)
+            self._changed("set_pair_ranges", (tuple((a, b, r) for (a, b), r in out.items()),))
+
+    def cutoffs(self, st: SceneState, specs: Sequence[PairSpec], range_m: float | None = None) -> np.ndarray:
+        """(m,) the distance up to which each pair of ``specs`` is computed: the engine's range, or
+        the pair's own, or ``range_m`` (a query's) if smaller, but never below the pair's margin."""
+        cap = self.range_m if range_m is None else min(range_m, self.range_m)
+        rs = st.ranges
+        return np.array([max(p.margin_m, min(cap, rs.get(p.key, cap))) for p in specs], dtype=np.float64)
 
     def add_listener(self, fn: Callable[[str, tuple, int], None]) -> None:
         """Call ``fn(op, args, version)`` after every change: op is the method name
@@ -288,20 +326,22 @@ class DistanceEngine:
         for fn in self._listeners:
             fn(op, args, self._state.version)
 
-    def snapshot(self) -> tuple[list, list, int]:
-        """The scene as plain data: ([(name, points_local, frame, version)], [(a, b, margin_m)], version)."""
+    def snapshot(self) -> tuple[list, list, int, list]:
+        """The scene as plain data: ([(name, points_local, frame, version)], [(a, b, margin_m)], version,
+        [(a, b, range_m)])."""
         st = self._state
         clouds = [(c.name, c.points_local, c.frame, c.version) for c in st.clouds.values()]
-        return clouds, [(p.a, p.b, p.margin_m) for p in st.pairs], st.version
+        ranges = [(a, b, r) for (a, b), r in st.ranges.items()]
+        return clouds, [(p.a, p.b, p.margin_m) for p in st.pairs], st.version, ranges
 
-    def load_snapshot(self, clouds: list, pairs: list, version: int) -> None:
+    def load_snapshot(self, clouds: list, pairs: list, version: int, ranges: list = ()) -> None:
         """Replace the scene by a ``snapshot()`` of another engine, versions included."""
         with self._write_lock:
             built = {n: Cloud(n, check_points(pts, f"points of cloud {n!r}"), frame=f, version=v) for n, pts, f, v in clouds}
             for c in built.values():
                 methods.fast.tree_of(c)
             specs = self.check_pairs(pairs, built)
-            self._state = SceneState(built, specs, version)
+            self._state = SceneState(built, specs, version, {(a, b): float(r) for a, b, r in ranges})
 
     def check_pairs(self, pairs: Iterable[PairSpec | tuple], clouds: Iterable[str]) -> tuple[PairSpec, ...]:
         """The pairs as PairSpecs, checked against cloud names ``clouds``: both clouds exist, not a
@@ -370,7 +410,8 @@ class DistanceEngine:
         stack = _pose_stack(st, plan.posed, poses)
         cutoff = plan.prepared.get(("cutoff", exact))
         if cutoff is None:
-            cutoff = plan.prepared[("cutoff", exact)] = np.full(len(specs), math.inf if exact else self.range_m)
+            cutoff = np.full(len(specs), math.inf) if exact else self.cutoffs(st, specs)
+            plan.prepared[("cutoff", exact)] = cutoff
         if method == "fast":
             trees = plan.prepared.get("fast")
             if trees is None:
@@ -391,6 +432,7 @@ class DistanceEngine:
         margin_m: float | None = None,
         exact: bool = False,
         points: bool = False,
+        range_m: float | None = None,
     ) -> "BatchResult":
         """``query`` for k configurations at once, the fast method, in one compiled call.
 
@@ -399,6 +441,9 @@ class DistanceEngine:
             has the same k >= 1. World-frame clouds may be omitted (identity).
         pairs, margin_m, exact : as in ``query``.
         points : also return the closest points and directions ((k, m, 3) each).
+        range_m : compute distances only up to this (a planner asking whether
+            pairs keep their margins passes the margins): never above the
+            engine's range, or a pair's own, nor below a pair's margin.
         Answers equal k single ``query`` calls (tests hold them equal), warm
         starts chained from one configuration to the next.
         """
@@ -420,7 +465,9 @@ class DistanceEngine:
         trees = plan.prepared.get("fast")
         if trees is None:
             trees = plan.prepared["fast"] = methods.fast.prepare(plan.clouds_a, plan.clouds_b)
-        cutoff = np.full(len(specs), math.inf if exact else self.range_m)
+        if range_m is not None:
+            range_m = check_distance(range_m, "range_m", allow_zero=False)
+        cutoff = np.full(len(specs), math.inf) if exact else self.cutoffs(st, specs, range_m)
         out = np.empty((k * len(specs), methods.common.N_COLS if points else 2))
         _native.query_batch(trees[0], trees[1], stack.reshape(-1, 4, 4), slots, plan.idx_a, plan.idx_b, cutoff,
                             plan.hints, out)
@@ -529,6 +576,12 @@ def _batch_stack(st: SceneState, posed: tuple[str, ...], poses: Mapping[str, Any
         check_pose(flat[bad], where)  # raises with the details
         raise InvalidInput(f"{where}: expected a proper rigid transform")  # not reached
     return stack
+
+
+def _kept(ranges: Mapping[tuple[str, str], float], pairs: Iterable[PairSpec]) -> dict:
+    """The pair ranges of the pairs still monitored."""
+    keys = {p.key for p in pairs}
+    return {k: r for k, r in ranges.items() if k in keys}
 
 
 _IDENTITY = np.eye(4)

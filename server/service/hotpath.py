@@ -49,7 +49,7 @@ def wire_plan(engine: DistanceEngine, scene: Any = None, st: Any = None) -> _nat
     # moving clouds no pair uses: a request may pose them; the Python path ignores those poses
     unused = [n for n, c in st.clouds.items() if not c.is_static and n not in plan.posed]
     wp = _native.WirePlan(
-        plan.posed, unused, trees[0], trees[1], plan.idx_a.tolist(), plan.idx_b.tolist(), [engine.range_m] * m,
+        plan.posed, unused, trees[0], trees[1], plan.idx_a.tolist(), plan.idx_b.tolist(), engine.cutoffs(st, plan.specs).tolist(),
         plan.hints, plan.margins.tolist(), [p.a for p in plan.specs], [p.b for p in plan.specs],
         int(st.version), "fast", ORTHONORMAL_TOL, MAX_COORD_M,
     )

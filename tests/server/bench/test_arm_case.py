@@ -90,7 +90,9 @@ def test_the_bench_view_runs_every_method_and_checks_them(small):
     case = small["iiwa"]
     engine = arm_case.engine_of(case)
     coal = pytest.importorskip("coal")  # noqa: F841
-    v = arm.run_view(case, engine, arm.CoalPairs(case.clouds, case.pairs), case.trajectory(8, seed=4), 4, threads=2)
+    engine = arm_case.engine_of(case, self_range_m=arm_case.SELF_RANGE_M)
+    v = arm.run_view(case, engine, arm_case.engine_of(case), arm.CoalPairs(case.clouds, case.pairs),
+                     case.trajectory(8, seed=4), 4, threads=2)
     rows = v["methods"]
     assert {"fast", "fast, 2 threads", "fast, exact=True", "fcl", "paper", "coal", "brute"} <= rows.keys()
     for label in ("fast", "fast, exact=True", "fcl", "paper", "coal"):

@@ -108,3 +108,48 @@ def test_a_bad_pose_inside_a_batch_is_named_with_its_index(paper):
         engine.query_batch(batch)
     with pytest.raises(UnknownObject):
         engine.query_batch({**batch, "nope": np.eye(4)})
+
+
+def test_pair_ranges_cut_the_computed_distances_and_reach_the_batch():
+    rng = np.random.default_rng(0)
+    e = DistanceEngine(range_m=1.0)
+    e.put_cloud("a", rng.normal(size=(300, 3)) * 0.05, frame="a")
+    e.put_cloud("b", rng.normal(size=(300, 3)) * 0.05, frame="b")
+    e.put_cloud("env", np.c_[rng.uniform(-1, 1, (500, 2)), np.zeros(500)])
+    e.set_pairs([("a", "b", 0.02), ("a", "env", 0.05)])
+    e.set_pair_ranges([("b", "a", 0.1)])  # either order
+    assert e.state.ranges == {("a", "b"): 0.1}
+    T = np.eye(4)
+    poses = []
+    for dz in (0.05, 0.3, 0.6):  # b's centre dz above a's, a 0.4 m over the floor
+        Ta, Tb = T.copy(), T.copy()
+        Ta[2, 3], Tb[2, 3] = 0.4, 0.4 + dz
+        poses.append({"a": Ta, "b": Tb})
+    for p in poses:
+        got = e.query(p).pair("a", "b")
+        true = e.query(p, method="brute", exact=True).pair("a", "b").distance_m
+        if true <= 0.1:
+            assert got.distance_m == pytest.approx(true, abs=1e-12)
+        else:  # beyond the pair's own range: clear, with a bound beyond it
+            assert math.isinf(got.distance_m) and got.lower_bound_m > 0.1
+        env = e.query(p).pair("a", "env")
+        assert env.distance_m == pytest.approx(e.query(p, method="brute").pair("a", "env").distance_m, abs=1e-12)
+    batch = e.query_batch({n: np.stack([p[n] for p in poses]) for n in ("a", "b")})
+    np.testing.assert_array_equal(np.isinf(batch.distance_m[:, 0]), [math.isinf(e.query(p).table[0, 0]) for p in poses])
+    # a batch's own range: never below a pair's margin
+    small = e.query_batch({n: np.stack([p[n] for p in poses]) for n in ("a", "b")}, range_m=0.001)
+    assert np.isinf(small.distance_m[:, 1]).all() and (small.lower_bound_m[:, 1] > 0.05).all()  # env: 0.35 m down
+    near = batch.distance_m[:, 0] <= 0.02
+    np.testing.assert_array_equal(small.distance_m[near, 0], batch.distance_m[near, 0])
+    with pytest.raises(UnknownObject):
+        e.set_pair_ranges([("a", "nope", 0.1)])
+    with pytest.raises(InvalidInput, match="expected <= the engine range"):
+        e.set_pair_ranges([("a", "b", 2.0)])
+    e.set_pairs([("a", "env", 0.05)])  # the pair went away, and its range with it
+    assert e.state.ranges == {}
+    # the slow lane mirrors the engine through snapshot / load_snapshot and the listener ops
+    e.set_pairs([("a", "b", 0.02), ("a", "env", 0.05)])
+    e.set_pair_ranges([("a", "b", 0.1)])
+    mirror = DistanceEngine(range_m=1.0)
+    mirror.load_snapshot(*e.snapshot())
+    assert mirror.state.ranges == {("a", "b"): 0.1} and mirror.state.version == e.state.version
