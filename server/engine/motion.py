@@ -19,7 +19,7 @@ advance by ``resolution``: it stays above its margin at the samples, 1 /
 resolution apart, not proven in between).
 
 The engine knows no robot: a ``MotionModel`` says how clouds are posed from a
-joint vector and how far each can sweep (server.model.sweep.CraneMotion for a
+joint vector and how far each can sweep (server.model.motion_bounds.CraneMotion for a
 scene robot; bench.arm_case.ArmCase for a URDF arm).
 """
 from __future__ import annotations

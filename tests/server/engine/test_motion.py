@@ -6,7 +6,7 @@ import pytest
 
 from clearance.server.engine import DistanceEngine
 from clearance.server.engine.motion import check_segment
-from clearance.server.model.sweep import CraneMotion
+from clearance.server.model.motion_bounds import CraneMotion
 from clearance.server.scene import load_scene
 from clearance.server.bench.trajectories import random_configurations
 
