@@ -115,9 +115,16 @@ def encode(msg: Any, fmt: str = MSGPACK) -> bytes:
         raise InvalidInput(f"format: expected {MSGPACK!r} or {JSON!r}, got {fmt!r}") from None
 
 
+#: The one rule for an empty payload, on every key: it is the empty map.
+EMPTY = {MSGPACK: b"\x80", JSON: b"{}"}
+
+
 def decode(data: bytes, type_: type[M], fmt: str = MSGPACK) -> M:
     """A message of ``type_`` from bytes: DecodeError when they are not a map of
-    ``fmt``, InvalidInput naming the field when a field is wrong."""
+    ``fmt``, InvalidInput naming the field when a field is wrong. No bytes at
+    all are the empty map (``{}``)."""
+    if len(data) == 0:
+        data = EMPTY.get(fmt, data)
     dec = _DECODERS.get((type_, fmt))
     if dec is None:
         mod = msgspec.json if fmt == JSON else msgspec.msgpack
@@ -136,6 +143,14 @@ def decode(data: bytes, type_: type[M], fmt: str = MSGPACK) -> M:
         raise InvalidInput(_readable(text)) from None
     except (msgspec.DecodeError, RecursionError) as exc:  # RecursionError: nested too deeply
         raise _undecodable(data, fmt, exc) from None
+
+
+def convert(obj: Any, type_: type[M]) -> M:
+    """A message of ``type_`` from already decoded builtins (a map of lists, numbers, ...); InvalidInput naming the field."""
+    try:
+        return msgspec.convert(obj, type_, dec_hook=_dec_hook)
+    except msgspec.ValidationError as exc:
+        raise InvalidInput(_readable(str(exc))) from None
 
 
 def _undecodable(data: bytes, fmt: str, exc: Exception) -> DecodeError:

@@ -161,7 +161,6 @@ def truth_from_scene(table: dict, robot: str = "crane") -> GroundTruth:
     are left out (no true geometry known for them).
     """
     from clearance.server.model.scenario import BoxObstacle
-
     from clearance.server.scene import robot_from_scene
 
     model = robot_from_scene(table, robot)

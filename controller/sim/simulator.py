@@ -22,7 +22,13 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from clearance.proto.config import TransportConfig, add_transport_arguments
+from clearance.proto.config import (
+    TransportConfig,
+    add_transport_arguments,
+    command_main,
+    env,
+    floats_arg,
+)
 from clearance.proto.lifecycle import Lifecycle, configure_logging
 
 log = logging.getLogger("clearance.sim")
@@ -70,13 +76,15 @@ class Simulator(Lifecycle):
         import numpy as np
         import zenoh
 
-        from clearance.proto.config import zenoh_config
-        from clearance.proto import control
-
-        from clearance.controller.sim.groundtruth import ContactTracker, truth_from_scene
-        from clearance.server.scene import robot_from_scene, scene_table
-        from clearance.controller.sim.hydraulics import HydraulicCrane, HydraulicParams
         from clearance.controller.law import solve_tcp_ik
+        from clearance.controller.sim.groundtruth import (
+            ContactTracker,
+            truth_from_scene,
+        )
+        from clearance.controller.sim.hydraulics import HydraulicCrane, HydraulicParams
+        from clearance.proto import control
+        from clearance.proto.config import zenoh_config
+        from clearance.server.scene import robot_from_scene, scene_table
 
         cfg = self.config
         table = scene_table(cfg.scene_path)
@@ -182,12 +190,12 @@ class Simulator(Lifecycle):
 
 
 # ------------------------------------------------------------------------ CLI
-def _floats(text: str | None) -> tuple[float, ...] | None:
-    return None if text is None else tuple(float(x) for x in text.split(",") if x.strip())
+def _floats(text: str | None, flag: str) -> tuple[float, ...] | None:
+    return None if text is None else floats_arg(text, None, flag)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scene", metavar="SCENE_FILE", default=os.environ.get("CLEARANCE_SCENE"),
+    parser.add_argument("--scene", metavar="SCENE_FILE", default=env("scene"),
                         help="scene TOML (robot model, pairs, true box; default the paper scene)")
     parser.add_argument("--robot", default="crane", help="robot of the scene to simulate (default crane)")
     g = parser.add_mutually_exclusive_group()
@@ -205,9 +213,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> SimConfig:
-    tcp0 = _floats(args.tcp0)
+    tcp0 = _floats(args.tcp0, "--tcp0")
     return SimConfig(
-        scene_path=args.scene, scene_name=args.scene_name or "paper", robot=args.robot, q0=_floats(args.q0),
+        scene_path=args.scene, scene_name=args.scene_name or "paper", robot=args.robot, q0=_floats(args.q0, "--q0"),
         tcp0=tcp0 if tcp0 is None else tuple(tcp0),  # type: ignore[arg-type]
         period_s=args.period_s, tau_valve_s=args.tau_valve_s, deadband=args.deadband,
         deadband_comp=args.deadband_comp, watchdog_s=args.watchdog_s, truth=not args.no_truth,
@@ -221,9 +229,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="clearance sim", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return command_main("clearance sim", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

@@ -26,12 +26,14 @@ import multiprocessing as mp
 import os
 import socket
 import subprocess
-import tempfile
 import sys
+import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
+
+from clearance.proto.config import command_main
 
 SCENE = "load"
 
@@ -261,9 +263,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="clearance load-bench", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return command_main("clearance load-bench", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

@@ -12,17 +12,8 @@ import math
 import sys
 from typing import Any
 
-from clearance.proto.config import add_transport_arguments
-
-
-def _floats(text: str, n: int, flag: str) -> tuple[float, ...]:
-    try:
-        v = tuple(float(x) for x in text.split(","))
-    except ValueError:
-        raise SystemExit(f"{flag}: expected {n} comma-separated numbers, got {text!r}") from None
-    if len(v) != n or not all(math.isfinite(x) for x in v):
-        raise SystemExit(f"{flag}: expected {n} comma-separated finite numbers, got {text!r}")
-    return v
+from clearance.proto.config import add_transport_arguments, command_main
+from clearance.proto.config import floats_arg as _floats
 
 
 # ------------------------------------------------------------------ the server, over Zenoh
@@ -62,8 +53,8 @@ def add_processing_arguments(parser: argparse.ArgumentParser, *, default_area: b
 
 def crop_from_args(args: argparse.Namespace, *, default_area: bool) -> Any:
     """A cloudproc.Crop, or None for no cropping at all."""
-    from clearance.server.scan.cloudproc import Crop
     from clearance.server.model.scenario import WorkingArea
+    from clearance.server.scan.cloudproc import Crop
 
     area = None
     if args.area is not None:
@@ -204,9 +195,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="clearance upload", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return command_main("clearance upload", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ import math
 import msgpack
 import numpy as np
 import pytest
+from helpers import random_pose
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -27,7 +28,6 @@ from clearance.proto.messages import (
     pose_from_wire,
     quat_xyzw_to_matrix,
 )
-from helpers import random_pose
 
 FMTS = [codec.MSGPACK, codec.JSON]
 
@@ -206,7 +206,7 @@ def test_unknown_fields_are_ignored():
 def test_keys():
     assert keys.distance("paper") == "clearance/paper/v1/distance"
     assert keys.cloud("paper", "env") == "clearance/paper/v1/cloud/env"
-    assert keys.cloud("paper") == "clearance/paper/v1/cloud/*"
+    assert keys.cloud("paper") == "clearance/paper/v1/cloud/**"
     assert keys.cloud_name_from_key("clearance/paper/v1/cloud/env") == "env"
     assert keys.alive("paper") == "clearance/paper/v1/alive"
     with pytest.raises(InvalidInput):

@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from clearance.server.native import _native
 from clearance.server.engine.methods.common import N_COLS
+from clearance.server.native import _native
 
 #: The Cloud.index kind under which the tree is cached.
 INDEX_KIND = "native"

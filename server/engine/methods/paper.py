@@ -20,8 +20,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from clearance.server.engine.boxes import eobb, obbs_intersect, overlap_box_local
-from clearance.server.engine.octree import Octree
 from clearance.server.engine.methods.common import empty_rows, to_world, write_row
+from clearance.server.engine.octree import Octree
 
 
 def _octree(cloud) -> Octree:
