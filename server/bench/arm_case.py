@@ -1,30 +1,30 @@
 """A real-CAD arm for the benchmarks: a URDF of pybullet_data, its link clouds, pairs, environment and poses.
 
-Until the URDF model layer (server/model/urdf*) is merged, this one module
-holds what the benchmarks need of a URDF robot, kept small so it can be
-swapped for that layer: a URDF tree walk (fixed / revolute / continuous /
-prismatic joints, mimic), batched forward kinematics in numpy (checked against
-pybullet in tests/server/bench/test_arm_case.py), link clouds sampled from the
-collision meshes (trimesh, Poisson-disk), the self pairs (links at least two
-joints apart, links without geometry contracted as MoveIt does), a generated
-table / box / post environment, and the per-joint sweep radii a certified
+Built on the URDF model layer (server/model: urdf, tree_kinematics,
+link_geometry, poisson_disk, self_collision's adjacency), with the benchmark's
+own choices: about LINK_POINTS points per link (a Poisson-disk spacing chosen
+from each mesh's area, rather than the model layer's fixed spacing), the self
+pairs as the issue defines them (links at least two joints apart, links
+without geometry contracted as MoveIt does; not the sampled "never in
+collision" matrix, so that a benchmark's pair count does not depend on
+sampling), a generated table / box / post environment, the configurations
+of a planner and of a controller, and the per-joint sweep radii a certified
 motion check needs (engine/motion.py).
 
-Frames: ``T_world_<link>`` = T_world_base @ FK; the URDF root link's frame is
-the robot base, placed at the world origin. Angles in rad, lengths in m.
+Frames: ``T_world_<link>``, the URDF root link at the world origin. Angles in rad, lengths in m.
 """
 from __future__ import annotations
 
 import math
 import os
-import xml.etree.ElementTree as ET
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
 
 import numpy as np
 
 from clearance.proto.errors import InvalidInput
+from clearance.server.model.tree_kinematics import JOINT_PRISMATIC
 
 #: Built-in arms: name -> URDF path inside pybullet_data.
 ARMS = {
@@ -57,147 +57,18 @@ def pybullet_data_path() -> str:
     return pybullet_data.getDataPath()
 
 
-# ------------------------------------------------------------------ the URDF tree
-def _floats(s: str | None, default: tuple) -> np.ndarray:
-    return np.array(default if s is None else [float(x) for x in s.split()], dtype=np.float64)
-
-
-def _rpy(r: float, p: float, y: float) -> np.ndarray:
-    """URDF rpy (fixed axes X, Y, Z): R = Rz(y) Ry(p) Rx(r)."""
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
-def _origin(el: ET.Element | None) -> np.ndarray:
-    T = np.eye(4)
-    if el is not None:
-        T[:3, :3] = _rpy(*_floats(el.get("rpy"), (0, 0, 0)))
-        T[:3, 3] = _floats(el.get("xyz"), (0, 0, 0))
-    return T
-
-
-@dataclass(frozen=True)
-class UJoint:
-    """One URDF joint. origin : (4, 4) T_parent_joint; axis : (3,) unit, joint frame."""
-
-    name: str
-    type: str
-    parent: str
-    child: str
-    origin: np.ndarray
-    axis: np.ndarray
-    lower: float
-    upper: float
-    mimic: tuple[str, float, float] | None  # (source joint, multiplier, offset)
-
-
-@dataclass(frozen=True)
-class UMesh:
-    """A collision mesh of a link: resolved file, (4, 4) T_link_mesh, (3,) scale."""
-
-    path: str
-    origin: np.ndarray
-    scale: np.ndarray
-
-
-def _mesh_path(filename: str, urdf_dir: str) -> str:
-    rest = filename[len("package://"):] if filename.startswith("package://") else filename
-    for cand in (os.path.join(urdf_dir, rest), os.path.join(urdf_dir, rest.partition("/")[2])):
-        if os.path.isfile(cand):
-            return cand
-    raise InvalidInput(f"URDF mesh {filename!r}: no such file under {urdf_dir}")
-
-
-def parse_urdf(path: str) -> tuple[str, list[UJoint], dict[str, list[UMesh]]]:
-    """(root link, joints parent before child, link -> collision meshes) of a trusted URDF file."""
-    root = ET.parse(path).getroot()
-    d = os.path.dirname(os.path.abspath(path))
-    meshes: dict[str, list[UMesh]] = {}
-    for link in root.findall("link"):
-        ms = []
-        for col in link.findall("collision"):
-            m = col.find("geometry/mesh")
-            if m is None:
-                raise InvalidInput(f"{path}: link {link.get('name')!r}: only mesh collision geometry is supported")
-            ms.append(UMesh(_mesh_path(m.get("filename"), d), _origin(col.find("origin")), _floats(m.get("scale"), (1, 1, 1))))
-        meshes[link.get("name")] = ms
-    joints = []
-    for j in root.findall("joint"):
-        lim, mim, ax = j.find("limit"), j.find("mimic"), j.find("axis")
-        axis = _floats(ax.get("xyz") if ax is not None else None, (1, 0, 0))
-        t = j.get("type")
-        if t not in ("fixed", "revolute", "continuous", "prismatic"):
-            raise InvalidInput(f"{path}: joint {j.get('name')!r}: unsupported type {t!r}")
-        lo, hi = (-math.pi, math.pi) if t == "continuous" else (0.0, 0.0)
-        if lim is not None and t in ("revolute", "prismatic"):
-            lo, hi = float(lim.get("lower", 0)), float(lim.get("upper", 0))
-        joints.append(UJoint(
-            j.get("name"), t, j.find("parent").get("link"), j.find("child").get("link"), _origin(j.find("origin")),
-            axis / np.linalg.norm(axis) if t != "fixed" else axis, lo, hi,
-            None if mim is None else (mim.get("joint"), float(mim.get("multiplier", 1)), float(mim.get("offset", 0))),
-        ))
-    children = {j.child for j in joints}
-    roots = [n for n in meshes if n not in children]
-    if len(roots) != 1:
-        raise InvalidInput(f"{path}: expected one root link, got {roots}")
-    order, frontier = [], [roots[0]]
-    while frontier:  # breadth first: a parent's frame before its children's
-        p = frontier.pop(0)
-        for j in joints:
-            if j.parent == p:
-                order.append(j)
-                frontier.append(j.child)
-    return roots[0], order, meshes
-
-
-def _rotations(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """(B, 4, 4) rotations by theta (B,) about a unit axis (Rodrigues)."""
-    x, y, z = axis
-    c, s = np.cos(theta), np.sin(theta)
-    C = 1.0 - c
-    M = np.zeros(theta.shape + (4, 4))
-    M[:, 0, 0], M[:, 0, 1], M[:, 0, 2] = c + x * x * C, x * y * C - z * s, x * z * C + y * s
-    M[:, 1, 0], M[:, 1, 1], M[:, 1, 2] = y * x * C + z * s, c + y * y * C, y * z * C - x * s
-    M[:, 2, 0], M[:, 2, 1], M[:, 2, 2] = z * x * C - y * s, z * y * C + x * s, c + z * z * C
-    M[:, 3, 3] = 1.0
-    return M
-
-
 # ------------------------------------------------------------------ sampling
-def poisson_sample(mesh: Any, spacing_m: float, seed: int = 0, oversample: int = 30) -> np.ndarray:
-    """Surface points of a trimesh, no two closer than spacing_m, covering it to about 1.1 spacing_m."""
-    import trimesh
-    from scipy.spatial import cKDTree
+def surface_points(mesh: Any, spacing_m: float, seed: int = 0) -> np.ndarray:
+    """Points on a trimesh's surface, no two closer than spacing_m, covering it (model/poisson_disk)."""
+    from clearance.server.model.poisson_disk import poisson_disk_surface
 
-    n = int(oversample * mesh.area / spacing_m**2) + 100
-    pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
-    tree = cKDTree(pts)
-    alive = np.ones(n, bool)
-    keep = []
-    for i in range(n):  # greedy sequential Poisson disk over dense candidates
-        if alive[i]:
-            keep.append(i)
-            alive[tree.query_ball_point(pts[i], spacing_m)] = False
-    return np.ascontiguousarray(pts[keep], dtype=np.float64)
+    return poisson_disk_surface(np.asarray(mesh.triangles, dtype=np.float64), spacing_m, seed=seed)
 
 
-def link_cloud(meshes: list[UMesh], n_points: int, seed: int) -> np.ndarray | None:
-    """About n_points surface points of a link's collision meshes, link frame (None: no geometry)."""
-    import trimesh
-
-    parts = []
-    for m in meshes:
-        tm = trimesh.load(m.path, force="mesh")
-        tm.apply_scale(m.scale)
-        tm.apply_transform(m.origin)
-        parts.append(tm)
-    if not parts:
-        return None
-    mesh = trimesh.util.concatenate(parts)
-    # Poisson-disk count ~ 0.59 A / d^2 (measured on these meshes)
-    return poisson_sample(mesh, math.sqrt(0.59 * mesh.area / n_points), seed=seed)
+def link_cloud(mesh: Any, n_points: int, seed: int) -> np.ndarray:
+    """About n_points surface points of a link's mesh, link frame."""
+    # a Poisson-disk sample holds about 0.59 A / d^2 points (measured on these meshes)
+    return surface_points(mesh, math.sqrt(0.59 * mesh.area / n_points), seed=seed)
 
 
 def table_box_post(spacing_m: float = ENV_SPACING_M, seed: int = 0) -> np.ndarray:
@@ -222,7 +93,7 @@ def table_box_post(spacing_m: float = ENV_SPACING_M, seed: int = 0) -> np.ndarra
     post = trimesh.creation.cylinder(radius=0.04, height=1.4, sections=48)
     post.apply_translation((-0.35, 0.45, 0.1))
     parts.append(post)
-    return poisson_sample(trimesh.util.concatenate(parts), spacing_m, seed=seed)
+    return surface_points(trimesh.util.concatenate(parts), spacing_m, seed=seed)
 
 
 # ------------------------------------------------------------------ the case
@@ -230,56 +101,49 @@ def table_box_post(spacing_m: float = ENV_SPACING_M, seed: int = 0) -> np.ndarra
 class ArmCase:
     """A URDF arm with link clouds, pairs and an environment, as the benchmarks use it.
 
+    robot, tree : the model layer's URDF and kinematic tree (server/model).
     links : names of the links that carry geometry (their clouds' names too).
     clouds : link -> (n, 3) float64 points in the link frame; plus ENVIRONMENT (world).
     pairs : (a, b, margin_m): every link with the environment, then the self pairs.
-    actuated : the configuration's joints (non-fixed, non-mimic), document order;
-        lower, upper : (dof,) their limits.
+    lower, upper : (dof,) the sampling bounds of the actuated joints (continuous: +-pi).
     """
 
     name: str
-    urdf_path: str
-    root: str
-    joints: list[UJoint]
+    robot: Any
+    tree: Any
     links: tuple[str, ...]
     clouds: dict[str, np.ndarray]
     pairs: list[tuple[str, str, float]]
-    actuated: tuple[str, ...]
     lower: np.ndarray
     upper: np.ndarray
     range_m: float = ARM_RANGE_M
-    _slot: dict = field(default_factory=dict, repr=False)
 
     @property
     def dof(self) -> int:
-        return len(self.actuated)
+        return self.tree.dof
+
+    @property
+    def urdf_path(self) -> str:
+        return self.robot.path
+
+    @property
+    def root(self) -> str:
+        return self.robot.base_link
+
+    @cached_property
+    def _link_rows(self) -> np.ndarray:
+        return np.array([self.tree.link_index(n) for n in self.links], dtype=np.int64)
 
     def joint_values(self, Q: np.ndarray) -> dict[str, np.ndarray]:
-        """joint name -> (B,) value of every moving joint (mimic ones from their source)."""
-        vals = {n: Q[:, i] for i, n in enumerate(self.actuated)}
-        for j in self.joints:
-            if j.mimic is not None:
-                src, mul, off = j.mimic
-                vals[j.name] = mul * vals[src] + off
-        return vals
+        """joint name -> (B,) value of every moving joint, mimic ones too (what pybullet is reset with)."""
+        V = self.tree.joint_values(np.atleast_2d(np.asarray(Q, dtype=np.float64)))
+        t = self.tree
+        return {t.link_joints[i]: V[:, i] for i in range(len(t.link_names)) if t.q_index[i] >= 0}
 
     def fk(self, Q: Any) -> np.ndarray:
-        """(B, len(links), 4, 4) T_world_<link> of every geometry link for Q (B, dof)."""
+        """(B, len(links), 4, 4) T_world_<link> of every geometry link for Q (B, dof) (tree_kinematics)."""
         Q = np.atleast_2d(np.asarray(Q, dtype=np.float64))
-        if Q.shape[1] != self.dof:
-            raise InvalidInput(f"q of {self.name}: expected {self.dof} values, got shape {Q.shape}")
-        B = len(Q)
-        vals = self.joint_values(Q)
-        frames = {self.root: np.broadcast_to(np.eye(4), (B, 4, 4))}
-        for j in self.joints:  # T_world_child = T_world_parent T_origin M(q)
-            T = frames[j.parent] @ j.origin
-            if j.type in ("revolute", "continuous"):
-                T = T @ _rotations(j.axis, vals[j.name])
-            elif j.type == "prismatic":
-                T = T.copy()
-                T[:, :3, 3] += (T[:, :3, :3] @ j.axis) * vals[j.name][:, None]
-            frames[j.child] = T
-        return np.ascontiguousarray(np.stack([frames[n] for n in self.links], axis=1))
+        return np.ascontiguousarray(self.tree.frames_batch(Q, check_limits=False)[:, self._link_rows])
 
     def poses(self, q: Any) -> dict[str, np.ndarray]:
         """cloud name -> T_world_<link> (4, 4) for one configuration q (dof,): DistanceEngine.query's poses."""
@@ -297,23 +161,22 @@ class ArmCase:
         stroke). Prismatic joint j: r_j = 1 (it translates the link rigidly).
         A mimic joint adds |multiplier| times its own bound to its source's.
         """
-        by_child = {j.child: j for j in self.joints}
-        col = {n: i for i, n in enumerate(self.actuated)}
+        t = self.tree
         out = {}
         for link in self.links:
             r = np.zeros(self.dof)
             reach = float(np.linalg.norm(self.clouds[link], axis=1).max())  # from the link frame's origin
-            name = link
-            while name in by_child:
-                j = by_child[name]
-                if j.type != "fixed":
-                    src, mul = (j.mimic[0], abs(j.mimic[1])) if j.mimic else (j.name, 1.0)
-                    r[col[src]] += mul * (1.0 if j.type == "prismatic" else reach)
-                # from the parent joint's axis point: this joint's origin offset, and its stroke
-                reach += float(np.linalg.norm(j.origin[:3, 3]))
-                if j.type == "prismatic":
-                    reach += max(abs(j.lower), abs(j.upper))
-                name = j.parent
+            i = t.link_index(link)
+            while i > 0:  # up to the base: link i's joint turns about an axis through link i's frame origin
+                if t.q_index[i] >= 0:
+                    prismatic = t.joint_type[i] == JOINT_PRISMATIC
+                    r[t.q_index[i]] += abs(t.multiplier[i]) * (1.0 if prismatic else reach)
+                # from the parent's frame origin: this joint's origin offset, and its stroke
+                reach += float(np.linalg.norm(t.T_parent_origin[i, :3, 3]))
+                if t.q_index[i] >= 0 and t.joint_type[i] == JOINT_PRISMATIC:
+                    k = t.q_index[i]
+                    reach += abs(t.multiplier[i]) * max(abs(self.lower[k]), abs(self.upper[k])) + abs(t.offset[i])
+                i = int(t.parent[i])
             out[link] = r
         return out
 
@@ -343,48 +206,36 @@ class ArmCase:
         return np.concatenate(out)[:n]
 
 
-def self_pairs(root: str, joints: list[UJoint], links: tuple[str, ...]) -> list[tuple[str, str]]:
-    """Geometry links at least two joints apart (links without geometry contracted, MoveIt's 'Adjacent')."""
-    nbr: dict[str, set[str]] = {}
-    for j in joints:
-        nbr.setdefault(j.parent, set()).add(j.child)
-        nbr.setdefault(j.child, set()).add(j.parent)
-    has = set(links)
-    changed = True
-    while changed:  # connect the neighbours of every link without geometry
-        changed = False
-        for n, s in nbr.items():
-            if n not in has:
-                for a in s:
-                    for b in s:
-                        if a != b and b not in nbr[a]:
-                            nbr[a].add(b)
-                            changed = True
-    return [(a, b) for i, a in enumerate(links) for b in links[i + 1:] if b not in nbr.get(a, ())]
+def self_pairs(robot: Any, links: tuple[str, ...]) -> list[tuple[str, str]]:
+    """Geometry links at least two joints apart: every pair but MoveIt's "Adjacent" ones (model/self_collision)."""
+    from clearance.server.model.self_collision import adjacent_pairs
+
+    adjacent = adjacent_pairs(robot, set(links))
+    return [(a, b) for i, a in enumerate(links) for b in links[i + 1:] if (a, b) not in adjacent]
 
 
 def load_arm(name: str = "iiwa", *, points_per_link: int = LINK_POINTS, env_spacing_m: float = ENV_SPACING_M,
              seed: int = 0) -> ArmCase:
     """The built-in arm ``name`` (ARMS) with its clouds, pairs and environment."""
+    from clearance.server.model.link_geometry import link_meshes
+    from clearance.server.model.tree_kinematics import KinematicTree
+    from clearance.server.model.urdf import load_urdf
+
     if name not in ARMS:
         raise InvalidInput(f"robot: expected one of {sorted(ARMS)}, got {name!r}")
-    path = os.path.join(pybullet_data_path(), ARMS[name])
-    root, joints, meshes = parse_urdf(path)
+    robot = load_urdf(os.path.join(pybullet_data_path(), ARMS[name]))
+    tree = KinematicTree.from_robot(robot)
+    meshes = link_meshes(robot)
     clouds: dict[str, np.ndarray] = {}
-    for i, link in enumerate([root] + [j.child for j in joints]):
-        pts = link_cloud(meshes[link], points_per_link, seed + i)
-        if pts is not None:
-            clouds[link] = pts
+    for i, link in enumerate(robot.link_names):  # parents before children
+        if link in meshes:
+            clouds[link] = link_cloud(meshes[link].mesh, points_per_link, seed + i)
     links = tuple(clouds)
     clouds[ENVIRONMENT] = table_box_post(env_spacing_m, seed)
     pairs = [(link, ENVIRONMENT, ENV_MARGIN_M) for link in links]
-    pairs += [(a, b, SELF_MARGIN_M) for a, b in self_pairs(root, joints, links)]
-    actuated = tuple(j.name for j in joints if j.type != "fixed" and j.mimic is None)
-    by_name = {j.name: j for j in joints}
-    return ArmCase(
-        name, path, root, joints, links, clouds, pairs, actuated,
-        np.array([by_name[n].lower for n in actuated]), np.array([by_name[n].upper for n in actuated]),
-    )
+    pairs += [(a, b, SELF_MARGIN_M) for a, b in self_pairs(robot, links)]
+    lower, upper = tree.sampling_bounds()
+    return ArmCase(name, robot, tree, links, clouds, pairs, np.array(lower), np.array(upper))
 
 
 def engine_of(case: ArmCase, range_m: float | None = None, self_range_m: float | None = None):
