@@ -289,3 +289,61 @@ def print_batches(fig: dict[str, Any]) -> None:
         coal = f"{r['coal_configurations_per_s']:10.0f}" if "coal_configurations_per_s" in r else f"{'-':>10}"
         print(f"  {name:<44} {r['configurations']:>6} {r['pairs']:>5} {r['configurations_per_s']:10.0f} "
               f"{r['with_points_per_s']:10.0f} {coal} {r['fk_per_configuration_us']:6.1f} {r['max_diff_vs_single_m']:8.1e}")
+
+
+# ------------------------------------------------------------------ certified motion checks
+def run_motion(engine, model, segments: list[tuple[np.ndarray, np.ndarray]], dense: int = 1000) -> dict[str, Any]:
+    """check_segment over the segments, each checked against ``dense`` + 1 samples (one batch call)."""
+    from clearance.server.engine.motion import check_segment
+
+    verdicts = {"safe": 0, "unsafe": 0, "undecided": 0}
+    evals, times, disagree = [], [], 0
+    t_grid = np.linspace(0.0, 1.0, dense + 1)
+    for q0, q1 in segments:
+        t0 = time.perf_counter()
+        got = check_segment(engine, model, q0, q1)
+        times.append(time.perf_counter() - t0)
+        evals.append(got.queries)
+        verdicts[got.status] += 1
+        per = [model.poses(q0 + s * (q1 - q0)) for s in t_grid]
+        res = engine.query_batch({n: np.stack([p[n] for p in per]) for n in per[0]})
+        margins = np.array([p.margin_m for p in res.specs])
+        violated = (res.table[:, :, 1] <= margins).any(axis=1)
+        if got.status == "safe" and violated.any():
+            disagree += 1  # called safe, but a sample is within a margin: must never happen
+        if got.status == "unsafe" and got.t_undecided is None and violated[t_grid < got.t_unsafe].any():
+            disagree += 1  # a violation before the first one reported
+    return {"segments": len(segments), "verdicts": verdicts, "evaluations_p50": float(np.median(evals)),
+            "evaluations_max": int(max(evals)), **stats_ms(times), "dense_samples": dense,
+            "disagreements_with_sampling": disagree}
+
+
+def run_motions(scene, arms: list[str], n: int, seed: int) -> dict[str, Any]:
+    from clearance.server.bench.trajectories import random_configurations
+    from clearance.server.engine import DistanceEngine
+    from clearance.server.model.motion_bounds import CraneMotion
+
+    fig: dict[str, Any] = {}
+    robot = next(iter(scene.robots))
+    Q = random_configurations(scene.robots[robot], 2 * n, seed)
+    fig[f"{scene.name} ({robot})"] = run_motion(DistanceEngine.of_scene(scene), CraneMotion(scene, robot),
+                                                [(Q[2 * i], Q[2 * i + 1]) for i in range(n)])
+    rng = np.random.default_rng(seed)
+    for name in arms:
+        case = arm_case.load_arm(name, seed=seed)
+        engine = arm_case.engine_of(case, self_range_m=arm_case.SELF_RANGE_M)
+        Q0 = case.random_configurations(n, seed + 3)
+        Q1 = np.clip(Q0 + rng.normal(size=Q0.shape) * 0.3, case.lower, case.upper)  # a planner's local steps
+        fig[name] = run_motion(engine, case, list(zip(Q0, Q1)))
+    return fig
+
+
+def print_motions(fig: dict[str, Any]) -> None:
+    print("\ncertified motion checks (engine/motion.check_segment), random segments, dense sampling beside")
+    hdr = f"  {'case':<16} {'segments':>8} {'safe':>5} {'unsafe':>6} {'undec.':>6} {'evals p50':>9} {'max':>5} {'ms p50':>7} {'ms p99':>7} {'wrong':>5}"
+    print(hdr + "\n  " + "-" * (len(hdr) - 2))
+    for name, r in fig.items():
+        v = r["verdicts"]
+        print(f"  {name:<16} {r['segments']:>8} {v['safe']:>5} {v['unsafe']:>6} {v['undecided']:>6} "
+              f"{r['evaluations_p50']:>9.0f} {r['evaluations_max']:>5} {r['p50_ms']:7.2f} {r['p99_ms']:7.2f} "
+              f"{r['disagreements_with_sampling']:>5}")

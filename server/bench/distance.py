@@ -42,6 +42,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", action="store_true",
                    help="batch queries instead: configurations per second of one query_batch call (the scene, --robot arms)")
     p.add_argument("--batch-size", type=int, default=20000, help="configurations per batch (default 20000)")
+    p.add_argument("--motion", action="store_true",
+                   help="certified motion checks instead: random segments of the scene's robot and the --robot arms")
+    p.add_argument("--segments", type=int, default=200, help="segments per robot with --motion (default 200)")
     p.add_argument("--only-robots", action="store_true", help="skip the crane scene's tables (with --robot)")
     from clearance.server.bench import e2e
 
@@ -225,7 +228,11 @@ def run(args: argparse.Namespace) -> int:
 
     scene = load_scene(args.scene)
     fig: dict[str, Any] = {"machine": machine(), "seed": args.seed}
-    if args.batch:
+    if args.motion:
+        print(f"machine: {fig['machine']['cpu']}, {fig['machine']['cores']} cores, Python {fig['machine']['python']}")
+        fig["motion"] = arm.run_motions(scene, args.robot or ["iiwa"], args.segments, args.seed)
+        arm.print_motions(fig["motion"])
+    elif args.batch:
         print(f"machine: {fig['machine']['cpu']}, {fig['machine']['cores']} cores, Python {fig['machine']['python']}")
         fig["batch"] = arm.run_batches(scene, args.robot or ["iiwa"], args.batch_size, args.seed)
         arm.print_batches(fig["batch"])

@@ -98,3 +98,14 @@ def test_the_bench_view_runs_every_method_and_checks_them(small):
     for label in ("fast", "fast, exact=True", "fcl", "paper", "coal"):
         assert rows[label]["missed_within_range"] == 0 and rows[label]["max_error_m"] <= 1e-9, label
     assert math.isfinite(v["coal_over_fast_p50"])
+
+
+def test_the_motion_bench_agrees_with_dense_sampling(small):
+    case = small["iiwa"]
+    engine = arm_case.engine_of(case, self_range_m=arm_case.SELF_RANGE_M)
+    rng = np.random.default_rng(1)
+    Q0 = case.random_configurations(4, 5)
+    Q1 = np.clip(Q0 + rng.normal(size=Q0.shape) * 0.3, case.lower, case.upper)
+    r = arm.run_motion(engine, case, list(zip(Q0, Q1)), dense=200)
+    assert r["segments"] == 4 and sum(r["verdicts"].values()) == 4
+    assert r["disagreements_with_sampling"] == 0
