@@ -13,8 +13,13 @@
  *           others already prune); it is what makes a flat floor patch vs a
  *           tilted link tight
  *   parent: the bound of the parent pair (a child pair is a subset).
- * Traversal is depth-first with an explicit stack, nearer child pair first,
- * splitting the node with the larger sphere. Bounds are reduced by a tiny
+ * Traversal is depth-first with an explicit stack, nearer child pairs first:
+ * two nodes of about the same size (radii within BRUTE_RATIO) are split
+ * together (the four child bounds in one AVX2 pass, bound4), otherwise the
+ * node with the larger sphere; two small nodes of about the same size
+ * (<= BRUTE_MAX points each) are compared point by point (leaf_leaf). A
+ * node's posed box and a leaf's posed points are computed once per search
+ * (Scratch). Bounds are reduced by a tiny
  * slack (1e-12 relative to the coordinates' and translations' magnitudes)
  * that covers floating-point rounding, so pruning never discards the true
  * closest pair. The cutoff is inflated by a relative 1e-12 internally
@@ -26,18 +31,14 @@
 #include "search.h"
 #include "pool.h"
 
+#include <pthread.h>
 #include <stdlib.h>
 
-/* Each pop pushes at most 2, one level deeper in one tree, so the stack holds
- * at most depth_a + depth_b + 1 <= 2 * 31 + 1 items (n <= 2^30, median split). */
+/* Each pop removes one item and pushes at most 4, one level deeper in at least one
+ * tree, so the stack holds at most 3 (depth_a + depth_b) + 1 <= 3 * 62 + 1 items
+ * (n <= 2^30, median split). */
 #define STACK_MAX 512
 #define REL_EPS 1e-12
-#ifndef SPLIT_BOTH
-#define SPLIT_BOTH 1
-#endif
-#ifndef USE_SPHERE
-#define USE_SPHERE 1
-#endif
 #ifndef BRUTE_MAX
 #define BRUTE_MAX 32
 #endif
@@ -76,11 +77,37 @@ typedef struct {
     uint32_t gen;
 } Scratch;
 
-static __thread Scratch scratch;
+/* One Scratch per thread, freed when the thread ends (a thread-specific key with a
+ * destructor: a plain thread-local would leak the arrays of every thread that ends). */
+static pthread_key_t scratch_key;
+static pthread_once_t scratch_once = PTHREAD_ONCE_INIT;
 
-/* The calling thread's scratch. Not inlined: the compiler would otherwise recompute the
- * thread-local address (a __tls_get_addr call in a shared object) at every use. */
-static __attribute__((noinline)) Scratch *thread_scratch(void) { return &scratch; }
+static void scratch_free(void *p) {
+    Scratch *W = p;
+    free(W->pa);
+    free(W->pb);
+    free(W->qb);
+    free(W->sa);
+    free(W->sb);
+    free(W->sq);
+    free(W);
+}
+
+static void scratch_key_make(void) { pthread_key_create(&scratch_key, scratch_free); }
+
+/* The calling thread's scratch, NULL when out of memory. */
+static Scratch *thread_scratch(void) {
+    pthread_once(&scratch_once, scratch_key_make);
+    Scratch *W = pthread_getspecific(scratch_key);
+    if (!W) {
+        W = calloc(1, sizeof(Scratch));
+        if (W && pthread_setspecific(scratch_key, W) != 0) {
+            free(W);
+            W = NULL;
+        }
+    }
+    return W;
+}
 
 /* Room for this pair's trees; 0 on failure (out of memory: the caller poses without a cache). */
 static int scratch_ready(Scratch *W, const TreeObject *TA, const TreeObject *TB) {
@@ -197,7 +224,7 @@ static inline __attribute__((always_inline)) double node_lb2(const Node *NA, con
     d2 = d2 > 0.0 ? d2 : 0.0;
     double s2 = d0 * d0 + d1 * d1 + d2 * d2;
     double rr = nb->r + T->slack;
-    if (USE_SPHERE && s2 > rr * rr) {
+    if (s2 > rr * rr) {
         double s = sqrt(s2) - rr;
         s *= s;
         if (s > lbb) lbb = s;
@@ -517,7 +544,7 @@ void search_init(void) {
 
 static void search_pair(const TreeObject *TA, const TreeObject *TB, const Rel *T, Search *S) {
     Scratch *W = thread_scratch();
-    if (!scratch_ready(W, TA, TB)) {
+    if (!W || !scratch_ready(W, TA, TB)) {
         brute_pair(TA, TB, T, S);
         return;
     }
@@ -551,7 +578,7 @@ static void search_pair(const TreeObject *TA, const TreeObject *TB, const Rel *T
             leaf_leaf(TA, TB, it.a, it.b, T, W, S);
             continue;
         }
-        if (SPLIT_BOTH && !leafa && !leafb && na->r <= BRUTE_RATIO * nb->r && nb->r <= BRUTE_RATIO * na->r) {
+        if (!leafa && !leafb && na->r <= BRUTE_RATIO * nb->r && nb->r <= BRUTE_RATIO * na->r) {
             /* both nodes about the same size: split both, the four child pairs bounded at once */
             const int32_t ca[2] = {it.a + 1, na->right}, cb[2] = {it.b + 1, nb->right};
             double l[4];
