@@ -93,7 +93,8 @@ def check_segment(
         while t <= stop:
             if queries >= max_steps:
                 raise InvalidInput(f"check_segment: more than max_steps = {max_steps} evaluations")
-            row = engine.query(model.poses(q0 + t * (q1 - q0)), pairs=[spec.key]).table[0]
+            # margin_m passed on: the pair is then computed at least up to it (a clear pair's bound exceeds it)
+            row = engine.query(model.poses(q0 + t * (q1 - q0)), pairs=[spec.key], margin_m=margin_m).table[0]
             queries += 1
             d = row[0] if math.isfinite(row[0]) else row[1]  # clear: a proven lower bound beyond the range
             clearance = d - margin

@@ -17,7 +17,7 @@ def _dense_min_clearance(engine, model, q0, q1, margin, n=DENSE):
     """(t (n,), min over pairs of distance - margin (n,), pair index (n,)) at n + 1 samples, one batch call."""
     t = np.linspace(0.0, 1.0, n + 1)
     per = [model.poses(q0 + s * (q1 - q0)) for s in t]
-    res = engine.query_batch({k: np.stack([p[k] for p in per]) for k in per[0]})
+    res = engine.query_batch({k: np.stack([p[k] for p in per]) for k in per[0]}, margin_m=margin)
     margins = np.array([p.margin_m if margin is None else margin for p in res.specs])
     c = res.table[:, :, 1] - margins  # lower_bound = distance within range
     return t, c.min(axis=1), c.argmin(axis=1), res.specs
@@ -30,7 +30,7 @@ def _agree_with_sampling(engine, model, q0, q1, margin=None, resolution=1e-3):
         assert (c > 0).all(), f"called safe, but sampling finds a pair within its margin at t = {t[c <= 0][0]}"
     elif got.status == "unsafe":
         # a real violation at t_unsafe ...
-        one = engine.query(model.poses(q0 + got.t_unsafe * (q1 - q0)), pairs=[got.pair]).table[0]
+        one = engine.query(model.poses(q0 + got.t_unsafe * (q1 - q0)), pairs=[got.pair], margin_m=margin).table[0]
         m = [p.margin_m for p in specs if p.key == got.pair][0] if margin is None else margin
         assert one[0] <= m and one[0] == pytest.approx(got.distance_m, abs=1e-12)
         # ... and nothing before it (everything before is proven, unless a thin stretch came first)
@@ -91,20 +91,22 @@ def test_the_sweep_radii_bound_every_point_motion(crane):
     assert worst > 0.2  # the bound is not absurdly loose either
 
 
-def test_arm_segments_against_dense_sampling():
+@pytest.mark.parametrize("margin", [None, 0.15])
+def test_arm_segments_against_dense_sampling(margin):
+    """The iiwa with its self pairs at their own 0.1 m range; a margin override above that range too."""
     pytest.importorskip("pybullet_data")
-    from clearance.server.bench.arm_case import engine_of, load_arm
+    from clearance.server.bench.arm_case import SELF_RANGE_M, engine_of, load_arm
 
     case = load_arm("iiwa", points_per_link=300, env_spacing_m=0.04)
-    engine = engine_of(case)
+    engine = engine_of(case, self_range_m=SELF_RANGE_M)
     rng = np.random.default_rng(3)
     seen = set()
     for _ in range(8):
         q0 = case.random_configurations(1, int(rng.integers(1 << 30)))[0]
         q1 = q0 + rng.normal(size=case.dof) * 0.3
-        got, _ = _agree_with_sampling(engine, case, q0, np.clip(q1, case.lower, case.upper))
+        got, _ = _agree_with_sampling(engine, case, q0, np.clip(q1, case.lower, case.upper), margin)
         seen.add(got.status)
-    assert "safe" in seen or "unsafe" in seen
+    assert seen & {"safe", "unsafe"}
 
 
 def test_arm_sweep_radii_bound_every_point_motion():
