@@ -43,7 +43,6 @@ def wire_plan(engine: DistanceEngine, scene: Any = None, st: Any = None) -> _nat
     trees = plan.prepared.get("fast")
     if trees is None:
         trees = plan.prepared["fast"] = methods.fast.prepare(plan.clouds_a, plan.clouds_b)
-    m = len(plan.specs)
     # moving clouds no pair uses: a request may pose them; the Python path ignores those poses
     unused = [n for n, c in st.clouds.items() if not c.is_static and n not in plan.posed]
     wp = _native.WirePlan(
