@@ -26,6 +26,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("clearance.controller.sim.simulator", "run the crane simulator (hydraulic joints, ground truth, watchdog)"),
     "control": ("clearance.controller.loop", "run the 10 ms collision-avoidance controller"),
     "demo": ("clearance.controller.experiment.demo", "run the paper's experiment end to end and write a report"),
+    "view": ("clearance.client.view.app", "serve a live 3D view of a running server in the browser (the [view] extra)"),
+    "view-bench": ("clearance.client.view.bench", "benchmark: the server's 100 Hz answers with and without a view open"),
     "router": ("clearance.server.ops.router", "run a Zenoh router (like zenohd) for server, controller and simulator on different hosts"),
     "load-bench": ("clearance.server.bench.load", "load test: N client processes at 100 Hz while the environment is replaced"),
     "secure-init": ("clearance.server.ops.secure", "write passwords, certificates and the access-controlled Zenoh configs"),

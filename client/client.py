@@ -98,18 +98,21 @@ class Client:
         exact: bool = False,
         method: str | None = None,
         timeout_s: float | None = None,
+        with_poses: bool = False,
     ) -> DistanceReply:
         """Shortest distance of every monitored pair (or of ``pairs``).
 
         poses : name -> T_world_<name>, (4, 4) float, metres (world-frame clouds may be omitted).
         robot, q : instead of (or besides) poses, a robot model of the server and
             its joint vector (rad / m).
+        with_poses : the reply also carries the poses the server used (``reply.pose_matrices()``:
+            the robot's link clouds posed from ``q``); off the server's compiled path.
         """
         req = DistanceRequest(
             {k: Pose(v if type(v) is np.ndarray and v.dtype == np.float64 else np.asarray(v, dtype=np.float64))
              for k, v in (poses or {}).items()},
             robot, None if q is None else np.asarray(q, dtype=np.float64),
-            None if pairs is None else tuple((a, b) for a, b in pairs), margin_m, exact, method,
+            None if pairs is None else tuple((a, b) for a, b in pairs), margin_m, exact, method, with_poses,
         )
         data = self._call(keys.distance(self.scene), req.encode(self.fmt), timeout_s,
                           self._querier if timeout_s is None else None)

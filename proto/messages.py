@@ -164,6 +164,9 @@ class DistanceRequest(Message, frozen=True, omit_defaults=True):
     margin_m : overrides every selected pair's margin (metres).
     exact : true distance however far apart (no range cutoff; slower).
     method : "fast" | "paper" | "fcl" | "brute"; None = the server's default.
+    with_poses : the reply also carries ``poses``: T_world of every posed cloud the
+        query used (the given poses and those of the robot's joints), e.g. for a
+        viewer that draws the robot; such requests take the server's Python path.
     """
 
     poses: dict[str, Pose] | UnsetType = UNSET
@@ -173,6 +176,7 @@ class DistanceRequest(Message, frozen=True, omit_defaults=True):
     margin_m: Optional[float] = None
     exact: bool = False
     method: Optional[str] = None
+    with_poses: bool = False
 
     def __post_init__(self) -> None:
         if self.poses is UNSET:
@@ -255,6 +259,8 @@ class DistanceReply(Message, frozen=True):
     compute_s : engine time in seconds; server_s : decode + compute + encode, seconds.
     min_distance_m : the smallest distance_m of the pairs (inf: none, or all clear);
         computed when not given.
+    poses : only when the request asked ``with_poses``: name -> Pose (``T_world_<name>``)
+        of every posed cloud the query used; otherwise unset and not on the wire.
     """
 
     pairs: tuple[PairResult, ...]
@@ -263,6 +269,7 @@ class DistanceReply(Message, frozen=True):
     server_s: float = 0.0
     method: str = ""
     min_distance_m: Optional[float] = None
+    poses: dict[str, Pose] | UnsetType = UNSET
 
     def __post_init__(self) -> None:
         if self.min_distance_m is None:
@@ -271,6 +278,10 @@ class DistanceReply(Message, frozen=True):
     def pair(self, a: str, b: str) -> PairResult:
         return find_pair(self.pairs, a, b)
 
+    def pose_matrices(self) -> dict[str, np.ndarray]:
+        """name -> T_world_<name>, (4, 4) float64, of a ``with_poses`` reply ({} otherwise)."""
+        return {} if self.poses is UNSET else {k: p.T for k, p in self.poses.items()}
+
     @classmethod
     def from_result(cls, result: Any, server_s: float = 0.0) -> "DistanceReply":
         """From an engine QueryResult (duck-typed; fields are the same)."""
@@ -278,17 +289,21 @@ class DistanceReply(Message, frozen=True):
 
     @classmethod
     def from_table(cls, specs: Any, table: np.ndarray, scene_version: int, compute_s: float, method: str,
-                   server_s: float) -> "DistanceReply":
+                   server_s: float, poses: Any = None) -> "DistanceReply":
         """From the engine's compact result: specs (m pairs: a, b, margin_m), table (m, 11)
         float64 rows [distance_m, lower_bound_m, point_a_world (3), point_b_world (3),
-        direction_world (3)]. The server's Python path."""
+        direction_world (3)]. The server's Python path. poses : name -> (4, 4) T_world for a
+        ``with_poses`` reply, or None."""
         rows = list(table[:, 2:11].reshape(-1, 3))  # (3,) rows: point_a, point_b, direction per pair
         pairs = tuple(
             PairResult(p.a, p.b, float(d), float(lb), rows[3 * i], rows[3 * i + 1], rows[3 * i + 2], p.margin_m,
                        bool(d <= p.margin_m))
             for i, (p, d, lb) in enumerate(zip(specs, table[:, 0].tolist(), table[:, 1].tolist()))
         )
-        return cls(pairs, int(scene_version), float(compute_s), float(server_s), method)
+        if poses is None:
+            return cls(pairs, int(scene_version), float(compute_s), float(server_s), method)
+        posed = {k: Pose(np.asarray(T, dtype=np.float64)) for k, T in poses.items()}
+        return cls(pairs, int(scene_version), float(compute_s), float(server_s), method, None, posed)
 
 
 class CloudRequest(Message, frozen=True, omit_defaults=True):

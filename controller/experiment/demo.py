@@ -71,6 +71,9 @@ class DemoConfig:
     #: (server/scan/scanner.py: real occlusion, density falling with distance),
     #: put to the server before the run; "grid": the scene file's own cloud.
     environment: str = "scan"
+    #: the live view in the browser (`clearance view`) during the real-time legs: its port
+    #: (0: any free one), or None for no view
+    view_port: int | None = None
 
 
 def free_port() -> int:
@@ -353,6 +356,14 @@ def run_demo(cfg: DemoConfig) -> dict:
             time.sleep(0.05)
         _say(cfg, f"clearance demo: server, simulator and controller up on {', '.join(ep.values())}"
                   f"{' (SCHED_FIFO)' if rt_ok else ''}; report -> {out}")
+        if cfg.view_port is not None:
+            view = Proc("view", [py, "-m", "clearance.client.view.app", "--connect", ep["server"], "--connect", ep["sim"],
+                                 "--connect", ep["control"], *name_args, "--port", str(cfg.view_port)],
+                        out / "logs" / "view.log")
+            procs.append(view)
+            view.start().wait_for_log("clearance view: open", 60.0)
+            url = view.log().split("clearance view: open ", 1)[1].split()[0]
+            _say(cfg, f"clearance demo: live view on {url}")
         for mode, leg, target in legs_plan:
             runs.append(_run_leg(cfg, rec, pub_goal, sc, mode, leg, target))
         pub_goal.put(control.Goal((), control.MODE_AVOID, "end").encode())
@@ -474,6 +485,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--comparison", choices=("full", "quick", "off"), default=None,
                         help="the laws side by side in lockstep after the real-time legs: every scenario and the "
                              "ablation (full, the default), three modes on one leg (quick, the default with --quick), off")
+    parser.add_argument("--view", action="store_true",
+                        help="open the live 3D view in the browser during the legs (`clearance view`; prints the URL)")
+    parser.add_argument("--view-port", type=int, default=8080, help="port of the view's page (0: any free one)")
     parser.add_argument("--control-arg", action="append", default=[], metavar="ARG",
                         help="extra argument for `clearance control` (e.g. --control-arg=--gain=k_v=1.0)")
 
@@ -483,7 +497,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = DemoConfig(out_dir=args.out, scene_path=args.scene, environment=args.environment, radius_m=args.radius_m, slew_deg=args.slew_deg,
                      height_m=args.height_m, hold_s=hold, leg_timeout_s=args.leg_timeout_s, quick=args.quick,
                      realtime=args.realtime, plots=not args.no_plots, extra_control_args=tuple(args.control_arg),
-                     law=args.law, comparison=args.comparison or ("quick" if args.quick else "full"))
+                     law=args.law, comparison=args.comparison or ("quick" if args.quick else "full"),
+                     view_port=args.view_port if args.view else None)
     try:
         metrics = run_demo(cfg)
     except RuntimeError as exc:

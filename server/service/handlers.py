@@ -200,7 +200,7 @@ class Service:
         engine = self.slow_engine if self.slow_engine is not None and method != "fast" else self.engine
         res = engine.query(poses, pairs=req.pairs, margin_m=req.margin_m, method=method, exact=req.exact)
         return DistanceReply.from_table(res.specs, res.table, res.scene_version, res.compute_s, res.method,
-                                        time.perf_counter() - t0).encode(fmt)
+                                        time.perf_counter() - t0, poses if req.with_poses else None).encode(fmt)
 
     def _robot_poses(self, req: DistanceRequest) -> dict[str, np.ndarray]:
         robots = getattr(self.scene, "robots", None) or {}

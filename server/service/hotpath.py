@@ -25,7 +25,10 @@ _PREPARED_KEY = "wire"
 #: The DistanceRequest fields the compiled path leaves to the Python path: a request
 #: that sets one goes there. With _native.WIRE_REQUEST_KEYS (the ones it reads) they
 #: are every field of the schema (tests/server/service/test_hotpath.py).
-FALLS_BACK = ("pairs", "margin_m", "exact", "method")
+FALLS_BACK = ("pairs", "margin_m", "exact", "method", "with_poses")
+#: The DistanceReply fields only the Python path writes: they answer a FALLS_BACK field
+#: (``poses`` answers ``with_poses``), and are absent from the wire otherwise.
+PYTHON_PATH_REPLY_FIELDS = ("poses",)
 
 
 def wire_plan(engine: DistanceEngine, scene: Any = None, st: Any = None) -> _native.WirePlan:

@@ -372,7 +372,8 @@ def test_a_failed_constructor_leaves_an_unusable_plan_not_a_crash():
         w.__init__(("link0",), (), [t], [t], [0], [1], [1.0], plan.hints[:1], [0.1], ["a"], ["b"], 0, "fast", 1e-6, 1e6)
 
 
-FALLBACK_EXAMPLES = {"pairs": [["link0", "environment"]], "margin_m": 0.2, "exact": True, "method": "brute"}
+FALLBACK_EXAMPLES = {"pairs": [["link0", "environment"]], "margin_m": 0.2, "exact": True, "method": "brute",
+                     "with_poses": True}
 
 
 def test_the_hot_path_knows_every_field_of_the_schema():
@@ -380,7 +381,12 @@ def test_the_hot_path_knows_every_field_of_the_schema():
     otherwise send every request off the hot path, or write a reply without it)."""
     handled, falls_back = set(_native.WIRE_REQUEST_KEYS), set(hotpath.FALLS_BACK)
     assert handled | falls_back == set(DistanceRequest.__struct_fields__) and not handled & falls_back
-    assert _native.WIRE_REPLY_KEYS == DistanceReply.__struct_fields__  # in the schema's (= the wire's) order
+    # in the schema's (= the wire's) order; the fields only the Python path writes (answers to a
+    # FALLS_BACK field) come last, so the compiled reply is the schema's reply without them
+    n_python_only = len(hotpath.PYTHON_PATH_REPLY_FIELDS)
+    assert DistanceReply.__struct_fields__[len(DistanceReply.__struct_fields__) - n_python_only:] == \
+        hotpath.PYTHON_PATH_REPLY_FIELDS
+    assert _native.WIRE_REPLY_KEYS == DistanceReply.__struct_fields__[:len(DistanceReply.__struct_fields__) - n_python_only]
     assert _native.WIRE_PAIR_KEYS == PairResult.__struct_fields__
     assert set(FALLBACK_EXAMPLES) == falls_back
     e = _engine(2)

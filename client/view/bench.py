@@ -1,0 +1,303 @@
+"""`clearance view-bench`: does an open view slow the server's 100 Hz answers? Its p99 with and without one.
+
+Starts `clearance serve` (the paper scene) and `clearance sim` (joint states at
+100 Hz) on free loopback ports, and a probe process that does what the
+controller does: every 10 ms (absolute schedule) one distance query at the newest
+joint state (the compiled hot path's request), each round trip timed and the
+server time its reply carries (``server_s``) kept. Then, in turns of
+``--phase-s`` seconds, without a view and with one: `clearance view` started,
+and a browser on it -- ``--browser ws`` (default) a raw websocket reader that
+takes every message viser sends, as a browser on another machine would;
+``chromium`` headless Chromium rendering in software on this machine (it takes
+1-1.5 of the 2 cores here, so it measures the machine more than the view). The
+view is started before its turn and measured only once it updates.
+
+Prints one JSON report (``--json FILE`` writes it too): per condition the
+probe's round trip and the server time p50 / p99 / max, lost queries, the
+view's update rate (panel updates per second the reader got), and the p99
+ratios with / without.
+
+    clearance view-bench                          # 3 turns of 20 s each way
+    clearance view-bench --browser chromium
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from clearance.proto.config import command_main
+
+SCENE = "viewbench"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _percentiles_ms(xs: list[float]) -> dict[str, float]:
+    import numpy as np
+
+    if not xs:
+        return {"n": 0}
+    a = np.asarray(xs) * 1e3
+    return {"n": int(a.size), "p50_ms": round(float(np.percentile(a, 50)), 4),
+            "p99_ms": round(float(np.percentile(a, 99)), 4), "max_ms": round(float(a.max()), 4)}
+
+
+# ------------------------------------------------------------------ the probe
+def probe(endpoints: str, scene: str, duration_s: float, out_path: str) -> None:
+    """The controller's queries at 100 Hz for duration_s; writes rows [t_send, rtt_s, server_s] (NaN: lost).
+
+    endpoints : comma-separated, the server's and the simulator's (the joint states)."""
+    import numpy as np
+    from clearance.client.client import Client
+    from clearance.client.errors import ClientError
+    from clearance.proto import control
+    from clearance.proto.config import TransportConfig
+
+    latest: list[Any] = [None]
+    tc = TransportConfig(listen=(), connect=tuple(endpoints.split(",")))
+    with Client.open(tc, scene=scene, timeout_s=0.05) as c:
+        sub = c.session.declare_subscriber(control.crane_key(scene, "crane", control.STATE),
+                                           lambda s: latest.__setitem__(0, control.JointState.decode(s.payload.to_bytes())))
+        c.wait_for_server(30.0)
+        while latest[0] is None:
+            time.sleep(0.01)
+        rows = []
+        period = 0.01
+        t_next = time.monotonic()
+        t_end = t_next + duration_s
+        while t_next < t_end:
+            t0 = time.monotonic()
+            try:
+                r = c.distance(robot="crane", q=latest[0].q)
+                rows.append((t0, time.monotonic() - t0, r.server_s))
+            except ClientError:
+                rows.append((t0, math.nan, math.nan))
+            t_next += period
+            delay = t_next - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                t_next = time.monotonic()  # late: send at once, never bunch up
+        sub.undeclare()
+    np.save(out_path, np.asarray(rows, dtype=np.float64))
+
+
+# ------------------------------------------------------------------ readers
+def _payload(m: bytes | str) -> bytes:
+    """The msgpack of one viser websocket message: a u64 LE uncompressed length, a u64 compressed
+    length, then a zstd frame (viser 1.1's framing, read from its source)."""
+    import zstandard
+
+    if isinstance(m, str):
+        return m.encode()
+    n = int.from_bytes(m[:8], "little")
+    try:
+        return zstandard.ZstdDecompressor().decompress(m[16:], max_output_size=n)
+    except zstandard.ZstdError:
+        return bytes(m)
+
+
+class WsReader:
+    """A raw websocket client of the view: reads every message viser sends (as a remote browser's
+    socket would) and counts the panel updates, in a thread of its own."""
+
+    def __init__(self, port: int) -> None:
+        self.port = port
+        self.messages = 0
+        self.bytes = 0
+        self.footer_updates: list[float] = []  # monotonic times of the panel's "updates:" line changing
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=lambda: asyncio.run(self._run()), daemon=True)
+        self._t.start()
+
+    async def _run(self) -> None:
+        import viser
+        import websockets
+
+        while not self._stop.is_set():
+            try:
+                async with websockets.connect(f"ws://127.0.0.1:{self.port}", max_size=None,
+                                              subprotocols=[f"viser-v{viser.__version__}"]) as ws:
+                    while not self._stop.is_set():
+                        try:
+                            m = await asyncio.wait_for(ws.recv(), 0.2)
+                        except asyncio.TimeoutError:
+                            continue
+                        self.messages += 1
+                        self.bytes += len(m)
+                        if b"updates: " in _payload(m):
+                            self.footer_updates.append(time.monotonic())
+            except (OSError, websockets.exceptions.WebSocketException):
+                await asyncio.sleep(0.2)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._t.join(timeout=5)
+
+
+class ChromiumReader:
+    """Headless Chromium (software WebGL) showing the page; counts nothing, renders everything."""
+
+    def __init__(self, port: int) -> None:
+        self.profile = tempfile.mkdtemp(prefix="clearance-bench-chromium-")
+        self.proc = subprocess.Popen(
+            ["chromium", "--headless=new", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+             "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
+             "--disable-dev-shm-usage", f"--user-data-dir={self.profile}", "--window-size=1280,800",
+             f"http://127.0.0.1:{port}/"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        self.footer_updates: list[float] = []
+
+    def close(self) -> None:
+        import shutil
+
+        self.proc.terminate()
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        shutil.rmtree(self.profile, ignore_errors=True)
+
+
+# ------------------------------------------------------------------ the run
+def _start(argv: list[str], log: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", *argv], stdout=open(log, "ab"), stderr=subprocess.STDOUT,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def _wait_log(log: Path, text: str, proc: subprocess.Popen, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while text not in log.read_text(errors="replace"):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"{log.name}: no {text!r} (exit {proc.poll()}):\n{log.read_text(errors='replace')[-2000:]}")
+        time.sleep(0.05)
+
+
+def _stop(p: subprocess.Popen) -> None:
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def run_bench(phase_s: float, turns: int, browser: str, out_dir: Path) -> dict[str, Any]:
+    import numpy as np
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ep = {k: f"tcp/127.0.0.1:{_free_port()}" for k in ("server", "sim")}
+    server = _start(["clearance.client.cli", "serve", "--listen", ep["server"], "--scene-name", SCENE],
+                    out_dir / "server.log")
+    procs = [server]
+    windows: list[tuple[str, float, float, float]] = []  # (condition, t0, t1, view updates/s)
+    try:
+        _wait_log(out_dir / "server.log", "listening on", server, 60)
+        procs.append(_start(["clearance.client.cli", "sim", "--listen", ep["sim"], "--connect", ep["server"],
+                             "--scene-name", SCENE, "--no-truth", "--tcp0", "2.17,1.25,1.0"], out_dir / "sim.log"))
+        _wait_log(out_dir / "sim.log", "period", procs[-1], 60)
+        total = turns * 2 * (phase_s + 8.0) + 10.0  # the probe outlives every turn
+        rows_path = out_dir / "probe.npy"
+        probe_p = subprocess.Popen([sys.executable, "-m", "clearance.client.view.bench", "--probe", f"{ep['server']},{ep['sim']}", SCENE,
+                                    str(total), str(rows_path)], stdout=open(out_dir / "probe.log", "ab"),
+                                   stderr=subprocess.STDOUT)
+        procs.append(probe_p)
+        time.sleep(5.0)  # the probe connects and settles
+        for k in range(turns):
+            t0 = time.monotonic()
+            time.sleep(phase_s)
+            windows.append(("without view", t0, time.monotonic(), math.nan))
+            port = _free_port()
+            view = _start(["clearance.client.cli", "view", "--connect", ep["server"], "--connect", ep["sim"],
+                           "--scene-name", SCENE, "--port", str(port), "--log-level", "WARNING"],
+                          out_dir / f"view{k}.log")
+            reader: Any = None
+            try:
+                _wait_log(out_dir / f"view{k}.log", "clearance view: open", view, 60)
+                reader = WsReader(port) if browser == "ws" else ChromiumReader(port)
+                time.sleep(4.0)  # connected and updating (a browser renders the clouds first)
+                t0 = time.monotonic()
+                time.sleep(phase_s)
+                t1 = time.monotonic()
+                n = sum(t0 <= t <= t1 for t in reader.footer_updates)
+                windows.append(("with view", t0, t1, n / (t1 - t0) if browser == "ws" else math.nan))
+            finally:
+                if reader is not None:
+                    reader.close()
+                _stop(view)
+            time.sleep(1.0)
+        probe_p.wait(timeout=total + 60)
+    finally:
+        for p in reversed(procs):
+            _stop(p)
+    rows = np.load(rows_path)
+    report: dict[str, Any] = {"phase_s": phase_s, "turns": turns, "browser": browser, "conditions": {}}
+    for cond in ("without view", "with view"):
+        sel = np.zeros(len(rows), bool)
+        for c, t0, t1, _ in windows:
+            if c == cond:
+                sel |= (rows[:, 0] >= t0) & (rows[:, 0] < t1)
+        r = rows[sel]
+        ok = np.isfinite(r[:, 1])
+        rates = [w[3] for w in windows if w[0] == cond and math.isfinite(w[3])]
+        report["conditions"][cond] = {
+            "queries": int(len(r)), "lost": int((~ok).sum()), "round_trip": _percentiles_ms(r[ok, 1].tolist()),
+            "server_time": _percentiles_ms(r[ok, 2].tolist()),
+            **({"view_updates_per_s": [round(x, 1) for x in rates]} if rates else {}),
+        }
+    c0, c1 = report["conditions"]["without view"], report["conditions"]["with view"]
+    for what in ("round_trip", "server_time"):
+        if c0[what].get("n") and c1[what].get("n"):
+            report[f"{what}_p99_ratio"] = round(c1[what]["p99_ms"] / c0[what]["p99_ms"], 3)
+    return report
+
+
+# ------------------------------------------------------------------------ CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--phase-s", type=float, default=20.0, help="length of each measured turn, seconds")
+    parser.add_argument("--turns", type=int, default=3, help="turns without and with a view")
+    parser.add_argument("--browser", choices=("ws", "chromium"), default="ws",
+                        help="what reads the page: a raw websocket reader, or headless chromium on this machine")
+    parser.add_argument("--out", default=None, help="folder for the processes' logs (default: a temporary one)")
+    parser.add_argument("--json", default=None, help="also write the report to this file")
+    parser.add_argument("--probe", nargs=4, metavar=("ENDPOINT", "SCENE", "SECONDS", "OUT"), default=None,
+                        help=argparse.SUPPRESS)  # the probe process
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.probe is not None:
+        endpoint, scene, seconds, out = args.probe
+        probe(endpoint, scene, float(seconds), out)
+        return 0
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="clearance-view-bench-"))
+    report = run_bench(args.phase_s, args.turns, args.browser, out)
+    text = json.dumps(report, indent=2)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(text)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return command_main("clearance view-bench", __doc__, add_arguments, run, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
