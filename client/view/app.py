@@ -24,6 +24,7 @@ from collections import deque
 from typing import Any
 
 from clearance.proto.config import add_log_level_argument, add_transport_arguments, command_main
+from clearance.proto.errors import ClearanceError
 from clearance.proto.lifecycle import Lifecycle, configure_logging
 
 log = logging.getLogger("clearance.view")
@@ -35,6 +36,12 @@ LISTEN_DEFAULT = "tcp/127.0.0.1:0"
 STATS_PERIOD_S = 1.0
 #: Least time between two scene fetches while the server does not answer, seconds.
 RETRY_S = 0.5
+
+
+class MissingExtra(ClearanceError):
+    """viser (the [view] extra) is not installed."""
+
+    code = "missing_extra"
 
 
 class Viewer(Lifecycle):
@@ -63,7 +70,7 @@ class Viewer(Lifecycle):
         try:
             import viser  # noqa: F401  the [view] extra
         except ImportError as exc:
-            raise RuntimeError(f"the view needs the [view] extra (pip install 'clearance[view]'): {exc}") from None
+            raise MissingExtra(f"the view needs the [view] extra (pip install 'clearance[view]'): {exc}") from None
         from clearance.client.client import Client
         from clearance.client.view.draw import View
         from clearance.client.view.feed import Feed

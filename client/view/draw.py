@@ -22,21 +22,24 @@ import viser
 from clearance.client.view import panel
 from clearance.client.view.clouds import ShownCloud
 from clearance.client.view.colors import GOAL_RGB, STATE_RGB, TRAIL_RGB, pair_state
+from clearance.proto.errors import ClearanceError
 
 #: Drawn size of a point, metres (the paper's scans are 3 cm apart).
 POINT_SIZE_M = 0.03
 LINE_THICKNESS_M = 0.02
 TRAIL_THICKNESS_M = 0.02
 #: Where the camera starts, from the centre of the site, in units of the site's diagonal.
-CAMERA_DIRECTION = (0.3, -0.45, 0.5)
+CAMERA_DIRECTION = (0.12, -0.42, 0.62)
 #: How far right of the site's centre the camera looks (so the site sits left of the panel), in diagonals.
 PANEL_SHIFT = 0.22
 #: Trail points drawn at most (the feed keeps more; every k-th is drawn).
 TRAIL_DRAWN = 600
 
 
-class PortTaken(RuntimeError):
+class PortTaken(ClearanceError):
     """The asked port was busy (viser would silently have taken the next free one)."""
+
+    code = "port_taken"
 
 
 def matrix_to_wxyz(R: np.ndarray) -> tuple[float, float, float, float]:
@@ -72,7 +75,7 @@ class View:
         self.port = self.server.get_port()
         if port != 0 and self.port != port:  # viser tried port+1, ...: say so instead
             self.server.stop()
-            raise PortTaken(f"port {port} on {host} is taken")
+            raise PortTaken(f"port {port} on {host} is taken (--port: another one, or 0 for any free one)")
         self.host = host
         self.server.scene.set_up_direction("+z")
         self.server.gui.configure_theme(control_width="large", show_share_button=False)

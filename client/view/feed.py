@@ -22,6 +22,7 @@ answering until one is answered again; the Zenoh session reconnects by itself.
 """
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -35,8 +36,12 @@ from clearance.client.errors import ClientError, NoServer, RequestTimeout, Serve
 from clearance.proto import control, keys
 from clearance.proto.messages import WORLD_FRAME, DistanceReply, ObjectsReply, Pair, StatsReply
 
+log = logging.getLogger("clearance.view")
+
 #: A status older than this means no controller is running (it publishes at >= 10 Hz).
 STATUS_STALE_S = 1.0
+#: The longest an unchanged question (same scene version, same joints) goes without being asked again, s.
+REASK_S = 1.0
 #: Telemetry rows kept for the TCP trail: 30 s at the controller's 100 Hz.
 TRAIL_LEN = 3000
 _P_TCP = slice(control.TELEMETRY_FIELDS.index("p_x"), control.TELEMETRY_FIELDS.index("p_z") + 1)
@@ -108,6 +113,9 @@ class Feed:
         self._trail_len = trail_len
         self._lock = threading.Lock()
         self._subs: list[Any] = []
+        self.dropped: dict[str, int] = {}  # key -> messages that could not be read
+        self.queries = 0  # distance requests sent
+        self._last_answer: tuple[Any, float, DistanceReply] | None = None  # (what was asked, when, the reply)
 
     # ------------------------------------------------------------ topics
     def subscribe(self) -> None:
@@ -126,14 +134,15 @@ class Feed:
                 pass
         self._subs.clear()
 
-    @staticmethod
-    def _guard(cb: Any) -> Any:
+    def _guard(self, cb: Any) -> Any:
         def on_sample(sample: Any) -> None:
-            robot = str(sample.key_expr).split("/")[-2]
+            key = str(sample.key_expr)
             try:
-                cb(robot, sample.payload.to_bytes())
-            except Exception:  # a malformed message on a control topic: not the view's to die of
-                pass
+                cb(key.split("/")[-2], sample.payload.to_bytes())
+            except Exception as exc:  # a malformed message on a control topic: dropped, said once per key
+                self.dropped[key] = self.dropped.get(key, 0) + 1
+                if self.dropped[key] == 1:
+                    log.warning("clearance view: dropped a message on %s: %s: %s", key, type(exc).__name__, exc)
         return on_sample
 
     def _on_state(self, robot: str, data: bytes) -> None:
@@ -262,7 +271,11 @@ class Feed:
 
     def query(self, sc: SceneState) -> DistanceReply | None:
         """One distance request at the newest joint state (see the module docstring); None when there is
-        nothing to ask or no answer. A reply of another scene version marks the scene stale."""
+        nothing to ask or no answer. A reply of another scene version marks the scene stale.
+
+        The answer is a function of the scene version and the joints alone (only world-frame clouds and
+        the robot's are asked), so while neither changed the last answer is given again without asking,
+        up to REASK_S: a crane at rest costs the server one request a second, not twenty."""
         robot = self.robot(sc)
         asked, _ = self.posable_pairs(sc, robot)
         if not asked:
@@ -270,14 +283,23 @@ class Feed:
         js = self.states.get(robot) if robot is not None else None
         subset = None if len(asked) == len(sc.objects.pairs) else [(p.a, p.b) for p in asked]
         kw: dict[str, Any] = {"robot": robot, "q": js.msg.q} if js is not None else {}
+        key = (sc.version, robot, kw.get("q"), tuple(subset or ()))
+        last = self._last_answer
+        now = time.monotonic()
+        if last is not None and last[0] == key and now - last[1] < REASK_S and self.health.answering:
+            return last[2]
         try:
-            rep = self._call(self.client.distance, {}, pairs=subset, with_poses=True,
-                             timeout_s=self.query_timeout_s, **kw)
+            rep = self._call(self.client.distance, {}, pairs=subset, with_poses=True, timeout_s=self.query_timeout_s,
+                             **kw)
         except ServerError as exc:  # e.g. a joint vector of the wrong length: the server says why
+            if not self.last_error:
+                self.scene_stale.set()  # most likely the scene changed under the view: fetch it once
             self.last_error = f"{exc.code}: {exc.message}"
-            self.scene_stale.set()  # most likely the scene changed under the view
+            self._last_answer = None
             return None
         self.last_error = ""
+        self.queries += 1
+        self._last_answer = None if rep is None else (key, now, rep)
         if rep is not None and rep.scene_version != sc.version:
             self.scene_stale.set()
         return rep

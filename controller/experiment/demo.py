@@ -7,6 +7,8 @@ its other side and back with avoidance, then the same with the conventional
 controller (no avoidance). It records the simulator's joint states and ground
 truth and the controller's per-cycle telemetry over Zenoh, and writes a report
 folder: metrics.json, PNG plots, the raw recording and the processes' logs.
+With ``--view`` it also starts `clearance view` beside them and prints its URL, so
+the legs can be watched live in a browser.
 
 Scenario (documented choice): the TCP starts at r = 2.5 m, slew +30 deg,
 z = 1.0 m and the goal is its mirror image at -30 deg. The straight chord runs

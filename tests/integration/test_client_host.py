@@ -1,6 +1,6 @@
 """A client or controller host with only the base install (zenoh, numpy, msgspec) talks to a real server.
 
-The child process blocks every package of the extras ([server], [demo]) before
+The child process blocks every package of the extras ([server], [demo], [view]) before
 anything is imported, as a machine without them would; it then queries a real
 `clearance serve` over Zenoh, reads the robot model of the shipped scene and runs
 the control law on the answer.
@@ -17,7 +17,7 @@ pytestmark = pytest.mark.timeout(120)
 
 CHILD = textwrap.dedent(r"""
     import importlib.abc, sys
-    BLOCKED = {"scipy", "fcl", "trimesh", "matplotlib", "msgpack"}
+    BLOCKED = {"scipy", "fcl", "trimesh", "matplotlib", "msgpack", "viser"}
 
     class Block(importlib.abc.MetaPathFinder):
         def find_spec(self, name, path=None, target=None):
@@ -52,3 +52,26 @@ def test_the_base_install_queries_a_server_and_runs_the_law(daemon_factory):
     r = subprocess.run([sys.executable, "-c", CHILD, d.endpoint, d.scene], capture_output=True, text=True, timeout=90)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "pairs 6" in r.stdout and "loaded ['msgspec', 'numpy', 'zenoh']" in r.stdout, r.stdout
+
+
+VIEW_CHILD = textwrap.dedent(r"""
+    import importlib.abc, sys
+
+    class Block(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            if name.split(".")[0] == "viser":
+                raise ImportError(f"{name} is not installed on this host (blocked by the test)")
+            return None
+
+    sys.meta_path.insert(0, Block())
+    from clearance.client.cli import main
+    sys.exit(main(["view", "--port", "0", "--connect", sys.argv[1]]))
+""")
+
+
+def test_the_view_without_its_extra_says_what_to_install(daemon_factory):
+    d = daemon_factory("--empty")
+    r = subprocess.run([sys.executable, "-c", VIEW_CHILD, d.endpoint], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "clearance view: cannot start: the view needs the [view] extra (pip install 'clearance[view]')" in r.stderr
+    assert "Traceback" not in r.stderr

@@ -1,4 +1,4 @@
-"""`clearance demo --quick` end to end: real server, simulator and controller processes over Zenoh.
+"""`clearance demo --quick --view` end to end: real server, simulator, controller and view processes over Zenoh.
 
 Checks the acceptance figures of the metrics file: with avoidance both legs
 reach the goal within 2 cm without contact, keeping >= 0.9 x the safety
@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
+import threading
+import time
 
 import pytest
 
@@ -21,12 +24,58 @@ import pytest
 TOLERATED_MISS_FRACTION = 0.0 if os.environ.get("CLEARANCE_STRICT_DEADLINES") else 0.005
 
 
+class _Run:
+    """The demo's process with its output collected line by line (the view's URL comes mid-run)."""
+
+    def __init__(self, argv: list[str]) -> None:
+        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        self.lines: list[str] = []
+        self.stderr = ""
+        self._t = threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True)
+        self._t.start()
+        self._e = threading.Thread(target=lambda: setattr(self, "stderr", self.proc.stderr.read()), daemon=True)
+        self._e.start()
+
+    def wait_for(self, prefix: str, timeout_s: float) -> str:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            hit = next((x for x in list(self.lines) if x.startswith(prefix)), None)
+            if hit is not None:
+                return hit
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.1)
+        raise AssertionError(f"no line {prefix!r}:\n{''.join(self.lines)[-3000:]}")
+
+    def finish(self, timeout_s: float) -> tuple[int, str, str]:
+        rc = self.proc.wait(timeout_s)
+        self._t.join(5)
+        self._e.join(5)
+        return rc, "".join(self.lines), self.stderr
+
+
 @pytest.mark.timeout(260)
 def test_demo_quick_meets_the_acceptance_figures(tmp_path):
+    """`--view` too: the live view runs beside the experiment (a websocket reader takes what a browser
+    would), and the acceptance figures hold with it."""
+    from clearance.client.view.bench import WsReader
+
     out = tmp_path / "report"
-    r = subprocess.run([sys.executable, "-m", "clearance.controller.experiment.demo", "--quick", "--out", str(out)],
-                       capture_output=True, text=True, timeout=240, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    assert r.returncode == 0, f"demo failed ({r.returncode}):\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+    run = _Run([sys.executable, "-m", "clearance.controller.experiment.demo", "--quick", "--out", str(out), "--view",
+                "--view-port", "0"])
+    url = run.wait_for("clearance demo: live view on http://127.0.0.1:", 120).split()[-1]
+    reader = WsReader(int(url.rsplit(":", 1)[1].strip("/")), keep=(b"controller: moving", b"grabber \xe2\x80\x93 environment: "))
+    try:
+        rc, stdout, stderr = run.finish(240)
+    finally:
+        reader.close()
+    assert rc == 0, f"demo failed ({rc}):\n{stdout[-3000:]}\n{stderr[-3000:]}"
+    r = subprocess.CompletedProcess(run.proc.args, rc, stdout, stderr)
+    assert any(b"controller: moving, leg avoid-forward" in k for k in reader.kept), "the view never showed a leg"
+    assert any(re.search(rb"grabber \xe2\x80\x93 environment: \d\.\d{3} m", k) for k in reader.kept)
+    view_log = (out / "logs" / "view.log").read_text()
+    assert "clearance view: server answering" in view_log and "Traceback" not in view_log
     m = json.loads((out / "metrics.json").read_text())
     legs = {(x["controller"], x["leg"]): x for x in m["legs"]}
     margins = m["scenario"]["pair_margins_m"]
