@@ -88,8 +88,15 @@ def test_joint_states_pose_the_robot_and_a_silent_server_is_told_apart(tmp_path,
         assert set(rep.pose_matrices()) == {"grabber", "base", "column", "boom", "jib", "telescope"}
         for name, T in want.pose_matrices().items():
             np.testing.assert_array_equal(rep.pose_matrices()[name], T)
-        # the server goes: said at the next request; back: answering, and the scene is fetched again
+        # the same joints and scene: the same answer, not asked again (until REASK_S)
+        n = feed.queries
+        assert feed.query(sc) is rep and feed.queries == n
+        # the server goes: said at the next request (the crane moved); back: answering, the scene fetched again
         d.stop(signal.SIGKILL)
+        q2 = (0.41, 0.3, -0.5, 0.2)
+        while feed.states["crane"].msg.q != q2:
+            pub.put(control.JointState(2, 0.0, time.monotonic(), q2, (0.0,) * 4).encode())
+            time.sleep(0.05)
         assert feed.query(sc) is None and not feed.health.answering
         assert "NoServer" in feed.health.error or "RequestTimeout" in feed.health.error
         feed.scene_stale.clear()
