@@ -18,8 +18,9 @@ view is started before its turn and measured only once it updates. As in
 
 Prints one JSON report (``--json FILE`` writes it too): per condition the
 probe's round trip and the server time p50 / p99 / max, lost queries, the
-view's update rate (panel updates per second the reader got), and the p99
-ratios with / without.
+view's update rate (panel updates per second the reader got), its distance
+requests per second (the server's count, less the probe's) and its CPU, each
+turn's p99, and the p99 ratios with / without.
 
     clearance view-bench                          # 3 turns of 20 s each way
     clearance view-bench --browser chromium
@@ -263,6 +264,12 @@ def _stop(p: subprocess.Popen) -> None:
             p.wait()
 
 
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (/proc/<pid>/stat)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _distance_requests(client: Any) -> int:
     return int(client.stats().requests.get("distance", 0))
 
@@ -294,6 +301,7 @@ def run_bench(phase_s: float, turns: int, browser: str, out_dir: Path, realtime:
         mover = Mover(ep["sim"], SCENE)  # the crane slews to and fro: the view asks at its full rate
         stats_client = Client.open(TransportConfig.client(ep["server"]), scene=SCENE, timeout_s=2.0)
         view_asked: list[tuple[float, float, int]] = []  # (t0, t1, distance requests the server answered)
+        view_cpu: list[float] = []  # % of one core the view process used in its turns
         time.sleep(5.0)  # the probe connects and settles
         for k in range(turns):
             t0 = time.monotonic()
@@ -308,11 +316,12 @@ def run_bench(phase_s: float, turns: int, browser: str, out_dir: Path, realtime:
                 _wait_log(out_dir / f"view{k}.log", "clearance view: open", view, 60)
                 reader = WsReader(port) if browser == "ws" else ChromiumReader(port)
                 time.sleep(4.0)  # connected and updating (a browser renders the clouds first)
-                n0 = _distance_requests(stats_client)
+                n0, c0 = _distance_requests(stats_client), _cpu_s(view.pid)
                 t0 = time.monotonic()
                 time.sleep(phase_s)
                 t1 = time.monotonic()
-                n1 = _distance_requests(stats_client)
+                n1, c1 = _distance_requests(stats_client), _cpu_s(view.pid)
+                view_cpu.append(round(100.0 * (c1 - c0) / (t1 - t0), 1))
                 n = sum(t0 <= t <= t1 for t in reader.footer_updates)
                 windows.append(("with view", t0, t1, n / (t1 - t0) if browser == "ws" else math.nan))
                 view_asked.append((t0, t1, n1 - n0))
@@ -347,6 +356,7 @@ def run_bench(phase_s: float, turns: int, browser: str, out_dir: Path, realtime:
     report["view_requests_per_s"] = [
         round((n - int(((rows[:, 0] >= t0) & (rows[:, 0] < t1) & np.isfinite(rows[:, 1])).sum())) / (t1 - t0), 1)
         for t0, t1, n in view_asked]
+    report["view_cpu_percent"] = view_cpu
     report["turns_p99_ms"] = []  # each turn on its own: how much the machine moved the figure
     for c, t0, t1, _ in windows:
         r = rows[(rows[:, 0] >= t0) & (rows[:, 0] < t1)]

@@ -76,6 +76,8 @@ class DemoConfig:
     #: the live view in the browser (`clearance view`) during the real-time legs: its port
     #: (0: any free one), or None for no view
     view_port: int | None = None
+    #: with the view: seconds to wait after printing its URL before the first leg (time to open the page)
+    view_wait_s: float = 0.0
 
 
 def free_port() -> int:
@@ -366,6 +368,7 @@ def run_demo(cfg: DemoConfig) -> dict:
             view.start().wait_for_log("clearance view: open", 60.0)
             url = view.log().split("clearance view: open ", 1)[1].split()[0]
             _say(cfg, f"clearance demo: live view on {url}")
+            time.sleep(cfg.view_wait_s)
         for mode, leg, target in legs_plan:
             runs.append(_run_leg(cfg, rec, pub_goal, sc, mode, leg, target))
         pub_goal.put(control.Goal((), control.MODE_AVOID, "end").encode())
@@ -490,6 +493,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--view", action="store_true",
                         help="open the live 3D view in the browser during the legs (`clearance view`; prints the URL)")
     parser.add_argument("--view-port", type=int, default=8080, help="port of the view's page (0: any free one)")
+    parser.add_argument("--view-wait-s", type=float, default=0.0,
+                        help="with --view: wait this long after printing the URL before the first leg")
     parser.add_argument("--control-arg", action="append", default=[], metavar="ARG",
                         help="extra argument for `clearance control` (e.g. --control-arg=--gain=k_v=1.0)")
 
@@ -500,7 +505,7 @@ def run(args: argparse.Namespace) -> int:
                      height_m=args.height_m, hold_s=hold, leg_timeout_s=args.leg_timeout_s, quick=args.quick,
                      realtime=args.realtime, plots=not args.no_plots, extra_control_args=tuple(args.control_arg),
                      law=args.law, comparison=args.comparison or ("quick" if args.quick else "full"),
-                     view_port=args.view_port if args.view else None)
+                     view_port=args.view_port if args.view else None, view_wait_s=args.view_wait_s)
     try:
         metrics = run_demo(cfg)
     except RuntimeError as exc:
