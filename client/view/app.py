@@ -23,7 +23,7 @@ import time
 from collections import deque
 from typing import Any
 
-from clearance.proto.config import add_log_level_argument, add_transport_arguments, command_main
+from clearance.proto.config import TransportConfig, add_log_level_argument, add_transport_arguments, command_main
 from clearance.proto.errors import ClearanceError
 from clearance.proto.lifecycle import Lifecycle, configure_logging
 
@@ -74,8 +74,6 @@ class Viewer(Lifecycle):
         from clearance.client.client import Client
         from clearance.client.view.draw import View
         from clearance.client.view.feed import Feed
-
-        from clearance.proto.config import TransportConfig
 
         a = self.args
         tc = TransportConfig.from_args(a)
@@ -176,15 +174,12 @@ class Viewer(Lifecycle):
             self.should_exit.wait(max(0.0, delay))
 
     def rate_hz(self) -> float:
-        """Updates per second over the last second."""
+        """Updates in the last second."""
         now = time.monotonic()
-        recent = [t for t in self._ticks if now - t <= 1.0]
-        return len(recent) / 1.0 if recent and now - self._ticks[0] >= 1.0 else float(len(recent))
+        return float(sum(1 for t in self._ticks if now - t <= 1.0))
 
     def tick(self) -> None:
         """One update: a distance query at the newest joint state, then the scene and panel of every browser."""
-        from clearance.client.view import panel
-
         feed, view = self.feed, self.view
         sc, shown = self._scene, self._shown
         if shown is not self._drawn:
@@ -192,12 +187,9 @@ class Viewer(Lifecycle):
             self._drawn = shown
         reply = feed.query(sc) if sc is not None and feed.health.answering else None
         robot = feed.robot(sc) if sc is not None else None
-        now = time.monotonic()
-        self._ticks.append(now)
+        self._ticks.append(time.monotonic())
         self.frames += 1
-        js = feed.states.get(robot) if robot is not None else None
-        unposed = feed.posable_pairs(sc, robot)[1] if sc is not None else []  # for the panel: why not asked
-        with view.server.atomic():
+        with view.server.atomic():  # one update arrives as one
             if reply is not None:
                 view.pose_clouds(reply.pose_matrices())
                 view.set_pair_lines(reply.pairs)
@@ -208,15 +200,23 @@ class Viewer(Lifecycle):
                 self._trail_seq = seq
                 view.set_trail(feed.trail(robot) if robot is not None else _empty_trail())
             view.set_goal(feed.goal(robot) if robot is not None else None)
-            view.set_text(
-                server=panel.server_md(feed.health, feed.last_stats, sc, now, feed.last_error),
-                pairs=panel.pairs_md(reply if feed.health.answering else None, sc, unposed),
-                controller=panel.controller_md(robot, feed.status(robot) if robot else None,
-                                               None if js is None else now - js.at_s,
-                                               feed.goal(robot) if robot else None),
-                clouds=panel.clouds_md(shown.values()),
-                footer=panel.footer_md(self.rate_hz(), self.frames),
-            )
+            view.set_text(**self._panel(sc, shown, reply, robot))
+
+    def _panel(self, sc: Any, shown: dict, reply: Any, robot: str | None) -> dict[str, str]:
+        """The panel's sections for View.set_text."""
+        from clearance.client.view import panel
+
+        feed, now = self.feed, time.monotonic()
+        js = feed.states.get(robot) if robot is not None else None
+        unposed = feed.posable_pairs(sc, robot)[1] if sc is not None else []  # to say why they are not asked
+        return dict(
+            server=panel.server_md(feed.health, feed.last_stats, sc, now, feed.last_error),
+            pairs=panel.pairs_md(reply if feed.health.answering else None, sc, unposed),
+            controller=panel.controller_md(robot, feed.status(robot) if robot else None,
+                                           None if js is None else now - js.at_s, feed.goal(robot) if robot else None),
+            clouds=panel.clouds_md(shown.values()),
+            footer=panel.footer_md(self.rate_hz(), self.frames),
+        )
 
 
 def _empty_trail() -> Any:

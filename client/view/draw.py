@@ -93,6 +93,7 @@ class View:
         self._lines: Any = None
         self._trail: Any = None
         self._goal: Any = None
+        self._goal_at: tuple[float, float, float] | None = None  # where the goal was last drawn
         self._camera_set = False
 
     @property
@@ -202,14 +203,18 @@ class View:
 
     def set_goal(self, goal_world: tuple[float, float, float] | None) -> None:
         if goal_world is None:
-            if self._goal is not None:
+            if self._goal is not None and self._goal_at is not None:
                 self._goal.visible = False
+            self._goal_at = None
             return
+        p = tuple(float(x) for x in goal_world)
         if self._goal is None:
             self._goal = self.server.scene.add_icosphere("/goal", radius=0.08, color=GOAL_RGB, subdivisions=2,
-                                                         cast_shadow=False, receive_shadow=False, position=goal_world)
-        self._goal.position = tuple(float(x) for x in goal_world)
-        self._goal.visible = True
+                                                         cast_shadow=False, receive_shadow=False, position=p)
+        elif self._goal_at != p:
+            self._goal.position = p
+            self._goal.visible = True
+        self._goal_at = p
 
     # ------------------------------------------------------------ panel
     def set_text(self, **sections: str) -> None:

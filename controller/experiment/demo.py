@@ -134,16 +134,18 @@ json.dump({"ticks": n, "late_over_1ms": sum(x > 0.001 for x in late), "late_over
 class Proc:
     """One subprocess with its log file; stopped by its own pid only."""
 
-    def __init__(self, name: str, argv: list[str], log_path: Path, *, realtime_priority: int | None = None) -> None:
+    def __init__(self, name: str, argv: list[str], log_path: Path, *, realtime_priority: int | None = None,
+                 niceness: int = 0) -> None:
         self.name, self.argv, self.log_path = name, argv, log_path
         self.rt = realtime_priority
+        self.niceness = niceness
         self.proc: subprocess.Popen | None = None
 
     def start(self) -> "Proc":
         self._log = open(self.log_path, "wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(self.argv, stdout=self._log, stderr=subprocess.STDOUT, env=env,
-                                     preexec_fn=_realtime_preexec(self.rt) if self.rt else None)
+        pre = _realtime_preexec(self.rt) if self.rt else (lambda: os.nice(self.niceness)) if self.niceness else None
+        self.proc = subprocess.Popen(self.argv, stdout=self._log, stderr=subprocess.STDOUT, env=env, preexec_fn=pre)
         return self
 
     def log(self) -> str:
@@ -363,7 +365,7 @@ def run_demo(cfg: DemoConfig) -> dict:
         if cfg.view_port is not None:
             view = Proc("view", [py, "-m", "clearance.client.view.app", "--connect", ep["server"], "--connect", ep["sim"],
                                  "--connect", ep["control"], *name_args, "--port", str(cfg.view_port)],
-                        out / "logs" / "view.log")
+                        out / "logs" / "view.log", niceness=10)  # the experiment first: the view takes what is left
             procs.append(view)
             view.start().wait_for_log("clearance view: open", 60.0)
             url = view.log().split("clearance view: open ", 1)[1].split()[0]

@@ -181,9 +181,10 @@ def test_updates_reach_the_page_at_the_views_rate(stack):
     line = b.line("updates:")
     f1, muts = int(line.split("frame ")[1]), b.driver.execute_script("return window.__mut")
     rate = float(line.split()[1])
-    print(f"\nthe view: {rate} updates/s; frames {f0} -> {f1} in 3 s; panel text changed {muts / 3:.1f} times/s "
-          "in the browser (software rendering)")
-    assert rate >= 19.0
+    print(f"\nthe view: {rate} updates/s in its last second; frames {f0} -> {f1} in 3 s; panel text changed "
+          f"{muts / 3:.1f} times/s in the browser (software rendering)")
+    # 20 a second on average (a loaded machine may hold the view off the CPU for a moment: not per second)
+    assert f1 - f0 >= 0.9 * 20 * 3
     assert muts >= 6  # the page follows (at the browser's render rate)
 
 
