@@ -7,6 +7,8 @@ its other side and back with avoidance, then the same with the conventional
 controller (no avoidance). It records the simulator's joint states and ground
 truth and the controller's per-cycle telemetry over Zenoh, and writes a report
 folder: metrics.json, PNG plots, the raw recording and the processes' logs.
+With ``--view`` it also starts `clearance view` beside them and prints its URL, so
+the legs can be watched live in a browser.
 
 Scenario (documented choice): the TCP starts at r = 2.5 m, slew +30 deg,
 z = 1.0 m and the goal is its mirror image at -30 deg. The straight chord runs
@@ -73,6 +75,11 @@ class DemoConfig:
     #: (server/scan/scanner.py: real occlusion, density falling with distance),
     #: put to the server before the run; "grid": the scene file's own cloud.
     environment: str = "scan"
+    #: the live view in the browser (`clearance view`) during the real-time legs: its port
+    #: (0: any free one), or None for no view
+    view_port: int | None = None
+    #: with the view: seconds to wait after printing its URL before the first leg (time to open the page)
+    view_wait_s: float = 0.0
 
 
 def free_port() -> int:
@@ -129,16 +136,18 @@ json.dump({"ticks": n, "late_over_1ms": sum(x > 0.001 for x in late), "late_over
 class Proc:
     """One subprocess with its log file; stopped by its own pid only."""
 
-    def __init__(self, name: str, argv: list[str], log_path: Path, *, realtime_priority: int | None = None) -> None:
+    def __init__(self, name: str, argv: list[str], log_path: Path, *, realtime_priority: int | None = None,
+                 niceness: int = 0) -> None:
         self.name, self.argv, self.log_path = name, argv, log_path
         self.rt = realtime_priority
+        self.niceness = niceness
         self.proc: subprocess.Popen | None = None
 
     def start(self) -> "Proc":
         self._log = open(self.log_path, "wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(self.argv, stdout=self._log, stderr=subprocess.STDOUT, env=env,
-                                     preexec_fn=_realtime_preexec(self.rt) if self.rt else None)
+        pre = _realtime_preexec(self.rt) if self.rt else (lambda: os.nice(self.niceness)) if self.niceness else None
+        self.proc = subprocess.Popen(self.argv, stdout=self._log, stderr=subprocess.STDOUT, env=env, preexec_fn=pre)
         return self
 
     def log(self) -> str:
@@ -358,6 +367,15 @@ def run_demo(cfg: DemoConfig) -> dict:
             time.sleep(0.05)
         _say(cfg, f"clearance demo: server, simulator and controller up on {', '.join(ep.values())}"
                   f"{' (SCHED_FIFO)' if rt_ok else ''}; report -> {out}")
+        if cfg.view_port is not None:
+            view = Proc("view", [py, "-m", "clearance.client.view.app", "--connect", ep["server"], "--connect", ep["sim"],
+                                 "--connect", ep["control"], *name_args, "--port", str(cfg.view_port)],
+                        out / "logs" / "view.log", niceness=10)  # the experiment first: the view takes what is left
+            procs.append(view)
+            view.start().wait_for_log("clearance view: open", 60.0)
+            url = view.log().split("clearance view: open ", 1)[1].split()[0]
+            _say(cfg, f"clearance demo: live view on {url}")
+            time.sleep(cfg.view_wait_s)
         for mode, leg, target in legs_plan:
             runs.append(_run_leg(cfg, rec, pub_goal, sc, mode, leg, target))
         pub_goal.put(control.Goal((), control.MODE_AVOID, "end").encode())
@@ -485,6 +503,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--comparison", choices=("full", "quick", "off"), default=None,
                         help="the laws side by side in lockstep after the real-time legs: every scenario and the "
                              "ablation (full, the default), three modes on one leg (quick, the default with --quick), off")
+    parser.add_argument("--view", action="store_true",
+                        help="open the live 3D view in the browser during the legs (`clearance view`; prints the URL)")
+    parser.add_argument("--view-port", type=int, default=8080, help="port of the view's page (0: any free one)")
+    parser.add_argument("--view-wait-s", type=float, default=0.0,
+                        help="with --view: wait this long after printing the URL before the first leg")
     parser.add_argument("--control-arg", action="append", default=[], metavar="ARG",
                         help="extra argument for `clearance control` (e.g. --control-arg=--gain=k_v=1.0)")
 
@@ -494,7 +517,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = DemoConfig(out_dir=args.out, scene_path=args.scene, environment=args.environment, radius_m=args.radius_m, slew_deg=args.slew_deg,
                      height_m=args.height_m, hold_s=hold, leg_timeout_s=args.leg_timeout_s, quick=args.quick,
                      realtime=args.realtime, plots=not args.no_plots, extra_control_args=tuple(args.control_arg),
-                     law=args.law, comparison=args.comparison or ("quick" if args.quick else "full"))
+                     law=args.law, comparison=args.comparison or ("quick" if args.quick else "full"),
+                     view_port=args.view_port if args.view else None, view_wait_s=args.view_wait_s)
     try:
         from clearance.controller.experiment.arm_demo import is_arm_scene, run_arm_demo
 

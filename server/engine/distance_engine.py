@@ -12,7 +12,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from collections.abc import Mapping
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -71,6 +72,55 @@ class QueryResult:
 
 
 @dataclass(frozen=True)
+class BatchResult:
+    """The pair distances of k configurations (``DistanceEngine.query_batch``).
+
+    table : (k, m, 2) [distance_m, lower_bound_m] or, with points, (k, m, 11)
+        rows as in QueryResult.table; pair p of ``specs`` at configuration c is
+        table[c, p]. distance_m is inf where the pair is clear (beyond the range).
+    """
+
+    specs: tuple[PairSpec, ...]
+    table: np.ndarray
+    scene_version: int
+    compute_s: float
+
+    @property
+    def distance_m(self) -> np.ndarray:
+        """(k, m) metres, inf beyond the range."""
+        return self.table[:, :, 0]
+
+    @property
+    def lower_bound_m(self) -> np.ndarray:
+        """(k, m) a distance each pair is proven to be at least."""
+        return self.table[:, :, 1]
+
+    @property
+    def within_margin(self) -> np.ndarray:
+        """(k, m) bool: distance_m <= the pair's margin."""
+        return self.table[:, :, 0] <= np.array([p.margin_m for p in self.specs])
+
+    def _cols(self, lo: int) -> np.ndarray:
+        if self.table.shape[2] != 11:
+            raise InvalidInput("closest points were not requested (query_batch(..., points=True))")
+        return self.table[:, :, lo:lo + 3]
+
+    @property
+    def point_a_world(self) -> np.ndarray:
+        """(k, m, 3) closest point on a, world frame (NaN where clear)."""
+        return self._cols(2)
+
+    @property
+    def point_b_world(self) -> np.ndarray:
+        return self._cols(5)
+
+    @property
+    def direction_world(self) -> np.ndarray:
+        """(k, m, 3) unit vector from point_b_world to point_a_world (0 where clear or touching)."""
+        return self._cols(8)
+
+
+@dataclass(frozen=True)
 class _Plan:
     """What a query over a fixed pair selection needs, computed once per scene version.
 
@@ -107,6 +157,9 @@ class SceneState:
     clouds: Mapping[str, Cloud] = field(default_factory=dict)
     pairs: tuple[PairSpec, ...] = ()
     version: int = 0
+    #: Per-pair ranges (a, b) -> metres, below the engine's: distances beyond a pair's
+    #: range are not computed (clear, with a proven lower bound). Keys are monitored pairs.
+    ranges: Mapping[tuple[str, str], float] = field(default_factory=dict)
     _plans: dict = field(default_factory=dict, repr=False, compare=False)
 
     def plan(self, specs: tuple[PairSpec, ...], posed_static: tuple[str, ...] = ()) -> _Plan:
@@ -115,28 +168,38 @@ class SceneState:
         posed_static : world-frame clouds of the pairs that this query gives a
             pose for anyway (then that pose is used instead of the identity).
         """
+        if specs is self.pairs and not posed_static:
+            # the common query (every monitored pair): no tuple-of-pairs hash per query
+            got = self._plans.get(_ALL)
+            if got is not None:
+                return got
+            got = self._plans[_ALL] = self._make_plan(specs, ())
+            return got
         key = (specs, posed_static)
         got = self._plans.get(key)
         if got is None:
-            names = tuple(dict.fromkeys(n for p in specs for n in (p.a, p.b)))
-            static = tuple(n for n in names if self.clouds[n].is_static)
-            posed = tuple(n for n in names if n not in static or n in posed_static)
-            slot = {n: i for i, n in enumerate(posed)}
-            world = len(posed)
-            got = _Plan(
-                specs,
-                tuple(self.clouds[p.a] for p in specs),
-                tuple(self.clouds[p.b] for p in specs),
-                posed,
-                np.array([slot.get(p.a, world) for p in specs], dtype=np.int64),
-                np.array([slot.get(p.b, world) for p in specs], dtype=np.int64),
-                np.array([p.margin_m for p in specs], dtype=np.float64),
-                static,
-            )
+            got = self._make_plan(specs, posed_static)
             if len(self._plans) > 256:
                 self._plans.clear()
             self._plans[key] = got
         return got
+
+    def _make_plan(self, specs: tuple[PairSpec, ...], posed_static: tuple[str, ...]) -> _Plan:
+        names = tuple(dict.fromkeys(n for p in specs for n in (p.a, p.b)))
+        static = tuple(n for n in names if self.clouds[n].is_static)
+        posed = tuple(n for n in names if n not in static or n in posed_static)
+        slot = {n: i for i, n in enumerate(posed)}
+        world = len(posed)
+        return _Plan(
+            specs,
+            tuple(self.clouds[p.a] for p in specs),
+            tuple(self.clouds[p.b] for p in specs),
+            posed,
+            np.array([slot.get(p.a, world) for p in specs], dtype=np.int64),
+            np.array([slot.get(p.b, world) for p in specs], dtype=np.int64),
+            np.array([p.margin_m for p in specs], dtype=np.float64),
+            static,
+        )
 
 
 class DistanceEngine:
@@ -198,7 +261,7 @@ class DistanceEngine:
             keys = {p.key for p in new} | {(p.b, p.a) for p in new}
             specs = tuple(p for p in st.pairs if p.key not in keys) + new
             methods.fast.tree_of(cloud)
-            self._state = SceneState(clouds, specs, st.version + 1)
+            self._state = SceneState(clouds, specs, st.version + 1, _kept(st.ranges, specs))
             self._changed("put_cloud", (name, pts, frame, tuple((p.a, p.b, p.margin_m) for p in new)))
         return cloud
 
@@ -210,7 +273,7 @@ class DistanceEngine:
                 raise UnknownObject(f"no cloud named {name!r}; known: {sorted(st.clouds)}")
             clouds = {k: v for k, v in st.clouds.items() if k != name}
             pairs = tuple(p for p in st.pairs if name not in (p.a, p.b))
-            self._state = SceneState(clouds, pairs, st.version + 1)
+            self._state = SceneState(clouds, pairs, st.version + 1, _kept(st.ranges, pairs))
             self._changed("delete_cloud", (name,))
 
     def set_pairs(self, pairs: Iterable[PairSpec | tuple]) -> None:
@@ -218,7 +281,7 @@ class DistanceEngine:
         with self._write_lock:
             st = self._state
             specs = self.check_pairs(pairs, st.clouds)
-            self._state = SceneState(st.clouds, specs, st.version + 1)
+            self._state = SceneState(st.clouds, specs, st.version + 1, _kept(st.ranges, specs))
             self._changed("set_pairs", (tuple((p.a, p.b, p.margin_m) for p in specs),))
 
     def add_pairs(self, pairs: Iterable[PairSpec | tuple]) -> None:
@@ -228,8 +291,43 @@ class DistanceEngine:
             new = self.check_pairs(pairs, st.clouds)
             keys = {p.key for p in new} | {(p.b, p.a) for p in new}
             specs = tuple(p for p in st.pairs if p.key not in keys) + new
-            self._state = SceneState(st.clouds, specs, st.version + 1)
+            self._state = SceneState(st.clouds, specs, st.version + 1, _kept(st.ranges, specs))
             self._changed("add_pairs", (tuple((p.a, p.b, p.margin_m) for p in new),))
+
+    def set_pair_ranges(self, ranges: Iterable[tuple[str, str, float]]) -> None:
+        """Give pairs ranges of their own, below the engine's (replacing any set before).
+
+        ranges : (a, b, range_m) of monitored pairs (either order). A pair farther
+            apart than its range is clear (distance inf, a proven lower bound), as
+            beyond the engine's range: a self pair of an arm needs distances only
+            up to its own influence distance, and the distances in between are
+            most of a query's cost. A pair's range is never below its margin (the
+            larger is used), nor above the engine's. Pairs that go away lose theirs.
+        """
+        with self._write_lock:
+            st = self._state
+            by_key = {p.key: p for p in st.pairs}
+            out: dict[tuple[str, str], float] = {}
+            for item in ranges:
+                if not (isinstance(item, (tuple, list)) and len(item) == 3):
+                    raise InvalidInput(f"pair ranges: expected (a, b, range_m) items, got {item!r}")
+                a, b, r = item
+                key = (a, b) if (a, b) in by_key else (b, a)
+                if key not in by_key:
+                    raise UnknownObject(f"pair ranges: no monitored pair ({a!r}, {b!r}); monitored: {sorted(by_key)}")
+                r = check_distance(r, f"range_m of pair ({a!r}, {b!r})", allow_zero=False)
+                if r > self.range_m:
+                    raise InvalidInput(f"range_m of pair ({a!r}, {b!r}): expected <= the engine range {self.range_m} m, got {r}")
+                out[key] = r
+            self._state = SceneState(st.clouds, st.pairs, st.version + 1, out)
+            self._changed("set_pair_ranges", (tuple((a, b, r) for (a, b), r in out.items()),))
+
+    def cutoffs(self, st: SceneState, specs: Sequence[PairSpec], range_m: float | None = None) -> np.ndarray:
+        """(m,) the distance up to which each pair of ``specs`` is computed: the engine's range, or
+        the pair's own, or ``range_m`` (a query's) if smaller, but never below the pair's margin."""
+        cap = self.range_m if range_m is None else min(range_m, self.range_m)
+        rs = st.ranges
+        return np.array([max(p.margin_m, min(cap, rs.get(p.key, cap))) for p in specs], dtype=np.float64)
 
     def add_listener(self, fn: Callable[[str, tuple, int], None]) -> None:
         """Call ``fn(op, args, version)`` after every change: op is the method name
@@ -241,20 +339,22 @@ class DistanceEngine:
         for fn in self._listeners:
             fn(op, args, self._state.version)
 
-    def snapshot(self) -> tuple[list, list, int]:
-        """The scene as plain data: ([(name, points_local, frame, version)], [(a, b, margin_m)], version)."""
+    def snapshot(self) -> tuple[list, list, int, list]:
+        """The scene as plain data: ([(name, points_local, frame, version)], [(a, b, margin_m)], version,
+        [(a, b, range_m)])."""
         st = self._state
         clouds = [(c.name, c.points_local, c.frame, c.version) for c in st.clouds.values()]
-        return clouds, [(p.a, p.b, p.margin_m) for p in st.pairs], st.version
+        ranges = [(a, b, r) for (a, b), r in st.ranges.items()]
+        return clouds, [(p.a, p.b, p.margin_m) for p in st.pairs], st.version, ranges
 
-    def load_snapshot(self, clouds: list, pairs: list, version: int) -> None:
+    def load_snapshot(self, clouds: list, pairs: list, version: int, ranges: list = ()) -> None:
         """Replace the scene by a ``snapshot()`` of another engine, versions included."""
         with self._write_lock:
             built = {n: Cloud(n, check_points(pts, f"points of cloud {n!r}"), frame=f, version=v) for n, pts, f, v in clouds}
             for c in built.values():
                 methods.fast.tree_of(c)
             specs = self.check_pairs(pairs, built)
-            self._state = SceneState(built, specs, version)
+            self._state = SceneState(built, specs, version, {(a, b): float(r) for a, b, r in ranges})
 
     def check_pairs(self, pairs: Iterable[PairSpec | tuple], clouds: Iterable[str]) -> tuple[PairSpec, ...]:
         """The pairs as PairSpecs, checked against cloud names ``clouds``: both clouds exist, not a
@@ -318,20 +418,74 @@ class DistanceEngine:
                 raise InvalidInput(f"margin_m: expected <= the engine range {self.range_m} m (or exact=True), got {m}")
             specs = tuple(PairSpec(p.a, p.b, m) for p in specs)
         plan = st.plan(specs)
-        if plan.static and isinstance(poses, Mapping) and not poses.keys().isdisjoint(plan.static):
+        if plan.static and (type(poses) is dict or isinstance(poses, Mapping)) and not poses.keys().isdisjoint(plan.static):
             plan = st.plan(specs, tuple(n for n in plan.static if n in poses))
         stack = _pose_stack(st, plan.posed, poses)
-        Ta = stack[plan.idx_a]
-        Tb = stack[plan.idx_b]
-        cutoff = np.full(len(specs), math.inf if exact else self.range_m)
+        cutoff = plan.prepared.get(("cutoff", exact))
+        if cutoff is None:
+            cutoff = np.full(len(specs), math.inf) if exact else self.cutoffs(st, specs)
+            plan.prepared[("cutoff", exact)] = cutoff
         if method == "fast":
             trees = plan.prepared.get("fast")
             if trees is None:
                 trees = plan.prepared["fast"] = methods.fast.prepare(plan.clouds_a, plan.clouds_b)
-            table = methods.fast.distances_prepared(trees, Ta, Tb, cutoff, plan.hints)
+            # the pose stack and each pair's slots go to C as they are (a batch of one): no gather
+            table = _empty((len(specs), _N_COLS))
+            _query_batch(trees[0], trees[1], stack, len(stack), plan.idx_a, plan.idx_b, cutoff, plan.hints, table)
         else:
+            Ta, Tb = stack[plan.idx_a], stack[plan.idx_b]
             table = methods.BY_NAME[method].distances(plan.clouds_a, plan.clouds_b, Ta, Tb, cutoff, self.range_m)
         return QueryResult(specs, table, st.version, time.perf_counter() - t0, method)
+
+    def query_batch(
+        self,
+        poses: Mapping[str, Any],
+        *,
+        pairs: Sequence[tuple[str, str]] | None = None,
+        margin_m: float | None = None,
+        exact: bool = False,
+        points: bool = False,
+        range_m: float | None = None,
+    ) -> "BatchResult":
+        """``query`` for k configurations at once, the fast method, in one compiled call.
+
+        poses : name -> T_world_<name> as a (k, 4, 4) array (one pose per
+            configuration) or a (4, 4) one (the same in all); every batched pose
+            has the same k >= 1. World-frame clouds may be omitted (identity).
+        pairs, margin_m, exact : as in ``query``.
+        points : also return the closest points and directions ((k, m, 3) each).
+        range_m : compute distances only up to this (a planner asking whether
+            pairs keep their margins passes the margins): never above the
+            engine's range, or a pair's own, nor below a pair's margin.
+        Answers equal k single ``query`` calls (tests hold them equal), warm
+        starts chained from one configuration to the next.
+        """
+        t0 = time.perf_counter()
+        st = self._state
+        if not isinstance(exact, bool):
+            raise InvalidInput(f"exact: expected a bool, got {type(exact).__name__}")
+        specs = self._select_pairs(st, pairs)
+        if margin_m is not None:
+            m = check_distance(margin_m, "margin_m")
+            if m > self.range_m and not exact:
+                raise InvalidInput(f"margin_m: expected <= the engine range {self.range_m} m (or exact=True), got {m}")
+            specs = tuple(PairSpec(p.a, p.b, m) for p in specs)
+        plan = st.plan(specs)
+        if plan.static and (type(poses) is dict or isinstance(poses, Mapping)) and not poses.keys().isdisjoint(plan.static):
+            plan = st.plan(specs, tuple(n for n in plan.static if n in poses))
+        stack = _batch_stack(st, plan.posed, poses)
+        k, slots = stack.shape[0], stack.shape[1]
+        trees = plan.prepared.get("fast")
+        if trees is None:
+            trees = plan.prepared["fast"] = methods.fast.prepare(plan.clouds_a, plan.clouds_b)
+        if range_m is not None:
+            range_m = check_distance(range_m, "range_m", allow_zero=False)
+        cutoff = np.full(len(specs), math.inf) if exact else self.cutoffs(st, specs, range_m)
+        out = np.empty((k * len(specs), methods.common.N_COLS if points else 2))
+        _native.query_batch(trees[0], trees[1], stack.reshape(-1, 4, 4), slots, plan.idx_a, plan.idx_b, cutoff,
+                            plan.hints, out)
+        out = out.reshape(k, len(specs), -1)
+        return BatchResult(specs, out, st.version, time.perf_counter() - t0)
 
     def _select_pairs(self, st: SceneState, pairs: Sequence[tuple[str, str]] | None) -> tuple[PairSpec, ...]:
         """The monitored pairs named by ``pairs`` (all when None). A pair is unordered: (b, a) names the
@@ -360,6 +514,9 @@ class DistanceEngine:
 
 
 _check_rigid = _native.check_rigid
+_query_batch = _native.query_batch
+_empty = np.empty
+_N_COLS = methods.common.N_COLS
 
 
 def _pose_stack(st: SceneState, posed: tuple[str, ...], poses: Mapping[str, Any]) -> np.ndarray:
@@ -369,7 +526,7 @@ def _pose_stack(st: SceneState, posed: tuple[str, ...], poses: Mapping[str, Any]
     clouds fixed in the world frame. On any failure the offending pose is
     re-checked alone for a message naming it.
     """
-    if not isinstance(poses, Mapping):
+    if type(poses) is not dict and not isinstance(poses, Mapping):
         raise InvalidInput(f"poses: expected a mapping of name -> (4, 4) pose, got {type(poses).__name__}")
     unknown = poses.keys() - st.clouds.keys()
     if unknown:
@@ -395,7 +552,60 @@ def _pose_stack(st: SceneState, posed: tuple[str, ...], poses: Mapping[str, Any]
     return stack
 
 
+def _batch_stack(st: SceneState, posed: tuple[str, ...], poses: Mapping[str, Any]) -> np.ndarray:
+    """(k, len(posed) + 1, 4, 4) poses of a batch, identity in the last slot, checked rigid.
+
+    Each pose is (k, 4, 4) or (4, 4) (broadcast); the batch size k comes from the
+    batched ones (all equal, >= 1; a batch of only (4, 4) poses has k = 1).
+    """
+    if not isinstance(poses, Mapping):
+        raise InvalidInput(f"poses: expected a mapping of name -> (k, 4, 4) poses, got {type(poses).__name__}")
+    unknown = poses.keys() - st.clouds.keys()
+    if unknown:
+        raise UnknownObject(f"poses: no cloud named {sorted(map(str, unknown))[0]!r}; known: {sorted(st.clouds)}")
+    missing = [n for n in posed if n not in poses]
+    if missing:
+        raise InvalidInput(f"poses: expected a pose for every posed cloud of the pairs, missing {missing}")
+    arrays, shapes = [], {}
+    for n in posed:
+        try:
+            a = np.asarray(poses[n], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InvalidInput(f"poses[{n!r}]: expected a (k, 4, 4) or (4, 4) array of floats") from None
+        if a.shape != (4, 4) and (a.ndim != 3 or a.shape[1:] != (4, 4)):
+            raise InvalidInput(f"poses[{n!r}]: expected shape (k, 4, 4) or (4, 4), got {a.shape}")
+        arrays.append(a)
+        if a.ndim == 3:
+            shapes[n] = a.shape
+    ks = {s[0] for s in shapes.values()}
+    if len(ks) > 1:
+        raise InvalidInput(f"poses: expected the same batch size k in every (k, 4, 4) pose, got {shapes}")
+    k = ks.pop() if ks else 1
+    if k == 0:
+        raise InvalidInput(f"poses: expected a batch of k >= 1 configurations, got {shapes}")
+    stack = np.empty((k, len(posed) + 1, 4, 4))
+    for i, a in enumerate(arrays):
+        stack[:, i] = a
+    stack[:, -1] = _IDENTITY
+    flat = stack.reshape(-1, 4, 4)
+    bad = _check_rigid(flat, len(flat), ORTHONORMAL_TOL, MAX_COORD_M)
+    if bad >= 0:
+        c, i = divmod(bad, len(posed) + 1)
+        where = f"poses[{posed[i]!r}][{c}]" if posed[i] in shapes else f"poses[{posed[i]!r}]"
+        check_pose(flat[bad], where)  # raises with the details
+        raise InvalidInput(f"{where}: expected a proper rigid transform")  # not reached
+    return stack
+
+
+def _kept(ranges: Mapping[tuple[str, str], float], pairs: Iterable[PairSpec]) -> dict:
+    """The pair ranges of the pairs still monitored."""
+    keys = {p.key for p in pairs}
+    return {k: r for k, r in ranges.items() if k in keys}
+
+
 _IDENTITY = np.eye(4)
+#: SceneState._plans key of the plan over every monitored pair.
+_ALL = object()
 _IDENTITY.flags.writeable = False
 
 

@@ -25,7 +25,10 @@ _PREPARED_KEY = "wire"
 #: The DistanceRequest fields the compiled path leaves to the Python path: a request
 #: that sets one goes there. With _native.WIRE_REQUEST_KEYS (the ones it reads) they
 #: are every field of the schema (tests/server/service/test_hotpath.py).
-FALLS_BACK = ("pairs", "margin_m", "exact", "method")
+FALLS_BACK = ("pairs", "margin_m", "exact", "method", "with_poses")
+#: The DistanceReply fields only the Python path writes: they answer a FALLS_BACK field
+#: (``poses`` answers ``with_poses``), and are absent from the wire otherwise.
+PYTHON_PATH_REPLY_FIELDS = ("poses",)
 
 
 def wire_plan(engine: DistanceEngine, scene: Any = None, st: Any = None) -> _native.WirePlan:
@@ -43,11 +46,10 @@ def wire_plan(engine: DistanceEngine, scene: Any = None, st: Any = None) -> _nat
     trees = plan.prepared.get("fast")
     if trees is None:
         trees = plan.prepared["fast"] = methods.fast.prepare(plan.clouds_a, plan.clouds_b)
-    m = len(plan.specs)
     # moving clouds no pair uses: a request may pose them; the Python path ignores those poses
     unused = [n for n, c in st.clouds.items() if not c.is_static and n not in plan.posed]
     wp = _native.WirePlan(
-        plan.posed, unused, trees[0], trees[1], plan.idx_a.tolist(), plan.idx_b.tolist(), [engine.range_m] * m,
+        plan.posed, unused, trees[0], trees[1], plan.idx_a.tolist(), plan.idx_b.tolist(), engine.cutoffs(st, plan.specs).tolist(),
         plan.hints, plan.margins.tolist(), [p.a for p in plan.specs], [p.b for p in plan.specs],
         int(st.version), "fast", ORTHONORMAL_TOL, MAX_COORD_M,
     )
