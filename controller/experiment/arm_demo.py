@@ -215,6 +215,8 @@ def run_arm_demo(cfg: DemoConfig) -> dict:
     from clearance.server.scene import scene_table
 
     t_run0 = time.monotonic()
+    if cfg.view_port is not None:
+        _say(cfg, "clearance demo: --view shows the crane's demo; the arm's runs go without it (not yet supported)")
     scene_path = resolve_scene(cfg.scene_path)
     table = scene_table(scene_path)
     robot = table.get("demo", {}).get("robot")
