@@ -1,7 +1,8 @@
 """The avoidance laws: the paper's (eqs. 3-11) as written, the full APF law, and the certified filter.
 
 One control step (``ControlLaw.step``), all vectors in the world frame, metres;
-the robot is anything with point Jacobians (controller.robot), the crane today.
+the robot is anything with point Jacobians (controller.robot): the crane, and any URDF arm
+(controller.arm: a TCP link's position, or its pose, with the redundant joints in the null space).
 Every pair of the server's answer is checked first (controller.trust): NaN, a
 bad direction, points that disagree, a margin that is not a distance, a missing
 pair: ``UntrustedDistance``, a protective stop in the loop.
