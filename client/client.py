@@ -25,6 +25,8 @@ from clearance.proto.messages import (
     CloudInfo,
     CloudReply,
     CloudRequest,
+    DistanceBatchReply,
+    DistanceBatchRequest,
     DistanceReply,
     DistanceRequest,
     Empty,
@@ -34,6 +36,9 @@ from clearance.proto.messages import (
     StatsReply,
 )
 from clearance.proto.rpc import DEFAULT_TIMEOUT_S, PUT_TIMEOUT_S, Requester
+
+#: Default timeout of a batch request, seconds (10,000 arm configurations take about 1 s).
+BATCH_TIMEOUT_S = 10.0
 
 
 class Client:
@@ -118,6 +123,36 @@ class Client:
         data = self._call(keys.distance(self.scene), req.encode(self.fmt), timeout_s,
                           self._querier if timeout_s is None else None)
         return DistanceReply.decode(data, self.fmt_of_reply)
+
+    def distance_batch(
+        self,
+        *,
+        robot: str | None = None,
+        q: Any = None,
+        poses_batch: Mapping[str, Any] | None = None,
+        poses: Mapping[str, Any] | None = None,
+        pairs: Iterable[tuple[str, str]] | None = None,
+        margin_m: float | None = None,
+        exact: bool = False,
+        points: bool = False,
+        range_m: float | None = None,
+        timeout_s: float | None = BATCH_TIMEOUT_S,
+    ) -> DistanceBatchReply:
+        """Every pair at k configurations in one request (planners, model-predictive control).
+
+        robot, q : a robot of the server and a (k, dof) array of joint vectors (rad / m); and / or
+        poses_batch : name -> (k, 4, 4) T_world_<name>. poses : name -> (4, 4), the same in all k.
+        points : also the closest points ((k, m, 3) each). range_m : compute only up to this
+        (>= each pair's margin). Returns (k, m) arrays: ``distance_m[c, p]``.
+        """
+        req = DistanceBatchRequest(
+            robot, None if q is None else np.asarray(q, dtype=np.float64),
+            {k: np.asarray(v, dtype=np.float64) for k, v in (poses_batch or {}).items()},
+            {k: Pose(np.asarray(v, dtype=np.float64)) for k, v in (poses or {}).items()},
+            None if pairs is None else tuple((a, b) for a, b in pairs), margin_m, exact, points, range_m,
+        )
+        data = self._call(keys.distance_batch(self.scene), req.encode(self.fmt), timeout_s)
+        return DistanceBatchReply.decode(data, self.fmt_of_reply)
 
     def put_cloud(self, name: str, points: Any, *, frame: str = "world", pairs: Iterable[Pair | tuple] = (),
                   timeout_s: float | None = PUT_TIMEOUT_S) -> CloudInfo:

@@ -14,6 +14,7 @@ ROOT = "clearance"
 
 #: Leaf names under the prefix (queryables unless noted).
 DISTANCE = "distance"  # distance query (hot path)
+DISTANCE_BATCH = "distance_batch"  # k configurations in one request (planners, MPC)
 CLOUD = "cloud"  # cloud/<name>: put / delete / get of one cloud (the server answers cloud/**)
 OBJECTS = "objects"  # list clouds, pairs, robots
 STATS = "stats"  # server counters and latency percentiles
@@ -28,6 +29,10 @@ def prefix(scene: str) -> str:
 
 def distance(scene: str) -> str:
     return f"{prefix(scene)}/{DISTANCE}"
+
+
+def distance_batch(scene: str) -> str:
+    return f"{prefix(scene)}/{DISTANCE_BATCH}"
 
 
 def cloud(scene: str, name: str = "**") -> str:

@@ -306,6 +306,124 @@ class DistanceReply(Message, frozen=True):
         return cls(pairs, int(scene_version), float(compute_s), float(server_s), method, None, posed)
 
 
+class DistanceBatchRequest(Message, frozen=True, omit_defaults=True):
+    """Key ``.../distance_batch``: k configurations in one request, answered in one compiled call.
+
+    robot, q : a robot of the server and a (k, dof) array of joint vectors (rad / m).
+    poses_batch : name -> (k, 4, 4) ``T_world_<name>`` arrays, one pose per configuration.
+    poses : name -> Pose, the same in every configuration (as DistanceRequest's).
+    At least one of q / poses_batch; every batched field has the same k >= 1.
+    pairs, margin_m, exact : as DistanceRequest's (the method is always "fast").
+    points : also answer the closest points and directions ((k, m, 3) each).
+    range_m : compute only up to this (never below a pair's margin, never above the
+        server's range): a planner asking whether pairs keep their margins sends them.
+    """
+
+    robot: Optional[str] = None
+    q: Optional[np.ndarray] = None
+    poses_batch: dict[str, np.ndarray] = {}
+    poses: dict[str, Pose] = {}
+    pairs: Optional[tuple[tuple[str, str], ...]] = None
+    margin_m: Optional[float] = None
+    exact: bool = False
+    points: bool = False
+    range_m: Optional[float] = None
+
+    def __post_init__(self) -> None:
+        ks: dict[str, tuple] = {}
+        if self.robot is not None:
+            check_name(self.robot, "robot")
+            if self.q is None:
+                raise InvalidInput("distance batch with 'robot': missing field 'q' (a (k, dof) array)")
+        if self.q is not None:
+            q = np.asarray(self.q, dtype=np.float64)
+            if self.robot is None:
+                raise InvalidInput("q: a batch of joint vectors needs 'robot'")
+            if q.ndim != 2 or not np.isfinite(q).all():
+                raise InvalidInput(f"q: expected a (k, dof) array of finite joint positions, got shape {q.shape}")
+            force_setattr(self, "q", q)
+            ks["q"] = q.shape
+        batch = {}
+        for name, T in self.poses_batch.items():
+            a = np.asarray(T, dtype=np.float64)
+            if a.ndim != 3 or a.shape[1:] != (4, 4):
+                raise InvalidInput(f"poses_batch[{check_name(name, 'poses_batch: object name')!r}]: "
+                                   f"expected shape (k, 4, 4), got {a.shape}")
+            batch[name] = a
+            ks[f"poses_batch[{name!r}]"] = a.shape
+        force_setattr(self, "poses_batch", batch)
+        force_setattr(self, "poses", {check_name(n, "poses: object name"): p if isinstance(p, Pose)
+                                      else Pose(np.asarray(p, dtype=np.float64)) for n, p in self.poses.items()})
+        if not ks:
+            raise InvalidInput("distance batch: expected 'q' (a (k, dof) array, with 'robot') or 'poses_batch', got neither")
+        k = {s[0] for s in ks.values()}
+        if len(k) > 1:
+            raise InvalidInput("distance batch: expected one batch size k in every batched field, got "
+                               + ", ".join(f"{n} {s}" for n, s in ks.items()))
+        if k.pop() < 1:
+            raise InvalidInput("distance batch: expected a batch of k >= 1 configurations, got "
+                               + ", ".join(f"{n} {s}" for n, s in ks.items()))
+        if self.margin_m is not None:
+            check_distance(self.margin_m, "margin_m")
+        if self.range_m is not None:
+            check_distance(self.range_m, "range_m", allow_zero=False)
+
+    def pose_matrices_shared(self) -> dict[str, np.ndarray]:
+        """name -> T_world_<name> (4, 4) of the poses shared by every configuration."""
+        return {n: p.T for n, p in self.poses.items()}
+
+    @property
+    def k(self) -> int:
+        """The number of configurations."""
+        return len(self.q) if self.q is not None else len(next(iter(self.poses_batch.values())))
+
+
+class DistanceBatchReply(Message, frozen=True, omit_defaults=True):
+    """Reply of ``.../distance_batch``: (k, m) arrays, configuration c, pair p at [c, p].
+
+    pairs : the m pairs (a, b), in the order asked (all monitored: their order);
+    margin_m : (m,). distance_m : (k, m) metres, inf where clear (null in JSON);
+    lower_bound_m : (k, m) proven bounds; min_distance_m : (k,) the smallest per
+    configuration. point_a_world, point_b_world, direction_world : (k, m, 3)
+    when asked for (``points``), NaN where clear.
+    """
+
+    pairs: tuple[tuple[str, str], ...]
+    margin_m: tuple[float, ...]
+    distance_m: np.ndarray
+    lower_bound_m: np.ndarray
+    min_distance_m: np.ndarray
+    scene_version: int
+    compute_s: float = 0.0
+    server_s: float = 0.0
+    point_a_world: Optional[np.ndarray] = None
+    point_b_world: Optional[np.ndarray] = None
+    direction_world: Optional[np.ndarray] = None
+
+    def __post_init__(self) -> None:
+        for f in ("distance_m", "lower_bound_m", "min_distance_m"):  # JSON's null: inf (distances are never NaN)
+            v = np.asarray(getattr(self, f), dtype=np.float64)
+            if np.isnan(v).any():
+                v = np.where(np.isnan(v), math.inf, v)
+            force_setattr(self, f, v)
+
+    @property
+    def within_margin(self) -> np.ndarray:
+        """(k, m) bool: each pair within its margin."""
+        return self.distance_m <= np.asarray(self.margin_m)
+
+    @classmethod
+    def from_result(cls, res: Any, server_s: float = 0.0) -> "DistanceBatchReply":
+        """From an engine BatchResult (duck-typed)."""
+        pts = res.table.shape[2] == 11
+        d = np.ascontiguousarray(res.table[:, :, 0])
+        return cls(tuple((p.a, p.b) for p in res.specs), tuple(p.margin_m for p in res.specs), d,
+                   np.ascontiguousarray(res.table[:, :, 1]),
+                   d.min(axis=1) if d.shape[1] else np.full(len(d), math.inf), int(res.scene_version),
+                   float(res.compute_s), float(server_s),
+                   *(np.ascontiguousarray(res.table[:, :, c:c + 3]) if pts else None for c in (2, 5, 8)))
+
+
 class CloudRequest(Message, frozen=True, omit_defaults=True):
     """Key ``.../cloud/<name>``: the one request union of that key, told apart by ``op``.
 

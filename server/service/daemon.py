@@ -165,6 +165,7 @@ class Server(Lifecycle):
         fifo = zenoh.handlers.FifoChannel
         plan = [
             ("distance", keys.distance(name), ring(self.config.distance_ring)),
+            ("distance_batch", keys.distance_batch(name), fifo(16)),  # its own loop: a long batch delays no query
             ("cloud", keys.cloud(name), fifo(64)),
             ("objects", keys.objects(name), fifo(64)),
             ("stats", keys.stats(name), fifo(64)),

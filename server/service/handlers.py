@@ -31,6 +31,8 @@ from clearance.proto.messages import (
     CloudInfo,
     CloudReply,
     CloudRequest,
+    DistanceBatchReply,
+    DistanceBatchRequest,
     DistanceReply,
     DistanceRequest,
     Empty,
@@ -47,7 +49,7 @@ from clearance.server.service.store import CloudStore, StoredCloud, points_sha25
 log = logging.getLogger("clearance.server")
 
 #: Request kinds (the leaf of the key) the service answers.
-KINDS = ("distance", "cloud", "objects", "stats")
+KINDS = ("distance", "distance_batch", "cloud", "objects", "stats")
 #: Distance latencies kept for the stats percentiles.
 STATS_WINDOW = 2000
 @dataclass(frozen=True)
@@ -137,6 +139,8 @@ class Service:
                 raise PayloadTooLarge(f"payload: expected at most {self.max_payload_bytes} bytes, got {len(data)}")
             if kind == "distance":
                 out = self.distance(data, fmt, t0)
+            elif kind == "distance_batch":
+                out = self.distance_batch(data, fmt, t0)
             elif kind == "cloud":
                 out = self.cloud(key, data, fmt)
             elif kind == "objects":
@@ -214,6 +218,31 @@ class Service:
             raise InvalidInput(f"poses: {sorted(clash)} are posed by robot {req.robot!r}'s joints; give them once")
         poses.update(got)
         return poses
+
+    def distance_batch(self, data: bytes, fmt: str, t0: float | None = None) -> bytes:
+        """k configurations in one compiled call (DistanceEngine.query_batch); the reply's (k, m)
+        arrays must fit in the payload limit too."""
+        t0 = time.perf_counter() if t0 is None else t0
+        req = DistanceBatchRequest.decode(data, fmt)
+        m = len(req.pairs) if req.pairs is not None else len(self.engine.state.pairs)
+        reply_bytes = req.k * m * 8 * (11 if req.points else 2) + 8 * req.k
+        if reply_bytes > self.max_payload_bytes:
+            raise InvalidInput(f"distance batch: a reply of k = {req.k} configurations x m = {m} pairs would take "
+                               f"~{reply_bytes} bytes, more than the {self.max_payload_bytes} allowed; split the batch")
+        poses: dict[str, Any] = {**req.pose_matrices_shared(), **req.poses_batch}
+        if req.robot is not None:
+            robots = getattr(self.scene, "robots", None) or {}
+            if req.robot not in robots:
+                raise UnknownObject(f"robot: no robot model named {req.robot!r}; known: {sorted(robots)}")
+            per = [self.scene.poses_from_joints(req.robot, q) for q in req.q]
+            got = {name: np.stack([p[name] for p in per]) for name in per[0]}
+            clash = set(poses) & set(got)
+            if clash:
+                raise InvalidInput(f"poses: {sorted(clash)} are posed by robot {req.robot!r}'s joints; give them once")
+            poses.update(got)
+        res = self.engine.query_batch(poses, pairs=req.pairs, margin_m=req.margin_m, exact=req.exact,
+                                      points=req.points, range_m=req.range_m)
+        return DistanceBatchReply.from_result(res, time.perf_counter() - t0).encode(fmt)
 
     # ---------------------------------------------------------------- cloud
     def cloud(self, key: str, data: bytes, fmt: str) -> bytes:
