@@ -46,6 +46,8 @@ class Client:
     use_querier : send distance queries through a declared Querier (steadier).
     target : "all" (default: every matching server; reads take the first
         reply, writes wait for all) or "best_matching" (one server Zenoh picks).
+    client_id : the id the server's fair queue knows this client by (README
+        "Fair service"; 1-64 of ``[A-Za-z0-9_.-]``); None: a new one per Client.
     """
 
     def __init__(
@@ -58,8 +60,11 @@ class Client:
         fmt: str = codec.MSGPACK,
         use_querier: bool = True,
         target: str = "all",
+        client_id: str | None = None,
     ) -> None:
-        self._rpc = Requester(session, transport=transport, scene=scene, timeout_s=timeout_s, fmt=fmt, target=target)
+        self._rpc = Requester(session, transport=transport, scene=scene, timeout_s=timeout_s, fmt=fmt, target=target,
+                              client_id=client_id)
+        self.client_id = self._rpc.client_id
         self.scene, self.timeout_s, self.fmt, self.target = self._rpc.scene, self._rpc.timeout_s, fmt, target
         self.session = self._rpc.session
         self._querier = self._rpc.declare_querier(keys.distance(self.scene)) if use_querier else None

@@ -17,6 +17,18 @@ faster than u_max(d_i) can always be stopped before d_s by a crane that brakes a
 a. The law enforces it on its final command (``budget_scale``): every closing
 pair over its budget slows the whole command by one factor (the direction is
 kept; a pair that is receding is never a reason to slow down).
+
+The latency is spent in three parts, and the controller's loop is held to
+them (``answer_age_bound_s``):
+
+    tau = answer age + period + actuator lag
+
+the answer age running from the joint state the server's answer was computed
+for to the command sent on it (the state's age, the query, the law), the
+period until the next command replaces it, and the actuator (valve) lag until
+the crane follows. With tau = 0.05 s, a period of 0.01 s and a valve lag of
+0.01 s, no command may act on an answer whose poses are older than 0.03 s:
+the loop stops instead (controller.late_answer, controller.loop).
 """
 from __future__ import annotations
 
@@ -60,3 +72,14 @@ def budget_scale(qdot: np.ndarray, gradients: Sequence[np.ndarray], distances_m:
             if f < s:
                 s, which = f, i
     return s, which
+
+
+def answer_age_bound_s(latency_s: float, period_s: float, actuator_lag_s: float) -> float:
+    """The oldest answer (joint state to command, s) the budget's latency covers: tau - period - lag.
+
+    Raises ValueError when nothing is left (the budget could not cover any answer)."""
+    left = latency_s - period_s - actuator_lag_s
+    if not left > 0.0:
+        raise ValueError(f"budget latency {latency_s} s leaves no time for an answer after the period "
+                         f"{period_s} s and the actuator lag {actuator_lag_s} s")
+    return left

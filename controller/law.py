@@ -158,8 +158,12 @@ class Gains:
     limit_margin : joints slow down within this fraction of their range of a limit.
     limit_zone, k_limit : within limit_zone (fraction of the range) of a limit a
         null-space term pushes the joint back, up to k_limit * v_max.
-    latency_s : the safety budget's latency: the state's age (<= 10 ms), the query
-        (<= 5 ms), the period (10 ms) and the valve lag (10 ms), rounded up.
+    latency_s : the safety budget's latency tau = answer age + period + actuator lag
+        (controller.budget): answers up to 30 ms old (the joint state they were
+        computed for to the command: a state <= 10 ms old, the query, the law,
+        and room for a late answer), the period (10 ms), the valve lag (10 ms).
+        The loop refuses older answers (controller.budget.answer_age_bound_s).
+    actuator_lag_s : the part of latency_s the valves take to follow a command.
     brake_m_s2 : the deceleration the budget counts on (<= tcp_acc_max_m_s2: the
         law's own acceleration limit must allow it).
     cbf_gamma : the filter's rate, 1/s: d' >= -gamma (d - d_safe).
@@ -196,7 +200,8 @@ class Gains:
     limit_margin: float = 0.03
     limit_zone: float = 0.15
     k_limit: float = 1.0
-    latency_s: float = 0.04
+    latency_s: float = 0.05
+    actuator_lag_s: float = 0.01
     brake_m_s2: float = 0.4
     cbf_gamma: float = 2.0
     cbf_slide_reserve_s: float = 0.25

@@ -4,23 +4,34 @@ One cycle, at absolute deadlines tick_k = t0 + k period (time.perf_counter):
 
 1. take the latest joint state (subscriber, 100 Hz from `clearance sim`);
 2. ask the collision server for every monitored pair's distance at those
-   joints (``Client.distance(robot=..., q=...)``, a declared querier whose
-   timeout ends inside the period);
+   joints (``Client.distance(robot=..., q=...)``, a declared querier that
+   waits up to ``query_timeout_s``, inside the period);
 3. the law (controller.law) -> joint velocity command -> publish;
 4. record the cycle: server round trip, compute, work, lateness (work end
-   minus tick_k + period; > 0 is a deadline miss).
+   minus tick_k + period; > 0 is a deadline miss), the answer's age.
 
-Fail-safe: a cycle without a fresh distance answer (server gone, erroring,
-or answering after the query timeout), with an answer that cannot be trusted
+An answer that came within ``on_time_s`` (5 ms) for a joint state at most
+``on_time_age_s`` (15 ms: a state <= 10 ms old, a query <= 5 ms) old by the
+command is used as it is. A later one (up to the wait), or one for an older
+state, is used only when it still proves every pair safe: its distances less
+how far each link can have moved since the joint state it answered
+(controller.late_answer: joint speeds and acceleration limits x lever arms x
+age) stay beyond the safety distances; the law then sees those reduced
+distances. No command ever acts on an answer whose poses are older than the
+safety budget's latency allows (controller.budget.answer_age_bound_s: 30 ms
+of tau = 50 ms, the rest being the period and the valve lag).
+
+Fail-safe: a cycle without a fresh distance answer (server gone, erroring, no
+answer within the wait, a late one that does not prove the pairs safe, one
+too old for the budget), with an answer that cannot be trusted
 (controller.trust: a NaN or negative distance, a bad direction, closest
 points that disagree with it, a bad margin, a monitored pair missing, a clear
 pair not proven beyond the law's influence distance), without a fresh joint
-state (older than ``state_timeout_s``), or for which the law has no safe
-command (a contact first seen without a direction; the safety filter
-infeasible) commands zero velocity with the ``stop`` flag at once and reports
-PROTECTIVE_STOP; motion resumes only after ``resume_after`` consecutive fresh,
-trusted answers, from rest. The controller never moves on stale or untrusted
-distances.
+state, or for which the law has no safe command (a contact first seen without
+a direction; the safety filter infeasible) commands zero velocity with the
+``stop`` flag at once and reports PROTECTIVE_STOP; motion resumes only after
+``resume_after`` consecutive fresh, trusted answers, from rest. The
+controller never moves on stale or untrusted distances.
 
 Keys (clearance.proto.control): subscribes ``state`` and ``goal``; publishes
 ``command``, ``status``, ``telemetry``.
@@ -51,8 +62,14 @@ log = logging.getLogger("clearance.control")
 class ControlConfig:
     """What `clearance control` is told.
 
-    period_s : control period. query_timeout_s : distance query timeout (inside
-    the period). state_timeout_s : a joint state older than this is stale.
+    period_s : control period. query_timeout_s : how long a cycle waits for the
+    distance answer (inside the period: the law needs ~1 ms after it).
+    on_time_s, on_time_age_s : an answer that came within on_time_s and whose
+    poses are at most on_time_age_s old by the command is on time; any other
+    must pass the late-answer check (module docstring). state_timeout_s : a joint state older
+    than this is stale (None: the answer-age bound of the budget).
+    law_allowance_s : the time the law may take between the answer's check and
+    the command (the answer's age is checked for the command, not the check).
     resume_after : consecutive fresh answers needed to leave a protective stop.
     goal : an initial TCP goal (3,), world frame, metres (None: wait for one on Zenoh).
     record_path : write every cycle's record there (.npz) at exit.
@@ -63,8 +80,11 @@ class ControlConfig:
     scene_name: str = "paper"
     robot: str = "crane"
     period_s: float = 0.01
-    query_timeout_s: float = 0.005
-    state_timeout_s: float = 0.05
+    query_timeout_s: float = 0.008
+    on_time_s: float = 0.005
+    on_time_age_s: float = 0.015
+    state_timeout_s: float | None = None
+    law_allowance_s: float = 0.002
     resume_after: int = 2
     goal: tuple[float, float, float] | None = None
     mode: str = "avoid"
@@ -103,6 +123,63 @@ class CycleLog:
                        qdot=self.qdot[: self.n])
 
 
+class LinkExtents:
+    """The robot's link spheres as the server holds the clouds (``objects``: CloudInfo.centre_local_m,
+    radius_m), fetched off the loop by a thread: at start (until the server answers) and again
+    whenever an answer's scene version differs from the one they were read at. The loop reads
+    ``motion_for(version)``: the MotionBound of that version, or None (then a late answer is a stop)."""
+
+    def __init__(self, client: Any, kin: Any) -> None:
+        self._client, self._kin = client, kin
+        self._lock = threading.Lock()
+        self._want = threading.Event()
+        self._stop = threading.Event()
+        self._version: int | None = None
+        self._motion: Any = None
+        self._wanted_version: int | None = None
+        self._want.set()
+        self._thread = threading.Thread(target=self._run, name="clearance-control-extents", daemon=True)
+        self._thread.start()
+
+    def motion_for(self, scene_version: int) -> Any:
+        with self._lock:
+            if self._version == scene_version:
+                return self._motion
+            if self._wanted_version != scene_version:
+                self._wanted_version = scene_version
+                self._want.set()
+            return None
+
+    def _run(self) -> None:
+        import numpy as np
+        from clearance.client.errors import ClientError
+        from clearance.controller.late_answer import LinkSphere, MotionBound
+
+        while not self._stop.is_set():
+            if not self._want.wait(0.5):
+                continue
+            self._want.clear()
+            try:
+                rep = self._client.objects(timeout_s=1.0)
+            except ClientError:
+                self._stop.wait(0.2)
+                self._want.set()  # no server yet: try again
+                continue
+            spheres = {c.name: LinkSphere(np.asarray(c.centre_local_m, dtype=float), float(c.radius_m))
+                       for c in rep.clouds if c.centre_local_m is not None and c.radius_m is not None}
+            motion = MotionBound(self._kin, spheres)
+            with self._lock:
+                self._version, self._motion = rep.scene_version, motion
+                again = self._wanted_version is not None and self._wanted_version != rep.scene_version
+            if again:  # it moved on meanwhile
+                self._want.set()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._want.set()
+        self._thread.join(2.0)
+
+
 class Controller(Lifecycle):
     """The controller daemon: startup, the fixed-period loop, shutdown."""
 
@@ -120,15 +197,17 @@ class Controller(Lifecycle):
         self.cycles = 0
         self.misses = 0
         self.protective_stops = 0
+        self.late_used = 0  # late answers acted on (they proved every pair safe)
+        self.extents: Any = None
 
     # -------------------------------------------------------------- startup
     def startup(self) -> None:
         import numpy as np
-        import zenoh
         from clearance.client.client import Client
+        from clearance.controller.budget import answer_age_bound_s
         from clearance.controller.law import ControlLaw, Gains
         from clearance.proto import control
-        from clearance.proto.config import zenoh_config
+        from clearance.proto.session import open_session
         from clearance.server.scene import robot_from_scene, scene_table
 
         cfg = self.config
@@ -140,8 +219,19 @@ class Controller(Lifecycle):
         #: the scene's monitored pairs of this robot: each must be in every answer
         self.expected_pairs = tuple((p["a"], p["b"]) for p in table.get("pairs", [])
                                     if p.get("a") in links or p.get("b") in links)
-        self.session = zenoh.open(zenoh_config(cfg.transport, role="client"))
-        self.client = Client(self.session, scene=cfg.scene_name, timeout_s=cfg.query_timeout_s, use_querier=True)
+        self.session = open_session(cfg.transport, role="client")
+        # the budget's latency bounds the answers the loop may act on (controller.budget)
+        self.max_answer_age_s = answer_age_bound_s(self.law.g.latency_s, cfg.period_s, self.law.g.actuator_lag_s)
+        if not cfg.on_time_s <= cfg.query_timeout_s < cfg.period_s:
+            raise ValueError(f"expected on-time {cfg.on_time_s} s <= query timeout {cfg.query_timeout_s} s < period "
+                             f"{cfg.period_s} s")
+        if cfg.query_timeout_s + cfg.law_allowance_s >= self.max_answer_age_s:
+            raise ValueError(f"query timeout {cfg.query_timeout_s} s + law allowance {cfg.law_allowance_s} s leave no "
+                             f"room in the answer-age bound {self.max_answer_age_s:.3f} s of the budget (latency "
+                             f"{self.law.g.latency_s} s)")
+        self.client = Client(self.session, scene=cfg.scene_name, timeout_s=cfg.query_timeout_s, use_querier=True,
+                             client_id=f"control-{cfg.robot}-{os.getpid()}")
+        self.extents = LinkExtents(self.client, self.law.kin)
         key = lambda leaf: control.crane_key(cfg.scene_name, cfg.robot, leaf)  # noqa: E731
         self.pub_cmd = self.session.declare_publisher(key(control.COMMAND))
         self.pub_status = self.session.declare_publisher(key(control.STATUS))
@@ -153,8 +243,10 @@ class Controller(Lifecycle):
             self._goal_pending = control.Goal(tuple(cfg.goal), cfg.mode, "cli")
         self.log = CycleLog(control.TELEMETRY_FIELDS, self.model.dof)
         sys.setswitchinterval(0.0005)  # a Zenoh callback thread yields the GIL to the loop quickly
-        log.info("clearance control: robot %r of scene %r, period %.1f ms, query timeout %.1f ms, keys %s, pid %d",
-                 cfg.robot, cfg.scene_name, cfg.period_s * 1e3, cfg.query_timeout_s * 1e3, key("*"), os.getpid())
+        log.info("clearance control: robot %r of scene %r, period %.1f ms, answers on time within %.1f ms, late ones "
+                 "waited for up to %.1f ms, none older than %.1f ms (budget latency %.0f ms), keys %s, pid %d",
+                 cfg.robot, cfg.scene_name, cfg.period_s * 1e3, cfg.on_time_s * 1e3, cfg.query_timeout_s * 1e3,
+                 self.max_answer_age_s * 1e3, self.law.g.latency_s * 1e3, key("*"), os.getpid())
 
     def _on_state(self, sample: Any) -> None:
         try:
@@ -171,11 +263,14 @@ class Controller(Lifecycle):
     # -------------------------------------------------------------- the loop
     def serve_forever(self) -> None:
         from clearance.client.errors import ClientError
-        from clearance.controller.trust import ProtectiveStop, check_pairs
+        from clearance.controller.late_answer import late_views
+        from clearance.controller.trust import ProtectiveStop, UntrustedDistance, check_pairs
 
         np, c, cfg = self._np, self._c, self.config
         law, client = self.law, self.client
         period = cfg.period_s
+        max_age = self.max_answer_age_s
+        state_limit = max_age if cfg.state_timeout_s is None else cfg.state_timeout_s
         dof = self.model.dof
         zeros = (0.0,) * dof
         robot = cfg.robot
@@ -207,16 +302,15 @@ class Controller(Lifecycle):
             state_age = math.inf if st is None else now_mono - st.stamp_s
             rtt = math.nan
             reply = None
-            if st is None or state_age > cfg.state_timeout_s:
-                reason = "no fresh joint state"
+            answer_age = reserve = math.nan
+            if st is None or state_age > state_limit:
+                reason = "no fresh joint state" if st is None else \
+                    f"joint state too old ({state_age * 1e3:.1f} ms > {state_limit * 1e3:.1f} ms)"
             else:
                 tq = pc()
                 try:
                     reply = client.distance(robot=robot, q=st.q)
                     rtt = pc() - tq
-                    if rtt > cfg.query_timeout_s:  # arrived, but too late to act on within this period
-                        reply = None
-                        reason = f"distance answer late ({rtt * 1e3:.1f} ms > {cfg.query_timeout_s * 1e3:.1f} ms)"
                 except ClientError as exc:
                     rtt = pc() - tq
                     reason = f"no fresh distance answer ({type(exc).__name__}: {exc})"
@@ -225,9 +319,38 @@ class Controller(Lifecycle):
             if reply is not None:
                 try:  # an answer that cannot be trusted is no answer (controller.trust)
                     views = check_pairs(reply.pairs, seen_range_m=law.g.rho_0_m, expected=self.expected_pairs)
+                    # the age of the poses when the command goes out (the law's allowance included)
+                    answer_age = time.monotonic() - st.stamp_s + cfg.law_allowance_s
+                    if answer_age > max_age:
+                        raise UntrustedDistance(f"distance answer too old for the budget (poses {answer_age * 1e3:.1f} ms "
+                                                f"old by the command, at most {max_age * 1e3:.1f} ms; round trip "
+                                                f"{rtt * 1e3:.1f} ms)")
+                    reserve = 0.0
+                    checked = views
+                    late = rtt > cfg.on_time_s or answer_age > cfg.on_time_age_s
+                    if late:  # only if it still proves every pair safe
+                        what = f"late answer ({rtt * 1e3:.1f} ms, poses {answer_age * 1e3:.1f} ms old)"
+                        motion = self.extents.motion_for(reply.scene_version)
+                        if motion is None:
+                            raise UntrustedDistance(f"{what}: the links' extents of scene version "
+                                                    f"{reply.scene_version} are not known yet")
+                        moved = motion.per_link(st.q, st.qdot, answer_age)
+                        views, reserve = late_views(views, moved, links=law.kin.links, seen_range_m=law.g.rho_0_m,
+                                                    what=what)
                     out = law.step(np.asarray(st.q), views, period)  # stepped while stopped too: its checks count
+                    age_cmd = time.monotonic() - st.stamp_s  # by the command, which goes out now
+                    if age_cmd > max_age:
+                        raise UntrustedDistance(f"the command would act on poses {age_cmd * 1e3:.1f} ms old, older than "
+                                                f"the budget covers ({max_age * 1e3:.1f} ms)")
+                    if late and age_cmd > answer_age:  # the law overran its allowance: check again, for now
+                        moved = motion.per_link(st.q, st.qdot, age_cmd)
+                        _, reserve = late_views(checked, moved, links=law.kin.links, seen_range_m=law.g.rho_0_m,
+                                                what=f"{what}, by the command {age_cmd * 1e3:.1f} ms")
+                    if reserve > 0.0 and not stopped:
+                        self.late_used += 1
                 except ProtectiveStop as exc:
                     reply = None
+                    out = None
                     reason = f"{type(exc).__name__}: {exc}"
             fresh = reply is not None
             fresh_run = fresh_run + 1 if fresh else 0
@@ -269,7 +392,7 @@ class Controller(Lifecycle):
                 self.misses += 1
             self.cycles = seq
             row = (now_mono, tick, state_age, rtt, compute, t_work - t0, lateness, 1.0 if fresh else 0.0,
-                   float(codes.get(state_name, -1)), *p, *pdot, err, d_min)
+                   float(codes.get(state_name, -1)), *p, *pdot, err, d_min, answer_age, reserve)
             q_rec = st.q if st is not None else zeros
             self.log.add(row, q_rec, qdot)
             self.pub_tel.put(c.Telemetry(seq, leg, mode, row, tuple(q_rec), qdot, dists).encode())
@@ -297,6 +420,8 @@ class Controller(Lifecycle):
                 pass
         if self.config.record_path and getattr(self, "log", None) is not None:
             self.log.save(self.config.record_path)
+        if self.extents is not None:
+            self.extents.close()
         if self.client is not None:
             self.client.close()
         for d in reversed(self._declared):
@@ -308,8 +433,10 @@ class Controller(Lifecycle):
         if self.session is not None:
             self.session.close()
             self.session = None
-        log.info("clearance control: stopped after %d cycles, %d deadline misses, %d protective stops",
-                 self.cycles, self.misses, self.protective_stops)
+
+    def stop_summary(self) -> str:
+        return (f" after {self.cycles} cycles, {self.misses} deadline misses, {self.protective_stops} protective stops, "
+                f"{self.late_used} late answers used")
 
 
 # ------------------------------------------------------------------------ CLI
@@ -318,8 +445,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="scene TOML the server runs (for the robot model; default the paper scene)")
     parser.add_argument("--robot", default="crane", help="robot to control (default crane)")
     parser.add_argument("--period-s", type=float, default=0.01, help="control period (default 0.01 s)")
-    parser.add_argument("--query-timeout-s", type=float, default=0.005,
-                        help="distance query timeout, inside the period (default 0.005 s)")
+    parser.add_argument("--query-timeout-s", type=float, default=0.008,
+                        help="how long a cycle waits for the distance answer, inside the period (default 0.008 s)")
+    parser.add_argument("--on-time-s", type=float, default=0.005,
+                        help="an answer within this is used as it is; a later one only if it still proves every "
+                             "pair safe, less what the links can have moved since (default 0.005 s)")
     parser.add_argument("--resume-after", type=int, default=2, help="fresh answers needed to resume (default 2)")
     parser.add_argument("--goal", help="initial TCP goal x,y,z (metres, world frame); else wait for one on Zenoh")
     parser.add_argument("--law", choices=("avoid", "cbf", "paper", "conventional"), default="avoid",
@@ -343,7 +473,8 @@ def config_from_args(args: argparse.Namespace) -> ControlConfig:
             raise SystemExit(f"--gain: expected NAME=VALUE, got {g!r}")
         overrides.append((name.strip(), float(value)))
     return ControlConfig(scene_path=args.scene, scene_name=args.scene_name or "paper", robot=args.robot,
-                         period_s=args.period_s, query_timeout_s=args.query_timeout_s, resume_after=args.resume_after,
+                         period_s=args.period_s, query_timeout_s=args.query_timeout_s, on_time_s=args.on_time_s,
+                         resume_after=args.resume_after,
                          goal=goal, mode=args.law, record_path=args.record, law_overrides=tuple(overrides),
                          transport=TransportConfig.from_args(args))
 

@@ -19,7 +19,7 @@ from typing import Any, Protocol, Sequence
 
 import numpy as np
 
-from clearance.server.model.kinematics import CraneModel, frame_poses
+from clearance.server.model.kinematics import CraneModel, frame_poses, link_poses
 
 
 class RobotFrames(Protocol):
@@ -44,6 +44,10 @@ class RobotKinematics(Protocol):
     ee_link: str
 
     def frames(self, q: Sequence[float]) -> RobotFrames: ...
+
+    def link_poses(self, q: Sequence[float]) -> dict[str, np.ndarray]:
+        """T_world_<link> (4, 4) of every link at q (the late-answer check places each link's cloud with it)."""
+        ...
 
 
 class Frames:
@@ -109,6 +113,9 @@ class CraneKinematics:
 
     def frames(self, q: Sequence[float]) -> Frames:
         return Frames(self.model, q)
+
+    def link_poses(self, q: Sequence[float]) -> dict[str, np.ndarray]:
+        return link_poses(self.model, q)
 
 
 def as_kinematics(model: Any) -> RobotKinematics:

@@ -208,6 +208,7 @@ class Status(_Msg):
 TELEMETRY_FIELDS = (
     "stamp_s", "tick_s", "state_age_s", "rtt_s", "compute_s", "work_s", "lateness_s", "fresh",
     "state_code", "p_x", "p_y", "p_z", "pdot_x", "pdot_y", "pdot_z", "error_m", "d_min_m",
+    "answer_age_s", "late_reserve_m",
 )
 #: Numeric codes of the controller states in telemetry rows.
 STATE_CODES = {IDLE: 0, MOVING: 1, ESCAPING: 2, REACHED: 3, STALLED: 4, PROTECTIVE_STOP: 5}
@@ -222,7 +223,9 @@ class Telemetry(_Msg):
     law compute, whole work (tick to command sent), lateness (work end minus
     tick + period; > 0 is a deadline miss), fresh (1: a fresh distance answer),
     state code, p_TCP and commanded TCP velocity, goal error and the server's
-    smallest distance (inf: all clear). q, qdot_cmd : (dof,).
+    smallest distance (inf: all clear), the answer's age by the command (from
+    the joint state it answered; NaN: no answer) and the late-answer reserve
+    taken off its distances (0: on time; NaN: no answer). q, qdot_cmd : (dof,).
     distances_m : per monitored pair, the server's distance (inf: clear).
     """
 

@@ -62,6 +62,14 @@ class InternalError(ClearanceError):
     code = "internal"
 
 
+class TransportError(ClearanceError):
+    """A Zenoh session could not be opened: a bad or taken endpoint, a bad config file,
+    nothing to connect to, or a session the other side refused (authentication).
+    ``str()`` names the flag and the endpoint and says what is wrong, in words."""
+
+    code = "transport"
+
+
 class RequestError(ClearanceError):
     """Base of what a requester (``proto.rpc``, the Client) raises about one request."""
 

@@ -19,6 +19,9 @@ OBJECTS = "objects"  # list clouds, pairs, robots
 STATS = "stats"  # server counters and latency percentiles
 ALIVE = "alive"  # liveliness token of a running server
 SCAN = "scan"  # scan/<cloud>: scan lines of a live environment (Zenoh put / subscriber, not a query)
+#: The selector parameter carrying a requester's client id (``.../distance?client=<id>``): the
+#: server queues distance queries per id (fair service; README "Wire protocol", "Fair service").
+CLIENT_PARAMETER = "client"
 
 
 def prefix(scene: str) -> str:

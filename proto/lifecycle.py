@@ -1,7 +1,9 @@
 """The lifecycle every long-running clearance process shares (uvicorn style).
 
 start-up, serve until SIGINT / SIGTERM (the handlers only set a flag), shut
-down; a start-up failure is one log line and exit code 1, never a traceback.
+down, one ``<process>: stopped`` line; a start-up failure is exactly one log
+line (``<process>: cannot start: <what is wrong>``, no source path of a
+dependency) and exit code 1, never a traceback, nor a ``stopped`` line after it.
 What start-up built is frozen out of the garbage collector before serving;
 a real-time loop collects in its slack time (SlackGC).
 """
@@ -15,6 +17,7 @@ import threading
 from typing import Any
 
 from clearance.proto.errors import ClearanceError
+from clearance.proto.session import clean_message
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
@@ -27,7 +30,8 @@ def configure_logging(level: str) -> None:
 class Lifecycle:
     """Mixin: subclasses set ``process_name`` and ``_log`` and define
     ``startup()``, ``serve_forever()`` (until ``should_exit`` is set) and
-    ``shutdown()`` (safe to call after a partial start-up)."""
+    ``shutdown()`` (safe to call after a partial start-up; it logs no
+    ``stopped`` line: ``run`` does, with ``stop_summary()``)."""
 
     process_name = "clearance"
     _log = logging.getLogger("clearance")
@@ -47,11 +51,14 @@ class Lifecycle:
         try:
             self.startup()  # type: ignore[attr-defined]
         except Exception as exc:  # a bad scene / point file, a taken port, a bad Zenoh config...
-            # ClearanceErrors (SceneError, ...) already name the file and the field.
-            what = str(exc) if isinstance(exc, ClearanceError) else f"{type(exc).__name__}: {exc}"
+            # ClearanceErrors (SceneError, TransportError, ...) already name the file / flag and the field.
+            what = str(exc) if isinstance(exc, ClearanceError) else clean_message(f"{type(exc).__name__}: {exc}")
             self._log.error("%s: cannot start: %s", self.process_name, what)
             self._log.debug("start-up failure", exc_info=True)
-            self.shutdown()  # type: ignore[attr-defined]  # an open session would keep the process alive
+            try:
+                self.shutdown()  # type: ignore[attr-defined]  # an open session would keep the process alive
+            except Exception:
+                self._log.debug("shutdown after a failed start-up", exc_info=True)
             return 1
         # Start-up objects (scene, indexes, modules: ~60k in the server) leave the
         # collector's generations: a full collection over them took 10-16 ms,
@@ -63,7 +70,12 @@ class Lifecycle:
             self.serve_forever()  # type: ignore[attr-defined]
         finally:
             self.shutdown()  # type: ignore[attr-defined]
+            self._log.info("%s: stopped%s", self.process_name, self.stop_summary())
         return 0
+
+    def stop_summary(self) -> str:
+        """Appended to the ``stopped`` line (e.g. " after 4200 cycles, ..."); empty by default."""
+        return ""
 
 
 class SlackGC:

@@ -324,6 +324,9 @@ class CloudInfo(Message, frozen=True):
     """One cloud: name, frame, point count, version (bumped on replace), sha256 of its points.
 
     sha256 : hex digest of the points as little-endian float64, C order ((n, 3) row-major).
+    centre_local_m, radius_m : a sphere in the cloud's own frame holding every point (centre:
+        the middle of the points' bounding box), metres; None from a server that does not say
+        (a controller uses it to bound how far a link can move while an answer is late).
     """
 
     name: str
@@ -331,6 +334,8 @@ class CloudInfo(Message, frozen=True):
     n_points: int
     version: int
     sha256: str
+    centre_local_m: Optional[tuple[float, float, float]] = None
+    radius_m: Optional[float] = None
 
 
 class CloudReply(Message, frozen=True):

@@ -11,14 +11,21 @@ server costs nothing while another answers; a write (cloud put / delete)
 waits for every server's reply and succeeds only when all that answered
 applied it. ``target="best_matching"`` sends each request to one server that
 Zenoh picks instead (a hung one then times out until its lease expires).
+
+Fairness: every request carries this requester's client id as the selector
+parameter ``client=<id>`` (README "Wire protocol"); the server queues distance
+queries per id, so another client's flood never drops this one's queries.
 """
 from __future__ import annotations
 
+import os
+import secrets
 import time
 from typing import Any
 
 from clearance.proto import codec, keys
-from clearance.proto.config import TransportConfig, zenoh_config
+from clearance.proto.config import TransportConfig
+from clearance.proto.session import AUTH_OR_UNREACHABLE, connect_endpoints, connected_to_no_one, open_session
 from clearance.proto.errors import NoServer, RequestTimeout, ServerError
 from clearance.proto.messages import Empty
 
@@ -38,15 +45,21 @@ class Requester:
     timeout_s : default request timeout, seconds.
     fmt : codec.MSGPACK (default) or codec.JSON; the server answers in it.
     target : "all" or "best_matching" (see the module docstring).
+    client_id : the id the server's fair queue knows this requester by (1-64 of
+        ``[A-Za-z0-9_.-]``); None: a new one, ``<pid>-<8 hex digits>``.
     """
 
     def __init__(self, session: Any = None, *, transport: TransportConfig | None = None, scene: str = "paper",
-                 timeout_s: float = DEFAULT_TIMEOUT_S, fmt: str = codec.MSGPACK, target: str = "all") -> None:
+                 timeout_s: float = DEFAULT_TIMEOUT_S, fmt: str = codec.MSGPACK, target: str = "all",
+                 client_id: str | None = None) -> None:
         import zenoh
 
         if target not in TARGETS:
             raise ValueError(f"target: expected one of {TARGETS}, got {target!r}")
         self.scene = keys.check_name(scene, "scene name")
+        self.client_id = keys.check_name(client_id if client_id is not None else new_client_id(), "client id")
+        #: the selector parameters every request carries
+        self.parameters = f"{keys.CLIENT_PARAMETER}={self.client_id}"
         self.timeout_s = float(timeout_s)
         self.fmt = fmt
         self.target = target
@@ -58,7 +71,9 @@ class Requester:
             "consolidation": zenoh.ConsolidationMode.NONE,
         }
         self._own = session is None
-        self.session = zenoh.open(zenoh_config(transport or TransportConfig(), role="client")) if session is None else session
+        tc = transport or TransportConfig()
+        self._endpoints = ", ".join(connect_endpoints(tc)) if session is None else ""
+        self.session = open_session(tc, role="client") if session is None else session
 
     def declare_querier(self, key: str) -> Any:
         """A declared, reusable query on ``key`` with this requester's route and timeout (steadier latency)."""
@@ -79,22 +94,29 @@ class Requester:
              write: bool = False) -> bytes:
         """The payload of the (first) success reply; raises the typed error otherwise.
 
-        A read returns at the first reply. A write collects every server's reply
-        (until Zenoh's final, or the timeout) and fails unless all that answered
-        said yes. ``querier`` (from ``declare_querier``) replaces the session's get.
+        A read returns at the first success; an error reply is raised only when
+        no server answered with one (a redundant server's answer is not lost to
+        another's ``busy``). A write collects every server's reply (until
+        Zenoh's final, or the timeout) and fails unless all that answered said
+        yes. ``querier`` (from ``declare_querier``) replaces the session's get.
         """
         timeout = self.timeout_s if timeout_s is None else float(timeout_s)
         t0 = time.perf_counter()
         if querier is not None:
-            replies = querier.get(payload=payload, encoding=self.fmt)
+            replies = querier.get(payload=payload, encoding=self.fmt, parameters=self.parameters)
         else:
-            replies = self.session.get(key, payload=payload, encoding=self.fmt, timeout=timeout, **self.route)
+            replies = self.session.get(f"{key}?{self.parameters}", payload=payload, encoding=self.fmt, timeout=timeout,
+                                       **self.route)
         if not write:
+            first_err = None
             for r in replies:
                 ok = r.ok
                 if ok is not None:
                     return ok.payload.to_bytes()
-                raise error_of(r.err, key, timeout, time.perf_counter() - t0)
+                if first_err is None:
+                    first_err = error_of(r.err, key, timeout, time.perf_counter() - t0)
+            if first_err is not None:
+                raise first_err
             raise self.no_server(key)
         oks: list[bytes] = []
         errs: list[Exception] = []
@@ -134,10 +156,19 @@ class Requester:
                 time.sleep(0.1)
 
     def no_server(self, key: str) -> NoServer:
+        if connected_to_no_one(self.session):  # a wrong password looks like this in peer mode
+            where = f": {self._endpoints}" if self._endpoints else ""
+            return NoServer(f"no server answered on {key}: this session is connected to no Zenoh node "
+                            f"({AUTH_OR_UNREACHABLE}{where})")
         return NoServer(
             f"no server answered on {key}: not running, wrong key (scene {self.scene!r}, protocol "
             f"v{keys.PROTOCOL_VERSION}), or denied by access control"
         )
+
+
+def new_client_id() -> str:
+    """A fresh client id: ``<pid>-<8 hex digits>`` (unique per requester in practice)."""
+    return f"{os.getpid()}-{secrets.token_hex(4)}"
 
 
 def error_of(err: Any, key: str, timeout_s: float, elapsed_s: float) -> Exception:

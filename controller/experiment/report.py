@@ -112,6 +112,10 @@ def leg_metrics(data: dict, run: Any, model: Any, margins: dict) -> dict:
     ticks = _col(data, "tick_s")[wtel]
     skipped = int(np.sum(np.maximum(np.round(np.diff(ticks) / 0.01) - 1, 0))) if len(ticks) > 1 else 0
     stops = int(np.sum((code == 5) & ~np.r_[False, code[:-1] == 5])) if len(code) else 0
+    reserve = _col(data, "late_reserve_m")[wtel]
+    late_used = int(np.sum((reserve > 0.0) & (code != 5)))
+    age = _col(data, "answer_age_s")[wtel]
+    reasons = stop_reasons(data, run.t_start, t1)
     qcmd = tel[wtel, len(data["tel_fields"]) + 1 + dof:]
     v_max = model.v_max
     chatter = [int(np.sum(np.abs(np.diff(np.sign(np.where(np.abs(qcmd[:, j]) > 0.01 * v_max[j], qcmd[:, j], 0.0)))) > 1))
@@ -147,12 +151,40 @@ def leg_metrics(data: dict, run: Any, model: Any, margins: dict) -> dict:
         "lateness_max_ms": float(late.max() * 1e3) if len(late) else None,
         "fresh_answer_fraction": float(fresh.mean()) if len(fresh) else None,
         "protective_stops": stops,
+        "protective_stop_reasons": reasons,
+        "late_answers_used": late_used,
+        "late_reserve_max_m": float(reserve[reserve > 0.0].max()) if np.any(reserve > 0.0) else 0.0,
+        "answer_age_ms": _pct(age[fresh == 1]),
         "server_rtt_ms": _pct(_col(data, "rtt_s")[wtel][fresh == 1]),
         "compute_ms": _pct(_col(data, "compute_s")[wtel]),
         "cycle_work_ms": _pct(_col(data, "work_s")[wtel]),
         "q_end": Q[-1].tolist() if len(Q) else None,
     }
     return out
+
+
+def stop_reasons(data: dict, t0: float, t1: float) -> list[str]:
+    """The reason of each protective stop the controller reported in [t0, t1] (its status messages:
+    one when the state turns PROTECTIVE_STOP), in order."""
+    out, prev = [], ""
+    for stamp, state, _leg, reason in data.get("status_log", ()):
+        if state == "protective_stop" and prev != "protective_stop" and t0 <= stamp <= t1:
+            out.append(str(reason)[:200])
+        prev = state
+    return out
+
+
+def stops_outside_legs(data: dict, runs: Sequence[Any]) -> int:
+    """Protective stops in cycles that belong to no leg (start-up, the holds between legs)."""
+    tel = data["tel"]
+    if not len(tel):
+        return 0
+    code = _col(data, "state_code")
+    start = (code == 5) & ~np.r_[False, code[:-1] == 5]
+    in_legs = np.zeros(len(tel), dtype=bool)
+    for r in runs:
+        in_legs |= _window(tel[:, 0], r.t_start, r.t_end)
+    return int(np.sum(start & ~in_legs))
 
 
 def compute_metrics(data: dict, runs: Sequence[Any], sc: Any, cfg: Any, realtime: bool, wall_s: float) -> dict:
@@ -176,6 +208,8 @@ def compute_metrics(data: dict, runs: Sequence[Any], sc: Any, cfg: Any, realtime
         "cycle_work_ms": _pct(_col(data, "work_s")) if len(tel) else _pct(np.zeros(0)),
         "compute_ms": _pct(_col(data, "compute_s")) if len(tel) else _pct(np.zeros(0)),
         "protective_stops": sum(m["protective_stops"] for m in legs),
+        "protective_stops_outside_legs": stops_outside_legs(data, runs),
+        "late_answers_used": sum(m["late_answers_used"] for m in legs),
         "events": len(data["events"]),
     }
     crit = []
@@ -199,6 +233,8 @@ def compute_metrics(data: dict, runs: Sequence[Any], sc: Any, cfg: Any, realtime
         check(f"avoid: return path <= {RETURN_PATH_FACTOR} x forward path", ratio, RETURN_PATH_FACTOR,
               ratio is not None and ratio <= RETURN_PATH_FACTOR)
     check("zero deadline misses at 100 Hz (all legs)", totals["deadline_misses"], 0, totals["deadline_misses"] == 0)
+    check("zero protective stops (all legs: no fault is injected)", totals["protective_stops"], 0,
+          totals["protective_stops"] == 0)
     cf = by.get(("conventional", "forward"))
     hits = [c for c in (cf["contacts"]["episodes"] if cf else []) if c["pair"].endswith(":environment")]
     check("conventional forward: contact with the obstacle", len(hits), ">= 1", len(hits) >= 1)
@@ -259,7 +295,7 @@ def _cpus() -> int:
 def summary_table(metrics: dict) -> str:
     """A plain-text table of the legs and the acceptance verdicts."""
     rows = [("controller", "leg", "reached", "goal err m", "time s", "min clear m", "contacts", "penetr. m",
-             "path m", "ratio", "misses", "rtt p50/p99/max ms")]
+             "path m", "ratio", "misses", "stops", "late used", "rtt p50/p99/max ms")]
     for m in metrics["legs"]:
         rtt = m["server_rtt_ms"]
         rows.append((
@@ -268,6 +304,7 @@ def summary_table(metrics: dict) -> str:
             f"{m['min_clearance_environment_m']:.3f}" if m["min_clearance_environment_m"] is not None else "-",
             str(m["contacts"]["count"]), f"{m['contacts']['max_penetration_m']:.3f}", f"{m['tcp_path_m']:.3f}",
             f"{m['path_ratio']:.3f}" if m["path_ratio"] else "-", str(m["deadline_misses"]),
+            str(m["protective_stops"]), str(m["late_answers_used"]),
             "/".join("-" if rtt[k] is None else f"{rtt[k]:.2f}" for k in ("p50", "p99", "max")),
         ))
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
@@ -287,6 +324,9 @@ def summary_table(metrics: dict) -> str:
         lines.append(f"  late cycles in the legs: {tot['deadline_miss_cycles']}, of which "
                      f"{tot['deadline_miss_cycles_during_probe_stalls']} while the probe was also held off "
                      "the CPU (> 2 ms late): a machine stall, not the controller's work")
+    for m in metrics["legs"]:
+        for why in m.get("protective_stop_reasons", ()):
+            lines.append(f"  protective stop in {m['controller']} {m['leg']}: {why}")
     lines.append(f"acceptance: {'PASS' if metrics['acceptance']['pass'] else 'FAIL'}")
     return "\n".join(lines)
 

@@ -72,7 +72,6 @@ class Simulator(Lifecycle):
 
     def startup(self) -> None:
         import numpy as np
-        import zenoh
         from clearance.controller.law import solve_tcp_ik
         from clearance.controller.sim.groundtruth import (
             ContactTracker,
@@ -80,7 +79,7 @@ class Simulator(Lifecycle):
         )
         from clearance.controller.sim.hydraulics import HydraulicCrane, HydraulicParams
         from clearance.proto import control
-        from clearance.proto.config import zenoh_config
+        from clearance.proto.session import open_session
         from clearance.server.scene import robot_from_scene, scene_table
 
         cfg = self.config
@@ -104,7 +103,7 @@ class Simulator(Lifecycle):
         self._np = np
         self._control = control
 
-        self.session = zenoh.open(zenoh_config(cfg.transport, role="client"))
+        self.session = open_session(cfg.transport, role="client")
         key = lambda leaf: control.crane_key(cfg.scene_name, cfg.robot, leaf)  # noqa: E731
         self.pub_state = self.session.declare_publisher(key(control.STATE))
         self.pub_truth = self.session.declare_publisher(key(control.TRUTH))
@@ -183,7 +182,9 @@ class Simulator(Lifecycle):
         if self.session is not None:
             self.session.close()
             self.session = None
-        log.info("clearance sim: stopped after %d ticks (%d late)", self.ticks, self.late_ticks)
+
+    def stop_summary(self) -> str:
+        return f" after {self.ticks} ticks ({self.late_ticks} late)"
 
 
 # ------------------------------------------------------------------------ CLI

@@ -58,10 +58,12 @@ class Router(Lifecycle):
         self.should_exit = threading.Event()
 
     def startup(self) -> None:
-        import zenoh
-        from clearance.proto.config import zenoh_config
+        from clearance.proto.session import build_config, open_session
+        from clearance.proto.sessionlog import watch_refusals, watch_sessions
 
-        self.session = zenoh.open(zenoh_config(self.transport, role="server"))
+        watch_refusals(build_config(self.transport, role="server"), log)
+        self.session = open_session(self.transport, role="server")
+        self._sessions = watch_sessions(self.session, log)
         settings = dict(self.transport.zenoh_settings(role="server"))
         listen = settings.get("listen/endpoints")
         where = ", ".join(listen) if listen else f"the endpoints of {self.transport.config_file}"
@@ -77,7 +79,6 @@ class Router(Lifecycle):
         if self.session is not None:
             self.session.close()
             self.session = None
-            log.info("clearance router: stopped")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

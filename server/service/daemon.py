@@ -8,10 +8,13 @@ and exits 0. Any start-up failure (a bad scene or point file, a taken port, a
 bad Zenoh config) is one ``cannot start:`` line naming the file and what is
 wrong, and exit code 1.
 
-Threads: each queryable has a channel and its own receive loop, so a slow
-request of one kind never blocks another kind: the distance loop answers
-ordinary queries inline and hands exact / non-default-method queries to a slow
-lane; cloud puts (big payloads, store writes) have their own loop.
+Threads: each queryable has its own receive loop, so a slow request of one
+kind never blocks another kind: the distance loop answers ordinary queries
+inline and hands exact / non-default-method queries to a slow lane; cloud puts
+(big payloads, store writes) have their own loop. Distance queries are sorted
+by their client id into per-client rings as they arrive (server/service/fairqueue.py)
+and served round robin: a client that floods the server only ever loses its
+own oldest queries (each answered ``busy``), never another client's.
 """
 from __future__ import annotations
 
@@ -35,6 +38,7 @@ from clearance.proto.config import (
 from clearance.proto.errors import Busy, PayloadTooLarge
 from clearance.proto.lifecycle import Lifecycle, configure_logging
 from clearance.proto.messages import DEFAULT_MAX_PAYLOAD_BYTES, METHODS
+from clearance.server.service.fairqueue import FairQueue, client_id_of
 
 # Heavier modules (numpy, the engine, Zenoh) are imported when the server starts,
 # so that `clearance --help` stays quick.
@@ -55,8 +59,9 @@ class Config:
     store_dir : durable cloud store directory; None = run-time clouds are not kept.
     default_method : distance method of requests that name none.
     max_payload_bytes : larger requests get a payload_too_large error.
-    distance_ring : capacity of the distance queryable's ring channel (a full
-        ring drops its oldest query: stale answers are useless at 100 Hz).
+    distance_ring : capacity of each client's ring of distance queries (a full
+        ring drops that client's oldest query: stale answers are useless at 100 Hz).
+    distance_clients : client ids that may hold a ring at once (beyond: the shared one).
     slow_lane : capacity of the queue of exact / non-default-method queries.
     range_m : engine range for an empty scene, metres.
     switch_interval_s : Python's GIL switch interval; short, so a busy thread
@@ -76,6 +81,7 @@ class Config:
     default_method: str = "fast"
     max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES
     distance_ring: int = 16
+    distance_clients: int = 64
     slow_lane: int = 16
     range_m: float = 1.0
     switch_interval_s: float = 0.0005
@@ -124,6 +130,8 @@ class Server(Lifecycle):
         self._declared: list[Any] = []
         self._threads: list[threading.Thread] = []
         self._slow: queue.Queue = queue.Queue(maxsize=config.slow_lane)
+        self._fair: FairQueue = FairQueue(config.distance_ring, config.distance_clients)
+        self._drop_logged: dict[str, tuple[float, int]] = {}  # client -> (when, dropped count) last logged
 
     # -------------------------------------------------------------- startup
     def _build_service(self) -> Any:
@@ -150,20 +158,25 @@ class Server(Lifecycle):
     def startup(self) -> None:
         import zenoh
         from clearance.proto import keys
-        from clearance.proto.config import zenoh_config
+        from clearance.proto.session import build_config, open_session
+        from clearance.proto.sessionlog import watch_refusals, watch_sessions
 
         sys.setswitchinterval(self.config.switch_interval_s)
+        # the flags first (a bad endpoint or config file fails at once, before the scene loads)
+        watch_refusals(build_config(self.config.transport, role="server"), log)
         self.service = svc = self._build_service()
         if self.config.slow_lane_process:
             from clearance.server.service.slowlane import SlowLane
 
             svc.slow_engine = SlowLane(svc.engine)  # its worker starts with the first slow query
-        self.session = zenoh.open(zenoh_config(self.config.transport, role="server"))
+        self.session = open_session(self.config.transport, role="server")
+        self._declared.append(watch_sessions(self.session, log))
         name = svc.scene_name
-        ring = zenoh.handlers.RingChannel
         fifo = zenoh.handlers.FifoChannel
+        # distance: no queue inside Zenoh; each query goes straight into its client's ring
+        sort = zenoh.handlers.Callback(self._on_distance_query, indirect=True)
         plan = [
-            ("distance", keys.distance(name), ring(self.config.distance_ring)),
+            ("distance", keys.distance(name), sort),
             ("cloud", keys.cloud(name), fifo(64)),
             ("objects", keys.objects(name), fifo(64)),
             ("stats", keys.stats(name), fifo(64)),
@@ -172,7 +185,8 @@ class Server(Lifecycle):
             qbl = self.session.declare_queryable(key, handler, complete=True)
             self._declared.append(qbl)
             loop = self._distance_loop if kind == "distance" else self._loop
-            t = threading.Thread(target=loop, args=(kind, qbl.handler), name=f"clearance-{kind}", daemon=True)
+            source = self._fair if kind == "distance" else qbl.handler
+            t = threading.Thread(target=loop, args=(kind, source), name=f"clearance-{kind}", daemon=True)
             t.start()
             self._threads.append(t)
         t = threading.Thread(target=self._slow_loop, name="clearance-slow", daemon=True)
@@ -237,15 +251,54 @@ class Server(Lifecycle):
                 except Exception:
                     log.exception("%s loop", kind)
 
-    def _distance_loop(self, kind: str, handler: Any) -> None:
+    def _on_distance_query(self, q: Any) -> None:
+        """Zenoh's receive thread: the query into its client's ring (a full ring pushes out
+        that client's oldest query, answered ``busy``)."""
+        try:
+            client, out = self._fair.put(client_id_of(q.parameters), q)
+        except Exception:
+            log.exception("distance query sorting")
+            q.drop()
+            return
+        if out is not None:
+            self._refuse_stale(client, out)
+
+    def _refuse_stale(self, client: str, q: Any) -> None:
+        """A query pushed out of its client's ring: a ``busy`` error reply, then finalised.
+        Logged once a second per client at most (a flood must not flood the log too)."""
+        from clearance.proto import codec
+        from clearance.proto.messages import ErrorReply
+
+        try:
+            fmt = codec.format_of(q.encoding)
+            msg = (f"{self._fair.per_client} newer distance queries of client {client or '(no id)'!r} are queued: "
+                   "this one was dropped as stale (send the next query when the last is answered)")
+            q.reply_err(ErrorReply(Busy.code, msg).encode(fmt), encoding=fmt)
+        except Exception as exc:  # e.g. the querier is gone
+            log.debug("busy reply failed: %s", exc)
+        finally:
+            q.drop()
+        self.service.stats.error(Busy.code)
+        now = time.monotonic()
+        dropped = self._fair.dropped.get(client, 0)
+        when, logged = self._drop_logged.get(client, (-1e9, 0))
+        if now - when >= 1.0:
+            log.warning("distance: client %r sends faster than it is answered: %d of its queries dropped "
+                        "(%d since the last such line), each answered busy; other clients are not affected",
+                        client or "(no id)", dropped, dropped - logged)
+            if len(self._drop_logged) > 4 * self._fair.max_clients:  # ids that come and go: bounded
+                self._drop_logged.clear()
+            self._drop_logged[client] = (now, dropped)
+
+    def _distance_loop(self, kind: str, fair: FairQueue) -> None:
         from clearance.proto.messages import DistanceRequest
 
         svc = self.service
         while True:
-            try:
-                q = handler.recv()
-            except Exception:
+            got = fair.get()
+            if got is None:  # closed at shutdown
                 return
+            q = got[1]
             handed_off = False
             try:
                 t0 = time.perf_counter()
@@ -306,6 +359,8 @@ class Server(Lifecycle):
             except Exception as exc:
                 log.debug("undeclare: %s", exc)
         self._declared.clear()
+        for q in self._fair.close():  # queued, never to be answered: finalised now
+            q.drop()
         self._slow.put(None)
         for t in self._threads:
             t.join(timeout=5.0)
@@ -314,7 +369,6 @@ class Server(Lifecycle):
         if self.session is not None:
             self.session.close()
             self.session = None
-        log.info("clearance serve: stopped")
 
 
 # ------------------------------------------------------------------------ CLI

@@ -122,7 +122,7 @@ class Service:
         self.slow_engine: Any = None
         self._write_lock = threading.Lock()
         self._scene_clouds = set(getattr(scene, "clouds", {}) or {}) if scene is not None else set(engine.state.clouds)
-        self._sha: "weakref.WeakKeyDictionary[Any, str]" = weakref.WeakKeyDictionary()
+        self._sha: "weakref.WeakKeyDictionary[Any, tuple]" = weakref.WeakKeyDictionary()  # cloud -> (sha256, centre, radius)
         #: The compiled path for the common distance requests (None: all go the Python way).
         self._hot = hotpath.HotPath(engine, scene) if hot_path else None
 
@@ -282,10 +282,14 @@ class Service:
 
     # --------------------------------------------------------------- listing
     def _info(self, c: Any) -> CloudInfo:
-        sha = self._sha.get(c)
-        if sha is None:
-            sha = self._sha[c] = points_sha256(c.points_local)
-        return CloudInfo(c.name, c.frame, c.size, c.version, sha)
+        got = self._sha.get(c)
+        if got is None:
+            p = c.points_local
+            centre = (p.min(axis=0) + p.max(axis=0)) / 2.0 if len(p) else np.zeros(3)
+            radius = float(np.sqrt(((p - centre) ** 2).sum(axis=1).max())) if len(p) else 0.0
+            got = self._sha[c] = (points_sha256(p), tuple(float(x) for x in centre), radius)
+        sha, centre, radius = got
+        return CloudInfo(c.name, c.frame, c.size, c.version, sha, centre, radius)
 
     def objects_reply(self) -> ObjectsReply:
         st = self.engine.state

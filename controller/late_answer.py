@@ -1,0 +1,137 @@
+"""Late distance answers: how far the robot can have moved since an answer's poses, and whether the answer still proves every pair safe.
+
+A distance answer describes the robot at the joint state it was asked for
+(q0, q̇0, stamped at t0). Acted on at t0 + age, each point of a link has moved
+by at most
+
+    delta_link(age) = sum_j travel_j L_j  +  s (Theta R + 2 D),    D = (delta1 + s Theta R) / (1 - 2 s)
+
+- travel_j(age) = min(v_max_j age, |q̇0_j| age + a_max_j age² / 2): how far joint
+  j can have gone, from its measured speed and its acceleration limit (the
+  valve driver ramps at a_max; the speed never exceeds v_max);
+- L_j, the lever arm of joint j on the link: |J_j(c)| + |omega_j| r, for the
+  sphere (centre c, radius r) that holds every point of the link's cloud
+  (the server reports it in ``objects``: CloudInfo.centre_local_m /
+  radius_m), J_j(c) the point Jacobian column of its centre and omega_j the
+  link's angular velocity per unit q̇_j;
+- the second term bounds what the first order leaves out: along the way the
+  lever arms change too, |J_j(q(t)) - J_j(q0)| <= Theta R + 2 D, with s the sum
+  of the travels, Theta the sum of the revolute joints' travels (the most any
+  joint axis can have turned), R the diameter of the robot's link spheres
+  (they hold the joint origins too: each joint sits in the links it joins) and
+  D the farthest any point of the robot moved, bounded by solving
+  D <= delta1 + s (Theta R + 2 D) (delta1: the first-order term's largest value
+  over the links; s < 1/2, i.e. short ages).
+
+A pair's distance d (link a to an obstacle, or to link b of the same robot)
+then is at least d - delta_a (- delta_b) now. A late answer is used only when
+that still exceeds the pair's safety distance for every pair (a clear pair:
+its proven lower bound); the law then sees those reduced distances. Otherwise
+the cycle is a protective stop, as before. Answers older than the budget's
+latency allows (controller.budget.answer_age_bound_s) are never used.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from clearance.controller.trust import PairView, UntrustedDistance
+
+
+@dataclass(frozen=True)
+class LinkSphere:
+    """A sphere in a link's frame holding every point of the link's cloud: centre (3,) m, radius m."""
+
+    centre_local: np.ndarray
+    radius_m: float
+
+
+def joint_travel_bound(qdot0: np.ndarray, v_max: np.ndarray, a_max: np.ndarray, age_s: float) -> np.ndarray:
+    """(dof,) the most each joint can have moved in ``age_s`` from speed q̇0 (rad or m)."""
+    w = np.abs(np.asarray(qdot0, dtype=float))
+    return np.minimum(v_max * age_s, w * age_s + 0.5 * a_max * age_s * age_s)
+
+
+class MotionBound:
+    """delta_link(age) for the links of a robot (module docstring).
+
+    kin : the robot (controller.robot.RobotKinematics). spheres : cloud / link
+    name -> LinkSphere (the robot's link clouds; names are link names).
+    revolute : (dof,) bool, True for revolute joints (None: from the kinematics' model).
+    """
+
+    def __init__(self, kin: Any, spheres: Mapping[str, LinkSphere], revolute: Sequence[bool] | None = None) -> None:
+        self.kin = kin
+        self.spheres = {k: v for k, v in spheres.items() if k in kin.links}
+        if revolute is None:
+            revolute = kin.model._c.revolute
+        self.revolute = np.asarray(revolute, dtype=bool)
+        self.v_max = np.asarray(kin.v_max, dtype=float)
+        self.a_max = np.asarray(kin.a_max, dtype=float)
+
+    def levers(self, q0: Sequence[float]) -> tuple[dict[str, np.ndarray], float]:
+        """Per link the lever arms L (dof,) at q0, and R, the diameter of the robot's link spheres (m)."""
+        fr = self.kin.frames(q0)
+        poses = self.kin.link_poses(q0)
+        out: dict[str, np.ndarray] = {}
+        centres = []
+        for link, sp in self.spheres.items():
+            T = poses[link]
+            c = T[:3, :3] @ sp.centre_local + T[:3, 3]
+            Jc = fr.point_jacobian(link, c)
+            # the link is rigid: J(c + u) = J(c) + omega x u; two offsets give omega per column
+            Jx = fr.point_jacobian(link, c + (1.0, 0.0, 0.0)) - Jc  # omega x e_x = (0, w_z, -w_y)
+            Jy = fr.point_jacobian(link, c + (0.0, 1.0, 0.0)) - Jc  # omega x e_y = (-w_z, 0, w_x)
+            omega = np.stack([Jy[2], -Jx[2], Jx[1]])
+            out[link] = np.linalg.norm(Jc, axis=0) + np.linalg.norm(omega, axis=0) * sp.radius_m
+            centres.append((c, sp.radius_m))
+        R = max((float(np.linalg.norm(ca - cb)) + ra + rb for ca, ra in centres for cb, rb in centres), default=0.0)
+        return out, R
+
+    def per_link(self, q0: Sequence[float], qdot0: Sequence[float], age_s: float) -> dict[str, float]:
+        """Link name -> the farthest any of its points can have moved since (q0, q̇0), age_s later (m)."""
+        travel = joint_travel_bound(np.asarray(qdot0, dtype=float), self.v_max, self.a_max, max(0.0, age_s))
+        levers, R = self.levers(q0)
+        first = {link: float(L @ travel) for link, L in levers.items()}
+        d1 = max(first.values(), default=0.0)
+        theta = float(travel[self.revolute].sum())
+        s = float(travel.sum())
+        if not s < 0.5:
+            return {link: math.inf for link in first}  # far beyond any age the loop accepts: no bound
+        D = (d1 + s * theta * R) / (1.0 - 2.0 * s)
+        second = s * (theta * R + 2.0 * D)
+        return {link: v + second for link, v in first.items()}
+
+
+def reserve_m(view: PairView, moved: Mapping[str, float]) -> float:
+    """How much a pair's distance may have shrunk: the motion of its robot link(s)."""
+    return moved.get(view.a, 0.0) + moved.get(view.b, 0.0)
+
+
+def late_views(views: Sequence[PairView], moved: Mapping[str, float], *, links: Any, seen_range_m: float,
+               what: str) -> tuple[list[PairView], float]:
+    """The pairs of a late answer, each distance reduced by what its link(s) may have moved
+    since; UntrustedDistance (a protective stop) when a pair is then no longer proven beyond its
+    safety distance, or a robot link of a pair (``links``: the robot's link names) has no
+    known extent. A clear pair is proven beyond
+    ``seen_range_m`` (controller.trust) and stays clear. Returns (the views in the answer's
+    order, the largest reserve taken, m). ``what`` names the answer in the message."""
+    out = []
+    worst = 0.0
+    for v in views:
+        unknown = [n for n in (v.a, v.b) if n in links and n not in moved]
+        if unknown or not (v.a in links or v.b in links):
+            raise UntrustedDistance(f"{what}: no extent known for {', '.join(unknown) or 'a robot link'} "
+                                    f"of pair ({v.a}, {v.b})")
+        r = reserve_m(v, moved)
+        worst = max(worst, r)
+        left = (seen_range_m if math.isinf(v.distance_m) else v.distance_m) - r
+        if not left > v.margin_m:
+            d = "clear" if math.isinf(v.distance_m) else f"at {v.distance_m:.3f} m"
+            raise UntrustedDistance(f"{what}: pair ({v.a}, {v.b}) {d}, less {r:.3f} m it may have closed "
+                                    f"since, is not beyond its safety distance {v.margin_m:.3f} m")
+        out.append(v if math.isinf(v.distance_m) else replace(v, distance_m=left))
+    return out, worst
