@@ -80,7 +80,7 @@ class ControlConfig:
     scene_name: str = "paper"
     robot: str = "crane"
     period_s: float = 0.01
-    query_timeout_s: float = 0.008
+    query_timeout_s: float = 0.007
     on_time_s: float = 0.005
     on_time_age_s: float = 0.015
     state_timeout_s: float | None = None
@@ -445,8 +445,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="scene TOML the server runs (for the robot model; default the paper scene)")
     parser.add_argument("--robot", default="crane", help="robot to control (default crane)")
     parser.add_argument("--period-s", type=float, default=0.01, help="control period (default 0.01 s)")
-    parser.add_argument("--query-timeout-s", type=float, default=0.008,
-                        help="how long a cycle waits for the distance answer, inside the period (default 0.008 s)")
+    parser.add_argument("--query-timeout-s", type=float, default=0.007,
+                        help="how long a cycle waits for the distance answer, inside the period (default 0.007 s)")
     parser.add_argument("--on-time-s", type=float, default=0.005,
                         help="an answer within this is used as it is; a later one only if it still proves every "
                              "pair safe, less what the links can have moved since (default 0.005 s)")

@@ -151,6 +151,12 @@ class TransportConfig:
         return json.dumps(root)
 
 
+#: How a session retries an endpoint it lost (or never reached), unless a --config file says
+#: otherwise: every 0.1 s at first, at most every 0.5 s (Zenoh's default backs off from 1 s to
+#: 4 s, so a controller resumed up to 4 s after its restarted server was up again).
+CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
+
+
 def zenoh_config(tc: TransportConfig, *, role: str = "client") -> Any:
     """A ``zenoh.Config`` from the transport flags (``--config FILE`` first, flags over it).
 
@@ -163,5 +169,8 @@ def zenoh_config(tc: TransportConfig, *, role: str = "client") -> Any:
         cfg = zenoh.Config.from_file(tc.config_file)
         for path, value in tc.zenoh_settings(role=role):
             cfg.insert_json5(path, json.dumps(value))
-        return cfg
-    return zenoh.Config.from_json5(tc.json5(role=role))
+    else:
+        cfg = zenoh.Config.from_json5(tc.json5(role=role))
+    if cfg.get_json("connect/retry") in (None, "null"):
+        cfg.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
+    return cfg

@@ -200,8 +200,8 @@ class Server(Lifecycle):
         if settings.get("connect/endpoints"):  # e.g. client mode behind a router
             where += f" ({settings.get('mode', 'mode of the config file')} mode, connected to " \
                      f"{', '.join(settings['connect/endpoints'])})"
-        log.info("clearance serve: scene %r (%d clouds, %d pairs, version %d) listening on %s, keys %s/*, "
-                 "default method %s, store %s, pid %d", name, len(st.clouds), len(st.pairs), st.version, where,
+        log.info("%s: scene %r (%d clouds, %d pairs, version %d) listening on %s, keys %s/*, "
+                 "default method %s, store %s, pid %d", self.process_name, name, len(st.clouds), len(st.pairs), st.version, where,
                  keys.prefix(name), svc.default_method, self.config.store_dir or "none", os.getpid())
         self.started.set()
 

@@ -375,6 +375,8 @@ def _server_class() -> type:
     class LiveServer(Server):
         """`clearance serve` plus a LiveEnvironment: these are the lines the daemon needs."""
 
+        process_name = "clearance serve-live"
+
         def __init__(self, config: Any, live: LiveConfig, **kw: Any) -> None:
             super().__init__(config, **kw)
             self.live_config = live

@@ -15,12 +15,14 @@ import numpy as np
 import pytest
 
 from clearance.controller.experiment.demo import Proc, free_port
+from clearance.controller.loop import ControlConfig
 from clearance.server.model.kinematics import DEFAULT_CRANE
 from clearance.controller.law import solve_tcp_ik
 from clearance.proto import control
 
 SCENE = "failsafe"
 PERIOD_S = 0.01
+QUERY_WAIT_S = ControlConfig().query_timeout_s
 
 
 def _wait(pred, timeout_s: float, what: str) -> None:
@@ -98,9 +100,9 @@ def test_killed_server_stops_the_crane_within_two_periods(rig):
     # the answer is missing once the query has failed (no server / timeout): the stop goes out then
     t_miss = t_cycle + first_miss.row[control.TELEMETRY_FIELDS.index("rtt_s")]
     assert t_miss - t_kill < 0.1, "the controller noticed the dead server late"
-    # within the cycle: the 5 ms query timeout, plus what a stall of this shared VM adds
-    # (a CI run saw the timeout fire at 7.0 ms; the probe sees 2-6 ms stalls on an idle machine)
-    assert t_miss - t_cycle <= PERIOD_S
+    # within the cycle: the 7 ms wait for an answer (controller.loop: late answers up to it may still be
+    # used), plus what a stall of this shared VM adds (the probe sees 2-6 ms stalls on an idle machine)
+    assert t_miss - t_cycle <= QUERY_WAIT_S + 0.005
     # every later cycle is a protective stop with zero velocity (no motion on stale distances)
     for t in after:
         if t.row[0] >= t_cycle:

@@ -8,12 +8,13 @@ distance queries itself, after a delay it chooses:
 
 - on time, the grabber 0.13 m from the obstacle (safety distance 0.10 m):
   the controller moves on them;
-- 6 ms late, the grabber 0.104 m away: it may have moved 7 mm or more since
+- 5.2 ms late (after the 5 ms of an on-time answer, within the 7 ms wait),
+  the grabber 0.104 m away: it may have moved 7 mm or more since
   its poses (the states say half the joint speeds), more than the 4 mm it has
   to spare: a protective stop, saying so;
-- 6 ms late with every pair 0.9 m away: used (the reserve is in the
+- as late, every pair 0.9 m away: used (the reserve is in the
   telemetry), the controller keeps moving;
-- 12 ms late (beyond the 8 ms wait): no answer, a protective stop.
+- 12 ms late (beyond the 7 ms wait): no answer, a protective stop.
 """
 from __future__ import annotations
 
@@ -38,6 +39,7 @@ SCENE = "late"
 M = DEFAULT_CRANE
 RESERVE_I = control.TELEMETRY_FIELDS.index("late_reserve_m")
 AGE_I = control.TELEMETRY_FIELDS.index("answer_age_s")
+LATE_S = 0.0052  # the answer's delay: past the 5 ms of an on-time answer, inside the 7 ms wait
 
 
 def _pairs(q, near_m: float | None):
@@ -157,12 +159,12 @@ def test_a_late_answer_is_used_only_when_its_clearance_less_the_motion_since_sta
     # on time, 30 mm to spare: moved on (an answer for an old state, late by its poses, still passes)
     cmds, tel, reasons = _phase(st, 0.0, 0.13)
     assert sum(_moving(c) for _, c in cmds) >= 0.7 * len(cmds) > 30, ("stopped on on-time answers", reasons)
-    # 6 ms late, 4 mm to spare: the grabber may have moved more than that: stops, saying why
-    cmds, tel, reasons = _phase(st, 0.006, 0.104)
+    # late, 4 mm to spare: the grabber may have moved more than that: stops, saying why
+    cmds, tel, reasons = _phase(st, LATE_S, 0.104)
     assert cmds and all(c.stop and not any(c.qdot) for _, c in cmds), "moved on a late answer that proves nothing"
     assert any("may have closed since, is not beyond its safety distance" in r for r in reasons), reasons
-    # 6 ms late, every pair far: used, with the reserve taken off
-    cmds, tel, reasons = _phase(st, 0.006, None, seconds=1.2)
+    # late, every pair far: used, with the reserve taken off
+    cmds, tel, reasons = _phase(st, LATE_S, None, seconds=1.2)
     late = [t for t in tel if t.row[RESERVE_I] > 0.0]
     assert len(late) >= 0.5 * len(tel) > 30, (len(late), len(tel), reasons[:3])
     assert sum(_moving(c) for _, c in cmds) >= 0.5 * len(cmds), reasons[:3]
@@ -171,7 +173,7 @@ def test_a_late_answer_is_used_only_when_its_clearance_less_the_motion_since_sta
     assert np.all(reserves < 0.9 - 0.1) and np.all(ages <= 0.03)
     figures.append(f"late answers used: {len(late)} of {len(tel)} cycles, poses {1e3 * ages.min():.1f}-"
                    f"{1e3 * ages.max():.1f} ms old, reserve {1e3 * reserves.min():.1f}-{1e3 * reserves.max():.1f} mm")
-    # 12 ms late, beyond the 8 ms wait: no answer at all
+    # 12 ms late, beyond the 7 ms wait: no answer at all
     cmds, tel, reasons = _phase(st, 0.012, None)
     assert cmds and all(c.stop for _, c in cmds[2:]), "moved without an answer"
     assert any("RequestTimeout" in r for r in reasons), reasons

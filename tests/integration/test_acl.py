@@ -15,6 +15,7 @@ import pytest
 
 from clearance.client.client import Client
 from clearance.client.errors import NoServer
+from clearance.proto.errors import TransportError
 from clearance.proto import keys
 from clearance.proto.config import TransportConfig
 from clearance.server.ops.secure import load_template, secure_init
@@ -29,12 +30,12 @@ def _client(path, scene: str) -> Client:
     return Client.open(TransportConfig(config_file=str(path)), scene=scene, timeout_s=2.0)
 
 
-def _config_as(src, dst, user: str, password: str) -> None:
-    """A copy of the client config ``src`` with another user / password."""
+def _config_as(src, dst, user: str, password: str, **connect) -> None:
+    """A copy of the client config ``src`` with another user / password (and connect settings)."""
     text = src.read_text()
     cfg = json.loads("\n".join(ln for ln in text.splitlines() if not ln.startswith("//")))
     cfg["transport"]["auth"]["usrpwd"] = {"user": user, "password": password}
-    cfg["connect"]["timeout_ms"] = 1500  # loopback: a refused open fails after this
+    cfg["connect"].update(connect)
     dst.write_text(json.dumps(cfg))
 
 
@@ -70,14 +71,35 @@ def _check_roles(writer: Client, reader: Client, scene: str) -> None:
     assert {(x.name, x.n_points) for x in writer.objects().clouds} == {("env", 2000), ("arm", 300)}
 
 
-def _check_outsiders(endpoint: str, out, scene: str, *, plain_peer: bool = True) -> None:
-    # a wrong password: zenoh.open fails at once (exit_on_failure in the shipped client config)
-    wrong = out / "wrong.json5"
-    _config_as(out / "reader.json5", wrong, "reader", "not-the-password")
-    t0 = time.perf_counter()
-    with pytest.raises(Exception):
-        _client(wrong, scene)
-    assert time.perf_counter() - t0 < 10
+def _check_outsiders(endpoint: str, out, scene: str, *, plain_peer: bool = True, log=None) -> None:
+    # a wrong password, an unknown user, with the shipped client config (exit_on_failure, a 5 s
+    # connect timeout): refused in well under the timeout, and the error says so, naming the endpoint
+    for label, user, password in (("wrong password", "reader", "not-the-password"),
+                                  ("unknown user", "nobody", "whatever-123")):
+        wrong = out / "wrong.json5"
+        _config_as(out / "reader.json5", wrong, user, password)
+        t0 = time.perf_counter()
+        with pytest.raises(TransportError) as err:
+            _client(wrong, scene)
+        assert time.perf_counter() - t0 < 1.0, f"{label}: refused after {time.perf_counter() - t0:.2f} s"
+        assert f"authentication failed or server unreachable: {endpoint}" in str(err.value), str(err.value)
+        assert "accepts TCP connections but refused the Zenoh session" in str(err.value), str(err.value)
+    # the node that enforces it logged both refusals (Zenoh says why only in its debug log: sessionlog)
+    if log is not None:
+        deadline = time.monotonic() + 5
+        while not ("(invalid password)" in log() and "(unknown user)" in log()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert "refused a session from 127.0.0.1:" in log() and "user/password authentication failed (invalid password)" \
+            in log(), log()[-3000:]
+        assert "user/password authentication failed (unknown user)" in log(), log()[-3000:]
+    # a wrong password in peer mode (no exit_on_failure): the session opens, reaches no one, and says why
+    _config_as(out / "reader.json5", out / "wrong-peer.json5", "reader", "not-the-password", exit_on_failure=False)
+    cfg = json.loads((out / "wrong-peer.json5").read_text())
+    (out / "wrong-peer.json5").write_text(json.dumps(dict(cfg, mode="peer")))
+    with _client(out / "wrong-peer.json5", scene) as c:
+        with pytest.raises(NoServer, match=f"connected to no Zenoh node \\(authentication failed or server "
+                                           f"unreachable: {endpoint}\\)"):
+            c.objects()
     # a user the dictionary knows but no policy names (default deny): connects, gets nothing
     with _client(out / "intruder.json5", scene) as c:
         time.sleep(0.5)
@@ -114,7 +136,7 @@ def test_server_enforces_acl_with_user_password(daemon_factory, tmp_path):
     with _client(out / "writer.json5", d.scene) as w, _client(out / "reader.json5", d.scene) as r:
         wait_for_server(w)
         _check_roles(w, r, d.scene)
-        _check_outsiders(d.endpoint, out, d.scene)
+        _check_outsiders(d.endpoint, out, d.scene, log=d.log)
         assert w.distance({"arm": pose_z(0.3)}).pairs  # the server still serves the writer
     assert d.alive
 
@@ -192,7 +214,7 @@ def test_router_enforces_acl(router_factory, tmp_path):  # noqa: F811
         with _client(out / "writer.json5", d.scene) as w, _client(out / "reader.json5", d.scene) as r:
             wait_for_server(w)
             _check_roles(w, r, d.scene)
-            _check_outsiders(router.endpoint, out, d.scene)
+            _check_outsiders(router.endpoint, out, d.scene, log=router.log)
     finally:
         d.stop()
     assert load_template("router.json5")["access_control"]["default_permission"] == "deny"

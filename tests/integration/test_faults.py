@@ -55,6 +55,7 @@ class Commands:
         self.states: list[tuple[float, tuple]] = []  # the simulator's (stamp_s, qdot)
         self.events: list = []  # the simulator's ground-truth events
         self.state = ""
+        self.reasons: list[tuple[float, str, str]] = []  # the controller's status: (stamp_s, state, reason)
         self._lock = threading.Lock()
         self._subs = [
             session.declare_subscriber(control.crane_key(SCENE, "crane", control.COMMAND), self._on_cmd),
@@ -83,20 +84,31 @@ class Commands:
             self.rows.append((c.stamp_s, c.stop, c.qdot))
 
     def _on_status(self, sample) -> None:
-        self.state = control.Status.decode(sample.payload.to_bytes()).state
+        st = control.Status.decode(sample.payload.to_bytes())
+        self.state = st.state
+        with self._lock:
+            self.reasons.append((st.stamp_s, st.state, st.reason))
+
+    def first_stop_reason(self, t: float) -> str:
+        with self._lock:
+            return next((r for s, state, r in self.reasons if s > t and state == control.PROTECTIVE_STOP), "")
 
     def since(self, t: float) -> list:
         with self._lock:
             return [r for r in self.rows if r[0] > t]
 
     def wait_moving(self, timeout_s: float = 20.0) -> None:
+        """Until the controller sends moving commands and the simulator's states reach this session too
+        (its link to the simulator may come up a retry later than the one to the controller)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             recent = self.since(time.monotonic() - 0.1)
-            if len(recent) >= 5 and all(not s for _, s, _ in recent) and any(any(q) for _, _, q in recent):
+            states = self.states_since(time.monotonic() - 0.1)
+            if len(recent) >= 5 and all(not s for _, s, _ in recent) and any(any(q) for _, _, q in recent) and states:
                 return
             time.sleep(0.02)
-        raise AssertionError(f"the controller is not moving (state {self.state!r}, {len(self.rows)} commands)")
+        raise AssertionError(f"the controller is not moving (state {self.state!r}, {len(self.rows)} commands, "
+                             f"{len(self.states)} joint states seen)")
 
 
 def _stop_latency(cmds: Commands, t_fault: float) -> tuple[float, int]:
@@ -155,21 +167,26 @@ def test_controller_stops_and_resumes_across_server_faults(daemon_factory, tmp_p
             # the simulator's own view: the joints at rest while the server is down
             # (0.3 s after the fault: the hydraulics' lag has long run out by then)
             resting = cmds.states_since(t_fault + 0.3)
-            assert resting and all(not any(qd) for _, qd in resting), f"{sig!r}: joints still moving"
+            assert resting and all(not any(qd) for _, qd in resting), \
+                f"{sig!r}: joints still moving: {len(resting)} states since the fault + 0.3 s, moving: " \
+                f"{[(round(t - t_fault, 3), qd) for t, qd in resting if any(qd)][:5]}; last state at " \
+                f"{(cmds.states[-1][0] - t_fault) if cmds.states else None} s after the fault"
+            why = cmds.first_stop_reason(t_fault)
             if sig == signal.SIGKILL:
                 d.proc.wait(5)
                 t_restart = time.monotonic()
                 d = daemon_factory("--store", str(store), scene=SCENE, port=d.port)
+                t_up = time.monotonic()  # it logged "listening on" (polled every 50 ms)
                 with Client.open(d.transport(), scene=SCENE) as c:
                     wait_for_server(c)
                     assert _checksums(c) == before  # every cloud restored, byte for byte
                 assert "restored 1 clouds" in d.log()
             else:
-                t_restart = time.monotonic()
+                t_restart = t_up = time.monotonic()
                 d.proc.send_signal(signal.SIGCONT)
             cmds.wait_moving()
             resumed = next(r[0] for r in cmds.since(t_restart) if not r[1]) - t_restart
-            figures.append((signal.Signals(sig).name, latency, moving_after, resumed))
+            figures.append((signal.Signals(sig).name, latency, moving_after, resumed, t_up - t_restart, why))
             assert moving_after <= 1, f"{sig!r}: {moving_after} moving commands after the fault"
             assert latency <= (2 * PERIOD_S if STRICT else 0.2), f"{sig!r}: first stop {latency * 1e3:.1f} ms after the fault"
         contacts = [e for e in cmds.events if e.kind == "contact_start"]
@@ -178,6 +195,8 @@ def test_controller_stops_and_resumes_across_server_faults(daemon_factory, tmp_p
         session.close()
         for p in procs:
             p.stop()
-    print("\n" + "; ".join(f"{name}: stop command {lat * 1e3:.1f} ms after the fault ({n} moving commands in "
-                           f"between), moving again {res:.2f} s after restart / SIGCONT"
-                           for name, lat, n, res in figures))
+    print("\n" + "\n".join(f"{name}: stop command {lat * 1e3:.1f} ms after the fault ({n} moving commands in "
+                           f"between; {why.split(' on ')[0][:60]}), moving again {res:.2f} s after the restart / SIGCONT"
+                           + (f" (the server listening after {up:.2f} s, moving {res - up:.2f} s after that)"
+                              if name == "SIGKILL" else "")
+                           for name, lat, n, res, up, why in figures))
