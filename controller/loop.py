@@ -11,8 +11,8 @@ One cycle, at absolute deadlines tick_k = t0 + k period (time.perf_counter):
    minus tick_k + period; > 0 is a deadline miss), the answer's age.
 
 An answer that came within ``on_time_s`` (5 ms) for a joint state at most
-``on_time_age_s`` (15 ms: a state <= 10 ms old, a query <= 5 ms) old by the
-command is used as it is. A later one (up to the wait), or one for an older
+``on_time_age_s`` (20 ms: a state up to a period old and some delivery, a
+query <= 5 ms, the law) old by the command is used as it is. A later one (up to the wait), or one for an older
 state, is used only when it still proves every pair safe: its distances less
 how far each link can have moved since the joint state it answered
 (controller.late_answer: joint speeds and acceleration limits x lever arms x
@@ -66,7 +66,9 @@ class ControlConfig:
     distance answer (inside the period: the law needs ~1 ms after it).
     on_time_s, on_time_age_s : an answer that came within on_time_s and whose
     poses are at most on_time_age_s old by the command is on time; any other
-    must pass the late-answer check (module docstring). state_timeout_s : a joint state older
+    must pass the late-answer check (module docstring). late_answers : False
+    restores the fixed rule before issue 17, the baseline (a 5 ms wait, every
+    answer after on_time_s a stop, joint states up to 50 ms old, no age bound). state_timeout_s : a joint state older
     than this is stale (None: the answer-age bound of the budget).
     law_allowance_s : the time the law may take between the answer's check and
     the command (the answer's age is checked for the command, not the check).
@@ -82,7 +84,8 @@ class ControlConfig:
     period_s: float = 0.01
     query_timeout_s: float = 0.007
     on_time_s: float = 0.005
-    on_time_age_s: float = 0.015
+    on_time_age_s: float = 0.02
+    late_answers: bool = True
     state_timeout_s: float | None = None
     law_allowance_s: float = 0.002
     resume_after: int = 2
@@ -229,7 +232,8 @@ class Controller(Lifecycle):
             raise ValueError(f"query timeout {cfg.query_timeout_s} s + law allowance {cfg.law_allowance_s} s leave no "
                              f"room in the answer-age bound {self.max_answer_age_s:.3f} s of the budget (latency "
                              f"{self.law.g.latency_s} s)")
-        self.client = Client(self.session, scene=cfg.scene_name, timeout_s=cfg.query_timeout_s, use_querier=True,
+        wait_s = cfg.query_timeout_s if cfg.late_answers else cfg.on_time_s
+        self.client = Client(self.session, scene=cfg.scene_name, timeout_s=wait_s, use_querier=True,
                              client_id=f"control-{cfg.robot}-{os.getpid()}")
         self.extents = LinkExtents(self.client, self.law.kin)
         key = lambda leaf: control.crane_key(cfg.scene_name, cfg.robot, leaf)  # noqa: E731
@@ -271,6 +275,8 @@ class Controller(Lifecycle):
         period = cfg.period_s
         max_age = self.max_answer_age_s
         state_limit = max_age if cfg.state_timeout_s is None else cfg.state_timeout_s
+        if not cfg.late_answers:  # the baseline, as it was: states up to 50 ms, no age bound
+            max_age, state_limit = math.inf, 0.05 if cfg.state_timeout_s is None else cfg.state_timeout_s
         dof = self.model.dof
         zeros = (0.0,) * dof
         robot = cfg.robot
@@ -327,7 +333,10 @@ class Controller(Lifecycle):
                                                 f"{rtt * 1e3:.1f} ms)")
                     reserve = 0.0
                     checked = views
-                    late = rtt > cfg.on_time_s or answer_age > cfg.on_time_age_s
+                    late = rtt > cfg.on_time_s or (answer_age > cfg.on_time_age_s and cfg.late_answers)
+                    if late and not cfg.late_answers:  # the baseline: the fixed rule
+                        raise UntrustedDistance(f"distance answer late ({rtt * 1e3:.1f} ms > {cfg.on_time_s * 1e3:.1f} ms"
+                                                f", poses {answer_age * 1e3:.1f} ms old)")
                     if late:  # only if it still proves every pair safe
                         what = f"late answer ({rtt * 1e3:.1f} ms, poses {answer_age * 1e3:.1f} ms old)"
                         motion = self.extents.motion_for(reply.scene_version)
@@ -450,6 +459,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--on-time-s", type=float, default=0.005,
                         help="an answer within this is used as it is; a later one only if it still proves every "
                              "pair safe, less what the links can have moved since (default 0.005 s)")
+    parser.add_argument("--late-answers", choices=("on", "off"), default="on",
+                        help="on: a late answer is used when it still proves every pair safe; off: the fixed rule "
+                             "before (a 5 ms wait, every later answer a protective stop), the baseline (default on)")
     parser.add_argument("--resume-after", type=int, default=2, help="fresh answers needed to resume (default 2)")
     parser.add_argument("--goal", help="initial TCP goal x,y,z (metres, world frame); else wait for one on Zenoh")
     parser.add_argument("--law", choices=("avoid", "cbf", "paper", "conventional"), default="avoid",
@@ -474,6 +486,7 @@ def config_from_args(args: argparse.Namespace) -> ControlConfig:
         overrides.append((name.strip(), float(value)))
     return ControlConfig(scene_path=args.scene, scene_name=args.scene_name or "paper", robot=args.robot,
                          period_s=args.period_s, query_timeout_s=args.query_timeout_s, on_time_s=args.on_time_s,
+                         late_answers=args.late_answers == "on",
                          resume_after=args.resume_after,
                          goal=goal, mode=args.law, record_path=args.record, law_overrides=tuple(overrides),
                          transport=TransportConfig.from_args(args))

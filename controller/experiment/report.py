@@ -233,8 +233,10 @@ def compute_metrics(data: dict, runs: Sequence[Any], sc: Any, cfg: Any, realtime
         check(f"avoid: return path <= {RETURN_PATH_FACTOR} x forward path", ratio, RETURN_PATH_FACTOR,
               ratio is not None and ratio <= RETURN_PATH_FACTOR)
     check("zero deadline misses at 100 Hz (all legs)", totals["deadline_misses"], 0, totals["deadline_misses"] == 0)
-    check("zero protective stops (all legs: no fault is injected)", totals["protective_stops"], 0,
-          totals["protective_stops"] == 0)
+    # a stop with no fault injected is one the crane's operator would see; the conventional legs drive into
+    # the box on purpose (late answers there cannot prove anything), so only the avoidance legs count
+    avoid_stops = sum(m["protective_stops"] for m in legs if m["controller"] == "avoid")
+    check("zero protective stops in the avoidance legs (no fault is injected)", avoid_stops, 0, avoid_stops == 0)
     cf = by.get(("conventional", "forward"))
     hits = [c for c in (cf["contacts"]["episodes"] if cf else []) if c["pair"].endswith(":environment")]
     check("conventional forward: contact with the obstacle", len(hits), ">= 1", len(hits) >= 1)

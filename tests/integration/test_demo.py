@@ -36,10 +36,11 @@ def test_demo_quick_meets_the_acceptance_figures(tmp_path):
         assert x["contacts"]["count"] == 0, x["contacts"]
         for pair, d in x["min_clearance_m"].items():
             assert d >= 0.9 * margins[pair], (leg, pair, d)
-        # A server answer later than the controller's 5 ms query timeout stops the
-        # crane for a cycle (the fail-safe working); on a shared 2-core machine a
-        # few happen. The leg must still be clean: reached, no contact, clearance.
-        assert x["protective_stops"] <= 5, x["protective_stops"]
+        # Late answers are used when they still prove every pair safe (controller.late_answer);
+        # what still stops the crane for a cycle is no answer within the 7 ms wait or one too old
+        # for the budget: a stall of this shared 2-core machine (the fail-safe working). A few
+        # may happen; the leg must still be clean: reached, no contact, clearance.
+        assert x["protective_stops"] <= 5, (x["protective_stops"], x["protective_stop_reasons"])
     ratio = legs[("avoid", "return")]["tcp_path_m"] / legs[("avoid", "forward")]["tcp_path_m"]
     assert ratio <= 1.15
     conv = legs[("conventional", "forward")]

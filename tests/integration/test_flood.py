@@ -37,7 +37,7 @@ pytestmark = pytest.mark.timeout(180)
 FLOOD_S = float(os.environ.get("CLEARANCE_FLOOD_S", "4"))
 BASELINE_S = 2.0
 PERIOD_S = 0.01
-TIMEOUT_S = 0.5  # a query unanswered by then is lost
+TIMEOUT_S = 1.0  # a query unanswered by then is lost (as load-bench)
 FLOODER = Path(__file__).with_name("flooder.py")
 
 
