@@ -173,8 +173,11 @@ class Server(Lifecycle):
         self._declared.append(watch_sessions(self.session, log))
         name = svc.scene_name
         fifo = zenoh.handlers.FifoChannel
-        # distance: no queue inside Zenoh; each query goes straight into its client's ring
-        sort = zenoh.handlers.Callback(self._on_distance_query, indirect=True)
+        # distance: no queue inside Zenoh; each query goes straight into its client's ring, on
+        # Zenoh's receive thread of its link (indirect=False: an indirect callback would put one
+        # FIFO, shared by every client, in front of the rings; measured under a flood on the
+        # loaded machine: p99 of the 100 Hz client 14-62 ms direct vs 22-105 ms indirect)
+        sort = zenoh.handlers.Callback(self._on_distance_query, indirect=False)
         plan = [
             ("distance", keys.distance(name), sort),
             ("cloud", keys.cloud(name), fifo(64)),

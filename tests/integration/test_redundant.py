@@ -16,7 +16,7 @@ import pytest
 from clearance.client.client import Client
 from clearance.client.errors import ClientError
 from clearance.proto.config import TransportConfig
-from integration.conftest import wait_for_server
+from integration.conftest import free_port, wait_for_server
 from integration.zutil import pose_z, upload_basic
 
 pytestmark = pytest.mark.timeout(120)
@@ -126,3 +126,43 @@ def test_freeze_one_of_two_servers_at_100hz(daemon_factory, tmp_path):
         for d in ds:
             with Client.open(d.transport(), scene=d.scene, target="best_matching") as one:
                 assert "extra" in {x.name for x in one.objects().clouds}
+
+
+def test_a_read_takes_a_success_even_when_another_server_answered_an_error_first(daemon_factory):
+    """A server that sheds a query (``busy``: its client's ring was full) answers at once with an
+    error; the read must not be lost to that while another server answers it: it returns the first
+    success, and raises an error only when no server answered with one."""
+    import zenoh
+
+    from clearance.client.errors import ServerError
+    from clearance.proto import codec, keys
+    from clearance.proto.config import zenoh_config
+    from clearance.proto.messages import ErrorReply
+
+    d = daemon_factory("--empty")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    refuser = zenoh.open(zenoh_config(TransportConfig(listen=(ep,), connect=()), role="server"))
+    busy = ErrorReply("busy", "a refusing server (this test)").encode()
+    qbl = refuser.declare_queryable(keys.distance(d.scene), lambda q: q.reply_err(busy, encoding=codec.MSGPACK))
+    try:
+        with Client.open(TransportConfig(listen=(), connect=(d.endpoint, ep)), scene=d.scene) as c:
+            wait_for_server(c)
+            upload_basic(c)
+            expected = c.distance({"arm": pose_z(0.3)}).pair("arm", "env").distance_m
+            _wait_both(c, 1)
+            for _ in range(10):  # the refuser answers first: the server computes by brute force (its slow lane)
+                r = c.distance({"arm": pose_z(0.3)}, method="brute", timeout_s=5.0)
+                assert r.pair("arm", "env").distance_m == pytest.approx(expected, abs=1e-12)
+            d.stop()
+            deadline = time.monotonic() + 5
+            while True:  # the server is gone: the refusal is all there is, and it is raised
+                try:
+                    c.distance({"arm": pose_z(0.3)}, timeout_s=1.0)
+                except ServerError as exc:
+                    assert exc.code == "busy" and "refusing server" in exc.message
+                    break
+                assert time.monotonic() < deadline, "the refusal was never raised"
+                time.sleep(0.05)
+    finally:
+        qbl.undeclare()
+        refuser.close()

@@ -35,3 +35,21 @@ def test_without_a_probe_the_attribution_is_unknown_not_zero():
     late[3] = 0.001
     out = report.misses_during_stalls(_data(ticks, late), [SimpleNamespace(t_start=99.0, t_end=200.0)], None)
     assert out == {"deadline_miss_cycles": 1, "deadline_miss_cycles_during_probe_stalls": None}
+
+
+def test_protective_stops_are_reported_with_their_reasons_and_outside_the_legs():
+    ticks = 100.0 + 0.01 * np.arange(100)
+    data = _data(ticks, np.full(100, -0.008))
+    f = list(TELEMETRY_FIELDS)
+    code = np.ones(100)
+    code[[10, 11, 40, 90]] = 5  # two stops in the leg (10-11 is one), one after it
+    data["tel"][:, f.index("state_code")] = code
+    data["status_log"] = [(ticks[10], "protective_stop", "cli", "no fresh distance answer (RequestTimeout: ...)"),
+                          (ticks[12], "moving", "cli", ""),
+                          (ticks[40], "protective_stop", "cli", "joint state too old (41.0 ms > 30.0 ms)"),
+                          (ticks[41], "moving", "cli", ""),
+                          (ticks[90], "protective_stop", "cli", "after the leg")]
+    runs = [SimpleNamespace(t_start=100.0, t_end=100.5)]
+    assert report.stop_reasons(data, 100.0, 100.5) == ["no fresh distance answer (RequestTimeout: ...)",
+                                                       "joint state too old (41.0 ms > 30.0 ms)"]
+    assert report.stops_outside_legs(data, runs) == 1
