@@ -204,8 +204,8 @@ class Server(Lifecycle):
             where += f" ({settings.get('mode', 'mode of the config file')} mode, connected to " \
                      f"{', '.join(settings['connect/endpoints'])})"
         log.info("%s: scene %r (%d clouds, %d pairs, version %d) listening on %s, keys %s/*, "
-                 "default method %s, store %s, pid %d", self.process_name, name, len(st.clouds), len(st.pairs), st.version, where,
-                 keys.prefix(name), svc.default_method, self.config.store_dir or "none", os.getpid())
+                 "default method %s, store %s, pid %d", self.process_name, name, len(st.clouds), len(st.pairs),
+                 st.version, where, keys.prefix(name), svc.default_method, self.config.store_dir or "none", os.getpid())
         self.started.set()
 
     # ---------------------------------------------------------------- loops
@@ -287,8 +287,8 @@ class Server(Lifecycle):
         when, logged = self._drop_logged.get(client, (-1e9, 0))
         if now - when >= 1.0:
             log.warning("distance: client %r sends faster than it is answered: %d of its queries dropped "
-                        "(%d since the last such line), each answered busy; other clients are not affected",
-                        client or "(no id)", dropped, dropped - logged)
+                        "(%d since the last such line), each answered busy; clients with other ids are not "
+                        "affected", client or "(no id)", dropped, dropped - logged)
             if len(self._drop_logged) > 4 * self._fair.max_clients:  # ids that come and go: bounded
                 self._drop_logged.clear()
             self._drop_logged[client] = (now, dropped)
