@@ -216,10 +216,11 @@ def test_the_controllers_state_trail_and_goal(stack):
     b.wait(lambda: b.line("goal:") == "goal: 1.000, -1.500, 1.500 m (world)", 10)
     b.wait(lambda: _pixels(b, shot)["goal"] > 0.0005, 20, 0.3)  # >= 280 pixels
     # the page is the subject here, not the controller's timing: a loaded shared machine (a browser
-    # rendering in software beside it) answers later than the 5 ms a real crane's controller allows
+    # rendering in software beside it) answers later than a real crane's controller allows, so the
+    # controller waits as long as its period lets it (late answers used when their reserve allows)
     stack.controller = Proc(stack.tmp / "control.log", "control", "--listen", stack.ep_control, "--connect",
                             stack.server.endpoint, "--connect", stack.ep_sim, "--scene-name", SCENE,
-                            "--query-timeout-s", "0.05")
+                            "--query-timeout-s", "0.009")
     stack.controller.wait_for_log("clearance control:")
     b.wait(lambda: (b.line("controller:") or "").startswith("controller: idle"), 30)
     _publish_goal(stack, (1.4, 1.9, 1.5), "view-test")  # 1.1 m from the start, away from the box
