@@ -148,6 +148,8 @@ class ArmKinematics:
                                f"the {task} task needs at least {rows}")
         self.dof = len(chain)
         self.joint_names = tuple(tree.joint_names[k] for k in chain)
+        #: (dof,) True for the revolute (and continuous) joints, False for the prismatic ones
+        self.revolute = np.array([tree.joint_types[k] != "prismatic" for k in chain], dtype=bool)
         col = np.full(tree.dof, -1, dtype=np.int64)
         col[chain] = np.arange(self.dof)
         #: per link of the tree: the controlled column of its joint (-1: fixed or not controlled)

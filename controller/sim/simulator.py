@@ -152,13 +152,11 @@ class Simulator(Lifecycle):
         self._q0 = q0
 
     def _open_session(self) -> None:
-        import zenoh
-
         from clearance.proto import control
-        from clearance.proto.config import zenoh_config
+        from clearance.proto.session import open_session
 
         cfg = self.config
-        self.session = zenoh.open(zenoh_config(cfg.transport, role="client"))
+        self.session = open_session(cfg.transport, role="client")
         key = lambda leaf: control.crane_key(cfg.scene_name, cfg.robot, leaf)  # noqa: E731
         self.pub_state = self.session.declare_publisher(key(control.STATE))
         self.pub_truth = self.session.declare_publisher(key(control.TRUTH))
@@ -237,7 +235,9 @@ class Simulator(Lifecycle):
         if self.session is not None:
             self.session.close()
             self.session = None
-        log.info("clearance sim: stopped after %d ticks (%d late)", self.ticks, self.late_ticks)
+
+    def stop_summary(self) -> str:
+        return f" after {self.ticks} ticks ({self.late_ticks} late)"
 
 
 # ------------------------------------------------------------------------ CLI
