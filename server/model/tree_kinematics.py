@@ -13,6 +13,12 @@ An actuated joint has multiplier 1 and offset 0; a mimic joint points at the
 actuated joint it follows (chains of mimics composed at build time). Continuous
 joints are REVOLUTE without limits. ``T_parent_origin[0]`` is the robot's base
 pose in the world (identity unless given), so every result is ``T_world_<link>``.
+
+The recursion runs in C (``_native.KinTree``, server/native/kinematics.c): the
+one forward kinematics of URDF robots on every path -- this model (scene poses,
+point Jacobians, self-collision sampling), the server's Python path and its
+compiled hot path (server/native/wire.c), so a joint request gets bit-identical
+poses on each.
 """
 from __future__ import annotations
 
@@ -26,6 +32,7 @@ import numpy as np
 from clearance.proto.checks import check_pose
 from clearance.proto.errors import InvalidInput, UnknownObject
 from clearance.server.model.urdf import FIXED, PRISMATIC, Robot
+from clearance.server.native import _native
 
 #: Joint type codes of the flat arrays.
 JOINT_FIXED, JOINT_REVOLUTE, JOINT_PRISMATIC = 0, 1, 2
@@ -72,10 +79,8 @@ class KinematicTree:
     _link_index: Mapping[str, int] = field(init=False, repr=False)
     _joint_index: Mapping[str, int] = field(init=False, repr=False)
     _ancestors: tuple[np.ndarray, ...] = field(init=False, repr=False)
-    _skew: np.ndarray = field(init=False, repr=False)
-    _outer: np.ndarray = field(init=False, repr=False)
     _revolute: np.ndarray = field(init=False, repr=False)
-    _prismatic: np.ndarray = field(init=False, repr=False)
+    _c: Any = field(init=False, repr=False)  # _native.KinTree: the forward kinematics (C)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_link_index", {n: i for i, n in enumerate(self.link_names)})
@@ -89,14 +94,19 @@ class KinematicTree:
                 k = int(self.parent[k])
             chains.append(_ro(np.array(chain[::-1], dtype=np.int64)))
         object.__setattr__(self, "_ancestors", tuple(chains))
-        a = self.axis
-        skew = np.zeros((len(a), 3, 3))
-        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -a[:, 2], a[:, 1], -a[:, 0]
-        skew -= skew.transpose(0, 2, 1)
-        object.__setattr__(self, "_skew", _ro(skew))
-        object.__setattr__(self, "_outer", _ro(a[:, :, None] * a[:, None, :]))
         object.__setattr__(self, "_revolute", _ro(self.joint_type == JOINT_REVOLUTE))
-        object.__setattr__(self, "_prismatic", _ro(self.joint_type == JOINT_PRISMATIC))
+        object.__setattr__(self, "_c", _native.KinTree(*self.native_args()))
+
+    def native_args(self) -> tuple[list, ...]:
+        """The arguments of ``_native.KinTree`` (flat lists): the tree as the C code reads it."""
+        return (self.parent.tolist(), self.T_parent_origin.reshape(-1).tolist(), self.joint_type.tolist(),
+                self.axis.reshape(-1).tolist(), self.q_index.tolist(), self.multiplier.tolist(), self.offset.tolist(),
+                self.lower.tolist(), self.upper.tolist())
+
+    @property
+    def native(self) -> Any:
+        """The compiled tree (``_native.KinTree``) every path computes the link frames with."""
+        return self._c
 
     # -------------------------------------------------------------- building
     @classmethod
@@ -245,23 +255,9 @@ class KinematicTree:
         return self._frames(Q)
 
     def _frames(self, Q: np.ndarray) -> np.ndarray:
-        # every link's local transform T_parent_origin @ M(v) at once (B, n, 4, 4), then the chain, parents first
-        L = self.T_parent_origin @ self._joint_motions(self.joint_values(Q))
-        F = np.empty_like(L)
-        F[:, 0] = L[:, 0]
-        for i in range(1, len(self.link_names)):
-            np.matmul(F[:, self.parent[i]], L[:, i], out=F[:, i])
-        return F
-
-    def _joint_motions(self, V: np.ndarray) -> np.ndarray:
-        """M_i(v_i) for every link: (B, n, 4, 4) from V (B, n); Rodrigues for revolute joints."""
-        theta = np.where(self._revolute, V, 0.0)[..., None, None]
-        c, s = np.cos(theta), np.sin(theta)
-        M = np.zeros(V.shape + (4, 4))
-        M[..., :3, :3] = c * np.eye(3) + s * self._skew + (1.0 - c) * self._outer
-        M[..., :3, 3] = np.where(self._prismatic, V, 0.0)[..., None] * self.axis
-        M[..., 3, 3] = 1.0
-        return M
+        # F[i] = F[parent[i]] @ T_parent_origin[i] @ M_i(v_i), in C (server/native/kinematics.c)
+        Q = np.ascontiguousarray(Q, dtype=np.float64)
+        return np.frombuffer(self._c.frames_batch(Q), dtype=np.float64).reshape(len(Q), len(self.link_names), 4, 4)
 
     def link_frames(self, q: Any) -> np.ndarray:
         """T_world_link (n, 4, 4) for one configuration (a vector or a name map; limits checked)."""

@@ -4,7 +4,7 @@
  *   tree.c        Tree: the bounding-volume index over one point cloud
  *   search.c      query_pairs: exact closest pairs of posed trees (dual-tree branch and bound)
  *   rigid.c       check_rigid: the batched rigid-transform check of query poses
- *   kinematics.c  DHChain: the standard-DH forward kinematics every path calls
+ *   kinematics.c  DHChain, KinTree: the forward kinematics every path calls (DH chains, URDF trees)
  *   wire.c        WirePlan: the server's distance hot path, msgpack request to msgpack reply
  *   buffers.c     the buffer-protocol checks they share
  *
@@ -27,7 +27,7 @@ static PyMethodDef methods[] = {
 static struct PyModuleDef mod = {
     PyModuleDef_HEAD_INIT, "_native",
     "The compiled core of clearance: the dual-tree kernel (Tree, query_pairs), the pose check (check_rigid),\n"
-    "forward kinematics (DHChain) and the server's distance hot path (WirePlan).",
+    "forward kinematics (DHChain, KinTree) and the server's distance hot path (WirePlan).",
     -1, methods,
 };
 
@@ -55,6 +55,7 @@ PyMODINIT_FUNC PyInit__native(void) {
     PyObject *m = PyModule_Create(&mod);
     if (!m) return NULL;
     if (add_type(m, "Tree", &TreeType) < 0 || add_type(m, "DHChain", &DHChainType) < 0 ||
+        add_type(m, "KinTree", &KinTreeType) < 0 ||
         add_type(m, "WirePlan", &WirePlanType) < 0 || add_keys(m, "WIRE_REQUEST_KEYS", WIRE_REQUEST_KEYS) < 0 ||
         add_keys(m, "WIRE_REPLY_KEYS", WIRE_REPLY_KEYS) < 0 || add_keys(m, "WIRE_PAIR_KEYS", WIRE_PAIR_KEYS) < 0) {
         Py_DECREF(m);
