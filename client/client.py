@@ -92,7 +92,7 @@ class Client:
         poses: Mapping[str, Any] | None = None,
         *,
         robot: str | None = None,
-        q: Sequence[float] | None = None,
+        q: Sequence[float] | Mapping[str, float] | None = None,
         pairs: Iterable[tuple[str, str]] | None = None,
         margin_m: float | None = None,
         exact: bool = False,
@@ -103,12 +103,12 @@ class Client:
 
         poses : name -> T_world_<name>, (4, 4) float, metres (world-frame clouds may be omitted).
         robot, q : instead of (or besides) poses, a robot model of the server and
-            its joint vector (rad / m).
+            its joint vector (rad / m): in the robot's joint order, or a map joint name -> value.
         """
         req = DistanceRequest(
             {k: Pose(v if type(v) is np.ndarray and v.dtype == np.float64 else np.asarray(v, dtype=np.float64))
              for k, v in (poses or {}).items()},
-            robot, None if q is None else np.asarray(q, dtype=np.float64),
+            robot, None if q is None else dict(q) if isinstance(q, Mapping) else np.asarray(q, dtype=np.float64),
             None if pairs is None else tuple((a, b) for a, b in pairs), margin_m, exact, method,
         )
         data = self._call(keys.distance(self.scene), req.encode(self.fmt), timeout_s,

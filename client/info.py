@@ -38,7 +38,10 @@ def run(args: argparse.Namespace) -> int:
     _table([("pair a", "pair b", "margin_m")] + [(p.a, p.b, f"{p.margin_m:.3f}") for p in o.pairs])
     if o.robots:
         print()
-        _table([("robot", "joints", "clouds")] + [(r.name, r.n_joints, ",".join(r.clouds)) for r in o.robots])
+        _table([("robot", "kind", "joints", "clouds", "source")]
+               + [(r.name, r.kind or "-", r.n_joints, ",".join(r.clouds), r.source or "-") for r in o.robots])
+    for r in o.robots:
+        _robot(r)
     print()
     ms = lambda x: "-" if math.isnan(x) else f"{x * 1e3:.3f}"  # noqa: E731
     print(f"uptime {s.uptime_s:.1f} s; requests {dict(s.requests)}; errors {dict(s.errors)}")
@@ -47,3 +50,22 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+
+
+def _limit(x: float | None) -> str:
+    return "-" if x is None else f"{x:.6g}"
+
+
+def _robot(r) -> None:
+    """A robot's joints (the order of q) and the pairs generated for it, disabled ones with the reason (issue 16)."""
+    if r.joints:
+        print(f"\nrobot {r.name!r}: joints, in the order of q (rad / m; '-': none)")
+        _table([("joint", "type", "lower", "upper", "velocity_max", "acceleration_max", "effort_max")]
+               + [(j.name, j.type, _limit(j.lower), _limit(j.upper), _limit(j.velocity_max), _limit(j.acceleration_max),
+                   _limit(j.effort_max)) for j in r.joints])
+    if r.generated_pairs:
+        kept = sum(g.monitored for g in r.generated_pairs)
+        print(f"\nrobot {r.name!r}: {len(r.generated_pairs)} generated pairs, {kept} monitored, "
+              f"{len(r.generated_pairs) - kept} disabled")
+        _table([("pair a", "pair b", "kind", "monitored", "reason")]
+               + [(g.a, g.b, g.kind, "yes" if g.monitored else "no", g.reason or "-") for g in r.generated_pairs])

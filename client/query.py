@@ -16,7 +16,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="T_world_NAME as 16 comma-separated numbers (4x4 row-major), or 7: "
                              "x,y,z,qx,qy,qz,qw (metres, quaternion xyzw); repeatable")
     parser.add_argument("--robot", help="robot model of the server whose joints pose its clouds")
-    parser.add_argument("--q", help="joint vector for --robot, comma-separated (rad / m)")
+    parser.add_argument("--q", help="joint vector for --robot, comma-separated (rad / m), in the robot's joint "
+                                    "order or as NAME=VALUE pairs (clearance info lists the joints)")
     parser.add_argument("--pair", action="append", default=None, metavar="A:B", help="only this pair; repeatable")
     parser.add_argument("--margin-m", type=float, default=None, help="margin override, metres")
     parser.add_argument("--exact", action="store_true", help="true distance however far (no range cutoff)")
@@ -45,6 +46,17 @@ def _parse_pose(text: str) -> tuple[str, Any]:
     raise SystemExit(f"--pose {name}: expected 16 or 7 numbers, got {len(v)}")
 
 
+def _parse_q(text: str) -> list[float] | dict[str, float]:
+    """--q: "0.1,0.2,..." (the joint order) or "joint_1=0.1,joint_2=0.2,..." (a map joint name -> value)."""
+    items = [x.strip() for x in text.split(",") if x.strip()]
+    try:
+        if any("=" in x for x in items):
+            return {k.strip(): float(v) for k, _, v in (x.partition("=") for x in items)}
+        return [float(x) for x in items]
+    except ValueError:
+        raise SystemExit(f"--q: expected numbers or NAME=VALUE pairs, comma-separated, got {text!r}") from None
+
+
 def _fmt_m(x: float) -> str:
     return "clear" if math.isinf(x) else "nan" if math.isnan(x) else f"{x:.4f}"
 
@@ -54,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     from clearance.client.errors import ClientError
 
     poses = dict(_parse_pose(p) for p in args.pose)
-    q = None if args.q is None else [float(x) for x in args.q.split(",") if x.strip()]
+    q = None if args.q is None else _parse_q(args.q)
     pairs = None if args.pair is None else [tuple(p.split(":", 1)) for p in args.pair]
     try:
         with Client.from_args(args, timeout_s=args.timeout_s, use_querier=False) as c:

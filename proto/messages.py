@@ -157,9 +157,11 @@ class DistanceRequest(Message, frozen=True, omit_defaults=True):
     poses : name -> Pose (``T_world_<name>``, metres); clouds in the "world"
         frame may be omitted. A construction may give (4, 4) arrays: they
         become Poses. ``pose_matrices()`` gives name -> (4, 4).
-    robot, q : a robot model of the server and its joint vector ((dof,) float64,
-        radians / metres); the server turns it into poses of the robot's
-        clouds. May be combined with ``poses`` for other objects.
+    robot, q : a robot model of the server and its joint vector: (dof,) float64
+        in the robot's joint order (radians / metres), or a map joint name ->
+        value naming every joint (issue 16; kept as a dict[str, float]); the
+        server turns it into poses of the clouds attached to the robot's links
+        (frame ``<robot>.<link>``). May be combined with ``poses`` for other objects.
     pairs : optional subset of the monitored pairs, as (a, b).
     margin_m : overrides every selected pair's margin (metres).
     exact : true distance however far apart (no range cutoff; slower).
@@ -168,7 +170,9 @@ class DistanceRequest(Message, frozen=True, omit_defaults=True):
 
     poses: dict[str, Pose] | UnsetType = UNSET
     robot: Optional[str] = None
-    q: Optional[np.ndarray] = None
+    # A list / array of numbers, or a map joint name -> number (issue 16). Typed Any: msgspec refuses a union
+    # of the array type (decoded by a hook) with a map; _q_from_wire checks either form.
+    q: Any = None
     pairs: Optional[tuple[tuple[str, str], ...]] = None
     margin_m: Optional[float] = None
     exact: bool = False
@@ -188,17 +192,38 @@ class DistanceRequest(Message, frozen=True, omit_defaults=True):
             if self.q is None:
                 raise InvalidInput("distance request with 'robot': missing field 'q'")
         if self.q is not None:
-            qv = np.asarray(self.q, dtype=np.float64)
-            qv = qv.reshape(-1) if qv.ndim <= 1 else qv
-            if qv.ndim != 1 or not np.isfinite(qv).all():
-                raise InvalidInput(f"q: expected a list of finite joint positions, got {qv.tolist()}")
-            force_setattr(self, "q", qv)
+            force_setattr(self, "q", _q_from_wire(self.q))
         if self.margin_m is not None:
             check_distance(self.margin_m, "margin_m")
 
     def pose_matrices(self) -> dict[str, np.ndarray]:
         """name -> T_world_<name>, (4, 4) float64."""
         return {k: p.T for k, p in self.poses.items()}
+
+
+def _q_from_wire(v: Any) -> np.ndarray | dict[str, float]:
+    """A joint vector: (dof,) float64 from a list or an array map; or a dict joint name -> float from a name map."""
+    if isinstance(v, dict) and not (set(v) == {"dtype", "shape", "data"} and isinstance(v["data"], (bytes, bytearray))):
+        out = {}
+        for name, x in v.items():
+            if not isinstance(name, str) or not name:
+                raise InvalidInput(f"q: expected joint names as keys of the map, got {name!r}")
+            if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)) or not math.isfinite(x):
+                raise InvalidInput(f"q: joint {name!r}: expected a finite number, got {x!r}")
+            out[name] = float(x)
+        return out
+    if isinstance(v, dict):
+        v = codec.array_from_wire(v, "q")
+    elif not isinstance(v, (list, tuple, np.ndarray)):
+        raise InvalidInput(f"q: expected a list of joint positions or a map joint name -> position, got {type(v).__name__}")
+    try:
+        qv = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InvalidInput(f"q: expected a list of finite joint positions or a map joint name -> position, got {v!r}") from None
+    qv = qv.reshape(-1) if qv.ndim <= 1 else qv
+    if qv.ndim != 1 or not np.isfinite(qv).all():
+        raise InvalidInput(f"q: expected a list of finite joint positions, got {qv.tolist()}")
+    return qv
 
 
 class PairResult(Message, frozen=True):
@@ -352,12 +377,49 @@ class Empty(Message, frozen=True):
     """Request of ``.../objects`` and ``.../stats``: an empty map (or no payload)."""
 
 
+class JointInfo(Message, frozen=True):
+    """One joint of a robot, in the order of q: its type (revolute, continuous, prismatic), position limits
+    (rad or m) and velocity / acceleration / effort limits (SI); None (null) where there is none."""
+
+    name: str
+    type: str
+    lower: Optional[float] = None
+    upper: Optional[float] = None
+    velocity_max: Optional[float] = None
+    acceleration_max: Optional[float] = None
+    effort_max: Optional[float] = None
+
+
+class GeneratedPair(Message, frozen=True):
+    """A collision pair the server generated for a URDF robot: clouds a and b, ``kind`` "self" (two links)
+    or "environment" (a link and a world cloud), monitored or not; ``reason`` why not (empty when monitored):
+    "adjacent", "default", "always", "never" (MoveIt's steps), "scene" (the scene file disabled it),
+    "fixed" (a link fixed to the base: its distance to the world never changes)."""
+
+    a: str
+    b: str
+    kind: str
+    monitored: bool
+    reason: str = ""
+
+
 class RobotInfo(Message, frozen=True):
-    """A robot model the server holds: its joint count and the clouds it poses."""
+    """A robot model the server holds: its joints and the clouds it poses.
+
+    kind : "dh" (a standard-DH crane) or "urdf". joints : in the order of q.
+    clouds : the clouds its joints pose now (frame ``<robot>.<link>``, run-time ones too).
+    links : every link a cloud may be attached to. generated_pairs : URDF robots' generated pairs.
+    source : the URDF file. Fields after ``clouds`` were added in issue 16 (defaults: older servers).
+    """
 
     name: str
     n_joints: int = 0
     clouds: tuple[str, ...] = ()
+    kind: str = ""
+    joints: tuple[JointInfo, ...] = ()
+    links: tuple[str, ...] = ()
+    generated_pairs: tuple[GeneratedPair, ...] = ()
+    source: str = ""
 
 
 class ObjectsReply(Message, frozen=True):

@@ -17,7 +17,7 @@ import time
 from typing import Any
 
 import numpy as np
-from clearance.server.bench.trajectories import scaled_environment, trajectory
+from clearance.server.bench.trajectories import scaled_environment, scene_trajectory, trajectory
 from clearance.server.engine import DistanceEngine
 
 #: Methods in the order the table shows them.
@@ -115,12 +115,14 @@ def _errors(results, oracle) -> dict[str, Any]:
 def run_methods(scene, n_queries: int, n_oracle: int, seed: int) -> dict[str, Any]:
     engine = DistanceEngine.of_scene(scene)
     robot = next(iter(scene.robots))
-    qs = trajectory(scene.robots[robot], n_queries, seed)
+    qs = scene_trajectory(scene, robot, n_queries, seed)
     poses_list = [scene.poses_from_joints(robot, q) for q in qs]
     oracle_poses = poses_list[:n_oracle]
     oracle = [engine.query(p, method="brute") for p in oracle_poses]
     near = sum(int(np.isfinite(o.table[:, 0]).sum()) for o in oracle)
     out: dict[str, Any] = {
+        "scene": scene.name,
+        "robot": robot,
         "pairs_per_query": len(engine.state.pairs),
         "pairs": [[p.a, p.b, p.margin_m] for p in engine.state.pairs],
         "cloud_points": {n: c.size for n, c in engine.state.clouds.items()},
@@ -181,7 +183,7 @@ def print_report(fig: dict[str, Any]) -> None:
     print(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}")
     r = fig["scenario"]
     print(
-        f"paper scenario: {r['pairs_per_query']} pairs per query, clouds {r['cloud_points']}, "
+        f"scene {r['scene']!r} (robot {r['robot']!r}): {r['pairs_per_query']} pairs per query, clouds {r['cloud_points']}, "
         f"range {r['range_m']} m; {r['oracle_pairs_within_range']} pair answers within range checked "
         f"against brute force over {r['oracle_queries']} queries"
     )
@@ -216,8 +218,10 @@ def run(args: argparse.Namespace) -> int:
     scene = load_scene(args.scene)
     fig: dict[str, Any] = {"machine": machine(), "seed": args.seed}
     fig["scenario"] = run_methods(scene, args.queries, min(args.oracle_queries, args.queries), args.seed)
-    if not args.no_scaling:
+    if not args.no_scaling and all(m.kind == "dh" for m in scene.robots.values()):
         fig["scaling"] = run_scaling(scene, args.scaling_queries, args.seed)
+    elif not args.no_scaling:  # the scaled environment is the paper's floor and box, where the crane works
+        print("(environment scaling: the crane scenes only)")
     print_report(fig)
     if args.json:
         with open(args.json, "w") as f:

@@ -1,4 +1,5 @@
-"""The benchmarks' poses: seeded crane configurations near and far from the environment, and paths through them."""
+"""The benchmarks' poses: seeded crane configurations near and far from the environment, and paths through them;
+for a URDF robot (issue 16), paths through random configurations that keep it above the floor and out of contact."""
 from __future__ import annotations
 
 import math
@@ -147,10 +148,72 @@ def trajectory(model, n: int, seed: int, steps_per_leg: int = 40) -> np.ndarray:
     return path[:n]
 
 
+def scene_trajectory(scene: Any, robot: str, n: int, seed: int, steps_per_leg: int = 40) -> np.ndarray:
+    """(n, dof) joint vectors of ``robot`` along straight legs between random waypoints: the crane's
+    ``trajectory``, or ``urdf_trajectory`` for a URDF robot."""
+    model = scene.robots[robot]
+    if model.kind == "urdf":
+        return urdf_trajectory(scene, robot, n, seed, steps_per_leg)
+    return trajectory(model, n, seed, steps_per_leg)
+
+
+def urdf_trajectory(scene: Any, robot: str, n: int, seed: int, steps_per_leg: int = 40, *,
+                    contact_m: float | None = None, max_tries: int = 2000) -> np.ndarray:
+    """(n, dof) joint vectors of a URDF robot: straight legs in joint space between uniform random waypoints
+    within the limits, every step of every leg acceptable: no point of a moving link cloud below the lowest
+    world point (the floor) and no monitored pair of the robot closer than ``contact_m`` (default: the link
+    clouds' spacing; closer is contact). A controller's path: near the environment and far, never through it.
+    """
+    from clearance.server.engine import DistanceEngine
+
+    model = scene.robots[robot]
+    tree = model.tree
+    lo, hi = tree.sampling_bounds()
+    rng = np.random.default_rng(seed)
+    world = [c.points_local for c in scene.clouds.values() if c.robot is None and c.frame == "world"]
+    floor_z = min(float(p[:, 2].min()) for p in world) if world else -math.inf
+    mine = {n_ for n_, c in scene.clouds.items() if c.robot == robot}
+    moving = [n_ for n_ in mine if not tree.is_fixed_to_base(scene.clouds[n_].link)]
+    if contact_m is None:
+        contact_m = min((c.spacing_m for c in model.clouds.values()), default=0.0)
+    engine = DistanceEngine.of_scene(scene)
+    pairs = [(p.a, p.b) for p in scene.pairs if p.a in mine or p.b in mine]
+
+    def ok(q: np.ndarray) -> bool:
+        poses = scene.poses_from_joints(robot, q)
+        for name in moving:
+            T = poses[name]
+            if (scene.clouds[name].points_local @ T[2, :3] + T[2, 3]).min() < floor_z:
+                return False
+        return not pairs or engine.query(poses, pairs=pairs).min_distance_m >= contact_m
+
+    def waypoint() -> np.ndarray:
+        for _ in range(max_tries):
+            q = rng.uniform(lo, hi)
+            if ok(q):
+                return q
+        raise InvalidInput(f"urdf_trajectory: no acceptable configuration of {robot!r} in {max_tries} tries")
+
+    s = np.linspace(0.0, 1.0, steps_per_leg, endpoint=False)[:, None]
+    path, a = [], waypoint()
+    tries = 0
+    while sum(len(leg) for leg in path) < n:
+        b = waypoint()
+        leg = a + s * (b - a)
+        if all(ok(q) for q in leg[1:]):
+            path.append(leg)
+            a = b
+        elif (tries := tries + 1) > max_tries:
+            raise InvalidInput(f"urdf_trajectory: no acceptable leg of {robot!r} in {max_tries} tries")
+    return np.concatenate(path)[:n]
+
+
 def scene_path_joints(scene: Any, n: int, seed: int) -> tuple[str, np.ndarray]:
     """(the scene's first robot, (n, dof) joint vectors): a path through seeded random configurations."""
     robot = next(iter(scene.robots))
     model = scene.robots[robot]
+    if model.kind == "urdf":
+        return robot, urdf_trajectory(scene, robot, n, seed)
     env = next((c.points_local for c in scene.clouds.values() if c.robot is None), None)
     waypoints = random_configurations(model, max(2, n // 100 + 2), seed, points_environment_world=env)
     s = np.linspace(0, len(waypoints) - 1, n)

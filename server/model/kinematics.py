@@ -34,6 +34,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from clearance.proto.errors import InvalidInput, UnknownObject
 from clearance.server.model import tables
+from clearance.server.model.robots import finite_or_none, q_from_map
 from clearance.server.native import _native
 
 REVOLUTE = "revolute"
@@ -170,6 +171,30 @@ class CraneModel:
     @property
     def a_max(self) -> np.ndarray:
         return np.array([j.a_max for j in self.joints])
+
+    # ------------------------------------------------- the scene's robot interface (model/robots.py)
+    kind = "dh"
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return tuple(j.name for j in self.joints)
+
+    def q_vector(self, q: Any) -> np.ndarray:
+        """(dof,) float64 from dof numbers or a map joint name -> value; finite, not limit-checked (as before:
+        the controller's sensed joints may sit on an end stop)."""
+        if isinstance(q, Mapping):
+            q = q_from_map(self.name, self.joint_names, q)
+        return check_joints(self, q)
+
+    def link_poses(self, q: Any) -> dict[str, np.ndarray]:
+        """T_world_<link> for every link that carries geometry and the grabber (``link_poses(self, q)``)."""
+        return link_poses(self, self.q_vector(q) if isinstance(q, Mapping) else q)
+
+    def joint_table(self) -> list[dict]:
+        """The joints for the objects reply: name, type, limits, velocity and acceleration limits."""
+        return [{"name": j.name, "type": j.kind, "lower": finite_or_none(j.lower), "upper": finite_or_none(j.upper),
+                 "velocity_max": finite_or_none(j.v_max), "acceleration_max": finite_or_none(j.a_max), "effort_max": None}
+                for j in self.joints]
 
     def link_frame(self, link: str) -> int:
         """DH frame index of ``link`` (the grabber: n, the TCP it hangs from)."""

@@ -13,13 +13,17 @@ is looked up, in this order, in
    holds a sub-folder of that name; no deeper search): a description
    package laid out as ``<pkg>/urdf/robot.urdf`` with ``package://<pkg>/meshes/...``
    resolves with no set-up, and so do URDFs that ship their meshes beside them under
-   the "package" name (pybullet_data's ``package://meshes/...``).
+   the "package" name (pybullet_data's ``package://meshes/...``);
+5. an installed Python package of that name (its folder; found without importing it):
+   robot descriptions shipped as Python packages, e.g. ``package://pybullet_data/kuka_iiwa/model.urdf``
+   (pybullet's wheel) -- how the shipped iiwa scene names its URDF without a copy of it.
 
 ``file://<path>`` is a path (absolute, or relative to the URDF's folder); a plain
 path is relative to the URDF's folder. Nothing here opens the files.
 """
 from __future__ import annotations
 
+import importlib.util
 import os
 import re
 import urllib.parse
@@ -73,7 +77,10 @@ class PackageSearch:
             found = _package_in(d, package, deep=False)
             if found is not None:
                 return found
-        raise UnresolvedPackage(package, self.package_dirs + ancestors)
+        found = _python_package(package)
+        if found is not None:
+            return found
+        raise UnresolvedPackage(package, self.package_dirs + ancestors + ("the installed Python packages",))
 
     def resolve(self, uri: str, urdf_dir: str) -> str:
         """The absolute path a mesh URI names (the file may not exist).
@@ -142,3 +149,18 @@ def _subdirs(folder: str) -> list[str]:
         return sorted(e.path for e in os.scandir(folder) if e.is_dir() and not e.name.startswith("."))
     except OSError:
         return []
+
+
+def _python_package(package: str) -> str | None:
+    """The folder of an installed top-level Python package named ``package`` (rule 5), or None.
+
+    ``find_spec`` of a top-level name locates the package without running its ``__init__``.
+    """
+    if not package.isidentifier():
+        return None
+    try:
+        spec = importlib.util.find_spec(package)
+    except (ImportError, ValueError):
+        return None
+    locations = list(spec.submodule_search_locations or ()) if spec is not None else []
+    return os.path.abspath(locations[0]) if locations and os.path.isdir(locations[0]) else None

@@ -9,9 +9,12 @@ mesh-mesh tests, each pair of links with geometry starting enabled:
 2. **default**: the links touch at the default configuration (every joint at 0,
    or mid-range where 0 is outside its limits).
 3. **always**: batches of 200 uniform random configurations within the limits;
-   a pair in contact in more than ``int(200 * always_fraction)`` of a batch (191
-   of 200 at the default 0.95) is disabled; batches repeat until one disables
-   nothing.
+   a pair in contact -- or, with ``margin_m`` > 0, within the margin (issue 16) --
+   in more than ``int(200 * always_fraction)`` of a batch (191 of 200 at the
+   default 0.95) is disabled; batches repeat until one disables nothing. A pair
+   within the margin in (nearly) every configuration would read "within margin"
+   at every query and hold the controller's repulsion on for ever, telling it
+   nothing (the iiwa's link_5 and link_7 are 3.1 cm apart in every sample).
 4. **never**: ``samples`` more random configurations (MoveIt's default 10,000);
    a pair that never comes within ``margin_m`` (contact when 0, MoveIt's test) in
    any of them, nor touched in step 3, is disabled.
@@ -64,8 +67,8 @@ DEFAULT_SAMPLES = 10_000
 DEFAULT_ALWAYS_FRACTION = 0.95
 #: MoveIt's SMALL_TRIAL_COUNT: configurations per batch of the "always" step.
 ALWAYS_BATCH = 200
-#: Bump when the algorithm changes: it is part of the cache key.
-ALGORITHM_VERSION = 1
+#: Bump when the algorithm changes: it is part of the cache key (2: "always" within the margin).
+ALGORITHM_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -230,7 +233,7 @@ def _compute(robot: Robot, meshes: Mapping[str, LinkMesh], *, samples: int, seed
         F = tree.frames_batch(rng.uniform(lo, hi, size=(ALWAYS_BATCH, tree.dof)), check_limits=False)
         found = []
         for a, b in enabled():
-            hits = _count_contacts(checker, a, b, F[:, index[a]], F[:, index[b]])
+            hits = _count_within(checker, a, b, F[:, index[a]], F[:, index[b]])
             if hits:
                 seen.add((a, b))
             if hits > limit:
@@ -246,9 +249,10 @@ def _compute(robot: Robot, meshes: Mapping[str, LinkMesh], *, samples: int, seed
     return tuple(enabled()), disabled
 
 
-def _count_contacts(checker: _Checker, a: str, b: str, Fa: np.ndarray, Fb: np.ndarray) -> int:
-    near = np.flatnonzero(checker.sphere_gaps(a, b, Fa, Fb) <= 0.0)
-    return sum(checker.contact(a, b, Fa[k], Fb[k]) for k in near)
+def _count_within(checker: _Checker, a: str, b: str, Fa: np.ndarray, Fb: np.ndarray) -> int:
+    """In how many of the configurations the pair is in contact (margin 0) or within the margin."""
+    near = np.flatnonzero(checker.sphere_gaps(a, b, Fa, Fb) <= checker.margin_m)
+    return sum(checker.within(a, b, Fa[k], Fb[k]) for k in near)
 
 
 def _ever_within(checker: _Checker, a: str, b: str, Fa: np.ndarray, Fb: np.ndarray) -> bool:

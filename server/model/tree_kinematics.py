@@ -31,13 +31,12 @@ import numpy as np
 
 from clearance.proto.checks import check_pose
 from clearance.proto.errors import InvalidInput, UnknownObject
+from clearance.server.model.robots import LIMIT_TOL, q_from_map
 from clearance.server.model.urdf import FIXED, PRISMATIC, Robot
 from clearance.server.native import _native
 
 #: Joint type codes of the flat arrays.
 JOINT_FIXED, JOINT_REVOLUTE, JOINT_PRISMATIC = 0, 1, 2
-#: Tolerance on the position limits, rad or m (as the crane's check_joints).
-LIMIT_TOL = 1e-9
 
 
 def _ro(a: np.ndarray) -> np.ndarray:
@@ -171,6 +170,10 @@ class KinematicTree:
         except (KeyError, TypeError):
             raise UnknownObject(f"robot {self.name!r} has no link {link!r}; links: {', '.join(self.link_names)}") from None
 
+    def is_fixed_to_base(self, link: str) -> bool:
+        """True when no moving joint lies between the base and ``link``: its world pose never changes."""
+        return not len(self._ancestors[self.link_index(link)])
+
     # -------------------------------------------------------------- q at the boundary
     def q_vector(self, q: Any, *, check_limits: bool = True, tol: float = LIMIT_TOL) -> np.ndarray:
         """``q`` as a (dof,) float64 array in joint_names order.
@@ -198,22 +201,7 @@ class KinematicTree:
         return arr
 
     def _q_from_map(self, q: Mapping) -> np.ndarray:
-        arr = np.zeros(self.dof)
-        given = set()
-        for key, value in q.items():
-            k = self._joint_index.get(key) if isinstance(key, str) else None
-            if k is None:
-                why = (f"it is a mimic joint (it follows {self.mimic_joints[key]!r})" if key in self.mimic_joints
-                       else "no such actuated joint")
-                raise InvalidInput(f"q of robot {self.name!r}: joint {key!r}: {why}; the joints are {', '.join(self.joint_names)}")
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-                raise InvalidInput(f"q of robot {self.name!r}: joint {key!r}: expected a number, got {value!r}")
-            arr[k] = float(value)
-            given.add(k)
-        missing = [n for k, n in enumerate(self.joint_names) if k not in given]
-        if missing:
-            raise InvalidInput(f"q of robot {self.name!r}: missing joints {', '.join(missing)} (a map must name every actuated joint)")
-        return arr
+        return q_from_map(self.name, self.joint_names, q, also=self.mimic_joints)
 
     def limit_violations(self, q: np.ndarray, tol: float = LIMIT_TOL) -> list[str]:
         """One message per joint of ``q`` (dof,) outside its limits (empty: all within)."""

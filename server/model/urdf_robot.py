@@ -8,7 +8,6 @@ engine clouds (``cloud.name``, ``cloud.points_link``, ``cloud.frame``) and pairs
 """
 from __future__ import annotations
 
-import math
 import os
 import time
 from collections.abc import Iterable, Mapping
@@ -19,6 +18,7 @@ import numpy as np
 
 from clearance.server.model.link_clouds import DEFAULT_LINK_SPACING_M, LinkCloud, link_clouds
 from clearance.server.model.link_geometry import link_meshes
+from clearance.server.model.robots import finite_or_none
 from clearance.server.model.self_collision import DEFAULT_SAMPLES, SelfCollisionPairs, compute_self_collision_pairs
 from clearance.server.model.tree_kinematics import KinematicTree
 from clearance.server.model.urdf import Robot, load_urdf
@@ -41,20 +41,47 @@ class UrdfRobot:
     self_collision: SelfCollisionPairs
     build_s: Mapping[str, float]
 
+    # ---------------------------------------------------------- the scene's robot interface (model/robots.py)
+    kind = "urdf"
+
+    @property
+    def dof(self) -> int:
+        return self.tree.dof
+
+    @property
+    def source(self) -> str:
+        """The URDF file it was read from."""
+        return self.robot.path
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        """The actuated joints, the order of q (the URDF's document order)."""
+        return self.tree.joint_names
+
+    @property
+    def link_names(self) -> tuple[str, ...]:
+        """Every link of the tree (clouds may be attached to links without geometry too: a tool flange)."""
+        return self.tree.link_names
+
+    def q_vector(self, q: Any) -> np.ndarray:
+        """(dof,) float64 from a list in joint order or a name map; InvalidInput naming a joint outside its limits."""
+        return self.tree.q_vector(q)
+
+    def link_poses(self, q: Any) -> dict[str, np.ndarray]:
+        """link name -> T_world_<link> (4, 4) for every link (limits checked)."""
+        return self.tree.link_poses(q)
+
     def poses_from_joints(self, q: Any) -> dict[str, np.ndarray]:
         """cloud name -> T_world_<link> (4, 4) for every link cloud; q a vector or a name map (limits checked)."""
         F = self.tree.link_frames(q)
         return {c.name: F[self.tree.link_index(c.link)] for c in self.clouds.values()}
 
     def joint_table(self) -> list[dict]:
-        """The actuated joints for the objects reply: name, type, limits (None when unlimited), velocity, effort."""
+        """The actuated joints for the objects reply: name, type, limits, velocity, acceleration, effort (None: none)."""
         t = self.tree
-
-        def finite(v: float) -> float | None:
-            return float(v) if math.isfinite(v) else None
-
-        return [{"name": n, "type": t.joint_types[k], "lower": finite(t.lower[k]), "upper": finite(t.upper[k]),
-                 "velocity_max": finite(t.velocity_max[k]), "effort_max": finite(t.effort_max[k])}
+        return [{"name": n, "type": t.joint_types[k], "lower": finite_or_none(t.lower[k]), "upper": finite_or_none(t.upper[k]),
+                 "velocity_max": finite_or_none(t.velocity_max[k]), "acceleration_max": None,
+                 "effort_max": finite_or_none(t.effort_max[k])}
                 for k, n in enumerate(t.joint_names)]
 
 

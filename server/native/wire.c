@@ -13,8 +13,9 @@
  *           {"poses": {name: {"T": {"dtype": "<f8", "shape": [4, 4],
  *                                   "data": <128 bytes>}}, ...}}
  *       naming exactly the posed clouds -- or {"robot": <its robot>, "q": [dof
- *       numbers]} (with an empty "poses" or none) once set_robot was called, the
- *       poses then by forward kinematics in C --, every pose passes the rigid check and
+ *       numbers]} (with an empty "poses" or none) once set_robot (a DH chain) or
+ *       set_tree_robot (a URDF tree; q within its limits) was called, the poses
+ *       then by forward kinematics in C --, every pose passes the rigid check and
  *       nothing else is in the map, the pairs are run and the msgpack reply is
  *       returned: byte for byte what the Python path writes
  *       (DistanceReply.from_table(...).encode()). Anything else --
@@ -88,7 +89,8 @@ typedef struct {
     double tol, max_t;
     Py_ssize_t reply_cap; /* upper bound of a reply's size, bytes */
     int ready;            /* __init__ completed (a failed one leaves the object unusable) */
-    /* the robot of joint requests (set_robot); has_robot = 0: they fall back */
+    /* the robot of joint requests: has_robot = 0: none (they fall back); WIRE_DH: set_robot (a DH chain and
+     * the crane's grabber); WIRE_TREE: set_tree_robot (a URDF tree, issue 16) */
     int has_robot;
     WStr robot;
     char *robot_name;
@@ -98,7 +100,12 @@ typedef struct {
     int *src;              /* k: DH frame (0..dof) posing each slot, or -1 = the grabber */
     Py_ssize_t yaw_joint;  /* the grabber's yaw follows this joint ... */
     double base_yaw;       /* ... plus the base's yaw */
+    PyObject *ktree;       /* WIRE_TREE: the KinTree (owned); src[i] is the link posing slot i */
+    double q_tol;          /* WIRE_TREE: tolerance of its limit check */
 } WirePlanObject;
+
+enum { WIRE_DH = 1, WIRE_TREE = 2 };
+#define WIRE_TREE_SMALL 128 /* tree links handled with stack scratch */
 
 /* ------------------------------------------------------------ msgpack reading */
 typedef struct {
@@ -258,9 +265,22 @@ static int rd_poses(const WirePlanObject *self, Rd *r, double *stack, unsigned c
     return 0;
 }
 
+/* Forward kinematics of the plan's robot into stack[0..k): a URDF tree by tree_frames (as
+ * server/model/tree_kinematics.py calls it); -1 out of memory. */
+static int tree_robot_poses(const WirePlanObject *self, const double *q, double *stack) {
+    const KTree *t = &((KinTreeObject *)self->ktree)->t;
+    double small[16 * WIRE_TREE_SMALL], *F = small;
+    if (t->n > WIRE_TREE_SMALL && !(F = PyMem_Malloc(16 * sizeof(double) * (size_t)t->n))) return -1;
+    tree_frames(t, q, F); /* the one FK of URDF robots on every path (kinematics.c) */
+    for (Py_ssize_t i = 0; i < self->k; i++) memcpy(stack + 16 * i, F + 16 * self->src[i], 16 * sizeof(double));
+    if (F != small) PyMem_Free(F);
+    return 0;
+}
+
 /* Forward kinematics of the plan's robot into stack[0..k): dh_frames, as
- * server/model/kinematics.py's frame_poses calls it, and its _grabber_pose. */
-static void robot_poses(const WirePlanObject *self, const double *q, double *stack) {
+ * server/model/kinematics.py's frame_poses calls it, and its _grabber_pose; a tree robot above. */
+static int robot_poses(const WirePlanObject *self, const double *q, double *stack) {
+    if (self->has_robot == WIRE_TREE) return tree_robot_poses(self, q, stack);
     double F[16 * (WIRE_SMALL + 1)]; /* DH frames 0..dof (set_robot bounds dof) */
     dh_frames(self->T_base, self->jc, self->dof, q, F); /* the one FK of every path (kinematics.c) */
     for (Py_ssize_t i = 0; i < self->k; i++) {
@@ -275,6 +295,7 @@ static void robot_poses(const WirePlanObject *self, const double *q, double *sta
         const double G[16] = {c, -s, 0.0, tcp[3], s, c, 0.0, tcp[7], 0.0, 0.0, 1.0, tcp[11], 0, 0, 0, 1};
         memcpy(out, G, sizeof G);
     }
+    return 0;
 }
 
 /* The whole request: poses only, or the plan's robot with its joints (and an empty poses map). */
@@ -304,14 +325,16 @@ static int rd_request(const WirePlanObject *self, Rd *r, double *stack, unsigned
             if (seen_q++ || rd_head(r, 0, &nq) < 0 || !self->has_robot || nq != (uint64_t)self->dof) return -1;
             for (uint64_t j = 0; j < nq; j++)
                 if (rd_number(r, q + j) < 0 || !isfinite(q[j])) return -1;
+            /* a URDF robot's limits: outside them the Python path says which joint */
+            if (self->has_robot == WIRE_TREE && !tree_q_within(&((KinTreeObject *)self->ktree)->t, q, self->q_tol))
+                return -1;
         } else
             return -1;
     }
     if (r->p != r->end) return -1;
     if (seen_robot || seen_q) {
         if (!(seen_robot && seen_q) || poses_at != NULL) return -1; /* joints with poses: the Python path */
-        robot_poses(self, q, stack);
-        return 0;
+        return robot_poses(self, q, stack);
     }
     return poses_at != NULL || self->k == 0 ? 0 : -1;
 }
@@ -409,6 +432,7 @@ static void WirePlan_dealloc(WirePlanObject *self) {
     PyMem_Free(self->robot_name);
     PyMem_Free(self->jc);
     PyMem_Free(self->src);
+    Py_XDECREF(self->ktree);
     Py_TYPE(self)->tp_free((PyObject *)self);
 }
 
@@ -739,7 +763,7 @@ static PyObject *WirePlan_set_robot(WirePlanObject *self, PyObject *args) {
     self->dof = dof;
     self->yaw_joint = yaw_joint;
     self->base_yaw = base_yaw;
-    self->has_robot = 1;
+    self->has_robot = WIRE_DH;
     ret = Py_None;
     Py_INCREF(ret);
 out:
@@ -747,6 +771,77 @@ out:
     Py_XDECREF(jc);
     Py_XDECREF(src);
     PyMem_Free(jcv);
+    PyMem_Free(srcv);
+    PyMem_Free(name);
+    return ret;
+}
+
+PyDoc_STRVAR(WirePlan_set_tree_robot_doc,
+             "set_tree_robot(name, tree, sources, tol) -> None\n\n"
+             "Answer joint requests ({'robot': name, 'q': [...]}, no poses) of this URDF robot too.\n"
+             "tree: its KinTree (the one forward kinematics of the model, kept by reference).\n"
+             "sources: one per posed cloud, the tree link (0..n-1) posing it. tol: a q outside\n"
+             "[lower - tol, upper + tol] falls back (the Python path names the joint).\n"
+             "Called once, before the first reply.");
+
+static PyObject *WirePlan_set_tree_robot(WirePlanObject *self, PyObject *args) {
+    PyObject *o_name, *o_tree, *o_src;
+    double tol;
+    if (!PyArg_ParseTuple(args, "UO!Od:set_tree_robot", &o_name, &KinTreeType, &o_tree, &o_src, &tol)) return NULL;
+    const KTree *t = &((KinTreeObject *)o_tree)->t;
+    if (self->has_robot || !self->ready || t->n == 0) {
+        PyErr_SetString(PyExc_RuntimeError, "WirePlan.set_tree_robot: expected an initialised plan without a robot "
+                        "and an initialised tree");
+        return NULL;
+    }
+    if (t->dof < 1 || t->dof > WIRE_SMALL || !(tol >= 0.0)) {
+        PyErr_Format(PyExc_ValueError, "WirePlan.set_tree_robot: expected 1..%d joints and tol >= 0, got %zd and %g",
+                     WIRE_SMALL, t->dof, tol);
+        return NULL;
+    }
+    PyObject *src = PySequence_Tuple(o_src), *ret = NULL;
+    if (!src) return NULL;
+    int *srcv = NULL;
+    char *name = NULL;
+    Py_ssize_t nlen;
+    const char *u = PyUnicode_AsUTF8AndSize(o_name, &nlen);
+    if (!u) goto out;
+    if (PyTuple_GET_SIZE(src) != self->k) {
+        PyErr_Format(PyExc_ValueError, "WirePlan.set_tree_robot: sources: expected %zd (one per posed cloud), got %zd",
+                     self->k, PyTuple_GET_SIZE(src));
+        goto out;
+    }
+    srcv = PyMem_Malloc(sizeof(int) * ((size_t)self->k + 1));
+    name = PyMem_Malloc((size_t)nlen + 1);
+    if (!srcv || !name) {
+        PyErr_NoMemory();
+        goto out;
+    }
+    for (Py_ssize_t i = 0; i < self->k; i++) {
+        Py_ssize_t v = PyNumber_AsSsize_t(PyTuple_GET_ITEM(src, i), PyExc_OverflowError);
+        if (v == -1 && PyErr_Occurred()) goto out;
+        if (v < 0 || v >= t->n) {
+            PyErr_Format(PyExc_ValueError, "WirePlan.set_tree_robot: sources[%zd]: expected a link 0..%zd, got %zd", i,
+                         t->n - 1, v);
+            goto out;
+        }
+        srcv[i] = (int)v;
+    }
+    memcpy(name, u, (size_t)nlen);
+    Py_INCREF(o_tree);
+    self->ktree = o_tree;
+    self->src = srcv;
+    self->robot_name = name;
+    srcv = NULL;
+    name = NULL;
+    self->robot = (WStr){self->robot_name, nlen};
+    self->dof = t->dof;
+    self->q_tol = tol;
+    self->has_robot = WIRE_TREE;
+    ret = Py_None;
+    Py_INCREF(ret);
+out:
+    Py_DECREF(src);
     PyMem_Free(srcv);
     PyMem_Free(name);
     return ret;
@@ -772,6 +867,7 @@ static PyGetSetDef WirePlan_getset[] = {
 static PyMethodDef WirePlan_methods[] = {
     {"reply", (PyCFunction)(void (*)(void))WirePlan_reply, METH_FASTCALL, WirePlan_reply_doc},
     {"set_robot", (PyCFunction)WirePlan_set_robot, METH_VARARGS, WirePlan_set_robot_doc},
+    {"set_tree_robot", (PyCFunction)WirePlan_set_tree_robot, METH_VARARGS, WirePlan_set_tree_robot_doc},
     {NULL, NULL, 0, NULL},
 };
 

@@ -32,7 +32,7 @@ from clearance.proto.config import (
     command_main,
     env,
 )
-from clearance.proto.errors import Busy, PayloadTooLarge
+from clearance.proto.errors import Busy, InvalidInput, PayloadTooLarge
 from clearance.proto.lifecycle import Lifecycle, configure_logging
 from clearance.proto.messages import DEFAULT_MAX_PAYLOAD_BYTES, METHODS
 
@@ -66,6 +66,8 @@ class Config:
         hold this process's GIL.
     hot_path : answer the common distance requests by one compiled call
         (server/service/hotpath.py); False (``--no-hot-path``): all take the Python path.
+    urdf_path, environment_path, package_paths : ``--urdf`` (issue 16): serve this URDF robot without a
+        scene file (scene.urdf_scene), with the points of ``--environment`` as the world cloud.
     """
 
     scene_path: str | None = None
@@ -81,6 +83,9 @@ class Config:
     switch_interval_s: float = 0.0005
     slow_lane_process: bool = True
     hot_path: bool = True
+    urdf_path: str | None = None
+    environment_path: str | None = None
+    package_paths: tuple[str, ...] = ()
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "Config":
@@ -95,6 +100,9 @@ class Config:
             range_m=args.range_m,
             slow_lane_process=not args.slow_lane_in_process,
             hot_path=not args.no_hot_path,
+            urdf_path=args.urdf,
+            environment_path=args.environment,
+            package_paths=tuple(args.package_path or ()),
         )
 
 
@@ -105,6 +113,16 @@ def load_scene(path: str | None) -> Any:
     )
 
     return scene_mod.load_scene(path)
+
+
+def urdf_scene_of(cfg: Config) -> Any:
+    """The scene of ``--urdf`` (scene.urdf_scene): refused beside --scene or --empty (one scene per server)."""
+    from clearance.server.scene import urdf_scene
+
+    if cfg.scene_path is not None or cfg.empty:
+        raise InvalidInput(f"--urdf {cfg.urdf_path}: give --urdf, --scene or --empty, not two of them")
+    return urdf_scene(cfg.urdf_path, environment=cfg.environment_path, package_paths=cfg.package_paths,
+                      range_m=cfg.range_m)
 
 
 class Server(Lifecycle):
@@ -134,7 +152,12 @@ class Server(Lifecycle):
         cfg = self.config
         scene, engine = self._scene, self._engine
         if engine is None:
-            if cfg.empty:
+            if cfg.urdf_path is not None:  # issue 16: a URDF robot without a scene file
+                scene = urdf_scene_of(cfg)
+                engine = DistanceEngine.of_scene(scene)
+            elif cfg.environment_path is not None or cfg.package_paths:
+                raise InvalidInput("--environment and --package-path go with --urdf")
+            elif cfg.empty:
                 engine = DistanceEngine(cfg.range_m)
             else:
                 scene = load_scene(cfg.scene_path)
@@ -322,13 +345,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene", metavar="SCENE_FILE", default=env("scene"),
                         help="scene TOML file (default: the shipped paper scene) [env CLEARANCE_SCENE]")
     parser.add_argument("--empty", action="store_true", help="start with no clouds, pairs or robots")
+    parser.add_argument("--urdf", metavar="URDF_FILE", default=env("urdf"),
+                        help="serve this URDF robot without a scene file: its link clouds, self-collision pairs and "
+                             "environment pairs generated (a path or package://pkg/path) [env CLEARANCE_URDF]")
+    parser.add_argument("--environment", metavar="POINT_FILE", default=None,
+                        help="with --urdf: the world cloud 'environment' (PLY, PCD, XYZ, CSV, NPY, LAS, E57)")
+    parser.add_argument("--package-path", action="append", metavar="DIR", default=None,
+                        help="with --urdf: a folder for package:// URIs, before ROS_PACKAGE_PATH / AMENT_PREFIX_PATH; "
+                             "repeatable")
     parser.add_argument("--store", metavar="DIR", default=env("store"),
                         help="durable cloud store directory (clouds put at run time survive restarts) [env CLEARANCE_STORE]")
     parser.add_argument("--default-method", default=env("default-method", "fast"),
                         choices=METHODS, help="method of queries that name none (default fast)")
     parser.add_argument("--max-payload-mib", type=int, default=int(env("max-payload-mib", str(DEFAULT_MAX_PAYLOAD_BYTES >> 20))),
                         help=f"largest request payload accepted, MiB (default {DEFAULT_MAX_PAYLOAD_BYTES >> 20})")
-    parser.add_argument("--range-m", type=float, default=1.0, help="engine range of an --empty scene, metres")
+    parser.add_argument("--range-m", type=float, default=1.0,
+                        help="engine range of an --empty or --urdf scene, metres (default 1.0)")
     parser.add_argument("--slow-lane-in-process", action="store_true",
                         help="answer paper / brute / fcl queries in this process (default: a worker process)")
     parser.add_argument("--no-hot-path", action="store_true",

@@ -34,12 +34,14 @@ from clearance.proto.messages import (
     DistanceRequest,
     Empty,
     ErrorReply,
+    JointInfo,
     ObjectsReply,
     Pair,
     RobotInfo,
     StatsReply,
 )
 from clearance.server.engine import DistanceEngine
+from clearance.server.model.robots import attached_clouds
 from clearance.server.service import hotpath
 from clearance.server.service.store import CloudStore, StoredCloud, points_sha256
 
@@ -125,6 +127,7 @@ class Service:
         self._sha: "weakref.WeakKeyDictionary[Any, str]" = weakref.WeakKeyDictionary()
         #: The compiled path for the common distance requests (None: all go the Python way).
         self._hot = hotpath.HotPath(engine, scene) if hot_path else None
+        self._frames: tuple[Any, dict[str, str]] | None = None  # (snapshot, its moving clouds' frames)
 
     # ------------------------------------------------------------ dispatch
     def handle(self, kind: str, key: str, data: bytes | DistanceRequest, fmt: str, t0: float | None = None) -> Reply:
@@ -206,13 +209,32 @@ class Service:
         robots = getattr(self.scene, "robots", None) or {}
         if req.robot not in robots:
             raise UnknownObject(f"robot: no robot model named {req.robot!r}; known: {sorted(robots)}")
-        got = self.scene.poses_from_joints(req.robot, np.asarray(req.q, dtype=np.float64))
+        # Issue 16: every cloud of the current snapshot in frame "<robot>.<link>" is posed by the joints (a
+        # cloud put at run time too: a tool, a held load); q a list in joint order or a name map, checked by
+        # the robot model (a URDF robot's limits, naming the joint).
+        got = self.scene.poses_from_joints(req.robot, req.q, self._moving_frames())
         poses = req.pose_matrices()
         clash = set(poses) & set(got)
         if clash:
             raise InvalidInput(f"poses: {sorted(clash)} are posed by robot {req.robot!r}'s joints; give them once")
         poses.update(got)
         return poses
+
+    def _moving_frames(self) -> dict[str, str]:
+        """cloud name -> frame of the current snapshot's moving clouds (cached per snapshot)."""
+        st = self.engine.state
+        got = self._frames
+        if got is None or got[0] is not st:
+            got = self._frames = (st, {n: c.frame for n, c in st.clouds.items() if not c.is_static})
+        return got[1]
+
+    def _check_frame(self, frame: str) -> None:
+        """A frame "<robot>.<link>" of a scene robot must name one of its links (issue 16: a cloud in it is
+        posed by the robot's joints); any other frame is posed by ``poses`` as before."""
+        for name, model in (getattr(self.scene, "robots", None) or {}).items():
+            if frame.startswith(name + ".") and frame[len(name) + 1:] not in model.link_names:
+                raise InvalidInput(f"frame: robot {name!r} has no link {frame[len(name) + 1:]!r} (a cloud in frame "
+                                   f"'{name}.<link>' is posed by its joints); its links: {', '.join(model.link_names)}")
 
     # ---------------------------------------------------------------- cloud
     def cloud(self, key: str, data: bytes, fmt: str) -> bytes:
@@ -230,6 +252,7 @@ class Service:
 
     def _put(self, name: str, req: CloudRequest, fmt: str) -> bytes:
         st = self.engine.state
+        self._check_frame(req.frame)
         new_pairs = self._check_new_pairs(name, req.pairs, st)
         # The pairs naming this cloud after the put: kept ones, replaced by the new ones.
         new_keys = {(p.a, p.b) for p in new_pairs} | {(p.b, p.a) for p in new_pairs}
@@ -290,15 +313,16 @@ class Service:
     def objects_reply(self) -> ObjectsReply:
         st = self.engine.state
         robots = []
+        frames = {n: c.frame for n, c in st.clouds.items()}
+        generated = getattr(self.scene, "generated_pairs", None) or {}
         for name, model in (getattr(self.scene, "robots", None) or {}).items():
-            n = getattr(model, "n_joints", None)
-            if n is None:
-                n = len(getattr(model, "joints", ()) or ())
-            try:
-                posed = tuple(self.scene.poses_from_joints(name, np.zeros(int(n))))
-            except Exception:  # informational only
-                posed = ()
-            robots.append(RobotInfo(name, int(n), posed))
+            # issue 16: the joints (order of q, types, limits), the links clouds may attach to, the clouds its
+            # joints pose now, and a URDF robot's generated pairs with the reason each disabled one was
+            robots.append(RobotInfo(
+                name, model.dof, tuple(attached_clouds(model, frames)), model.kind,
+                tuple(JointInfo(**j) for j in model.joint_table()), tuple(model.link_names),
+                tuple(generated.get(name, ())), getattr(model, "source", ""),
+            ))
         return ObjectsReply(
             self.scene_name, st.version, self.engine.range_m, self.default_method,
             tuple(self._info(c) for c in st.clouds.values()),

@@ -5,7 +5,8 @@ encode around the kernel then cost ~3x the kernel itself (README "Figures").
 ``reply`` hands the request bytes to a ``_native.WirePlan`` (server/native/wire.c)
 built once per scene version: it parses the common request shapes (poses only,
 4x4 float64 array maps, exactly the posed clouds; or the joints of the scene's
-robot, posed by forward kinematics in C), checks the poses, runs the
+robot as a list -- the crane's DH chain or a URDF tree within its limits -- posed
+by forward kinematics in C), checks the poses, runs the
 monitored pairs with the fast method and writes the reply bytes that the
 Python path would write. Every other request -- and every bad one -- makes it
 return None, and the Python path answers (with its error messages), so the
@@ -18,6 +19,7 @@ from typing import Any
 
 from clearance.proto.checks import MAX_COORD_M, ORTHONORMAL_TOL
 from clearance.server.engine import DistanceEngine, methods
+from clearance.server.model.robots import LIMIT_TOL, attached_clouds
 from clearance.server.native import _native
 
 #: Key of the WirePlan in the engine plan's per-method cache.
@@ -26,6 +28,8 @@ _PREPARED_KEY = "wire"
 #: that sets one goes there. With _native.WIRE_REQUEST_KEYS (the ones it reads) they
 #: are every field of the schema (tests/server/service/test_hotpath.py).
 FALLS_BACK = ("pairs", "margin_m", "exact", "method")
+#: Joint requests of robots with more joints than this take the Python path (the C parser's stack scratch).
+MAX_WIRE_DOF = 32
 
 
 def wire_plan(engine: DistanceEngine, scene: Any = None, st: Any = None) -> _native.WirePlan:
@@ -53,40 +57,38 @@ def wire_plan(engine: DistanceEngine, scene: Any = None, st: Any = None) -> _nat
     )
     robot = _robot_for(st, plan.posed, scene)
     if robot is not None:
-        wp.set_robot(*robot)
+        setter, args = robot
+        getattr(wp, setter)(*args)
     # plans are immutable per snapshot; two threads racing here build equal WirePlans
     plan.prepared[_PREPARED_KEY] = (scene, wp)
     return wp
 
 
 def _robot_for(st: Any, posed: tuple[str, ...], scene: Any) -> tuple | None:
-    """WirePlan.set_robot's arguments for the scene robot that poses every posed cloud, or None.
+    """(WirePlan setter name, its arguments) for the scene robot whose links pose every posed cloud, or None.
 
-    Only when the Python path would give the same answer: every cloud of the
-    robot is in the snapshot and moving (a world-frame one would be posed by the
-    joints there, and a missing one refused).
+    Only when the Python path would give the same answer: a cloud is posed by a robot's joints when its frame
+    is "<robot>.<link>" of one of its links (issue 16: clouds put at run time too), so every posed cloud of the
+    pairs must be one of those of one robot. A URDF robot's tree (set_tree_robot) or the crane's DH chain and
+    grabber (set_robot).
     """
+    frames = {n: c.frame for n, c in st.clouds.items() if not c.is_static}
     for name, model in (getattr(scene, "robots", None) or {}).items():
-        clouds = dict(scene._by_robot.get(name, ()))  # cloud -> link
-        if not clouds or not set(posed) <= clouds.keys():
+        links = attached_clouds(model, frames)  # cloud -> link
+        if not links or not set(posed) <= links.keys():
             continue
-        if any(c not in st.clouds or st.clouds[c].is_static for c in clouds):
-            continue
+        if model.kind == "urdf":
+            tree = model.tree
+            if tree.dof > MAX_WIRE_DOF:
+                return None
+            return "set_tree_robot", (name, tree.native, [tree.link_index(links[c]) for c in posed], LIMIT_TOL)
         frame_of = dict(model.links)  # link -> DH frame
         grabber = model.grabber.name if model.grabber is not None else None
-        sources = []
-        for cloud in posed:
-            link = clouds[cloud]
-            if link == grabber:
-                sources.append(-1)
-            elif link in frame_of:
-                sources.append(int(frame_of[link]))
-            else:
-                break
-        else:
-            consts = [[1.0 if rev else 0.0, th, d, a, ca, sa] for rev, th, d, a, ca, sa in model._c.joint_consts]
-            yaw_joint = model.grabber.yaw_joint if model.grabber is not None else 0
-            return (name, model._c.T_world_base.reshape(-1).tolist(), consts, sources, yaw_joint, model.base_yaw_rad)
+        sources = [-1 if links[c] == grabber else int(frame_of[links[c]]) for c in posed]
+        consts = [[1.0 if rev else 0.0, th, d, a, ca, sa] for rev, th, d, a, ca, sa in model._c.joint_consts]
+        yaw_joint = model.grabber.yaw_joint if model.grabber is not None else 0
+        return "set_robot", (name, model._c.T_world_base.reshape(-1).tolist(), consts, sources, yaw_joint,
+                             model.base_yaw_rad)
     return None
 
 

@@ -100,6 +100,18 @@ def test_margin_keeps_pairs_that_come_near_without_touching(designed):
     assert res.reason("l1", "l4") == NEVER and res.reason("base", "l2") == ALWAYS
 
 
+def test_a_pair_within_the_margin_in_every_sample_is_always():
+    """Issue 16: with a margin, a pair within it in every configuration is disabled ("always"), as a pair always
+    in contact is: the iiwa's link_5 and link_7 are 3.1 cm apart whatever the joints (never in contact)."""
+    r = load_urdf(IIWA)
+    meshes = link_meshes(r)
+    pair = ("lbr_iiwa_link_5", "lbr_iiwa_link_7")
+    assert compute_self_collision_pairs(r, margin_m=0.0, samples=300, seed=0, meshes=meshes).reason(*pair) == NEVER
+    wide = compute_self_collision_pairs(r, margin_m=0.05, samples=300, seed=0, meshes=meshes)
+    assert wide.reason(*pair) == ALWAYS
+    assert ("lbr_iiwa_link_0", "lbr_iiwa_link_6") in wide.checked  # within 5 cm in a few samples only: kept
+
+
 def test_adjacency_bridges_links_without_geometry():
     panda = load_urdf(PANDA)
     adj = adjacent_pairs(panda, set(link_meshes(panda)))

@@ -24,7 +24,8 @@ def test_build_urdf_robot_parts_fit_together(tmp_path):
     np.testing.assert_allclose(poses["panda_link0"], T, atol=1e-15)  # the base link sits at the base pose
     table = r.joint_table()
     assert [j["name"] for j in table] == list(r.tree.joint_names)
-    assert table[3] == {"name": "panda_joint4", "type": "revolute", "lower": -3.1416, "upper": 0.0, "velocity_max": 2.175, "effort_max": 87.0}
+    assert table[3] == {"name": "panda_joint4", "type": "revolute", "lower": -3.1416, "upper": 0.0, "velocity_max": 2.175,
+                        "acceleration_max": None, "effort_max": 87.0}
     assert any(tmp_path.iterdir())  # the self-collision result was cached
 
 

@@ -9,6 +9,7 @@ force checks the distances themselves.
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import msgpack
@@ -335,15 +336,40 @@ def test_other_joint_requests_fall_back(paper, case):
     assert rep.ok == (case in ("bool in q", "q as an array map")), (case, rep)
 
 
-def test_joint_requests_need_the_scene_and_every_robot_cloud(paper):
+def test_joint_requests_pose_the_clouds_attached_now(paper):
+    """Issue 16: a joint request poses every cloud of the current snapshot whose frame is "<robot>.<link>": a
+    deleted robot cloud is gone from the answer, a cloud put at run time onto a link (a load in the grabber)
+    is posed by the joints -- on both paths, byte-equal."""
+    from clearance.proto import keys
+    from clearance.proto.messages import CloudRequest, Pair
+
     scene, _ = paper
-    data = _raw({"poses": {}, "robot": "crane", "q": [0.0, 0.3, -0.3, 1.0]})
+    q = [0.0, 0.3, -0.3, 1.0]
+    data = _raw({"poses": {}, "robot": "crane", "q": q})
     e = DistanceEngine.of_scene(scene)
+    svc = Service(e, scene_name="paper", scene=scene)
     assert hotpath.reply(e, data, time.perf_counter()) is None  # no scene: no robot
-    assert hotpath.reply(e, data, time.perf_counter(), scene) is not None
-    e.delete_cloud("base")  # the Python path now refuses the joints (they pose an unknown cloud)
-    assert hotpath.reply(e, data, time.perf_counter(), scene) is None
-    assert not Service(e, scene_name="paper", scene=scene).handle("distance", "k", data, M).ok
+
+    def both() -> dict:
+        got = svc.distance_hot(data, M, time.perf_counter())
+        assert got is not None
+        _assert_same_answer(msgpack.unpackb(svc.handle("distance", "k", data, M).payload), msgpack.unpackb(got))
+        return msgpack.unpackb(got)
+
+    e.delete_cloud("base")  # no pair names it: the answer is the same without it
+    assert len(both()["pairs"]) == len(e.state.pairs)
+    load = np.random.default_rng(3).normal(scale=0.05, size=(50, 3)) + [0.0, 0.0, -0.5]
+    put = CloudRequest("put", load, "crane.grabber", (Pair("load", "environment", 0.1),)).encode()
+    assert svc.handle("cloud", keys.cloud("paper", "load"), put, M).ok
+    d = both()
+    got = next(p for p in d["pairs"] if p["a"] == "load")
+    T = scene.poses_from_joints("crane", q)["grabber"]
+    ref = e.query({"load": T}, pairs=[("load", "environment")], method="brute", exact=True).pairs[0]
+    assert abs(got["distance_m"] - ref.distance_m) <= 1e-12, (got["distance_m"], ref.distance_m)
+    # a frame naming a robot but none of its links is refused, naming the links
+    bad = CloudRequest("put", load, "crane.hook").encode()
+    rep = svc.handle("cloud", keys.cloud("paper", "hook"), bad, M)
+    assert not rep.ok and b"no link 'hook'" in rep.payload and b"grabber" in rep.payload
 
 
 def test_mutated_joint_requests_are_refused_or_answered_like_python(paper):
@@ -392,3 +418,103 @@ def test_the_hot_path_knows_every_field_of_the_schema():
         data = msgpack.packb({**base, field: value})
         assert svc.distance_hot(data, M, time.perf_counter()) is None, field
         assert svc.handle("distance", "k", data, M).ok, field
+
+
+# ------------------------------------------------------------------ URDF robots (issue 16)
+IIWA_SCENE = os.path.join(os.path.dirname(__file__), "..", "..", "..", "server", "scenes", "iiwa.toml")
+
+
+@pytest.fixture(scope="module")
+def iiwa():
+    from clearance.server.scene import load_scene
+
+    scene = load_scene(IIWA_SCENE)
+    return scene, DistanceEngine.of_scene(scene)
+
+
+def _iiwa_configurations(scene, n: int, seed: int) -> np.ndarray:
+    tree = scene.robots["iiwa"].tree
+    lo, hi = tree.sampling_bounds()
+    return np.random.default_rng(seed).uniform(lo, hi, size=(n, tree.dof))
+
+
+def test_urdf_joint_requests_are_answered_by_the_tree_in_c(iiwa):
+    scene, e = iiwa
+    svc = Service(e, scene_name="iiwa", scene=scene)
+    assert hotpath.wire_plan(e, scene).robot == "iiwa"
+    near = 0
+    for q in _iiwa_configurations(scene, 200, 1):
+        data = DistanceRequest({}, "iiwa", tuple(q)).encode()
+        got = svc.distance_hot(data, M, time.perf_counter())
+        assert got is not None
+        c = msgpack.unpackb(got)
+        _assert_same_answer(msgpack.unpackb(svc.handle("distance", "k", data, M).payload), c)
+        poses = DistanceRequest(scene.poses_from_joints("iiwa", q)).encode()
+        _assert_same_answer(msgpack.unpackb(hotpath.reply(e, poses, time.perf_counter(), scene)), c)
+        near += sum(p["within_margin"] for p in c["pairs"])
+    assert near > 0  # configurations near the floor and the box were among them
+
+
+def test_urdf_joints_outside_the_limits_fall_back_and_are_refused_naming_the_joint(iiwa):
+    scene, e = iiwa
+    svc = Service(e, scene_name="iiwa", scene=scene)
+    tree = scene.robots["iiwa"].tree
+    q = np.zeros(7)
+    q[3] = tree.upper[3] + 1e-9  # within the tolerance: answered
+    assert svc.distance_hot(DistanceRequest({}, "iiwa", tuple(q)).encode(), M, time.perf_counter()) is not None
+    q[3] = tree.upper[3] + 1e-6
+    data = DistanceRequest({}, "iiwa", tuple(q)).encode()
+    assert svc.distance_hot(data, M, time.perf_counter()) is None
+    rep = svc.handle("distance", "k", data, M)
+    assert not rep.ok and rep.code == "invalid_argument"
+    assert b"lbr_iiwa_joint_4 = 2.094396" in rep.payload and b"not in [-2.094" in rep.payload, rep.payload
+
+
+def test_urdf_joints_by_name(iiwa):
+    scene, e = iiwa
+    svc = Service(e, scene_name="iiwa", scene=scene)
+    names = scene.robots["iiwa"].joint_names
+    q = _iiwa_configurations(scene, 1, 5)[0]
+    by_list = DistanceRequest({}, "iiwa", tuple(q)).encode()
+    by_name = _raw({"robot": "iiwa", "q": dict(zip(reversed(names), reversed(q.tolist())))})
+    assert svc.distance_hot(by_name, M, time.perf_counter()) is None  # the map form: the Python path
+    _assert_same_answer(msgpack.unpackb(svc.handle("distance", "k", by_name, M).payload),
+                        msgpack.unpackb(svc.distance_hot(by_list, M, time.perf_counter())))
+    for fmt in (M, codec.JSON):  # and in JSON
+        rep = svc.handle("distance", "k", DistanceRequest({}, "iiwa", dict(zip(names, q.tolist()))).encode(fmt), fmt)
+        assert rep.ok
+    wrong = dict(zip(names, q.tolist()))
+    wrong["elbow"] = 0.1
+    rep = svc.handle("distance", "k", _raw({"robot": "iiwa", "q": wrong}), M)
+    assert not rep.ok and rep.code == "invalid_argument"
+    msg = msgpack.unpackb(rep.payload)["message"]
+    assert "'elbow'" in msg and all(n in msg for n in names), msg
+
+
+def test_a_tool_attached_to_a_urdf_link_at_run_time_is_posed_by_the_joints(iiwa):
+    from clearance.proto import keys
+    from clearance.proto.messages import CloudRequest, Pair
+
+    scene, _ = iiwa
+    e = DistanceEngine.of_scene(scene)
+    svc = Service(e, scene_name="iiwa", scene=scene)
+    tool = np.random.default_rng(4).normal(scale=0.02, size=(80, 3)) + [0.0, 0.0, 0.12]  # beyond the flange
+    put = CloudRequest("put", tool, "iiwa.lbr_iiwa_link_7", (Pair("tool", "environment", 0.1),)).encode()
+    assert svc.handle("cloud", keys.cloud("iiwa", "tool"), put, M).ok
+    assert hotpath.wire_plan(e, scene).robot == "iiwa"
+    checked = 0
+    for q in _iiwa_configurations(scene, 40, 6):
+        data = DistanceRequest({}, "iiwa", tuple(q)).encode()
+        got = svc.distance_hot(data, M, time.perf_counter())
+        assert got is not None
+        d = msgpack.unpackb(got)
+        _assert_same_answer(msgpack.unpackb(svc.handle("distance", "k", data, M).payload), d)
+        T = scene.robots["iiwa"].link_poses(q)["lbr_iiwa_link_7"]
+        ref = e.query({"tool": T}, pairs=[("tool", "environment")], method="brute", exact=True).pairs[0]
+        p = next(p for p in d["pairs"] if p["a"] == "tool")
+        if math.isfinite(p["distance_m"]):
+            assert abs(p["distance_m"] - ref.distance_m) <= 1e-12
+            checked += 1
+        else:
+            assert ref.distance_m > e.range_m
+    assert checked > 10
