@@ -360,7 +360,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-payload-mib", type=int, default=int(env("max-payload-mib", str(DEFAULT_MAX_PAYLOAD_BYTES >> 20))),
                         help=f"largest request payload accepted, MiB (default {DEFAULT_MAX_PAYLOAD_BYTES >> 20})")
     parser.add_argument("--range-m", type=float, default=1.0,
-                        help="engine range of an --empty or --urdf scene, metres (default 1.0)")
+                        help="engine range of an --empty or --urdf scene, metres")
     parser.add_argument("--slow-lane-in-process", action="store_true",
                         help="answer paper / brute / fcl queries in this process (default: a worker process)")
     parser.add_argument("--no-hot-path", action="store_true",

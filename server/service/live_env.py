@@ -144,6 +144,9 @@ class LiveEnvironment:
             model = self.robots.get(msg.robot)
             if model is None:
                 raise InvalidInput(f"scan line: no robot named {msg.robot!r} for the self-filter; known: {sorted(self.robots)}")
+            if getattr(model, "kind", "dh") != "dh":  # issue 16: URDF robots are served, their scans not filtered yet
+                raise InvalidInput(f"scan line: robot {msg.robot!r} is a URDF robot; the self-filter removes DH cranes' "
+                                   "points only (send no robot, or crop its points before)")
         if msg.robot is not None and len(p):
             sf = self._filters.get(msg.robot)
             if sf is None:

@@ -29,3 +29,12 @@ def test_every_flag_shows_its_default_in_help(name):
 def test_the_range_flag_of_serve_shows_its_value():
     sub = _subparsers(cli.build_parser(only="serve"))["serve"]
     assert "(default: 1.0)" in " ".join(sub.format_help().split())
+
+
+def test_query_takes_q_in_joint_order_or_by_name():
+    from clearance.client.query import _parse_q
+
+    assert _parse_q("0.1, -2,3e-1") == [0.1, -2.0, 0.3]
+    assert _parse_q("lbr_iiwa_joint_2=0.5,lbr_iiwa_joint_1=-1") == {"lbr_iiwa_joint_2": 0.5, "lbr_iiwa_joint_1": -1.0}
+    with pytest.raises(SystemExit, match="--q: expected numbers or NAME=VALUE pairs"):
+        _parse_q("j1=x")

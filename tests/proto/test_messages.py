@@ -19,6 +19,8 @@ from clearance.proto.messages import (
     DistanceRequest,
     Empty,
     ErrorReply,
+    GeneratedPair,
+    JointInfo,
     ObjectsReply,
     Pair,
     PairResult,
@@ -58,6 +60,15 @@ def test_distance_request_roundtrip(fmt):
     got2 = _rt(m2, fmt)
     assert (got2.robot, got2.pairs, got2.margin_m, got2.exact, got2.method) == ("crane", None, None, False, None)
     assert got2.q.tolist() == [0.1, -0.2, 0.3] and got2.q.dtype == np.float64
+    # issue 16: q as a map joint name -> value, kept as one (the server orders it by the robot's joints)
+    got3 = _rt(DistanceRequest({}, "iiwa", {"joint_2": 0.5, "joint_1": -1}), fmt)
+    assert got3.q == {"joint_2": 0.5, "joint_1": -1.0} and all(type(v) is float for v in got3.q.values())
+
+
+def test_q_as_an_array_map_is_a_vector_not_a_name_map():
+    data = msgpack.packb({"robot": "r", "q": codec.array_to_wire(np.arange(3.0), codec.MSGPACK)})
+    got = DistanceRequest.decode(data, codec.MSGPACK).q
+    assert isinstance(got, np.ndarray) and got.tolist() == [0.0, 1.0, 2.0]
 
 
 @pytest.mark.parametrize("fmt", FMTS)
@@ -110,6 +121,14 @@ def test_listing_messages_roundtrip(fmt):
     o = ObjectsReply("paper", 4, 1.0, "fast", (CloudInfo("env", "world", 5500, 1, "00" * 32),),
                      (Pair("boom", "env", 0.1),), (RobotInfo("crane", 5, ("boom", "jib")),), 1)
     assert _rt(o, fmt) == o
+    # issue 16: joints (limits null where there are none) and generated pairs with their reasons
+    arm = RobotInfo("arm", 2, ("l1",), "urdf", (JointInfo("j1", "revolute", -1.0, 1.0, 2.0, None, 10.0),
+                                               JointInfo("j2", "continuous")),
+                    ("base", "l1"), (GeneratedPair("base", "l1", "self", False, "adjacent"),
+                                     GeneratedPair("l1", "env", "environment", True)), "/x/arm.urdf")
+    assert _rt(arm, fmt) == arm
+    older = msgpack.packb({"name": "crane", "n_joints": 4, "clouds": ["boom"]})  # a server before issue 16
+    assert RobotInfo.decode(older) == RobotInfo("crane", 4, ("boom",))
     s = StatsReply(12.5, 4, {"distance": 10}, {"not_found": 1}, 10, 1e-4, 2e-4, 3e-4)
     assert _rt(s, fmt) == s
     s0 = _rt(StatsReply(0.1, 0, {}, {}, 0, math.nan, math.nan, math.nan), fmt)
@@ -169,6 +188,13 @@ def test_pose_forms():
         (msgpack.packb({"poses": {}, "pairs": [["a"]]}), codec.MSGPACK, InvalidInput, "pairs[0]"),
         (msgpack.packb({"poses": {"a/b": {"T": np.eye(4).ravel().tolist()}}}), codec.MSGPACK, InvalidInput, "object name"),
         (msgpack.packb({"poses": {}, "robot": "crane"}), codec.MSGPACK, InvalidInput, "'q'"),
+        (msgpack.packb({"robot": "r", "q": 3}), codec.MSGPACK, InvalidInput, "q: expected a list of joint positions"),
+        (msgpack.packb({"robot": "r", "q": ["a"]}), codec.MSGPACK, InvalidInput, "q: expected a list"),
+        (msgpack.packb({"robot": "r", "q": {"j1": "x"}}), codec.MSGPACK, InvalidInput, "q: joint 'j1': expected a finite"),
+        (msgpack.packb({"robot": "r", "q": {"j1": True}}), codec.MSGPACK, InvalidInput, "q: joint 'j1'"),
+        (b'{"robot": "r", "q": {"j1": null}}', codec.JSON, InvalidInput, "q: joint 'j1'"),
+        (msgpack.packb({"robot": "r", "q": {"": 1.0}}), codec.MSGPACK, InvalidInput, "q: expected joint names"),
+        (msgpack.packb({"robot": "r", "q": [[1.0]]}), codec.MSGPACK, InvalidInput, "q: expected a list of finite"),
         (msgpack.packb({"poses": {"a": {"T": {"dtype": "<f8", "shape": [4, 4], "data": b"123"}}}}), codec.MSGPACK,
          InvalidInput, "needs 128 bytes"),
     ],

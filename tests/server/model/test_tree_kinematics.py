@@ -8,17 +8,12 @@ against it 1e-6 m / 2e-6 rad is what any float64 implementation can meet
 """
 from __future__ import annotations
 
-import json
-import math
 import os
-import subprocess
-import sys
 
 import numpy as np
-import pinocchio as pin
 import pytest
-import yourdfpy
 from scipy.spatial.transform import Rotation
+from urdf_oracles import pinocchio_frames, pybullet_frames, yourdfpy_frames
 from urdf_helpers import FK_ROBOTS, IIWA, PANDA, R2D2, XARM6, XARM6_GRIPPER, joint, link, random_configurations, robot, write
 
 from clearance.proto.errors import InvalidInput, UnknownObject
@@ -26,7 +21,6 @@ from clearance.server.model.tree_kinematics import JOINT_FIXED, JOINT_PRISMATIC,
 from clearance.server.model.urdf import load_urdf
 
 N_CONFIGS = 100
-ORACLE = os.path.join(os.path.dirname(__file__), "..", "..", "pybullet_oracle.py")
 
 
 def _tree(path, **kw):
@@ -44,67 +38,12 @@ def _worst(F_ours, F_ref):
     return float(pos), float(rot)
 
 
-# ------------------------------------------------------------------ oracles
-def _pinocchio_frames(path, tree, Q):
-    """Link frames from pinocchio (mimic joints given their values: pinocchio's default treats them as free)."""
-    model = pin.buildModelFromUrdf(path)
-    data = model.createData()
-    V = tree.joint_values(Q)
-    out = np.empty((len(Q), len(tree.link_names), 4, 4))
-    for b in range(len(Q)):
-        q = pin.neutral(model)
-        for i, jn in enumerate(tree.link_joints):
-            if jn and model.existJointName(jn):
-                jm = model.joints[model.getJointId(jn)]
-                if jm.nq == 2:  # continuous joints are (cos, sin)
-                    q[jm.idx_q:jm.idx_q + 2] = [math.cos(V[b, i]), math.sin(V[b, i])]
-                elif jm.nq == 1:
-                    q[jm.idx_q] = V[b, i]
-        pin.framesForwardKinematics(model, data, q)
-        for i, ln in enumerate(tree.link_names):
-            out[b, i] = data.oMf[model.getFrameId(ln, pin.FrameType.BODY)].homogeneous
-    return out
-
-
-def _yourdfpy_frames(path, tree, Q):
-    """Link frames from yourdfpy's own FK (it applies <mimic> itself: q of the actuated joints only)."""
-    u = yourdfpy.URDF.load(path, load_meshes=False)
-    assert tuple(u.actuated_joint_names) == tree.joint_names
-    out = np.empty((len(Q), len(tree.link_names), 4, 4))
-    for b in range(len(Q)):
-        u.update_cfg(Q[b])
-        for i, ln in enumerate(tree.link_names):
-            out[b, i] = u.get_transform(ln)
-    return out
-
-
-def _pybullet_frames(path, tree, Q, T_world_base):
-    """Link frames from pybullet in a child process (getLinkState [4], [5]); the base link is T_world_base."""
-    V = tree.joint_values(Q)
-    moving = [i for i in range(1, len(tree.link_names)) if tree.joint_type[i] != JOINT_FIXED]
-    configs = [{tree.link_joints[i]: float(V[b, i]) for i in moving} for b in range(len(Q))]
-    req = {"urdf": path, "base_xyz": T_world_base[:3, 3].tolist(),
-           "base_quat_xyzw": Rotation.from_matrix(T_world_base[:3, :3]).as_quat().tolist(), "configs": configs}
-    proc = subprocess.run([sys.executable, ORACLE], input=json.dumps(req), capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    reply = json.loads(proc.stdout)
-    assert reply["base"] == tree.link_names[0]
-    out = np.empty((len(Q), len(tree.link_names), 4, 4))
-    out[:, 0] = T_world_base
-    for i, ln in enumerate(tree.link_names[1:], start=1):
-        s = np.array(reply["links"][ln])
-        out[:, i] = np.eye(4)
-        out[:, i, :3, 3] = s[:, :3]
-        out[:, i, :3, :3] = Rotation.from_quat(s[:, 3:]).as_matrix()
-    return out
-
-
 @pytest.mark.parametrize("path", FK_ROBOTS, ids=os.path.basename)
 def test_every_link_frame_equals_pinocchio_and_yourdfpy_in_float64(path):
     tree = _tree(path)
     Q = random_configurations(tree, N_CONFIGS, seed=1)
     F = tree.frames_batch(Q)
-    for name, ref in (("pinocchio", _pinocchio_frames(path, tree, Q)), ("yourdfpy", _yourdfpy_frames(path, tree, Q))):
+    for name, ref in (("pinocchio", pinocchio_frames(path, tree, Q)), ("yourdfpy", yourdfpy_frames(path, tree, Q))):
         pos, rot = _worst(F, ref)
         assert pos <= 1e-9 and rot <= 1e-9, (name, pos, rot)
 
@@ -117,7 +56,7 @@ def test_every_link_frame_equals_pybullet_within_its_float32(path):
     T_world_base[:3, 3] = rng.uniform(-1, 1, 3)
     tree = _tree(path, T_world_base=T_world_base)
     Q = random_configurations(tree, N_CONFIGS, seed=2)
-    pos, rot = _worst(tree.frames_batch(Q), _pybullet_frames(path, tree, Q, T_world_base))
+    pos, rot = _worst(tree.frames_batch(Q), pybullet_frames(path, tree, Q, T_world_base))
     assert pos <= 1e-6 and rot <= 2e-6, (pos, rot)
 
 

@@ -253,6 +253,25 @@ def test_unknown_package_lists_the_searched_folders(tmp_path):
     assert str(tmp_path / "p1") in str(info.value) and str(tmp_path / "p2") in str(info.value)
 
 
+def test_an_installed_python_package_is_the_last_resort(tmp_path, monkeypatch):
+    """Issue 16: package://<pkg>/... names an installed Python package when no ROS package of that name is found
+    (pybullet_data ships robots that way); found without importing it, and after every other rule."""
+    import importlib
+    import sys
+
+    site = tmp_path / "site"
+    pkg = _package(site, "robot_meshes_pkg", xml=False)
+    with open(os.path.join(pkg, "__init__.py"), "w") as f:
+        f.write("raise RuntimeError('imported')\n")  # finding it must not run it
+    monkeypatch.syspath_prepend(str(site))
+    importlib.invalidate_caches()
+    urdf = write(tmp_path / "elsewhere", robot(link("a", MESH.format("package://robot_meshes_pkg/meshes/m.stl"))))
+    assert _mesh_path(urdf, env={}) == os.path.join(pkg, "meshes", "m.stl")
+    assert "robot_meshes_pkg" not in sys.modules
+    ros = _package(tmp_path / "ws", "robot_meshes_pkg")  # a ROS package of that name comes first
+    assert _mesh_path(urdf, env={"ROS_PACKAGE_PATH": str(tmp_path / "ws")}) == os.path.join(ros, "meshes", "m.stl")
+
+
 def test_description_package_layout_needs_no_setup(tmp_path):
     pkg = _package(tmp_path, "arm_description")
     urdf = write(os.path.join(pkg, "urdf"), robot(link("a", MESH.format("package://arm_description/meshes/m.stl"))))

@@ -511,3 +511,108 @@ def test_the_compiled_pose_check_agrees_with_check_pose():
         bad_c += c_bad
         bad_py += py_bad
     assert 100 < bad_c < 350  # both kinds of case were there
+
+
+# ---------------------------------------------------------------- KinTree (issue 16)
+def _random_tree(rng, n: int = 12, dof: int = 5):
+    """A random tree in topological order: types, origins, unit axes, q indices with multipliers and offsets."""
+    parent = [-1] + [int(rng.integers(0, i)) for i in range(1, n)]
+    T = np.tile(np.eye(4), (n, 1, 1))
+    for i in range(n):
+        T[i, :3, :3] = Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix()
+        T[i, :3, 3] = rng.uniform(-0.5, 0.5, 3)
+    jtype = [0] + [int(rng.integers(0, 3)) for _ in range(1, n)]
+    axis = rng.normal(size=(n, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    qidx = [-1 if t == 0 else int(rng.integers(0, dof)) for t in jtype]
+    mult = rng.uniform(-2, 2, n)
+    off = rng.uniform(-0.3, 0.3, n)
+    lower, upper = -rng.uniform(1, 3, dof), rng.uniform(1, 3, dof)
+    return parent, T, jtype, axis, qidx, mult, off, lower, upper
+
+
+def _kintree(parent, T, jtype, axis, qidx, mult, off, lower, upper):
+    return _native.KinTree(list(parent), T.reshape(-1).tolist(), list(jtype), axis.reshape(-1).tolist(), list(qidx),
+                           mult.tolist(), off.tolist(), lower.tolist(), upper.tolist())
+
+
+def test_kintree_frames_equal_the_composition_in_numpy():
+    """F[i] = F[parent[i]] T[i] M_i(mult q[qidx] + off): written out here with scipy's rotation vectors."""
+    rng = np.random.default_rng(16)
+    for _ in range(20):
+        parent, T, jtype, axis, qidx, mult, off, lower, upper = spec = _random_tree(rng)
+        kt = _kintree(*spec)
+        assert (kt.n_links, kt.dof) == (len(parent), len(lower))
+        Q = rng.uniform(lower, upper, size=(10, len(lower)))
+        batch = np.frombuffer(kt.frames_batch(Q), dtype=np.float64).reshape(10, len(parent), 4, 4)
+        for b, q in enumerate(Q):
+            ref = np.empty((len(parent), 4, 4))
+            for i in range(len(parent)):
+                v = mult[i] * q[qidx[i]] + off[i] if qidx[i] >= 0 else 0.0
+                M = np.eye(4)
+                if jtype[i] == 1:
+                    M[:3, :3] = Rotation.from_rotvec(axis[i] * v).as_matrix()
+                elif jtype[i] == 2:
+                    M[:3, 3] = axis[i] * v
+                ref[i] = (ref[parent[i]] if i else np.eye(4)) @ T[i] @ M
+            one = np.frombuffer(kt.frames(q.tolist()), dtype=np.float64).reshape(-1, 4, 4)
+            np.testing.assert_allclose(one, ref, rtol=0, atol=1e-12)
+            np.testing.assert_array_equal(batch[b], one)  # the batch is the same computation, bit for bit
+
+
+@pytest.mark.parametrize("edit, exc, msg", [
+    (lambda a: a.__setitem__(0, [0] + a[0][1:]), ValueError, r"parent\[0\]: expected -1"),
+    (lambda a: a.__setitem__(0, [-1, 2, 0]), ValueError, r"parent\[1\]: expected an earlier link"),
+    (lambda a: a.__setitem__(4, [-1, -1, 0]), ValueError, r"q_index\[1\]: expected -1 exactly for fixed joints"),
+    (lambda a: a.__setitem__(4, [-1, 0, 5]), ValueError, r"q_index\[2\]: expected an integer in \[-1, 1\)"),
+    (lambda a: a.__setitem__(3, [1.0, 0, 0] * 2 + [0, 0, 2.0]), ValueError, r"link 2: expected a unit axis"),
+    (lambda a: a.__setitem__(1, a[1][:-1]), ValueError, r"T_parent_origin: expected 48 numbers, got 47"),
+    (lambda a: a.__setitem__(1, a[1][:15] + [2.0] + a[1][16:]), ValueError, r"T_parent_origin\[0\].*last row"),
+    (lambda a: a.__setitem__(7, [2.0]), ValueError, r"joint 0: expected lower <= upper"),
+    (lambda a: a.__setitem__(2, [0, 1, 3]), ValueError, r"joint_type\[2\]"),
+    (lambda a: a.__setitem__(5, ["x", 1, 1]), TypeError, "must be real number"),
+])
+def test_kintree_rejects_bad_arrays(edit, exc, msg):
+    eye = np.eye(4).reshape(-1).tolist()
+    args = [[-1, 0, 1], eye * 3, [0, 1, 2], [1.0, 0, 0] * 3, [-1, 0, 0], [1.0] * 3, [0.0] * 3, [-1.0], [1.0]]
+    _native.KinTree(*args)  # valid
+    edit(args)
+    with pytest.raises(exc, match=msg):
+        _native.KinTree(*args)
+
+
+def test_kintree_frames_check_their_input():
+    kt = _native.KinTree([-1, 0], np.eye(4).reshape(-1).tolist() * 2, [0, 1], [0, 0, 1.0] * 2, [-1, 0], [1.0, 1.0],
+                         [0.0, 0.0], [-1.0], [1.0])
+    with pytest.raises(ValueError, match="expected 1 numbers"):
+        kt.frames([0.1, 0.2])
+    for bad in (np.zeros((3, 2)), np.zeros(3), np.zeros((3, 1), dtype=np.float32)):
+        with pytest.raises(ValueError, match=r"Q: expected float64 of shape \(B, 1\)"):
+            kt.frames_batch(bad)
+    with pytest.raises(ValueError, match="not C-contiguous"):
+        kt.frames_batch(np.zeros((4, 1))[::2])
+    assert len(kt.frames_batch(np.zeros((0, 1)))) == 0
+    with pytest.raises(RuntimeError, match="not initialised"):
+        _native.KinTree.__new__(_native.KinTree).frames([0.0])
+
+
+def test_set_tree_robot_checks_its_arguments():
+    t = _native.Tree(np.zeros((1, 3)))
+    hints = np.full((1, 2), -1, dtype=np.int64)
+    kt = _native.KinTree([-1, 0], np.eye(4).reshape(-1).tolist() * 2, [0, 1], [0, 0, 1.0] * 2, [-1, 0], [1.0, 1.0],
+                         [0.0, 0.0], [-1.0], [1.0])
+
+    def plan():
+        return _native.WirePlan(("a",), (), [t], [t], [0], [1], [1.0], hints, [0.1], ["a"], ["b"], 0, "fast", 1e-6, 1e6)
+
+    with pytest.raises(ValueError, match=r"sources\[0\]: expected a link 0..1, got 2"):
+        plan().set_tree_robot("r", kt, [2], 1e-9)
+    with pytest.raises(ValueError, match="sources: expected 1"):
+        plan().set_tree_robot("r", kt, [0, 1], 1e-9)
+    with pytest.raises(TypeError):
+        plan().set_tree_robot("r", "not a tree", [1], 1e-9)
+    w = plan()
+    w.set_tree_robot("r", kt, [1], 1e-9)
+    assert w.robot == "r"
+    with pytest.raises(RuntimeError, match="without a robot"):
+        w.set_tree_robot("r", kt, [1], 1e-9)
