@@ -1,8 +1,9 @@
-"""`clearance bench`: time every distance method on the paper's scenario, and the default's scaling.
+"""`clearance bench`: time every distance method on a scene (the paper's by default), and the default's scaling.
 
-All methods answer the same queries in the same run: the paper's collision
-pairs at reproducible crane configurations along a smooth random trajectory
-(as a 100 Hz controller sends them: near and far pairs, touching ones too).
+All methods answer the same queries in the same run: the scene's collision
+pairs at reproducible configurations of its robot along a smooth random
+trajectory (as a 100 Hz controller sends them: near and far pairs, touching
+ones too; a URDF robot's path keeps it above the floor and out of contact).
 Brute force is the oracle for the distance error. ``--e2e`` instead measures
 the round trip through a real server over Zenoh (see bench/e2e.py).
 """
