@@ -518,3 +518,13 @@ def test_a_tool_attached_to_a_urdf_link_at_run_time_is_posed_by_the_joints(iiwa)
         else:
             assert ref.distance_m > e.range_m
     assert checked > 10
+
+
+def test_mutated_urdf_joint_requests_are_refused_or_answered_like_python(iiwa):
+    scene, e = iiwa
+    good = DistanceRequest({}, "iiwa", (0.2, 0.4, -0.5, 1.1, 0.3, -0.2, 0.9)).encode()
+    answered = _refused_or_answered_like_python(
+        Service(e, scene_name="iiwa", scene=scene), good,
+        lambda data, py, got: _assert_same_answer(msgpack.unpackb(py), msgpack.unpackb(got)),
+        seed=16, count=1500, max_flips=2)
+    assert answered > 100  # flips inside the numbers still parse; those outside the limits fall back
