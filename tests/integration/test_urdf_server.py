@@ -213,6 +213,9 @@ def _bad_urdfs(tmp) -> list[tuple[str, list[str], list[str]]]:
     scene.write_text(f"name = 's'\n[robots.r]\nurdf = '{tmp / 'unknown_link.urdf'}'\n")
     out.append(("in a scene file", ["--scene", str(scene)],
                 [f"cannot start: {scene}: robots.r.urdf: {tmp / 'unknown_link.urdf'}: joint 'j1'", "unknown link 'hand'"]))
+    # the flags: one scene per server; --environment belongs to --urdf
+    out.append(("urdf and scene", ["--urdf", IIWA, "--scene", str(scene)], ["give --urdf, --scene or --empty, not two"]))
+    out.append(("environment alone", ["--environment", str(tmp / "scan.pcd")], ["--environment and --package-path go with --urdf"]))
     return out
 
 

@@ -206,3 +206,13 @@ def test_a_urdf_named_by_an_installed_python_package():
     s = load_scene(IIWA_SCENE)  # urdf = "package://pybullet_data/kuka_iiwa/model.urdf"
     assert os.path.samefile(s.robots["iiwa"].source, IIWA)
     assert math.isclose(s.range_m, 1.0)
+
+
+def test_self_collision_results_may_be_cached(tmp_path, monkeypatch):
+    _arm_files(tmp_path)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    a = _scene(tmp_path, ARM_TABLE + "self_collision_cache = true\n")
+    assert len(list((tmp_path / "xdg" / "clearance").glob("self_collision-*.json"))) == 1
+    b = _scene(tmp_path, ARM_TABLE + "self_collision_cache = 'cache'\n", name="local.toml")  # relative to the scene
+    assert len(list((tmp_path / "cache").glob("self_collision-*.json"))) == 1
+    assert a.generated_pairs == b.generated_pairs
