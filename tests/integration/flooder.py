@@ -30,10 +30,16 @@ def main() -> int:
     ap.add_argument("--burst", type=int, default=200)
     ap.add_argument("--duration-s", type=float, default=10.0)
     ap.add_argument("--start-at", type=float, default=0.0, help="time.time() to start at")
+    ap.add_argument("--object", default="arm", help="the posed cloud of every query")
+    ap.add_argument("--pair", nargs=2, default=None, metavar=("A", "B"),
+                    help="query only this monitored pair (a pair subset)")
     args = ap.parse_args()
     T = np.eye(4)
     T[2, 3] = 0.3
-    payload = msgpack.packb({"poses": {"arm": {"T": {"dtype": "<f8", "shape": [4, 4], "data": T.tobytes()}}}})
+    request = {"poses": {args.object: {"T": {"dtype": "<f8", "shape": [4, 4], "data": T.tobytes()}}}}
+    if args.pair is not None:
+        request["pairs"] = [list(args.pair)]
+    payload = msgpack.packb(request)
     cfg = zenoh.Config.from_json5(json.dumps({
         "mode": "peer", "connect": {"endpoints": [args.connect]}, "listen": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}},

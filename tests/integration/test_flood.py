@@ -1,9 +1,11 @@
 """Fair service: a client flooding the server never makes another client's queries go unanswered.
 
 A flooder process (tests/integration/flooder.py, raw Zenoh: its own session
-and GIL) sends bursts of 200 distance queries back to back, as fast as the
-server answers them (~2,000-3,000 queries/s here); beside it a Client queries
-at 100 Hz on a fixed schedule. The server queues distance queries per client
+and GIL) sends bursts of 200 distance queries back to back; beside it a Client
+queries at 100 Hz on a fixed schedule. The flood queries a pair of dense clouds
+of its own (two interpenetrating 20,000-point clouds, the search's worst case), so a burst arrives faster than the server can answer it on any
+machine; with the light pair alone a fast quiet machine kept up with the
+flooder's sending (CI, 3,400 q/s, none refused) and the test showed nothing. The server queues distance queries per client
 id and serves the queues round robin (server/service/fairqueue.py), so the
 flood overflows only its own ring: its oldest queries are answered ``busy``,
 the 100 Hz client loses none. Twice: the flood with a client id of its own,
@@ -25,12 +27,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from integration.conftest import wait_for_server
+from integration.zutil import arm_points, env_points, pose_z, upload_basic
 
 from clearance.client.client import Client
 from clearance.client.errors import ClientError
 from clearance.proto import keys
-from integration.conftest import wait_for_server
-from integration.zutil import arm_points, env_points, pose_z, upload_basic
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -61,7 +63,8 @@ def _at_100hz(c: Client, duration_s: float, expected_m: float) -> dict:
             time.sleep(due - time.perf_counter())
         tq = time.perf_counter()
         try:
-            d = c.distance({"arm": pose_z(0.3)}, timeout_s=TIMEOUT_S).pair("arm", "env").distance_m
+            d = c.distance({"arm": pose_z(0.3)}, pairs=[("arm", "env")],
+                           timeout_s=TIMEOUT_S).pair("arm", "env").distance_m
         except ClientError as exc:
             lost += 1
             first_errors.append(f"{(time.perf_counter() - tq) * 1e3:.1f} ms: {exc}"[:160])
@@ -73,10 +76,21 @@ def _at_100hz(c: Client, duration_s: float, expected_m: float) -> dict:
             "p50": float(np.percentile(r, 50)), "p99": float(np.percentile(r, 99)), "max": float(r.max())}
 
 
+def upload_heavy(c: Client) -> None:
+    """The flood's own pair, the engine's worst case: ``heavy`` and ``cube``, 20,000 points
+    each spread through the same 0.2 m cube (``heavy`` posed at z = 0.3 m), so their
+    closest points are a fraction of a millimetre apart and the search cannot prune
+    the volume they share."""
+    rng = np.random.default_rng(7)
+    c.put_cloud("cube", rng.uniform(-0.1, 0.1, (20_000, 3)) + [0.0, 0.0, 0.3])
+    c.put_cloud("heavy", rng.uniform(-0.1, 0.1, (20_000, 3)), frame="heavy", pairs=[("heavy", "cube", 0.2)])
+
+
 def _flood_beside(d, c: Client, expected_m: float, client_id: str | None) -> tuple[dict, dict]:
     start = time.time() + 1.0  # both sides ready (the flooder's session is open by then)
     argv = [sys.executable, str(FLOODER), "--connect", d.endpoint, "--key", keys.distance(d.scene),
-            "--burst", "200", "--duration-s", str(FLOOD_S), "--start-at", repr(start)]
+            "--burst", "200", "--duration-s", str(FLOOD_S), "--start-at", repr(start),
+            "--object", "heavy", "--pair", "heavy", "cube"]
     if client_id is not None:
         argv += ["--client-id", client_id]
     flood = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -97,6 +111,7 @@ def test_a_flood_drops_only_the_flooders_own_queries(daemon_factory):
     with Client.open(d.transport(), scene=d.scene, timeout_s=TIMEOUT_S, client_id="steady-100hz") as c:
         wait_for_server(c)
         upload_basic(c)
+        upload_heavy(c)
         expected = _brute_distance(0.3)
         alone = _at_100hz(c, BASELINE_S, expected)
         assert alone["lost"] == 0, alone
@@ -111,8 +126,8 @@ def test_a_flood_drops_only_the_flooders_own_queries(daemon_factory):
                          f"{mine['queries']} queries, lost {mine['lost']}, p50 {mine['p50']:.2f} / p99 "
                          f"{mine['p99']:.2f} / max {mine['max']:.2f} ms")
             assert mine["lost"] == 0, (label, mine, flood)
-            # the pressure: bursts of 200 overflow the flooder's own ring of 16, at >= 1,000 q/s
-            assert flood["rate_hz"] >= 1000.0 and flood["busy"] > 0, flood
+            # the pressure: bursts of 200 overflow the flooder's own ring of 16
+            assert flood["busy"] > 0, flood
             # every flood query got its answer or its busy refusal: none vanished, none another error
             assert flood["answered"] + flood["busy"] == flood["sent"] and flood["error"] == 0, flood
             busy_total += flood["busy"]
