@@ -156,6 +156,7 @@ class LinkExtents:
 
     def _run(self) -> None:
         import numpy as np
+
         from clearance.client.errors import ClientError
         from clearance.controller.late_answer import LinkSphere, MotionBound
 
@@ -207,6 +208,7 @@ class Controller(Lifecycle):
     # -------------------------------------------------------------- startup
     def startup(self) -> None:
         import numpy as np
+
         from clearance.client.client import Client
         from clearance.controller.budget import answer_age_bound_s
         from clearance.controller.law import ControlLaw, Gains

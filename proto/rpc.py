@@ -25,9 +25,9 @@ from typing import Any
 
 from clearance.proto import codec, keys
 from clearance.proto.config import TransportConfig
-from clearance.proto.session import AUTH_OR_UNREACHABLE, connect_endpoints, connected_to_no_one, open_session
 from clearance.proto.errors import NoServer, RequestTimeout, ServerError
 from clearance.proto.messages import Empty
+from clearance.proto.session import AUTH_OR_UNREACHABLE, connect_endpoints, connected_to_no_one, open_session
 
 #: Default timeout of a request, seconds; puts of big clouds get PUT_TIMEOUT_S.
 DEFAULT_TIMEOUT_S = 1.0

@@ -139,6 +139,7 @@ class Viewer(Lifecycle):
         whose points (the same array: the feed keeps unchanged ones), frame and range did not change
         keeps its ShownCloud, so it is not sent again."""
         import numpy as np
+
         from clearance.client.view.clouds import shown_cloud
 
         static = [p for n, p in sc.points_local.items() if sc.frame_of(n) == "world" and len(p)]

@@ -69,6 +69,7 @@ def probe(endpoints: str, scene: str, duration_s: float, out_path: str) -> None:
 
     endpoints : comma-separated, the server's and the simulator's (the joint states)."""
     import numpy as np
+
     from clearance.client.client import Client
     from clearance.client.errors import ClientError
     from clearance.proto import control
@@ -192,6 +193,7 @@ class Mover:
 
     def __init__(self, sim_endpoint: str, scene: str) -> None:
         import zenoh
+
         from clearance.proto.config import TransportConfig, zenoh_config
 
         self.session = zenoh.open(zenoh_config(TransportConfig.client(sim_endpoint)))
@@ -276,6 +278,7 @@ def _distance_requests(client: Any) -> int:
 
 def run_bench(phase_s: float, turns: int, browser: str, out_dir: Path, realtime: bool = True) -> dict[str, Any]:
     import numpy as np
+
     from clearance.client.client import Client
     from clearance.proto.config import TransportConfig
 

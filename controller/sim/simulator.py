@@ -74,6 +74,7 @@ class Simulator(Lifecycle):
 
     def startup(self) -> None:
         import numpy as np
+
         from clearance.controller.law import solve_tcp_ik
         from clearance.controller.sim.groundtruth import (
             ContactTracker,

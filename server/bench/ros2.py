@@ -77,6 +77,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def lidar_ranges(rings: int, columns: int) -> tuple[Any, Any]:
     """(dirs (rings, columns, 3) unit rays in the sensor frame, t (rings, columns) first-hit range, inf = none)."""
     import numpy as np
+
     from clearance.server.scan.scanner import SimWorld
 
     elev = np.radians(np.linspace(-22.5, 22.5, rings))[::-1]  # ring 0 looks up, as Ouster's
@@ -93,6 +94,7 @@ def lidar_ranges(rings: int, columns: int) -> tuple[Any, Any]:
 def lidar_frames(rings: int, columns: int, n_frames: int, seed: int = 0) -> list[bytes]:
     """``n_frames`` serialised PointCloud2 messages (CDR, by rosbags), stamp zero, each with its own range noise."""
     import numpy as np
+
     from clearance.server.ros2.rmw import typestore
 
     ts = typestore()
@@ -130,9 +132,10 @@ def run_lidar_child(args: argparse.Namespace) -> int:
     """Joint states at 100 Hz; point clouds at --cloud-hz while stdin last said "on"; "quit" ends."""
     import numpy as np
     import zenoh
+
     from clearance.proto.config import TransportConfig, zenoh_config
-    from clearance.server.ros2.rmw import Ros2Node
     from clearance.server.ros2.messages import header
+    from clearance.server.ros2.rmw import Ros2Node
 
     frames = [bytearray(f) for f in lidar_frames(args.rings, args.columns, args.frames)]
     node_session = zenoh.open(zenoh_config(TransportConfig.client(args.connect)))
@@ -227,6 +230,7 @@ def _pct(xs: list[float], p: float) -> float:
 
 def bench(args: argparse.Namespace) -> dict[str, Any]:
     import numpy as np
+
     from clearance.proto import keys
     from clearance.proto.config import TransportConfig
     from clearance.proto.messages import DistanceReply, DistanceRequest

@@ -37,8 +37,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from clearance.proto.config import (TransportConfig, add_log_level_argument, add_transport_arguments, command_main,
-                                    zenoh_config)
+
+from clearance.proto.config import (
+    TransportConfig,
+    add_log_level_argument,
+    add_transport_arguments,
+    command_main,
+    zenoh_config,
+)
 from clearance.proto.errors import ClearanceError, InvalidInput, RequestError
 from clearance.proto.lifecycle import Lifecycle, configure_logging
 from clearance.server.ros2 import messages as rmsg

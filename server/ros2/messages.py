@@ -24,6 +24,7 @@ import math
 from typing import Any, Sequence
 
 import numpy as np
+
 from clearance.proto.errors import InvalidInput
 
 MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping
 
 import numpy as np
+
 from clearance.proto.checks import MAX_COORD_M, check_pose
 from clearance.proto.errors import InvalidInput
 

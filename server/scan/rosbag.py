@@ -16,6 +16,7 @@ import os
 from typing import Any, Callable, Iterator
 
 import numpy as np
+
 from clearance.server.scan.pointcloud2 import CloudMessageError, FrameTable, points_world, xyz_local
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"

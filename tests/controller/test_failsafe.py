@@ -15,9 +15,8 @@ import numpy as np
 import pytest
 
 from clearance.controller.experiment.demo import Proc, free_port
-from clearance.controller.loop import ControlConfig
-from clearance.server.model.kinematics import DEFAULT_CRANE
 from clearance.controller.law import solve_tcp_ik
+from clearance.controller.loop import ControlConfig
 from clearance.proto import control
 from clearance.server.model.kinematics import DEFAULT_CRANE
 

@@ -18,9 +18,9 @@ from integration.zutil import pose_z, upload_basic
 
 from clearance.client.client import Client
 from clearance.client.errors import NoServer
-from clearance.proto.errors import TransportError
 from clearance.proto import keys
 from clearance.proto.config import TransportConfig
+from clearance.proto.errors import TransportError
 from clearance.server.ops.secure import load_template, secure_init
 
 pytestmark = pytest.mark.timeout(120)

@@ -4,13 +4,13 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 import pytest
+from integration.zutil import arm_points, env_points, pose_z, upload_basic
 from scipy.spatial.distance import cdist
 
 from clearance.client.errors import ServerError
 from clearance.proto import codec, keys
 from clearance.server.bench.trajectories import random_configurations
 from clearance.server.model.kinematics import DEFAULT_CRANE
-from integration.zutil import arm_points, env_points, pose_z, upload_basic
 
 pytestmark = pytest.mark.timeout(120)
 

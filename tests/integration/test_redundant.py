@@ -12,14 +12,12 @@ import time
 
 import numpy as np
 import pytest
-from integration.conftest import wait_for_server
+from integration.conftest import free_port, wait_for_server
 from integration.zutil import pose_z, upload_basic
 
 from clearance.client.client import Client
 from clearance.client.errors import ClientError
 from clearance.proto.config import TransportConfig
-from integration.conftest import free_port, wait_for_server
-from integration.zutil import pose_z, upload_basic
 
 pytestmark = pytest.mark.timeout(120)
 

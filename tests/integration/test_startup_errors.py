@@ -11,7 +11,6 @@ import subprocess
 import sys
 
 import pytest
-
 from integration.conftest import free_port
 
 pytestmark = pytest.mark.timeout(180)

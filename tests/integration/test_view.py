@@ -14,18 +14,17 @@ import re
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from integration import browser as web
+from integration.conftest import Daemon, free_port, wait_for_server
 
 from clearance.client.client import Client
 from clearance.client.view.colors import ROBOT_PALETTE, height_colors
 from clearance.proto import control
-from integration import browser as web
-from integration.conftest import Daemon, free_port, wait_for_server
 
 pytestmark = [pytest.mark.timeout(120)]
 

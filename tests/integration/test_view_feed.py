@@ -15,12 +15,12 @@ import time
 
 import numpy as np
 import pytest
+from integration.conftest import Daemon, wait_for_server
+from integration.zutil import arm_points, env_points, upload_basic
 
 from clearance.client.client import Client
 from clearance.client.view.feed import Feed
 from clearance.proto import control
-from integration.conftest import Daemon, wait_for_server
-from integration.zutil import arm_points, env_points, upload_basic
 
 pytestmark = pytest.mark.timeout(90)
 

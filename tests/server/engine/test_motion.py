@@ -4,11 +4,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from clearance.server.bench.trajectories import random_configurations
 from clearance.server.engine import DistanceEngine
 from clearance.server.engine.motion import check_segment
 from clearance.server.model.motion_bounds import CraneMotion
 from clearance.server.scene import load_scene
-from clearance.server.bench.trajectories import random_configurations
 
 DENSE = 400
 

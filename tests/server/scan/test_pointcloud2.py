@@ -6,8 +6,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from clearance.proto.errors import InvalidInput
-from clearance.server.scan.pointcloud2 import (CloudMessageError, FrameTable, parse_frame_pose, points_world,
-                                                xyz_local)
+from clearance.server.scan.pointcloud2 import CloudMessageError, FrameTable, parse_frame_pose, points_world, xyz_local
 
 rosbags = pytest.importorskip("rosbags")
 from rosbags.typesys import Stores, get_typestore  # noqa: E402

@@ -6,12 +6,12 @@ import time
 
 import msgpack
 import numpy as np
+from helpers import random_pose
 
 from clearance.proto import codec
 from clearance.proto.messages import DistanceReply, DistanceRequest
 from clearance.server.engine import DistanceEngine, PairSpec
 from clearance.server.service import hotpath
-from helpers import random_pose
 
 
 def test_pair_ranges_reach_the_hot_path():
