@@ -166,6 +166,7 @@ class LinkExtents:
 
     def _run(self) -> None:
         import numpy as np
+
         from clearance.client.errors import ClientError
         from clearance.controller.late_answer import LinkSphere, MotionBound
 
@@ -217,6 +218,7 @@ class Controller(Lifecycle):
     # -------------------------------------------------------------- startup
     def startup(self) -> None:
         import numpy as np
+
         from clearance.client.client import Client
         from clearance.controller.arm_scene import is_urdf_robot, resolve_scene
         from clearance.controller.budget import answer_age_bound_s

@@ -1,8 +1,9 @@
-"""`clearance bench`: time every distance method on the paper's scenario, and the default's scaling.
+"""`clearance bench`: time every distance method on a scene (the paper's by default), and the default's scaling.
 
-All methods answer the same queries in the same run: the paper's collision
-pairs at reproducible crane configurations along a smooth random trajectory
-(as a 100 Hz controller sends them: near and far pairs, touching ones too).
+All methods answer the same queries in the same run: the scene's collision
+pairs at reproducible configurations of its robot along a smooth random
+trajectory (as a 100 Hz controller sends them: near and far pairs, touching
+ones too; a URDF robot's path keeps it above the floor and out of contact).
 Brute force is the oracle for the distance error. ``--e2e`` instead measures
 the round trip through a real server over Zenoh (see bench/e2e.py).
 """
@@ -18,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from clearance.server.bench.trajectories import scaled_environment, trajectory
+from clearance.server.bench.trajectories import scaled_environment, scene_trajectory, trajectory
 from clearance.server.engine import DistanceEngine
 
 #: Methods in the order the table shows them.
@@ -127,12 +128,14 @@ def _errors(results, oracle) -> dict[str, Any]:
 def run_methods(scene, n_queries: int, n_oracle: int, seed: int) -> dict[str, Any]:
     engine = DistanceEngine.of_scene(scene)
     robot = next(iter(scene.robots))
-    qs = trajectory(scene.robots[robot], n_queries, seed)
+    qs = scene_trajectory(scene, robot, n_queries, seed)
     poses_list = [scene.poses_from_joints(robot, q) for q in qs]
     oracle_poses = poses_list[:n_oracle]
     oracle = [engine.query(p, method="brute") for p in oracle_poses]
     near = sum(int(np.isfinite(o.table[:, 0]).sum()) for o in oracle)
     out: dict[str, Any] = {
+        "scene": scene.name,
+        "robot": robot,
         "pairs_per_query": len(engine.state.pairs),
         "pairs": [[p.a, p.b, p.margin_m] for p in engine.state.pairs],
         "cloud_points": {n: c.size for n, c in engine.state.clouds.items()},
@@ -193,7 +196,7 @@ def print_report(fig: dict[str, Any]) -> None:
     print(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}")
     r = fig["scenario"]
     print(
-        f"paper scenario: {r['pairs_per_query']} pairs per query, clouds {r['cloud_points']}, "
+        f"scene {r['scene']!r} (robot {r['robot']!r}): {r['pairs_per_query']} pairs per query, clouds {r['cloud_points']}, "
         f"range {r['range_m']} m; {r['oracle_pairs_within_range']} pair answers within range checked "
         f"against brute force over {r['oracle_queries']} queries"
     )
@@ -239,8 +242,10 @@ def run(args: argparse.Namespace) -> int:
     else:
         if not args.only_robots:
             fig["scenario"] = run_methods(scene, args.queries, min(args.oracle_queries, args.queries), args.seed)
-            if not args.no_scaling:
+            if not args.no_scaling and all(m.kind == "dh" for m in scene.robots.values()):
                 fig["scaling"] = run_scaling(scene, args.scaling_queries, args.seed)
+            elif not args.no_scaling:  # the scaled environment is the paper's floor and box, where the crane works
+                print("(environment scaling: the crane scenes only)")
             print_report(fig)
         else:
             print(f"machine: {fig['machine']['cpu']}, {fig['machine']['cores']} cores, Python {fig['machine']['python']}")

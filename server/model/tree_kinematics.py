@@ -13,6 +13,12 @@ An actuated joint has multiplier 1 and offset 0; a mimic joint points at the
 actuated joint it follows (chains of mimics composed at build time). Continuous
 joints are REVOLUTE without limits. ``T_parent_origin[0]`` is the robot's base
 pose in the world (identity unless given), so every result is ``T_world_<link>``.
+
+The recursion runs in C (``_native.KinTree``, server/native/kinematics.c): the
+one forward kinematics of URDF robots on every path -- this model (scene poses,
+point Jacobians, self-collision sampling), the server's Python path and its
+compiled hot path (server/native/wire.c), so a joint request gets bit-identical
+poses on each.
 """
 from __future__ import annotations
 
@@ -25,12 +31,12 @@ import numpy as np
 
 from clearance.proto.checks import check_pose
 from clearance.proto.errors import InvalidInput, UnknownObject
+from clearance.server.model.robots import LIMIT_TOL, q_from_map
 from clearance.server.model.urdf import FIXED, PRISMATIC, Robot
+from clearance.server.native import _native
 
 #: Joint type codes of the flat arrays.
 JOINT_FIXED, JOINT_REVOLUTE, JOINT_PRISMATIC = 0, 1, 2
-#: Tolerance on the position limits, rad or m (as the crane's check_joints).
-LIMIT_TOL = 1e-9
 
 
 def _ro(a: np.ndarray) -> np.ndarray:
@@ -72,10 +78,8 @@ class KinematicTree:
     _link_index: Mapping[str, int] = field(init=False, repr=False)
     _joint_index: Mapping[str, int] = field(init=False, repr=False)
     _ancestors: tuple[np.ndarray, ...] = field(init=False, repr=False)
-    _skew: np.ndarray = field(init=False, repr=False)
-    _outer: np.ndarray = field(init=False, repr=False)
     _revolute: np.ndarray = field(init=False, repr=False)
-    _prismatic: np.ndarray = field(init=False, repr=False)
+    _c: Any = field(init=False, repr=False)  # _native.KinTree: the forward kinematics (C)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_link_index", {n: i for i, n in enumerate(self.link_names)})
@@ -89,14 +93,19 @@ class KinematicTree:
                 k = int(self.parent[k])
             chains.append(_ro(np.array(chain[::-1], dtype=np.int64)))
         object.__setattr__(self, "_ancestors", tuple(chains))
-        a = self.axis
-        skew = np.zeros((len(a), 3, 3))
-        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -a[:, 2], a[:, 1], -a[:, 0]
-        skew -= skew.transpose(0, 2, 1)
-        object.__setattr__(self, "_skew", _ro(skew))
-        object.__setattr__(self, "_outer", _ro(a[:, :, None] * a[:, None, :]))
         object.__setattr__(self, "_revolute", _ro(self.joint_type == JOINT_REVOLUTE))
-        object.__setattr__(self, "_prismatic", _ro(self.joint_type == JOINT_PRISMATIC))
+        object.__setattr__(self, "_c", _native.KinTree(*self.native_args()))
+
+    def native_args(self) -> tuple[list, ...]:
+        """The arguments of ``_native.KinTree`` (flat lists): the tree as the C code reads it."""
+        return (self.parent.tolist(), self.T_parent_origin.reshape(-1).tolist(), self.joint_type.tolist(),
+                self.axis.reshape(-1).tolist(), self.q_index.tolist(), self.multiplier.tolist(), self.offset.tolist(),
+                self.lower.tolist(), self.upper.tolist())
+
+    @property
+    def native(self) -> Any:
+        """The compiled tree (``_native.KinTree``) every path computes the link frames with."""
+        return self._c
 
     # -------------------------------------------------------------- building
     @classmethod
@@ -161,6 +170,10 @@ class KinematicTree:
         except (KeyError, TypeError):
             raise UnknownObject(f"robot {self.name!r} has no link {link!r}; links: {', '.join(self.link_names)}") from None
 
+    def is_fixed_to_base(self, link: str) -> bool:
+        """True when no moving joint lies between the base and ``link``: its world pose never changes."""
+        return not len(self._ancestors[self.link_index(link)])
+
     # -------------------------------------------------------------- q at the boundary
     def q_vector(self, q: Any, *, check_limits: bool = True, tol: float = LIMIT_TOL) -> np.ndarray:
         """``q`` as a (dof,) float64 array in joint_names order.
@@ -188,22 +201,7 @@ class KinematicTree:
         return arr
 
     def _q_from_map(self, q: Mapping) -> np.ndarray:
-        arr = np.zeros(self.dof)
-        given = set()
-        for key, value in q.items():
-            k = self._joint_index.get(key) if isinstance(key, str) else None
-            if k is None:
-                why = (f"it is a mimic joint (it follows {self.mimic_joints[key]!r})" if key in self.mimic_joints
-                       else "no such actuated joint")
-                raise InvalidInput(f"q of robot {self.name!r}: joint {key!r}: {why}; the joints are {', '.join(self.joint_names)}")
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-                raise InvalidInput(f"q of robot {self.name!r}: joint {key!r}: expected a number, got {value!r}")
-            arr[k] = float(value)
-            given.add(k)
-        missing = [n for k, n in enumerate(self.joint_names) if k not in given]
-        if missing:
-            raise InvalidInput(f"q of robot {self.name!r}: missing joints {', '.join(missing)} (a map must name every actuated joint)")
-        return arr
+        return q_from_map(self.name, self.joint_names, q, also=self.mimic_joints)
 
     def limit_violations(self, q: np.ndarray, tol: float = LIMIT_TOL) -> list[str]:
         """One message per joint of ``q`` (dof,) outside its limits (empty: all within)."""
@@ -245,23 +243,9 @@ class KinematicTree:
         return self._frames(Q)
 
     def _frames(self, Q: np.ndarray) -> np.ndarray:
-        # every link's local transform T_parent_origin @ M(v) at once (B, n, 4, 4), then the chain, parents first
-        L = self.T_parent_origin @ self._joint_motions(self.joint_values(Q))
-        F = np.empty_like(L)
-        F[:, 0] = L[:, 0]
-        for i in range(1, len(self.link_names)):
-            np.matmul(F[:, self.parent[i]], L[:, i], out=F[:, i])
-        return F
-
-    def _joint_motions(self, V: np.ndarray) -> np.ndarray:
-        """M_i(v_i) for every link: (B, n, 4, 4) from V (B, n); Rodrigues for revolute joints."""
-        theta = np.where(self._revolute, V, 0.0)[..., None, None]
-        c, s = np.cos(theta), np.sin(theta)
-        M = np.zeros(V.shape + (4, 4))
-        M[..., :3, :3] = c * np.eye(3) + s * self._skew + (1.0 - c) * self._outer
-        M[..., :3, 3] = np.where(self._prismatic, V, 0.0)[..., None] * self.axis
-        M[..., 3, 3] = 1.0
-        return M
+        # F[i] = F[parent[i]] @ T_parent_origin[i] @ M_i(v_i), in C (server/native/kinematics.c)
+        Q = np.ascontiguousarray(Q, dtype=np.float64)
+        return np.frombuffer(self._c.frames_batch(Q), dtype=np.float64).reshape(len(Q), len(self.link_names), 4, 4)
 
     def link_frames(self, q: Any) -> np.ndarray:
         """T_world_link (n, 4, 4) for one configuration (a vector or a name map; limits checked)."""
