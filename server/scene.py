@@ -37,7 +37,10 @@ from clearance.server.model.robots import SceneRobot, attached_clouds
 # (scene_table, robot_from_scene: the controller's) needs numpy only.
 
 #: The generators a cloud's ``generate`` field may name ("link:<name>" for any link).
-GENERATORS = ("grabber", "link:<name>", "environment_grid")
+GENERATORS = ("grabber", "link:<name>", "environment_grid", "solids")
+#: Top-level tables of a scene that belong to the controller (controller/arm_scene.py: the
+#: task, limits and gains of a robot it drives; the demo's runs): accepted, not read here.
+CONTROLLER_TABLES = ("control", "demo")
 #: The shipped default scene (package clearance.server, folder scenes/).
 DEFAULT_SCENE = "paper.toml"
 _SCENE_NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -170,7 +173,7 @@ def parse_scene(data: Mapping[str, Any], *, base_dir: str = ".", path: str | Non
 
     extra_clouds : clouds made elsewhere (``urdf_scene``'s environment), added beside [clouds].
     """
-    tables.check_keys(data, {"name", "range_m", "robots", "clouds", "pairs"}, "the scene")
+    tables.check_keys(data, {"name", "range_m", "robots", "clouds", "pairs", *CONTROLLER_TABLES}, "the scene")
     name = tables.required(data, "name", "")
     if not isinstance(name, str) or not _SCENE_NAME_RE.match(name):
         raise InvalidInput(f"name: expected 1-64 characters of [A-Za-z0-9_-] (it becomes part of Zenoh keys), got {name!r}")
@@ -354,6 +357,13 @@ def _generated_cloud(t: Mapping[str, Any], w: str, gen: Any, model: SceneRobot |
         if spacing < 0.001:
             raise InvalidInput(f"{w}.spacing_m: expected >= 0.001 m (finer grids are too large), got {spacing}")
         return environment_grid_cloud(spacing_m=spacing, box=box, area=area, scanner_xyz_m=scanner)
+    if gen == "solids":
+        from clearance.server.model.solids import parse_solids, solids_cloud
+
+        tables.check_keys(t, common | {"solids", "spacing_m"}, w)
+        if model is not None:
+            raise InvalidInput(f"{w}.robot: solids make a world cloud (frame = 'world')")
+        return solids_cloud(parse_solids(t.get("solids"), f"{w}.solids"), tables.number(t, "spacing_m", w, 0.02, sign="> 0"))
     raise InvalidInput(f"{w}.generate: unknown generator {gen!r}; expected one of {GENERATORS}")
 
 

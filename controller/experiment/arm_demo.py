@@ -24,9 +24,10 @@ The pole and the moving box are clouds put at run time, so the simulator does
 not know them: their ground truth is computed afterwards from the recorded
 joints and their true geometry (the intruder's position is a function of time).
 
-Until the server poses URDF robots from joints itself, the demo starts it with
-the scene's world clouds and puts the arm's link clouds (frames
-``<robot>.<link>``) and pairs, and the controller sends the link poses.
+The server reads the arm's scene file itself (its URDF robot: link clouds of
+frames ``<robot>.<link>``, the generated pairs, the world solids); before the
+runs the demo checks that it holds the very clouds (sha256) and pairs of the
+controller's model. The controller sends the link poses of its own model.
 """
 from __future__ import annotations
 
@@ -110,36 +111,32 @@ def plan_of(setup: Any, table: dict) -> ArmPlan:
                    env_m, margins)
 
 
-def _server_scene(setup: Any, out: Path) -> Path:
-    """The server's start-up scene: the arm scene's name, range and world clouds (as .npy files in ``out``)."""
-    from clearance.controller.arm_scene import world_clouds
+def check_server_model(setup: Any, ep: str, link_clouds: dict) -> None:
+    """Check that the server holds the controller's model: every link cloud (frame <robot>.<link>)
+    and world cloud with the very points the controller samples (sha256), and every monitored pair.
+    Raises RuntimeError naming what differs (a controller whose model disagrees with the server's
+    must not start)."""
+    import hashlib
 
-    lines = [f'name = "{setup.scene_name}"', f"range_m = {setup.range_m!r}", ""]
-    for name, pts in world_clouds(setup).items():
-        f = out / f"world_{name}.npy"
-        np.save(f, pts)
-        lines += [f"[clouds.{name}]", f'file = "{f.resolve()}"', 'frame = "world"', ""]
-    p = out / "server_scene.toml"
-    p.write_text("\n".join(lines))
-    return p
-
-
-def _put_robot(setup: Any, ep: str, link_clouds: dict) -> None:
-    """The arm's link clouds (frame <robot>.<link>) and its monitored pairs, put to the server."""
     from clearance.client.client import Client
+    from clearance.controller.arm_scene import world_clouds
     from clearance.proto.config import TransportConfig
+
+    def digest(pts: np.ndarray) -> str:
+        return hashlib.sha256(np.ascontiguousarray(pts, dtype="<f8").tobytes()).hexdigest()
 
     with Client.open(TransportConfig.client(ep), scene=setup.scene_name) as c:
         c.wait_for_server(30.0)
-        held = set(setup.world)
-        for name, cloud in link_clouds.items():
-            pairs = [(a, b, m) for a, b, m in setup.pairs if name in (a, b) and ({a, b} - {name}) <= held]
-            c.put_cloud(name, cloud.points_link, frame=cloud.frame, pairs=pairs)
-            held.add(name)
-        have = {(p.a, p.b) for p in c.objects().pairs}
-    missing = [(a, b) for a, b, _ in setup.pairs if (a, b) not in have]
-    if missing:
-        raise RuntimeError(f"the server does not hold the pairs {missing}")
+        objects = c.objects()
+    held = {o.name: o for o in objects.clouds}
+    want = {n: (cl.frame, digest(cl.points_link)) for n, cl in link_clouds.items()}
+    want.update({n: ("world", digest(p)) for n, p in world_clouds(setup).items()})
+    wrong = [n for n, (frame, sha) in want.items() if n not in held or (held[n].frame, held[n].sha256) != (frame, sha)]
+    have = {frozenset((p.a, p.b)): p.margin_m for p in objects.pairs}
+    missing = [(a, b) for a, b, m in setup.pairs if abs(have.get(frozenset((a, b)), -1.0) - m) > 1e-12]
+    if wrong or missing:
+        raise RuntimeError(f"the server's model of the scene differs from the controller's: clouds {wrong}, "
+                           f"pairs missing or at another margin {missing}")
 
 
 class _Rig:
@@ -235,9 +232,9 @@ def run_arm_demo(cfg: DemoConfig) -> dict:
     intruder_log: dict | None = None
     links = list(setup.moving_links)
     try:
-        rig.start_server(_server_scene(setup, out))
+        rig.start_server(Path(setup.scene_path))
         clouds = link_clouds(setup)
-        _put_robot(setup, rig.ep["server"], clouds)
+        check_server_model(setup, rig.ep["server"], clouds)
         _say(cfg, f"clearance demo: server up on {rig.ep['server']} with {len(clouds)} link clouds of {robot!r} and "
                   f"{len(setup.pairs)} pairs{' (SCHED_FIFO)' if rt_ok else ''}; report -> {out}")
         tc = TransportConfig(listen=(rig.ep["demo"],), connect=(rig.ep["server"],))

@@ -111,7 +111,7 @@ def compare(scene: str, *, laws: Sequence[str] = ("avoid", "paper", "cbf", "conv
 
     from clearance.client.client import Client
     from clearance.controller.arm_scene import cloud_poses, link_clouds, load_arm, resolve_scene
-    from clearance.controller.experiment.arm_demo import POLE, _put_extra, _put_robot, _server_scene, plan_of
+    from clearance.controller.experiment.arm_demo import POLE, _put_extra, check_server_model, plan_of
     from clearance.controller.experiment.arm_report import path_deviation_m
     from clearance.controller.experiment.demo import Proc, free_port
     from clearance.controller.law import ControlLaw, Gains
@@ -127,11 +127,11 @@ def compare(scene: str, *, laws: Sequence[str] = ("avoid", "paper", "cbf", "conv
     out.mkdir(parents=True, exist_ok=True)
     ep = f"tcp/127.0.0.1:{free_port()}"
     server = Proc("server", [sys.executable, "-m", "clearance.server.service.daemon", "--listen", ep, "--scene",
-                             str(_server_scene(setup, out)), "--scene-name", setup.scene_name], out / "lockstep_server.log")
+                             setup.scene_path, "--scene-name", setup.scene_name], out / "lockstep_server.log")
     server.start().wait_for_log("listening on", 60.0)
     results: dict = {"scene": path, "legs": []}
     try:
-        _put_robot(setup, ep, link_clouds(setup))
+        check_server_model(setup, ep, link_clouds(setup))
         links = list(setup.moving_links)
         with Client.open(TransportConfig.client(ep), scene=setup.scene_name, timeout_s=1.0) as c:
             names = setup.link_clouds_names

@@ -78,6 +78,43 @@ def test_the_world_clouds_and_the_link_clouds_the_server_gets():
     np.testing.assert_allclose(P["iiwa_link_4"][:3, 3], [0.0, 0.0, 0.78])  # 0.36 + 0.42: the elbow
 
 
+def test_the_server_reads_the_arm_scene_into_the_controllers_very_model():
+    """server.scene.load_scene of the arm's scene (its URDF robot, generate = "solids", the
+    controller's [control] / [demo] tables accepted): the same pairs at the same margins and
+    the same points, link and world clouds, as the controller's model (what the demo checks
+    against the running server by sha256)."""
+    from clearance.server.scene import load_scene
+
+    setup = load_arm(scene_table(SCENE), "iiwa", SCENE)
+    scene = load_scene(SCENE)
+    server_pairs = {frozenset((p.a, p.b)): p.margin_m for p in scene.pairs}
+    assert server_pairs == {frozenset((a, b)): m for a, b, m in setup.pairs}
+    assert len(server_pairs) >= 20
+    links = link_clouds(setup)
+    world = world_clouds(setup)
+    assert set(scene.clouds) == set(links) | set(world)
+    for name, cloud in links.items():
+        assert scene.clouds[name].frame == cloud.frame == f"iiwa.{cloud.link}"
+        np.testing.assert_array_equal(scene.clouds[name].points_local, cloud.points_link)
+    for name, pts in world.items():
+        assert scene.clouds[name].frame == "world"
+        np.testing.assert_array_equal(scene.clouds[name].points_local, pts)
+
+
+@pytest.mark.parametrize("cloud, msg", [
+    ({"generate": "solids", "frame": "world", "solids": []}, "clouds.w.solids"),
+    ({"generate": "solids", "frame": "world", "solids": [{"kind": "box", "name": "b", "centre_m": [0, 0, 0],
+                                                          "size_m": [1, 1, 1]}], "spacing_m": -1}, "clouds.w.spacing_m"),
+    ({"generate": "solids", "frame": "world", "colour": "red",
+      "solids": [{"kind": "box", "name": "b", "centre_m": [0, 0, 0], "size_m": [1, 1, 1]}]}, "colour"),
+])
+def test_a_bad_solids_cloud_is_refused_by_the_server_naming_the_field(cloud, msg):
+    from clearance.server.scene import parse_scene
+
+    with pytest.raises(InvalidInput, match=msg):
+        parse_scene({"name": "s", "clouds": {"w": cloud}})
+
+
 @pytest.mark.parametrize("edit,exc,msg", [
     ({"control__iiwa__tcp_link": "flange"}, UnknownObject, r"robot 'iiwa' has no TCP link 'flange'; links: iiwa_link_0"),
     ({"control__iiwa__tcp_link": "iiwa_link_2"}, InvalidInput,

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from clearance.controller.arm_scene import link_clouds, load_arm, resolve_scene
-from clearance.controller.experiment.arm_demo import _put_robot, _server_scene, plan_of
+from clearance.controller.experiment.arm_demo import check_server_model, plan_of
 from clearance.controller.experiment.demo import Proc, free_port
 from clearance.proto import control
 from clearance.server.scene import scene_table
@@ -48,7 +48,7 @@ def rig(tmp_path):
     common = ["--scene", path, "--scene-name", setup.scene_name, "--robot", "iiwa"]
     procs = {
         "server": Proc("server", [py, "-m", "clearance.server.service.daemon", "--listen", ep["server"], "--scene",
-                                  str(_server_scene(setup, tmp_path)), "--scene-name", setup.scene_name],
+                                  setup.scene_path, "--scene-name", setup.scene_name],
                        tmp_path / "server.log"),
         "sim": Proc("sim", [py, "-m", "clearance.controller.sim.simulator", "--listen", ep["sim"], "--connect", ep["server"],
                             "--connect", ep["test"], *common, "--no-truth", "--q0", ",".join(repr(x) for x in plan.q_start)],
@@ -61,7 +61,7 @@ def rig(tmp_path):
     session = None
     try:
         procs["server"].start().wait_for_log("listening on", 60)
-        _put_robot(setup, ep["server"], link_clouds(setup))
+        check_server_model(setup, ep["server"], link_clouds(setup))
         procs["sim"].start()
         procs["control"].start()
         session = zenoh.open(zenoh_config(TransportConfig(listen=(ep["test"],), connect=(ep["server"],)), role="client"))

@@ -18,7 +18,7 @@ import pytest
 from clearance.client.client import Client
 from clearance.controller.arm_scene import cloud_poses, link_clouds, load_arm, resolve_scene
 from clearance.controller.experiment import arm_lockstep
-from clearance.controller.experiment.arm_demo import INTRUDER, POLE, _put_extra, _put_robot, _server_scene, plan_of
+from clearance.controller.experiment.arm_demo import INTRUDER, POLE, _put_extra, check_server_model, plan_of
 from clearance.controller.experiment.arm_report import path_deviation_m
 from clearance.controller.experiment.demo import Proc, free_port
 from clearance.controller.law import ControlLaw, Gains
@@ -37,10 +37,10 @@ def world(tmp_path_factory):
     plan = plan_of(setup, table)
     ep = f"tcp/127.0.0.1:{free_port()}"
     server = Proc("server", [sys.executable, "-m", "clearance.server.service.daemon", "--listen", ep, "--scene",
-                             str(_server_scene(setup, out)), "--scene-name", setup.scene_name], out / "server.log")
+                             setup.scene_path, "--scene-name", setup.scene_name], out / "server.log")
     server.start().wait_for_log("listening on", 60.0)
     try:
-        _put_robot(setup, ep, link_clouds(setup))
+        check_server_model(setup, ep, link_clouds(setup))
         with Client.open(TransportConfig.client(ep), scene=setup.scene_name, timeout_s=2.0) as c:
             yield setup, plan, c, ep
     finally:
