@@ -60,12 +60,14 @@ class MotionBound:
 
     kin : the robot (controller.robot.RobotKinematics). spheres : cloud / link
     name -> LinkSphere (the robot's link clouds; names are link names).
-    revolute : (dof,) bool, True for revolute joints (None: from the kinematics' model).
+    revolute : (dof,) bool, True for revolute joints (None: the kinematics' ``revolute``, else its model's).
     """
 
     def __init__(self, kin: Any, spheres: Mapping[str, LinkSphere], revolute: Sequence[bool] | None = None) -> None:
         self.kin = kin
         self.spheres = {k: v for k, v in spheres.items() if k in kin.links}
+        if revolute is None:  # the robot's own list (an arm's: controller.arm), else the crane model's
+            revolute = getattr(kin, "revolute", None)
         if revolute is None:
             revolute = kin.model._c.revolute
         self.revolute = np.asarray(revolute, dtype=bool)
