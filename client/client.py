@@ -22,6 +22,7 @@ import numpy as np
 from clearance.proto import codec, keys
 from clearance.proto.config import TransportConfig
 from clearance.proto.messages import (
+    MOTION_CHECK_MAX_EVALUATIONS,
     CloudInfo,
     CloudReply,
     CloudRequest,
@@ -30,6 +31,8 @@ from clearance.proto.messages import (
     DistanceReply,
     DistanceRequest,
     Empty,
+    MotionCheckReply,
+    MotionCheckRequest,
     ObjectsReply,
     Pair,
     Pose,
@@ -158,6 +161,32 @@ class Client:
         )
         data = self._call(keys.distance_batch(self.scene), req.encode(self.fmt), timeout_s)
         return DistanceBatchReply.decode(data, self.fmt_of_reply)
+
+    def motion_check(
+        self,
+        robot: str,
+        q0: Sequence[float] | Mapping[str, float],
+        q1: Sequence[float] | Mapping[str, float],
+        *,
+        pairs: Iterable[tuple[str, str]] | None = None,
+        margin_m: float | None = None,
+        resolution: float = 1e-3,
+        max_evaluations: int = MOTION_CHECK_MAX_EVALUATIONS,
+        timeout_s: float | None = BATCH_TIMEOUT_S,
+    ) -> MotionCheckReply:
+        """Is the straight joint-space segment q0 -> q1 of ``robot`` clear of every pair's margin, proven?
+
+        q0, q1 : (dof,) joint vectors (rad / m) or maps joint name -> value, within the limits.
+        Returns ``status`` "safe" | "unsafe" (``t_unsafe``, ``pair``, ``distance_m``) | "undecided"
+        (``t_undecided``: a clearance too thin to prove at ``resolution``), t in [0, 1].
+        """
+        def wire(q: Any) -> Any:
+            return dict(q) if isinstance(q, Mapping) else np.asarray(q, dtype=np.float64)
+
+        req = MotionCheckRequest(robot, wire(q0), wire(q1), None if pairs is None else tuple((a, b) for a, b in pairs),
+                                 margin_m, resolution, max_evaluations)
+        data = self._call(keys.motion_check(self.scene), req.encode(self.fmt), timeout_s)
+        return MotionCheckReply.decode(data, self.fmt_of_reply)
 
     def put_cloud(self, name: str, points: Any, *, frame: str = "world", pairs: Iterable[Pair | tuple] = (),
                   timeout_s: float | None = PUT_TIMEOUT_S) -> CloudInfo:

@@ -34,7 +34,6 @@ these pairs to it (``server_setup``) and the controller sends poses.
 """
 from __future__ import annotations
 
-import importlib.resources
 import math
 import os
 from dataclasses import dataclass, field
@@ -65,15 +64,10 @@ def is_urdf_robot(table: Mapping[str, Any], robot: str) -> bool:
 
 def resolve_scene(path_or_name: str | os.PathLike) -> str:
     """A scene file's path: the path itself when it exists, else a shipped scene of that name
-    (``iiwa_table`` or ``iiwa_table.toml`` in clearance.server's scenes/)."""
-    p = os.fspath(path_or_name)
-    if os.path.exists(p):
-        return os.path.abspath(p)
-    name = p if p.endswith(".toml") else f"{p}.toml"
-    ref = importlib.resources.files("clearance.server").joinpath("scenes", name)
-    if os.sep not in p and ref.is_file():
-        return str(ref)
-    raise InvalidInput(f"{p}: no such scene file (nor a shipped scene of that name)")
+    (server.scene.resolve_scene_path; InvalidInput otherwise)."""
+    from clearance.server.scene import resolve_scene_path
+
+    return resolve_scene_path(path_or_name)
 
 
 def default_scene_name(path_or_name: str | None) -> str:

@@ -15,6 +15,7 @@ ROOT = "clearance"
 #: Leaf names under the prefix (queryables unless noted).
 DISTANCE = "distance"  # distance query (hot path)
 DISTANCE_BATCH = "distance_batch"  # k configurations in one request (planners, MPC)
+MOTION_CHECK = "motion_check"  # is a joint-space segment clear, proven (planners)
 CLOUD = "cloud"  # cloud/<name>: put / delete / get of one cloud (the server answers cloud/**)
 OBJECTS = "objects"  # list clouds, pairs, robots
 STATS = "stats"  # server counters and latency percentiles
@@ -36,6 +37,10 @@ def distance(scene: str) -> str:
 
 def distance_batch(scene: str) -> str:
     return f"{prefix(scene)}/{DISTANCE_BATCH}"
+
+
+def motion_check(scene: str) -> str:
+    return f"{prefix(scene)}/{MOTION_CHECK}"
 
 
 def cloud(scene: str, name: str = "**") -> str:

@@ -205,28 +205,28 @@ class DistanceRequest(Message, frozen=True, omit_defaults=True):
         return {k: p.T for k, p in self.poses.items()}
 
 
-def _q_from_wire(v: Any) -> np.ndarray | dict[str, float]:
+def _q_from_wire(v: Any, field: str = "q") -> np.ndarray | dict[str, float]:
     """A joint vector: (dof,) float64 from a list or an array map; or a dict joint name -> float from a name map."""
     if isinstance(v, dict) and not (set(v) == {"dtype", "shape", "data"} and isinstance(v["data"], (bytes, bytearray))):
         out = {}
         for name, x in v.items():
             if not isinstance(name, str) or not name:
-                raise InvalidInput(f"q: expected joint names as keys of the map, got {name!r}")
+                raise InvalidInput(f"{field}: expected joint names as keys of the map, got {name!r}")
             if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)) or not math.isfinite(x):
-                raise InvalidInput(f"q: joint {name!r}: expected a finite number, got {x!r}")
+                raise InvalidInput(f"{field}: joint {name!r}: expected a finite number, got {x!r}")
             out[name] = float(x)
         return out
     if isinstance(v, dict):
-        v = codec.array_from_wire(v, "q")
+        v = codec.array_from_wire(v, field)
     elif not isinstance(v, (list, tuple, np.ndarray)):
-        raise InvalidInput(f"q: expected a list of joint positions or a map joint name -> position, got {type(v).__name__}")
+        raise InvalidInput(f"{field}: expected a list of joint positions or a map joint name -> position, got {type(v).__name__}")
     try:
         qv = np.asarray(v, dtype=np.float64)
     except (TypeError, ValueError):
-        raise InvalidInput(f"q: expected a list of finite joint positions or a map joint name -> position, got {v!r}") from None
+        raise InvalidInput(f"{field}: expected a list of finite joint positions or a map joint name -> position, got {v!r}") from None
     qv = qv.reshape(-1) if qv.ndim <= 1 else qv
     if qv.ndim != 1 or not np.isfinite(qv).all():
-        raise InvalidInput(f"q: expected a list of finite joint positions, got {qv.tolist()}")
+        raise InvalidInput(f"{field}: expected a list of finite joint positions, got {qv.tolist()}")
     return qv
 
 
@@ -447,6 +447,69 @@ class DistanceBatchReply(Message, frozen=True, omit_defaults=True):
                    d.min(axis=1) if d.shape[1] else np.full(len(d), math.inf), int(res.scene_version),
                    float(res.compute_s), float(server_s),
                    *(np.ascontiguousarray(res.table[:, :, c:c + 3]) if pts else None for c in (2, 5, 8)))
+
+
+#: The most distance evaluations one motion check may take (each a pair at one configuration).
+MOTION_CHECK_MAX_EVALUATIONS = 20_000
+
+
+class MotionCheckRequest(Message, frozen=True, omit_defaults=True):
+    """Key ``.../motion_check``: does the straight joint-space segment q0 -> q1 of a robot of the
+    server keep every pair above its margin? Proven by conservative advancement, not sampled
+    (server.engine.motion).
+
+    robot : a robot model of the server; q0, q1 : (dof,) joint vectors (rad / m) or maps
+        joint name -> value, each within the joint limits.
+    pairs : optional subset of the monitored pairs, as (a, b); margin_m : overrides every
+        selected pair's margin (metres).
+    resolution : in (0, 1]: a pair whose clearance is too thin to advance by this much of the
+        segment is sampled at this step there and the verdict is "undecided", not "safe".
+    max_evaluations : at most this many distance evaluations (<= MOTION_CHECK_MAX_EVALUATIONS);
+        beyond: invalid_argument (a finer resolution or a shorter segment is asked for).
+    """
+
+    robot: str
+    q0: Any
+    q1: Any
+    pairs: Optional[tuple[tuple[str, str], ...]] = None
+    margin_m: Optional[float] = None
+    resolution: float = 1e-3
+    max_evaluations: int = MOTION_CHECK_MAX_EVALUATIONS
+
+    def __post_init__(self) -> None:
+        check_name(self.robot, "robot")
+        if self.margin_m is not None:
+            check_distance(self.margin_m, "margin_m")
+        if not (isinstance(self.resolution, (int, float)) and 0.0 < self.resolution <= 1.0):
+            raise InvalidInput(f"resolution: expected a number in (0, 1], got {self.resolution!r}")
+        if not 1 <= self.max_evaluations <= MOTION_CHECK_MAX_EVALUATIONS:
+            raise InvalidInput(f"max_evaluations: expected 1 to {MOTION_CHECK_MAX_EVALUATIONS}, got {self.max_evaluations}")
+        for f in ("q0", "q1"):
+            force_setattr(self, f, _q_from_wire(getattr(self, f), f))
+
+
+class MotionCheckReply(Message, frozen=True, omit_defaults=True):
+    """Reply of ``.../motion_check``; t values are the segment parameter in [0, 1] (q0 + t (q1 - q0)).
+
+    status : "safe" (every pair proven above its margin on all of [0, 1]), "unsafe" (the
+        configuration at ``t_unsafe`` has ``pair`` at ``distance_m`` <= its margin; every t
+        before it proven clear unless ``t_undecided`` is earlier), or "undecided" (no
+        violation found; a pair's clearance too thin to prove from ``t_undecided`` on).
+    evaluations : distance evaluations (pair-configurations) it took.
+    """
+
+    status: str
+    scene_version: int
+    evaluations: int
+    t_unsafe: Optional[float] = None
+    pair: Optional[tuple[str, str]] = None
+    distance_m: Optional[float] = None
+    t_undecided: Optional[float] = None
+    server_s: float = 0.0
+
+    @property
+    def safe(self) -> bool:
+        return self.status == "safe"
 
 
 class CloudRequest(Message, frozen=True, omit_defaults=True):

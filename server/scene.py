@@ -140,13 +140,31 @@ def robot_from_scene(table: Mapping[str, Any], robot: str = "crane") -> CraneMod
     return CraneModel.from_dict(robots[robot], name=robot, where=f"robots.{robot}")
 
 
+def resolve_scene_path(path_or_name: str | os.PathLike) -> str:
+    """A scene file's path: the path itself when it exists, else a shipped scene of that name
+    (``iiwa_table`` or ``iiwa_table.toml`` in clearance.server's scenes/); SceneError otherwise."""
+    p = os.fspath(path_or_name)
+    if os.path.exists(p):
+        return os.path.abspath(p)
+    name = p if p.endswith(".toml") else f"{p}.toml"
+    ref = importlib.resources.files("clearance.server").joinpath("scenes", name)
+    if os.sep not in p and ref.is_file():
+        return str(ref)
+    shipped = sorted(x.name[:-5] for x in importlib.resources.files("clearance.server").joinpath("scenes").iterdir()
+                     if x.name.endswith(".toml"))
+    raise SceneError(f"{p}: no such scene file (nor a shipped scene of that name: {', '.join(shipped)})")
+
+
 def _read(path: str | os.PathLike | None) -> tuple[str, dict]:
-    """(the file's path, its TOML mapping); SceneError when it cannot be read."""
+    """(the file's path, its TOML mapping); SceneError when it cannot be read. ``path`` may name a
+    shipped scene (resolve_scene_path); None is the default scene."""
     if path is None:
         ref = importlib.resources.files("clearance.server").joinpath("scenes", DEFAULT_SCENE)
         with importlib.resources.as_file(ref) as p:
             return _read(p)
     path = os.fspath(path)
+    if not os.path.exists(path) and os.sep not in path:
+        path = resolve_scene_path(path)
     try:
         with open(path, "rb") as f:
             return path, tomllib.load(f)

@@ -321,12 +321,12 @@ def run_motion(engine, model, segments: list[tuple[np.ndarray, np.ndarray]], den
 def run_motions(scene, arms: list[str], n: int, seed: int) -> dict[str, Any]:
     from clearance.server.bench.trajectories import random_configurations
     from clearance.server.engine import DistanceEngine
-    from clearance.server.model.motion_bounds import CraneMotion
+    from clearance.server.model.motion_bounds import RobotMotion
 
     fig: dict[str, Any] = {}
     robot = next(iter(scene.robots))
     Q = random_configurations(scene.robots[robot], 2 * n, seed)
-    fig[f"{scene.name} ({robot})"] = run_motion(DistanceEngine.of_scene(scene), CraneMotion(scene, robot),
+    fig[f"{scene.name} ({robot})"] = run_motion(DistanceEngine.of_scene(scene), RobotMotion.of_scene(scene, robot),
                                                 [(Q[2 * i], Q[2 * i + 1]) for i in range(n)])
     rng = np.random.default_rng(seed)
     for name in arms:

@@ -24,7 +24,6 @@ from typing import Any
 import numpy as np
 
 from clearance.proto.errors import InvalidInput
-from clearance.server.model.tree_kinematics import JOINT_PRISMATIC
 
 #: Built-in arms: name -> URDF path inside pybullet_data.
 ARMS = {
@@ -152,33 +151,13 @@ class ArmCase:
 
     @cached_property
     def sweep_radii(self) -> dict[str, np.ndarray]:
-        """link -> (dof,) r_j: a move dq of the configuration moves no point of the link farther than sum_j r_j |dq_j|.
+        """link -> (dof,) r_j: a move dq of the configuration moves no point of the link farther than
+        sum_j r_j |dq_j| (server.model.motion_bounds.tree_sweep_radii; the tree's joint limits bound
+        a prismatic stroke)."""
+        from clearance.server.model.motion_bounds import tree_sweep_radii
 
-        Revolute joint j: r_j bounds the distance of the link's points from
-        j's axis in every configuration: the lengths of the joint origins
-        between j and the link, plus the link cloud's radius about its frame
-        (rotations keep lengths; a prismatic joint in between adds its largest
-        stroke). Prismatic joint j: r_j = 1 (it translates the link rigidly).
-        A mimic joint adds |multiplier| times its own bound to its source's.
-        """
-        t = self.tree
-        out = {}
-        for link in self.links:
-            r = np.zeros(self.dof)
-            reach = float(np.linalg.norm(self.clouds[link], axis=1).max())  # from the link frame's origin
-            i = t.link_index(link)
-            while i > 0:  # up to the base: link i's joint turns about an axis through link i's frame origin
-                if t.q_index[i] >= 0:
-                    prismatic = t.joint_type[i] == JOINT_PRISMATIC
-                    r[t.q_index[i]] += abs(t.multiplier[i]) * (1.0 if prismatic else reach)
-                # from the parent's frame origin: this joint's origin offset, and its stroke
-                reach += float(np.linalg.norm(t.T_parent_origin[i, :3, 3]))
-                if t.q_index[i] >= 0 and t.joint_type[i] == JOINT_PRISMATIC:
-                    k = t.q_index[i]
-                    reach += abs(t.multiplier[i]) * max(abs(self.lower[k]), abs(self.upper[k])) + abs(t.offset[i])
-                i = int(t.parent[i])
-            out[link] = r
-        return out
+        return {link: tree_sweep_radii(self.tree, link, float(np.linalg.norm(self.clouds[link], axis=1).max()))
+                for link in self.links}
 
     # ------------------------------------------------------------ configurations
     def random_configurations(self, n: int, seed: int) -> np.ndarray:

@@ -19,8 +19,8 @@ advance by ``resolution``: it stays above its margin at the samples, 1 /
 resolution apart, not proven in between).
 
 The engine knows no robot: a ``MotionModel`` says how clouds are posed from a
-joint vector and how far each can sweep (server.model.motion_bounds.CraneMotion for a
-scene robot; bench.arm_case.ArmCase for a URDF arm).
+joint vector and how far each can sweep (server.model.motion_bounds.RobotMotion for a
+scene robot, DH or URDF; bench.arm_case.ArmCase for a URDF arm).
 """
 from __future__ import annotations
 
@@ -92,7 +92,8 @@ def check_segment(
         stop = 1.0 if first_bad is None else first_bad[0]  # nothing after a known violation matters
         while t <= stop:
             if queries >= max_steps:
-                raise InvalidInput(f"check_segment: more than max_steps = {max_steps} evaluations")
+                raise InvalidInput(f"motion check: more than max_evaluations = {max_steps} distance evaluations "
+                                   "(a coarser resolution or a shorter segment takes fewer)")
             # margin_m passed on: the pair is then computed at least up to it (a clear pair's bound exceeds it)
             row = engine.query(model.poses(q0 + t * (q1 - q0)), pairs=[spec.key], margin_m=margin_m).table[0]
             queries += 1

@@ -19,6 +19,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from clearance.server.model.kinematics import PRISMATIC, CraneModel
+from clearance.server.model.tree_kinematics import JOINT_PRISMATIC
 
 
 def dh_sweep_radii(model: CraneModel, frame: int, reach_local_m: float) -> np.ndarray:
@@ -33,26 +34,62 @@ def dh_sweep_radii(model: CraneModel, frame: int, reach_local_m: float) -> np.nd
     return r
 
 
-class CraneMotion:
-    """A scene robot as engine.motion.MotionModel: its clouds' poses and sweep radii.
+def tree_sweep_radii(tree: Any, link: str, reach_local_m: float) -> np.ndarray:
+    """(dof,) r_j for points fixed to ``link`` of a KinematicTree within reach_local_m of its frame's origin.
 
-    scene : a loaded Scene; robot : the name of one of its robots.
+    Revolute joint j: the distance of the points from j's axis in every
+    configuration is at most the reach plus the joint-origin offsets between j
+    and the link (rotations keep lengths; a prismatic joint in between adds its
+    largest stroke: inf if unlimited). Prismatic joint j: r_j = 1. A mimic
+    joint adds |multiplier| times its own bound to its source's.
+    """
+    r = np.zeros(tree.dof)
+    reach = float(reach_local_m)
+    i = tree.link_index(link)
+    while i > 0:  # up to the base: link i's joint turns about an axis through link i's frame origin
+        k = int(tree.q_index[i])
+        prismatic = tree.joint_type[i] == JOINT_PRISMATIC
+        if k >= 0:
+            r[k] += abs(tree.multiplier[i]) * (1.0 if prismatic else reach)
+        # from the parent's frame origin: this joint's origin offset, and its stroke
+        reach += float(np.linalg.norm(tree.T_parent_origin[i, :3, 3]))
+        if k >= 0 and prismatic:
+            reach += abs(tree.multiplier[i]) * max(abs(tree.lower[k]), abs(tree.upper[k])) + abs(tree.offset[i])
+        i = int(tree.parent[i])
+    return r
+
+
+class RobotMotion:
+    """Any scene robot (a DH crane or a URDF robot) as engine.motion.MotionModel.
+
+    model : the robot (server.model.robots.SceneRobot: ``kind`` "dh" or "urdf").
+    attached : cloud name -> (link, (n, 3) points in the link frame) of every cloud the
+        joints pose (the server passes its current clouds: run-time ones in frame
+        "<robot>.<link>" too).
     """
 
-    def __init__(self, scene: Any, robot: str) -> None:
-        self.scene = scene
-        self.robot = robot
-        self.model: CraneModel = scene.robots[robot]
-        self.dof = self.model.dof
+    def __init__(self, model: Any, attached: Mapping[str, tuple[str, np.ndarray]]) -> None:
+        self.model = model
+        self.dof = int(model.dof)
+        self._links = {cloud: link for cloud, (link, _) in attached.items()}
         radii = {}
-        for cloud, link in scene._by_robot[robot]:
-            pts = scene.clouds[cloud].points_local
+        for cloud, (link, pts) in attached.items():
             reach = float(np.linalg.norm(pts, axis=1).max()) if len(pts) else 0.0
-            radii[cloud] = dh_sweep_radii(self.model, self.model.link_frame(link), reach)
+            if model.kind == "dh":
+                radii[cloud] = dh_sweep_radii(model, model.link_frame(link), reach)
+            else:
+                radii[cloud] = tree_sweep_radii(model.tree, link, reach)
         self._radii = radii
 
+    @classmethod
+    def of_scene(cls, scene: Any, robot: str) -> "RobotMotion":
+        """The scene's robot with the scene's clouds attached to its links."""
+        return cls(scene.robots[robot], {cloud: (link, scene.clouds[cloud].points_local)
+                                         for cloud, link in scene._by_robot[robot]})
+
     def poses(self, q: np.ndarray) -> Mapping[str, np.ndarray]:
-        return self.scene.poses_from_joints(self.robot, q)
+        T = self.model.link_poses(q)
+        return {cloud: T[link] for cloud, link in self._links.items()}
 
     @property
     def sweep_radii(self) -> Mapping[str, np.ndarray]:

@@ -38,6 +38,8 @@ from clearance.proto.messages import (
     Empty,
     ErrorReply,
     JointInfo,
+    MotionCheckReply,
+    MotionCheckRequest,
     ObjectsReply,
     Pair,
     RobotInfo,
@@ -51,7 +53,7 @@ from clearance.server.service.store import CloudStore, StoredCloud, points_sha25
 log = logging.getLogger("clearance.server")
 
 #: Request kinds (the leaf of the key) the service answers.
-KINDS = ("distance", "distance_batch", "cloud", "objects", "stats")
+KINDS = ("distance", "distance_batch", "motion_check", "cloud", "objects", "stats")
 #: Distance latencies kept for the stats percentiles.
 STATS_WINDOW = 2000
 @dataclass(frozen=True)
@@ -144,6 +146,8 @@ class Service:
                 out = self.distance(data, fmt, t0)
             elif kind == "distance_batch":
                 out = self.distance_batch(data, fmt, t0)
+            elif kind == "motion_check":
+                out = self.motion_check(data, fmt, t0)
             elif kind == "cloud":
                 out = self.cloud(key, data, fmt)
             elif kind == "objects":
@@ -249,6 +253,53 @@ class Service:
         res = self.engine.query_batch(poses, pairs=req.pairs, margin_m=req.margin_m, exact=req.exact,
                                       points=req.points, range_m=req.range_m)
         return DistanceBatchReply.from_result(res, time.perf_counter() - t0).encode(fmt)
+
+    def motion_check(self, data: bytes, fmt: str, t0: float | None = None) -> bytes:
+        """Is the segment q0 -> q1 of a robot of the server clear, proven (server.engine.motion)?
+
+        The robot's clouds are those of the current snapshot in its frames (run-time clouds
+        "<robot>.<link>" too); its sweep radii come from the model (server.model.motion_bounds).
+        Default pairs: every monitored pair of a robot cloud whose other side the joints pose
+        or the world holds (a pair with a client-posed cloud needs that pose: not a joint motion).
+        """
+        from clearance.server.engine.motion import check_segment
+        from clearance.server.model.motion_bounds import RobotMotion
+
+        t0 = time.perf_counter() if t0 is None else t0
+        req = MotionCheckRequest.decode(data, fmt)
+        robots = getattr(self.scene, "robots", None) or {}
+        if req.robot not in robots:
+            raise UnknownObject(f"robot: no robot model named {req.robot!r}; known: {sorted(robots)}")
+        model = robots[req.robot]
+        qs = {}
+        for f in ("q0", "q1"):
+            try:
+                qs[f] = model.q_vector(getattr(req, f))
+            except InvalidInput as exc:
+                raise InvalidInput(f"{f}: {exc}") from None
+        q0, q1 = qs["q0"], qs["q1"]
+        for f, q in qs.items():  # the sweep bounds assume the limits (a prismatic stroke)
+            for j, v in zip(model.joint_table(), q.tolist()):
+                lo, hi = j.get("lower"), j.get("upper")
+                if (lo is not None and v < lo - 1e-9) or (hi is not None and v > hi + 1e-9):
+                    raise InvalidInput(f"{f}: joint {j['name']!r} = {v} is outside its limits [{lo}, {hi}]")
+        st = self.engine.state
+        moving = self._moving_frames()
+        links = attached_clouds(model, moving)
+        if not links:
+            raise InvalidInput(f"robot {req.robot!r}: no cloud of the server is attached to its links")
+        motion = RobotMotion(model, {c: (link, st.clouds[c].points_local) for c, link in links.items()})
+        pairs = req.pairs
+        if pairs is None:
+            others = set(moving) - set(links)
+            pairs = tuple(p.key for p in st.pairs if (p.a in links or p.b in links)
+                          and p.a not in others and p.b not in others)
+            if not pairs:
+                raise InvalidInput(f"robot {req.robot!r}: its clouds are in no monitored pair")
+        res = check_segment(self.engine, motion, q0, q1, pairs=pairs, margin_m=req.margin_m,
+                            resolution=req.resolution, max_steps=req.max_evaluations)
+        return MotionCheckReply(res.status, int(st.version), res.queries, res.t_unsafe, res.pair, res.distance_m,
+                                res.t_undecided, time.perf_counter() - t0).encode(fmt)
 
     def _moving_frames(self) -> dict[str, str]:
         """cloud name -> frame of the current snapshot's moving clouds (cached per snapshot)."""

@@ -54,6 +54,8 @@ def _check_roles(writer: Client, reader: Client, scene: str) -> None:
     # the reader may query...
     wait_for_server(reader)
     assert reader.distance({"arm": pose_z(0.3)}).pair("arm", "env").distance_m == d
+    # ... batches too (a planner with read access)
+    assert reader.distance_batch(poses_batch={"arm": np.stack([pose_z(0.3)] * 2)}).distance_m[1, 0] == d
     assert {x.name for x in reader.objects().clouds} == {"env", "arm"}
     assert reader.stats().requests["distance"] >= 1
     assert reader.server_alive()

@@ -7,7 +7,7 @@ import pytest
 from clearance.server.bench.trajectories import random_configurations
 from clearance.server.engine import DistanceEngine
 from clearance.server.engine.motion import check_segment
-from clearance.server.model.motion_bounds import CraneMotion
+from clearance.server.model.motion_bounds import RobotMotion
 from clearance.server.scene import load_scene
 
 DENSE = 400
@@ -44,7 +44,7 @@ def _agree_with_sampling(engine, model, q0, q1, margin=None, resolution=1e-3):
 @pytest.fixture(scope="module")
 def crane():
     scene = load_scene(None)
-    return DistanceEngine.of_scene(scene), CraneMotion(scene, "crane"), scene.robots["crane"]
+    return DistanceEngine.of_scene(scene), RobotMotion.of_scene(scene, "crane"), scene.robots["crane"]
 
 
 def test_crane_segments_against_dense_sampling(crane):
