@@ -45,6 +45,10 @@ from clearance.server.service.fairqueue import FairQueue, client_id_of
 
 #: Default cap on a request payload, bytes.
 
+#: Capacity of Zenoh's FIFO in front of the per-client rings (drained before every query served;
+#: when full, Zenoh holds the sending link: its queries wait, none is dropped unseen).
+DISTANCE_CHANNEL = 1024
+
 log = logging.getLogger("clearance.server")
 
 
@@ -197,11 +201,12 @@ class Server(Lifecycle):
         self._declared.append(watch_sessions(self.session, log))
         name = svc.scene_name
         fifo = zenoh.handlers.FifoChannel
-        # distance: no queue inside Zenoh; each query goes straight into its client's ring, on
-        # Zenoh's receive thread of its link (indirect=False: an indirect callback would put one
-        # FIFO, shared by every client, in front of the rings; measured under a flood on the
-        # loaded machine: p99 of the 100 Hz client 14-62 ms direct vs 22-105 ms indirect)
-        sort = zenoh.handlers.Callback(self._on_distance_query, indirect=False)
+        # distance: a FIFO inside Zenoh (Rust side: no Python on Zenoh's receive thread, no Python
+        # wake-up between threads), drained by the distance loop into per-client rings before each
+        # query it serves (fair service, _distance_loop). Sorting on Zenoh's receive thread instead
+        # (a direct Callback) cost ~0.1-0.15 ms of every round trip at 100 Hz (the hand-off between
+        # two Python threads) and p99 +0.4 ms when the receive thread also answered.
+        sort = fifo(DISTANCE_CHANNEL)
         plan = [
             ("distance", keys.distance(name), sort),
             ("distance_batch", keys.distance_batch(name), fifo(16)),  # its own loop: a long batch delays no query
@@ -214,8 +219,7 @@ class Server(Lifecycle):
             qbl = self.session.declare_queryable(key, handler, complete=True)
             self._declared.append(qbl)
             loop = self._distance_loop if kind == "distance" else self._loop
-            source = self._fair if kind == "distance" else qbl.handler
-            t = threading.Thread(target=loop, args=(kind, source), name=f"clearance-{kind}", daemon=True)
+            t = threading.Thread(target=loop, args=(kind, qbl.handler), name=f"clearance-{kind}", daemon=True)
             t.start()
             self._threads.append(t)
         t = threading.Thread(target=self._slow_loop, name="clearance-slow", daemon=True)
@@ -280,9 +284,9 @@ class Server(Lifecycle):
                 except Exception:
                     log.exception("%s loop", kind)
 
-    def _on_distance_query(self, q: Any) -> None:
-        """Zenoh's receive thread: the query into its client's ring (a full ring pushes out
-        that client's oldest query, answered ``busy``)."""
+    def _sort_distance_query(self, q: Any) -> None:
+        """The query into its client's ring (a full ring pushes out that client's oldest query,
+        answered ``busy``)."""
         try:
             client, out = self._fair.put(client_id_of(q.parameters), q)
         except Exception:
@@ -319,14 +323,31 @@ class Server(Lifecycle):
                 self._drop_logged.clear()
             self._drop_logged[client] = (now, dropped)
 
-    def _distance_loop(self, kind: str, fair: FairQueue) -> None:
+    def _distance_loop(self, kind: str, channel: Any) -> None:
+        """Serve distance queries round robin by client: before each query served, every query
+        that has arrived in Zenoh's FIFO is sorted into its client's ring, so a query waits behind
+        at most one query of each other client (and the one being served)."""
         from clearance.proto.messages import DistanceRequest
 
         svc = self.service
+        fair = self._fair
         while True:
-            got = fair.get()
-            if got is None:  # closed at shutdown
-                return
+            if not len(fair):  # nothing sorted: wait for Zenoh
+                try:
+                    self._sort_distance_query(channel.recv())
+                except Exception:  # the channel closed: undeclared at shutdown
+                    return
+            while True:  # and whatever else has come meanwhile, without waiting
+                try:
+                    more = channel.try_recv()
+                except Exception:
+                    break
+                if more is None:
+                    break
+                self._sort_distance_query(more)
+            got = fair.get_nowait()
+            if got is None:
+                continue
             q = got[1]
             handed_off = False
             try:

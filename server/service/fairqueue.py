@@ -15,8 +15,9 @@ client says it is: this is fairness between well-meaning clients (a runaway
 loop, an overloaded tool), not a defence against a hostile peer — access
 control (README "Access control") keeps those out.
 
-Thread-safe: ``put`` is called from Zenoh's receive threads (a callback: no
-queue inside Zenoh), ``get`` from the distance loop.
+Thread-safe. The daemon's distance loop does both: before each query it
+serves it ``put``s every query that has arrived in Zenoh's FIFO, then takes
+the next with ``get_nowait``.
 """
 from __future__ import annotations
 
@@ -84,14 +85,25 @@ class FairQueue(Generic[T]):
                 if self._closed:
                     return None
                 self._cond.wait()
-            client = self._turn.popleft()
-            q = self._queues[client]
-            item = q.popleft()
-            if q:
-                self._turn.append(client)  # more queued: its next one after everyone else's
-            else:
-                del self._queues[client]
-            return client, item
+            return self._take()
+
+    def _take(self) -> tuple[str, T]:
+        """The next item (the lock held, something queued)."""
+        client = self._turn.popleft()
+        q = self._queues[client]
+        item = q.popleft()
+        if q:
+            self._turn.append(client)  # more queued: its next one after everyone else's
+        else:
+            del self._queues[client]
+        return client, item
+
+    def get_nowait(self) -> tuple[str, T] | None:
+        """The next (client id, item) in round-robin order, or None when nothing is queued."""
+        with self._cond:
+            if not self._turn:
+                return None
+            return self._take()
 
     def close(self) -> list[T]:
         """No more puts; a waiting ``get`` returns None. The items still queued are
