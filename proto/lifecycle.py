@@ -11,15 +11,42 @@ from __future__ import annotations
 
 import gc
 import logging
+import os
 import signal
+import subprocess
 import sys
 import threading
-from typing import Any
+from typing import Any, Callable
 
 from clearance.proto.errors import ClearanceError
 from clearance.proto.session import clean_message
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+
+def realtime_preexec(priority: int | None) -> Callable[[], None] | None:
+    """A ``preexec_fn`` putting a child process under SCHED_FIFO at ``priority`` (None: none);
+    where that is not permitted the child runs at normal priority."""
+    if priority is None:
+        return None
+
+    def apply() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (PermissionError, OSError, AttributeError):
+            pass
+    return apply
+
+
+def realtime_permitted() -> bool:
+    """True when a child process may use SCHED_FIFO here (root, or the rtprio limit); tried in a
+    child, nothing changes in this process."""
+    try:
+        r = subprocess.run([sys.executable, "-c", "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"],
+                           capture_output=True, timeout=10)
+        return r.returncode == 0
+    except (OSError, subprocess.SubprocessError):
+        return False
 
 
 def configure_logging(level: str) -> None:

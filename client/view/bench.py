@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from clearance.proto.config import command_main
+from clearance.proto.lifecycle import realtime_permitted, realtime_preexec
 
 SCENE = "viewbench"
 
@@ -224,28 +225,9 @@ class Mover:
 PRIORITY = {"server": 20, "sim": 30, "probe": 40}
 
 
-def _realtime(priority: int | None) -> Any:
-    if priority is None:
-        return None
-
-    def apply() -> None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        except (PermissionError, OSError, AttributeError):
-            pass
-    return apply
-
-
-def realtime_permitted() -> bool:
-    """True when a child process may use SCHED_FIFO here (root, or the rtprio limit)."""
-    r = subprocess.run([sys.executable, "-c", "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"],
-                       capture_output=True, timeout=10)
-    return r.returncode == 0
-
-
 def _start(argv: list[str], log: Path, priority: int | None = None) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", *argv], stdout=open(log, "ab"), stderr=subprocess.STDOUT,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=_realtime(priority))
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=realtime_preexec(priority))
 
 
 def _wait_log(log: Path, text: str, proc: subprocess.Popen, timeout_s: float) -> None:
@@ -299,7 +281,7 @@ def run_bench(phase_s: float, turns: int, browser: str, out_dir: Path, realtime:
         rows_path = out_dir / "probe.npy"
         probe_p = subprocess.Popen([sys.executable, "-m", "clearance.client.view.bench", "--probe", f"{ep['server']},{ep['sim']}", SCENE,
                                     str(total), str(rows_path)], stdout=open(out_dir / "probe.log", "ab"),
-                                   stderr=subprocess.STDOUT, preexec_fn=_realtime(rt.get("probe")))
+                                   stderr=subprocess.STDOUT, preexec_fn=realtime_preexec(rt.get("probe")))
         procs.append(probe_p)
         mover = Mover(ep["sim"], SCENE)  # the crane slews to and fro: the view asks at its full rate
         stats_client = Client.open(TransportConfig.client(ep["server"]), scene=SCENE, timeout_s=2.0)

@@ -50,9 +50,9 @@ from clearance.controller.experiment.demo import (
     _run_leg,
     _say,
     free_port,
-    realtime_permitted,
 )
 from clearance.controller.experiment.intruder import Intrusion
+from clearance.proto.lifecycle import realtime_permitted
 
 #: The elbow run's acceptance: the TCP path with avoidance stays within this of the conventional one.
 ELBOW_TCP_DEVIATION_M = 0.005

@@ -36,6 +36,7 @@ from typing import Any
 import msgspec
 
 from clearance.proto.config import command_main
+from clearance.proto.lifecycle import realtime_permitted, realtime_preexec
 
 #: The legs: (controller role, leg name, "goal" | "start"); the "avoid" legs run DemoConfig.law.
 FULL_LEGS = (("avoid", "forward", "goal"), ("avoid", "return", "start"),
@@ -88,25 +89,6 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _realtime_preexec(priority: int):
-    def apply() -> None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        except (PermissionError, OSError, AttributeError):
-            pass
-    return apply
-
-
-def realtime_permitted() -> bool:
-    """True when this process may use SCHED_FIFO (tried in a child, no change here)."""
-    try:
-        r = subprocess.run([sys.executable, "-c", "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"],
-                           capture_output=True, timeout=10)
-        return r.returncode == 0
-    except (OSError, subprocess.SubprocessError):
-        return False
-
-
 #: A bare 100 Hz sleep loop (same priority as the controller): the scheduler's own
 #: wake-up delays during the run, for telling machine stalls from controller faults.
 PROBE_CODE = r'''
@@ -146,7 +128,7 @@ class Proc:
     def start(self) -> "Proc":
         self._log = open(self.log_path, "wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        pre = _realtime_preexec(self.rt) if self.rt else (lambda: os.nice(self.niceness)) if self.niceness else None
+        pre = realtime_preexec(self.rt) if self.rt else (lambda: os.nice(self.niceness)) if self.niceness else None
         self.proc = subprocess.Popen(self.argv, stdout=self._log, stderr=subprocess.STDOUT, env=env, preexec_fn=pre)
         return self
 
