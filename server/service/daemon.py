@@ -345,7 +345,7 @@ class Server(Lifecycle):
                 if more is None:
                     break
                 self._sort_distance_query(more)
-            got = fair.get_nowait()
+            got = fair.get()
             if got is None:
                 continue
             q = got[1]

@@ -17,7 +17,7 @@ control (README "Access control") keeps those out.
 
 Thread-safe. The daemon's distance loop does both: before each query it
 serves it ``put``s every query that has arrived in Zenoh's FIFO, then takes
-the next with ``get_nowait``.
+the next with ``get``.
 """
 from __future__ import annotations
 
@@ -49,7 +49,7 @@ class FairQueue(Generic[T]):
         self.max_clients = max_clients
         self._queues: dict[str, deque] = {}
         self._turn: deque[str] = deque()  # ids with queued items, in serving order
-        self._cond = threading.Condition(threading.Lock())
+        self._lock = threading.Lock()
         self._closed = False
         self.dropped: dict[str, int] = {}  # per id, since start (read for logs and tests)
 
@@ -57,7 +57,7 @@ class FairQueue(Generic[T]):
         """Queue ``item`` for ``client``; returns (the id it was queued under, the item it
         pushed out of that client's full ring, or None). After ``close``: (id, item) itself."""
         client = client[:MAX_ID_CHARS]
-        with self._cond:
+        with self._lock:
             if self._closed:
                 return client, item
             q = self._queues.get(client)
@@ -75,54 +75,39 @@ class FairQueue(Generic[T]):
                     self.dropped.clear()  # informative counts; bounded whatever ids come and go
                 self.dropped[client] = self.dropped.get(client, 0) + 1
             q.append(item)
-            self._cond.notify()
             return client, out
 
     def get(self) -> tuple[str, T] | None:
-        """The next (client id, item) in round-robin order; blocks; None once closed."""
-        with self._cond:
-            while not self._turn:
-                if self._closed:
-                    return None
-                self._cond.wait()
-            return self._take()
-
-    def _take(self) -> tuple[str, T]:
-        """The next item (the lock held, something queued)."""
-        client = self._turn.popleft()
-        q = self._queues[client]
-        item = q.popleft()
-        if q:
-            self._turn.append(client)  # more queued: its next one after everyone else's
-        else:
-            del self._queues[client]
-        return client, item
-
-    def get_nowait(self) -> tuple[str, T] | None:
         """The next (client id, item) in round-robin order, or None when nothing is queued."""
-        with self._cond:
+        with self._lock:
             if not self._turn:
                 return None
-            return self._take()
+            client = self._turn.popleft()
+            q = self._queues[client]
+            item = q.popleft()
+            if q:
+                self._turn.append(client)  # more queued: its next one after everyone else's
+            else:
+                del self._queues[client]
+            return client, item
 
     def close(self) -> list[T]:
-        """No more puts; a waiting ``get`` returns None. The items still queued are
+        """No more puts (``put`` hands its item back). The items still queued are
         returned (for the caller to finalise)."""
-        with self._cond:
+        with self._lock:
             self._closed = True
             left = [x for q in self._queues.values() for x in q]
             self._queues.clear()
             self._turn.clear()
-            self._cond.notify_all()
             return left
 
     def pending(self) -> dict[str, int]:
         """Queued items per client id (a snapshot)."""
-        with self._cond:
+        with self._lock:
             return {k: len(v) for k, v in self._queues.items()}
 
     def __len__(self) -> int:
-        with self._cond:
+        with self._lock:
             return sum(len(v) for v in self._queues.values())
 
 

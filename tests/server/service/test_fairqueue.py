@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 
@@ -57,24 +56,34 @@ def test_ids_beyond_max_clients_share_the_anonymous_queue_and_ids_are_cut():
     assert fq.put(long, 1)[0] == "x" * MAX_ID_CHARS
 
 
-def test_get_blocks_until_a_put_and_close_wakes_it_and_returns_the_rest():
+def test_get_on_an_empty_queue_is_none_and_close_returns_the_rest():
     fq: FairQueue = FairQueue()
-    got = []
-    t = threading.Thread(target=lambda: got.append(fq.get()))
-    t.start()
-    time.sleep(0.05)
-    assert not got
+    assert fq.get() is None  # the daemon's loop then waits on Zenoh's FIFO, not here
     fq.put("a", 1)
-    t.join(2)
-    assert got == [("a", 1)]
+    assert fq.get() == ("a", 1) and fq.get() is None
     fq.put("b", 2)
     fq.put("b", 3)
-    t = threading.Thread(target=lambda: got.append(fq.get()))
     assert fq.close() == [2, 3]
-    t.start()
-    t.join(2)
-    assert got[-1] is None
+    assert fq.get() is None
     assert fq.put("c", 4) == ("c", 4)  # after close: handed back, to be finalised by the caller
+
+
+def test_puts_from_many_threads_lose_nothing():
+    fq: FairQueue = FairQueue(per_client=10_000)
+
+    def put(c: str) -> None:
+        for k in range(2000):
+            fq.put(c, k)
+
+    ts = [threading.Thread(target=put, args=(f"c{i}",)) for i in range(4)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    got = _drain(fq)
+    assert len(got) == 8000
+    for i in range(4):
+        assert [x for c, x in got if c == f"c{i}"] == list(range(2000))
 
 
 class _Params:
