@@ -254,6 +254,16 @@ def test_bad_scene_files(tmp_path, old, new, match):
     assert isinstance(info.value, InvalidInput)
 
 
+def test_a_shipped_scene_by_name(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # no file of that name here: the shipped one
+    assert load_scene("paper").name == load_scene(None).name == "paper"
+    assert load_scene("paper.toml").name == "paper"
+    with pytest.raises(SceneError, match=r"nope: no such scene file \(nor a shipped scene of that name: .*paper"):
+        load_scene("nope")
+    (tmp_path / "paper").write_text('name = "local"\n[clouds.c]\ngenerate = "environment_grid"\n')
+    assert load_scene("paper").name == "local"  # a file of that name wins
+
+
 def test_unreadable_scene_files(tmp_path):
     with pytest.raises(SceneError, match="nope.toml: no such scene file"):
         load_scene(tmp_path / "nope.toml")
