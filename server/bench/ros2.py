@@ -67,6 +67,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bridge-nice", type=int, default=0, help="the bridge's `--nice`")
     parser.add_argument("--pin", action="store_true",
                         help="CPU affinity: the server and this process on core 0, the bridge and the LiDAR on core 1")
+    parser.add_argument("--realtime", choices=("auto", "on", "off"), default="auto",
+                        help="SCHED_FIFO for the server (20) and this process, the querier (40), as the demo runs "
+                             "the server and the controller; the bridge and the LiDAR stay at normal priority "
+                             "(auto: where permitted)")
     parser.add_argument("--keep", action="store_true", help="keep the logs' folder (printed)")
     g = parser.add_argument_group("the LiDAR stand-in (run by the bench itself)")
     g.add_argument("--lidar-child", action="store_true", help=argparse.SUPPRESS)
@@ -233,9 +237,13 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
 
     from clearance.proto import keys
     from clearance.proto.config import TransportConfig
+    from clearance.proto.lifecycle import realtime_permitted, realtime_preexec
     from clearance.proto.messages import DistanceReply, DistanceRequest
     from clearance.proto.rpc import Requester
 
+    rt = args.realtime != "off" and realtime_permitted()
+    if args.realtime == "on" and not rt:
+        raise RuntimeError("--realtime on: SCHED_FIFO is not permitted here")
     scene = "ros2bench"
     ep, ros_ep = f"tcp/127.0.0.1:{_free_port()}", f"tcp/127.0.0.1:{_free_port()}"
     tmp = tempfile.mkdtemp(prefix="clearance-ros2-bench-")
@@ -257,7 +265,7 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
     block_p99: dict[str, list[float]] = {"idle": [], "clouds": []}
     load = [os.getloadavg()[0]]
     try:
-        start("server", [*me, "serve", "--listen", ep, "--scene-name", scene])
+        start("server", [*me, "serve", "--listen", ep, "--scene-name", scene], preexec_fn=realtime_preexec(20 if rt else None))
         _wait_log(logs["server"], "listening on", procs["server"], 60.0)
         start("bridge", [*me, "ros2", "--connect", ep, "--scene-name", scene, "--ros-listen", ros_ep,
                          "--frame-pose", f"{LIDAR_FRAME}={','.join(str(v) for v in LIDAR_XYZ_M)}",
@@ -272,6 +280,8 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
                 _pin(procs[name].pid, core)
             os.sched_setaffinity(0, {0})
         q = np.asarray(BENCH_Q)
+        if rt:  # before the session opens: Zenoh's threads inherit the policy
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(40))
         with Requester(transport=TransportConfig.client(ep), scene=scene, timeout_s=2.0) as c:
             c.wait_for_server(10.0)
             querier = c.declare_querier(keys.distance(scene))
@@ -310,6 +320,8 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
         lidar.stdin.flush()
         lidar.wait(30)
     finally:
+        if rt:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         for name in ("lidar", "bridge", "server"):
             p = procs.get(name)
             if p is not None and p.poll() is None:
@@ -334,6 +346,7 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
     out["p99_ratio"] = out["query_clouds_p99_ms"] / out["query_idle_p99_ms"]
     out["load_average_1min_start_end"] = load
     out["pinned"] = bool(args.pin)
+    out["sched_fifo"] = rt
     out["p50_ratio"] = out["query_clouds_p50_ms"] / out["query_idle_p50_ms"]
     out["clouds_in"], out["clouds_swapped"] = bridge["clouds_in"], bridge["clouds_swapped"]
     out["clouds_superseded"], out["clouds_dropped"] = bridge["clouds_superseded"], bridge["clouds_dropped"]
