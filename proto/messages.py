@@ -496,11 +496,14 @@ class MotionCheckReply(Message, frozen=True, omit_defaults=True):
         before it proven clear unless ``t_undecided`` is earlier), or "undecided" (no
         violation found; a pair's clearance too thin to prove from ``t_undecided`` on).
     evaluations : distance evaluations (pair-configurations) it took.
+    pairs : the pairs checked, as (a, b) (the request's subset, or the default: every pair of
+        a cloud the robot's joints pose against the world or the robot itself).
     """
 
     status: str
     scene_version: int
     evaluations: int
+    pairs: tuple[tuple[str, str], ...] = ()
     t_unsafe: Optional[float] = None
     pair: Optional[tuple[str, str]] = None
     distance_m: Optional[float] = None

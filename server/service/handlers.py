@@ -298,8 +298,8 @@ class Service:
                 raise InvalidInput(f"robot {req.robot!r}: its clouds are in no monitored pair")
         res = check_segment(self.engine, motion, q0, q1, pairs=pairs, margin_m=req.margin_m,
                             resolution=req.resolution, max_steps=req.max_evaluations)
-        return MotionCheckReply(res.status, int(st.version), res.queries, res.t_unsafe, res.pair, res.distance_m,
-                                res.t_undecided, time.perf_counter() - t0).encode(fmt)
+        return MotionCheckReply(res.status, int(st.version), res.queries, tuple(tuple(p) for p in pairs), res.t_unsafe,
+                                res.pair, res.distance_m, res.t_undecided, time.perf_counter() - t0).encode(fmt)
 
     def _moving_frames(self) -> dict[str, str]:
         """cloud name -> frame of the current snapshot's moving clouds (cached per snapshot)."""

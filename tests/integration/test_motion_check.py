@@ -85,11 +85,14 @@ def test_crane_segments_are_held_against_brute_force(daemon_factory, client_fact
     Q = random_configurations(scene.robots["crane"], 24, seed=5)
     seen = _check_against_brute(c, BruteOracle(scene, "crane"), "crane", Q, margins)
     assert {"safe", "unsafe"} <= seen, seen  # both verdicts exercised
+    # the reply names what it checked: by default every monitored pair (the crane poses all its clouds)
+    assert {frozenset(p) for p in c.motion_check("crane", Q[0], Q[1]).pairs} == {frozenset(k) for k in margins}
     # a joint-name map for q, a pair subset named the other way round, a margin of the request's own
     names = scene.robots["crane"].joint_names
     r = c.motion_check("crane", dict(zip(names, Q[0].tolist())), dict(zip(names, Q[1].tolist())),
                        pairs=[(b, a) for a, b in list(margins)[:2]], margin_m=0.0)
     assert r.status in ("safe", "unsafe", "undecided") and r.evaluations >= 2
+    assert r.pairs == tuple((b, a) for a, b in list(margins)[:2])  # as asked, in the request's order
     assert d.alive
 
 
