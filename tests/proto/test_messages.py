@@ -22,6 +22,8 @@ from clearance.proto.messages import (
     ErrorReply,
     GeneratedPair,
     JointInfo,
+    MotionCheckReply,
+    MotionCheckRequest,
     ObjectsReply,
     Pair,
     PairResult,
@@ -136,6 +138,27 @@ def test_listing_messages_roundtrip(fmt):
     assert _rt(Empty(), fmt) == Empty()
     assert _rt(ErrorReply("not_found", "no cloud"), fmt) == ErrorReply("not_found", "no cloud")
     assert _rt(Pair("a", "b", 0.3), fmt) == Pair("a", "b", 0.3)
+
+
+@pytest.mark.parametrize("fmt", FMTS)
+def test_motion_check_messages_roundtrip(fmt):
+    q0 = np.array([0.1, -0.2, 0.3, 0.4])
+    req = _rt(MotionCheckRequest("crane", q0, {"slew": 1.0, "lift": 0.5}, (("grabber", "environment"),), 0.05, 0.01, 500),
+              fmt)
+    np.testing.assert_array_equal(req.q0, q0)
+    assert req.q1 == {"slew": 1.0, "lift": 0.5} and req.pairs == (("grabber", "environment"),)
+    assert (req.margin_m, req.resolution, req.max_evaluations) == (0.05, 0.01, 500)
+    rep = _rt(MotionCheckReply("unsafe", 7, 42, (("grabber", "environment"),), 0.25, ("grabber", "environment"),
+                               0.04, None, 0.001), fmt)
+    assert (rep.status, rep.t_unsafe, rep.pair, rep.distance_m, rep.t_undecided) == \
+        ("unsafe", 0.25, ("grabber", "environment"), 0.04, None)
+    assert not rep.safe and rep.pairs == (("grabber", "environment"),)
+    for bad, words in (({"robot": "crane", "q0": [0.0], "q1": [0.0], "resolution": 2.0}, "resolution"),
+                       ({"robot": "crane", "q0": [0.0], "q1": [math.inf]}, "q1"),
+                       ({"robot": "crane", "q0": {"slew": "x"}, "q1": [0.0]}, "q0"),
+                       ({"robot": "crane", "q0": [0.0], "q1": [0.0], "max_evaluations": 10**6}, "max_evaluations")):
+        with pytest.raises(InvalidInput, match=words):
+            MotionCheckRequest.decode(codec.dumps(bad, fmt), fmt)
 
 
 def test_array_wire_form_is_explicit():
