@@ -364,7 +364,7 @@ class ControlLaw:
         margin_m); dt: the period, s. Raises ProtectiveStop (UntrustedDistance, NoSafeCommand)
         when no command can be trusted."""
         g, F = self.g, self.features
-        views = check_pairs(pairs, seen_range_m=g.rho_0_m)
+        views = [self._ee_first(v) for v in check_pairs(pairs, seen_range_m=g.rho_0_m)]
         q = np.asarray(q, dtype=float)
         fr = self.kin.frames(q)
         p = fr.p_tcp
@@ -441,6 +441,14 @@ class ControlLaw:
         return LawOutput(qdot, pdot_cmd, p, error, state, d_min, scale, terms)
 
     # ------------------------------------------------------------ pieces
+    def _ee_first(self, v: PairView) -> PairView:
+        """The pair with its end-effector link as ``a`` (a pair is unordered; the law tells an
+        end-effector pair (6) from a body pair (11) by side a): a generated self pair such as
+        (link_0, link_7) would otherwise push the TCP's link only through the null space."""
+        if v.b in self.ee_links and v.a not in self.ee_links:
+            return PairView(v.b, v.a, v.distance_m, v.point_b, v.point_a, None if v.n is None else -v.n, v.margin_m)
+        return v
+
     def _near_pairs(self, views: Sequence[PairView], fr: Any, avoid: bool) -> list[_Pair]:
         """The pairs with a finite distance, each with its direction, distance gradient and
         safety distance. At contact (distance 0, no direction in the answer) the pair's last

@@ -234,3 +234,34 @@ def test_paper_mode_uses_the_relative_jacobian_for_a_self_pair():
     eta = GAINS.eta_at(GAINS.safety_m, body=True)
     vf = out.terms["pairs"][0].n * eta * (1 / p.distance_m - 1 / GAINS.rho_0_m) / p.distance_m**2
     np.testing.assert_allclose(z, N @ damped_pinv(J_rel, GAINS.lambda_max_m, GAINS.eps_m) @ vf, atol=1e-9)
+
+
+@pytest.mark.parametrize("mode", ["avoid", "paper"])
+def test_a_pair_is_unordered_for_the_law_an_end_effector_link_on_side_b_is_one_too(mode):
+    """The generated self pairs name the end-effector link second ((link_0, tool), (link_5, link_7)):
+    the command must be the one for the same pair named the other way round, over random
+    configurations (it was the body term alone: the TCP's link pushed only through the null space)."""
+    rng = np.random.default_rng(14)
+    for _ in range(40):
+        q = random_q(rng)
+        a = str(rng.choice(["iiwa_link_0", "iiwa_link_1", "iiwa_link_3", "iiwa_link_5"]))
+        b = str(rng.choice(["iiwa_link_7", "iiwa_tool"]))
+        p = self_pair(q, a, b, rng)
+        if not 0.01 < p.distance_m < 0.2:
+            continue
+        mirrored = pair(b, a, p.distance_m, p.point_b_world, -np.asarray(p.direction_world), margin=p.margin_m,
+                        point_b=p.point_a_world)
+        law_ab, law_ba = ControlLaw(ARM, GAINS), ControlLaw(ARM, GAINS)
+        goal = ARM.tcp_position(q) + [0.05, 0.0, -0.05]
+        law_ab.set_goal(goal, mode)
+        law_ba.set_goal(goal, mode)
+        try:
+            out_ab = law_ab.step(q, [p], 0.01)
+        except NoSafeCommand:
+            with pytest.raises(NoSafeCommand):
+                law_ba.step(q, [mirrored], 0.01)
+            continue
+        out_ba = law_ba.step(q, [mirrored], 0.01)
+        np.testing.assert_allclose(out_ab.qdot, out_ba.qdot, atol=1e-12)
+        if mode == "paper":  # the plain sum (6): an end-effector pair's repulsion is at the TCP
+            assert np.linalg.norm(out_ab.terms["ee_sum"]) > 0.0
