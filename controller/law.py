@@ -364,7 +364,7 @@ class ControlLaw:
         margin_m); dt: the period, s. Raises ProtectiveStop (UntrustedDistance, NoSafeCommand)
         when no command can be trusted."""
         g, F = self.g, self.features
-        views = [self._ee_first(v) for v in check_pairs(pairs, seen_range_m=g.rho_0_m)]
+        views = [self._canonical(v) for v in check_pairs(pairs, seen_range_m=g.rho_0_m)]
         q = np.asarray(q, dtype=float)
         fr = self.kin.frames(q)
         p = fr.p_tcp
@@ -441,13 +441,29 @@ class ControlLaw:
         return LawOutput(qdot, pdot_cmd, p, error, state, d_min, scale, terms)
 
     # ------------------------------------------------------------ pieces
-    def _ee_first(self, v: PairView) -> PairView:
-        """The pair with its end-effector link as ``a`` (a pair is unordered; the law tells an
-        end-effector pair (6) from a body pair (11) by side a): a generated self pair such as
-        (link_0, link_7) would otherwise push the TCP's link only through the null space."""
-        if v.b in self.ee_links and v.a not in self.ee_links:
-            return PairView(v.b, v.a, v.distance_m, v.point_b, v.point_a, None if v.n is None else -v.n, v.margin_m)
-        return v
+    def _canonical(self, v: PairView) -> PairView:
+        """The pair in the order the law reads it (a pair is unordered; side a tells an end-effector
+        pair (6) from a body pair (11)): an end-effector link against something the joints cannot
+        move (a world cloud, the base) is an end-effector pair, the end-effector link first; against
+        a link the joints move, a body pair (its null-space term moves the other link), that link
+        first. The generated self pairs name the end-effector link second, so (link_0, tool) would
+        otherwise push the tool only through the null space, which cannot move it."""
+        a_ee, b_ee = v.a in self.ee_links, v.b in self.ee_links
+        if a_ee == b_ee:
+            return v
+        other = v.b if a_ee else v.a
+        want_ee_first = not self._moved_by_joints(other)
+        if a_ee == want_ee_first:
+            return v
+        return PairView(v.b, v.a, v.distance_m, v.point_b, v.point_a, None if v.n is None else -v.n, v.margin_m)
+
+    def _moved_by_joints(self, name: str) -> bool:
+        """True for a link of the robot that a controlled joint moves; False for a world cloud and a
+        link no joint moves (a URDF arm's base). A model without joint chains: every link moves."""
+        if name not in self.kin.links:
+            return False
+        chain_of = getattr(self.kin, "chain_of", None)
+        return True if chain_of is None else len(chain_of(name)[0]) > 0
 
     def _near_pairs(self, views: Sequence[PairView], fr: Any, avoid: bool) -> list[_Pair]:
         """The pairs with a finite distance, each with its direction, distance gradient and

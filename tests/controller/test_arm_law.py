@@ -237,23 +237,34 @@ def test_paper_mode_uses_the_relative_jacobian_for_a_self_pair():
 
 
 @pytest.mark.parametrize("mode", ["avoid", "paper"])
-def test_a_pair_is_unordered_for_the_law_an_end_effector_link_on_side_b_is_one_too(mode):
-    """The generated self pairs name the end-effector link second ((link_0, tool), (link_5, link_7)):
-    the command must be the one for the same pair named the other way round, over random
-    configurations (it was the body term alone: the TCP's link pushed only through the null space)."""
+def test_a_pair_is_unordered_for_the_law(mode):
+    """Either order of a pair gives the same command, over random configurations: an end-effector
+    link against the base (which no joint moves) is an end-effector pair, its repulsion at the TCP,
+    whichever side names it (the generated self pairs name it second: (link_0, tool)); against a
+    link the joints move, a body pair either way."""
     rng = np.random.default_rng(14)
-    for _ in range(40):
+    seen_ee = 0
+    for k in range(400):
         q = random_q(rng)
-        a = str(rng.choice(["iiwa_link_0", "iiwa_link_1", "iiwa_link_3", "iiwa_link_5"]))
+        a = "iiwa_link_0" if k % 2 else str(rng.choice(["iiwa_link_1", "iiwa_link_3", "iiwa_link_5"]))
         b = str(rng.choice(["iiwa_link_7", "iiwa_tool"]))
-        p = self_pair(q, a, b, rng)
-        if not 0.01 < p.distance_m < 0.2:
+        if a == "iiwa_link_0":  # the base is never that near in random configurations: a point 3-20 cm from the tip
+            tip = ARM.tcp_position(q)
+            pa = tip + rng.uniform(0.03, 0.2) * unit(rng)
+            d = float(np.linalg.norm(pa - tip))
+            p = pair(a, b, d, pa, (pa - tip) / d, margin=0.03, point_b=tip)
+        else:
+            p = self_pair(q, a, b, rng)
+        if not 0.01 < p.distance_m < 0.24:
             continue
         mirrored = pair(b, a, p.distance_m, p.point_b_world, -np.asarray(p.direction_world), margin=p.margin_m,
                         point_b=p.point_a_world)
         law_ab, law_ba = ControlLaw(ARM, GAINS), ControlLaw(ARM, GAINS)
         goal = ARM.tcp_position(q) + [0.05, 0.0, -0.05]
-        law_ab.set_goal(goal, mode)
+        try:
+            law_ab.set_goal(goal, mode)
+        except ValueError:  # out of reach from this configuration
+            continue
         law_ba.set_goal(goal, mode)
         try:
             out_ab = law_ab.step(q, [p], 0.01)
@@ -263,5 +274,9 @@ def test_a_pair_is_unordered_for_the_law_an_end_effector_link_on_side_b_is_one_t
             continue
         out_ba = law_ba.step(q, [mirrored], 0.01)
         np.testing.assert_allclose(out_ab.qdot, out_ba.qdot, atol=1e-12)
-        if mode == "paper":  # the plain sum (6): an end-effector pair's repulsion is at the TCP
-            assert np.linalg.norm(out_ab.terms["ee_sum"]) > 0.0
+        if mode == "paper":  # the plain sum (6): only an end-effector pair's repulsion is at the TCP
+            ee = np.linalg.norm(out_ab.terms["ee_sum"]) > 0.0
+            assert ee == (a == "iiwa_link_0"), (a, b)
+            seen_ee += ee
+    if mode == "paper":
+        assert seen_ee >= 3
