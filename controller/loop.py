@@ -237,17 +237,19 @@ class Controller(Lifecycle):
             setup = load_arm(table, cfg.robot, scene_path)
             self.model = setup.kin
             self.law = ControlLaw(self.model, Gains(**{**setup.gains, **dict(cfg.law_overrides)}))
-            #: the arm's monitored pairs (the scene's rules: controller.arm_scene): each must be in every answer
-            self.expected_pairs = tuple((a, b) for a, b, _ in setup.pairs)
+            #: the arm's monitored pairs (the scene's rules: controller.arm_scene) -> their margins: each
+            #: must be in every answer, at that margin
+            self.expected_pairs = {(a, b): m for a, b, m in setup.pairs}
             clouds = setup.link_clouds_names
             self._ask = lambda q: self.client.distance(poses=cloud_poses(setup, q, clouds))  # noqa: E731
         else:
             self.model = robot_from_scene(table, cfg.robot)
             self.law = ControlLaw(self.model, Gains(**dict(cfg.law_overrides)))
             links = set(self.model.link_names)
-            #: the scene's monitored pairs of this robot: each must be in every answer
-            self.expected_pairs = tuple((p["a"], p["b"]) for p in table.get("pairs", [])
-                                        if p.get("a") in links or p.get("b") in links)
+            #: the scene's monitored pairs of this robot -> their margins: each must be in every answer,
+            #: at that margin
+            self.expected_pairs = {(p["a"], p["b"]): float(p["margin_m"]) for p in table.get("pairs", [])
+                                   if p.get("a") in links or p.get("b") in links}
             self._ask = lambda q: self.client.distance(robot=cfg.robot, q=q)  # noqa: E731
         self.session = open_session(cfg.transport, role="client")
         # the budget's latency bounds the answers the loop may act on (controller.budget)
@@ -341,9 +343,15 @@ class Controller(Lifecycle):
             rtt = math.nan
             reply = None
             answer_age = reserve = math.nan
-            if st is None or state_age > state_limit:
+            # not (0 <= age <= limit): a NaN stamp, or one ahead of this clock (another machine's, a
+            # wall clock), is no fresher than an old one: every age test below would pass it
+            if st is None or not 0.0 <= state_age <= state_limit:
                 reason = "no fresh joint state" if st is None else \
-                    f"joint state too old ({state_age * 1e3:.1f} ms > {state_limit * 1e3:.1f} ms)"
+                    f"joint state too old ({state_age * 1e3:.1f} ms > {state_limit * 1e3:.1f} ms)" \
+                    if state_age > state_limit else \
+                    f"joint state stamp unusable (age {state_age * 1e3:.1f} ms: not on this machine's monotonic clock)"
+            elif len(st.q) != len(zeros):
+                reason = f"joint state of {len(st.q)} joints, the robot has {len(zeros)}"
             else:
                 tq = pc()
                 try:
@@ -352,6 +360,9 @@ class Controller(Lifecycle):
                 except ClientError as exc:
                     rtt = pc() - tq
                     reason = f"no fresh distance answer ({type(exc).__name__}: {exc})"
+                except ValueError as exc:  # e.g. a joint state of the wrong length for the arm's own poses
+                    rtt = pc() - tq
+                    reason = f"no distance request possible ({type(exc).__name__}: {exc})"
             tc = pc()
             out = None
             if reply is not None:
@@ -389,8 +400,8 @@ class Controller(Lifecycle):
                                                 what=f"{what}, by the command {age_cmd * 1e3:.1f} ms")
                     if reserve > 0.0 and not stopped:
                         self.late_used += 1
-                except ProtectiveStop as exc:
-                    reply = None
+                except (ProtectiveStop, ValueError) as exc:  # ValueError: an answer the law cannot read (a
+                    reply = None                                # pair naming no link of the model, bad shapes)
                     out = None
                     reason = f"{type(exc).__name__}: {exc}"
             fresh = reply is not None
@@ -434,7 +445,7 @@ class Controller(Lifecycle):
             self.cycles = seq
             row = (now_mono, tick, state_age, rtt, compute, t_work - t0, lateness, 1.0 if fresh else 0.0,
                    float(codes.get(state_name, -1)), *p, *pdot, err, d_min, answer_age, reserve)
-            q_rec = st.q if st is not None else zeros
+            q_rec = st.q if st is not None and len(st.q) == len(zeros) else zeros
             self.log.add(row, q_rec, qdot)
             self.pub_tel.put(c.Telemetry(seq, leg, mode, row, tuple(q_rec), qdot, dists).encode())
             if state_name != last_state or now_mono - last_status_t > 0.1:

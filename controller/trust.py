@@ -13,20 +13,23 @@ stop, exactly like a missing or late answer (README "Fail-safe"):
   then keeps the pair's last direction, and stops when it never saw one);
 - closest points that disagree with the distance and direction
   (|point_a - point_b - d n| > 1e-5 m);
-- a margin (the pair's safety distance) that is NaN, inf or negative;
+- a margin (the pair's safety distance) that is NaN, inf or negative, or not
+  the controller's own for that pair;
 - a monitored pair missing from the answer.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
 #: Tolerances of the consistency checks (the server computes in float64).
 UNIT_TOL = 1e-6
 POINT_TOL_M = 1e-5
+#: A pair's margin as the server echoes it against the controller's (both read from one scene file).
+MARGIN_TOL_M = 1e-9
 
 
 class ProtectiveStop(Exception):
@@ -116,13 +119,22 @@ def check_pair(pr: Any, *, seen_range_m: float) -> PairView:
 
 
 def check_pairs(pairs: Iterable[Any], *, seen_range_m: float,
-                expected: Sequence[tuple[str, str]] | None = None) -> list[PairView]:
+                expected: Sequence[tuple[str, str]] | Mapping[tuple[str, str], float] | None = None) -> list[PairView]:
     """Every pair of an answer checked (check_pair; a PairView is already checked); with
-    ``expected``, a monitored pair missing from the answer is untrusted too."""
+    ``expected`` (the controller's monitored pairs, either order), a monitored pair missing
+    from the answer is untrusted too, and with their margins (a map pair -> safety distance,
+    metres) a pair the server answers at another margin: the two models disagree, and the
+    controller's is the one its budget was made for."""
     out = [pr if type(pr) is PairView else check_pair(pr, seen_range_m=seen_range_m) for pr in pairs]
     if expected:
-        have = {p.key for p in out}
-        missing = [f"({a}, {b})" for a, b in expected if (a, b) not in have]
+        have = {frozenset(p.key): p for p in out}
+        missing = [f"({a}, {b})" for a, b in expected if frozenset((a, b)) not in have]
         if missing:
             raise UntrustedDistance(f"monitored pair(s) missing from the answer: {', '.join(missing)}")
+        if isinstance(expected, Mapping):
+            for (a, b), margin in expected.items():
+                got = have[frozenset((a, b))].margin_m
+                if abs(got - margin) > MARGIN_TOL_M:
+                    raise UntrustedDistance(f"pair ({a}, {b}): the server's margin {got} m is not the controller's "
+                                            f"{margin} m (the server's model of the scene differs)")
     return out

@@ -76,6 +76,16 @@ def test_a_missing_monitored_pair_is_untrusted():
         check_pairs([pair()], seen_range_m=0.6, expected=[("grabber", "environment"), ("jib", "environment")])
 
 
+def test_a_pair_at_another_margin_than_the_controllers_is_untrusted_either_order_is_the_pair():
+    m = pair().margin_m
+    # named the other way round by the controller: the same pair (a pair is unordered)
+    assert check_pairs([pair()], seen_range_m=0.6, expected={("environment", "grabber"): m})
+    with pytest.raises(UntrustedDistance, match=r"pair \(grabber, environment\): the server's margin 0.0 m is not"):
+        check_pairs([pair(margin=0.0)], seen_range_m=0.6, expected={("grabber", "environment"): m})
+    # a list of names: the margins are not compared
+    assert check_pairs([pair(margin=0.0)], seen_range_m=0.6, expected=[("grabber", "environment")])
+
+
 def test_a_contact_first_seen_without_a_direction_is_a_stop_and_later_uses_the_last_one():
     law = stepping_law()
     with pytest.raises(UntrustedDistance, match="no direction"):
