@@ -459,11 +459,13 @@ class ControlLaw:
 
     def _moved_by_joints(self, name: str) -> bool:
         """True for a link of the robot that a controlled joint moves; False for a world cloud and a
-        link no joint moves (a URDF arm's base). A model without joint chains: every link moves."""
+        link no joint moves (a URDF arm's base). A model without joint chains (the crane's DH
+        model): False, so that every pair of its grabber is an end-effector pair, as the paper's
+        law reads the grabber's pairs with the column and the boom."""
         if name not in self.kin.links:
             return False
         chain_of = getattr(self.kin, "chain_of", None)
-        return True if chain_of is None else len(chain_of(name)[0]) > 0
+        return False if chain_of is None else len(chain_of(name)[0]) > 0
 
     def _near_pairs(self, views: Sequence[PairView], fr: Any, avoid: bool) -> list[_Pair]:
         """The pairs with a finite distance, each with its direction, distance gradient and
