@@ -49,6 +49,33 @@ def realtime_permitted() -> bool:
         return False
 
 
+def free_port() -> int:
+    """A free TCP port on 127.0.0.1 (for a loopback endpoint of a process the caller starts)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for_log(path: Any, text: str, proc: subprocess.Popen, timeout_s: float) -> None:
+    """Wait until the log file ``path`` of the child ``proc`` holds ``text`` (e.g. "listening on");
+    RuntimeError naming the file, the exit code and the log's tail when the child exits or the
+    time is up."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        with open(path, "rb") as f:
+            log = f.read().decode(errors="replace")
+        if text in log:
+            return
+        if proc.poll() is not None or time.monotonic() > deadline:
+            why = f"exited ({proc.returncode})" if proc.poll() is not None else f"not ready within {timeout_s} s"
+            raise RuntimeError(f"{os.path.basename(str(path))}: no {text!r}, {why}:\n{log[-2000:]}")
+        time.sleep(0.05)
+
+
 def configure_logging(level: str) -> None:
     """The log setup every long-running clearance process shares: one line per record on stderr."""
     logging.basicConfig(level=level, stream=sys.stderr, format=LOG_FORMAT)

@@ -33,7 +33,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -43,15 +42,9 @@ from pathlib import Path
 from typing import Any
 
 from clearance.proto.config import command_main
-from clearance.proto.lifecycle import realtime_permitted, realtime_preexec
+from clearance.proto.lifecycle import free_port, realtime_permitted, realtime_preexec, wait_for_log
 
 SCENE = "viewbench"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _percentiles_ms(xs: list[float]) -> dict[str, float]:
@@ -230,14 +223,6 @@ def _start(argv: list[str], log: Path, priority: int | None = None) -> subproces
                             env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=realtime_preexec(priority))
 
 
-def _wait_log(log: Path, text: str, proc: subprocess.Popen, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while text not in log.read_text(errors="replace"):
-        if proc.poll() is not None or time.monotonic() > deadline:
-            raise RuntimeError(f"{log.name}: no {text!r} (exit {proc.poll()}):\n{log.read_text(errors='replace')[-2000:]}")
-        time.sleep(0.05)
-
-
 def _stop(p: subprocess.Popen) -> None:
     if p.poll() is None:
         p.send_signal(signal.SIGTERM)
@@ -266,17 +251,17 @@ def run_bench(phase_s: float, turns: int, browser: str, out_dir: Path, realtime:
 
     out_dir.mkdir(parents=True, exist_ok=True)
     rt = PRIORITY if realtime and realtime_permitted() else {}
-    ep = {k: f"tcp/127.0.0.1:{_free_port()}" for k in ("server", "sim")}
+    ep = {k: f"tcp/127.0.0.1:{free_port()}" for k in ("server", "sim")}
     server = _start(["clearance.client.cli", "serve", "--listen", ep["server"], "--scene-name", SCENE],
                     out_dir / "server.log", rt.get("server"))
     procs = [server]
     windows: list[tuple[str, float, float, float]] = []  # (condition, t0, t1, view updates/s)
     try:
-        _wait_log(out_dir / "server.log", "listening on", server, 60)
+        wait_for_log(out_dir / "server.log", "listening on", server, 60)
         procs.append(_start(["clearance.client.cli", "sim", "--listen", ep["sim"], "--connect", ep["server"],
                              "--scene-name", SCENE, "--no-truth", "--tcp0", "2.17,1.25,1.0"], out_dir / "sim.log",
                             rt.get("sim")))
-        _wait_log(out_dir / "sim.log", "period", procs[-1], 60)
+        wait_for_log(out_dir / "sim.log", "period", procs[-1], 60)
         total = turns * 2 * (phase_s + 8.0) + 10.0  # the probe outlives every turn
         rows_path = out_dir / "probe.npy"
         probe_p = subprocess.Popen([sys.executable, "-m", "clearance.client.view.bench", "--probe", f"{ep['server']},{ep['sim']}", SCENE,
@@ -292,13 +277,13 @@ def run_bench(phase_s: float, turns: int, browser: str, out_dir: Path, realtime:
             t0 = time.monotonic()
             time.sleep(phase_s)
             windows.append(("without view", t0, time.monotonic(), math.nan))
-            port = _free_port()
+            port = free_port()
             view = _start(["clearance.client.cli", "view", "--connect", ep["server"], "--connect", ep["sim"],
                            "--scene-name", SCENE, "--port", str(port), "--log-level", "WARNING"],
                           out_dir / f"view{k}.log")
             reader: Any = None
             try:
-                _wait_log(out_dir / f"view{k}.log", "clearance view: open", view, 60)
+                wait_for_log(out_dir / f"view{k}.log", "clearance view: open", view, 60)
                 reader = WsReader(port) if browser == "ws" else ChromiumReader(port)
                 time.sleep(4.0)  # connected and updating (a browser renders the clouds first)
                 n0, c0 = _distance_requests(stats_client), _cpu_s(view.pid)

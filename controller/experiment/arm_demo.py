@@ -49,10 +49,9 @@ from clearance.controller.experiment.demo import (
     _json_default,
     _run_leg,
     _say,
-    free_port,
 )
 from clearance.controller.experiment.intruder import Intrusion
-from clearance.proto.lifecycle import realtime_permitted
+from clearance.proto.lifecycle import free_port, realtime_permitted
 
 #: The elbow run's acceptance: the TCP path with avoidance stays within this of the conventional one.
 ELBOW_TCP_DEVIATION_M = 0.005

@@ -228,10 +228,11 @@ def leg_summary(rec: LegRecord, goal: Sequence[float], margins: dict) -> dict:
 def run_scenario(sc: Scenario, vs: Sequence[Variant], out: Path, *, say: Any = print) -> dict:
     """Start a server for the scenario, put its scanned environment, run every variant's legs."""
     from clearance.client.client import Client
-    from clearance.controller.experiment.demo import Proc, free_port
+    from clearance.controller.experiment.demo import Proc
     from clearance.controller.law import solve_tcp_ik
     from clearance.controller.sim.groundtruth import truth_from_scene
     from clearance.proto.config import TransportConfig
+    from clearance.proto.lifecycle import free_port
     from clearance.server.scene import robot_from_scene, scene_table
 
     path = scene_file(sc, out)

@@ -24,7 +24,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -36,7 +35,7 @@ from typing import Any
 import msgspec
 
 from clearance.proto.config import command_main
-from clearance.proto.lifecycle import realtime_permitted, realtime_preexec
+from clearance.proto.lifecycle import free_port, realtime_permitted, realtime_preexec
 
 #: The legs: (controller role, leg name, "goal" | "start"); the "avoid" legs run DemoConfig.law.
 FULL_LEGS = (("avoid", "forward", "goal"), ("avoid", "return", "start"),
@@ -81,12 +80,6 @@ class DemoConfig:
     view_port: int | None = None
     #: with the view: seconds to wait after printing its URL before the first leg (time to open the page)
     view_wait_s: float = 0.0
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 #: A bare 100 Hz sleep loop (same priority as the controller): the scheduler's own

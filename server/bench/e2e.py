@@ -78,14 +78,6 @@ def _percentiles(xs: list[float]) -> dict[str, float]:
             "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max()), "mean_ms": float(a.mean())}
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def run_e2e(args: argparse.Namespace) -> int:
     import tempfile
 
@@ -113,11 +105,13 @@ def run_e2e(args: argparse.Namespace) -> int:
         return DistanceRequest(scene.poses_from_joints(robot, Q[k]))
 
     payloads = [request(k).encode() for k in range(n + args.warmup)]
+    from clearance.proto.lifecycle import free_port
+
     try:
         baseline = bool(getattr(args, "baseline_python_path", False)) and own_server
-        py_ep = f"tcp/127.0.0.1:{_free_port()}" if baseline else None
+        py_ep = f"tcp/127.0.0.1:{free_port()}" if baseline else None
         if own_server:
-            ep = f"tcp/127.0.0.1:{_free_port()}"
+            ep = f"tcp/127.0.0.1:{free_port()}"
             for listen, extra in ((ep, []), (py_ep, ["--no-hot-path"])):
                 if listen is None:
                     continue
@@ -131,7 +125,7 @@ def run_e2e(args: argparse.Namespace) -> int:
             rpc.wait_for_server()
             # the echo: same request bytes, a reply of the server's reply size
             reply_size = len(rpc.call(keys.distance(name), payloads[0]))
-            echo_ep = f"tcp/127.0.0.1:{_free_port()}"
+            echo_ep = f"tcp/127.0.0.1:{free_port()}"
             echo_key = f"clearance/e2e-echo/{os.getpid()}"
             echo = subprocess.Popen([sys.executable, "-c", ECHO_SERVER, echo_ep, echo_key, str(reply_size)],
                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)

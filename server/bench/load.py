@@ -24,7 +24,6 @@ import json
 import math
 import multiprocessing as mp
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -34,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from clearance.proto.config import command_main
+from clearance.proto.lifecycle import free_port
 
 SCENE = "load"
 
@@ -133,14 +133,10 @@ def worker(idx: int, endpoint: str, cfg: LoadConfig, start_at: float, out: Any) 
 
 
 # ------------------------------------------------------------------ driver
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_server(log_path: Path, scene: str) -> tuple[subprocess.Popen, str]:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     log = open(log_path, "ab")
     proc = subprocess.Popen([sys.executable, "-m", "clearance.client.cli", "serve", "--empty", "--listen", endpoint,
                              "--scene-name", scene, "--log-level", "WARNING"],

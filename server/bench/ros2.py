@@ -39,6 +39,7 @@ import time
 from typing import Any
 
 from clearance.proto.config import command_main
+from clearance.proto.lifecycle import free_port, wait_for_log
 
 #: The LiDAR's mount (world frame): 2 m up, 0.5 m beside the slew axis, looking along +x.
 LIDAR_XYZ_M = (0.0, 0.5, 2.0)
@@ -193,24 +194,6 @@ def run_lidar_child(args: argparse.Namespace) -> int:
 
 
 # ------------------------------------------------------------------ the bench
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_log(path: str, text: str, proc: subprocess.Popen, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        with open(path, "rb") as f:
-            if text.encode() in f.read():
-                return
-        if proc.poll() is not None:
-            raise RuntimeError(f"{proc.args[3:5]} exited ({proc.returncode}); see {path}")
-        time.sleep(0.05)
-    raise RuntimeError(f"not ready within {timeout_s} s; see {path}")
 
 
 def _pin(pid: int, core: int) -> None:
@@ -245,7 +228,7 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
     if args.realtime == "on" and not rt:
         raise RuntimeError("--realtime on: SCHED_FIFO is not permitted here")
     scene = "ros2bench"
-    ep, ros_ep = f"tcp/127.0.0.1:{_free_port()}", f"tcp/127.0.0.1:{_free_port()}"
+    ep, ros_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     tmp = tempfile.mkdtemp(prefix="clearance-ros2-bench-")
     logs = {k: os.path.join(tmp, f"{k}.log") for k in ("server", "bridge", "lidar")}
     stats_path = os.path.join(tmp, "bridge.json")
@@ -266,15 +249,15 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
     load = [os.getloadavg()[0]]
     try:
         start("server", [*me, "serve", "--listen", ep, "--scene-name", scene], preexec_fn=realtime_preexec(20 if rt else None))
-        _wait_log(logs["server"], "listening on", procs["server"], 60.0)
+        wait_for_log(logs["server"], "listening on", procs["server"], 60.0)
         start("bridge", [*me, "ros2", "--connect", ep, "--scene-name", scene, "--ros-listen", ros_ep,
                          "--frame-pose", f"{LIDAR_FRAME}={','.join(str(v) for v in LIDAR_XYZ_M)}",
                          "--nice", str(args.bridge_nice), "--stats-out", stats_path])
-        _wait_log(logs["bridge"], "; ready", procs["bridge"], 60.0)
+        wait_for_log(logs["bridge"], "; ready", procs["bridge"], 60.0)
         lidar = start("lidar", [sys.executable, "-m", "clearance.server.bench.ros2", "--lidar-child", "--connect", ros_ep,
                                 "--rings", str(args.rings), "--columns", str(args.columns), "--cloud-hz", str(args.cloud_hz),
                                 "--frames", str(args.frames)], stdin=subprocess.PIPE, text=True)
-        _wait_log(logs["lidar"], "; ready", lidar, 300.0)
+        wait_for_log(logs["lidar"], "; ready", lidar, 300.0)
         if args.pin:
             for name, core in (("server", 0), ("bridge", 1), ("lidar", 1)):
                 _pin(procs[name].pid, core)

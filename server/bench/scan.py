@@ -31,6 +31,7 @@ import time
 from typing import Any
 
 from clearance.proto.config import command_main
+from clearance.proto.lifecycle import free_port, wait_for_log
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -121,24 +122,6 @@ def bench_big(n: int) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------ part 3
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_log(path: str, text: str, proc: subprocess.Popen, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        with open(path, "rb") as f:
-            if text.encode() in f.read():
-                return
-        if proc.poll() is not None:
-            raise RuntimeError(f"server exited ({proc.returncode}); see {path}")
-        time.sleep(0.05)
-    raise RuntimeError(f"server not ready within {timeout_s} s; see {path}")
 
 
 def bench_live(block_s: float, blocks: int, rate_hz: float, worker: str = "process") -> dict[str, Any]:
@@ -151,7 +134,7 @@ def bench_live(block_s: float, blocks: int, rate_hz: float, worker: str = "proce
     from clearance.proto.messages import DistanceReply, DistanceRequest
     from clearance.proto.rpc import Requester
 
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
     scene = "scanbench"
     tmp = tempfile.mkdtemp(prefix="clearance-scan-bench-")
     log_path = os.path.join(tmp, "server.log")
@@ -160,7 +143,7 @@ def bench_live(block_s: float, blocks: int, rate_hz: float, worker: str = "proce
         srv = subprocess.Popen([sys.executable, "-m", "clearance.server.service.live_env", "--listen", ep, "--scene-name", scene,
                                 "--live-rate-hz", "1", "--live-worker", worker], stdout=log, stderr=subprocess.STDOUT, env=env)
     try:
-        _wait_log(log_path, "listening on", srv, 60.0)
+        wait_for_log(log_path, "listening on", srv, 60.0)
         q = np.array([math.radians(10.0), 0.25, -1.0, 0.3])  # the grabber near the box front
         with Requester(transport=TransportConfig.client(ep), scene=scene, timeout_s=2.0) as c:
             c.wait_for_server(10.0)
