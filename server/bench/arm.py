@@ -201,6 +201,10 @@ def print_arm(fig: dict[str, Any]) -> None:
 
 
 # ------------------------------------------------------------------ batches
+#: The crane controller's influence distance (controller.law.Gains.rho_0_m, its
+#: default; the server does not import the controller: tests/server/bench hold them equal).
+CRANE_RHO_0_M = 0.6
+
 def run_batch(engine, poses_of, Q: np.ndarray, coal_pairs, n_coal: int, n_check: int,
               range_m: float | None = None) -> dict[str, Any]:
     """Configurations per second of one query_batch call over Q (k, dof), one core; coal's loop beside it.
@@ -246,7 +250,7 @@ def run_batch(engine, poses_of, Q: np.ndarray, coal_pairs, n_coal: int, n_check:
 
 
 def run_batches(scene, arms: list[str], k: int, seed: int) -> dict[str, Any]:
-    from clearance.server.bench.trajectories import random_configurations
+    from clearance.server.bench.trajectories import random_configurations, scene_trajectory
 
     fig: dict[str, Any] = {}
     from clearance.server.engine import DistanceEngine
@@ -265,8 +269,17 @@ def run_batches(scene, arms: list[str], k: int, seed: int) -> dict[str, Any]:
     fk_s = (time.perf_counter() - t0) / 1000
     fig[f"{scene.name} ({robot}), random configurations"] = {
         **run_batch(engine, poses_of, Q, coal_pairs, 1000, 200), "fk_per_configuration_us": fk_s * 1e6}
+    if scene.robots[robot].kind != "urdf":
+        # The crane's controller needs each pair only up to its influence distance (rho_0 of
+        # eqs 4-5): a model-predictive controller's batch asks for that range (request range_m).
+        rho_0 = min(CRANE_RHO_0_M, engine.range_m)
+        fig[f"{scene.name} ({robot}), random, range rho_0 = {rho_0:g} m"] = {
+            **run_batch(engine, poses_of, Q, None, 0, 200, range_m=rho_0), "fk_per_configuration_us": fk_s * 1e6}
     fig[f"{scene.name} ({robot}), random, up to the margins"] = {
         **run_batch(engine, poses_of, Q, None, 0, 200, range_m=0.0), "fk_per_configuration_us": fk_s * 1e6}
+    Qt = scene_trajectory(scene, robot, k, seed + 1)
+    fig[f"{scene.name} ({robot}), trajectory, 100 Hz"] = {
+        **run_batch(engine, poses_of, Qt, coal_pairs, 1000, 200), "fk_per_configuration_us": fk_s * 1e6}
     for name in arms:
         case = arm_case.load_arm(name, seed=seed)
         engine = arm_case.engine_of(case, self_range_m=arm_case.SELF_RANGE_M)
@@ -319,7 +332,7 @@ def run_motion(engine, model, segments: list[tuple[np.ndarray, np.ndarray]], den
 
 
 def run_motions(scene, arms: list[str], n: int, seed: int) -> dict[str, Any]:
-    from clearance.server.bench.trajectories import random_configurations
+    from clearance.server.bench.trajectories import random_configurations, scene_trajectory
     from clearance.server.engine import DistanceEngine
     from clearance.server.model.motion_bounds import RobotMotion
 

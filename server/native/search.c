@@ -35,12 +35,12 @@
 #include <stdlib.h>
 
 /* Each pop removes one item and pushes at most 4, one level deeper in at least one
- * tree, so the stack holds at most 3 (depth_a + depth_b) + 1 <= 3 * 62 + 1 items
- * (n <= 2^30, median split). */
+ * tree, so the stack holds at most 3 (depth_a + depth_b) + 1 <= 3 * 146 + 1 items
+ * (n <= 2^30; a split leaves >= a quarter of the points on each side: depth <= 73). */
 #define STACK_MAX 512
 #define REL_EPS 1e-12
 #ifndef BRUTE_MAX
-#define BRUTE_MAX 32
+#define BRUTE_MAX 64
 #endif
 #ifndef BRUTE_RATIO
 #define BRUTE_RATIO 2.0

@@ -4,7 +4,7 @@
  *     A bounding-volume tree over an (n, 3) float64 C-contiguous point set in
  *     its local frame. Every node has an axis-aligned box (centre c, half
  *     extents h) and a bounding sphere about the same centre (radius r).
- *     Median split on the box's longest axis. Nodes are stored in preorder:
+ *     Sliding-midpoint split on the box's longest axis (split_index). Nodes are stored in preorder:
  *     the left child of node i is i + 1, the right child is node.right
  *     (-1 for a leaf). Plain C99 + the CPython C API; arrays come in through
  *     the buffer protocol (no numpy headers needed).
@@ -72,10 +72,45 @@ static void nth_element_axis(BPt *a, Py_ssize_t n, Py_ssize_t k, int ax) {
     }
 }
 
-static int32_t count_nodes(Py_ssize_t count, int leaf) {
-    if (count <= leaf) return 1;
+/* Sliding midpoint: split at the box's midpoint on its longest axis (the children's boxes
+ * then keep apart what lies apart: a post and a table edge in one node, split at the count's
+ * median, give children that each hold a few points of both, boxes as large as the parent's,
+ * which prune nothing), but never fewer than a quarter of the points on a side (the split
+ * index then slides to that quantile), so the depth stays <= log_{4/3} n. Reorders p[0..count)
+ * so that the first `half` points lie on the low side; returns half. */
+static Py_ssize_t split_index(BPt *p, Py_ssize_t count, int ax, double mid) {
+#ifdef MEDIAN_SPLIT
+    (void)mid;
     Py_ssize_t half = count / 2;
-    return 1 + count_nodes(half, leaf) + count_nodes(count - half, leaf);
+    nth_element_axis(p, count, half, ax);
+    return half;
+#else
+    Py_ssize_t i = 0, j = count - 1;
+    while (i <= j) {
+        if (p[i].p[ax] < mid) {
+            i++;
+        } else {
+            BPt t = p[i];
+            p[i] = p[j];
+            p[j] = t;
+            j--;
+        }
+    }
+    Py_ssize_t q = (count + 3) / 4, half = i;
+    if (half < q || half > count - q) {
+        half = half < q ? q : count - q;
+        nth_element_axis(p, count, half, ax);
+    }
+    return half;
+#endif
+}
+
+/* An upper bound on the node count: every child of a split holds >= ceil(c / 4) >=
+ * ceil((leaf + 1) / 4) points, so a tree has at most n / that leaves (2 L - 1 nodes). */
+static int32_t max_nodes(Py_ssize_t n, int leaf) {
+    if (n <= leaf) return 1;
+    Py_ssize_t least = (leaf + 1 + 3) / 4, leaves = n / least;
+    return (int32_t)(2 * leaves - 1);
 }
 
 typedef struct {
@@ -126,8 +161,7 @@ static int32_t build_node(Builder *B, Py_ssize_t start, Py_ssize_t count, int32_
     double e0 = hi[0] - lo[0], e1 = hi[1] - lo[1], e2 = hi[2] - lo[2];
     if (e1 > e0 && e1 >= e2) ax = 1;
     else if (e2 > e0 && e2 > e1) ax = 2;
-    Py_ssize_t half = count / 2;
-    nth_element_axis(p, count, half, ax);
+    Py_ssize_t half = split_index(p, count, ax, nd->c[ax]);
     build_node(B, start, half, depth + 1);
     int32_t right = build_node(B, start + half, count - half, depth + 1);
     B->nodes[id].right = right;
@@ -196,7 +230,7 @@ static int Tree_init(TreeObject *self, PyObject *args, PyObject *kwds) {
             return -1;
         }
     }
-    int32_t nn = count_nodes(n, leaf);
+    int32_t nn = max_nodes(n, leaf);
     BPt *bp = PyMem_RawMalloc(sizeof(BPt) * (size_t)n);
     Node *nodes = PyMem_RawMalloc(sizeof(Node) * (size_t)nn);
     double *pts = PyMem_RawMalloc(sizeof(double) * 3 * (size_t)n);
@@ -250,6 +284,10 @@ static int Tree_init(TreeObject *self, PyObject *args, PyObject *kwds) {
     self->n = n;
     self->leaf_size = leaf;
     self->node_count = B.nn;
+    if (B.nn < nn) { /* give back what the bound over-allocated */
+        Node *shrunk = PyMem_RawRealloc(nodes, sizeof(Node) * (size_t)B.nn);
+        if (shrunk) nodes = shrunk;
+    }
     self->depth = B.maxdepth;
     self->scale = maxabs + B.maxr;
     self->nodes = nodes;
@@ -269,7 +307,46 @@ static PyObject *Tree_get_nbytes(TreeObject *self, void *c) {
     return PyLong_FromSize_t(b);
 }
 
+/* The nodes as Python values, for tests and inspection: a list of
+ * (centre (3,), half extents (3,), radius, start, count, right, depth), preorder. */
+static PyObject *Tree_get_nodes(TreeObject *self, void *c) {
+    if (!self->nodes) return PyList_New(0);
+    PyObject *out = PyList_New(self->node_count);
+    if (!out) return NULL;
+    for (int32_t i = 0; i < self->node_count; i++) {
+        const Node *nd = self->nodes + i;
+        PyObject *t = Py_BuildValue("((ddd)(ddd)diiii)", nd->c[0], nd->c[1], nd->c[2], nd->h[0], nd->h[1], nd->h[2],
+                                    nd->r, (int)nd->start, (int)nd->count, (int)nd->right, (int)nd->depth);
+        if (!t) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyList_SET_ITEM(out, i, t);
+    }
+    return out;
+}
+
+/* Reordered position -> original point index, (n,) as a list. */
+static PyObject *Tree_get_order(TreeObject *self, void *c) {
+    if (!self->perm) return PyList_New(0);
+    PyObject *out = PyList_New(self->n);
+    if (!out) return NULL;
+    for (Py_ssize_t i = 0; i < self->n; i++) {
+        PyObject *v = PyLong_FromLongLong(self->perm[i]);
+        if (!v) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyList_SET_ITEM(out, i, v);
+    }
+    return out;
+}
+
 static PyGetSetDef Tree_getset[] = {
+    {"nodes", (getter)Tree_get_nodes, NULL,
+     "the nodes, preorder: (centre, half extents, radius, start, count, right (-1: leaf), depth); for inspection", NULL},
+    {"order", (getter)Tree_get_order, NULL, "reordered position -> original point index (a node holds order[start:start + count])",
+     NULL},
     {"size", (getter)Tree_get_size, NULL, "number of points", NULL},
     {"node_count", (getter)Tree_get_node_count, NULL, "number of tree nodes", NULL},
     {"depth", (getter)Tree_get_depth, NULL, "number of levels (a single leaf: 1)", NULL},
@@ -285,9 +362,11 @@ static PyObject *Tree_repr(TreeObject *self) {
 
 PyDoc_STRVAR(Tree_doc,
              "Tree(points, leaf_size=8)\n\n"
-             "Bounding-volume tree (box + sphere per node, median split on the longest\n"
-             "axis) over a C-contiguous float64 (n, 3) point buffer, n >= 1, finite.\n"
-             "The points are copied. Attributes: size, node_count, depth, leaf_size, nbytes.");
+             "Bounding-volume tree (box + sphere per node, sliding-midpoint split on the\n"
+             "longest axis: at the box's midpoint, but never fewer than a quarter of the\n"
+             "points on a side) over a C-contiguous float64 (n, 3) point buffer, n >= 1,\n"
+             "finite. The points are copied. Attributes: size, node_count, depth,\n"
+             "leaf_size, nbytes, nodes, order.");
 
 PyTypeObject TreeType = {
     PyVarObject_HEAD_INIT(NULL, 0).tp_name = "clearance.server.native._native.Tree",

@@ -109,3 +109,10 @@ def test_the_motion_bench_agrees_with_dense_sampling(small):
     r = arm.run_motion(engine, case, list(zip(Q0, Q1)), dense=200)
     assert r["segments"] == 4 and sum(r["verdicts"].values()) == 4
     assert r["disagreements_with_sampling"] == 0
+
+
+def test_the_crane_batch_range_is_the_crane_controllers_influence_distance():
+    """The batch bench's rho_0 row asks for the controller's influence distance (the server cannot import it)."""
+    from clearance.controller.law import Gains
+
+    assert arm.CRANE_RHO_0_M == Gains().rho_0_m

@@ -96,6 +96,51 @@ def test_tree_attributes():
     assert "size=1000" in repr(t)
 
 
+def tree_invariants(t: _native.Tree, P: np.ndarray) -> list[tuple]:
+    """Check every node of t over the points P (n, 3): box and sphere hold its points, the children
+    split its points (each >= a quarter), leaves <= leaf_size, the depth within log_{4/3}; returns the nodes."""
+    nodes, order = t.nodes, np.asarray(t.order)
+    assert len(nodes) == t.node_count and sorted(order.tolist()) == list(range(len(P)))
+    slack = 1e-12 * (1.0 + np.abs(P).max())
+    for i, (c, h, r, start, count, right, depth) in enumerate(nodes):
+        pts = P[order[start:start + count]]
+        assert np.all(np.abs(pts - c) <= np.asarray(h) + slack), i
+        assert np.sqrt(((pts - c) ** 2).sum(1)).max() <= r + slack, i
+        if right < 0:
+            assert count <= t.leaf_size, i
+            continue
+        left = nodes[i + 1]
+        assert left[3] == start and nodes[right][3] == start + left[4] and left[4] + nodes[right][4] == count, i
+        assert min(left[4], nodes[right][4]) >= math.ceil(count / 4), i
+        assert left[6] == nodes[right][6] == depth + 1
+    assert t.depth <= 1 + math.ceil(math.log(max(len(P) / t.leaf_size, 1.0)) / math.log(4 / 3)) + 1
+    return nodes
+
+
+@pytest.mark.parametrize("leaf", [1, 4, 8, 16])
+def test_tree_nodes_hold_their_points(leaf):
+    rng = np.random.default_rng(leaf)
+    for P in (rng.random((1000, 3)), rng.normal(size=(777, 3)) * [1.0, 0.01, 3.0], np.zeros((40, 3)),
+              np.repeat(rng.random((5, 3)), 30, axis=0)):
+        tree_invariants(_native.Tree(np.ascontiguousarray(P), leaf_size=leaf), P)
+
+
+def test_tree_keeps_apart_what_lies_apart():
+    """A post (30 % of the points) beside a table top (70 %): the root's children are the two, not
+    halves by count that each hold some of both (boxes as large as the root's, which prune nothing)."""
+    rng = np.random.default_rng(3)
+    table = np.c_[rng.uniform(0.6, 1.5, 700), rng.uniform(-0.6, 0.6, 700), np.zeros(700)]
+    post = np.c_[np.full(300, -0.35) + rng.normal(0, 0.01, 300), rng.normal(0.45, 0.01, 300), rng.uniform(-0.2, 1.2, 300)]
+    P = np.ascontiguousarray(np.vstack([table, post]))
+    t = _native.Tree(P, leaf_size=4)
+    nodes = tree_invariants(t, P)
+    order = np.asarray(t.order)
+    root = nodes[0]
+    for child in (nodes[1], nodes[root[5]]):
+        idx = order[child[3]:child[3] + child[4]]
+        assert np.all(idx < 700) or np.all(idx >= 700)
+
+
 def test_tree_copies_points():
     A = np.random.default_rng(1).random((50, 3))
     B = np.array([[5.0, 5.0, 5.0]])
