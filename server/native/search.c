@@ -303,6 +303,14 @@ AVX2 static double min_d2_avx2(const double *ax, const double *ay, const double 
         __m256d d2 = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy)), _mm256_mul_pd(dz, dz));
         m = _mm256_min_pd(m, d2);
     }
+    if (i < ca && ca >= 4) { /* the tail as one window ending at ca: lanes seen twice do not change a minimum */
+        i = ca - 4;
+        __m256d dx = _mm256_sub_pd(_mm256_loadu_pd(ax + i), vx);
+        __m256d dy = _mm256_sub_pd(_mm256_loadu_pd(ay + i), vy);
+        __m256d dz = _mm256_sub_pd(_mm256_loadu_pd(az + i), vz);
+        m = _mm256_min_pd(m, _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy)), _mm256_mul_pd(dz, dz)));
+        i = ca;
+    }
     __m128d h = _mm_min_pd(_mm256_castpd256_pd128(m), _mm256_extractf128_pd(m, 1));
     h = _mm_min_sd(h, _mm_unpackhi_pd(h, h));
     double r = _mm_cvtsd_f64(h);
@@ -329,6 +337,17 @@ AVX2 static void pose_avx2(const double *bx, const double *by, const double *bz,
         _mm256_storeu_pd(qz + j, _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[6], x), _mm256_mul_pd(r[7], y)),
                                                              _mm256_mul_pd(r[8], z)), r[11]));
     }
+    if (j < n && n >= 4) { /* the tail as one window ending at n: a point posed twice gets the same value */
+        j = n - 4;
+        const __m256d x = _mm256_loadu_pd(bx + j), y = _mm256_loadu_pd(by + j), z = _mm256_loadu_pd(bz + j);
+        _mm256_storeu_pd(qx + j, _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[0], x), _mm256_mul_pd(r[1], y)),
+                                                             _mm256_mul_pd(r[2], z)), r[9]));
+        _mm256_storeu_pd(qy + j, _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[3], x), _mm256_mul_pd(r[4], y)),
+                                                             _mm256_mul_pd(r[5], z)), r[10]));
+        _mm256_storeu_pd(qz + j, _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[6], x), _mm256_mul_pd(r[7], y)),
+                                                             _mm256_mul_pd(r[8], z)), r[11]));
+        j = n;
+    }
     if (j < n) pose_scalar(bx + j, by + j, bz + j, n - j, P, qx + j, qy + j, qz + j);
 }
 
@@ -343,6 +362,15 @@ AVX2 static void screen_avx2(const double *qx, const double *qy, const double *q
         __m256d gz = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(_mm256_loadu_pd(qz + j), cz)), hz), zero);
         _mm256_storeu_pd(g2 + j, _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(gx, gx), _mm256_mul_pd(gy, gy)),
                                                _mm256_mul_pd(gz, gz)));
+    }
+    if (j < n && n >= 4) { /* the tail as one window ending at n (same values written twice) */
+        j = n - 4;
+        __m256d gx = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(_mm256_loadu_pd(qx + j), cx)), hx), zero);
+        __m256d gy = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(_mm256_loadu_pd(qy + j), cy)), hy), zero);
+        __m256d gz = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(_mm256_loadu_pd(qz + j), cz)), hz), zero);
+        _mm256_storeu_pd(g2 + j, _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(gx, gx), _mm256_mul_pd(gy, gy)),
+                                               _mm256_mul_pd(gz, gz)));
+        j = n;
     }
     if (j < n) screen_scalar(qx + j, qy + j, qz + j, n - j, B, g2 + j);
 }
