@@ -35,7 +35,9 @@ def run(args: argparse.Namespace) -> int:
     _table([("cloud", "frame", "points", "version", "sha256")]
            + [(c.name, c.frame, c.n_points, c.version, c.sha256[:16]) for c in o.clouds])
     print()
-    _table([("pair a", "pair b", "margin_m")] + [(p.a, p.b, f"{p.margin_m:.3f}") for p in o.pairs])
+    # range_m: how far the pair is computed (its own, issue 12, else the server's range)
+    _table([("pair a", "pair b", "margin_m", "range_m")]
+           + [(p.a, p.b, f"{p.margin_m:.3f}", f"{o.range_of(p.a, p.b):.3f}") for p in o.pairs])
     if o.robots:
         print()
         _table([("robot", "kind", "joints", "clouds", "source")]

@@ -12,6 +12,8 @@ DH ``joints``). The fields this module reads (the shipped example:
     spacing_m = 0.009                  # the link clouds' spacing
     env_margin_m = 0.05                # every moving link with geometry against every world cloud
     self_margin_m = 0.03               # the self-collision pairs (MoveIt's rule, server.model.self_collision)
+    self_range_m = 0.1                 # optional: how far the server computes the self pairs (default range_m)
+    env_range_m = 0.3                  # optional: ... and the environment pairs
     disable_pairs = [["iiwa_link_1", "table"]]   # generated pairs not to monitor (either order)
 
     [control.<name>]                   # the controller's side (a URDF has no acceleration limits)
@@ -23,7 +25,7 @@ DH ``joints``). The fields this module reads (the shipped example:
     velocity_scale = 1.0               # the URDF's velocity limits scaled by this
     q_centre_deg = [...]               # the law's joint-centring posture (default mid-range)
     posture_weights = [...]
-    gains = { rho_0_m = 0.5, ... }     # controller.law.Gains fields
+    gains = { rho_0_m = 0.5, ... }     # controller.law.Gains fields (rho_0_self_m: the self pairs')
 
 World clouds with ``generate = "solids"`` (server.model.solids) give the true
 geometry of the ground truth as well. Top-level ``[[pairs]]`` naming a link of
@@ -31,6 +33,13 @@ the robot are added (or replace an automatic pair's margin).
 
 Until the server reads URDF robots itself, the demo puts the link clouds and
 these pairs to it (``server_setup``) and the controller sends poses.
+
+Every monitored pair must be computed by the server at least out to the law's
+influence distance for it (``Gains.rho_0_m``, a self pair's ``rho_0_self_m``):
+``ArmSetup.pair_ranges`` gives each pair's range (``range_m``, ``self_range_m``,
+``env_range_m``, a ``[[pairs]]`` entry's ``range_m``) with its field, and
+controller.law.arm_gains refuses a scene that falls short, naming the field,
+instead of a protective stop at every cycle.
 """
 from __future__ import annotations
 
@@ -43,11 +52,12 @@ import numpy as np
 
 from clearance.controller.arm import TASK_POSITION, ArmKinematics
 from clearance.proto.errors import InvalidInput, UnknownObject
+from clearance.proto.messages import DEFAULT_RANGE_M
 from clearance.server.model import tables
 
 #: The robot table's fields: the server's (server.scene's URDF robots), read alike here.
 ROBOT_FIELDS = {"urdf", "base_xyz_m", "base_rpy_deg", "package_paths", "spacing_m", "seed", "cloud_prefix",
-                "env_margin_m", "env_clouds", "self_margin_m", "disable_pairs", "self_collision_samples",
+                "env_margin_m", "env_clouds", "self_margin_m", "self_range_m", "env_range_m", "disable_pairs", "self_collision_samples",
                 "self_collision_margin_m", "self_collision_cache"}
 CONTROL_FIELDS = {"tcp_link", "tcp_offset_m", "task", "a_max", "v_max", "velocity_scale", "q_centre_deg",
                   "posture_weights", "gains", "q_hold"}
@@ -91,7 +101,9 @@ class ArmSetup:
     kin : the law's model. urdf_path : the resolved URDF. world : world cloud name ->
     its solids (only clouds with ``generate = "solids"``). pairs : ((a, b, margin_m), ...)
     the monitored pairs naming the robot's links (links are cloud names). gains :
-    Gains overrides from the scene. spacing_m : the link clouds' spacing.
+    Gains overrides from the scene (checked with the pair ranges by controller.law.arm_gains).
+    spacing_m : the link clouds' spacing. pair_ranges : (a, b) of each pair -> (how far the server
+    computes it, m: its own range, else range_m; the scene field that sets it).
     """
 
     robot: str
@@ -107,6 +119,7 @@ class ArmSetup:
     spacing_m: float
     scene_path: str
     table: Mapping[str, Any] = field(repr=False)
+    pair_ranges: Mapping[tuple[str, str], tuple[float, str]] = field(default_factory=dict)
 
     @property
     def link_clouds_names(self) -> tuple[str, ...]:
@@ -158,10 +171,12 @@ def load_arm(table: Mapping[str, Any], robot: str, scene_path: str, *, with_self
     kin = _kinematics(table, robot, tree)
     spacing = tables.number(rt, "spacing_m", w, 0.009, sign="> 0")
     world, world_spacing = _world_solids(table)
-    pairs = _pairs(table, robot, kin, model, rt, w, with_self_pairs, base_dir)
+    range_m = float(table.get("range_m", DEFAULT_RANGE_M))
+    pairs, ranges = _pairs(table, robot, kin, model, rt, w, with_self_pairs, base_dir, range_m)
     gains = dict(table.get("control", {}).get(robot, {}).get("gains", {}))
-    return ArmSetup(robot, str(table.get("name", "")), float(table.get("range_m", 1.0)), kin, urdf_path, pkg, world,
-                    world_spacing, pairs, gains, spacing, os.path.abspath(scene_path), table)
+    return ArmSetup(robot, str(table.get("name", "")), range_m, kin, urdf_path, pkg, world,
+                    world_spacing, pairs, gains, spacing, os.path.abspath(scene_path), table,
+                    {(a, b): ranges[frozenset((a, b))] for a, b, _ in pairs})
 
 
 def _base_pose(rt: Mapping[str, Any], w: str) -> np.ndarray:
@@ -226,12 +241,18 @@ def world_cloud_names(table: Mapping[str, Any]) -> tuple[str, ...]:
 
 
 def _pairs(table: Mapping[str, Any], robot: str, kin: ArmKinematics, model: Any, rt: Mapping[str, Any], w: str,
-           with_self: bool, base_dir: str) -> tuple[tuple[str, str, float], ...]:
+           with_self: bool, base_dir: str, range_m: float
+           ) -> tuple[tuple[tuple[str, str, float], ...], dict[frozenset, tuple[float, str]]]:
     """The server's rules (server.scene): environment pairs (every link with geometry that a joint moves x every
     world cloud, or env_clouds), self pairs (MoveIt's, server.model.self_collision), minus disable_pairs
-    (which must name generated pairs); then the top-level [[pairs]] naming a link are added or override."""
+    (which must name generated pairs); then the top-level [[pairs]] naming a link are added or override.
+    Also each pair's range (the server's: its own, else range_m) with the field that sets it."""
     env_m = tables.number(rt, "env_margin_m", w, DEFAULT_ENV_MARGIN_M, sign=">= 0")
     self_m = tables.number(rt, "self_margin_m", w, DEFAULT_SELF_MARGIN_M, sign=">= 0")
+    whole = (range_m, "range_m")
+    env_r = (tables.number(rt, "env_range_m", w, sign="> 0"), f"{w}.env_range_m") if "env_range_m" in rt else whole
+    self_r = (tables.number(rt, "self_range_m", w, sign="> 0"), f"{w}.self_range_m") if "self_range_m" in rt else whole
+    ranges: dict[frozenset, tuple[float, str]] = {}
     geom = [l.name for l in model.links if l.collisions or l.visuals]
     tree = kin.tree
     moving = [n for n in geom if np.any(tree.q_index[_ancestor_links(tree, n)] >= 0)]
@@ -245,6 +266,7 @@ def _pairs(table: Mapping[str, Any], robot: str, kin: ArmKinematics, model: Any,
     for cloud in world:
         for link in moving:
             out[frozenset((link, cloud))] = (link, cloud, env_m)
+            ranges[frozenset((link, cloud))] = env_r
     if with_self:
         from clearance.server.model.self_collision import compute_self_collision_pairs
 
@@ -254,6 +276,7 @@ def _pairs(table: Mapping[str, Any], robot: str, kin: ArmKinematics, model: Any,
             cache_dir=_cache_dir(rt.get("self_collision_cache", False), w, base_dir))
         for a, b in sc.checked:
             out[frozenset((a, b))] = (a, b, self_m)
+            ranges[frozenset((a, b))] = self_r
     dis = rt.get("disable_pairs", [])
     if not (isinstance(dis, list) and all(isinstance(p, list) and len(p) == 2 and all(isinstance(x, str) for x in p)
                                           for p in dis)):
@@ -267,7 +290,9 @@ def _pairs(table: Mapping[str, Any], robot: str, kin: ArmKinematics, model: Any,
         a, b = p.get("a"), p.get("b")
         if a in kin.links or b in kin.links:
             out[frozenset((a, b))] = (a, b, tables.number(p, "margin_m", f"pairs[{i}]", sign=">= 0"))
-    return tuple(out.values())
+            ranges[frozenset((a, b))] = ((tables.number(p, "range_m", f"pairs[{i}]", sign="> 0"), f"pairs[{i}].range_m")
+                                         if "range_m" in p else whole)
+    return tuple(out.values()), {k: ranges[k] for k in out}
 
 
 def _ancestor_links(tree: Any, link: str) -> list[int]:

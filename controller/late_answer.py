@@ -38,7 +38,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from clearance.controller.trust import PairView, UntrustedDistance
+from clearance.controller.trust import PairView, SeenRange, UntrustedDistance, seen_range_of
 
 
 @dataclass(frozen=True)
@@ -113,13 +113,13 @@ def reserve_m(view: PairView, moved: Mapping[str, float]) -> float:
     return moved.get(view.a, 0.0) + moved.get(view.b, 0.0)
 
 
-def late_views(views: Sequence[PairView], moved: Mapping[str, float], *, links: Any, seen_range_m: float,
+def late_views(views: Sequence[PairView], moved: Mapping[str, float], *, links: Any, seen_range_m: SeenRange,
                what: str) -> tuple[list[PairView], float]:
     """The pairs of a late answer, each distance reduced by what its link(s) may have moved
     since; UntrustedDistance (a protective stop) when a pair is then no longer proven beyond its
     safety distance, or a robot link of a pair (``links``: the robot's link names) has no
     known extent. A clear pair is proven beyond
-    ``seen_range_m`` (controller.trust) and stays clear. Returns (the views in the answer's
+    ``seen_range_m`` (controller.trust: one number, or per pair, the law's ``influence_m``) and stays clear. Returns (the views in the answer's
     order, the largest reserve taken, m). ``what`` names the answer in the message."""
     out = []
     worst = 0.0
@@ -130,7 +130,7 @@ def late_views(views: Sequence[PairView], moved: Mapping[str, float], *, links: 
                                     f"of pair ({v.a}, {v.b})")
         r = reserve_m(v, moved)
         worst = max(worst, r)
-        left = (seen_range_m if math.isinf(v.distance_m) else v.distance_m) - r
+        left = (seen_range_of(seen_range_m, v.a, v.b) if math.isinf(v.distance_m) else v.distance_m) - r
         if not left > v.margin_m:
             d = "clear" if math.isinf(v.distance_m) else f"at {v.distance_m:.3f} m"
             raise UntrustedDistance(f"{what}: pair ({v.a}, {v.b}) {d}, less {r:.3f} m it may have closed "

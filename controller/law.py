@@ -50,7 +50,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields, replace
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -77,6 +77,7 @@ from clearance.controller.linalg import (  # noqa: F401  (re-exported)
 )
 from clearance.controller.robot import Frames, RobotKinematics, as_kinematics, distance_gradient, relative_jacobian  # noqa: F401
 from clearance.controller.trust import NoSafeCommand, PairView, ProtectiveStop, UntrustedDistance, check_pairs  # noqa: F401
+from clearance.proto.errors import InvalidInput
 
 MODE_AVOID = "avoid"
 MODE_CONVENTIONAL = "conventional"
@@ -139,6 +140,17 @@ class Gains:
         attraction alone is capped at it too (feature cap).
     rho_0_m : influence distance of (4-5); must be <= the server's range (a clear
         pair proven only beyond less than rho_0 is untrusted).
+    rho_0_self_m : the influence distance of the self pairs (both sides links of the
+        controlled robot), None = rho_0_m. An arm's links are always near each other
+        across its joints: repelling them from rho_0 away holds the null space for
+        little, and the server need compute such a pair only out to its own
+        influence distance (a scene's self_range_m; a query's cost grows with the
+        range). It must
+        be 0 < rho_0_self_m <= rho_0_m: the server's range covers rho_0_m, so it covers
+        every pair's influence distance, and a self pair never reaches farther than a
+        world pair. The trust check wants a clear self pair proven beyond it, every other
+        pair beyond rho_0_m; the budget and the filter still act on every distance the
+        server reports.
     safety_m : the safety distance of every pair when the scene's per-pair margins
         are not used (paper mode); eta of a pair is sized so that
         |pdot_O| = eta_gain * pdot_max at its safety distance (control.md).
@@ -182,6 +194,7 @@ class Gains:
     k_v: float = 0.8
     pdot_max_m_s: float = 0.3
     rho_0_m: float = 0.6
+    rho_0_self_m: float | None = None
     safety_m: float = 0.10
     eta_gain: float = 1.0
     eta_body_gain: float = 1.0
@@ -217,6 +230,13 @@ class Gains:
     w_max_rad_s: float = 0.5
     orientation_tol_rad: float = 0.02
 
+    def __post_init__(self) -> None:
+        r = self.rho_0_self_m
+        if r is not None and not (isinstance(r, (int, float)) and not isinstance(r, bool)
+                                  and 0.0 < r <= self.rho_0_m):
+            raise ValueError(f"rho_0_self_m: expected 0 < rho_0_self_m <= rho_0_m = {self.rho_0_m} m (the server's "
+                             f"range covers rho_0_m, hence every pair's influence distance), or None, got {r!r}")
+
     @property
     def eta(self) -> float:
         """eta of the end-effector repulsion at the common safety distance, m^4/s."""
@@ -227,10 +247,12 @@ class Gains:
         """eta of the body repulsion at the common safety distance, m^4/s."""
         return self.eta_body_gain * eta_for(self.pdot_max_m_s, self.safety_m, self.rho_0_m)
 
-    def eta_at(self, safe_m: float, body: bool = False) -> float:
-        """eta sized so that |pdot_O| = gain * pdot_max at ``safe_m`` (kept below rho_0)."""
-        s = min(max(safe_m, 1e-3), 0.9 * self.rho_0_m)
-        return (self.eta_body_gain if body else self.eta_gain) * eta_for(self.pdot_max_m_s, s, self.rho_0_m)
+    def eta_at(self, safe_m: float, body: bool = False, rho_0_m: float | None = None) -> float:
+        """eta sized so that |pdot_O| = gain * pdot_max at ``safe_m`` (kept below the pair's influence
+        distance ``rho_0_m``, default the common rho_0_m)."""
+        rho_0 = self.rho_0_m if rho_0_m is None else rho_0_m
+        s = min(max(safe_m, 1e-3), 0.9 * rho_0)
+        return (self.eta_body_gain if body else self.eta_gain) * eta_for(self.pdot_max_m_s, s, rho_0)
 
 
 @dataclass
@@ -258,13 +280,15 @@ class LawOutput:
 @dataclass
 class _Pair:
     """A checked pair within reach of the law: its view, direction, the relative point
-    Jacobian J_rel (3, dof), the distance gradient g = n^T J_rel, the safety distance."""
+    Jacobian J_rel (3, dof), the distance gradient g = n^T J_rel, the safety distance,
+    the influence distance (ControlLaw.influence_m)."""
 
     view: PairView
     n: np.ndarray
     J_rel: np.ndarray
     grad: np.ndarray
     safe_m: float
+    rho_0_m: float
 
 
 class ControlLaw:
@@ -364,7 +388,7 @@ class ControlLaw:
         margin_m); dt: the period, s. Raises ProtectiveStop (UntrustedDistance, NoSafeCommand)
         when no command can be trusted."""
         g, F = self.g, self.features
-        views = [self._canonical(v) for v in check_pairs(pairs, seen_range_m=g.rho_0_m)]
+        views = [self._canonical(v) for v in check_pairs(pairs, seen_range_m=self.influence_m)]
         q = np.asarray(q, dtype=float)
         fr = self.kin.frames(q)
         p = fr.p_tcp
@@ -441,6 +465,11 @@ class ControlLaw:
         return LawOutput(qdot, pdot_cmd, p, error, state, d_min, scale, terms)
 
     # ------------------------------------------------------------ pieces
+    def influence_m(self, a: str, b: str) -> float:
+        """The influence distance of pair (a, b), metres (pair_influence_m): the distance a clear pair
+        must be proven beyond (controller.trust)."""
+        return pair_influence_m(self.g, self.kin.links, a, b)
+
     def _canonical(self, v: PairView) -> PairView:
         """The pair in the order the law reads it (a pair is unordered; side a tells an end-effector
         pair (6) from a body pair (11)): an end-effector link against something the joints cannot
@@ -486,7 +515,7 @@ class ControlLaw:
             self._last_n[v.key] = n
             safe = v.margin_m if self.features.pair_margins else self.g.safety_m
             J_rel = relative_jacobian(fr, self.kin.links, v.a, v.b, v.point_a, v.point_b)
-            out.append(_Pair(v, n, J_rel, n @ J_rel, safe))
+            out.append(_Pair(v, n, J_rel, n @ J_rel, safe, self.influence_m(v.a, v.b)))
         for key in [k for k in self._last_n if k not in live]:
             del self._last_n[key]
         return out
@@ -506,11 +535,13 @@ class ControlLaw:
             seen.add(key)
             is_ee = c.view.a in self.ee_links
             if is_ee and F.sliding:
-                pdot_G = self._slide(key, pdot_G, c.n, rho, p)
+                # a pair of a shorter influence distance (a self pair) slides within it only
+                start = g.slide_start_m if c.rho_0_m == g.rho_0_m else min(g.slide_start_m, c.rho_0_m)
+                pdot_G = self._slide(key, pdot_G, c.n, rho, p, start)
             if filter_only:
                 continue
             safe = c.safe_m if F.pair_margins else g.safety_m
-            v = repulsion(rho, c.n, g.eta_at(safe, body=not is_ee), g.rho_0_m, g.rho_min_m)  # (5)
+            v = repulsion(rho, c.n, g.eta_at(safe, not is_ee, c.rho_0_m), c.rho_0_m, g.rho_min_m)  # (5)
             vf = self._filt.get(key)
             vf = v * alpha if vf is None else vf + alpha * (v - vf)
             self._filt[key] = vf
@@ -622,17 +653,18 @@ class ControlLaw:
                 f"{worst.safe_m:.3f} m" if worst is not None else ""))
         return res.qdot
 
-    def _slide(self, key: tuple[str, str], pdot_G: np.ndarray, n: np.ndarray, rho: float, p: np.ndarray) -> np.ndarray:
+    def _slide(self, key: tuple[str, str], pdot_G: np.ndarray, n: np.ndarray, rho: float, p: np.ndarray,
+               start_m: float) -> np.ndarray:
         """Turn the attraction's component into the obstacle sideways (sliding + vortex).
 
-        h(rho) fades the term in; the vortex direction is t = s (z x n), horizontal,
-        with the sense s chosen once per approach (toward the goal side when the
+        h(rho) fades the term in from start_m (slide_start_m, or a self pair's shorter influence
+        distance); the vortex direction is t = s (z x n), horizontal, with the sense s chosen once per approach (toward the goal side when the
         attraction has a tangential part, else toward the robot's vertical axis
         through its base: the slew axis, the free side for a crane) and kept until
         the pair leaves the activation range.
         """
         g = self.g
-        h = activation(rho, g.slide_full_m, g.slide_start_m)
+        h = activation(rho, min(g.slide_full_m, start_m), start_m)
         if h <= 0.0:
             self._sense.pop(key, None)
             return pdot_G
@@ -702,6 +734,34 @@ class ControlLaw:
 
 
 # ------------------------------------------------------------------ helpers for set-up
+def arm_gains(setup: Any, overrides: Mapping[str, Any] | None = None) -> Gains:
+    """The law's Gains of a URDF arm's scene, checked (controller.arm_scene.ArmSetup: ``gains``, its
+    ``[control.<robot>] gains`` table, then ``overrides``). InvalidInput naming the field: a field Gains
+    has not, a bad value (rho_0_self_m), or a pair the scene has the server compute less far
+    (``setup.pair_ranges``) than the law's influence distance for it (every answer would be a stop)."""
+    w = f"control.{setup.robot}.gains"
+    try:
+        g = Gains(**{**setup.gains, **dict(overrides or {})})
+    except TypeError as exc:  # a field Gains has not
+        raise InvalidInput(f"{w}: {exc} (expected fields of controller.law.Gains)") from None
+    except ValueError as exc:
+        raise InvalidInput(f"{w}.{exc}") from None
+    for (a, b), (r, where) in setup.pair_ranges.items():
+        need = pair_influence_m(g, setup.kin.links, a, b)
+        if not r >= need:
+            which = "rho_0_m" if need == g.rho_0_m else "rho_0_self_m"
+            raise InvalidInput(f"{where}: expected >= the law's influence distance {need} m ({w}.{which}) for pair "
+                               f"({a}, {b}), got {r} (the server would not see that pair as far as the law must)")
+    return g
+
+
+def pair_influence_m(gains: Gains, links: Any, a: str, b: str) -> float:
+    """The influence distance of pair (a, b), metres: ``gains.rho_0_self_m`` for a self pair (both
+    sides in ``links``, the controlled robot's link names) when it is set, else ``gains.rho_0_m``."""
+    r = gains.rho_0_self_m
+    return gains.rho_0_m if r is None or a not in links or b not in links else r
+
+
 def solve_tcp_ik(model: Any, p_world: Sequence[float], q_seed: Sequence[float], gains: Gains = Gains(),
                  *, tol_m: float = 1e-6, max_iter: int = 2000) -> np.ndarray:
     """q (dof,) with the TCP at ``p_world`` (3,), the redundancy resolved by the posture term.

@@ -141,10 +141,11 @@ class LinkExtents:
     """The robot's link spheres as the server holds the clouds (``objects``: CloudInfo.centre_local_m,
     radius_m), fetched off the loop by a thread: at start (until the server answers) and again
     whenever an answer's scene version differs from the one they were read at. The loop reads
-    ``motion_for(version)``: the MotionBound of that version, or None (then a late answer is a stop)."""
+    ``motion_for(version)``: the MotionBound of that version, or None (then a late answer is a stop).
+    on_objects : called with each objects reply it reads (the controller checks the server's pair ranges)."""
 
-    def __init__(self, client: Any, kin: Any) -> None:
-        self._client, self._kin = client, kin
+    def __init__(self, client: Any, kin: Any, on_objects: Any = None) -> None:
+        self._client, self._kin, self._on_objects = client, kin, on_objects
         self._lock = threading.Lock()
         self._want = threading.Event()
         self._stop = threading.Event()
@@ -183,6 +184,8 @@ class LinkExtents:
             spheres = {c.name: LinkSphere(np.asarray(c.centre_local_m, dtype=float), float(c.radius_m))
                        for c in rep.clouds if c.centre_local_m is not None and c.radius_m is not None}
             motion = MotionBound(self._kin, spheres)
+            if self._on_objects is not None:
+                self._on_objects(rep)
             with self._lock:
                 self._version, self._motion = rep.scene_version, motion
                 again = self._wanted_version is not None and self._wanted_version != rep.scene_version
@@ -222,7 +225,7 @@ class Controller(Lifecycle):
         from clearance.client.client import Client
         from clearance.controller.arm_scene import is_urdf_robot, resolve_scene
         from clearance.controller.budget import answer_age_bound_s
-        from clearance.controller.law import ControlLaw, Gains
+        from clearance.controller.law import ControlLaw, Gains, arm_gains
         from clearance.proto import control
         from clearance.proto.session import open_session
         from clearance.server.scene import robot_from_scene, scene_table
@@ -236,7 +239,8 @@ class Controller(Lifecycle):
 
             setup = load_arm(table, cfg.robot, scene_path)
             self.model = setup.kin
-            self.law = ControlLaw(self.model, Gains(**{**setup.gains, **dict(cfg.law_overrides)}))
+            # checked: the gains, and the scene's pair ranges against the law's influence distances
+            self.law = ControlLaw(self.model, arm_gains(setup, dict(cfg.law_overrides)))
             #: the arm's monitored pairs (the scene's rules: controller.arm_scene) -> their margins: each
             #: must be in every answer, at that margin
             self.expected_pairs = {(a, b): m for a, b, m in setup.pairs}
@@ -250,6 +254,11 @@ class Controller(Lifecycle):
             #: at that margin
             self.expected_pairs = {(p["a"], p["b"]): float(p["margin_m"]) for p in table.get("pairs", [])
                                    if p.get("a") in links or p.get("b") in links}
+            for i, p in enumerate(table.get("pairs", [])):  # (an arm's: arm_gains checks them)
+                r, a, b = p.get("range_m"), p.get("a"), p.get("b")
+                if (a, b) in self.expected_pairs and r is not None and not r >= self.law.influence_m(a, b):
+                    raise ValueError(f"pairs[{i}].range_m: expected >= the law's influence distance "
+                                     f"{self.law.influence_m(a, b)} m for pair ({a}, {b}), got {r}")
             self._ask = lambda q: self.client.distance(robot=cfg.robot, q=q)  # noqa: E731
         self.session = open_session(cfg.transport, role="client")
         # the budget's latency bounds the answers the loop may act on (controller.budget)
@@ -264,7 +273,7 @@ class Controller(Lifecycle):
         wait_s = cfg.query_timeout_s if cfg.late_answers else cfg.on_time_s
         self.client = Client(self.session, scene=cfg.scene_name, timeout_s=wait_s, use_querier=True,
                              client_id=f"control-{cfg.robot}-{os.getpid()}")
-        self.extents = LinkExtents(self.client, self.law.kin)
+        self.extents = LinkExtents(self.client, self.law.kin, self._check_ranges)
         key = lambda leaf: control.crane_key(cfg.scene_name, cfg.robot, leaf)  # noqa: E731
         self.pub_cmd = self.session.declare_publisher(key(control.COMMAND))
         self.pub_status = self.session.declare_publisher(key(control.STATUS))
@@ -280,6 +289,17 @@ class Controller(Lifecycle):
                  "waited for up to %.1f ms, none older than %.1f ms (budget latency %.0f ms), keys %s, pid %d",
                  cfg.robot, cfg.scene_name, cfg.period_s * 1e3, cfg.on_time_s * 1e3, cfg.query_timeout_s * 1e3,
                  self.max_answer_age_s * 1e3, self.law.g.latency_s * 1e3, key("*"), os.getpid())
+
+    def _check_ranges(self, objects: Any) -> None:
+        """Say at once when the server computes a monitored pair less far than the law's influence distance
+        for it (the scene it was started with differs): every answer is then a protective stop."""
+        from clearance.controller.trust import short_ranges
+
+        short = short_ranges(objects, list(self.expected_pairs), self.law.influence_m)
+        if short and objects.scene_version != getattr(self, "_ranges_logged", None):
+            self._ranges_logged = objects.scene_version
+            log.error("clearance control: the server computes %d monitored pair(s) less far than the law's influence "
+                      "distance; every answer will be a protective stop: %s", len(short), "; ".join(short))
 
     def _on_state(self, sample: Any) -> None:
         try:
@@ -367,7 +387,7 @@ class Controller(Lifecycle):
             out = None
             if reply is not None:
                 try:  # an answer that cannot be trusted is no answer (controller.trust)
-                    views = check_pairs(reply.pairs, seen_range_m=law.g.rho_0_m, expected=self.expected_pairs)
+                    views = check_pairs(reply.pairs, seen_range_m=law.influence_m, expected=self.expected_pairs)
                     # the age of the poses when the command goes out (the law's allowance included)
                     answer_age = time.monotonic() - st.stamp_s + cfg.law_allowance_s
                     if answer_age > max_age:
@@ -387,7 +407,7 @@ class Controller(Lifecycle):
                             raise UntrustedDistance(f"{what}: the links' extents of scene version "
                                                     f"{reply.scene_version} are not known yet")
                         moved = motion.per_link(st.q, st.qdot, answer_age)
-                        views, reserve = late_views(views, moved, links=law.kin.links, seen_range_m=law.g.rho_0_m,
+                        views, reserve = late_views(views, moved, links=law.kin.links, seen_range_m=law.influence_m,
                                                     what=what)
                     out = law.step(np.asarray(st.q), views, period)  # stepped while stopped too: its checks count
                     age_cmd = time.monotonic() - st.stamp_s  # by the command, which goes out now
@@ -396,7 +416,7 @@ class Controller(Lifecycle):
                                                 f"the budget covers ({max_age * 1e3:.1f} ms)")
                     if late and age_cmd > answer_age:  # the law overran its allowance: check again, for now
                         moved = motion.per_link(st.q, st.qdot, age_cmd)
-                        _, reserve = late_views(checked, moved, links=law.kin.links, seen_range_m=law.g.rho_0_m,
+                        _, reserve = late_views(checked, moved, links=law.kin.links, seen_range_m=law.influence_m,
                                                 what=f"{what}, by the command {age_cmd * 1e3:.1f} ms")
                     if reserve > 0.0 and not stopped:
                         self.late_used += 1

@@ -7,7 +7,9 @@ stop, exactly like a missing or late answer (README "Fail-safe"):
 
 - distance NaN, negative, or not a number;
 - a clear pair (distance inf) whose proven lower bound is NaN or below the
-  law's influence distance: the server cannot see as far as the law must;
+  law's influence distance for that pair (``seen_range_m``: one number for every
+  pair, or a function of the pair, the law's ``influence_m``: a self pair's may be
+  shorter): the server cannot see as far as the law must;
 - a finite distance without finite closest points, or whose direction is not a
   unit vector (a zero direction is allowed only at contact, distance 0: the law
   then keeps the pair's last direction, and stops when it never saw one);
@@ -21,7 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence, Union
 
 import numpy as np
 
@@ -30,6 +32,15 @@ UNIT_TOL = 1e-6
 POINT_TOL_M = 1e-5
 #: A pair's margin as the server echoes it against the controller's (both read from one scene file).
 MARGIN_TOL_M = 1e-9
+
+
+#: How far a clear pair must be proven clear, metres: one number for every pair, or pair (a, b) -> metres.
+SeenRange = Union[float, Callable[[str, str], float]]
+
+
+def seen_range_of(seen_range_m: SeenRange, a: Any, b: Any) -> float:
+    """The distance pair (a, b) must be proven beyond when clear (``seen_range_m`` called, or the number)."""
+    return float(seen_range_m(a, b)) if callable(seen_range_m) else float(seen_range_m)
 
 
 class ProtectiveStop(Exception):
@@ -77,9 +88,10 @@ def _number(x: Any) -> float:
     return float(x)
 
 
-def check_pair(pr: Any, *, seen_range_m: float) -> PairView:
+def check_pair(pr: Any, *, seen_range_m: SeenRange) -> PairView:
     """Validate one pair result (duck-typed: a, b, distance_m, lower_bound_m, point_a_world,
-    point_b_world, direction_world, margin_m); UntrustedDistance says what is wrong."""
+    point_b_world, direction_world, margin_m); UntrustedDistance says what is wrong.
+    seen_range_m : the law's influence distance, for every pair or per pair (SeenRange)."""
     name = f"pair ({getattr(pr, 'a', '?')}, {getattr(pr, 'b', '?')})"
     d = _number(getattr(pr, "distance_m", None))
     if math.isnan(d) or d < 0.0:
@@ -89,9 +101,10 @@ def check_pair(pr: Any, *, seen_range_m: float) -> PairView:
         raise UntrustedDistance(f"{name}: margin {getattr(pr, 'margin_m', None)!r} (expected a finite number >= 0)")
     if math.isinf(d):
         lb = _number(getattr(pr, "lower_bound_m", None))
-        if not lb >= seen_range_m:  # also NaN
+        seen = seen_range_of(seen_range_m, getattr(pr, "a", None), getattr(pr, "b", None))
+        if not lb >= seen:  # also NaN
             raise UntrustedDistance(f"{name}: clear, but only proven beyond {lb!r} m, less than the law's "
-                                    f"influence distance {seen_range_m} m")
+                                    f"influence distance {seen} m for this pair")
         nan3 = np.full(3, math.nan)
         return PairView(pr.a, pr.b, d, nan3, nan3, None, margin)
     try:
@@ -118,7 +131,7 @@ def check_pair(pr: Any, *, seen_range_m: float) -> PairView:
     return PairView(pr.a, pr.b, d, pa, pb, unit, margin)
 
 
-def check_pairs(pairs: Iterable[Any], *, seen_range_m: float,
+def check_pairs(pairs: Iterable[Any], *, seen_range_m: SeenRange,
                 expected: Sequence[tuple[str, str]] | Mapping[tuple[str, str], float] | None = None) -> list[PairView]:
     """Every pair of an answer checked (check_pair; a PairView is already checked); with
     ``expected`` (the controller's monitored pairs, either order), a monitored pair missing
@@ -137,4 +150,18 @@ def check_pairs(pairs: Iterable[Any], *, seen_range_m: float,
                 if abs(got - margin) > MARGIN_TOL_M:
                     raise UntrustedDistance(f"pair ({a}, {b}): the server's margin {got} m is not the controller's "
                                             f"{margin} m (the server's model of the scene differs)")
+    return out
+
+
+def short_ranges(objects: Any, pairs: Iterable[tuple[str, str]], seen_range_m: SeenRange) -> list[str]:
+    """The pairs of ``pairs`` (the controller's monitored ones) that a server computes less far than the law
+    must see them: its ``objects`` reply's range for the pair (``ObjectsReply.range_of``: the pair's own, else the
+    server's range_m) below ``seen_range_m`` for it. Each as "(a, b): range r m < influence distance i m"; empty
+    when all are covered. Every answer of such a server would be a protective stop (check_pair): a controller
+    refuses it at start instead."""
+    out = []
+    for a, b in pairs:
+        have, need = float(objects.range_of(a, b)), seen_range_of(seen_range_m, a, b)
+        if not have >= need:
+            out.append(f"({a}, {b}): range {have} m < influence distance {need} m")
     return out

@@ -626,10 +626,21 @@ class RobotInfo(Message, frozen=True):
     source: str = ""
 
 
+class PairRange(Message, frozen=True):
+    """A monitored pair's own range (metres, <= the server's range_m, >= its margin): the pair's distance is
+    computed up to it; farther apart the pair is clear with a lower bound of at least range_m."""
+
+    a: str
+    b: str
+    range_m: float
+
+
 class ObjectsReply(Message, frozen=True):
     """Reply of ``.../objects``: clouds, pairs and robots of the current scene snapshot.
 
     range_m : distances up to this are exact; beyond it a pair is clear (inf).
+    pair_ranges : the pairs with a range of their own, below range_m (issue 12; absent from older servers:
+        every pair at range_m).
     """
 
     scene: str
@@ -640,6 +651,14 @@ class ObjectsReply(Message, frozen=True):
     pairs: tuple[Pair, ...] = ()
     robots: tuple[RobotInfo, ...] = ()
     protocol_version: int = 1
+    pair_ranges: tuple[PairRange, ...] = ()
+
+    def range_of(self, a: str, b: str) -> float:
+        """The range pair (a, b) (either order) is computed to: its own, else range_m."""
+        for p in self.pair_ranges:
+            if (p.a, p.b) in ((a, b), (b, a)):
+                return p.range_m
+        return self.range_m
 
 
 class StatsReply(Message, frozen=True):

@@ -4,7 +4,8 @@ A scene file (see scenes/paper.toml, the shipped default, and scenes/iiwa.toml) 
 ``range_m``, ``[robots.<name>]`` (a DH crane, CraneModel.from_dict; or a URDF robot,
 ``urdf = "robot.urdf"``: its link clouds and generated pairs, see URDF_FIELDS),
 ``[clouds.<name>]`` (generated or read from a file, attached to a robot link or
-the world) and ``[[pairs]]`` (a, b, margin_m). Relative file paths resolve
+the world) and ``[[pairs]]`` (a, b, margin_m, optional range_m: the pair's own range,
+see DistanceEngine.set_pair_ranges). Relative file paths resolve
 against the scene file's folder. Errors name the file and the field.
 ``urdf_scene`` is the scene of ``clearance serve --urdf`` (a URDF robot, no file).
 """
@@ -84,6 +85,9 @@ class Scene:
     generation_s: float = 0.0
     #: robot name -> the pairs generated for a URDF robot, monitored or disabled with the reason
     generated_pairs: Mapping[str, tuple[GeneratedPair, ...]] = field(default_factory=dict)
+    #: (a, b, range_m) of the monitored pairs with a range of their own (<= range_m, >= their margin):
+    #: a [[pairs]] entry's range_m, a URDF robot's self_range_m / env_range_m; the others' is range_m
+    pair_ranges: tuple[tuple[str, str, float], ...] = ()
     _by_robot: Mapping[str, tuple[tuple[str, str], ...]] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -224,27 +228,50 @@ def parse_scene(data: Mapping[str, Any], *, base_dir: str = ".", path: str | Non
 
     generated: dict[str, tuple[GeneratedPair, ...]] = {}
     pairs: dict[frozenset[str], Pair] = {}
+    ranges: dict[frozenset[str], float] = {}
     for rname, opts in urdf_options.items():
         generated[rname], monitored = _generated_pairs(rname, robots[rname], opts, clouds)
-        pairs.update({frozenset((p.a, p.b)): p for p in monitored})
-    listed = _listed_pairs(data, clouds, range_m)
-    for key, p in listed.items():  # the scene's word wins over a generated pair: its margin, or a disabled one
-        pairs[key] = p
+        for p, r in monitored:
+            pairs[frozenset((p.a, p.b))] = p
+            if r is not None:
+                ranges[frozenset((p.a, p.b))] = r
+    listed, listed_ranges = _listed_pairs(data, clouds, range_m)
+    for key, p in listed.items():  # the scene's word wins over a generated pair: its margin, or a disabled one,
+        pairs[key] = p             # and its range (none given: the scene's)
+        ranges.pop(key, None)
+    ranges.update(listed_ranges)
     generated = {r: tuple(_listed_in_scene(g, listed) for g in gs) for r, gs in generated.items()}
-    return Scene(name, range_m, robots, clouds, tuple(pairs.values()), path, generation_s, generated)
+    pair_ranges = tuple((pairs[k].a, pairs[k].b, r) for k, r in ranges.items())
+    return Scene(name, range_m, robots, clouds, tuple(pairs.values()), path, generation_s, generated, pair_ranges)
 
 
-def _listed_pairs(data: Mapping[str, Any], clouds: Mapping[str, SceneCloud], range_m: float) -> dict[frozenset[str], Pair]:
-    """The scene's [[pairs]], checked, by unordered key."""
+def _pair_range(t: Mapping[str, Any], key: str, w: str, margin_m: float, margin_key: str, range_m: float) -> float | None:
+    """An optional per-pair range ``t[key]``: None when absent; else checked >= the pairs' margin and <= the
+    scene's range (InvalidInput naming the field, what was expected and what came)."""
+    if key not in t:
+        return None
+    r = tables.number(t, key, w, sign="> 0")
+    if r > range_m:
+        raise InvalidInput(f"{w}.{key}: expected <= range_m = {range_m} m (the engine computes no farther), got {r}")
+    if r < margin_m:
+        raise InvalidInput(f"{w}.{key}: expected >= {margin_key} = {margin_m} m (a pair is always computed out to "
+                           f"its margin), got {r}")
+    return r
+
+
+def _listed_pairs(data: Mapping[str, Any], clouds: Mapping[str, SceneCloud], range_m: float
+                  ) -> tuple[dict[frozenset[str], Pair], dict[frozenset[str], float]]:
+    """The scene's [[pairs]], checked, by unordered key; and the ranges of those that give one."""
     raw_pairs = data.get("pairs", [])
     if not isinstance(raw_pairs, list):
         raise InvalidInput(f"pairs: expected a list of [[pairs]] tables, got {raw_pairs!r}")
     pairs: dict[frozenset[str], Pair] = {}
+    ranges: dict[frozenset[str], float] = {}
     for i, p in enumerate(raw_pairs):
         w = f"pairs[{i}]"
         if not isinstance(p, Mapping):
-            raise InvalidInput(f"{w}: expected a table with a, b, margin_m, got {p!r}")
-        tables.check_keys(p, {"a", "b", "margin_m"}, w)
+            raise InvalidInput(f"{w}: expected a table with a, b, margin_m (and optional range_m), got {p!r}")
+        tables.check_keys(p, {"a", "b", "margin_m", "range_m"}, w)
         a, b = tables.required(p, "a", w), tables.required(p, "b", w)
         for key, v in (("a", a), ("b", b)):
             if v not in clouds:
@@ -257,7 +284,10 @@ def _listed_pairs(data: Mapping[str, Any], clouds: Mapping[str, SceneCloud], ran
         if margin > range_m:
             raise InvalidInput(f"{w}.margin_m: expected <= range_m = {range_m} m, got {margin}")
         pairs[frozenset((a, b))] = Pair(a, b, margin)
-    return pairs
+        r = _pair_range(p, "range_m", w, margin, "margin_m", range_m)
+        if r is not None:
+            ranges[frozenset((a, b))] = r
+    return pairs, ranges
 
 
 def _listed_in_scene(g: GeneratedPair, listed: Mapping[frozenset[str], Pair]) -> GeneratedPair:
@@ -461,6 +491,9 @@ URDF_FIELDS: Mapping[str, str] = {
     "cloud_prefix": "prepended to each link cloud's name (the link's name; default ''): two robots from one URDF need one",
     "self_margin_m": "the margin of the generated self-collision pairs, metres (default 0.05)",
     "env_margin_m": "the margin of the environment pairs (each moving link cloud x each world cloud), metres (default 0.10)",
+    "self_range_m": "the generated self pairs' own range: computed up to it, clear beyond (>= self_margin_m, <= the "
+                    "scene's range_m; default: the scene's range_m)",
+    "env_range_m": "the environment pairs' own range (>= env_margin_m, <= the scene's range_m; default: range_m)",
     "env_clouds": "the world clouds of the environment pairs (default: every world-frame cloud of the scene)",
     "self_collision_samples": "random configurations of MoveIt's 'never' step (default 10000)",
     "self_collision_margin_m": "a pair is 'never' when it never comes within this distance, metres (default 0: "
@@ -483,6 +516,8 @@ class _UrdfOptions:
     cloud_prefix: str
     self_margin_m: float
     env_margin_m: float
+    self_range_m: float | None
+    env_range_m: float | None
     env_clouds: tuple[str, ...] | None
     samples: int
     decision_margin_m: float
@@ -540,6 +575,8 @@ def _urdf_options(t: Mapping[str, Any], w: str, base_dir: str, range_m: float) -
         spacing_m=tables.number(t, "spacing_m", w, DEFAULT_LINK_SPACING_M, sign="> 0"),
         seed=tables.integer(t, "seed", w, 0, minimum=0), cloud_prefix=prefix,
         self_margin_m=margins["self_margin_m"], env_margin_m=margins["env_margin_m"],
+        self_range_m=_pair_range(t, "self_range_m", w, margins["self_margin_m"], "self_margin_m", range_m),
+        env_range_m=_pair_range(t, "env_range_m", w, margins["env_margin_m"], "env_margin_m", range_m),
         env_clouds=None if env is None else tuple(env),
         samples=tables.integer(t, "self_collision_samples", w, DEFAULT_SAMPLES, minimum=1),
         decision_margin_m=tables.number(t, "self_collision_margin_m", w, 0.0, sign=">= 0"),
@@ -607,9 +644,9 @@ def _add_link_clouds(rname: str, robot: Any, o: _UrdfOptions, clouds: dict[str, 
 
 
 def _generated_pairs(rname: str, robot: Any, o: _UrdfOptions, clouds: Mapping[str, SceneCloud]
-                     ) -> tuple[tuple[GeneratedPair, ...], list[Pair]]:
+                     ) -> tuple[tuple[GeneratedPair, ...], list[tuple[Pair, float | None]]]:
     """Self pairs (MoveIt's, model.self_collision) and environment pairs (each link cloud x each world cloud);
-    the records with their reasons, and the monitored pairs with their margins."""
+    the records with their reasons, and the monitored pairs with their margins and ranges (None: the scene's)."""
     w = f"robots.{rname}"
     cloud_of = {link: o.cloud_prefix + link for link in robot.clouds}
     world = [c for c in clouds.values() if c.frame == WORLD_FRAME]
@@ -633,7 +670,8 @@ def _generated_pairs(rname: str, robot: Any, o: _UrdfOptions, clouds: Mapping[st
                                "(name two of its links, or a link and a world cloud)")
         g = records[k]
         records[k] = GeneratedPair(g.a, g.b, g.kind, False, "scene")
-    pairs = [Pair(g.a, g.b, o.self_margin_m if g.kind == "self" else o.env_margin_m) for g in records if g.monitored]
+    pairs = [(Pair(g.a, g.b, o.self_margin_m), o.self_range_m) if g.kind == "self" else
+             (Pair(g.a, g.b, o.env_margin_m), o.env_range_m) for g in records if g.monitored]
     return tuple(records), pairs
 
 

@@ -84,7 +84,7 @@ class ArmPlan:
 
 def plan_of(setup: Any, table: dict) -> ArmPlan:
     """The ArmPlan of a scene (its [demo] table); InvalidInput naming the field."""
-    from clearance.controller.law import Gains, solve_tcp_ik
+    from clearance.controller.law import arm_gains, solve_tcp_ik
     from clearance.server.model import tables
     from clearance.server.model.solids import parse_solids
 
@@ -100,7 +100,7 @@ def plan_of(setup: Any, table: dict) -> ArmPlan:
     e_goal = tables.vector(e, "goal_m", f"{w}.elbow", 3)
     pole = parse_solids([e.get("pole")], f"{w}.elbow.pole")[0]
     moving = Intrusion.from_table(d.get("moving", {}))
-    g = Gains(**setup.gains)
+    g = arm_gains(setup)  # checked: refused here when the scene's ranges fall short of the law's
     centre = kin.q_centre if kin.q_centre is not None else (kin.lower + kin.upper) / 2.0
     q0 = solve_tcp_ik(kin, start, centre, g)
     qe = solve_tcp_ik(kin, e_start, centre, g)
@@ -112,13 +112,15 @@ def plan_of(setup: Any, table: dict) -> ArmPlan:
 
 def check_server_model(setup: Any, ep: str, link_clouds: dict) -> None:
     """Check that the server holds the controller's model: every link cloud (frame <robot>.<link>)
-    and world cloud with the very points the controller samples (sha256), and every monitored pair.
-    Raises RuntimeError naming what differs (a controller whose model disagrees with the server's
-    must not start)."""
+    and world cloud with the very points the controller samples (sha256), every monitored pair at the
+    controller's margin, computed at least out to the law's influence distance for it. Raises
+    RuntimeError naming what differs (a controller whose model disagrees with the server's must not start)."""
     import hashlib
 
     from clearance.client.client import Client
     from clearance.controller.arm_scene import world_clouds
+    from clearance.controller.law import arm_gains, pair_influence_m
+    from clearance.controller.trust import short_ranges
     from clearance.proto.config import TransportConfig
 
     def digest(pts: np.ndarray) -> str:
@@ -136,6 +138,13 @@ def check_server_model(setup: Any, ep: str, link_clouds: dict) -> None:
     if wrong or missing:
         raise RuntimeError(f"the server's model of the scene differs from the controller's: clouds {wrong}, "
                            f"pairs missing or at another margin {missing}")
+    # every pair computed at least out to the law's influence distance for it (else every answer is a stop)
+    g = arm_gains(setup)
+    short = short_ranges(objects, [(a, b) for a, b, _ in setup.pairs],
+                         lambda a, b: pair_influence_m(g, setup.kin.links, a, b))
+    if short:
+        raise RuntimeError(f"the server computes {len(short)} pair(s) less far than the law's influence distance "
+                           f"(the controller would stop at every answer): {'; '.join(short)}")
 
 
 class _Rig:

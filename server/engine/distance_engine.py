@@ -222,13 +222,17 @@ class DistanceEngine:
         """A new engine holding every cloud of ``scene`` and its pairs.
 
         scene : a loaded scene (clearance.server.scene.Scene): its ``range_m``,
-            ``clouds`` (name -> an object with name, points_local, frame) and
-            ``pairs``.
+            ``clouds`` (name -> an object with name, points_local, frame),
+            ``pairs`` and ``pair_ranges`` ((a, b, range_m) of the pairs with
+            a range of their own: set_pair_ranges; optional).
         """
         engine = cls(range_m=scene.range_m)
         for c in scene.clouds.values():
             engine.put_cloud(c.name, c.points_local, frame=c.frame)
         engine.set_pairs(scene.pairs)
+        ranges = tuple(getattr(scene, "pair_ranges", ()))
+        if ranges:
+            engine.set_pair_ranges(ranges)
         return engine
 
     # ---------------------------------------------------------------- state

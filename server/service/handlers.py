@@ -42,6 +42,7 @@ from clearance.proto.messages import (
     MotionCheckRequest,
     ObjectsReply,
     Pair,
+    PairRange,
     RobotInfo,
     StatsReply,
 )
@@ -413,6 +414,7 @@ class Service:
             tuple(self._info(c) for c in st.clouds.values()),
             tuple(Pair(p.a, p.b, p.margin_m) for p in st.pairs),
             tuple(robots), keys.PROTOCOL_VERSION,
+            tuple(PairRange(p.a, p.b, max(p.margin_m, st.ranges[p.key])) for p in st.pairs if p.key in st.ranges),
         )
 
     def objects(self, fmt: str) -> bytes:

@@ -234,6 +234,12 @@ offset_m = [{utm[0]}, {utm[1]}, {utm[2]}]
         ("spacing_m = 0.03", "spacing_m = 0", r"clouds\.environment\.spacing_m: expected a finite number > 0"),
         ("points = 1000\nseed = 1", "points = 10.5\nseed = 1", r"clouds\.grabber\.points: expected an integer"),
         ("margin_m = 0.05", "margin_m = 2.0", r"margin_m: expected <= range_m"),
+        # a pair's own range (issue 12): within [its margin, the scene's range]
+        ("margin_m = 0.05", "margin_m = 0.05\nrange_m = 1.5",
+         r"pairs\[4\]\.range_m: expected <= range_m = 1\.0 m \(the engine computes no farther\), got 1\.5"),
+        ("margin_m = 0.05", "margin_m = 0.05\nrange_m = 0.04",
+         r"pairs\[4\]\.range_m: expected >= margin_m = 0\.05 m .*got 0\.04"),
+        ("margin_m = 0.05", "margin_m = 0.05\nrange_m = 'far'", r"pairs\[4\]\.range_m: expected a finite number > 0"),
         ("a_m = 1.50", 'a_m = "long"', r"joints\[1\]\.a_m: expected a finite number"),
         # unknown link / cloud / robot
         ('generate = "link:jib"', 'generate = "link:arm"', r"clouds\.jib\.generate: robot 'crane' has no link 'arm'"),
@@ -275,3 +281,37 @@ def test_unreadable_scene_files(tmp_path):
     p = write_scene(tmp_path, PAPER_TOML + '\n[clouds.crate]\nfile = "gone.stl"\npoints = 10\n', "withfile.toml")
     with pytest.raises(SceneError, match=r"withfile.toml: clouds\.crate\.file: .*gone.stl: no such mesh file"):
         load_scene(p)
+
+
+def test_a_pair_range_in_the_scene_file_reaches_the_engine(tmp_path, paper):
+    """[[pairs]] range_m (issue 12): the engine computes that pair out to it only (clear beyond, proven
+    beyond it), the others out to the scene's range; without one, nothing changes."""
+    assert paper.pair_ranges == () and DistanceEngine.of_scene(paper).state.ranges == {}
+    text = PAPER_TOML.replace('a = "telescope"\nb = "environment"\nmargin_m = 0.10',
+                              'a = "telescope"\nb = "environment"\nmargin_m = 0.10\nrange_m = 0.4', 1)
+    s = load_scene(write_scene(tmp_path, text))
+    assert s.pair_ranges == (("telescope", "environment", 0.4),)
+    eng, full = DistanceEngine.of_scene(s), DistanceEngine.of_scene(paper)
+    assert eng.state.ranges == {("telescope", "environment"): 0.4}
+    rng = np.random.default_rng(3)
+    seen = {"near": 0, "between": 0}
+    for _ in range(60):
+        q = DEFAULT_CRANE.lower + rng.random(4) * (DEFAULT_CRANE.upper - DEFAULT_CRANE.lower)
+        poses = s.poses_from_joints("crane", q)
+        ref = full.query(poses, method="brute")
+        for got in (eng.query(poses, method="brute"), eng.query(poses)):
+            _same_but_beyond_the_pair_range(got, ref, seen)
+    assert seen["between"] > 0 and seen["near"] > 0
+
+
+def _same_but_beyond_the_pair_range(got, ref, seen):
+    for p in ref.pairs:
+        g = got.pair(p.a, p.b)
+        if (p.a, p.b) != ("telescope", "environment"):
+            assert g.distance_m == pytest.approx(p.distance_m, abs=1e-12)
+        elif p.distance_m <= 0.4:
+            seen["near"] += 1
+            assert g.distance_m == pytest.approx(p.distance_m, abs=1e-12)
+        else:
+            seen["between"] += p.distance_m <= 1.0
+            assert math.isinf(g.distance_m) and 0.4 <= g.lower_bound_m <= p.distance_m

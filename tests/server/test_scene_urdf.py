@@ -130,6 +130,29 @@ def test_disable_pairs_and_scene_pairs_override_the_generated(tmp_path):
     assert gen[frozenset(("base", "floor"))].reason == "fixed"
 
 
+def test_self_and_environment_ranges_of_the_generated_pairs(tmp_path):
+    """self_range_m / env_range_m (issue 12) give the generated pairs their own ranges; a [[pairs]] entry
+    naming a generated pair is the whole word on it (its range_m, or none); without them, none."""
+    _arm_files(tmp_path)
+    plain = _scene(tmp_path, ARM_TABLE, name="plain.toml")
+    assert plain.pair_ranges == ()
+    table = ARM_TABLE + "self_margin_m = 0.03\nself_range_m = 0.1\nenv_range_m = 0.4\n"
+    rest = FLOOR + "[clouds.wall]\nfile = 'wall.npy'\n[[pairs]]\na = 'wall'\nb = 'l1'\nmargin_m = 0.1\n"
+    s = _scene(tmp_path, table, rest)
+    ranges = {frozenset((a, b)): r for a, b, r in s.pair_ranges}
+    kinds = {frozenset((g.a, g.b)): g.kind for g in s.generated_pairs["arm"] if g.monitored}
+    assert any(k == "self" for k in kinds.values())
+    for key, kind in kinds.items():
+        if key == frozenset(("wall", "l1")):
+            assert key not in ranges  # listed without a range: the scene's
+        else:
+            assert ranges[key] == (0.1 if kind == "self" else 0.4), key
+    eng = DistanceEngine.of_scene(s)
+    assert {frozenset(k): r for k, r in eng.state.ranges.items()} == ranges
+    listed = _scene(tmp_path, table, rest.replace("margin_m = 0.1\n", "margin_m = 0.1\nrange_m = 0.6\n"), "l.toml")
+    assert {frozenset((a, b)): r for a, b, r in listed.pair_ranges}[frozenset(("wall", "l1"))] == 0.6
+
+
 def test_two_robots_from_one_urdf_need_a_prefix(tmp_path):
     _arm_files(tmp_path)
     two = ARM_TABLE + ARM_TABLE.replace("[robots.arm]", "[robots.arm2]") + "base_xyz_m = [1.5, 0, 0]\n"
@@ -156,6 +179,11 @@ def test_a_cloud_attached_to_a_urdf_link(tmp_path):
      r"robots.arm.urdf: package://ghost_description/robot.urdf: unknown package 'ghost_description'"),
     (ARM_TABLE + "colour = 'red'\n", FLOOR, r"robots.arm: unknown field\(s\) \['colour'\]"),
     (ARM_TABLE + "env_margin_m = 2.0\n", FLOOR, r"robots.arm.env_margin_m: expected <= range_m = 1.0"),
+    (ARM_TABLE + "self_range_m = 1.2\n", FLOOR, r"robots.arm.self_range_m: expected <= range_m = 1.0 m .*got 1.2"),
+    (ARM_TABLE + "self_margin_m = 0.05\nself_range_m = 0.04\n", FLOOR,
+     r"robots.arm.self_range_m: expected >= self_margin_m = 0.05 m .*got 0.04"),
+    (ARM_TABLE + "env_range_m = 0.05\n", FLOOR, r"robots.arm.env_range_m: expected >= env_margin_m = 0.1 m .*got 0.05"),
+    (ARM_TABLE + "env_range_m = -1\n", FLOOR, r"robots.arm.env_range_m: expected a finite number > 0"),
     (ARM_TABLE.replace("0.02", "-0.01"), FLOOR, r"robots.arm.spacing_m"),
     (ARM_TABLE + "disable_pairs = [['l1', 'tool0']]\n", FLOOR, r"robots.arm.disable_pairs\[0\]: \('l1', 'tool0'\) is not"),
     (ARM_TABLE + "env_clouds = ['l1']\n", FLOOR, r"robots.arm.env_clouds: 'l1' is not a world-frame cloud"),
