@@ -291,43 +291,40 @@ static double min_d2_scalar(const double *ax, const double *ay, const double *az
 #if defined(__x86_64__) && defined(__GNUC__)
 #include <immintrin.h>
 #define AVX2 __attribute__((target("avx2")))
+/* The AVX2 kernels take 4 points at a time; the last block of a count that is not a multiple
+ * of 4 is the window of 4 ending at the count (win4), overlapping the one before: a minimum
+ * seen twice, or a value written twice, does not change. Counts below 4 go to the portable
+ * kernels. */
+static inline int win4(int j, int n) { return j + 4 <= n ? j : n - 4; }
+
 AVX2 static double min_d2_avx2(const double *ax, const double *ay, const double *az, int ca, double qx, double qy,
                                double qz) {
+    if (ca < 4) return min_d2_scalar(ax, ay, az, ca, qx, qy, qz);
     const __m256d vx = _mm256_set1_pd(qx), vy = _mm256_set1_pd(qy), vz = _mm256_set1_pd(qz);
     __m256d m = _mm256_set1_pd(INFINITY);
-    int i = 0;
-    for (; i + 4 <= ca; i += 4) {
+    for (int j = 0; j < ca; j += 4) {
+        const int i = win4(j, ca);
         __m256d dx = _mm256_sub_pd(_mm256_loadu_pd(ax + i), vx);
         __m256d dy = _mm256_sub_pd(_mm256_loadu_pd(ay + i), vy);
         __m256d dz = _mm256_sub_pd(_mm256_loadu_pd(az + i), vz);
         __m256d d2 = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy)), _mm256_mul_pd(dz, dz));
         m = _mm256_min_pd(m, d2);
     }
-    if (i < ca && ca >= 4) { /* the tail as one window ending at ca: lanes seen twice do not change a minimum */
-        i = ca - 4;
-        __m256d dx = _mm256_sub_pd(_mm256_loadu_pd(ax + i), vx);
-        __m256d dy = _mm256_sub_pd(_mm256_loadu_pd(ay + i), vy);
-        __m256d dz = _mm256_sub_pd(_mm256_loadu_pd(az + i), vz);
-        m = _mm256_min_pd(m, _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy)), _mm256_mul_pd(dz, dz)));
-        i = ca;
-    }
     __m128d h = _mm_min_pd(_mm256_castpd256_pd128(m), _mm256_extractf128_pd(m, 1));
     h = _mm_min_sd(h, _mm_unpackhi_pd(h, h));
-    double r = _mm_cvtsd_f64(h);
-    for (; i < ca; i++) {
-        double dx = ax[i] - qx, dy = ay[i] - qy, dz = az[i] - qz;
-        double d2 = dx * dx + dy * dy + dz * dz;
-        r = d2 < r ? d2 : r;
-    }
-    return r;
+    return _mm_cvtsd_f64(h);
 }
 
 AVX2 static void pose_avx2(const double *bx, const double *by, const double *bz, int n, const double *P, double *qx,
                            double *qy, double *qz) {
+    if (n < 4) {
+        pose_scalar(bx, by, bz, n, P, qx, qy, qz);
+        return;
+    }
     __m256d r[12];
     for (int k = 0; k < 12; k++) r[k] = _mm256_set1_pd(P[k]);
-    int j = 0;
-    for (; j + 4 <= n; j += 4) {
+    for (int w = 0; w < n; w += 4) {
+        const int j = win4(w, n);
         const __m256d x = _mm256_loadu_pd(bx + j), y = _mm256_loadu_pd(by + j), z = _mm256_loadu_pd(bz + j);
         /* ((R0 x + R1 y) + R2 z) + t0: the portable version's order */
         _mm256_storeu_pd(qx + j, _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[0], x), _mm256_mul_pd(r[1], y)),
@@ -337,42 +334,24 @@ AVX2 static void pose_avx2(const double *bx, const double *by, const double *bz,
         _mm256_storeu_pd(qz + j, _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[6], x), _mm256_mul_pd(r[7], y)),
                                                              _mm256_mul_pd(r[8], z)), r[11]));
     }
-    if (j < n && n >= 4) { /* the tail as one window ending at n: a point posed twice gets the same value */
-        j = n - 4;
-        const __m256d x = _mm256_loadu_pd(bx + j), y = _mm256_loadu_pd(by + j), z = _mm256_loadu_pd(bz + j);
-        _mm256_storeu_pd(qx + j, _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[0], x), _mm256_mul_pd(r[1], y)),
-                                                             _mm256_mul_pd(r[2], z)), r[9]));
-        _mm256_storeu_pd(qy + j, _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[3], x), _mm256_mul_pd(r[4], y)),
-                                                             _mm256_mul_pd(r[5], z)), r[10]));
-        _mm256_storeu_pd(qz + j, _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r[6], x), _mm256_mul_pd(r[7], y)),
-                                                             _mm256_mul_pd(r[8], z)), r[11]));
-        j = n;
-    }
-    if (j < n) pose_scalar(bx + j, by + j, bz + j, n - j, P, qx + j, qy + j, qz + j);
 }
 
 AVX2 static void screen_avx2(const double *qx, const double *qy, const double *qz, int n, const double *B, double *g2) {
+    if (n < 4) {
+        screen_scalar(qx, qy, qz, n, B, g2);
+        return;
+    }
     const __m256d zero = _mm256_setzero_pd(), sign = _mm256_set1_pd(-0.0);
     const __m256d cx = _mm256_set1_pd(B[0]), cy = _mm256_set1_pd(B[1]), cz = _mm256_set1_pd(B[2]);
     const __m256d hx = _mm256_set1_pd(B[3]), hy = _mm256_set1_pd(B[4]), hz = _mm256_set1_pd(B[5]);
-    int j = 0;
-    for (; j + 4 <= n; j += 4) {
+    for (int w = 0; w < n; w += 4) {
+        const int j = win4(w, n);
         __m256d gx = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(_mm256_loadu_pd(qx + j), cx)), hx), zero);
         __m256d gy = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(_mm256_loadu_pd(qy + j), cy)), hy), zero);
         __m256d gz = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(_mm256_loadu_pd(qz + j), cz)), hz), zero);
         _mm256_storeu_pd(g2 + j, _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(gx, gx), _mm256_mul_pd(gy, gy)),
                                                _mm256_mul_pd(gz, gz)));
     }
-    if (j < n && n >= 4) { /* the tail as one window ending at n (same values written twice) */
-        j = n - 4;
-        __m256d gx = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(_mm256_loadu_pd(qx + j), cx)), hx), zero);
-        __m256d gy = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(_mm256_loadu_pd(qy + j), cy)), hy), zero);
-        __m256d gz = _mm256_max_pd(_mm256_sub_pd(_mm256_andnot_pd(sign, _mm256_sub_pd(_mm256_loadu_pd(qz + j), cz)), hz), zero);
-        _mm256_storeu_pd(g2 + j, _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(gx, gx), _mm256_mul_pd(gy, gy)),
-                                               _mm256_mul_pd(gz, gz)));
-        j = n;
-    }
-    if (j < n) screen_scalar(qx + j, qy + j, qz + j, n - j, B, g2 + j);
 }
 #endif
 
