@@ -332,7 +332,7 @@ def run_motion(engine, model, segments: list[tuple[np.ndarray, np.ndarray]], den
 
 
 def run_motions(scene, arms: list[str], n: int, seed: int) -> dict[str, Any]:
-    from clearance.server.bench.trajectories import random_configurations, scene_trajectory
+    from clearance.server.bench.trajectories import random_configurations
     from clearance.server.engine import DistanceEngine
     from clearance.server.model.motion_bounds import RobotMotion
 
