@@ -276,6 +276,7 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
             for _ in range(300):  # warm up
                 distance()
             period = 1.0 / args.query_hz
+            n_block = round(args.block_s * args.query_hz)  # queries per block
             for k in range(2 * args.blocks):
                 kind = "idle" if k % 2 == 0 else "clouds"
                 lidar.stdin.write("on\n" if kind == "clouds" else "off\n")
@@ -283,17 +284,16 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
                 time.sleep(2.0)  # the stream (or its end) settles: the first swaps, the last one
                 c0 = {n: _cpu_s(p.pid) for n, p in procs.items()} | {"bench": time.process_time()}
                 w0 = time.monotonic()
-                t_next = w0
-                t_end = t_next + args.block_s
-                while t_next < t_end:
-                    time.sleep(max(0.0, t_next - time.monotonic()))
+                # a count of queries, each at its own absolute time w0 + i period: a float sum of periods
+                # compared against an end time runs one query more or less depending on rounding
+                for i in range(n_block):
+                    time.sleep(max(0.0, w0 + i * period - time.monotonic()))
                     t0 = time.perf_counter()
                     r = distance()
                     lat[kind].append(time.perf_counter() - t0)
                     versions[kind].add(r.scene_version)
-                    t_next += period
                 wall[kind] += time.monotonic() - w0
-                block_p99[kind].append(round(_pct(lat[kind][-int(args.block_s * args.query_hz):], 99) * 1e3, 3))
+                block_p99[kind].append(round(_pct(lat[kind][-n_block:], 99) * 1e3, 3))
                 c1 = {n: _cpu_s(p.pid) for n, p in procs.items()} | {"bench": time.process_time()}
                 for n in c0:
                     cpu[kind][n] = cpu[kind].get(n, 0.0) + c1[n] - c0[n]

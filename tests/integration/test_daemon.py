@@ -39,7 +39,9 @@ def test_query_matches_brute_force_and_engine(daemon_factory, client_factory):
     # clear beyond the range; exact gives the true distance; margin override; brute method
     far = c.distance({"arm": pose_z(3.0)}).pair("arm", "env")
     assert far.clear and far.lower_bound_m >= 1.0 and np.isnan(far.point_a_world).all()
-    ex = c.distance({"arm": pose_z(3.0)}, exact=True, method="brute").pair("arm", "env")
+    # the first slow query starts the slow lane's worker process (a spawn that imports the engine: ~1 s on a
+    # quiet machine, more on a loaded one): its timeout covers that, not the client's 1 s default
+    ex = c.distance({"arm": pose_z(3.0)}, exact=True, method="brute", timeout_s=30.0).pair("arm", "env")
     assert ex.distance_m == pytest.approx(brute_distance(arm_points() + [0, 0, 3.0], env_points()))
     assert c.distance({"arm": pose_z(0.6)}, margin_m=0.9).pair("arm", "env").within_margin
     o = c.objects()
