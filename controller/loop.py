@@ -198,13 +198,50 @@ class LinkExtents:
         self._thread.join(2.0)
 
 
+class Pacer:
+    """The loop's clock: absolute deadlines tick_k = t0 + k period (time.perf_counter), deadline misses counted.
+
+    A cycle whose work ends after tick + period is a miss; a cycle that overran whole periods skips their
+    ticks (each counted as a miss) instead of catching up."""
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = period_s
+        self.tick = time.perf_counter() + period_s
+        self.misses = 0
+
+    def wait(self) -> float:
+        """Sleep until the tick; returns it."""
+        delay = self.tick - time.perf_counter()
+        if delay > 0.0:
+            time.sleep(delay)
+        return self.tick
+
+    def lateness(self, t_work: float) -> float:
+        """The work's end minus its deadline (tick + period), s; > 0 is a miss (counted)."""
+        late = t_work - (self.tick + self.period_s)
+        if late > 0.0:
+            self.misses += 1
+        return late
+
+    def advance(self) -> float:
+        """On to the next tick (skipping those already past); the slack left before it, s."""
+        self.tick += self.period_s
+        if self.tick < time.perf_counter():  # overran a whole period: count the skipped ticks, do not catch up
+            skipped = int((time.perf_counter() - self.tick) // self.period_s) + 1
+            self.misses += skipped
+            self.tick += skipped * self.period_s
+        return self.tick - time.perf_counter()
+
+
 class Controller(Lifecycle):
-    """The controller daemon: startup, the fixed-period loop, shutdown."""
+    """The controller daemon: startup, the fixed-period loop (the shell around controller.cycle), shutdown."""
 
     process_name = "clearance control"
     _log = log
 
     def __init__(self, config: ControlConfig) -> None:
+        from clearance.controller.cycle import Memory
+
         self.config = config
         self.should_exit = threading.Event()
         self.session: Any = None
@@ -213,74 +250,46 @@ class Controller(Lifecycle):
         self._state: Any = None
         self._goal_pending: Any = None
         self.cycles = 0
-        self.misses = 0
-        self.protective_stops = 0
-        self.late_used = 0  # late answers acted on (they proved every pair safe)
+        self.memory = Memory()  # what the decision core carries over (controller.cycle)
+        self._pacer: Pacer | None = None
+        self._last_state, self._last_status_t = "idle", 0.0  # the status last published (its state, time)
         self.extents: Any = None
+
+    @property
+    def misses(self) -> int:
+        """Deadline misses (Pacer)."""
+        return 0 if self._pacer is None else self._pacer.misses
+
+    @property
+    def protective_stops(self) -> int:
+        return self.memory.protective_stops
+
+    @property
+    def late_used(self) -> int:
+        """Commands issued on a late answer (it proved every pair safe)."""
+        return self.memory.late_used
 
     # -------------------------------------------------------------- startup
     def startup(self) -> None:
         import numpy as np
 
         from clearance.client.client import Client
-        from clearance.controller.arm_scene import is_urdf_robot, resolve_scene
-        from clearance.controller.budget import answer_age_bound_s
-        from clearance.controller.law import ControlLaw, Gains, arm_gains
+        from clearance.controller.arm_scene import resolve_scene
         from clearance.proto import control
         from clearance.proto.session import open_session
-        from clearance.server.scene import robot_from_scene, scene_table
+        from clearance.server.scene import scene_table
 
         cfg = self.config
         self._np, self._c = np, control
         scene_path = resolve_scene(cfg.scene_path) if cfg.scene_path else None
-        table = scene_table(scene_path)
-        if is_urdf_robot(table, cfg.robot):
-            from clearance.controller.arm_scene import cloud_poses, load_arm
-
-            setup = load_arm(table, cfg.robot, scene_path)
-            self.model = setup.kin
-            # checked: the gains, and the scene's pair ranges against the law's influence distances
-            self.law = ControlLaw(self.model, arm_gains(setup, dict(cfg.law_overrides)))
-            #: the arm's monitored pairs (the scene's rules: controller.arm_scene) -> their margins: each
-            #: must be in every answer, at that margin
-            self.expected_pairs = {(a, b): m for a, b, m in setup.pairs}
-            clouds = setup.link_clouds_names
-            self._ask = lambda q: self.client.distance(poses=cloud_poses(setup, q, clouds))  # noqa: E731
-        else:
-            self.model = robot_from_scene(table, cfg.robot)
-            self.law = ControlLaw(self.model, Gains(**dict(cfg.law_overrides)))
-            links = set(self.model.link_names)
-            #: the scene's monitored pairs of this robot -> their margins: each must be in every answer,
-            #: at that margin
-            self.expected_pairs = {(p["a"], p["b"]): float(p["margin_m"]) for p in table.get("pairs", [])
-                                   if p.get("a") in links or p.get("b") in links}
-            for i, p in enumerate(table.get("pairs", [])):  # (an arm's: arm_gains checks them)
-                r, a, b = p.get("range_m"), p.get("a"), p.get("b")
-                if (a, b) in self.expected_pairs and r is not None and not r >= self.law.influence_m(a, b):
-                    raise ValueError(f"pairs[{i}].range_m: expected >= the law's influence distance "
-                                     f"{self.law.influence_m(a, b)} m for pair ({a}, {b}), got {r}")
-            self._ask = lambda q: self.client.distance(robot=cfg.robot, q=q)  # noqa: E731
+        self._load_robot(scene_table(scene_path), scene_path)
         self.session = open_session(cfg.transport, role="client")
-        # the budget's latency bounds the answers the loop may act on (controller.budget)
-        self.max_answer_age_s = answer_age_bound_s(self.law.g.latency_s, cfg.period_s, self.law.g.actuator_lag_s)
-        if not cfg.on_time_s <= cfg.query_timeout_s < cfg.period_s:
-            raise ValueError(f"expected on-time {cfg.on_time_s} s <= query timeout {cfg.query_timeout_s} s < period "
-                             f"{cfg.period_s} s")
-        if cfg.query_timeout_s + cfg.law_allowance_s >= self.max_answer_age_s:
-            raise ValueError(f"query timeout {cfg.query_timeout_s} s + law allowance {cfg.law_allowance_s} s leave no "
-                             f"room in the answer-age bound {self.max_answer_age_s:.3f} s of the budget (latency "
-                             f"{self.law.g.latency_s} s)")
+        self.max_answer_age_s = self._check_timing()
         wait_s = cfg.query_timeout_s if cfg.late_answers else cfg.on_time_s
         self.client = Client(self.session, scene=cfg.scene_name, timeout_s=wait_s, use_querier=True,
                              client_id=f"control-{cfg.robot}-{os.getpid()}")
         self.extents = LinkExtents(self.client, self.law.kin, self._check_ranges)
-        key = lambda leaf: control.crane_key(cfg.scene_name, cfg.robot, leaf)  # noqa: E731
-        self.pub_cmd = self.session.declare_publisher(key(control.COMMAND))
-        self.pub_status = self.session.declare_publisher(key(control.STATUS))
-        self.pub_tel = self.session.declare_publisher(key(control.TELEMETRY))
-        self._declared += [self.pub_cmd, self.pub_status, self.pub_tel]
-        self._declared.append(self.session.declare_subscriber(key(control.STATE), self._on_state))
-        self._declared.append(self.session.declare_subscriber(key(control.GOAL), self._on_goal))
+        self._declare()
         if cfg.goal is not None:
             self._goal_pending = control.Goal(tuple(cfg.goal), cfg.mode, "cli")
         self.log = CycleLog(control.TELEMETRY_FIELDS, self.model.dof)
@@ -288,7 +297,76 @@ class Controller(Lifecycle):
         log.info("clearance control: robot %r of scene %r, period %.1f ms, answers on time within %.1f ms, late ones "
                  "waited for up to %.1f ms, none older than %.1f ms (budget latency %.0f ms), keys %s, pid %d",
                  cfg.robot, cfg.scene_name, cfg.period_s * 1e3, cfg.on_time_s * 1e3, cfg.query_timeout_s * 1e3,
-                 self.max_answer_age_s * 1e3, self.law.g.latency_s * 1e3, key("*"), os.getpid())
+                 self.max_answer_age_s * 1e3, self.law.g.latency_s * 1e3, self._key("*"), os.getpid())
+
+    def _load_robot(self, table: dict, scene_path: Any) -> None:
+        """The robot of the scene and its law: ``model``, ``law``, ``expected_pairs`` (the monitored pairs ->
+        their margins: each must be in every answer, at that margin) and ``_ask`` (q -> the distance reply)."""
+        from clearance.controller.arm_scene import is_urdf_robot
+
+        if is_urdf_robot(table, self.config.robot):
+            self._load_arm(table, scene_path)
+        else:
+            self._load_crane(table)
+
+    def _load_arm(self, table: dict, scene_path: Any) -> None:
+        """A URDF arm (controller.arm_scene): the poses of its link clouds come from the controller's model."""
+        from clearance.controller.arm_scene import cloud_poses, load_arm
+        from clearance.controller.law import ControlLaw, arm_gains
+
+        setup = load_arm(table, self.config.robot, scene_path)
+        self.model = setup.kin
+        # checked: the gains, and the scene's pair ranges against the law's influence distances
+        self.law = ControlLaw(self.model, arm_gains(setup, dict(self.config.law_overrides)))
+        self.expected_pairs = {(a, b): m for a, b, m in setup.pairs}
+        clouds = setup.link_clouds_names
+        self._ask = lambda q: self.client.distance(poses=cloud_poses(setup, q, clouds))  # noqa: E731
+
+    def _load_crane(self, table: dict) -> None:
+        """The scene's crane (its DH model; the server poses it from the joints); its pairs' ranges checked
+        against the law's influence distances (an arm's: arm_gains checks them)."""
+        from clearance.controller.law import ControlLaw, Gains
+        from clearance.server.scene import robot_from_scene
+
+        cfg = self.config
+        self.model = robot_from_scene(table, cfg.robot)
+        self.law = ControlLaw(self.model, Gains(**dict(cfg.law_overrides)))
+        links = set(self.model.link_names)
+        self.expected_pairs = {(p["a"], p["b"]): float(p["margin_m"]) for p in table.get("pairs", [])
+                               if p.get("a") in links or p.get("b") in links}
+        for i, p in enumerate(table.get("pairs", [])):
+            r, a, b = p.get("range_m"), p.get("a"), p.get("b")
+            if (a, b) in self.expected_pairs and r is not None and not r >= self.law.influence_m(a, b):
+                raise ValueError(f"pairs[{i}].range_m: expected >= the law's influence distance "
+                                 f"{self.law.influence_m(a, b)} m for pair ({a}, {b}), got {r}")
+        self._ask = lambda q: self.client.distance(robot=cfg.robot, q=q)  # noqa: E731
+
+    def _check_timing(self) -> float:
+        """The budget's answer-age bound (controller.budget), checked against the wait and the period."""
+        from clearance.controller.budget import answer_age_bound_s
+
+        cfg, g = self.config, self.law.g
+        bound = answer_age_bound_s(g.latency_s, cfg.period_s, g.actuator_lag_s)
+        if not cfg.on_time_s <= cfg.query_timeout_s < cfg.period_s:
+            raise ValueError(f"expected on-time {cfg.on_time_s} s <= query timeout {cfg.query_timeout_s} s < period "
+                             f"{cfg.period_s} s")
+        if cfg.query_timeout_s + cfg.law_allowance_s >= bound:
+            raise ValueError(f"query timeout {cfg.query_timeout_s} s + law allowance {cfg.law_allowance_s} s leave no "
+                             f"room in the answer-age bound {bound:.3f} s of the budget (latency {g.latency_s} s)")
+        return bound
+
+    def _key(self, leaf: str) -> str:
+        return self._c.crane_key(self.config.scene_name, self.config.robot, leaf)
+
+    def _declare(self) -> None:
+        """The publishers (command, status, telemetry) and the subscribers (state, goal)."""
+        c = self._c
+        self.pub_cmd = self.session.declare_publisher(self._key(c.COMMAND))
+        self.pub_status = self.session.declare_publisher(self._key(c.STATUS))
+        self.pub_tel = self.session.declare_publisher(self._key(c.TELEMETRY))
+        self._declared += [self.pub_cmd, self.pub_status, self.pub_tel]
+        self._declared.append(self.session.declare_subscriber(self._key(c.STATE), self._on_state))
+        self._declared.append(self.session.declare_subscriber(self._key(c.GOAL), self._on_goal))
 
     def _check_ranges(self, objects: Any) -> None:
         """Say at once when the server computes a monitored pair less far than the law's influence distance
@@ -314,180 +392,94 @@ class Controller(Lifecycle):
             log.warning("clearance control: bad goal dropped: %s", exc)
 
     # -------------------------------------------------------------- the loop
-    def serve_forever(self) -> None:
-        from clearance.client.errors import ClientError
-        from clearance.controller.late_answer import late_views
-        from clearance.controller.trust import ProtectiveStop, UntrustedDistance, check_pairs
+    def cycle_config(self) -> Any:
+        """The decision core's CycleConfig (controller.cycle) from the configuration and what startup set."""
+        from clearance.controller.cycle import CycleConfig, age_limits
 
-        np, c, cfg = self._np, self._c, self.config
-        law, ask = self.law, self._ask
-        period = cfg.period_s
-        max_age = self.max_answer_age_s
-        state_limit = max_age if cfg.state_timeout_s is None else cfg.state_timeout_s
-        if not cfg.late_answers:  # the baseline, as it was: states up to 50 ms, no age bound
-            max_age, state_limit = math.inf, 0.05 if cfg.state_timeout_s is None else cfg.state_timeout_s
-        dof = self.model.dof
-        zeros = (0.0,) * dof
-        codes = c.STATE_CODES
-        leg, mode = "", c.MODE_AVOID
-        fresh_run = 0
-        stopped = False
-        reason = ""
-        last_state = c.IDLE
-        last_status_t = 0.0
-        refused = ""
-        seq = 0
-        pc = time.perf_counter
+        cfg = self.config
+        max_age, state_limit = age_limits(self.max_answer_age_s, cfg.state_timeout_s, cfg.late_answers)
+        return CycleConfig(law=self.law, dof=self.model.dof, period_s=cfg.period_s, on_time_s=cfg.on_time_s,
+                           on_time_age_s=cfg.on_time_age_s, late_answers=cfg.late_answers, state_limit_s=state_limit,
+                           max_answer_age_s=max_age, law_allowance_s=cfg.law_allowance_s,
+                           resume_after=cfg.resume_after, expected_pairs=self.expected_pairs,
+                           motion_for=self.extents.motion_for, clock=time.monotonic)
+
+    def serve_forever(self) -> None:
+        core = self.cycle_config()
+        self._pacer = pacer = Pacer(self.config.period_s)
         slack_gc = SlackGC()
-        tick = pc() + period
         while not self.should_exit.is_set():
-            delay = tick - pc()
-            if delay > 0.0:
-                time.sleep(delay)
-            t0 = pc()
-            seq += 1
-            goal = self._goal_pending
-            if goal is not None:
-                self._goal_pending = None
-                leg, mode = goal.leg, goal.mode
-                try:
-                    law.set_goal(goal.p_world if len(goal.p_world) == 3 else None, goal.mode)
-                    log.info("clearance control: goal %s (%s, leg %r)", list(goal.p_world), goal.mode, leg)
-                    refused = ""
-                except ValueError as exc:  # out of reach: say so and hold still (the law has no goal now)
-                    refused = f"goal refused: {exc}"
-                    log.warning("clearance control: %s", refused)
-            st = self._state
-            now_mono = time.monotonic()
-            state_age = math.inf if st is None else now_mono - st.stamp_s
-            rtt = math.nan
-            reply = None
-            answer_age = reserve = math.nan
-            # not (0 <= age <= limit): a NaN stamp, or one ahead of this clock (another machine's, a
-            # wall clock), is no fresher than an old one: every age test below would pass it
-            if st is None or not 0.0 <= state_age <= state_limit:
-                reason = "no fresh joint state" if st is None else \
-                    f"joint state too old ({state_age * 1e3:.1f} ms > {state_limit * 1e3:.1f} ms)" \
-                    if state_age > state_limit else \
-                    f"joint state stamp unusable (age {state_age * 1e3:.1f} ms: not on this machine's monotonic clock)"
-            elif len(st.q) != len(zeros):
-                reason = f"joint state of {len(st.q)} joints, the robot has {len(zeros)}"
-            else:
-                tq = pc()
-                try:
-                    reply = ask(st.q)
-                    rtt = pc() - tq
-                except ClientError as exc:
-                    rtt = pc() - tq
-                    reason = f"no fresh distance answer ({type(exc).__name__}: {exc})"
-                except ValueError as exc:  # e.g. a joint state of the wrong length for the arm's own poses
-                    rtt = pc() - tq
-                    reason = f"no distance request possible ({type(exc).__name__}: {exc})"
-            tc = pc()
-            out = None
-            if reply is not None:
-                try:  # an answer that cannot be trusted is no answer (controller.trust)
-                    views = check_pairs(reply.pairs, seen_range_m=law.influence_m, expected=self.expected_pairs)
-                    # the age of the poses when the command goes out (the law's allowance included)
-                    answer_age = time.monotonic() - st.stamp_s + cfg.law_allowance_s
-                    if answer_age > max_age:
-                        raise UntrustedDistance(f"distance answer too old for the budget (poses {answer_age * 1e3:.1f} ms "
-                                                f"old by the command, at most {max_age * 1e3:.1f} ms; round trip "
-                                                f"{rtt * 1e3:.1f} ms)")
-                    reserve = 0.0
-                    checked = views
-                    late = rtt > cfg.on_time_s or (answer_age > cfg.on_time_age_s and cfg.late_answers)
-                    if late and not cfg.late_answers:  # the baseline: the fixed rule
-                        raise UntrustedDistance(f"distance answer late ({rtt * 1e3:.1f} ms > {cfg.on_time_s * 1e3:.1f} ms"
-                                                f", poses {answer_age * 1e3:.1f} ms old)")
-                    if late:  # only if it still proves every pair safe
-                        what = f"late answer ({rtt * 1e3:.1f} ms, poses {answer_age * 1e3:.1f} ms old)"
-                        motion = self.extents.motion_for(reply.scene_version)
-                        if motion is None:
-                            raise UntrustedDistance(f"{what}: the links' extents of scene version "
-                                                    f"{reply.scene_version} are not known yet")
-                        moved = motion.per_link(st.q, st.qdot, answer_age)
-                        views, reserve = late_views(views, moved, links=law.kin.links, seen_range_m=law.influence_m,
-                                                    what=what)
-                    out = law.step(np.asarray(st.q), views, period)  # stepped while stopped too: its checks count
-                    age_cmd = time.monotonic() - st.stamp_s  # by the command, which goes out now
-                    if age_cmd > max_age:
-                        raise UntrustedDistance(f"the command would act on poses {age_cmd * 1e3:.1f} ms old, older than "
-                                                f"the budget covers ({max_age * 1e3:.1f} ms)")
-                    if late and age_cmd > answer_age:  # the law overran its allowance: check again, for now
-                        moved = motion.per_link(st.q, st.qdot, age_cmd)
-                        _, reserve = late_views(checked, moved, links=law.kin.links, seen_range_m=law.influence_m,
-                                                what=f"{what}, by the command {age_cmd * 1e3:.1f} ms")
-                    if reserve > 0.0 and not stopped:
-                        self.late_used += 1
-                except (ProtectiveStop, ValueError) as exc:  # ValueError: an answer the law cannot read (a
-                    reply = None                                # pair naming no link of the model, bad shapes)
-                    out = None
-                    reason = f"{type(exc).__name__}: {exc}"
-            fresh = reply is not None
-            fresh_run = fresh_run + 1 if fresh else 0
-            if out is not None and stopped and fresh_run < cfg.resume_after:
-                out = None  # hold the stop until resume_after fresh, trusted answers in a row
-            if out is None:
-                if not stopped:
-                    self.protective_stops += 1
-                    log.warning("clearance control: protective stop: %s", reason)
-                    law.reset()
-                law.hold()  # at rest: the command after the stop ramps up from zero
-                stopped = True
-                qdot = zeros
-                self.pub_cmd.put(c.JointCommand(seq, time.monotonic(), qdot, True).encode())
-                state_name = c.PROTECTIVE_STOP
-                p = (math.nan,) * 3
-                pdot = (0.0,) * 3
-                err = math.nan
-                d_min = math.nan
-                dists: tuple = ()
-                compute = pc() - tc
-            else:
-                if stopped:
-                    log.info("clearance control: resuming after %d fresh answers", fresh_run)
-                    stopped = False
-                    reason = ""
-                qdot = tuple(out.qdot.tolist())
-                compute = pc() - tc
-                self.pub_cmd.put(c.JointCommand(seq, time.monotonic(), qdot, False).encode())
-                state_name = out.state
-                p = tuple(out.p_tcp.tolist())
-                pdot = tuple(out.pdot.tolist())
-                err = out.error_m
-                d_min = out.d_min_m
-                dists = tuple(pr.distance_m for pr in reply.pairs)
-            t_work = pc()
-            lateness = t_work - (tick + period)
-            if lateness > 0.0:
-                self.misses += 1
-            self.cycles = seq
-            row = (now_mono, tick, state_age, rtt, compute, t_work - t0, lateness, 1.0 if fresh else 0.0,
-                   float(codes.get(state_name, -1)), *p, *pdot, err, d_min, answer_age, reserve)
-            q_rec = st.q if st is not None and len(st.q) == len(zeros) else zeros
-            self.log.add(row, q_rec, qdot)
-            self.pub_tel.put(c.Telemetry(seq, leg, mode, row, tuple(q_rec), qdot, dists).encode())
-            if state_name != last_state or now_mono - last_status_t > 0.1:
-                self.pub_status.put(c.Status(now_mono, state_name, leg, mode, err, reason if stopped else refused,
-                                             seq, self.misses, self.protective_stops).encode())
-                if state_name != last_state:
-                    log.info("clearance control: %s -> %s (leg %r, error %.3f m)", last_state, state_name, leg, err)
-                last_state, last_status_t = state_name, now_mono
-            tick += period
-            if tick < pc():  # overran a whole period: count the skipped ticks as misses, do not catch up
-                skipped = int((pc() - tick) // period) + 1
-                self.misses += skipped
-                tick += skipped * period
-            slack_gc.idle(tick - pc())
+            tick = pacer.wait()
+            self.cycles += 1
+            self._cycle(self.cycles, tick, core)
+            slack_gc.idle(pacer.advance())
         slack_gc.close()
+
+    def _cycle(self, seq: int, tick: float, core: Any) -> None:
+        """One cycle: take the state and the goal, ask the server, decide (controller.cycle), command, record."""
+        from clearance.controller.cycle import CycleInputs, decide
+
+        pc = time.perf_counter
+        t0 = pc()
+        goal = self._goal_pending
+        if goal is not None:  # (cleared only when one came: a goal arriving meanwhile is kept for the next cycle)
+            self._goal_pending = None
+        st = self._state
+        now_mono = time.monotonic()
+        reply, error, rtt = self._request(st, now_mono, core)
+        tc = pc()
+        d = decide(CycleInputs(st, now_mono, goal, reply, error, rtt), self.memory, core)
+        compute = pc() - tc
+        self.pub_cmd.put(self._c.JointCommand(seq, time.monotonic(), d.qdot, d.stop).encode())
+        self.memory = d.memory
+        t_work = pc()
+        lateness = self._pacer.lateness(t_work)
+        self._record(seq, d, (now_mono, tick, d.state_age_s, rtt, compute, t_work - t0, lateness,
+                              1.0 if d.fresh else 0.0, float(self._c.STATE_CODES.get(d.state, -1)), *d.p_tcp, *d.pdot,
+                              d.error_m, d.d_min_m, d.answer_age_s, d.reserve_m))
+        for level, message in d.logs:
+            log.log(level, "clearance control: %s", message)
+        self._publish_status(d, now_mono, seq)
+
+    def _request(self, st: Any, now_mono: float, core: Any) -> tuple[Any, BaseException | None, float]:
+        """(reply, error, round trip s) of the distance request for the joint state; not asked (None, None,
+        NaN) for a joint state the core refuses (controller.cycle.joint_state_problem)."""
+        from clearance.client.errors import ClientError
+        from clearance.controller.cycle import joint_state_problem
+
+        if joint_state_problem(st, now_mono, core) is not None:
+            return None, None, math.nan
+        tq = time.perf_counter()
+        try:
+            reply = self._ask(st.q)
+        except (ClientError, ValueError) as exc:  # ValueError: e.g. no poses of the arm's clouds for these joints
+            return None, exc, time.perf_counter() - tq
+        return reply, None, time.perf_counter() - tq
+
+    def _record(self, seq: int, d: Any, row: tuple[float, ...]) -> None:
+        """The cycle's record (CycleLog) and its telemetry (row: control.TELEMETRY_FIELDS)."""
+        self.log.add(row, d.q, d.qdot)
+        m = d.memory
+        self.pub_tel.put(self._c.Telemetry(seq, m.leg, m.mode, row, d.q, d.qdot, d.distances_m).encode())
+
+    def _publish_status(self, d: Any, now_mono: float, seq: int) -> None:
+        """The status on a change of state and at least every 0.1 s; a change of state logged."""
+        if d.state == self._last_state and now_mono - self._last_status_t <= 0.1:
+            return
+        m = d.memory
+        self.pub_status.put(self._c.Status(now_mono, d.state, m.leg, m.mode, d.error_m, d.status_reason, seq,
+                                           self.misses, m.protective_stops).encode())
+        if d.state != self._last_state:
+            log.info("clearance control: %s -> %s (leg %r, error %.3f m)", self._last_state, d.state, m.leg, d.error_m)
+        self._last_state, self._last_status_t = d.state, now_mono
 
     # -------------------------------------------------------------- shutdown
     def shutdown(self) -> None:
         c = getattr(self, "_c", None)
         if c is not None and self.session is not None:
             try:  # leave the crane at rest
-                self.pub_cmd.put(c.JointCommand(self.cycles + 1, time.monotonic(), (0.0,) * self.model.dof, True).encode())
+                rest = (0.0,) * self.model.dof
+                self.pub_cmd.put(c.JointCommand(self.cycles + 1, time.monotonic(), rest, True).encode())
             except Exception:
                 pass
         if self.config.record_path and getattr(self, "log", None) is not None:
@@ -507,8 +499,8 @@ class Controller(Lifecycle):
             self.session = None
 
     def stop_summary(self) -> str:
-        return (f" after {self.cycles} cycles, {self.misses} deadline misses, {self.protective_stops} protective stops, "
-                f"{self.late_used} late answers used")
+        return (f" after {self.cycles} cycles, {self.misses} deadline misses, {self.protective_stops} protective "
+                f"stops, {self.late_used} late answers used")
 
 
 # ------------------------------------------------------------------------ CLI

@@ -1,0 +1,422 @@
+"""One control cycle as a decision: what the cycle saw and what carries over -> a command or a protective stop.
+
+controller.loop is the shell around this module (subscribe, ask the server, decide, publish, record,
+log, keep the period); this module decides and does no I/O: no Zenoh, no logging (it returns what to
+log), no sleeping. ``decide(inputs, memory, config) -> Decision``:
+
+- ``CycleInputs``: the cycle's data: the joint state as received (or None) and the monotonic time it
+  was taken at, the goal if one came, the distance reply or the error its request raised instead,
+  the round trip;
+- ``Memory``: what carries over between cycles: stopped or not and why, the run of fresh answers (for
+  resuming), the goal's leg, mode and refusal, the counters;
+- ``CycleConfig``: what stays: the law, the budget's bounds, the monitored pairs and their margins,
+  the links' extents by scene version, the clock;
+- ``Decision``: the command (qdot, the law's output) or a protective stop (zero, the stop flag) with its
+  reason; the telemetry and status fields; what to log; the next Memory.
+
+The rules, in order. Each is a named step, a function ``step(work, config)`` that reads what the cycle
+saw and what the steps before it found (``Work``), writes what it finds, and raises ``Stop(reason)``
+when the cycle must not command (a ProtectiveStop or a ValueError from the checks and the law becomes
+``Stop("<type>: <message>")``):
+
+1. ``check_joint_state``: a joint state came, dated on this machine's monotonic clock and at most
+   ``state_limit_s`` old (a NaN stamp, or one ahead of the clock, is no fresher than an old one),
+   with one value per joint;
+2. ``check_answered``: the request got a reply, not an error (ClientError: no fresh answer;
+   ValueError: no request possible);
+3. ``check_trust``: every pair checked and every monitored pair there at the controller's margin
+   (controller.trust.check_pairs);
+4. ``check_answer_age``: the answer's poses, by the command (the law's allowance included), no older
+   than the budget's bound (controller.budget.answer_age_bound_s);
+5. ``late_answer_rule``: an answer that came after ``on_time_s``, or for poses older than
+   ``on_time_age_s``, is used only when it proves every pair safe less what the links can have moved
+   since (controller.late_answer); the law then sees the reduced distances;
+6. ``run_law``: ControlLaw.step (it raises ProtectiveStop when it has no safe command);
+7. ``check_command_age``: the command's own age, the law's time included, within the bound; a late
+   answer proven again for that age when the law overran its allowance.
+
+Then ``resume_rule``: out of a stop only after ``resume_after`` consecutive fresh, trusted answers (a
+fresh answer is one that passed every step); while stopped the law is held at rest, so the first
+command after a stop starts from zero (the law's acceleration limit ramps it up).
+
+Time comes in as numbers (when the joint state was taken, the round trip), except at the two checks
+that must see the time after work the core itself does (the answer's age by the command after the
+trust check, the command's age after the law): they read ``config.clock`` (time.monotonic in the
+loop; a scripted clock in the tests), exactly once each per cycle that reaches them.
+
+The law (ControlLaw) is stateful: its filters, directions and previous command are its own memory;
+the core steps it, resets it when a stop begins and holds it at rest while stopped. Everything else
+the cycle remembers is in ``Memory``, which ``decide`` returns anew.
+
+Adding a rule: write ``def check_<what>(work, config) -> None`` with a docstring saying what it
+refuses, raising Stop (or UntrustedDistance) with a reason that names the value and its bound; put
+it in ``STEPS`` at its place (a check on the reply before ``run_law``; on the command after it). What
+the step needs from the cycle is a field of ``CycleInputs`` (with a default: the shell fills it),
+what it needs from the last cycle a field of ``Memory`` (decide's ``_next_memory`` carries it), what
+it finds and a later step or the telemetry needs a field of ``Work``. tests/controller/test_cycle.py
+generates cycle inputs with their defects labelled: give the new defect a label there, and the
+fail-safe properties cover it.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from clearance.client.errors import ClientError
+from clearance.controller.late_answer import late_views
+from clearance.controller.trust import PairView, ProtectiveStop, UntrustedDistance, check_pairs
+from clearance.proto.control import MODE_AVOID, PROTECTIVE_STOP
+
+#: The baseline's joint-state age limit (``late_answers`` off: the fixed rule, no answer-age bound), s.
+BASELINE_STATE_LIMIT_S = 0.05
+
+
+class Stop(Exception):
+    """A step's verdict: no command this cycle. ``reason`` says why (the status and the log carry it)."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class CycleConfig:
+    """What stays from cycle to cycle.
+
+    law : the ControlLaw (stateful: stepped, reset at a stop, held at rest). dof : the robot's joints.
+    period_s : the control period (the law's dt). on_time_s, on_time_age_s : an answer within on_time_s
+    for poses at most on_time_age_s old by the command is on time (else the late-answer rule).
+    late_answers : False: the baseline, every late answer a stop. state_limit_s : the oldest joint
+    state used. max_answer_age_s : the budget's answer-age bound (inf: none, the baseline).
+    law_allowance_s : the time the law may take after the answer's age check. resume_after : fresh
+    answers in a row that end a stop. expected_pairs : the monitored pairs -> their margins (m), each
+    in every answer at that margin. motion_for : scene version -> the links' MotionBound, or None
+    while unknown (loop.LinkExtents.motion_for: it fetches an unknown version off the loop).
+    clock : monotonic seconds, read by the two age checks that must count the core's own time.
+    """
+
+    law: Any
+    dof: int
+    period_s: float
+    on_time_s: float
+    on_time_age_s: float
+    late_answers: bool
+    state_limit_s: float
+    max_answer_age_s: float
+    law_allowance_s: float
+    resume_after: int
+    expected_pairs: Mapping[tuple[str, str], float]
+    motion_for: Callable[[int], Any]
+    clock: Callable[[], float] = time.monotonic
+
+
+def age_limits(answer_age_bound_s: float, state_timeout_s: float | None, late_answers: bool) -> tuple[float, float]:
+    """(max_answer_age_s, state_limit_s) of a CycleConfig: the budget's answer-age bound, and a joint state
+    no older than it (or ``state_timeout_s``); the baseline (``late_answers`` off) as it was, states up to
+    50 ms old and no answer-age bound."""
+    if not late_answers:
+        return math.inf, BASELINE_STATE_LIMIT_S if state_timeout_s is None else state_timeout_s
+    return answer_age_bound_s, answer_age_bound_s if state_timeout_s is None else state_timeout_s
+
+
+@dataclass(frozen=True)
+class CycleInputs:
+    """What one cycle saw.
+
+    state : the latest control.JointState as received (q, qdot (dof,); stamp_s on its sender's monotonic
+    clock), None before the first. now_mono_s : time.monotonic() when it was taken. goal : the
+    control.Goal that came since the last cycle, or None. reply : the DistanceReply (pairs,
+    scene_version), or None: not asked (a joint state the core refuses) or ``error`` instead (the
+    ClientError the request raised; a ValueError: no request could be made). rtt_s : the request's
+    round trip, s (NaN: not asked).
+    """
+
+    state: Any
+    now_mono_s: float
+    goal: Any = None
+    reply: Any = None
+    error: BaseException | None = None
+    rtt_s: float = math.nan
+
+
+@dataclass(frozen=True)
+class Memory:
+    """What carries over between cycles.
+
+    stopped : in a protective stop. reason : why (the last stop reason; "" while commanding).
+    fresh_run : consecutive cycles with a fresh, trusted answer (resume_rule). leg, mode : the last
+    goal's (echoed in status and telemetry). refused : why the last goal was refused ("" if it was not).
+    protective_stops : stops begun (a cycle that stops after one that commanded, or the first).
+    late_used : commands issued on a late answer.
+    """
+
+    stopped: bool = False
+    reason: str = ""
+    fresh_run: int = 0
+    leg: str = ""
+    mode: str = MODE_AVOID
+    refused: str = ""
+    protective_stops: int = 0
+    late_used: int = 0
+
+
+@dataclass
+class Work:
+    """What the steps of one cycle find, filled in as they pass (module docstring).
+
+    views : the pairs the law gets (late: reduced by the motion since). trusted : the pairs as the trust
+    check passed them. answer_age_s : the poses' age by the command (NaN: not reached). late : the answer
+    went through the late-answer rule. motion : its MotionBound. reserve_m : the largest distance taken
+    off a pair (0: on time; NaN: not reached). what : the late answer, named for messages. out : the
+    law's LawOutput.
+    """
+
+    inputs: CycleInputs
+    views: list[PairView] = field(default_factory=list)
+    trusted: list[PairView] = field(default_factory=list)
+    answer_age_s: float = math.nan
+    late: bool = False
+    motion: Any = None
+    reserve_m: float = math.nan
+    what: str = ""
+    out: Any = None
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What the cycle does, and what the shell publishes, records and logs.
+
+    qdot : (dof,) the joint velocity command, rad/s / m/s (zeros on a stop). stop : a protective stop
+    (the command's stop flag). state : the controller state (the law's, or PROTECTIVE_STOP). reason : the
+    stop's reason ("" while commanding). status_reason : what the status says (the stop's reason, else
+    a goal's refusal). fresh : the answer passed every step. late : the command acts on a late answer.
+    state_age_s, answer_age_s, reserve_m : the joint state's age, the answer's by the command, the
+    late-answer reserve (NaN where the steps did not get that far). q : (dof,) the joints recorded (zeros
+    without a usable state). p_tcp, pdot : (3,) the TCP position and commanded velocity (world, m, m/s;
+    NaN and zero on a stop). error_m, d_min_m : goal error and smallest distance (NaN on a stop).
+    distances_m : per pair of the reply, its distance (() on a stop). out : the LawOutput (None on a
+    stop). logs : (logging level, message) to log, in order. memory : the next cycle's Memory.
+    """
+
+    qdot: tuple[float, ...]
+    stop: bool
+    state: str
+    reason: str
+    status_reason: str
+    fresh: bool
+    late: bool
+    state_age_s: float
+    answer_age_s: float
+    reserve_m: float
+    q: tuple[float, ...]
+    p_tcp: tuple[float, ...]
+    pdot: tuple[float, ...]
+    error_m: float
+    d_min_m: float
+    distances_m: tuple[float, ...]
+    out: Any
+    logs: tuple[tuple[int, str], ...]
+    memory: Memory
+
+
+# ---------------------------------------------------------------------- the steps
+def take_goal(goal: Any, memory: Memory, law: Any) -> tuple[Memory, tuple[tuple[int, str], ...]]:
+    """A goal that came goes to the law (an empty p_world: hold still); one the robot cannot reach
+    (law.set_goal's ValueError) is refused, said in the status, and the law holds still. Its leg and
+    mode are echoed either way."""
+    if goal is None:
+        return memory, ()
+    try:
+        law.set_goal(goal.p_world if len(goal.p_world) == 3 else None, goal.mode)
+    except ValueError as exc:
+        refused = f"goal refused: {exc}"
+        return replace(memory, leg=goal.leg, mode=goal.mode, refused=refused), ((logging.WARNING, refused),)
+    said = f"goal {list(goal.p_world)} ({goal.mode}, leg {goal.leg!r})"
+    return replace(memory, leg=goal.leg, mode=goal.mode, refused=""), ((logging.INFO, said),)
+
+
+def joint_state_problem(state: Any, now_mono_s: float, config: CycleConfig) -> str | None:
+    """Why the joint state cannot be used (None: it can): none yet, older than state_limit_s by
+    now_mono_s, a stamp not on this machine's monotonic clock (NaN, or ahead of it: every age test
+    would pass it), or not one value per joint. The shell asks the server only when None."""
+    if state is None:
+        return "no fresh joint state"
+    age, limit = now_mono_s - state.stamp_s, config.state_limit_s
+    if not 0.0 <= age <= limit:
+        if age > limit:
+            return f"joint state too old ({age * 1e3:.1f} ms > {limit * 1e3:.1f} ms)"
+        return f"joint state stamp unusable (age {age * 1e3:.1f} ms: not on this machine's monotonic clock)"
+    if len(state.q) != config.dof:
+        return f"joint state of {len(state.q)} joints, the robot has {config.dof}"
+    return None
+
+
+def check_joint_state(work: Work, config: CycleConfig) -> None:
+    """Step 1: no command on a joint state that is missing, stale, undatable or of the wrong length."""
+    problem = joint_state_problem(work.inputs.state, work.inputs.now_mono_s, config)
+    if problem is not None:
+        raise Stop(problem)
+
+
+def check_answered(work: Work, config: CycleConfig) -> None:
+    """Step 2: no command without a distance reply (the server gone, erroring, or later than the wait)."""
+    inp = work.inputs
+    if inp.reply is not None:
+        return
+    exc = inp.error
+    if exc is None:
+        raise Stop("no fresh distance answer (none came)")
+    what = "no fresh distance answer" if isinstance(exc, ClientError) else "no distance request possible"
+    raise Stop(f"{what} ({type(exc).__name__}: {exc})")
+
+
+def check_trust(work: Work, config: CycleConfig) -> None:
+    """Step 3: every pair of the reply trusted (controller.trust.check_pairs: numbers, directions, closest
+    points, a clear pair proven beyond the law's influence distance) and every monitored pair there, at
+    the controller's margin."""
+    work.views = work.trusted = check_pairs(work.inputs.reply.pairs, seen_range_m=config.law.influence_m,
+                                            expected=config.expected_pairs)
+
+
+def check_answer_age(work: Work, config: CycleConfig) -> None:
+    """Step 4: the answer's poses, by the time the command goes out (now, plus the law's allowance), at
+    most max_answer_age_s old: the budget's latency covers no older answer. Reads the clock."""
+    st = work.inputs.state
+    work.answer_age_s = age = config.clock() - st.stamp_s + config.law_allowance_s
+    if age > config.max_answer_age_s:
+        raise UntrustedDistance(f"distance answer too old for the budget (poses {age * 1e3:.1f} ms old by the "
+                                f"command, at most {config.max_answer_age_s * 1e3:.1f} ms; round trip "
+                                f"{work.inputs.rtt_s * 1e3:.1f} ms)")
+    work.reserve_m = 0.0
+
+
+def late_answer_rule(work: Work, config: CycleConfig) -> None:
+    """Step 5: a late answer (after on_time_s, or for poses older than on_time_age_s) only when every pair,
+    less what its links can have moved since its joint state (controller.late_answer), stays beyond its
+    safety distance; the law then sees the reduced distances. The baseline (late_answers off) stops on
+    every answer after on_time_s. Unknown link extents for the reply's scene version: a stop."""
+    rtt, age = work.inputs.rtt_s, work.answer_age_s
+    work.late = rtt > config.on_time_s or (config.late_answers and age > config.on_time_age_s)
+    if not work.late:
+        return
+    if not config.late_answers:
+        raise UntrustedDistance(f"distance answer late ({rtt * 1e3:.1f} ms > {config.on_time_s * 1e3:.1f} ms, "
+                                f"poses {age * 1e3:.1f} ms old)")
+    work.what = f"late answer ({rtt * 1e3:.1f} ms, poses {age * 1e3:.1f} ms old)"
+    version = work.inputs.reply.scene_version
+    work.motion = config.motion_for(version)
+    if work.motion is None:
+        raise UntrustedDistance(f"{work.what}: the links' extents of scene version {version} are not known yet")
+    _prove_late(work, config, age, work.what)
+
+
+def _prove_late(work: Work, config: CycleConfig, age_s: float, what: str) -> None:
+    """The trusted pairs less the links' motion in age_s (late_views); the views and the reserve found."""
+    st, law = work.inputs.state, config.law
+    moved = work.motion.per_link(st.q, st.qdot, age_s)
+    work.views, work.reserve_m = late_views(work.trusted, moved, links=law.kin.links, seen_range_m=law.influence_m,
+                                            what=what)
+
+
+def run_law(work: Work, config: CycleConfig) -> None:
+    """Step 6: the law (controller.law.ControlLaw.step, eqs 3-11) on the joints and the checked pairs. It
+    runs while stopped too (its checks count); it raises ProtectiveStop when it has no safe command (a
+    contact first seen without a direction, the safety filter infeasible), ValueError on pairs it cannot
+    read (a pair naming no link of the model)."""
+    work.out = config.law.step(np.asarray(work.inputs.state.q), work.views, config.period_s)
+
+
+def check_command_age(work: Work, config: CycleConfig) -> None:
+    """Step 7: the command acts on poses at most max_answer_age_s old when it goes out (now: the law's time
+    counts); a late answer is proven again for that age when the law took longer than its allowance.
+    Reads the clock."""
+    age_cmd = config.clock() - work.inputs.state.stamp_s
+    if age_cmd > config.max_answer_age_s:
+        raise UntrustedDistance(f"the command would act on poses {age_cmd * 1e3:.1f} ms old, older than the "
+                                f"budget covers ({config.max_answer_age_s * 1e3:.1f} ms)")
+    if work.late and age_cmd > work.answer_age_s:
+        views = work.views
+        _prove_late(work, config, age_cmd, f"{work.what}, by the command {age_cmd * 1e3:.1f} ms")
+        work.views = views  # the law's views stay those it was given; the reserve is the larger one
+
+
+#: The checks of one cycle, in order (module docstring). A new rule is one more entry.
+STEPS: tuple[Callable[[Work, CycleConfig], None], ...] = (
+    check_joint_state, check_answered, check_trust, check_answer_age, late_answer_rule, run_law, check_command_age)
+
+
+def run_steps(work: Work, config: CycleConfig) -> str | None:
+    """Every step in order; None when all pass, else the first one's reason (a ProtectiveStop or a
+    ValueError as "<type>: <message>")."""
+    for step in STEPS:
+        try:
+            step(work, config)
+        except Stop as stop:
+            return stop.reason
+        except (ProtectiveStop, ValueError) as exc:
+            return f"{type(exc).__name__}: {exc}"
+    return None
+
+
+def resume_rule(fresh: bool, memory: Memory, config: CycleConfig) -> tuple[int, bool]:
+    """(the run of fresh answers, whether a stop holds this cycle although every step passed): a stop holds
+    until resume_after fresh, trusted answers in a row."""
+    run = memory.fresh_run + 1 if fresh else 0
+    return run, fresh and memory.stopped and run < config.resume_after
+
+
+# ---------------------------------------------------------------------- the decision
+def decide(inputs: CycleInputs, memory: Memory, config: CycleConfig) -> Decision:
+    """One cycle (module docstring): the goal, the steps, the resume rule -> a command or a protective stop."""
+    memory, logs = take_goal(inputs.goal, memory, config.law)
+    work = Work(inputs)
+    why = run_steps(work, config)
+    fresh = why is None
+    fresh_run, held = resume_rule(fresh, memory, config)
+    if fresh and not held:
+        return _command(work, fresh_run, memory, config, logs)
+    return _stop(work, why if why is not None else memory.reason, fresh, fresh_run, memory, config, logs)
+
+
+def _common(work: Work, config: CycleConfig) -> dict[str, Any]:
+    """The Decision's fields a command and a stop share: the ages, the reserve, the joints recorded."""
+    st, inp = work.inputs.state, work.inputs
+    q = tuple(st.q) if st is not None and len(st.q) == config.dof else (0.0,) * config.dof
+    return {"state_age_s": math.inf if st is None else inp.now_mono_s - st.stamp_s, "answer_age_s": work.answer_age_s,
+            "reserve_m": work.reserve_m, "q": q}
+
+
+def _stop(work: Work, reason: str, fresh: bool, fresh_run: int, memory: Memory, config: CycleConfig,
+          logs: tuple[tuple[int, str], ...]) -> Decision:
+    """A protective stop: zero with the stop flag. A stop that begins is counted and logged and resets the
+    law; every stop cycle holds the law at rest (the command after it ramps up from zero)."""
+    stops = memory.protective_stops
+    if not memory.stopped:
+        stops += 1
+        logs += ((logging.WARNING, f"protective stop: {reason}"),)
+        config.law.reset()
+    config.law.hold()
+    memory = replace(memory, stopped=True, reason=reason, fresh_run=fresh_run, protective_stops=stops)
+    nan = math.nan
+    return Decision((0.0,) * config.dof, True, PROTECTIVE_STOP, reason, reason, fresh, False, p_tcp=(nan,) * 3,
+                    pdot=(0.0,) * 3, error_m=nan, d_min_m=nan, distances_m=(), out=None, logs=logs, memory=memory,
+                    **_common(work, config))
+
+
+def _command(work: Work, fresh_run: int, memory: Memory, config: CycleConfig,
+             logs: tuple[tuple[int, str], ...]) -> Decision:
+    """The law's command; the first after a stop says so."""
+    if memory.stopped:
+        logs += ((logging.INFO, f"resuming after {fresh_run} fresh answers"),)
+    memory = replace(memory, stopped=False, reason="", fresh_run=fresh_run,
+                     late_used=memory.late_used + (1 if work.late else 0))
+    out = work.out
+    return Decision(tuple(out.qdot.tolist()), False, out.state, "", memory.refused, True, work.late,
+                    p_tcp=tuple(out.p_tcp.tolist()), pdot=tuple(out.pdot.tolist()), error_m=out.error_m,
+                    d_min_m=out.d_min_m, distances_m=tuple(pr.distance_m for pr in work.inputs.reply.pairs), out=out,
+                    logs=logs, memory=memory, **_common(work, config))
