@@ -1,0 +1,410 @@
+"""The fail-safe at the decision core (controller/cycle.py), without processes: properties over sequences of cycles.
+
+Each cycle is generated with its defect named (hypothesis, derandomized): a joint state that is missing,
+stale, stamped ahead of the clock or NaN, or of the wrong length; a reply that is missing, an error of
+the request, untrusted (NaN or negative distance, a monitored pair missing, another margin, a bad
+direction, closest points that disagree, a clear pair not proven far enough), naming no link of the
+robot, too old for the budget, late and not proving its pairs safe (a pair 0.5 mm beyond its safety
+distance, or link extents unknown for its scene version), or a command older than the budget by the
+time the law is done. The crane of the paper scene, its real law (controller.law) and the real trust,
+budget and late-answer checks decide; replies are decoded from msgpack as the client decodes them; a
+scripted clock gives the two reads of the core's age checks.
+
+The oracle is the rule as written, over the generator's labels (not the core's own flags): a cycle
+with a defect is a stop naming that defect; a stop holds until ``resume_after`` clean cycles in a row;
+the first command after a stop starts from rest (within one period's acceleration); the counters
+count stops begun and commands on late answers.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from clearance.client.errors import NoServer, RequestTimeout, ServerError
+from clearance.controller.cycle import (
+    STEPS,
+    CycleConfig,
+    CycleInputs,
+    Memory,
+    age_limits,
+    decide,
+    joint_state_problem,
+)
+from clearance.controller.late_answer import LinkSphere, MotionBound
+from clearance.controller.law import ControlLaw, Gains, solve_tcp_ik
+from clearance.controller.loop import Pacer
+from clearance.controller.robot import CraneKinematics
+from clearance.proto import codec, control
+from clearance.proto.messages import DistanceReply
+from clearance.server.model.kinematics import link_poses, tcp_position
+from clearance.server.scene import load_scene, robot_from_scene, scene_table
+
+TABLE = scene_table(None)
+M = robot_from_scene(TABLE, "crane")
+PAIRS = [(p["a"], p["b"], float(p["margin_m"])) for p in TABLE["pairs"]]
+EXPECTED = {(a, b): m for a, b, m in PAIRS}
+_a = math.radians(30)
+Q0 = solve_tcp_ik(M, (2.5 * math.cos(_a), 2.5 * math.sin(_a), 1.0), (M.lower + M.upper) / 2)
+QDOT0 = 0.5 * M.v_max  # what the states report: the late-answer bound grows with it
+GOAL = tuple((tcp_position(M, Q0) + [0.0, -0.5, 0.0]).tolist())
+FAR_GOAL = (50.0, 0.0, 1.0)  # beyond the crane's reach (the crane's law goes as far as it can)
+PERIOD_S = 0.01
+T0 = 5000.0  # the scripted monotonic clock at cycle 0
+DOF = M.dof
+
+
+def _spheres() -> dict[str, LinkSphere]:
+    out = {}
+    for name, c in load_scene(None).clouds.items():
+        p = c.points_local
+        centre = (p.min(axis=0) + p.max(axis=0)) / 2.0
+        out[name] = LinkSphere(centre, float(np.sqrt(((p - centre) ** 2).sum(axis=1).max())))
+    return out
+
+
+MOTION = MotionBound(CraneKinematics(M), _spheres())
+POSES = link_poses(M, Q0)
+
+# ---------------------------------------------------------------------- the generator
+STATE_DEFECTS = {"none": "no fresh joint state", "stale": "joint state too old",
+                 "future": "joint state stamp unusable", "nan_stamp": "joint state stamp unusable",
+                 "short": "joint state of 3 joints", "long": "joint state of 5 joints"}
+REQUEST_DEFECTS = {"no_reply": "no fresh distance answer (none came)",
+                   "timeout": "no fresh distance answer (RequestTimeout", "no_server": "(NoServer",
+                   "server_error": "(ServerError: [internal]", "no_request": "no distance request possible (ValueError"}
+TRUST_DEFECTS = {"nan_distance": "distance nan", "negative": "distance -0.01", "missing_pair": "missing from the answer",
+                 "other_margin": "is not the controller's", "bad_direction": "direction of length 0.5",
+                 "points_disagree": "disagree with distance", "short_bound": "only proven beyond 0.3"}
+GOOD_ANSWERS = ("clear", "near", "far", "tight")  # tight: the grabber 0.5 mm beyond its safety distance
+ANSWERS = GOOD_ANSWERS * 4 + tuple(REQUEST_DEFECTS) + tuple(TRUST_DEFECTS) + ("unknown_link",)
+#: on_time; old_poses: on time, for poses 21-28 ms old (late by age); late: 5.1-7 ms; late_overrun: late, and
+#: the law 4 ms (over its 2 ms allowance, within the bound); too_old: late, for poses over 30 ms old by the
+#: command; command_too_old: on time, the law done over 30 ms after the state
+TIMINGS = ("on_time",) * 4 + ("old_poses", "late", "late", "late_overrun", "too_old", "command_too_old")
+GOALS = (None,) * 10 + ("reach", "far", "cancel")
+
+
+@dataclass(frozen=True)
+class Spec:
+    """One cycle as generated: state kind, answer kind, timing, goal, a fraction placing the ages, whether
+    a reply is given even for a refused joint state (the shell would not ask), scene version 2 (no known
+    link extents)."""
+
+    state: str
+    answer: str
+    timing: str
+    goal: str | None
+    u: float
+    asked: bool
+    version2: bool
+
+
+def specs(defect_share: int):
+    states = ("fresh",) * (10 - defect_share) + tuple(STATE_DEFECTS)[: max(1, defect_share)]
+    return st.builds(Spec, st.sampled_from(states), st.sampled_from(ANSWERS), st.sampled_from(TIMINGS),
+                     st.sampled_from(GOALS), st.floats(0.0, 1.0), st.booleans(), st.integers(0, 9).map(lambda i: i == 0))
+
+
+@st.composite
+def scenarios(draw):
+    """(resume_after, late_answers, [Spec]): the first cycle sets the goal."""
+    resume_after = draw(st.integers(1, 3))
+    late_answers = draw(st.integers(0, 3).map(bool))
+    share = draw(st.integers(0, 6))
+    cycles = draw(st.lists(specs(share), min_size=1, max_size=25))
+    return resume_after, late_answers, [replace(cycles[0], goal="reach")] + cycles[1:]
+
+
+class ScriptedClock:
+    """The core's clock: this cycle's two reads (the answer's age check, the command's), no more."""
+
+    def __init__(self) -> None:
+        self.times: list[float] = []
+        self.reads = 0
+
+    def load(self, *times: float) -> None:
+        self.times, self.reads = list(times), 0
+
+    def __call__(self) -> float:
+        self.reads += 1
+        assert self.times, "the core read the clock more than once per age check"
+        return self.times.pop(0)
+
+
+def _late_rtt(s: Spec) -> bool:
+    return s.timing in ("late", "late_overrun", "too_old")
+
+
+def _times(s: Spec, now: float) -> tuple[float, float, float]:
+    """(state age, round trip, law time) of the spec, s."""
+    age = {"old_poses": 0.019 + 0.005 * s.u, "too_old": 0.024 + 0.005 * s.u}.get(s.timing, 0.008 * s.u)
+    rtt = 0.0051 + 0.0019 * s.u if _late_rtt(s) else 0.0003 + 0.0017 * s.u
+    law = {"late_overrun": 0.004, "command_too_old": 0.031 + 0.02 * s.u}.get(s.timing, 0.0005)
+    return age, rtt, law
+
+
+def _stamp(s: Spec, now: float, age: float) -> float:
+    return {"stale": now - 0.06 - 10.0 * s.u, "future": now + 0.0005 + 3600.0 * s.u,
+            "nan_stamp": math.nan}.get(s.state, now - age)
+
+
+def _pair(a: str, b: str, margin: float, d: float, lb: float | None = None) -> dict:
+    """A pair of the reply as the server sends it: finite d along +z from link a's origin, or clear (d inf)."""
+    if math.isinf(d):
+        return {"a": a, "b": b, "distance_m": d, "lower_bound_m": 0.7 if lb is None else lb,
+                "point_a_world": [math.nan] * 3, "point_b_world": [math.nan] * 3, "direction_world": [0.0] * 3,
+                "margin_m": margin, "within_margin": False}
+    pa = POSES[a][:3, 3] if a in POSES else np.array([1.0, 0.0, 1.0])
+    return {"a": a, "b": b, "distance_m": d, "lower_bound_m": d, "point_a_world": pa.tolist(),
+            "point_b_world": (pa - [0.0, 0.0, d]).tolist(), "direction_world": [0.0, 0.0, 1.0], "margin_m": margin,
+            "within_margin": d <= margin}
+
+
+def _reply(s: Spec) -> DistanceReply:
+    """The reply of the spec's answer kind, encoded and decoded as on the wire."""
+    near = {"clear": math.inf, "near": 0.15 + 0.4 * s.u, "far": 0.9, "tight": 0.1005}.get(s.answer, 0.3)
+    pairs = [_pair(a, b, m, near if (a, b) == ("grabber", "environment") else (0.9 if s.answer == "far" else math.inf))
+             for a, b, m in PAIRS]
+    g = pairs[0]
+    if s.answer == "nan_distance":
+        g["distance_m"] = math.nan
+    elif s.answer == "negative":
+        g["distance_m"] = -0.01
+    elif s.answer == "missing_pair":
+        del pairs[1]
+    elif s.answer == "other_margin":
+        pairs[2]["margin_m"] = 0.0
+    elif s.answer == "bad_direction":
+        g["direction_world"] = [0.0, 0.0, 0.5]
+    elif s.answer == "points_disagree":
+        g["point_b_world"][0] += 0.01
+    elif s.answer == "short_bound":
+        pairs[3] = _pair(*PAIRS[3][:2], PAIRS[3][2], math.inf, lb=0.3)
+    elif s.answer == "unknown_link":
+        pairs.append(_pair("payload", "environment", 0.1, 0.3))
+    data = codec.dumps({"pairs": pairs, "scene_version": 2 if s.version2 else 1}, codec.MSGPACK)
+    return DistanceReply.decode(data)
+
+
+def inputs_of(s: Spec, k: int, clock: ScriptedClock) -> CycleInputs:
+    """Cycle k of a scenario: its inputs, and the clock loaded with the two reads the core may take."""
+    now = T0 + PERIOD_S * k
+    age, rtt, law_s = _times(s, now)
+    stamp = _stamp(s, now, age)
+    q = {"short": Q0[:-1], "long": np.r_[Q0, 0.0]}.get(s.state, Q0)
+    state = None if s.state == "none" else control.JointState(k, k * PERIOD_S, stamp, tuple(q), tuple(QDOT0[:len(q)])
+                                                             if len(q) == DOF else tuple(np.zeros(len(q))))
+    t_check = now + rtt + 0.0001
+    clock.load(t_check, stamp + law_s if s.timing == "command_too_old" else t_check + law_s)
+    goal = {"reach": control.Goal(GOAL), "far": control.Goal(FAR_GOAL), "cancel": control.Goal(())}.get(s.goal)
+    if s.state != "fresh" and not s.asked:
+        return CycleInputs(state, now, goal)  # what the shell sends: it did not ask
+    errors = {"timeout": RequestTimeout("no answer within 7 ms"), "no_server": NoServer("no server answered"),
+              "server_error": ServerError("internal", "engine failed"), "no_request": ValueError("no poses for q")}
+    if s.answer in errors:
+        return CycleInputs(state, now, goal, None, errors[s.answer], rtt)
+    return CycleInputs(state, now, goal, None if s.answer == "no_reply" else _reply(s), None, rtt)
+
+
+def defect(s: Spec, late_answers: bool) -> str | None:
+    """The rule as written, at the generator's level: what this cycle's stop must name (None: no defect)."""
+    if s.state != "fresh":
+        return STATE_DEFECTS[s.state]
+    if s.answer in REQUEST_DEFECTS:
+        return REQUEST_DEFECTS[s.answer]
+    if s.answer in TRUST_DEFECTS:
+        return TRUST_DEFECTS[s.answer]
+    if late_answers and s.timing == "too_old":
+        return "too old for the budget"
+    if _late_rtt(s) and not late_answers:
+        return "distance answer late"
+    if late_answers and (_late_rtt(s) or s.timing == "old_poses"):
+        if s.version2:
+            return "are not known yet"
+        if s.answer == "tight":
+            return "may have closed since, is not beyond its safety distance"
+        if s.answer == "unknown_link":
+            return "no extent known for a robot link of pair (payload, environment)"
+    if s.answer == "unknown_link":
+        return "pair ('payload', 'environment') names no link of the robot"
+    if late_answers and s.timing == "command_too_old":
+        return "the command would act on poses"
+    return None
+
+
+def late_command(s: Spec, late_answers: bool) -> bool:
+    """A clean cycle whose answer goes through the late-answer rule."""
+    return late_answers and (_late_rtt(s) or s.timing == "old_poses")
+
+
+def config_of(resume_after: int, late_answers: bool, clock: ScriptedClock, gains: Gains = Gains()) -> CycleConfig:
+    max_age, state_limit = age_limits(0.03, None, late_answers)
+    return CycleConfig(law=ControlLaw(M, gains), dof=DOF, period_s=PERIOD_S, on_time_s=0.005, on_time_age_s=0.02,
+                       late_answers=late_answers, state_limit_s=state_limit, max_answer_age_s=max_age,
+                       law_allowance_s=0.002, resume_after=resume_after, expected_pairs=EXPECTED,
+                       motion_for=lambda v: MOTION if v == 1 else None, clock=clock)
+
+
+def run(resume_after: int, late_answers: bool, cycles: list[Spec]) -> tuple[list, CycleConfig]:
+    clock = ScriptedClock()
+    cfg = config_of(resume_after, late_answers, clock)
+    memory, out = Memory(), []
+    for k, s in enumerate(cycles):
+        d = decide(inputs_of(s, k, clock), memory, cfg)
+        assert clock.reads <= 2
+        out.append(d)
+        memory = d.memory
+    return out, cfg
+
+
+# ---------------------------------------------------------------------- the properties
+def _from_rest(qdot: tuple[float, ...], law: ControlLaw) -> None:
+    """One period's acceleration from zero at most: joint by joint, and at the TCP."""
+    qd = np.asarray(qdot)
+    assert np.all(np.abs(qd) <= law.a_max * PERIOD_S * (1 + 1e-9)), (qd, law.a_max * PERIOD_S)
+    J = law.kin.frames(Q0).tcp_jacobian()
+    assert np.linalg.norm(J @ qd) <= law.g.tcp_acc_max_m_s2 * PERIOD_S * (1 + 1e-9)
+
+
+@settings(max_examples=60, deadline=None, derandomize=True, database=None)
+@given(scenarios())
+def test_no_command_on_what_cannot_be_trusted_and_a_stop_holds_until_fresh_answers(scenario):
+    resume_after, late_answers, cycles = scenario
+    decisions, cfg = run(resume_after, late_answers, cycles)
+    stopped, run_len, stops_begun, late_commands, last_reason = False, 0, 0, 0, ""
+    for k, (s, d) in enumerate(zip(cycles, decisions)):
+        why = defect(s, late_answers)
+        run_len = run_len + 1 if why is None else 0
+        stop = why is not None or (stopped and run_len < resume_after)
+        where = (k, s, d.reason)
+        assert d.stop == stop, where
+        assert d.fresh == (why is None), where
+        if why is not None:
+            assert why in d.reason, where  # the stop names its defect
+            last_reason = d.reason
+        if stop:
+            assert d.reason and d.status_reason == d.reason, where  # every stop carries its reason
+            assert d.qdot == (0.0,) * DOF and d.state == control.PROTECTIVE_STOP and d.distances_m == (), where
+            if why is None:
+                assert d.reason == last_reason, where  # a held stop keeps the reason it began with
+            stops_begun += not stopped
+        else:
+            assert len(d.qdot) == DOF and all(math.isfinite(v) for v in d.qdot), where
+            assert d.state != control.PROTECTIVE_STOP and d.reason == "", where
+            if stopped or k == 0:
+                _from_rest(d.qdot, cfg.law)  # a resumed command starts from rest
+            late_commands += late_command(s, late_answers)
+            assert d.late == late_command(s, late_answers), where
+        stopped = stop
+    m = decisions[-1].memory
+    assert (m.stopped, m.fresh_run, m.protective_stops, m.late_used) == (stopped, run_len, stops_begun, late_commands)
+
+
+@settings(max_examples=15, deadline=None, derandomize=True, database=None)
+@given(scenarios())
+def test_the_decision_is_a_function_of_its_inputs(scenario):
+    """The same cycles with a new law decide the same, bit for bit: no hidden clock, no state outside
+    Memory and the law."""
+    a, _ = run(*scenario)
+    b, _ = run(*scenario)
+    assert [(d.stop, d.qdot, d.reason, d.state, d.answer_age_s, d.reserve_m) for d in a] == \
+           [(d.stop, d.qdot, d.reason, d.state, d.answer_age_s, d.reserve_m) for d in b]
+
+
+def test_the_generators_late_cases_are_what_they_claim():
+    """The tight pair (0.5 mm to spare) cannot survive the motion of the earliest late answer; the far and
+    clear ones survive the latest a late answer may be."""
+    moved = MOTION.per_link(Q0, QDOT0, 0.0051 + 0.0001 + 0.002)
+    assert moved["grabber"] > 0.001
+    moved = MOTION.per_link(Q0, QDOT0, 0.03)
+    assert max(moved.values()) < 0.05  # the nearest "near" pair, 0.15 m, has 0.05 m beyond its safety distance
+
+
+def test_resume_after_clean_answers_and_the_counters():
+    """A fixed sequence: a fault, a held stop, the resume from rest, a late answer used, a second fault."""
+    ok, late = Spec("fresh", "clear", "on_time", None, 0.5, True, False), Spec("fresh", "far", "late", None, 0.5,
+                                                                              True, False)
+    seq = [replace(ok, goal="reach"), ok, ok, Spec("fresh", "timeout", "on_time", None, 0.5, True, False), ok, ok, late,
+           ok, Spec("stale", "clear", "on_time", None, 0.5, False, False), late, late, ok]
+    decisions, cfg = run(2, True, seq)
+    assert [d.stop for d in decisions] == [False, False, False, True, True, False, False, False, True, True, False,
+                                           False]
+    assert decisions[4].reason == decisions[3].reason and "RequestTimeout" in decisions[3].reason
+    assert decisions[4].fresh and not decisions[3].fresh
+    m = decisions[-1].memory
+    assert m.protective_stops == 2 and m.late_used == 2 and m.fresh_run == 3 and not m.stopped
+    assert decisions[6].reserve_m > 0.0 and decisions[6].answer_age_s > 0.0
+    logs = [msg for d in decisions for _, msg in d.logs]
+    assert logs[0].startswith("goal ") and sum("protective stop:" in x for x in logs) == 2
+    assert sum(x == "resuming after 2 fresh answers" for x in logs) == 2
+
+
+def test_a_goal_out_of_the_arms_reach_is_refused_and_it_holds_still_saying_why():
+    """The iiwa (its law refuses a goal beyond its reach): idle, zero commands, not a stop; the status says why."""
+    from clearance.controller.arm_scene import load_arm, resolve_scene
+
+    scene = resolve_scene("iiwa_table")
+    setup = load_arm(scene_table(scene), "iiwa", scene)
+    q0 = np.radians([0.0, 30.0, 0.0, -80.0, 0.0, 70.0, 0.0])
+    cfg = replace(config_of(2, True, ScriptedClock()), law=ControlLaw(setup.kin, Gains(**setup.gains)), dof=7,
+                  expected_pairs={(a, b): m for a, b, m in setup.pairs}, clock=lambda: T0 + 0.001)
+    reply = DistanceReply.decode(codec.dumps({"pairs": [_pair(a, b, m, math.inf, lb=0.3) for a, b, m in setup.pairs],
+                                              "scene_version": 1}, codec.MSGPACK))
+    state = control.JointState(1, 0.0, T0, tuple(q0), (0.0,) * 7)
+    memory, decisions = Memory(), []
+    for goal in (control.Goal((0.5, -0.2, 0.4)), None, control.Goal((3.0, 0.0, 0.5)), None):
+        d = decide(CycleInputs(state, T0, goal, reply, None, 0.001), memory, cfg)
+        memory = d.memory
+        decisions.append(d)
+    assert not decisions[1].stop and any(v != 0.0 for v in decisions[1].qdot) and decisions[1].status_reason == ""
+    for d in decisions[2:]:
+        assert not d.stop and d.qdot == (0.0,) * 7 and d.state == control.IDLE
+        assert d.status_reason.startswith("goal refused:") and d.memory.refused == d.status_reason
+    assert decisions[2].logs[0][0] == logging.WARNING and "outside the workspace" in decisions[2].logs[0][1]
+
+
+@pytest.mark.parametrize("stamp_age, problem", [
+    (0.0, None), (0.03, None), (0.0301, "joint state too old (30.1 ms > 30.0 ms)"), (math.inf, "too old"),
+    (-1e-6, "stamp unusable"), (-math.inf, "stamp unusable"), (math.nan, "stamp unusable"),
+])
+def test_joint_state_freshness_at_its_bounds(stamp_age, problem):
+    """Fresh from 0 to state_limit_s inclusive; past it too old; before 0 (or NaN) not on this clock."""
+    cfg = config_of(2, True, ScriptedClock())
+    s = control.JointState(1, 0.0, 0.0, tuple(Q0), tuple(QDOT0))
+    got = joint_state_problem(s, stamp_age, cfg)  # taken stamp_age after its stamp, exactly
+    assert got is None if problem is None else problem in got
+
+
+def test_age_limits_of_the_rule_and_of_the_baseline():
+    assert age_limits(0.03, None, True) == (0.03, 0.03)
+    assert age_limits(0.03, 0.02, True) == (0.03, 0.02)
+    assert age_limits(0.03, None, False) == (math.inf, 0.05)
+
+
+def test_every_step_is_named_and_documented():
+    """The rules the module docstring lists, in its order, each a function with a docstring."""
+    import clearance.controller.cycle as cycle
+
+    names = [f.__name__ for f in STEPS]
+    assert names == ["check_joint_state", "check_answered", "check_trust", "check_answer_age", "late_answer_rule",
+                     "run_law", "check_command_age"]
+    positions = [cycle.__doc__.index(f"``{n}``") for n in names]
+    assert positions == sorted(positions) and all(f.__doc__ for f in STEPS)
+
+
+def test_the_pacer_counts_a_late_cycle_and_the_ticks_it_skipped():
+    pacer = Pacer(0.01)
+    t_first = pacer.wait()
+    time.sleep(0.035)  # an overrun of more than two periods
+    assert pacer.lateness(time.perf_counter()) > 0.0 and pacer.misses == 1
+    slack = pacer.advance()
+    skipped = round((pacer.tick - t_first) / 0.01) - 1
+    assert skipped >= 2 and pacer.misses == 1 + skipped
+    assert 0.0 < slack <= 0.01 and pacer.tick > time.perf_counter()
