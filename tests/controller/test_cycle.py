@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import Counter
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -79,16 +80,23 @@ STATE_DEFECTS = {"none": "no fresh joint state", "stale": "joint state too old",
 REQUEST_DEFECTS = {"no_reply": "no fresh distance answer (none came)",
                    "timeout": "no fresh distance answer (RequestTimeout", "no_server": "(NoServer",
                    "server_error": "(ServerError: [internal]", "no_request": "no distance request possible (ValueError"}
-TRUST_DEFECTS = {"nan_distance": "distance nan", "negative": "distance -0.01", "missing_pair": "missing from the answer",
-                 "other_margin": "is not the controller's", "bad_direction": "direction of length 0.5",
-                 "points_disagree": "disagree with distance", "short_bound": "only proven beyond 0.3"}
-GOOD_ANSWERS = ("clear", "near", "far", "tight")  # tight: the grabber 0.5 mm beyond its safety distance
-ANSWERS = GOOD_ANSWERS * 4 + tuple(REQUEST_DEFECTS) + tuple(TRUST_DEFECTS) + ("unknown_link",)
+TRUST_DEFECTS = {"nan_distance": "distance nan", "negative": "distance -0.01",
+                 "missing_pair": "missing from the answer", "other_margin": "is not the controller's",
+                 "bad_direction": "direction of length 0.5", "points_disagree": "disagree with distance",
+                 "short_bound": "only proven beyond 0.3"}
+#: answers the rules pass on time: every pair clear; the grabber 0.15-0.55 m from the environment; every pair
+#: 0.9 m away; the grabber 0.5 mm beyond its safety distance (tight: no late answer proves it); the grabber
+#: beyond its safety distance by what it can move in the answer's age plus 1 ms (marginal: proven late, but
+#: not for a command 2 ms later)
+GOOD_ANSWERS = ("clear", "near", "far", "tight", "marginal")
+ANSWERS = GOOD_ANSWERS * 3 + tuple(REQUEST_DEFECTS) + tuple(TRUST_DEFECTS) + ("unknown_link",)
 #: on_time; old_poses: on time, for poses 21-28 ms old (late by age); late: 5.1-7 ms; late_overrun: late, and
 #: the law 4 ms (over its 2 ms allowance, within the bound); too_old: late, for poses over 30 ms old by the
 #: command; command_too_old: on time, the law done over 30 ms after the state
-TIMINGS = ("on_time",) * 4 + ("old_poses", "late", "late", "late_overrun", "too_old", "command_too_old")
-GOALS = (None,) * 10 + ("reach", "far", "cancel")
+CLEAN_TIMINGS = ("on_time", "on_time", "old_poses", "late", "late_overrun")
+TIMINGS = CLEAN_TIMINGS * 2 + ("too_old", "command_too_old")
+GOALS = (None,) * 12 + ("reach", "reach", "far", "cancel")
+_U = st.floats(0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -106,20 +114,58 @@ class Spec:
     version2: bool
 
 
-def specs(defect_share: int):
-    states = ("fresh",) * (10 - defect_share) + tuple(STATE_DEFECTS)[: max(1, defect_share)]
-    return st.builds(Spec, st.sampled_from(states), st.sampled_from(ANSWERS), st.sampled_from(TIMINGS),
-                     st.sampled_from(GOALS), st.floats(0.0, 1.0), st.booleans(), st.integers(0, 9).map(lambda i: i == 0))
+#: one defect each, made from a clean cycle: name -> the change
+DEFECTS = {
+    **{k: {"state": k} for k in STATE_DEFECTS}, **{k: {"answer": k} for k in REQUEST_DEFECTS},
+    **{k: {"answer": k} for k in TRUST_DEFECTS}, "unknown_link": {"answer": "unknown_link", "timing": "on_time"},
+    "unknown_link_late": {"answer": "unknown_link", "timing": "late"}, "too_old": {"timing": "too_old"},
+    "command_too_old": {"timing": "command_too_old"}, "tight_late": {"answer": "tight", "timing": "late"},
+    "tight_old_poses": {"answer": "tight", "timing": "old_poses"},
+    "marginal_overrun": {"answer": "marginal", "timing": "late_overrun"},
+    "extents_unknown": {"version2": True, "timing": "late"},
+}
+STATES = ("fresh",) * 4 + tuple(STATE_DEFECTS)
 
 
-@st.composite
-def scenarios(draw):
-    """(resume_after, late_answers, [Spec]): the first cycle sets the goal."""
-    resume_after = draw(st.integers(1, 3))
-    late_answers = draw(st.integers(0, 3).map(bool))
-    share = draw(st.integers(0, 6))
-    cycles = draw(st.lists(specs(share), min_size=1, max_size=25))
+def _pick(rng: np.random.Generator, options: tuple | list):
+    return options[int(rng.integers(len(options)))]
+
+
+def clean_spec(rng: np.random.Generator) -> Spec:
+    """A cycle with no defect by construction: a fresh state, a clean answer, a clean timing."""
+    return Spec("fresh", _pick(rng, ("clear", "near", "far")), _pick(rng, CLEAN_TIMINGS), _pick(rng, GOALS),
+                float(rng.random()), True, False)
+
+
+def any_spec(rng: np.random.Generator) -> Spec:
+    """Any combination: several defects at once, or none (the oracle, ``defect``, says which comes first)."""
+    return Spec(_pick(rng, STATES), _pick(rng, ANSWERS), _pick(rng, TIMINGS), _pick(rng, GOALS), float(rng.random()),
+                bool(rng.random() < 0.5), bool(rng.random() < 0.2))
+
+
+def random_scenario(rng: np.random.Generator) -> tuple[int, bool, list[Spec]]:
+    """(resume_after 1-3, late_answers (3 in 4), 8-24 cycles): each cycle has one defect (DEFECTS, uniform) at
+    the scenario's rate (5-40 %), a combination now and then, else it is clean; the first sets the goal."""
+    resume_after, late_answers = int(rng.integers(1, 4)), bool(rng.random() < 0.75)
+    rate = _pick(rng, (0.05, 0.15, 0.3, 0.4))
+    cycles = []
+    for _ in range(int(rng.integers(8, 25))):
+        roll = rng.random()
+        if roll < rate * 0.1:
+            cycles.append(any_spec(rng))
+        elif roll < rate:
+            change = DEFECTS[_pick(rng, sorted(DEFECTS))]
+            cycles.append(replace(clean_spec(rng), **change, asked=bool(rng.random() < 0.5)))
+        else:
+            cycles.append(clean_spec(rng))
     return resume_after, late_answers, [replace(cycles[0], goal="reach")] + cycles[1:]
+
+
+#: for hypothesis (it shrinks a failing sequence): any combination of the generator's kinds
+hyp_specs = st.builds(Spec, st.sampled_from(STATES), st.sampled_from(ANSWERS), st.sampled_from(TIMINGS),
+                      st.sampled_from(GOALS), st.floats(0.0, 1.0), st.booleans(), st.booleans())
+hyp_scenarios = st.tuples(st.sampled_from((1, 2, 3)), st.booleans(), st.lists(hyp_specs, min_size=1, max_size=16)).map(
+    lambda t: (t[0], t[1], [replace(t[2][0], goal="reach")] + t[2][1:]))
 
 
 class ScriptedClock:
@@ -167,9 +213,13 @@ def _pair(a: str, b: str, margin: float, d: float, lb: float | None = None) -> d
             "within_margin": d <= margin}
 
 
-def _reply(s: Spec) -> DistanceReply:
-    """The reply of the spec's answer kind, encoded and decoded as on the wire."""
-    near = {"clear": math.inf, "near": 0.15 + 0.4 * s.u, "far": 0.9, "tight": 0.1005}.get(s.answer, 0.3)
+def _reply(s: Spec, answer_age_s: float) -> DistanceReply:
+    """The reply of the spec's answer kind, encoded and decoded as on the wire (answer_age_s: the age its poses
+    will have by the core's check, for the marginal pair)."""
+    g_margin = EXPECTED[("grabber", "environment")]
+    near = {"clear": math.inf, "near": 0.15 + 0.4 * s.u, "far": 0.9, "tight": g_margin + 0.0005}.get(s.answer, 0.3)
+    if s.answer == "marginal":
+        near = g_margin + (_moved(answer_age_s)["grabber"] + _moved(answer_age_s + 0.002)["grabber"]) / 2
     pairs = [_pair(a, b, m, near if (a, b) == ("grabber", "environment") else (0.9 if s.answer == "far" else math.inf))
              for a, b, m in PAIRS]
     g = pairs[0]
@@ -193,8 +243,21 @@ def _reply(s: Spec) -> DistanceReply:
     return DistanceReply.decode(data)
 
 
-def inputs_of(s: Spec, k: int, clock: ScriptedClock) -> CycleInputs:
-    """Cycle k of a scenario: its inputs, and the clock loaded with the two reads the core may take."""
+def _moved(age_s: float) -> dict[str, float]:
+    """How far each link of the crane can have moved in age_s from the generated joint state (late_answer)."""
+    return MOTION.per_link(Q0, QDOT0, age_s)
+
+
+@dataclass(frozen=True)
+class Ages:
+    """The ages the core will find for a cycle: the answer's by its check, the command's after the law, s."""
+
+    answer_s: float
+    command_s: float
+
+
+def inputs_of(s: Spec, k: int, clock: ScriptedClock) -> tuple[CycleInputs, Ages]:
+    """Cycle k of a scenario: its inputs and ages, and the clock loaded with the two reads the core may take."""
     now = T0 + PERIOD_S * k
     age, rtt, law_s = _times(s, now)
     stamp = _stamp(s, now, age)
@@ -202,19 +265,25 @@ def inputs_of(s: Spec, k: int, clock: ScriptedClock) -> CycleInputs:
     state = None if s.state == "none" else control.JointState(k, k * PERIOD_S, stamp, tuple(q), tuple(QDOT0[:len(q)])
                                                              if len(q) == DOF else tuple(np.zeros(len(q))))
     t_check = now + rtt + 0.0001
-    clock.load(t_check, stamp + law_s if s.timing == "command_too_old" else t_check + law_s)
+    t_cmd = stamp + law_s if s.timing == "command_too_old" else t_check + law_s
+    clock.load(t_check, t_cmd)
+    ages = Ages(t_check - stamp + 0.002, t_cmd - stamp)
     goal = {"reach": control.Goal(GOAL), "far": control.Goal(FAR_GOAL), "cancel": control.Goal(())}.get(s.goal)
     if s.state != "fresh" and not s.asked:
-        return CycleInputs(state, now, goal)  # what the shell sends: it did not ask
+        return CycleInputs(state, now, goal), ages  # what the shell sends: it did not ask
     errors = {"timeout": RequestTimeout("no answer within 7 ms"), "no_server": NoServer("no server answered"),
               "server_error": ServerError("internal", "engine failed"), "no_request": ValueError("no poses for q")}
     if s.answer in errors:
-        return CycleInputs(state, now, goal, None, errors[s.answer], rtt)
-    return CycleInputs(state, now, goal, None if s.answer == "no_reply" else _reply(s), None, rtt)
+        return CycleInputs(state, now, goal, None, errors[s.answer], rtt), ages
+    reply = None if s.answer == "no_reply" else _reply(s, ages.answer_s)
+    return CycleInputs(state, now, goal, reply, None, rtt), ages
 
 
-def defect(s: Spec, late_answers: bool) -> str | None:
-    """The rule as written, at the generator's level: what this cycle's stop must name (None: no defect)."""
+def defect(s: Spec, late_answers: bool, has_goal: bool = True) -> str | None:
+    """The rule as written, at the generator's level: what this cycle's stop must name (None: no defect).
+    has_goal : the law has a goal this cycle (without one it commands zero and reads no pair: a pair
+    naming no link of the robot is then no defect of an on-time answer; the late-answer rule still
+    refuses it)."""
     if s.state != "fresh":
         return STATE_DEFECTS[s.state]
     if s.answer in REQUEST_DEFECTS:
@@ -230,9 +299,11 @@ def defect(s: Spec, late_answers: bool) -> str | None:
             return "are not known yet"
         if s.answer == "tight":
             return "may have closed since, is not beyond its safety distance"
+        if s.answer == "marginal" and s.timing == "late_overrun":
+            return ", by the command "
         if s.answer == "unknown_link":
             return "no extent known for a robot link of pair (payload, environment)"
-    if s.answer == "unknown_link":
+    if s.answer == "unknown_link" and has_goal:
         return "pair ('payload', 'environment') names no link of the robot"
     if late_answers and s.timing == "command_too_old":
         return "the command would act on poses"
@@ -244,24 +315,28 @@ def late_command(s: Spec, late_answers: bool) -> bool:
     return late_answers and (_late_rtt(s) or s.timing == "old_poses")
 
 
-def config_of(resume_after: int, late_answers: bool, clock: ScriptedClock, gains: Gains = Gains()) -> CycleConfig:
+def config_of(resume_after: int, late_answers: bool, clock: ScriptedClock) -> CycleConfig:
+    """The loop's configuration (its defaults: controller.loop.ControlConfig) for a new law of the crane."""
     max_age, state_limit = age_limits(0.03, None, late_answers)
-    return CycleConfig(law=ControlLaw(M, gains), dof=DOF, period_s=PERIOD_S, on_time_s=0.005, on_time_age_s=0.02,
+    return CycleConfig(law=ControlLaw(M, Gains()), dof=DOF, period_s=PERIOD_S, on_time_s=0.005, on_time_age_s=0.02,
                        late_answers=late_answers, state_limit_s=state_limit, max_answer_age_s=max_age,
                        law_allowance_s=0.002, resume_after=resume_after, expected_pairs=EXPECTED,
                        motion_for=lambda v: MOTION if v == 1 else None, clock=clock)
 
 
-def run(resume_after: int, late_answers: bool, cycles: list[Spec]) -> tuple[list, CycleConfig]:
+def run(resume_after: int, late_answers: bool, cycles: list[Spec]) -> tuple[list, list[Ages], CycleConfig]:
+    """The scenario's cycles through decide: (decisions, ages, the config)."""
     clock = ScriptedClock()
     cfg = config_of(resume_after, late_answers, clock)
-    memory, out = Memory(), []
+    memory, out, ages = Memory(), [], []
     for k, s in enumerate(cycles):
-        d = decide(inputs_of(s, k, clock), memory, cfg)
+        inputs, a = inputs_of(s, k, clock)
+        d = decide(inputs, memory, cfg)
         assert clock.reads <= 2
         out.append(d)
+        ages.append(a)
         memory = d.memory
-    return out, cfg
+    return out, ages, cfg
 
 
 # ---------------------------------------------------------------------- the properties
@@ -273,47 +348,86 @@ def _from_rest(qdot: tuple[float, ...], law: ControlLaw) -> None:
     assert np.linalg.norm(J @ qd) <= law.g.tcp_acc_max_m_s2 * PERIOD_S * (1 + 1e-9)
 
 
-@settings(max_examples=60, deadline=None, derandomize=True, database=None)
-@given(scenarios())
-def test_no_command_on_what_cannot_be_trusted_and_a_stop_holds_until_fresh_answers(scenario):
-    resume_after, late_answers, cycles = scenario
-    decisions, cfg = run(resume_after, late_answers, cycles)
-    stopped, run_len, stops_begun, late_commands, last_reason = False, 0, 0, 0, ""
-    for k, (s, d) in enumerate(zip(cycles, decisions)):
-        why = defect(s, late_answers)
+def check_scenario(resume_after: int, late_answers: bool, cycles: list[Spec]) -> Counter:
+    """Every property over one sequence (module docstring), against the rule as written over the labels;
+    returns what it saw (defects by kind, held stops, resumes by resume_after, late commands)."""
+    decisions, ages, cfg = run(resume_after, late_answers, cycles)
+    seen: Counter = Counter()
+    stopped, run_len, stops_begun, late_commands, last_reason, has_goal = False, 0, 0, 0, "", False
+    for k, (s, d) in enumerate(zip(cycles, decisions, strict=True)):
+        has_goal = has_goal if s.goal is None else s.goal != "cancel"
+        why = defect(s, late_answers, has_goal)
         run_len = run_len + 1 if why is None else 0
         stop = why is not None or (stopped and run_len < resume_after)
-        where = (k, s, d.reason)
+        where = (k, s, d.reason, resume_after, late_answers)
         assert d.stop == stop, where
         assert d.fresh == (why is None), where
         if why is not None:
             assert why in d.reason, where  # the stop names its defect
             last_reason = d.reason
+            seen[why] += 1
         if stop:
             assert d.reason and d.status_reason == d.reason, where  # every stop carries its reason
             assert d.qdot == (0.0,) * DOF and d.state == control.PROTECTIVE_STOP and d.distances_m == (), where
             if why is None:
                 assert d.reason == last_reason, where  # a held stop keeps the reason it began with
+                seen["held"] += 1
             stops_begun += not stopped
         else:
-            assert len(d.qdot) == DOF and all(math.isfinite(v) for v in d.qdot), where
-            assert d.state != control.PROTECTIVE_STOP and d.reason == "", where
-            if stopped or k == 0:
-                _from_rest(d.qdot, cfg.law)  # a resumed command starts from rest
-            late_commands += late_command(s, late_answers)
-            assert d.late == late_command(s, late_answers), where
+            _check_command(d, s, k, stopped, late_answers, ages[k], cfg, where)
+            late_commands += d.late
+            seen[f"resumed, resume_after {resume_after}"] += stopped
+            seen["late command"] += d.late
         stopped = stop
     m = decisions[-1].memory
     assert (m.stopped, m.fresh_run, m.protective_stops, m.late_used) == (stopped, run_len, stops_begun, late_commands)
+    return seen
 
 
-@settings(max_examples=15, deadline=None, derandomize=True, database=None)
-@given(scenarios())
+def _check_command(d, s: Spec, k: int, after_stop: bool, late_answers: bool, ages: Ages, cfg: CycleConfig,
+                   where: tuple) -> None:
+    """A command: finite, the law's, from rest after a stop, late exactly when the rule says, its reserve."""
+    assert len(d.qdot) == DOF and all(math.isfinite(v) for v in d.qdot), where
+    assert d.state != control.PROTECTIVE_STOP and d.reason == "", where
+    if after_stop or k == 0:
+        _from_rest(d.qdot, cfg.law)  # a resumed command starts from rest
+    assert d.late == late_command(s, late_answers), where
+    if d.late:  # the reserve taken: the pairs' motion by the later of the two ages
+        moved = _moved(max(ages.answer_s, ages.command_s))
+        assert d.reserve_m == max(moved.get(a, 0.0) + moved.get(b, 0.0) for a, b, _ in PAIRS), where
+    else:
+        assert d.reserve_m == 0.0, where
+
+
+def test_no_command_on_what_cannot_be_trusted_and_a_stop_holds_until_fresh_answers():
+    """120 seeded sequences, every defect kind in them many times (checked), every property of each."""
+    rng = np.random.default_rng(20240611)
+    seen: Counter = Counter()
+    for _ in range(120):
+        seen += check_scenario(*random_scenario(rng))
+    rare = {why: seen[why] for why in {defect(replace(Spec("fresh", "clear", "on_time", None, 0.5, True, False),
+                                                      **change), True) for change in DEFECTS.values()}
+            if seen[why] < 5}
+    assert not rare, rare  # the generator covers each defect (its message) at least 5 times
+    assert seen["held"] >= 20 and seen["late command"] >= 100, seen
+    assert all(seen[f"resumed, resume_after {r}"] >= 10 for r in (1, 2, 3)), seen
+
+
+@settings(max_examples=30, deadline=None, derandomize=True, database=None)
+@given(hyp_scenarios)
+def test_any_combination_of_defects_is_a_stop_naming_the_first(scenario):
+    """Hypothesis over combinations (several defects in one cycle, in any order of cycles); it shrinks a
+    failing sequence to the shortest."""
+    check_scenario(*scenario)
+
+
+@settings(max_examples=10, deadline=None, derandomize=True, database=None)
+@given(hyp_scenarios)
 def test_the_decision_is_a_function_of_its_inputs(scenario):
     """The same cycles with a new law decide the same, bit for bit: no hidden clock, no state outside
     Memory and the law."""
-    a, _ = run(*scenario)
-    b, _ = run(*scenario)
+    a, _, _ = run(*scenario)
+    b, _, _ = run(*scenario)
     assert [(d.stop, d.qdot, d.reason, d.state, d.answer_age_s, d.reserve_m) for d in a] == \
            [(d.stop, d.qdot, d.reason, d.state, d.answer_age_s, d.reserve_m) for d in b]
 
@@ -323,6 +437,8 @@ def test_the_generators_late_cases_are_what_they_claim():
     clear ones survive the latest a late answer may be."""
     moved = MOTION.per_link(Q0, QDOT0, 0.0051 + 0.0001 + 0.002)
     assert moved["grabber"] > 0.001
+    for age in (0.0072, 0.01, 0.02, 0.028):  # marginal: between its two ages by more than rounding
+        assert MOTION.per_link(Q0, QDOT0, age + 0.002)["grabber"] - MOTION.per_link(Q0, QDOT0, age)["grabber"] > 1e-4
     moved = MOTION.per_link(Q0, QDOT0, 0.03)
     assert max(moved.values()) < 0.05  # the nearest "near" pair, 0.15 m, has 0.05 m beyond its safety distance
 
@@ -333,7 +449,7 @@ def test_resume_after_clean_answers_and_the_counters():
                                                                               True, False)
     seq = [replace(ok, goal="reach"), ok, ok, Spec("fresh", "timeout", "on_time", None, 0.5, True, False), ok, ok, late,
            ok, Spec("stale", "clear", "on_time", None, 0.5, False, False), late, late, ok]
-    decisions, cfg = run(2, True, seq)
+    decisions, _, cfg = run(2, True, seq)
     assert [d.stop for d in decisions] == [False, False, False, True, True, False, False, False, True, True, False,
                                            False]
     assert decisions[4].reason == decisions[3].reason and "RequestTimeout" in decisions[3].reason
