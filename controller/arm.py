@@ -156,21 +156,7 @@ class ArmKinematics:
         self.column_of_link = np.where(tree.q_index >= 0, col[np.maximum(tree.q_index, 0)], -1)
         self.revolute_links = tree.joint_type == JOINT_REVOLUTE
         self._chain_anc = {}
-        lo_t, hi_t = np.asarray(tree.lower)[chain], np.asarray(tree.upper)[chain]
-        lo_t = np.where(np.isfinite(lo_t), lo_t, -CONTINUOUS_RANGE_RAD / 2)
-        hi_t = np.where(np.isfinite(hi_t), hi_t, CONTINUOUS_RANGE_RAD / 2)
-        self.lower = lo_t if lower is None else _vector(lower, self.dof, "lower", tree.name)
-        self.upper = hi_t if upper is None else _vector(upper, self.dof, "upper", tree.name)
-        if not np.all(self.lower < self.upper):
-            raise InvalidInput(f"robot {tree.name!r}: expected lower < upper for every joint, got {self.lower.tolist()} / "
-                               f"{self.upper.tolist()}")
-        vm = np.asarray(tree.velocity_max, dtype=float)[chain] if v_max is None else _vector(v_max, self.dof, "v_max", tree.name)
-        bad = [n for n, v in zip(self.joint_names, vm.tolist()) if not (math.isfinite(v) and v > 0.0)]
-        if bad:
-            raise InvalidInput(f"robot {tree.name!r}: joint(s) {', '.join(bad)} without a velocity limit (the URDF's "
-                               "<limit velocity=...>): give v_max in the scene")
-        self.v_max = vm
-        self.a_max = vm / DEFAULT_RAMP_S if a_max is None else _vector(a_max, self.dof, "a_max", tree.name, positive=True)
+        self._set_limits(lower, upper, v_max, a_max)
         self.posture_weights = np.ones(self.dof) if posture_weights is None else _vector(
             posture_weights, self.dof, "posture_weights", tree.name)
         self.q_centre = None if q_centre is None else _vector(q_centre, self.dof, "q_centre", tree.name)
@@ -185,6 +171,29 @@ class ArmKinematics:
         self.ee_link = tcp_link
         self.base_world = np.asarray(tree.T_world_base[:3, 3], dtype=float)
         self._anchor, self._reach = _reach(self)
+
+    def _set_limits(self, lower: Sequence[float] | None, upper: Sequence[float] | None,
+                    v_max: Sequence[float] | None, a_max: Sequence[float] | None) -> None:
+        """lower, upper, v_max, a_max (dof,) of the controlled joints: the URDF's unless given (a continuous
+        joint's range: CONTINUOUS_RANGE_RAD about zero; a_max: v_max / DEFAULT_RAMP_S), checked."""
+        tree, chain = self.tree, list(self.chain)
+        lo_t, hi_t = np.asarray(tree.lower)[chain], np.asarray(tree.upper)[chain]
+        lo_t = np.where(np.isfinite(lo_t), lo_t, -CONTINUOUS_RANGE_RAD / 2)
+        hi_t = np.where(np.isfinite(hi_t), hi_t, CONTINUOUS_RANGE_RAD / 2)
+        self.lower = lo_t if lower is None else _vector(lower, self.dof, "lower", tree.name)
+        self.upper = hi_t if upper is None else _vector(upper, self.dof, "upper", tree.name)
+        if not np.all(self.lower < self.upper):
+            raise InvalidInput(f"robot {tree.name!r}: expected lower < upper for every joint, got "
+                               f"{self.lower.tolist()} / {self.upper.tolist()}")
+        vm = (np.asarray(tree.velocity_max, dtype=float)[chain] if v_max is None
+              else _vector(v_max, self.dof, "v_max", tree.name))
+        bad = [n for n, v in zip(self.joint_names, vm.tolist()) if not (math.isfinite(v) and v > 0.0)]
+        if bad:
+            raise InvalidInput(f"robot {tree.name!r}: joint(s) {', '.join(bad)} without a velocity limit (the URDF's "
+                               "<limit velocity=...>): give v_max in the scene")
+        self.v_max = vm
+        self.a_max = (vm / DEFAULT_RAMP_S if a_max is None
+                      else _vector(a_max, self.dof, "a_max", tree.name, positive=True))
 
     # -------------------------------------------------------------- the interface
     def frames(self, q: Sequence[float]) -> ArmFrames:

@@ -312,15 +312,15 @@ def late_answer_rule(work: Work, config: CycleConfig) -> None:
     work.motion = config.motion_for(version)
     if work.motion is None:
         raise UntrustedDistance(f"{work.what}: the links' extents of scene version {version} are not known yet")
-    _prove_late(work, config, age, work.what)
+    work.views, work.reserve_m = _prove_late(work, config, age, work.what)
 
 
-def _prove_late(work: Work, config: CycleConfig, age_s: float, what: str) -> None:
-    """The trusted pairs less the links' motion in age_s (late_views); the views and the reserve found."""
+def _prove_late(work: Work, config: CycleConfig, age_s: float, what: str) -> tuple[list[PairView], float]:
+    """The trusted pairs less what their links can have moved in age_s (controller.late_answer.late_views):
+    (the reduced views, the largest reserve taken, m); UntrustedDistance when a pair is no longer proven safe."""
     st, law = work.inputs.state, config.law
     moved = work.motion.per_link(st.q, st.qdot, age_s)
-    work.views, work.reserve_m = late_views(work.trusted, moved, links=law.kin.links, seen_range_m=law.influence_m,
-                                            what=what)
+    return late_views(work.trusted, moved, links=law.kin.links, seen_range_m=law.influence_m, what=what)
 
 
 def run_law(work: Work, config: CycleConfig) -> None:
@@ -339,10 +339,8 @@ def check_command_age(work: Work, config: CycleConfig) -> None:
     if age_cmd > config.max_answer_age_s:
         raise UntrustedDistance(f"the command would act on poses {age_cmd * 1e3:.1f} ms old, older than the "
                                 f"budget covers ({config.max_answer_age_s * 1e3:.1f} ms)")
-    if work.late and age_cmd > work.answer_age_s:
-        views = work.views
-        _prove_late(work, config, age_cmd, f"{work.what}, by the command {age_cmd * 1e3:.1f} ms")
-        work.views = views  # the law's views stay those it was given; the reserve is the larger one
+    if work.late and age_cmd > work.answer_age_s:  # (the law ran on the views of the answer's age)
+        _, work.reserve_m = _prove_late(work, config, age_cmd, f"{work.what}, by the command {age_cmd * 1e3:.1f} ms")
 
 
 #: The checks of one cycle, in order (module docstring). A new rule is one more entry.

@@ -462,6 +462,17 @@ def test_resume_after_clean_answers_and_the_counters():
     assert sum(x == "resuming after 2 fresh answers" for x in logs) == 2
 
 
+def test_after_a_stop_the_law_starts_over():
+    """Resumed (resume_after 1: no held cycle steps the law), the command is a new law's first, bit for bit:
+    the stop reset its filters, directions and previous command (near pairs: the repulsion's filter counts)."""
+    near = Spec("fresh", "near", "on_time", None, 0.3, True, False)
+    seq = [replace(near, goal="reach"), *[near] * 6, Spec("fresh", "timeout", "on_time", None, 0.3, True, False), near]
+    resumed, _, _ = run(1, True, seq)
+    fresh, _, _ = run(1, True, [replace(near, goal="reach")])
+    assert resumed[-2].stop and not resumed[-1].stop
+    assert resumed[-1].qdot == fresh[0].qdot and resumed[-2 - 1].qdot != fresh[0].qdot
+
+
 def test_a_goal_out_of_the_arms_reach_is_refused_and_it_holds_still_saying_why():
     """The iiwa (its law refuses a goal beyond its reach): idle, zero commands, not a stop; the status says why."""
     from clearance.controller.arm_scene import load_arm, resolve_scene
