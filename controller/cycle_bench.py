@@ -14,7 +14,12 @@ from the scene's link spheres). Per case: the loop's work per cycle less the rou
 (``work_s - rtt_s`` of the cycle record: everything the loop does but wait for the server), and the
 record's ``compute_s`` (the checks and the law), p50 / p99 / mean in microseconds.
 
-    python -m clearance.controller.cycle_bench [--cycles 1500] [--late-ms 5.3]
+    python -m clearance.controller.cycle_bench [--cycles 1500] [--late-ms 5.3] [--loop-only]
+
+Then the decision core's own overhead, in this thread alone: ``decide`` (controller.cycle) on one on-time
+cycle against the work it wraps done directly (the trust check, the law's step, the command as a
+tuple), alternately, the fastest of 50 rounds of 200 calls each (``--loop-only`` leaves it out, for a
+tree without controller.cycle).
 
 Run it under ``chrt -f 20`` on a quiet machine; it prints the load average beside the figures.
 """
@@ -156,6 +161,50 @@ def run_case(cycles: int, late_s: float) -> dict[str, float]:
             "compute_p99_us": float(np.percentile(compute, 99)), "compute_mean_us": float(compute.mean())}
 
 
+def core_overhead(n: int = 200, rounds: int = 50) -> tuple[float, float]:
+    """(decide, the trust check + the law's step + the command tuple) per on-time cycle, microseconds: the
+    fastest of ``rounds`` rounds of ``n`` calls each, the two alternating (module docstring)."""
+    from clearance.controller.cycle import CycleConfig, CycleInputs, Memory, age_limits, decide
+    from clearance.controller.law import ControlLaw, Gains
+    from clearance.controller.trust import check_pairs
+    from clearance.proto import control
+    from clearance.server.model.kinematics import tcp_position
+    from clearance.server.scene import robot_from_scene, scene_table
+
+    table = scene_table(None)
+    model = robot_from_scene(table, "crane")
+    expected = {(p["a"], p["b"]): float(p["margin_m"]) for p in table["pairs"]}
+    q0 = (model.lower + model.upper) / 2
+    goal = tcp_position(model, q0) + (0.0, -1.0, 0.0)
+    laws = [ControlLaw(model, Gains()) for _ in range(2)]
+    for law in laws:
+        law.set_goal(goal)
+    max_age, state_limit = age_limits(0.03, None, True)
+    cfg = CycleConfig(law=laws[0], dof=model.dof, period_s=0.01, on_time_s=0.005, on_time_age_s=0.02,
+                      late_answers=True, state_limit_s=state_limit, max_answer_age_s=max_age, law_allowance_s=0.002,
+                      resume_after=2, expected_pairs=expected, motion_for=lambda v: None, clock=lambda: 100.001)
+    inputs = CycleInputs(control.JointState(1, 0.0, 100.0, tuple(q0), (0.0,) * model.dof), 100.0, None,
+                         _answer(model, q0, table["pairs"]), None, 0.0005)
+    memory = Memory()
+
+    def core() -> None:
+        nonlocal memory
+        memory = decide(inputs, memory, cfg).memory
+
+    def direct() -> None:
+        views = check_pairs(inputs.reply.pairs, seen_range_m=laws[1].influence_m, expected=expected)
+        tuple(laws[1].step(np.asarray(inputs.state.q), views, 0.01).qdot.tolist())
+
+    best = {core: math.inf, direct: math.inf}
+    for _ in range(rounds):
+        for f in best:
+            t = time.perf_counter()
+            for _ in range(n):
+                f()
+            best[f] = min(best[f], (time.perf_counter() - t) / n * 1e6)
+    return best[core], best[direct]
+
+
 def main(argv: list[str] | None = None) -> int:
     from clearance.controller import loop
 
@@ -163,6 +212,8 @@ def main(argv: list[str] | None = None) -> int:
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--cycles", type=int, default=1500, help="control cycles per case (default 1500)")
     parser.add_argument("--late-ms", type=float, default=5.3, help="the late case's answer delay (default 5.3 ms)")
+    parser.add_argument("--loop-only", action="store_true", help="leave out the core's overhead (a tree without "
+                        "controller.cycle)")
     args = parser.parse_args(argv)
     print(f"loop: {loop.__file__}")
     for name, late_s in (("on time", 0.0), ("late", args.late_ms * 1e-3)):
@@ -173,6 +224,12 @@ def main(argv: list[str] | None = None) -> int:
               f"loop less round trip p50 {r['own_p50_us']:.0f} us p99 {r['own_p99_us']:.0f} us mean "
               f"{r['own_mean_us']:.0f} us;  compute p50 {r['compute_p50_us']:.0f} us p99 {r['compute_p99_us']:.0f} us "
               f"mean {r['compute_mean_us']:.0f} us  (load {' '.join(load)})")
+    if not args.loop_only:
+        core, direct = core_overhead()
+        with open("/proc/loadavg") as fh:
+            load = fh.read().split()[:3]
+        print(f"core     decide {core:.0f} us, the trust check + the law + the command tuple {direct:.0f} us: "
+              f"overhead {core - direct:.0f} us per cycle  (load {' '.join(load)})")
     return 0
 
 
