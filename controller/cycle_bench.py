@@ -17,9 +17,9 @@ record's ``compute_s`` (the checks and the law), p50 / p99 / mean in microsecond
     python -m clearance.controller.cycle_bench [--cycles 1500] [--late-ms 5.3] [--loop-only]
 
 Then the decision core's own overhead, in this thread alone: ``decide`` (controller.cycle) on one on-time
-cycle against the work it wraps done directly (the trust check, the law's step, the command as a
-tuple), alternately, the fastest of 50 rounds of 200 calls each (``--loop-only`` leaves it out, for a
-tree without controller.cycle).
+cycle against the same work done inline, as the loop did before the core (the trust check, the two age
+checks, the law's step, the command's and the record's tuples), alternately, the fastest of 50 rounds of
+200 calls each (``--loop-only`` leaves it out, for a tree without controller.cycle).
 
 Run it under ``chrt -f 20`` on a quiet machine; it prints the load average beside the figures.
 """
@@ -162,7 +162,7 @@ def run_case(cycles: int, late_s: float) -> dict[str, float]:
 
 
 def core_overhead(n: int = 200, rounds: int = 50) -> tuple[float, float]:
-    """(decide, the trust check + the law's step + the command tuple) per on-time cycle, microseconds: the
+    """(decide, the same work inline) per on-time cycle, microseconds: the
     fastest of ``rounds`` rounds of ``n`` calls each, the two alternating (module docstring)."""
     from clearance.controller.cycle import CycleConfig, CycleInputs, Memory, age_limits, decide
     from clearance.controller.law import ControlLaw, Gains
@@ -191,9 +191,16 @@ def core_overhead(n: int = 200, rounds: int = 50) -> tuple[float, float]:
         nonlocal memory
         memory = decide(inputs, memory, cfg).memory
 
-    def direct() -> None:
-        views = check_pairs(inputs.reply.pairs, seen_range_m=laws[1].influence_m, expected=expected)
-        tuple(laws[1].step(np.asarray(inputs.state.q), views, 0.01).qdot.tolist())
+    def direct() -> None:  # what the loop did inline before the core: the checks, the law, the record's tuples
+        st, reply, clock = inputs.state, inputs.reply, cfg.clock
+        views = check_pairs(reply.pairs, seen_range_m=laws[1].influence_m, expected=expected)
+        if clock() - st.stamp_s + 0.002 > max_age:
+            raise AssertionError
+        out = laws[1].step(np.asarray(st.q), views, 0.01)
+        if clock() - st.stamp_s > max_age:
+            raise AssertionError
+        (tuple(out.qdot.tolist()), tuple(out.p_tcp.tolist()), tuple(out.pdot.tolist()),
+         tuple(pr.distance_m for pr in reply.pairs))
 
     best = {core: math.inf, direct: math.inf}
     for _ in range(rounds):
@@ -228,8 +235,8 @@ def main(argv: list[str] | None = None) -> int:
         core, direct = core_overhead()
         with open("/proc/loadavg") as fh:
             load = fh.read().split()[:3]
-        print(f"core     decide {core:.0f} us, the trust check + the law + the command tuple {direct:.0f} us: "
-              f"overhead {core - direct:.0f} us per cycle  (load {' '.join(load)})")
+        print(f"core     decide {core:.0f} us, the same work inline {direct:.0f} us: overhead {core - direct:.1f} us "
+              f"per cycle  (load {' '.join(load)})")
     return 0
 
 
