@@ -51,11 +51,13 @@ the cycle remembers is in ``Memory``, which ``decide`` returns anew.
 Adding a rule: write ``def check_<what>(work, config) -> None`` with a docstring saying what it
 refuses, raising Stop (or UntrustedDistance) with a reason that names the value and its bound; put
 it in ``STEPS`` at its place (a check on the reply before ``run_law``; on the command after it). What
-the step needs from the cycle is a field of ``CycleInputs`` (with a default: the shell fills it),
-what it needs from the last cycle a field of ``Memory`` (decide's ``_next_memory`` carries it), what
-it finds and a later step or the telemetry needs a field of ``Work``. tests/controller/test_cycle.py
-generates cycle inputs with their defects labelled: give the new defect a label there, and the
-fail-safe properties cover it.
+the step needs from the cycle is a field of ``CycleInputs`` (with a default: the shell fills it); what
+it needs from the last cycle a field of ``Memory`` with a default (the step reads ``work.memory``;
+what it wants remembered it puts in ``work.carry``, field name -> value, which the next Memory takes
+whether the cycle commands or stops); what it finds and a later step or the telemetry needs, a field
+of ``Work``. What a stop commands is ``_stop``'s (zero velocity with the stop flag).
+tests/controller/test_cycle.py generates cycle inputs with their defects labelled: give the new
+defect a label there, and the fail-safe properties cover it.
 """
 from __future__ import annotations
 
@@ -169,14 +171,16 @@ class Memory:
 class Work:
     """What the steps of one cycle find, filled in as they pass (module docstring).
 
-    views : the pairs the law gets (late: reduced by the motion since). trusted : the pairs as the trust
-    check passed them. answer_age_s : the poses' age by the command (NaN: not reached). late : the answer
-    went through the late-answer rule. motion : its MotionBound. reserve_m : the largest distance taken
-    off a pair (0: on time; NaN: not reached). what : the late answer, named for messages. out : the
-    law's LawOutput.
+    inputs : the cycle's. memory : the last cycle's Memory (after this cycle's goal). views : the pairs
+    the law gets (late: reduced by the motion since). trusted : the pairs as the trust check passed
+    them. answer_age_s : the poses' age by the command (NaN: not reached). late : the answer went through
+    the late-answer rule. motion : its MotionBound. reserve_m : the largest distance taken off a pair
+    (0: on time; NaN: not reached). what : the late answer, named for messages. out : the law's
+    LawOutput. carry : Memory field -> value, what the steps want the next Memory to hold.
     """
 
     inputs: CycleInputs
+    memory: Memory
     views: list[PairView] = field(default_factory=list)
     trusted: list[PairView] = field(default_factory=list)
     answer_age_s: float = math.nan
@@ -185,6 +189,7 @@ class Work:
     reserve_m: float = math.nan
     what: str = ""
     out: Any = None
+    carry: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -372,7 +377,7 @@ def resume_rule(fresh: bool, memory: Memory, config: CycleConfig) -> tuple[int, 
 def decide(inputs: CycleInputs, memory: Memory, config: CycleConfig) -> Decision:
     """One cycle (module docstring): the goal, the steps, the resume rule -> a command or a protective stop."""
     memory, logs = take_goal(inputs.goal, memory, config.law)
-    work = Work(inputs)
+    work = Work(inputs, memory)
     why = run_steps(work, config)
     fresh = why is None
     fresh_run, held = resume_rule(fresh, memory, config)
@@ -399,7 +404,7 @@ def _stop(work: Work, reason: str, fresh: bool, fresh_run: int, memory: Memory, 
         logs += ((logging.WARNING, f"protective stop: {reason}"),)
         config.law.reset()
     config.law.hold()
-    memory = replace(memory, stopped=True, reason=reason, fresh_run=fresh_run, protective_stops=stops)
+    memory = replace(memory, **work.carry, stopped=True, reason=reason, fresh_run=fresh_run, protective_stops=stops)
     nan = math.nan
     return Decision((0.0,) * config.dof, True, PROTECTIVE_STOP, reason, reason, fresh, False, p_tcp=(nan,) * 3,
                     pdot=(0.0,) * 3, error_m=nan, d_min_m=nan, distances_m=(), out=None, logs=logs, memory=memory,
@@ -411,7 +416,7 @@ def _command(work: Work, fresh_run: int, memory: Memory, config: CycleConfig,
     """The law's command; the first after a stop says so."""
     if memory.stopped:
         logs += ((logging.INFO, f"resuming after {fresh_run} fresh answers"),)
-    memory = replace(memory, stopped=False, reason="", fresh_run=fresh_run,
+    memory = replace(memory, **work.carry, stopped=False, reason="", fresh_run=fresh_run,
                      late_used=memory.late_used + (1 if work.late else 0))
     out = work.out
     return Decision(tuple(out.qdot.tolist()), False, out.state, "", memory.refused, True, work.late,
