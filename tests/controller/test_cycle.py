@@ -526,6 +526,26 @@ def test_every_step_is_named_and_documented():
     assert positions == sorted(positions) and all(f.__doc__ for f in STEPS)
 
 
+def test_a_new_rule_is_one_more_step(monkeypatch):
+    """A rule added to STEPS stops the cycle with its reason; what it leaves in work.carry is in the next
+    Memory, whether the cycle commands or stops (here an existing field stands for a new one)."""
+    import clearance.controller.cycle as cycle
+
+    def check_even_cycles(work, config):
+        """Refuses every joint state with an odd sequence number."""
+        work.carry["leg"] = f"seen {work.inputs.state.seq} after {work.memory.leg or 'none'}"
+        if work.inputs.state.seq % 2:
+            raise cycle.Stop(f"joint state {work.inputs.state.seq} is odd")
+
+    monkeypatch.setattr(cycle, "STEPS", (*cycle.STEPS, check_even_cycles))
+    ok = Spec("fresh", "clear", "on_time", None, 0.5, True, False)
+    decisions, _, _ = run(1, True, [replace(ok, goal="reach"), ok, ok])
+    assert [d.stop for d in decisions] == [False, True, False]
+    assert decisions[1].reason == "joint state 1 is odd"
+    assert [d.memory.leg for d in decisions] == ["seen 0 after none", "seen 1 after seen 0 after none",
+                                                 "seen 2 after seen 1 after seen 0 after none"]
+
+
 def test_the_pacer_counts_a_late_cycle_and_the_ticks_it_skipped():
     pacer = Pacer(0.01)
     t_first = pacer.wait()
