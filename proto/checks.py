@@ -92,6 +92,52 @@ def check_pose(T: Any, what: str = "pose") -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
+def _joint_value_type(x: Any) -> str | None:
+    """None when ``x`` is a joint value (an int or a float, numpy's too; not a bool), else its type's name."""
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, float, np.integer, np.floating)):
+        return type(x).__name__
+    return None
+
+
+def check_joint_values(q: Any, what: str = "q", *, ndim: int = 1, finite: bool = True) -> np.ndarray:
+    """Joint values as a float64 array of ``ndim`` dimensions (1: (dof,), one configuration; 2: (k, dof)).
+
+    Only numbers are joint values: ints and floats (numpy's too), not bools, strings or bytes (``"0.1"``,
+    ``b"0.1"``, ``True`` are refused, not converted), every one finite. Accepts a (nested) list or tuple, or a
+    numeric numpy array (a bool, string or object array is refused). The message names the index and the type
+    that came: ``q[2]: expected a number (int or float), got str '0.1'``. finite=False leaves NaN and inf to
+    the caller (whose message names the joints).
+    """
+    if isinstance(q, np.ndarray):
+        if q.dtype.kind not in "fiu":
+            raise InvalidInput(f"{what}: expected an array of numbers, got {_describe(q)}")
+        arr = np.asarray(q, dtype=np.float64)
+        if arr.ndim != ndim:
+            raise InvalidInput(f"{what}: expected {ndim} dimension(s) of joint values, got shape {arr.shape}")
+    else:
+        rows = [q] if ndim == 1 else q
+        if not isinstance(rows, (list, tuple)) or (ndim == 2 and not all(isinstance(r, (list, tuple)) for r in rows)):
+            shape = "a list of numbers" if ndim == 1 else "a list of lists of numbers"
+            raise InvalidInput(f"{what}: expected {shape} (joint values), got {_describe(q)}")
+        for c, row in enumerate(rows):
+            for j, x in enumerate(row):
+                bad = _joint_value_type(x)
+                if bad is not None:
+                    where = f"{what}[{j}]" if ndim == 1 else f"{what}[{c}][{j}]"
+                    raise InvalidInput(f"{where}: expected a number (int or float), got {bad} {x!r}")
+        if ndim == 2 and len({len(r) for r in rows}) > 1:
+            raise InvalidInput(f"{what}: expected rows of equal length, got lengths {[len(r) for r in rows]}")
+        try:
+            arr = np.array(rows if ndim == 2 else q, dtype=np.float64).reshape((len(rows), -1) if ndim == 2 else (-1,))
+        except OverflowError:  # an int beyond float64
+            raise InvalidInput(f"{what}: expected finite numbers, got an integer beyond float64's range") from None
+    ok = np.isfinite(arr)
+    if finite and not ok.all():
+        idx = tuple(int(i) for i in np.argwhere(~ok)[0])
+        raise InvalidInput(f"{what}{''.join(f'[{i}]' for i in idx)}: expected a finite number, got {float(arr[idx])!r}")
+    return arr
+
+
 def check_distance(value: Any, what: str, *, allow_zero: bool = True, allow_inf: bool = False) -> float:
     """A non-negative distance in metres (finite unless allow_inf)."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):

@@ -29,7 +29,7 @@ from msgspec import UNSET, Struct, UnsetType
 from msgspec.structs import force_setattr
 
 from clearance.proto import codec
-from clearance.proto.checks import check_distance, check_name, check_points, check_pose
+from clearance.proto.checks import check_distance, check_joint_values, check_name, check_points, check_pose
 from clearance.proto.errors import InvalidInput, UnknownObject
 
 #: Tolerance on |q| - 1 of a pose quaternion; within it the quaternion is normalized.
@@ -212,22 +212,18 @@ def _q_from_wire(v: Any, field: str = "q") -> np.ndarray | dict[str, float]:
         for name, x in v.items():
             if not isinstance(name, str) or not name:
                 raise InvalidInput(f"{field}: expected joint names as keys of the map, got {name!r}")
-            if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)) or not math.isfinite(x):
+            if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)):
+                raise InvalidInput(f"{field}: joint {name!r}: expected a number (int or float), got {type(x).__name__} {x!r}")
+            if not math.isfinite(x):
                 raise InvalidInput(f"{field}: joint {name!r}: expected a finite number, got {x!r}")
             out[name] = float(x)
         return out
     if isinstance(v, dict):
         v = codec.array_from_wire(v, field)
+        v = v.reshape(-1) if v.ndim == 0 else v
     elif not isinstance(v, (list, tuple, np.ndarray)):
         raise InvalidInput(f"{field}: expected a list of joint positions or a map joint name -> position, got {type(v).__name__}")
-    try:
-        qv = np.asarray(v, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InvalidInput(f"{field}: expected a list of finite joint positions or a map joint name -> position, got {v!r}") from None
-    qv = qv.reshape(-1) if qv.ndim <= 1 else qv
-    if qv.ndim != 1 or not np.isfinite(qv).all():
-        raise InvalidInput(f"{field}: expected a list of finite joint positions, got {qv.tolist()}")
-    return qv
+    return check_joint_values(v, field)  # numbers only: "0.1", b"0.1", true are refused, naming the index
 
 
 class PairResult(Message, frozen=True):
@@ -345,7 +341,9 @@ class DistanceBatchRequest(Message, frozen=True, omit_defaults=True):
     """
 
     robot: Optional[str] = None
-    q: Optional[np.ndarray] = None
+    # (k, dof): an array map or a list of lists of numbers. Typed Any so that the values arrive as sent
+    # (an ndarray hook would turn "0.1" and true into floats) and check_joint_values sees their types.
+    q: Any = None
     poses_batch: dict[str, np.ndarray] = {}
     poses: dict[str, Pose] = {}
     pairs: Optional[tuple[tuple[str, str], ...]] = None
@@ -361,11 +359,10 @@ class DistanceBatchRequest(Message, frozen=True, omit_defaults=True):
             if self.q is None:
                 raise InvalidInput("distance batch with 'robot': missing field 'q' (a (k, dof) array)")
         if self.q is not None:
-            q = np.asarray(self.q, dtype=np.float64)
             if self.robot is None:
                 raise InvalidInput("q: a batch of joint vectors needs 'robot'")
-            if q.ndim != 2 or not np.isfinite(q).all():
-                raise InvalidInput(f"q: expected a (k, dof) array of finite joint positions, got shape {q.shape}")
+            q = codec.array_from_wire(self.q, "q") if isinstance(self.q, dict) else self.q
+            q = check_joint_values(q, "q", ndim=2)  # (k, dof) numbers only, finite
             force_setattr(self, "q", q)
             ks["q"] = q.shape
         batch = {}

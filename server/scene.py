@@ -593,7 +593,7 @@ def _urdf_path(v: Any, w: str, base_dir: str, package_paths: tuple[str, ...]) ->
     try:
         path = PackageSearch.from_sources(package_paths).resolve(v, base_dir)
     except UnresolvedPackage as exc:
-        raise InvalidInput(f"{w}: {v}: unknown package {exc.package!r} (searched {', '.join(exc.searched)}; give "
+        raise InvalidInput(f"{w}: {v}: unknown package {exc.package!r} (searched {exc.places()}; give "
                            "package_paths, or set ROS_PACKAGE_PATH / AMENT_PREFIX_PATH)") from None
     except ValueError as exc:
         raise InvalidInput(f"{w}: {v}: {exc}") from None

@@ -35,7 +35,7 @@ import numpy as np
 
 from clearance.proto.errors import InvalidInput, UnknownObject
 from clearance.server.model import tables
-from clearance.server.model.robots import finite_or_none, q_from_map
+from clearance.server.model.robots import finite_or_none, q_from_map, robot_joint_values
 from clearance.server.native import _native
 
 REVOLUTE = "revolute"
@@ -341,10 +341,10 @@ def check_joints(model: CraneModel, q: Any, *, within_limits: bool = False, tol:
 
     within_limits : also refuse values outside [lower - tol, upper + tol].
     """
-    try:
-        arr = np.asarray(q, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InvalidInput(f"q of robot {model.name!r}: expected {model.dof} numbers, got {q!r}") from None
+    if not isinstance(q, (list, tuple, np.ndarray)) or (isinstance(q, np.ndarray) and q.ndim != 1):
+        shape = np.shape(q) if isinstance(q, np.ndarray) else type(q).__name__
+        raise InvalidInput(f"q of robot {model.name!r}: expected shape ({model.dof},), got {shape}")
+    arr = robot_joint_values(model.name, q)
     if arr.shape != (model.dof,):
         raise InvalidInput(f"q of robot {model.name!r}: expected shape ({model.dof},), got {arr.shape}")
     if not np.isfinite(arr).all():

@@ -15,6 +15,7 @@ from typing import Any, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
+from clearance.proto.checks import check_joint_values
 from clearance.proto.errors import InvalidInput
 
 #: Tolerance on the position limits of a joint request, rad or m (the URDF model's check).
@@ -77,6 +78,15 @@ def q_from_map(robot_name: str, joint_names: Sequence[str], q: Mapping, *, also:
         raise InvalidInput(f"q of robot {robot_name!r}: missing joints {', '.join(missing)} "
                            "(a map must name every joint)")
     return arr
+
+
+def robot_joint_values(robot_name: str, q: Any) -> np.ndarray:
+    """q (a list, tuple or 1-D array) as float64 numbers, NaN and inf left to the caller; InvalidInput
+    ``q of robot 'r': q[1]: expected a number (int or float), got str '0.1'`` for anything but numbers."""
+    try:
+        return check_joint_values(q, "q", finite=False)
+    except InvalidInput as exc:
+        raise InvalidInput(f"q of robot {robot_name!r}: {exc}") from None
 
 
 def finite_or_none(v: float) -> float | None:

@@ -3,12 +3,21 @@
 ``package://<pkg>/<rest>`` names a file inside the ROS package ``<pkg>``. A package
 is looked up, in this order, in
 
-1. the explicit ``package_paths`` (a scene option or ``--package-path``): each
-   entry a folder that either *is* the package (its name is ``<pkg>``, or its
-   ``package.xml`` says so) or *holds* it (a sub-folder ``<pkg>``, or a
-   ``package.xml`` naming ``<pkg>`` up to two levels down, as a catkin ``src/``);
-2. ``ROS_PACKAGE_PATH`` (ROS 1; ``os.pathsep``-separated folders, same rule);
-3. ``AMENT_PREFIX_PATH`` (ROS 2; install prefixes: the package is ``<prefix>/share/<pkg>``);
+1. the explicit ``package_paths`` (a scene option or ``--package-path``);
+2. ``ROS_PACKAGE_PATH`` (ROS 1; ``os.pathsep``-separated folders);
+3. ``AMENT_PREFIX_PATH`` (ROS 2; install prefixes: their ``share`` folders);
+
+each folder of these tried by three rules, in order (as ROS 2's ament index,
+pinocchio's ``package_dirs`` and rospack find them):
+
+   a. the **ament index**: the folder (a ``share`` folder) or its ``share`` (an install
+      prefix) holds ``ament_index/resource_index/packages/<pkg>``: the package is
+      ``<share>/<pkg>`` whatever its ``package.xml`` calls itself (example-robot-data's wheel
+      installs ``share/example-robot-data`` whose ``package.xml`` says ``example_robot_descriptions``);
+   b. **by folder name**: the folder is named ``<pkg>``, or holds a sub-folder ``<pkg>`` (pinocchio's rule);
+   c. **by package.xml**: the folder's own ``package.xml``, or one up to two levels down
+      (a catkin ``src/``), names ``<pkg>``;
+
 4. the URDF's own folder and its ancestors (the folder is the package by name, or
    holds a sub-folder of that name; no deeper search): a description
    package laid out as ``<pkg>/urdf/robot.urdf`` with ``package://<pkg>/meshes/...``
@@ -35,16 +44,27 @@ ROS_PACKAGE_PATH = "ROS_PACKAGE_PATH"
 AMENT_PREFIX_PATH = "AMENT_PREFIX_PATH"
 #: How many folders above the URDF are searched for the package (rule 4).
 URDF_ANCESTORS = 3
+#: Where an ament index (ROS 2) lists the packages of a share folder: one marker file per package name.
+AMENT_INDEX = os.path.join("ament_index", "resource_index", "packages")
 _PACKAGE_NAME_RE = re.compile(r"<name>\s*([^<\s]+)\s*</name>")
 
 
 class UnresolvedPackage(LookupError):
     """package://<pkg>/... names a package found in none of the search folders (``searched``)."""
 
-    def __init__(self, package: str, searched: tuple[str, ...]) -> None:
+    def __init__(self, package: str, searched: tuple[str, ...], ancestors: tuple[str, ...] = ()) -> None:
         super().__init__(package)
         self.package = package
         self.searched = searched
+        self.ancestors = ancestors
+
+    def places(self) -> str:
+        """Where it was looked for, by rule, in words (for the error message)."""
+        p = self.package
+        dirs = ", ".join(self.searched) or "none given"
+        anc = ", ".join(self.ancestors) or "none"
+        return (f"package paths [{dirs}] (an ament index listing {p!r}, a folder named {p!r}, a package.xml naming it); "
+                f"the URDF's folder and its ancestors [{anc}] (a folder named {p!r}); the installed Python packages")
 
 
 @dataclass(frozen=True)
@@ -80,7 +100,7 @@ class PackageSearch:
         found = _python_package(package)
         if found is not None:
             return found
-        raise UnresolvedPackage(package, self.package_dirs + ancestors + ("the installed Python packages",))
+        raise UnresolvedPackage(package, self.package_dirs, ancestors)
 
     def resolve(self, uri: str, urdf_dir: str) -> str:
         """The absolute path a mesh URI names (the file may not exist).
@@ -125,14 +145,21 @@ def _declared_name(folder: str) -> str | None:
 
 
 def _package_in(folder: str, package: str, *, deep: bool) -> str | None:
-    """``folder`` itself, ``folder/<package>``, or (deep) a package.xml naming it up to two levels down."""
+    """The package's folder by the module docstring's rules a-c, or None. Not ``deep`` (rule 4's ancestors):
+    no ament index, and only the folder's own package.xml."""
     if not os.path.isdir(folder):
         return None
-    if _declared_name(folder) == package or (os.path.basename(folder) == package and _declared_name(folder) is None):
+    if deep:
+        for share in (folder, os.path.join(folder, "share")):  # a: a share folder, or an install prefix
+            if os.path.isfile(os.path.join(share, AMENT_INDEX, package)) and os.path.isdir(os.path.join(share, package)):
+                return os.path.join(share, package)
+    if os.path.basename(folder) == package:  # b: by folder name
         return folder
     direct = os.path.join(folder, package)
-    if os.path.isdir(direct) and _declared_name(direct) in (None, package):
+    if os.path.isdir(direct):
         return direct
+    if _declared_name(folder) == package:  # c: by package.xml, the folder or (deep) up to two levels down
+        return folder
     if not deep:
         return None
     for level1 in _subdirs(folder):

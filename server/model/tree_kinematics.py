@@ -31,7 +31,7 @@ import numpy as np
 
 from clearance.proto.checks import check_pose
 from clearance.proto.errors import InvalidInput, UnknownObject
-from clearance.server.model.robots import LIMIT_TOL, q_from_map
+from clearance.server.model.robots import LIMIT_TOL, q_from_map, robot_joint_values
 from clearance.server.model.urdf import FIXED, PRISMATIC, Robot
 from clearance.server.native import _native
 
@@ -185,11 +185,11 @@ class KinematicTree:
         if isinstance(q, Mapping):
             arr = self._q_from_map(q)
         else:
-            try:
-                arr = np.asarray(q, dtype=np.float64)
-            except (TypeError, ValueError):
+            if not isinstance(q, (list, tuple, np.ndarray)):
                 raise InvalidInput(f"q of robot {self.name!r}: expected {self.dof} numbers ({', '.join(self.joint_names)}) "
-                                   f"or a map joint name -> value, got {q!r}") from None
+                                   f"or a map joint name -> value, got {type(q).__name__} {q!r}")
+            arr = robot_joint_values(self.name, q) if not isinstance(q, np.ndarray) or q.ndim == 1 \
+                else np.asarray(q, dtype=np.float64)
             if arr.shape != (self.dof,):
                 raise InvalidInput(f"q of robot {self.name!r}: expected {self.dof} values in the order "
                                    f"{', '.join(self.joint_names)}, got shape {arr.shape}")

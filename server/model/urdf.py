@@ -16,7 +16,7 @@ The actuated joints are the moving joints that mimic none, in document order
 (yourdfpy's and pybullet's order).
 
 Supported joint types: fixed, revolute, continuous, prismatic (floating and
-planar joints are refused). Geometry: mesh (STL, OBJ, DAE, PLY; any format
+planar joints are refused; a ``<mimic>`` on a fixed joint is ignored, with one warning). Geometry: mesh (STL, OBJ, DAE, PLY; any format
 trimesh reads), box, cylinder, sphere. Mesh URIs resolve through
 ``ros_packages.PackageSearch``; a missing file or an unknown package is an error
 here, at load time, so a server never starts with a hole in its robot.
@@ -255,6 +255,7 @@ def parse_urdf(data: bytes, *, file: str, package_search: PackageSearch | None =
     urdf_dir = os.path.dirname(os.path.abspath(file))
     links = {l.name: _link(l, file, urdf_dir, search) for l in parsed.links}
     joints = [_joint(j, file) for j in parsed.joints]
+    _warn_fixed_mimics(file, parsed.joints)
     order = _tree_order(file, [l.name for l in parsed.links], joints)
     by_child = {j.child: j for j in joints}
     _check_mimics(file, joints)
@@ -400,7 +401,7 @@ def _resolve(uri: str, file: str, where: str, urdf_dir: str, search: PackageSear
         path = search.resolve(uri, urdf_dir)
     except UnresolvedPackage as exc:
         raise UnknownPackage(
-            file, where, f"unknown package {exc.package!r} (searched {', '.join(exc.searched) or 'nothing'}; "
+            file, where, f"unknown package {exc.package!r} (searched {exc.places()}; "
             "give package_paths, or set ROS_PACKAGE_PATH / AMENT_PREFIX_PATH)"
         ) from None
     except ValueError as exc:
@@ -445,9 +446,7 @@ def _joint(j, file: str) -> Joint:
     if velocity < 0.0 or effort < 0.0:
         raise URDFParseError(file, f"{label} <limit>", f"expected velocity and effort >= 0, got {velocity}, {effort}")
     mimic = None
-    if j.mimic is not None:
-        if j.type == FIXED:
-            raise URDFParseError(file, f"{label} <mimic>", "a fixed joint cannot mimic another")
+    if j.mimic is not None and j.type != FIXED:  # a fixed joint's <mimic> means nothing: parse_urdf warns, once
         mimic = Mimic(j.mimic.joint, float(j.mimic.multiplier), float(j.mimic.offset))
     return Joint(j.name, j.type, j.parent, j.child, T, _frozen(axis), lower, upper, velocity, effort, mimic)
 
@@ -505,6 +504,15 @@ def _tree_order(file: str, link_names: list[str], joints: list[Joint]) -> list[s
         path = " -> ".join(reversed(cycle + [cycle[0]]))
         raise JointCycle(file, f"joint {parent_of[cycle[0]].name!r}", f"closes a cycle of joints ({path})")
     return order
+
+
+def _warn_fixed_mimics(file: str, parsed_joints) -> None:
+    """One warning naming every fixed joint with a <mimic> (ignored: a fixed joint has no value to follow with;
+    pinocchio and yourdfpy load such URDFs, e.g. talos_reduced.urdf's gripper joints)."""
+    names = [j.name for j in parsed_joints if j.type == FIXED and j.mimic is not None]
+    if names:
+        log.warning("%s: %d fixed joint(s) carry a <mimic> tag, which means nothing on a fixed joint: ignored (%s)",
+                    file, len(names), ", ".join(repr(n) for n in names))
 
 
 def _check_mimics(file: str, joints: list[Joint]) -> None:

@@ -296,3 +296,73 @@ def test_package_search_order_is_explicit_then_ros_then_ament(tmp_path):
     s = PackageSearch.from_sources([tmp_path / "x"], env={"ROS_PACKAGE_PATH": f"{tmp_path}/r1:{tmp_path}/r2",
                                                           "AMENT_PREFIX_PATH": f"{tmp_path}/install"})
     assert s.package_dirs == (str(tmp_path / "x"), str(tmp_path / "r1"), str(tmp_path / "r2"), str(tmp_path / "install" / "share"))
+
+
+# ------------------------------------------------------------------ issue 25: robots we did not ship
+def test_a_package_whose_folder_and_package_xml_names_differ(tmp_path):
+    """example-robot-data's wheel: share/example-robot-data holds a package.xml named example_robot_descriptions,
+    and the URDFs say package://example-robot-data/...: found by the ament index's name (a share folder or a
+    prefix, through --package-path or AMENT_PREFIX_PATH) and by folder name (pinocchio's package_dirs), as ROS
+    tools and pinocchio find it; a package.xml's own name still finds its folder."""
+    prefix = tmp_path / "prefix"
+    share = prefix / "share"
+    pkg = _package(share, "example-robot-data", xml=False)
+    with open(os.path.join(pkg, "package.xml"), "w") as f:
+        f.write("<package><name>example_robot_descriptions</name></package>")
+    urdf = write(tmp_path / "elsewhere", robot(link("a", MESH.format("package://example-robot-data/meshes/m.stl"))))
+    want = os.path.join(pkg, "meshes", "m.stl")
+    assert _mesh_path(urdf, package_paths=[share], env={}) == want  # a folder of that name under a package path
+    index = share / "ament_index" / "resource_index" / "packages"
+    os.makedirs(index)
+    (index / "example-robot-data").write_text("")
+    for kw in ({"package_paths": [share]}, {"package_paths": [prefix]}, {"env": {"AMENT_PREFIX_PATH": str(prefix)}}):
+        assert _mesh_path(urdf, **{"env": {}, **kw}) == want, kw
+    by_xml = write(tmp_path / "other", robot(link("a", MESH.format("package://example_robot_descriptions/meshes/m.stl"))))
+    assert _mesh_path(by_xml, package_paths=[share], env={}) == want
+
+
+def test_an_ament_index_entry_wins_over_a_folder_of_that_name(tmp_path):
+    """In one package path, the ament index's entry (rule a) before a folder of that name (b) before a package.xml (c)."""
+    prefix = tmp_path / "install"
+    listed = _package(prefix / "share", "arm", xml=False)
+    index = prefix / "share" / "ament_index" / "resource_index" / "packages"
+    os.makedirs(index)
+    (index / "arm").write_text("")
+    stray = _package(prefix, "arm", xml=False)  # install/arm: a folder of that name, not in the index
+    _package(prefix / "src", "other")
+    with open(os.path.join(prefix, "src", "other", "package.xml"), "w") as f:
+        f.write("<package><name>arm</name></package>")
+    urdf = write(tmp_path / "elsewhere", robot(link("a", MESH.format("package://arm/meshes/m.stl"))))
+    assert _mesh_path(urdf, package_paths=[prefix], env={}) == os.path.join(listed, "meshes", "m.stl")
+    os.remove(index / "arm")
+    assert _mesh_path(urdf, package_paths=[prefix], env={}) == os.path.join(stray, "meshes", "m.stl")
+    import shutil
+
+    shutil.rmtree(stray)
+    shutil.rmtree(prefix / "share")
+    assert _mesh_path(urdf, package_paths=[prefix], env={}) == os.path.join(prefix, "src", "other", "meshes", "m.stl")
+
+
+def test_an_unknown_package_says_where_it_was_looked_for(tmp_path):
+    urdf = write(tmp_path / "robot" / "urdf", robot(link("a", MESH.format("package://ghost/m.stl"))))
+    with pytest.raises(UnknownPackage) as info:
+        load_urdf(urdf, package_paths=[tmp_path / "p1"], env={"AMENT_PREFIX_PATH": str(tmp_path / "install")})
+    msg = str(info.value)
+    assert "unknown package 'ghost'" in msg
+    assert f"package paths [{tmp_path / 'p1'}, {tmp_path / 'install' / 'share'}]" in msg
+    assert "an ament index listing 'ghost', a folder named 'ghost', a package.xml naming it" in msg
+    assert f"the URDF's folder and its ancestors [{tmp_path / 'robot' / 'urdf'}, {tmp_path / 'robot'}" in msg
+    assert "the installed Python packages" in msg
+
+
+def test_a_mimic_tag_on_a_fixed_joint_is_ignored_with_one_warning(tmp_path, caplog):
+    """talos_reduced.urdf's gripper joints: pinocchio and yourdfpy load it; a fixed joint has no value to follow."""
+    path = write(tmp_path, robot(link("a"), link("b"), link("c"), link("d"), joint("j", "a", "b"),
+                                 joint("f1", "b", "c", "fixed", extra='<mimic joint="j" multiplier="2"/>'),
+                                 joint("f2", "c", "d", "fixed", extra='<mimic joint="j"/>')))
+    with caplog.at_level("WARNING", logger="clearance.server.model.urdf"):
+        r = load_urdf(path)
+    assert r.joint("f1").mimic is None and r.joint("f2").mimic is None and r.actuated_joints == ("j",)
+    warnings = [rec.getMessage() for rec in caplog.records if rec.levelname == "WARNING"]
+    assert len(warnings) == 1 and "2 fixed joint(s) carry a <mimic> tag" in warnings[0]
+    assert "'f1', 'f2'" in warnings[0] and warnings[0].startswith(path)

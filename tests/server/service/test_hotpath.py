@@ -316,6 +316,9 @@ JOINT_FALLBACKS = {
     "NaN in q": {"robot": "crane", "q": [0.0, math.nan, 0.0, 0.0]},
     "inf in q": {"robot": "crane", "q": [0.0, math.inf, 0.0, 0.0]},
     "bool in q": {"robot": "crane", "q": [True, 0.0, 0.0, 0.0]},
+    "string in q": {"robot": "crane", "q": [0.0, "0.1", 0.0, 0.0]},
+    "bytes in q": {"robot": "crane", "q": [0.0, 0.0, b"0.1", 0.0]},
+    "'nan' as a string in q": {"robot": "crane", "q": [0.0, 0.0, 0.0, "nan"]},
     "q as an array map": {"robot": "crane", "q": codec.array_to_wire(np.zeros(4), M)},
     "robot without q": {"robot": "crane"},
     "q without robot": {"q": [0.0] * 4},
@@ -332,8 +335,15 @@ def test_other_joint_requests_fall_back(paper, case):
     data = _raw(JOINT_FALLBACKS[case])
     assert svc.distance_hot(data, M, time.perf_counter()) is None
     rep = svc.handle("distance", "k", data, M)
-    # numpy reads True as 1.0 and the Python path takes array maps; every other one is refused
-    assert rep.ok == (case in ("bool in q", "q as an array map")), (case, rep)
+    # the Python path takes array maps; every other one is refused (issue 25: a bool, a string, bytes are
+    # not joint values, and the message says which type came at which index)
+    assert rep.ok == (case == "q as an array map"), (case, rep)
+    wrong_type = {"bool in q": "q[0]: expected a number (int or float), got bool True",
+                  "string in q": "q[1]: expected a number (int or float), got str '0.1'",
+                  "bytes in q": "q[2]: expected a number (int or float), got bytes b'0.1'",
+                  "'nan' as a string in q": "q[3]: expected a number (int or float), got str 'nan'"}
+    if case in wrong_type:
+        assert msgpack.unpackb(rep.payload)["message"] == wrong_type[case]
 
 
 def test_joint_requests_pose_the_clouds_attached_now(paper):
