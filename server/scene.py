@@ -59,6 +59,8 @@ class SceneCloud:
     frame : the engine frame, "world" (static) or "<robot>.<link>".
     robot, link : the robot link it is attached to (None for world clouds).
     source : "generate:<generator>" or the resolved file path.
+    solid : the closed solid the points sample (native.solids.Solid, in ``frame``): a URDF link's closed
+        shapes, a ``solids`` cloud's boxes and cylinders; None for open surfaces (scans, mesh and point files).
     """
 
     name: str
@@ -67,6 +69,7 @@ class SceneCloud:
     robot: str | None
     link: str | None
     source: str
+    solid: Any = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -336,9 +339,12 @@ def _cloud(cname: str, t: Any, robots: Mapping[str, SceneRobot], base_dir: str) 
         pts, source = _file_cloud(t, w, base_dir)
     else:
         pts, source = _generated_cloud(t, w, gen, model, link), f"generate:{gen}"
+    solid = None
+    if isinstance(pts, tuple):  # a generator of closed surfaces gives their solid too
+        pts, solid = pts
     pts = check_points(pts, f"{w}: points")
     pts.flags.writeable = False
-    return SceneCloud(cname, pts, frame, robot, link if robot is not None else None, source)
+    return SceneCloud(cname, pts, frame, robot, link if robot is not None else None, source, solid)
 
 
 def _generated_cloud(t: Mapping[str, Any], w: str, gen: Any, model: SceneRobot | None, link: str | None) -> np.ndarray:
@@ -406,12 +412,13 @@ def _generated_cloud(t: Mapping[str, Any], w: str, gen: Any, model: SceneRobot |
             raise InvalidInput(f"{w}.spacing_m: expected >= 0.001 m (finer grids are too large), got {spacing}")
         return environment_grid_cloud(spacing_m=spacing, box=box, area=area, scanner_xyz_m=scanner)
     if gen == "solids":
-        from clearance.server.model.solids import parse_solids, solids_cloud
+        from clearance.server.model.solids import parse_solids, solids_cloud, solids_solid
 
         tables.check_keys(t, common | {"solids", "spacing_m"}, w)
         if model is not None:
             raise InvalidInput(f"{w}.robot: solids make a world cloud (frame = 'world')")
-        return solids_cloud(parse_solids(t.get("solids"), f"{w}.solids"), tables.number(t, "spacing_m", w, 0.02, sign="> 0"))
+        solids = parse_solids(t.get("solids"), f"{w}.solids")
+        return solids_cloud(solids, tables.number(t, "spacing_m", w, 0.02, sign="> 0")), solids_solid(solids)
     raise InvalidInput(f"{w}.generate: unknown generator {gen!r}; expected one of {GENERATORS}")
 
 
@@ -640,7 +647,8 @@ def _add_link_clouds(rname: str, robot: Any, o: _UrdfOptions, clouds: dict[str, 
         if cname in clouds:
             raise InvalidInput(f"robots.{rname}: the cloud of link {lc.link!r} would be named {cname!r}, which "
                                f"{clouds[cname].source} already is; set cloud_prefix (e.g. cloud_prefix = '{rname}_')")
-        clouds[cname] = SceneCloud(cname, lc.points_link, lc.frame, rname, lc.link, f"urdf:{robot.robot.path}#{lc.link}")
+        clouds[cname] = SceneCloud(cname, lc.points_link, lc.frame, rname, lc.link, f"urdf:{robot.robot.path}#{lc.link}",
+                                   lc.solid)
 
 
 def _generated_pairs(rname: str, robot: Any, o: _UrdfOptions, clouds: Mapping[str, SceneCloud]

@@ -8,6 +8,7 @@ from typing import Any, Callable
 import numpy as np
 
 from clearance.proto.messages import WORLD_FRAME
+from clearance.server.native.solids import Solid
 
 
 @dataclass(frozen=True, eq=False)
@@ -18,12 +19,15 @@ class Cloud:
         (read-only; ``T_world_<frame>`` poses it in a query).
     version : increases by one each time a cloud of this name is replaced.
     box_min_local, box_max_local : (3,) tight axis-aligned box in the local frame.
+    solid : the closed solid the points sample (local frame), or None (an open surface: a scan, a
+        mesh that is not closed); another cloud's points inside it make a pair penetrating.
     """
 
     name: str
     points_local: np.ndarray
     frame: str = WORLD_FRAME
     version: int = 1
+    solid: Solid | None = None
     box_min_local: np.ndarray = field(init=False)
     box_max_local: np.ndarray = field(init=False)
     _indexes: dict = field(init=False, repr=False, default_factory=dict)

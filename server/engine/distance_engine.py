@@ -39,6 +39,7 @@ from clearance.proto.messages import PairResult as PairDistance
 from clearance.server.engine import methods
 from clearance.server.engine.cloud import Cloud
 from clearance.server.native import _native
+from clearance.server.native.solids import Solid
 
 #: A monitored collision pair (a, b, margin_m): the wire's Pair, one type in process and on the wire.
 PairSpec = Pair
@@ -228,7 +229,7 @@ class DistanceEngine:
         """
         engine = cls(range_m=scene.range_m)
         for c in scene.clouds.values():
-            engine.put_cloud(c.name, c.points_local, frame=c.frame)
+            engine.put_cloud(c.name, c.points_local, frame=c.frame, solid=getattr(c, "solid", None))
         engine.set_pairs(scene.pairs)
         ranges = tuple(getattr(scene, "pair_ranges", ()))
         if ranges:
@@ -242,23 +243,28 @@ class DistanceEngine:
         return self._state
 
     def put_cloud(
-        self, name: str, points_local: Any, *, frame: str = WORLD_FRAME, pairs: Iterable[PairSpec | tuple] = ()
+        self, name: str, points_local: Any, *, frame: str = WORLD_FRAME, pairs: Iterable[PairSpec | tuple] = (),
+        solid: Solid | None = None,
     ) -> Cloud:
         """Add or atomically replace cloud ``name``; returns the new Cloud (version bumped).
 
         points_local : (n, 3) float, metres, in frame ``frame`` ("world" = static).
         pairs : collision pairs to add with it (replacing pairs of the same (a, b)),
             in the same snapshot: no query sees the cloud without them.
+        solid : the closed solid the points sample (local frame; native.solids.Solid), or None: an open
+            surface. Points of another cloud inside a solid make their pair penetrating (distance <= 0).
         The default method's index is built before the swap, so the first query
         after it pays nothing extra.
         """
         name = check_name(name, "cloud name")
         frame = check_name(frame, "frame")
         pts = check_points(points_local, f"points of cloud {name!r}")
+        if solid is not None and not isinstance(solid, Solid):
+            raise InvalidInput(f"solid of cloud {name!r}: expected a native.solids.Solid or None, got {type(solid).__name__}")
         with self._write_lock:
             st = self._state
             old = st.clouds.get(name)
-            cloud = Cloud(name, pts, frame=frame, version=(old.version + 1) if old else 1)
+            cloud = Cloud(name, pts, frame=frame, version=(old.version + 1) if old else 1, solid=solid)
             clouds = dict(st.clouds)
             clouds[name] = cloud
             new = self.check_pairs(pairs, clouds)
@@ -266,7 +272,7 @@ class DistanceEngine:
             specs = tuple(p for p in st.pairs if p.key not in keys) + new
             methods.fast.tree_of(cloud)
             self._state = SceneState(clouds, specs, st.version + 1, _kept(st.ranges, specs))
-            self._changed("put_cloud", (name, pts, frame, tuple((p.a, p.b, p.margin_m) for p in new)))
+            self._changed("put_cloud", (name, pts, frame, tuple((p.a, p.b, p.margin_m) for p in new), solid))
         return cloud
 
     def delete_cloud(self, name: str) -> None:
@@ -344,17 +350,18 @@ class DistanceEngine:
             fn(op, args, self._state.version)
 
     def snapshot(self) -> tuple[list, list, int, list]:
-        """The scene as plain data: ([(name, points_local, frame, version)], [(a, b, margin_m)], version,
+        """The scene as plain data: ([(name, points_local, frame, version, solid)], [(a, b, margin_m)], version,
         [(a, b, range_m)])."""
         st = self._state
-        clouds = [(c.name, c.points_local, c.frame, c.version) for c in st.clouds.values()]
+        clouds = [(c.name, c.points_local, c.frame, c.version, c.solid) for c in st.clouds.values()]
         ranges = [(a, b, r) for (a, b), r in st.ranges.items()]
         return clouds, [(p.a, p.b, p.margin_m) for p in st.pairs], st.version, ranges
 
     def load_snapshot(self, clouds: list, pairs: list, version: int, ranges: list = ()) -> None:
         """Replace the scene by a ``snapshot()`` of another engine, versions included."""
         with self._write_lock:
-            built = {n: Cloud(n, check_points(pts, f"points of cloud {n!r}"), frame=f, version=v) for n, pts, f, v in clouds}
+            built = {c[0]: Cloud(c[0], check_points(c[1], f"points of cloud {c[0]!r}"), frame=c[2], version=c[3],
+                                 solid=c[4] if len(c) > 4 else None) for c in clouds}
             for c in built.values():
                 methods.fast.tree_of(c)
             specs = self.check_pairs(pairs, built)
@@ -439,6 +446,7 @@ class DistanceEngine:
         else:
             Ta, Tb = stack[plan.idx_a], stack[plan.idx_b]
             table = methods.BY_NAME[method].distances(plan.clouds_a, plan.clouds_b, Ta, Tb, cutoff, self.range_m)
+            _penetration(plan.clouds_a, plan.clouds_b, Ta, Tb, table)  # the fast method's kernel does this itself
         return QueryResult(specs, table, st.version, time.perf_counter() - t0, method)
 
     def query_batch(
@@ -611,6 +619,37 @@ _IDENTITY = np.eye(4)
 #: SceneState._plans key of the plan over every monitored pair.
 _ALL = object()
 _IDENTITY.flags.writeable = False
+
+
+def _deepest(points: Cloud, T_world_points: np.ndarray, solid: Cloud, T_world_solid: np.ndarray):
+    """(depth, world point of ``points``, world surface point of ``solid``'s solid) of the deepest point inside."""
+    if solid.solid is None:
+        return 0.0, None, None
+    T = np.linalg.inv(T_world_solid) @ T_world_points
+    depth, surface = solid.solid.depth(points.points_local @ T[:3, :3].T + T[:3, 3])
+    i = int(depth.argmax())
+    p = T_world_points[:3, :3] @ points.points_local[i] + T_world_points[:3, 3]
+    return float(depth[i]), p, T_world_solid[:3, :3] @ surface[i] + T_world_solid[:3, 3]
+
+
+def _penetration(clouds_a: Sequence[Cloud], clouds_b: Sequence[Cloud], Ta: np.ndarray, Tb: np.ndarray,
+                 table: np.ndarray) -> None:
+    """Rows of penetrating pairs rewritten as the kernel writes them (native/search.c ``penetration``), in numpy:
+    every point of each side against the other's solid; the deeper side (a's on a tie) gives
+    [-depth, -depth, pa, pb, (pb - pa) / depth]."""
+    for k, (ca, cb) in enumerate(zip(clouds_a, clouds_b)):
+        if ca.solid is None and cb.solid is None:
+            continue
+        da, pa_in, sb = _deepest(ca, Ta[k], cb, Tb[k])  # a's points inside b's solid
+        db, pb_in, sa = _deepest(cb, Tb[k], ca, Ta[k])  # b's points inside a's solid
+        if not (da > 0.0 or db > 0.0):
+            continue
+        pa, pb = (pa_in, sb) if da >= db else (sa, pb_in)
+        v = pb - pa
+        depth = float(np.linalg.norm(v))
+        table[k, 0] = table[k, 1] = -depth
+        table[k, 2:5], table[k, 5:8] = pa, pb
+        table[k, 8:11] = v / depth if depth > 0 else 0.0
 
 
 def _pair_result(spec: PairSpec, row: np.ndarray) -> PairDistance:

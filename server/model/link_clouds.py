@@ -24,6 +24,7 @@ from clearance.proto.errors import InvalidInput
 from clearance.server.model.link_geometry import LinkMesh, link_meshes
 from clearance.server.model.poisson_disk import poisson_disk_surface
 from clearance.server.model.urdf import Robot, URDFError
+from clearance.server.native.solids import Solid
 
 #: Default spacing of link clouds, metres (about 1000 points per link of a 7-DOF arm).
 DEFAULT_LINK_SPACING_M = 0.009
@@ -38,6 +39,7 @@ class LinkCloud:
     name : the cloud's name (the link's); link : the URDF link; frame : "<robot>.<link>".
     points_link : (n, 3) float64, metres, in the link's frame (read-only).
     source : "collision" or "visual"; spacing_m : the sampling spacing.
+    solid : the closed solid the points sample (link_geometry's LinkMesh.solid), link frame, or None.
     """
 
     name: str
@@ -46,6 +48,7 @@ class LinkCloud:
     points_link: np.ndarray
     source: str
     spacing_m: float
+    solid: Solid | None = None
 
 
 def link_frame_name(robot_name: str, link: str) -> str:
@@ -86,7 +89,7 @@ def link_clouds(
                             f"(at most {MAX_POINTS_PER_LINK}): choose a larger spacing")
         pts = poisson_disk_surface(np.asarray(lm.mesh.triangles), float(spacing_m), seed=_link_seed(seed, link))
         pts.setflags(write=False)
-        out[link] = LinkCloud(link, link, link_frame_name(robot_name, link), pts, lm.source, float(spacing_m))
+        out[link] = LinkCloud(link, link, link_frame_name(robot_name, link), pts, lm.source, float(spacing_m), lm.solid)
     return out
 
 

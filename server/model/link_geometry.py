@@ -11,6 +11,12 @@ triangle with an area) is an EmptyMesh error naming the file and the element.
 
 Mesh files are read in metres, as the URDF specification says; a COLLADA
 file's ``<unit>`` is not applied (trimesh ignores it).
+
+Each link also gets its **solid** (``LinkMesh.solid``, native.solids): the closed shapes among its
+elements -- every sphere, box and cylinder (exact, not the tessellation), and every mesh that is closed
+(watertight) and convex (its convex hull adds less than CONVEX_GAP_M of thickness on average: the hull's
+face planes stand for it). An open mesh, or a closed one that is not convex, is a surface only (no solid
+part): points inside it are not seen. A link none of whose elements is closed has no solid.
 """
 from __future__ import annotations
 
@@ -24,12 +30,15 @@ import trimesh
 
 from clearance.server.model.ply import read_ply_mesh
 from clearance.server.model.urdf import EmptyMesh, Geometry, Robot, URDFMeshError
+from clearance.server.native.solids import Solid
 
 log = logging.getLogger(__name__)
 
 #: Largest distance between a tessellated cylinder or sphere and the true surface, metres.
 PRIMITIVE_CHORD_M = 1e-4
 COLLISION, VISUAL = "collision", "visual"
+#: A closed mesh is taken as convex (its hull's planes its solid) when hull volume - volume <= this x hull area, metres.
+CONVEX_GAP_M = 1e-4
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,11 +46,13 @@ class LinkMesh:
     """One link's shape: ``mesh`` in the link frame (metres; treat as read-only), and where it came from.
 
     source : "collision" or "visual" (a link without collision elements).
+    solid : the closed convex parts of its elements (module docstring), link frame; None when none is closed.
     """
 
     link: str
     mesh: trimesh.Trimesh
     source: str
+    solid: Solid | None = None
 
 
 def _cylinder_sections(radius_m: float) -> int:
@@ -97,6 +108,27 @@ def geometry_mesh(g: Geometry, file: str) -> trimesh.Trimesh:
     return m
 
 
+def geometry_solid(g: Geometry, mesh: trimesh.Trimesh) -> Solid | None:
+    """The solid of one element (link frame): exact for primitives; a closed convex mesh's hull planes; else None."""
+    T = np.asarray(g.T_link_geometry)
+    if g.kind == "sphere":
+        return Solid.sphere(T, g.radius_m)
+    if g.kind == "box":
+        return Solid.box(T, g.size_m)
+    if g.kind == "cylinder":
+        return Solid.cylinder(T, g.radius_m, g.length_m)
+    if not mesh.is_watertight:
+        return None
+    hull = mesh.convex_hull
+    if not (abs(mesh.volume) > 0.0 and hull.volume - abs(mesh.volume) <= CONVEX_GAP_M * hull.area):
+        return None
+    n = np.asarray(hull.face_normals)
+    planes = np.column_stack([n, np.einsum("ij,ij->i", n, hull.triangles[:, 0])])
+    planes = np.unique(np.round(planes, 12), axis=0)  # coplanar triangles: one plane
+    planes[:, :3] /= np.linalg.norm(planes[:, :3], axis=1)[:, None]
+    return Solid.convex(planes, hull.vertices)
+
+
 def link_meshes(robot: Robot) -> dict[str, LinkMesh]:
     """link name -> LinkMesh for every link with geometry, in the robot's link order."""
     out: dict[str, LinkMesh] = {}
@@ -109,5 +141,6 @@ def link_meshes(robot: Robot) -> dict[str, LinkMesh]:
             continue
         parts = [geometry_mesh(g, robot.path) for g in geoms]
         mesh = parts[0] if len(parts) == 1 else trimesh.util.concatenate(parts)
-        out[link.name] = LinkMesh(link.name, mesh, source)
+        solid = Solid.union(geometry_solid(g, m) for g, m in zip(geoms, parts))
+        out[link.name] = LinkMesh(link.name, mesh, source, solid)
     return out

@@ -27,6 +27,7 @@ import numpy as np
 
 from clearance.proto.errors import InvalidInput
 from clearance.server.model import tables
+from clearance.server.native.solids import Solid as NativeSolid
 
 BOX, CYLINDER = "box", "cylinder"
 KINDS = (BOX, CYLINDER)
@@ -67,6 +68,13 @@ class Solid:
             return np.all(np.abs(local) < np.asarray(self.size_m) / 2 - tol_m, axis=1)
         r = np.hypot(local[:, 0], local[:, 1])
         return (r < self.radius_m - tol_m) & (np.abs(local[:, 2]) < self.height_m / 2 - tol_m)
+
+    def as_solid(self) -> NativeSolid:
+        """The kernel's solid of it (native.solids), world frame: the cloud of a list of solids is a closed
+        surface, so a robot point inside one answers its pair as penetrating."""
+        if self.kind == BOX:
+            return NativeSolid.box(self.T_world_solid, self.size_m)
+        return NativeSolid.cylinder(self.T_world_solid, self.radius_m, self.height_m)
 
     def surface_points(self, spacing_m: float) -> np.ndarray:
         """(n, 3) world points on the solid's surface, about spacing_m apart (a grid per face)."""
@@ -112,6 +120,11 @@ def _cylinder_surface(radius: float, height: float, spacing: float) -> np.ndarra
     top = np.column_stack([disc, np.full(len(disc), height / 2)])
     bottom = np.column_stack([disc, np.full(len(disc), -height / 2)])
     return np.vstack([side, top, bottom])
+
+
+def solids_solid(solids: Sequence[Solid]) -> NativeSolid | None:
+    """The union of the solids as the kernel's solid (world frame)."""
+    return NativeSolid.union(s.as_solid() for s in solids)
 
 
 def solids_cloud(solids: Sequence[Solid], spacing_m: float) -> np.ndarray:

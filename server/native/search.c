@@ -30,6 +30,7 @@
  */
 #include "search.h"
 #include "pool.h"
+#include "solid.h"
 
 #include <pthread.h>
 #include <stdlib.h>
@@ -668,6 +669,41 @@ static void release_bufs(Bufs *B) {
 
 static const double NaN_ = NAN;
 
+/* x_world = T x (row-major 4x4) */
+static inline void to_world(const double *T, const double *x, double *w) {
+    for (int k = 0; k < 3; k++) w[k] = T[4 * k] * x[0] + T[4 * k + 1] * x[1] + T[4 * k + 2] * x[2] + T[4 * k + 3];
+}
+
+/* Points of one cloud strictly inside the other's closed solid (solid.c): the pair is penetrating. The row
+ * becomes [-depth, -depth, pa, pb, dir]: pa - pb = -depth dir, dir the way a moves out of the contact (from
+ * a's point inside b's solid to b's surface, or from a's surface to b's point inside a's solid), the deeper
+ * of the two sides. The point search's row stands when neither side has a point inside. */
+static void penetration(const TreeObject *TA, const TreeObject *TB, const double *Ta, const double *Tb, const Rel *T,
+                        double *out) {
+    const double RT[9] = {T->R[0], T->R[3], T->R[6], T->R[1], T->R[4], T->R[7], T->R[2], T->R[5], T->R[8]};
+    int32_t ia = -1, ib = -1;
+    double sa[3], sb[3], da = 0.0, db = 0.0;
+    if (TB->parts) da = solid_depth(TA, TB, RT, T->tb, &ia, sb); /* a's points in b's frame: R^T x + t_b_a */
+    if (TA->parts) db = solid_depth(TB, TA, T->R, T->t, &ib, sa); /* b's points in a's frame: R x + t_a_b */
+    if (!(da > 0.0 || db > 0.0)) return;
+    double pa[3], pb[3];
+    if (da >= db) {
+        to_world(Ta, TA->pts + 3 * (size_t)ia, pa);
+        to_world(Tb, sb, pb);
+    } else {
+        to_world(Ta, sa, pa);
+        to_world(Tb, TB->pts + 3 * (size_t)ib, pb);
+    }
+    const double v[3] = {pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2]};
+    const double depth = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    out[0] = out[1] = -depth;
+    for (int k = 0; k < 3; k++) {
+        out[2 + k] = pa[k];
+        out[5 + k] = pb[k];
+        out[8 + k] = depth > 0.0 ? v[k] / depth : 0.0;
+    }
+}
+
 void solve_one(const TreeObject *TA, const TreeObject *TB, const double *Ta, const double *Tb,
                       double cutoff, int64_t *hint, double *out) {
     /* T_a_b = inv(T_world_a) T_world_b: R = Ra^T Rb, t = Ra^T (tb - ta) */
@@ -736,6 +772,7 @@ void solve_one(const TreeObject *TA, const TreeObject *TB, const double *Ta, con
             }
             hint[0] = TA->perm[S.bi];
             hint[1] = TB->perm[S.bj];
+            if (TA->parts || TB->parts) penetration(TA, TB, Ta, Tb, &T, out);
             return;
         }
         /* (not reached in practice: local and world distances differ by less
@@ -751,6 +788,7 @@ void solve_one(const TreeObject *TA, const TreeObject *TB, const double *Ta, con
     out[8] = out[9] = out[10] = 0.0;
     hint[0] = -1;
     hint[1] = -1;
+    if (TA->parts || TB->parts) penetration(TA, TB, Ta, Tb, &T, out);
 }
 
 typedef struct {

@@ -10,6 +10,7 @@
  *     the buffer protocol (no numpy headers needed).
  */
 #include "tree.h"
+#include "solid.h"
 
 typedef struct {
     double p[3];
@@ -174,6 +175,8 @@ static void Tree_dealloc(TreeObject *self) {
     PyMem_RawFree(self->soa);
     PyMem_RawFree(self->perm);
     PyMem_RawFree(self->iperm);
+    PyMem_RawFree(self->parts);
+    PyMem_RawFree(self->planes);
     Py_TYPE(self)->tp_free((PyObject *)self);
 }
 
@@ -342,7 +345,15 @@ static PyObject *Tree_get_order(TreeObject *self, void *c) {
     return out;
 }
 
+static PyObject *Tree_get_solid_parts(TreeObject *self, void *c) { return PyLong_FromLong(self->nparts); }
+
+static PyMethodDef Tree_methods[] = {
+    {"set_solid", (PyCFunction)Tree_set_solid, METH_VARARGS, Tree_set_solid_doc},
+    {NULL},
+};
+
 static PyGetSetDef Tree_getset[] = {
+    {"solid_parts", (getter)Tree_get_solid_parts, NULL, "convex parts of the closed solid the points sample (0: none)", NULL},
     {"nodes", (getter)Tree_get_nodes, NULL,
      "the nodes, preorder: (centre, half extents, radius, start, count, right (-1: leaf), depth); for inspection", NULL},
     {"order", (getter)Tree_get_order, NULL, "reordered position -> original point index (a node holds order[start:start + count])",
@@ -377,6 +388,7 @@ PyTypeObject TreeType = {
     .tp_flags = Py_TPFLAGS_DEFAULT,
     .tp_doc = Tree_doc,
     .tp_getset = Tree_getset,
+    .tp_methods = Tree_methods,
     .tp_init = (initproc)Tree_init,
     .tp_new = PyType_GenericNew,
 };

@@ -26,6 +26,11 @@ typedef struct {
     int64_t *perm;     /* reordered position -> original index */
     int32_t *iperm;    /* original index -> reordered position */
     int building;      /* __init__ in progress (the GIL is released while building) */
+    /* The closed solid the points sample, or none (nparts 0: an open surface, a scan): convex parts
+     * (solid.h records) in the points' frame, set once by Tree.set_solid before any query. */
+    int32_t nparts, nplanes;
+    double *parts;     /* (nparts, SOLID_PART_STRIDE) */
+    double *planes;    /* (nplanes, 4): n (unit, outward), d: inside n . x < d (convex meshes' faces) */
 } TreeObject;
 
 extern PyTypeObject TreeType;

@@ -44,8 +44,8 @@ def _worker_main(conn: Any, range_m: float) -> None:
             if version <= engine.state.version:
                 continue  # already in the snapshot
             if op == "put_cloud":
-                name, pts, frame, pairs = args
-                engine.put_cloud(name, pts, frame=frame, pairs=pairs)
+                name, pts, frame, pairs, solid = args
+                engine.put_cloud(name, pts, frame=frame, pairs=pairs, solid=solid)
             else:
                 getattr(engine, op)(*args)
         elif kind == "query":

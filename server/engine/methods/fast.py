@@ -45,8 +45,17 @@ def build_tree(points: np.ndarray, leaf_size: int | None = None) -> _native.Tree
 
 
 def tree_of(cloud) -> _native.Tree:
-    """The cached tree of ``cloud`` (built on first use, thread-safe)."""
-    return cloud.index(INDEX_KIND, build_tree)
+    """The cached tree of ``cloud`` (built on first use, thread-safe), carrying the cloud's solid if it has one."""
+    solid = getattr(cloud, "solid", None)
+    if solid is None:
+        return cloud.index(INDEX_KIND, build_tree)
+
+    def build(points: np.ndarray) -> _native.Tree:
+        tree = build_tree(points)
+        tree.set_solid(solid.parts, solid.planes)
+        return tree
+
+    return cloud.index(INDEX_KIND, build)
 
 
 def _c64(x) -> np.ndarray:
@@ -75,10 +84,8 @@ def distances(clouds_a, clouds_b, T_world_a, T_world_b, cutoff, hints=None, *res
         non-array here (the range_m the other methods take) also means none.
     """
     m = len(clouds_a)
-    kind = INDEX_KIND
-    build = build_tree
-    trees_a = [c.index(kind, build) for c in clouds_a]
-    trees_b = [c.index(kind, build) for c in clouds_b]
+    trees_a = [tree_of(c) for c in clouds_a]
+    trees_b = [tree_of(c) for c in clouds_b]
     if type(hints) is not np.ndarray:
         # None, or the range_m float the other methods take in this position
         hints = _full((m, 2), -1, dtype=_int64)
