@@ -634,7 +634,7 @@ def _build_urdf_robot(name: str, o: _UrdfOptions, w: str) -> Any:
     try:
         return build_urdf_robot(o.urdf, name=name, T_world_base=o.T_world_base, package_paths=o.package_paths,
                                 spacing_m=o.spacing_m, seed=o.seed, self_collision_margin_m=o.decision_margin_m,
-                                self_collision_samples=o.samples, cache_dir=o.cache_dir)
+                                self_collision_samples=o.samples, cache_dir=o.cache_dir, self_margin_m=o.self_margin_m)
     except URDFError as exc:  # kept as the cause: urdf_scene reports the URDF's own line
         raise InvalidInput(f"{w}.urdf: {exc}") from exc
 
@@ -664,7 +664,9 @@ def _generated_pairs(rname: str, robot: Any, o: _UrdfOptions, clouds: Mapping[st
                 raise InvalidInput(f"{w}.env_clouds: {c!r} is not a world-frame cloud; those are {[x.name for x in world]}")
         world = [clouds[c] for c in o.env_clouds]
     sc = robot.self_collision
-    records = [GeneratedPair(cloud_of[a], cloud_of[b], "self", True) for a, b in sc.checked]
+    lowered = {frozenset((cloud_of[a], cloud_of[b])): m for (a, b), m in getattr(sc, "lowered", {}).items()}
+    records = [GeneratedPair(cloud_of[a], cloud_of[b], "self", True,
+                             "margin" if frozenset((cloud_of[a], cloud_of[b])) in lowered else "") for a, b in sc.checked]
     records += [GeneratedPair(cloud_of[a], cloud_of[b], "self", False, r) for (a, b), r in sc.disabled.items()]
     for link, cname in cloud_of.items():
         fixed = robot.tree.is_fixed_to_base(link)  # its distance to a world cloud never changes: nothing to watch
@@ -678,7 +680,7 @@ def _generated_pairs(rname: str, robot: Any, o: _UrdfOptions, clouds: Mapping[st
                                "(name two of its links, or a link and a world cloud)")
         g = records[k]
         records[k] = GeneratedPair(g.a, g.b, g.kind, False, "scene")
-    pairs = [(Pair(g.a, g.b, o.self_margin_m), o.self_range_m) if g.kind == "self" else
+    pairs = [(Pair(g.a, g.b, lowered.get(frozenset((g.a, g.b)), o.self_margin_m)), o.self_range_m) if g.kind == "self" else
              (Pair(g.a, g.b, o.env_margin_m), o.env_range_m) for g in records if g.monitored]
     return tuple(records), pairs
 

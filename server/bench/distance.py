@@ -37,7 +37,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
     p.add_argument("--e2e", action="store_true", help="measure the round trip through a server over Zenoh instead")
     p.add_argument("--robot", action="append", metavar="NAME",
-                   help="also bench a real-CAD arm from pybullet_data (iiwa, panda, xarm6; repeatable; the [bench] extra)")
+                   help="also bench a real-CAD arm from pybullet_data (iiwa, panda, xarm6), or a many-link robot of "
+                        "example-robot-data as `clearance serve --urdf` serves it (talos, baxter); repeatable; the [bench] extra")
+    p.add_argument("--many-link-oracle-queries", type=int, default=10,
+                   help="queries of a many-link robot checked against brute force (default 10: seconds each)")
+    p.add_argument("--many-link-coal-queries", type=int, default=200,
+                   help="queries of a many-link robot timed with coal (default 200)")
     p.add_argument("--arm-queries", type=int, default=2000, help="queries per method and view of an arm (default 2000)")
     p.add_argument("--threads", type=int, default=2, help="also time the fast method with this many kernel threads (default 2)")
     p.add_argument("--batch", action="store_true",
@@ -250,7 +255,14 @@ def run(args: argparse.Namespace) -> int:
         else:
             print(f"machine: {fig['machine']['cpu']}, {fig['machine']['cores']} cores, Python {fig['machine']['python']}")
         fig["robots"] = {}
+        from clearance.server.bench import many_links
+
         for name in args.robot or []:
+            if name in many_links.ROBOTS:  # example-robot-data's, as `clearance serve --urdf` serves them
+                fig["robots"][name] = many_links.run_robot(name, args.arm_queries, args.many_link_oracle_queries,
+                                                           args.many_link_coal_queries, args.seed)
+                many_links.print_robot(fig["robots"][name])
+                continue
             fig["robots"][name] = arm.run_arm(name, args.arm_queries, min(args.oracle_queries, args.arm_queries),
                                               args.seed, args.threads)
             arm.print_arm(fig["robots"][name])

@@ -97,12 +97,15 @@ def build_urdf_robot(
     self_collision_margin_m: float = 0.0,
     self_collision_samples: int = DEFAULT_SAMPLES,
     cache_dir: str | os.PathLike | None = None,
+    self_margin_m: float | None = None,
 ) -> UrdfRobot:
     """Load and prepare a URDF robot (see the module docstring); errors are URDFError / InvalidInput naming the file.
 
     name : default the URDF's <robot name>. T_world_base : (4, 4) the base link in the world (identity).
     self_collision_margin_m : "never" means never within this distance (0: contact, MoveIt's test; see self_collision
         for the cost of a margin). cache_dir : where self-collision results are kept between starts.
+    self_margin_m : the margin the self pairs are monitored at: a pair within it in nearly every configuration
+        is monitored at a lowered margin (self_collision's step 3; None: no such step).
     """
     times = {}
     t0 = time.perf_counter()
@@ -118,6 +121,7 @@ def build_urdf_robot(
     times["clouds"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     pairs = compute_self_collision_pairs(robot, margin_m=self_collision_margin_m, samples=self_collision_samples,
-                                         seed=seed, meshes=meshes, cache_dir=cache_dir)
+                                         seed=seed, meshes=meshes, cache_dir=cache_dir, monitor_margin_m=self_margin_m,
+                                         clouds={n: c.points_link for n, c in clouds.items()})
     times["self_collision"] = time.perf_counter() - t0
     return UrdfRobot(name, robot, tree, clouds, pairs, times)

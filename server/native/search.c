@@ -704,8 +704,35 @@ static void penetration(const TreeObject *TA, const TreeObject *TB, const double
     }
 }
 
+/* The broad phase: the two clouds' posed bounding spheres (each enclosing its points and its solid) farther apart
+ * than the cutoff make the pair clear at once, with the spheres' gap as its lower bound: a far pair costs two
+ * posed centres and a square root, before any relative pose, scratch or tree node is touched. 1 when clear. */
+static int far_apart(const TreeObject *TA, const TreeObject *TB, const double *Ta, const double *Tb, double cutoff,
+                     int64_t *hint, double *out) {
+    if (isinf(cutoff)) return 0;
+    const double *a = TA->nodes[0].c, *b = TB->nodes[0].c;
+    double v2 = 0.0;
+    for (int k = 0; k < 3; k++) {
+        const double ca = Ta[4 * k] * a[0] + Ta[4 * k + 1] * a[1] + Ta[4 * k + 2] * a[2] + Ta[4 * k + 3];
+        const double cb = Tb[4 * k] * b[0] + Tb[4 * k + 1] * b[1] + Tb[4 * k + 2] * b[2] + Tb[4 * k + 3];
+        v2 += (ca - cb) * (ca - cb);
+    }
+    const double tw = fabs(Ta[3]) + fabs(Ta[7]) + fabs(Ta[11]) + fabs(Tb[3]) + fabs(Tb[7]) + fabs(Tb[11]);
+    const double slack = REL_EPS * (1.0 + TA->scale + TB->scale + tw);
+    const double reach = TA->bound_r + TB->bound_r + cutoff + REL_EPS * (1.0 + cutoff) + 2.0 * slack;
+    if (v2 <= reach * reach) return 0;
+    const double gap = sqrt(v2) - TA->bound_r - TB->bound_r - slack; /* > the inflated cutoff */
+    out[0] = INFINITY;
+    out[1] = gap > cutoff ? gap : nextafter(cutoff, INFINITY);
+    for (int k = 2; k < 8; k++) out[k] = NAN;
+    out[8] = out[9] = out[10] = 0.0;
+    hint[0] = hint[1] = -1;
+    return 1;
+}
+
 void solve_one(const TreeObject *TA, const TreeObject *TB, const double *Ta, const double *Tb,
                       double cutoff, int64_t *hint, double *out) {
+    if (far_apart(TA, TB, Ta, Tb, cutoff, hint, out)) return;
     /* T_a_b = inv(T_world_a) T_world_b: R = Ra^T Rb, t = Ra^T (tb - ta) */
     Rel T;
     double dt[3] = {Tb[3] - Ta[3], Tb[7] - Ta[7], Tb[11] - Ta[11]};

@@ -198,6 +198,14 @@ PyObject *Tree_set_solid(TreeObject *self, PyObject *args) {
     self->planes = planes;
     self->nplanes = (int32_t)bpl.shape[0];
     self->nparts = (int32_t)bp.shape[0];
+    /* the broad phase's sphere about the root's centre now encloses every part too */
+    const double *c = self->nodes[0].c;
+    for (int32_t k = 0; k < self->nparts; k++) {
+        const double *P = parts + SOLID_PART_STRIDE * (size_t)k;
+        const double e = sqrt((P[16] - c[0]) * (P[16] - c[0]) + (P[17] - c[1]) * (P[17] - c[1]) +
+                              (P[18] - c[2]) * (P[18] - c[2])) + P[19];
+        if (e > self->bound_r) self->bound_r = e * (1.0 + 1e-12);
+    }
     self->parts = parts; /* last: a reader seeing parts sees the rest */
     result = Py_None;
     Py_INCREF(result);

@@ -293,6 +293,7 @@ static int Tree_init(TreeObject *self, PyObject *args, PyObject *kwds) {
     }
     self->depth = B.maxdepth;
     self->scale = maxabs + B.maxr;
+    self->bound_r = nodes[0].r;
     self->nodes = nodes;
     self->pts = pts;
     self->soa = soa;

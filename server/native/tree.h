@@ -20,6 +20,7 @@ typedef struct {
     int32_t node_count;
     int32_t depth;     /* levels (a single leaf: 1) */
     double scale;      /* max |coordinate| + max radius, for the rounding slack */
+    double bound_r;    /* a sphere about nodes[0].c enclosing the points and the solid (the broad phase's) */
     Node *nodes;
     double *pts;       /* (n, 3) reordered */
     double *soa;       /* (3, n) the same points by coordinate (x block, y block, z block): the leaf kernels' */

@@ -218,3 +218,89 @@ def test_bad_parameters(designed, kw):
     args = dict(margin_m=0.0, samples=10) | kw
     with pytest.raises(InvalidInput):
         compute_self_collision_pairs(designed, **args)
+
+
+# ------------------------------------------------------------------ issue 25
+def _inside_robot(tmp_path):
+    """A small sphere (ball) that swings inside a big one (head, r = 0.3) without ever touching its surface, a
+    paddle that stays 1-3 cm from the base whatever its joint, and a finger whose rare contact needs a 2-joint chain."""
+    text = f"""<robot name="inside">
+<link name="base">{_box("0.2 0.2 0.02", "0 0 0")}</link>
+<link name="head">{_sphere(0.3, "0 0 1")}</link>
+<link name="ball">{_sphere(0.05, "0.1 0 1")}</link>
+<link name="paddle">{_box("0.3 0.02 0.02", "0 0 0.03")}</link>
+{_fixed("jh", "base", "head")}
+{_rev("jb", "base", "ball", -3.1, 3.1)}
+{_rev("jp", "base", "paddle", -3.1, 3.1)}
+</robot>"""
+    return load_urdf(write(tmp_path, text))
+
+
+def test_a_link_wholly_inside_another_solid_is_in_contact(tmp_path):
+    """Baxter's arm inside its head's sphere: no triangle touches, and MoveIt's test would call the pair "never"; the
+    solid's containment makes it contact (here in every configuration, the default one first: "default")."""
+    import fcl
+
+    r = _inside_robot(tmp_path)
+    res = compute_self_collision_pairs(r, margin_m=0.0, samples=500, seed=0)
+    assert res.reason("head", "ball") == DEFAULT
+    meshes = link_meshes(r)
+    checker = sc._Checker(["head", "ball"], meshes, 0.0)
+    T = np.eye(4)
+    assert fcl.collide(checker._place("head", T), checker._place("ball", T), fcl.CollisionRequest(), fcl.CollisionResult()) == 0
+    assert checker.contact("head", "ball", T, T)  # no triangle meets: the containment decides
+    assert res.reason("head", "paddle") == NEVER  # far from the head's surface, outside it
+
+
+def test_a_pair_always_within_the_monitoring_margin_gets_a_lowered_margin(tmp_path):
+    """UR10's forearm x wrist_2: within the 5 cm margin in every configuration, never in contact -> "never" at MoveIt's
+    contact test; a pair within the margin that does touch sometimes stays monitored at the distance it keeps in all
+    but 5 % of configurations, listed in ``lowered`` and in the scene's generated pairs (reason "margin")."""
+    from clearance.server.model.link_clouds import link_clouds
+
+    text = f"""<robot name="close">
+<link name="base">{_box("0.6 0.6 0.02", "0 0 0")}</link>
+<link name="arm">{_box("0.04 0.04 0.04", "0.1 0 0.04")}</link>
+{_rev("j", "base", "arm", -3.1, 3.1)}
+<link name="tip">{_box("0.02 0.02 0.02", "0.25 0 0.02")}</link>
+<joint name="jt" type="prismatic"><parent link="arm"/><child link="tip"/><origin xyz="0 0 0.03"/><axis xyz="0 0 1"/>
+<limit lower="-0.031" upper="0.01" effort="1" velocity="1"/></joint>
+</robot>"""
+    # the tip's bottom 1 mm into the base plate (2.4 % of the stroke) up to 4 cm above it, whatever the turn
+    r = load_urdf(write(tmp_path, text))
+    meshes = link_meshes(r)
+    clouds = {n: c.points_link for n, c in link_clouds(r, spacing_m=0.004, meshes=meshes).items()}
+    plain = compute_self_collision_pairs(r, margin_m=0.0, samples=2000, seed=0, meshes=meshes)
+    res = compute_self_collision_pairs(r, margin_m=0.0, samples=2000, seed=0, meshes=meshes, monitor_margin_m=0.05,
+                                       clouds=clouds)
+    assert plain.lowered == {} and plain.reason("base", "tip") is None  # touches sometimes: monitored
+    assert res.checked == plain.checked and set(res.lowered) == {("base", "tip")}
+    m = res.lowered[("base", "tip")]
+    assert 0.0 <= m < 0.01 and m == round(m, 3)  # 5 % of the stroke: within 2 mm (+ the clouds' 2.2 x spacing)
+    wide = compute_self_collision_pairs(r, margin_m=0.0, samples=2000, seed=0, meshes=meshes, monitor_margin_m=0.02,
+                                        clouds=clouds)
+    assert wide.lowered == {}  # within 2 cm in about half the configurations: kept at its margin
+    from clearance.server.scene import parse_scene  # the scene monitors it at the lowered margin, says why
+
+    scene = parse_scene({"name": "close", "robots": {"close": {"urdf": r.path, "spacing_m": 0.004,
+                                                                "self_collision_samples": 2000}}})
+    (pair,) = [p for p in scene.pairs if {p.a, p.b} == {"base", "tip"}]
+    (gen,) = [g for g in scene.generated_pairs["close"] if {g.a, g.b} == {"base", "tip"}]
+    assert pair.margin_m < 0.05 and gen.monitored and gen.reason == "margin"
+
+
+def test_never_samples_until_the_chain_groups_settle(designed):
+    res = compute_self_collision_pairs(designed, margin_m=0.0, samples=2000, seed=0)
+    assert res.samples_drawn >= 2000 and not res.unsettled
+    assert sc.chain_joints(KinematicTree.from_robot(designed), "l8", "l9") == frozenset({3})  # j8 only (q index)
+    cut = compute_self_collision_pairs(designed, margin_m=0.0, samples=2000, seed=0, max_samples=2000)
+    assert cut.samples_drawn == 2000
+
+
+def test_the_start_up_line_says_monitored_and_disabled_apart(designed, caplog):
+    with caplog.at_level("INFO", logger="clearance.server.model.self_collision"):
+        res = compute_self_collision_pairs(designed, margin_m=0.0, samples=1000, seed=0)
+    line = next(r.getMessage() for r in caplog.records if "link pairs:" in r.getMessage())
+    n = len(res.checked) + len(res.disabled)
+    assert f"{n} link pairs: {len(res.checked)} monitored, {len(res.disabled)} disabled (" in line
+    assert "95 % confidence" in line and "checked" not in line
