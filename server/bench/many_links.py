@@ -2,7 +2,7 @@
 --urdf` serves them (every generated pair, the default ranges), fast against coal and brute force.
 
 The robot's scene is ``scene.urdf_scene`` on the URDF of the example-robot-data wheel (the ``[bench]`` extra), with
-its share folder as ``--package-path``: link clouds at the default spacing, MoVeIt's pairs (self_collision, cached),
+its share folder as ``--package-path``: link clouds at the default spacing, MoveIt's pairs (self_collision, cached),
 range 1.0 m. Two views of 100 Hz queries as in the arm benchmark (bench/arm_case: a controller's minimum-jerk
 trajectory, a planner's uniform configurations); coal's BVH over the same points beside them; the first queries
 checked against brute force. Then the broad phase's account: the same random configurations with every pair's range
@@ -28,14 +28,11 @@ RANGE_STEPS_M = (0.05, 0.1, 0.3, 1.0)
 
 
 def share_folder() -> str:
-    """example-robot-data's share folder (its package path), from the installed wheel."""
-    try:
-        import cmeel  # noqa: F401  (the wheels' prefix)
-    except ImportError:
-        pass
+    """example-robot-data's share folder (its package path), from the installed wheel (cmeel's prefix)."""
+    import site
     import sysconfig
 
-    for base in {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"], *__import__("site").getsitepackages()}:
+    for base in dict.fromkeys([sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"], *site.getsitepackages()]):
         share = os.path.join(base, "cmeel.prefix", "share")
         if os.path.isdir(os.path.join(share, "example-robot-data", "robots")):
             return share

@@ -23,6 +23,9 @@
 static double part_sd(const double *P, const double *planes, const double *x, double *s) {
     const int kind = (int)P[0];
     if (kind == SOLID_CONVEX) {
+        /* outside the hull's box: outside (its distance is not needed, only its sign) */
+        for (int j = 0; j < 3; j++)
+            if (fabs(x[j] - P[16 + j]) >= P[13 + j]) return 1.0;
         const int32_t p0 = (int32_t)P[20], np = (int32_t)P[21];
         double best = -INFINITY;
         int32_t k = p0;
@@ -101,6 +104,15 @@ double solid_depth(const TreeObject *TP, const TreeObject *TS, const double *M, 
                 if (g > 0.0) g2 += g * g;
             }
             if (g2 >= reach * reach) continue;
+            if ((int)P[0] == SOLID_CONVEX) { /* the node's box posed into the solid's frame against the hull's box */
+                int apart = 0;
+                for (int j = 0; j < 3 && !apart; j++) {
+                    const double cj = M[3 * j] * nd->c[0] + M[3 * j + 1] * nd->c[1] + M[3 * j + 2] * nd->c[2] + m[j];
+                    const double hj = fabs(M[3 * j]) * nd->h[0] + fabs(M[3 * j + 1]) * nd->h[1] + fabs(M[3 * j + 2]) * nd->h[2];
+                    apart = fabs(cj - P[16 + j]) >= P[13 + j] + hj;
+                }
+                if (apart) continue;
+            }
             if (nd->right >= 0 && sp + 2 <= DEPTH_STACK) {
                 stack[sp++] = nd->right;
                 stack[sp++] = (int32_t)(nd - N) + 1;
@@ -145,7 +157,7 @@ static int check_parts(const double *parts, Py_ssize_t k, const double *planes, 
         const int kind = (int)P[0];
         if (P[0] != (double)kind || kind < SOLID_SPHERE || kind > SOLID_CONVEX) return bad("parts: unknown kind", i);
         if (!(P[19] > 0.0)) return bad("parts: expected an enclosing radius > 0", i);
-        const int nsize = kind == SOLID_SPHERE ? 1 : kind == SOLID_BOX ? 3 : kind == SOLID_CYLINDER ? 2 : 0;
+        const int nsize = kind == SOLID_SPHERE ? 1 : kind == SOLID_CYLINDER ? 2 : 3;
         for (int j = 0; j < nsize; j++)
             if (!(P[13 + j] > 0.0)) return bad("parts: expected sizes > 0", i);
         if (kind == SOLID_CONVEX) {

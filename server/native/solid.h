@@ -7,7 +7,8 @@
 /* One convex part, SOLID_PART_STRIDE doubles:
  *   [0] kind (SOLID_SPHERE, SOLID_BOX, SOLID_CYLINDER, SOLID_CONVEX)
  *   [1..9] R, [10..12] t: the part's frame in the cloud's frame (x_cloud = R y + t; identity for SOLID_CONVEX)
- *   [13..15] sphere (r), box (hx, hy, hz), cylinder along the part's z (r, half height), convex: unused
+ *   [13..15] sphere (r), box (hx, hy, hz), cylinder along the part's z (r, half height), convex: the half
+ *            extents of an axis-aligned box about [16..18] enclosing it (cloud frame)
  *   [16..18] centre, [19] radius: a sphere enclosing the part, cloud frame
  *   [20] first plane, [21] plane count (SOLID_CONVEX: rows of the tree's planes) */
 #define SOLID_PART_STRIDE 24

@@ -42,35 +42,36 @@ class Solid:
     planes: np.ndarray
 
     @staticmethod
-    def sphere(T_cloud_part: np.ndarray, radius_m: float) -> "Solid":
+    def sphere(T_cloud_part: np.ndarray, radius_m: float) -> Solid:
         T = np.asarray(T_cloud_part, dtype=np.float64)
         return Solid(_record(SPHERE, T, (radius_m,), T[:3, 3], radius_m)[None], np.zeros((0, 4)))
 
     @staticmethod
-    def box(T_cloud_part: np.ndarray, size_m) -> "Solid":
+    def box(T_cloud_part: np.ndarray, size_m) -> Solid:
         T = np.asarray(T_cloud_part, dtype=np.float64)
         h = np.asarray(size_m, dtype=np.float64) / 2.0
         return Solid(_record(BOX, T, tuple(h), T[:3, 3], float(np.linalg.norm(h)))[None], np.zeros((0, 4)))
 
     @staticmethod
-    def cylinder(T_cloud_part: np.ndarray, radius_m: float, length_m: float) -> "Solid":
+    def cylinder(T_cloud_part: np.ndarray, radius_m: float, length_m: float) -> Solid:
         T = np.asarray(T_cloud_part, dtype=np.float64)
         return Solid(_record(CYLINDER, T, (radius_m, length_m / 2.0), T[:3, 3], math.hypot(radius_m, length_m / 2.0))[None],
                      np.zeros((0, 4)))
 
     @staticmethod
-    def convex(planes: np.ndarray, vertices: np.ndarray) -> "Solid":
+    def convex(planes: np.ndarray, vertices: np.ndarray) -> Solid:
         """A convex polytope: its face planes (p, 4) (n unit, outward; n . x < d inside) and its vertices (for the
         enclosing sphere), cloud frame."""
         planes = np.ascontiguousarray(planes, dtype=np.float64).reshape(-1, 4)
         v = np.asarray(vertices, dtype=np.float64)
         centre = (v.min(axis=0) + v.max(axis=0)) / 2.0
-        rec = _record(CONVEX, np.eye(4), (), centre, float(np.linalg.norm(v - centre, axis=1).max()) * (1 + 1e-12))
+        half = (v.max(axis=0) - v.min(axis=0)) / 2.0 * (1 + 1e-12) + 1e-15  # the hull's box: the kernel's quick reject
+        rec = _record(CONVEX, np.eye(4), tuple(half), centre, float(np.linalg.norm(v - centre, axis=1).max()) * (1 + 1e-12))
         rec[20], rec[21] = 0, len(planes)
         return Solid(rec[None], planes)
 
     @staticmethod
-    def union(solids) -> "Solid | None":
+    def union(solids) -> Solid | None:
         """One solid of several (None when there are none); the planes renumbered."""
         solids = [s for s in solids if s is not None]
         if not solids:
@@ -84,7 +85,7 @@ class Solid:
             n += len(s.planes)
         return Solid(np.ascontiguousarray(np.vstack(parts)), np.ascontiguousarray(np.vstack(planes)))
 
-    def transformed(self, T_new_cloud: np.ndarray) -> "Solid":
+    def transformed(self, T_new_cloud: np.ndarray) -> Solid:
         """The same solid in another frame (x_new = T x_cloud)."""
         T = np.asarray(T_new_cloud, dtype=np.float64)
         R, t = T[:3, :3], T[:3, 3]

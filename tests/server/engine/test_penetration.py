@@ -64,7 +64,7 @@ def two_arms(tmp_path_factory):
 
 
 def test_which_links_are_solids(two_arms):
-    r, _, clouds, _, _ = two_arms
+    clouds = two_arms[2]
     parts = {n: (0 if c.solid is None else len(c.solid.parts)) for n, c in clouds.items()}
     # b3's open mesh is no solid; a2's closed convex ball is one part (its hull's planes), its box another
     assert parts == {"base": 1, "a1": 1, "a2": 2, "b1": 1, "b2": 1, "b3": 0}
@@ -72,7 +72,7 @@ def test_which_links_are_solids(two_arms):
 
 
 def test_penetration_against_coal(two_arms):
-    r, tree, clouds, engine, shapes = two_arms
+    _, tree, clouds, engine, shapes = two_arms
     Q = random_configurations(tree, 200, seed=25)
     cover = 2 * 1.1 * SPACING_M  # deeper than this, a sample of one side lies inside the other's solid
     seen = {"penetrating": 0, "deep": 0, "separate": 0}
@@ -121,7 +121,7 @@ def _assert_outward(p, clouds, poses):
 def test_a_cloud_wholly_inside_a_solid(two_arms):
     """The issue's case (all of Baxter's forearm inside the head's sphere): answered by its depth, not by the
     distance to the sphere's samples (which reads clear of the margin)."""
-    r, tree, clouds, _, _ = two_arms
+    clouds = two_arms[2]
     e = DistanceEngine(range_m=1.0)
     e.put_cloud("b1", clouds["b1"].points_link, frame="b1", solid=clouds["b1"].solid)
     small = clouds["b1"].points_link * 0.2  # a small ball, open (no solid), at b1's sphere centre
