@@ -85,7 +85,7 @@ DEFAULT_ALWAYS_FRACTION = 0.95
 ALWAYS_BATCH = 200
 #: Bump when the algorithm changes: it is part of the cache key (2: "always" within the margin; 3: containment,
 #: lowered margins, "never" until the groups settle).
-ALGORITHM_VERSION = 3
+ALGORITHM_VERSION = 4
 
 
 @dataclass(frozen=True)
@@ -359,6 +359,7 @@ def _compute(robot: Robot, meshes: Mapping[str, LinkMesh], clouds: Mapping[str, 
     for p in enabled():
         if p not in seen:
             disabled[p] = NEVER
+    lowered = {p: m for p, m in lowered.items() if p not in disabled}  # a pair never in contact is not monitored at all
     return tuple(enabled()), disabled, lowered, drawn, unsettled
 
 

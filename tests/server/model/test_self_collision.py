@@ -274,7 +274,7 @@ def test_a_pair_always_within_the_monitoring_margin_gets_a_lowered_margin(tmp_pa
     res = compute_self_collision_pairs(r, margin_m=0.0, samples=2000, seed=0, meshes=meshes, monitor_margin_m=0.05,
                                        clouds=clouds)
     assert plain.lowered == {} and plain.reason("base", "tip") is None  # touches sometimes: monitored
-    assert res.checked == plain.checked and set(res.lowered) == {("base", "tip")}
+    assert res.checked == plain.checked and set(res.lowered) == {("base", "tip")} and set(res.lowered) <= set(res.checked)
     m = res.lowered[("base", "tip")]
     assert 0.0 <= m < 0.01 and m == round(m, 3)  # 5 % of the stroke: within 2 mm (+ the clouds' 2.2 x spacing)
     wide = compute_self_collision_pairs(r, margin_m=0.0, samples=2000, seed=0, meshes=meshes, monitor_margin_m=0.02,
