@@ -5,7 +5,10 @@ through what the wire allows: NaN is a valid msgpack float). A pair that cannot
 be trusted raises ``UntrustedDistance``; the loop turns it into a protective
 stop, exactly like a missing or late answer (README "Fail-safe"):
 
-- distance NaN, negative, or not a number;
+- distance NaN, -inf, or not a number (a negative distance is a penetration: the
+  server's signed distance, -depth, when points of one side lie inside the
+  other's closed solid; it must carry a unit direction out of the contact and
+  closest points that agree with it, like any finite distance);
 - a clear pair (distance inf) whose proven lower bound is NaN or below the
   law's influence distance for that pair (``seen_range_m``: one number for every
   pair, or a function of the pair, the law's ``influence_m``: a self pair's may be
@@ -94,8 +97,9 @@ def check_pair(pr: Any, *, seen_range_m: SeenRange) -> PairView:
     seen_range_m : the law's influence distance, for every pair or per pair (SeenRange)."""
     name = f"pair ({getattr(pr, 'a', '?')}, {getattr(pr, 'b', '?')})"
     d = _number(getattr(pr, "distance_m", None))
-    if math.isnan(d) or d < 0.0:
-        raise UntrustedDistance(f"{name}: distance {getattr(pr, 'distance_m', None)!r} (expected a number >= 0 or inf)")
+    if math.isnan(d) or d == -math.inf:
+        raise UntrustedDistance(f"{name}: distance {getattr(pr, 'distance_m', None)!r} (expected a finite number, "
+                                "negative when penetrating, or inf when clear)")
     margin = _number(getattr(pr, "margin_m", None))
     if not (math.isfinite(margin) and margin >= 0.0):
         raise UntrustedDistance(f"{name}: margin {getattr(pr, 'margin_m', None)!r} (expected a finite number >= 0)")

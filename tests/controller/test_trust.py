@@ -37,7 +37,9 @@ def stepping_law():
 
 @pytest.mark.parametrize("bad, what", [
     (pair(d=math.nan), "distance nan"),
-    (pair(d=-0.01), "distance -0.01"),
+    (pair(d=-math.inf), "distance -inf"),
+    (pair(d=-0.01, n=(0.0, 0.0, 0.0)), "direction of length 0 at distance -0.01"),  # a penetration needs a way out
+    (pair(d=-0.01, pb=P + [0.0, 0.0, 0.01]), "disagree"),
     (SimpleNamespace(**{**vars(pair()), "distance_m": "0.3"}), "distance '0.3'"),  # a string is not a number
     (pair(d=math.inf, lower=0.3), "only proven beyond 0.3"),
     (pair(d=math.inf, lower=math.nan), "only proven beyond nan"),
@@ -69,6 +71,30 @@ def test_nan_never_counts_as_clear():
 def test_good_answers_pass_clear_and_touching_included():
     views = check_pairs([pair(), pair(d=math.inf, lower=1.0), pair(d=0.0, n=(0.0, 0.0, 0.0))], seen_range_m=0.6)
     assert views[0].n is not None and views[1].clear and views[2].n is None
+
+
+def test_a_penetrating_pair_is_trusted_as_contact_and_the_law_never_closes_it():
+    """A negative distance is the server's signed distance (-depth, the direction out of the contact): trusted when
+    consistent, and the law treats it as contact: no mode's command closes it (avoid's budget allows no closing
+    below the safety distance; cbf makes it recede)."""
+    rng = np.random.default_rng(7)
+    for mode in ("avoid", "cbf"):
+        for _ in range(20):
+            n = rng.normal(size=3)
+            n /= np.linalg.norm(n)
+            law = ControlLaw(M, Gains())
+            law.set_goal(P - 0.5 * n, mode)  # the goal lies deeper in the obstacle
+            bad = pair(d=-float(rng.uniform(0.001, 0.05)), n=n)
+            assert check_pair(bad, seen_range_m=0.6).distance_m < 0.0
+            try:
+                out = law.step(Q, [bad], 0.01)
+            except UntrustedDistance:
+                raise
+            except Exception as exc:  # cbf: a penetration it cannot leave is no safe command, a stop
+                assert mode == "cbf" and "infeasible" in str(exc)
+                continue
+            g = n @ law.kin.frames(Q).point_jacobian("grabber", P)
+            assert float(g @ out.qdot) >= -1e-9, (mode, float(g @ out.qdot))
 
 
 def test_a_missing_monitored_pair_is_untrusted():
