@@ -72,6 +72,7 @@ plugins:
             show_signature_annotations: true
             merge_init_into_class: true
             filters: ["!^_"]
+            show_if_no_docstring: true
 
 nav:
   - Home: index.md
