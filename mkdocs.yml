@@ -6,6 +6,7 @@ strict: true
 
 theme:
   name: material
+  font: false  # system fonts: the site needs nothing from the internet
   features:
     - navigation.sections
     - navigation.top
@@ -73,6 +74,8 @@ plugins:
             merge_init_into_class: true
             filters: ["!^_"]
             show_if_no_docstring: true
+            docstring_style: numpy
+            extensions: ["docs/_hooks/griffe_fields.py:FieldLists"]
 
 nav:
   - Home: index.md

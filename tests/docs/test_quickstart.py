@@ -17,7 +17,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from docs.readme_blocks import ROOT, commands, quick_start_blocks
 
 RUNNER = Path(__file__).with_name("quickstart_run.py")

@@ -6,7 +6,6 @@ import re
 from pathlib import Path
 
 import pytest
-
 from docs.readme_blocks import README, ROOT, blocks, commands
 
 MAX_LINES = 250

@@ -13,7 +13,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from docs.readme_blocks import ROOT
 
 pytest.importorskip("mkdocs", reason="the site's tools are in the [docs] extra: pip install -e '.[docs]'")

@@ -35,7 +35,9 @@ if not web.available():
     if os.environ.get("CI"):
         raise RuntimeError(f"the view's browser tests need {web.CHROMIUM} and {web.CHROMEDRIVER} "
                            "(.ci/run installs Debian's chromium and chromium-driver)")
-    pytest.skip("no chromium / chromedriver here (apt-get install chromium chromium-driver)", allow_module_level=True)
+    pytest.skip(f"the view's browser tests drive Debian's headless Chromium, and {web.CHROMIUM} or {web.CHROMEDRIVER} "
+                "is not installed: sudo apt-get install -y chromium chromium-driver (.ci/run does)",
+                allow_module_level=True)
 
 
 class Proc:
