@@ -43,6 +43,7 @@ def test_the_quick_start_has_the_steps_it_promises():
     assert any("Client" in b.text for b in blocks if b.lang == "python")
 
 
+@pytest.mark.slow  # 20-40 s: a scan, a server's start (link clouds, self-collision pairs), the view's
 def test_the_quick_start_runs_as_written(tmp_path):
     prefix = _netns_prefix()
     if prefix is None:

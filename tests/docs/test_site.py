@@ -18,10 +18,13 @@ from docs.readme_blocks import ROOT
 pytest.importorskip("mkdocs", reason="the site's tools are in the [docs] extra: pip install -e '.[docs]'")
 pytest.importorskip("material", reason="the site's tools are in the [docs] extra: pip install -e '.[docs]'")
 pytest.importorskip("mkdocstrings", reason="the site's tools are in the [docs] extra: pip install -e '.[docs]'")
+pytestmark = pytest.mark.slow  # one build of the site for the module, 10-30 s
 
 
 @pytest.fixture(scope="module")
 def site(tmp_path_factory) -> Path:
+    """The site built once for the module's tests (10-30 s: mkdocstrings reads the sources, the CLI reference
+    imports every command's module)."""
     out = tmp_path_factory.mktemp("site")
     env = {k: v for k, v in os.environ.items() if not k.startswith("CLEARANCE_")}
     env["NO_MKDOCS_2_WARNING"] = "1"  # Material's notice about MkDocs 2, printed on every build
@@ -111,3 +114,4 @@ def test_the_cli_reference_holds_every_command_and_flag(site):
                 words = " ".join(action.help.replace("`", "").split())[:30]
                 assert words in section or words in shared, \
                     f"clearance {name} {action.option_strings[0]}: its help {words!r} is not in the reference"
+
