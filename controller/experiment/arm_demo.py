@@ -34,80 +34,26 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from clearance.controller.experiment.demo import (
-    PROBE_CODE,
-    DemoConfig,
-    LegRun,
+from clearance.controller.experiment.arm_plan import ELBOW_TCP_DEVIATION_M, INTRUDER, POLE, ArmPlan, plan_of
+from clearance.controller.experiment.base.config import DemoConfig, say
+from clearance.controller.experiment.base.legs import Ends, LegRun, run_leg
+from clearance.controller.experiment.base.processes import (
     Proc,
-    Recorder,
-    _json_default,
-    _run_leg,
-    _say,
+    free_port,
+    read_probes,
+    realtime_priorities,
+    start_probes,
 )
-from clearance.controller.experiment.intruder import Intrusion
-from clearance.proto.lifecycle import free_port, realtime_permitted
+from clearance.controller.experiment.base.recording import Recorder, recording_arrays, save_recording, subscribe
+from clearance.controller.experiment.base.summary import write_metrics
 
-#: The elbow run's acceptance: the TCP path with avoidance stays within this of the conventional one.
-ELBOW_TCP_DEVIATION_M = 0.005
-POLE = "pole"
-INTRUDER = "intruder"
-
-
-@dataclass(frozen=True)
-class ArmPlan:
-    """The runs of an arm scene's ``[demo]`` table (world frame, metres).
-
-    start, goal : the main legs' TCP ends; q_start : the joints at the start.
-    elbow_start, elbow_goal, pole : the elbow run (pole: a server.model.solids.Solid).
-    moving : the Intrusion of the moving-obstacle run. margin_m : the safety distance of
-    the run-time clouds' pairs (the scene's environment margin).
-    """
-
-    robot: str
-    start: tuple[float, float, float]
-    goal: tuple[float, float, float]
-    q_start: tuple[float, ...]
-    elbow_start: tuple[float, float, float]
-    elbow_goal: tuple[float, float, float]
-    q_elbow: tuple[float, ...]
-    pole: Any
-    moving: Intrusion
-    margin_m: float
-    margins: dict = field(default_factory=dict)
-
-
-def plan_of(setup: Any, table: dict) -> ArmPlan:
-    """The ArmPlan of a scene (its [demo] table); InvalidInput naming the field."""
-    from clearance.controller.law import arm_gains, solve_tcp_ik
-    from clearance.server.model import tables
-    from clearance.server.model.solids import parse_solids
-
-    d = table.get("demo", {})
-    w = "demo"
-    kin = setup.kin
-    start = tables.vector(d, "start_m", w, 3)
-    goal = tables.vector(d, "goal_m", w, 3)
-    for p, what in ((start, "start_m"), (goal, "goal_m")):
-        kin.check_goal(p)
-    e = d.get("elbow", {})
-    e_start = tables.vector(e, "start_m", f"{w}.elbow", 3)
-    e_goal = tables.vector(e, "goal_m", f"{w}.elbow", 3)
-    pole = parse_solids([e.get("pole")], f"{w}.elbow.pole")[0]
-    moving = Intrusion.from_table(d.get("moving", {}))
-    g = arm_gains(setup)  # checked: refused here when the scene's ranges fall short of the law's
-    centre = kin.q_centre if kin.q_centre is not None else (kin.lower + kin.upper) / 2.0
-    q0 = solve_tcp_ik(kin, start, centre, g)
-    qe = solve_tcp_ik(kin, e_start, centre, g)
-    env_m = setup.env_margin_m
-    margins = {f"{a}:{b}": m for a, b, m in setup.pairs}
-    return ArmPlan(setup.robot, start, goal, tuple(q0.tolist()), e_start, e_goal, tuple(qe.tolist()), pole, moving,  # type: ignore[arg-type]
-                   env_m, margins)
+__all__ = ["ELBOW_TCP_DEVIATION_M", "INTRUDER", "POLE", "ArmPlan", "check_server_model", "is_arm_scene", "plan_of",
+           "run_arm_demo"]
 
 
 def check_server_model(setup: Any, ep: str, link_clouds: dict) -> None:
@@ -148,7 +94,7 @@ def check_server_model(setup: Any, ep: str, link_clouds: dict) -> None:
 
 
 class _Rig:
-    """The processes of the demo: the server and the probe for the whole demo, a simulator and a
+    """The processes of the demo: the server and the probes for the whole demo, a simulator and a
     controller per run (each run starts from the joints it asks for)."""
 
     def __init__(self, cfg: DemoConfig, setup: Any, plan: ArmPlan, out: Path, rt: dict) -> None:
@@ -160,17 +106,14 @@ class _Rig:
 
     def start_server(self, scene: Path) -> None:
         py = sys.executable
-        p = Proc("server", [py, "-m", "clearance.server.service.daemon", "--listen", self.ep["server"], "--scene", str(scene),
-                            "--scene-name", self.setup.scene_name], self.out / "logs" / "server.log",
+        p = Proc("server", [py, "-m", "clearance.server.service.daemon", "--listen", self.ep["server"], "--scene",
+                            str(scene), "--scene-name", self.setup.scene_name], self.out / "logs" / "server.log",
                  realtime_priority=self.rt.get("server"))
         self.procs.append(p.start())
         p.wait_for_log("listening on", 60.0)
-        # two scheduler probes: at the controller's priority (as the crane's demo) and at the server's, so that a
-        # late cycle waiting on a server held off the CPU is told from one the controller's own work made late
-        for name, prio in (("probe", self.rt.get("control")), ("probe_server", self.rt.get("server"))):
-            probe = Proc(name, [py, "-c", PROBE_CODE, str(self.out / "logs" / f"{name}.json")], self.out / "logs" / f"{name}.log",
-                         realtime_priority=prio)
-            self.procs.append(probe.start())
+        # the scheduler probes at the controller's and the server's priority: a late cycle waiting on a server
+        # held off the CPU is told from one the controller's own work made late (base.late_cycles)
+        self.procs += start_probes(self.out / "logs", py, self.rt)
 
     def start_run(self, name: str, q0: tuple[float, ...], rec: Recorder) -> None:
         """A fresh simulator at q0 and a controller, up and answering."""
@@ -182,8 +125,9 @@ class _Rig:
                                    self.ep["server"], "--connect", self.ep["demo"], *common,
                                    "--q0", ",".join(repr(x) for x in q0)],
                    self.out / "logs" / f"sim_{self.k}_{name}.log", realtime_priority=self.rt.get("sim"))
-        ctl = Proc(f"control-{name}", [py, "-m", "clearance.controller.loop", "--listen", eps["control"], "--connect",
-                                       self.ep["server"], "--connect", eps["sim"], "--connect", self.ep["demo"], *common,
+        ctl = Proc(f"control-{name}", [py, "-m", "clearance.controller.loop", "--listen", eps["control"],
+                                       "--connect", self.ep["server"], "--connect", eps["sim"],
+                                       "--connect", self.ep["demo"], *common,
                                        "--record", str(self.out / "logs" / f"control_cycles_{self.k}_{name}.npz"),
                                        *self.cfg.extra_control_args],
                    self.out / "logs" / f"control_{self.k}_{name}.log", realtime_priority=self.rt.get("control"))
@@ -192,8 +136,7 @@ class _Rig:
         deadline = time.monotonic() + 90.0
         while not (len(rec.tel) > n0 + 50 and rec.tel[-1][7] == 1.0 and rec.state):
             for p in self.run_procs + self.procs:
-                if not p.alive:
-                    raise RuntimeError(f"{p.name} exited with {p.proc.returncode}:\n{p.log()[-3000:]}")
+                p.check_alive()
             if time.monotonic() > deadline:
                 raise RuntimeError(f"run {name}: the simulator and the controller did not come up within 90 s")
             time.sleep(0.05)
@@ -210,111 +153,123 @@ class _Rig:
 
 
 def run_arm_demo(cfg: DemoConfig) -> dict:
-    """Run the arm scene's experiment; returns the metrics (also written to cfg.out_dir/metrics.json)."""
-    import zenoh
+    """Run the arm scene's experiment; returns the metrics (also written to cfg.out_dir/metrics.json, with
+    report.md, recording.npz and the pictures)."""
+    import os
 
-    from clearance.controller.arm_scene import link_clouds, load_arm, resolve_scene
-    from clearance.controller.experiment import arm_report
-    from clearance.proto import control
-    from clearance.proto.config import TransportConfig, zenoh_config
+    from clearance.controller.arm_scene import load_arm, resolve_scene
     from clearance.server.scene import scene_table
 
-    t_run0 = time.monotonic()
+    t_run0, load0 = time.monotonic(), os.getloadavg()
     if cfg.view_port is not None:
-        _say(cfg, "clearance demo: --view shows the crane's demo; the arm's runs go without it (not yet supported)")
+        say(cfg, "clearance demo: --view shows the crane's demo; the arm's runs go without it (not yet supported)")
     scene_path = resolve_scene(cfg.scene_path)
     table = scene_table(scene_path)
-    robot = table.get("demo", {}).get("robot")
-    setup = load_arm(table, robot, scene_path)
+    setup = load_arm(table, table.get("demo", {}).get("robot"), scene_path)
     plan = plan_of(setup, table)
     out = Path(cfg.out_dir)
     (out / "logs").mkdir(parents=True, exist_ok=True)
-    rt_ok = cfg.realtime != "off" and realtime_permitted()
-    if cfg.realtime == "on" and not rt_ok:
-        raise RuntimeError("--realtime on: SCHED_FIFO is not permitted here")
-    rt = {"server": 20, "sim": 30, "control": 40} if rt_ok else {}
+    rt = realtime_priorities(cfg.realtime)
     rig = _Rig(cfg, setup, plan, out, rt)
     rec = Recorder()
-    session = None
     runs: list[LegRun] = []
-    intruder_log: dict | None = None
-    links = list(setup.moving_links)
     try:
-        rig.start_server(Path(setup.scene_path))
-        clouds = link_clouds(setup)
-        check_server_model(setup, rig.ep["server"], clouds)
-        _say(cfg, f"clearance demo: server up on {rig.ep['server']} with {len(clouds)} link clouds of {robot!r} and "
-                  f"{len(setup.pairs)} pairs{' (SCHED_FIFO)' if rt_ok else ''}; report -> {out}")
-        tc = TransportConfig(listen=(rig.ep["demo"],), connect=(rig.ep["server"],))
-        session = zenoh.open(zenoh_config(tc, role="client"))
-        key = lambda leaf: control.crane_key(setup.scene_name, robot, leaf)  # noqa: E731
-        subs = [session.declare_subscriber(key(control.STATE), rec.on_state),
-                session.declare_subscriber(key(control.TRUTH), rec.on_truth),
-                session.declare_subscriber(key(control.TELEMETRY), rec.on_telemetry),
-                session.declare_subscriber(key(control.STATUS), rec.on_status),
-                session.declare_subscriber(key(control.EVENTS), rec.on_event)]
-        pub_goal = session.declare_publisher(key(control.GOAL))
-        main = _Ends(plan.start, plan.goal)
-        # 1. main: forward and back with avoidance, then conventionally
-        rig.start_run("main", plan.q_start, rec)
-        legs = [("avoid", "forward", "goal"), ("avoid", "return", "start"), ("conventional", "forward", "goal")]
-        if not cfg.quick:
-            legs.append(("conventional", "return", "start"))
-        for mode, leg, target in legs:
-            runs.append(_run_leg(cfg, rec, pub_goal, main, mode, leg, target))
-        rig.stop_run()
-        # 2. elbow: the pole beside the elbow's path; conventional and avoidance from the same joints
-        _put_extra(setup, rig.ep["server"], POLE, plan.pole, links, plan.margin_m)
-        elbow = _Ends(plan.elbow_start, plan.elbow_goal)
-        for mode in ("conventional", "avoid"):
-            rig.start_run(f"elbow-{mode}", plan.q_elbow, rec)
-            runs.append(_run_leg(cfg, rec, pub_goal, elbow, mode, "elbow", "goal"))
-            rig.stop_run()
-        _delete(setup, rig.ep["server"], POLE)
-        # 3. moving: the intruder slides into the way while the arm moves
-        rig.start_run("moving", plan.q_start, rec)
-        intruder = _intruder_proc(setup, plan, rig, links)
-        intruder.start()
-        intruder.wait_for_log("intruder: start", 30.0)
-        runs.append(_run_leg(cfg, rec, pub_goal, main, "avoid", "moving", "goal", stall_ends=False,
-                             timeout_s=plan.moving.duration_s + cfg.leg_timeout_s))
-        intruder.stop()
-        intruder_log = json.loads((out / "logs" / "intruder.json").read_text())
-        rig.stop_run()
+        intruder_log = _run_all(cfg, rig, rec, runs)
+    finally:
+        rig.stop_all()
+    return _finish(cfg, out, rec, runs, setup, plan, bool(rt), t_run0, load0, intruder_log)
+
+
+def _run_all(cfg: DemoConfig, rig: _Rig, rec: Recorder, runs: list[LegRun]) -> dict:
+    """The server up and checked, then the three runs (main, elbow, moving), each leg appended to runs as it
+    ends; returns the intruder's log."""
+    import zenoh
+
+    from clearance.controller.arm_scene import link_clouds, world_clouds
+    from clearance.proto import control
+    from clearance.proto.config import TransportConfig, zenoh_config
+
+    setup, out = rig.setup, rig.out
+    rig.start_server(Path(setup.scene_path))
+    clouds = link_clouds(setup)
+    check_server_model(setup, rig.ep["server"], clouds)
+    for name, pts in world_clouds(setup).items():  # for the pictures (the server holds the same, sha256-checked)
+        np.save(out / f"world_{name}.npy", pts)
+    say(cfg, f"clearance demo: server up on {rig.ep['server']} with {len(clouds)} link clouds of {setup.robot!r} and "
+             f"{len(setup.pairs)} pairs{' (SCHED_FIFO)' if rig.rt else ''}; report -> {out}")
+    tc = TransportConfig(listen=(rig.ep["demo"],), connect=(rig.ep["server"],))
+    session = zenoh.open(zenoh_config(tc, role="client"))
+    try:
+        subs, pub_goal = subscribe(session, lambda leaf: control.crane_key(setup.scene_name, setup.robot, leaf), rec)
+        _main_run(cfg, rig, rec, pub_goal, runs)
+        _elbow_run(cfg, rig, rec, pub_goal, runs)
+        intruder_log = _moving_run(cfg, rig, rec, pub_goal, runs)
         pub_goal.put(control.Goal((), control.MODE_AVOID, "end").encode())
         time.sleep(0.2)
         for s in subs:
             s.undeclare()
     finally:
-        rig.stop_all()
-        if session is not None:
-            session.close()
-    from clearance.controller.experiment.report import recording_arrays, save_recording
+        session.close()
+    return intruder_log
+
+
+def _main_run(cfg: DemoConfig, rig: _Rig, rec: Recorder, pub_goal: Any, runs: list[LegRun]) -> None:
+    """1. main: forward and back with avoidance, then conventionally (no conventional return with --quick)."""
+    plan = rig.plan
+    main = Ends(plan.start, plan.goal)
+    rig.start_run("main", plan.q_start, rec)
+    legs = [("avoid", "forward", "goal"), ("avoid", "return", "start"), ("conventional", "forward", "goal")]
+    if not cfg.quick:
+        legs.append(("conventional", "return", "start"))
+    for mode, leg, target in legs:
+        runs.append(run_leg(cfg, rec, pub_goal, main, mode, leg, target))
+    rig.stop_run()
+
+
+def _elbow_run(cfg: DemoConfig, rig: _Rig, rec: Recorder, pub_goal: Any, runs: list[LegRun]) -> None:
+    """2. elbow: the pole beside the elbow's path; conventional and avoidance from the same joints."""
+    setup, plan = rig.setup, rig.plan
+    _put_extra(setup, rig.ep["server"], POLE, plan.pole, list(setup.moving_links), plan.margin_m)
+    elbow = Ends(plan.elbow_start, plan.elbow_goal)
+    for mode in ("conventional", "avoid"):
+        rig.start_run(f"elbow-{mode}", plan.q_elbow, rec)
+        runs.append(run_leg(cfg, rec, pub_goal, elbow, mode, "elbow", "goal"))
+        rig.stop_run()
+    _delete(setup, rig.ep["server"], POLE)
+
+
+def _moving_run(cfg: DemoConfig, rig: _Rig, rec: Recorder, pub_goal: Any, runs: list[LegRun]) -> dict:
+    """3. moving: the intruder slides into the way while the arm moves; returns the intruder's log."""
+    setup, plan = rig.setup, rig.plan
+    rig.start_run("moving", plan.q_start, rec)
+    intruder = _intruder_proc(setup, plan, rig, list(setup.moving_links))
+    rig.run_procs.append(intruder.start())  # stopped with the run, also when the leg fails
+    intruder.wait_for_log("intruder: start", 30.0)
+    runs.append(run_leg(cfg, rec, pub_goal, Ends(plan.start, plan.goal), "avoid", "moving", "goal", stall_ends=False,
+                        timeout_s=plan.moving.duration_s + cfg.leg_timeout_s))
+    intruder.stop()
+    log = json.loads((rig.out / "logs" / "intruder.json").read_text())
+    rig.stop_run()
+    return log
+
+
+def _finish(cfg: DemoConfig, out: Path, rec: Recorder, runs: list[LegRun], setup: Any, plan: ArmPlan,
+            realtime: bool, t_run0: float, load0: tuple[float, ...], intruder_log: dict | None) -> dict:
+    """The metrics from the recording; metrics.json, recording.npz, the pictures and report.md written."""
+    from clearance.controller.experiment import arm_report
 
     data = recording_arrays(rec)
-    probes = {}
-    for name in ("probe", "probe_server"):
-        try:
-            probes[name] = json.loads((out / "logs" / f"{name}.json").read_text())
-        except (OSError, ValueError):
-            probes[name] = None
-    metrics = arm_report.compute_arm_metrics(data, runs, setup, plan, cfg, rt_ok, time.monotonic() - t_run0,
+    probes = read_probes(out / "logs")
+    metrics = arm_report.compute_arm_metrics(data, runs, setup, plan, cfg, realtime, time.monotonic() - t_run0,
                                              intruder_log=intruder_log, probe=probes["probe"],
-                                             probe_server=probes["probe_server"])
+                                             probe_server=probes["probe_server"], load_at_start=load0)
     save_recording(out / "recording.npz", data)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default))
+    write_metrics(out, metrics)
     if cfg.plots:
         arm_report.write_arm_plots(out, data, runs, setup, plan, metrics)
-    _say(cfg, arm_report.summary_table(metrics))
+    arm_report.write_page(out, metrics)
+    say(cfg, arm_report.summary_table(metrics))
     return metrics
-
-
-@dataclass
-class _Ends:
-    """A leg's two ends, as _run_leg reads them (start -> goal, then back)."""
-
-    start: tuple[float, float, float]
-    goal: tuple[float, float, float]
 
 
 def _put_extra(setup: Any, ep: str, name: str, solid: Any, links: list[str], margin_m: float) -> None:
@@ -324,7 +279,7 @@ def _put_extra(setup: Any, ep: str, name: str, solid: Any, links: list[str], mar
     from clearance.server.model.solids import solids_cloud
 
     with Client.open(TransportConfig.client(ep), scene=setup.scene_name) as c:
-        c.put_cloud(name, solids_cloud([solid], 0.015), pairs=[(l, name, margin_m) for l in links])
+        c.put_cloud(name, solids_cloud([solid], 0.015), pairs=[(link, name, margin_m) for link in links])
 
 
 def _delete(setup: Any, ep: str, name: str) -> None:
@@ -339,7 +294,8 @@ def _intruder_proc(setup: Any, plan: ArmPlan, rig: _Rig, links: list[str]) -> Pr
     from dataclasses import asdict
 
     spec = json.dumps(asdict(plan.moving))
-    return Proc("intruder", [sys.executable, "-m", "clearance.controller.experiment.intruder", "--connect", rig.ep["server"],
+    return Proc("intruder", [sys.executable, "-m", "clearance.controller.experiment.intruder",
+                             "--connect", rig.ep["server"],
                              "--scene-name", setup.scene_name, "--name", INTRUDER, "--spec", spec,
                              "--pairs", ",".join(links), "--margin-m", repr(plan.margin_m),
                              "--log", str(rig.out / "logs" / "intruder.json")],

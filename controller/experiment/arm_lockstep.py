@@ -111,9 +111,10 @@ def compare(scene: str, *, laws: Sequence[str] = ("avoid", "paper", "cbf", "conv
 
     from clearance.client.client import Client
     from clearance.controller.arm_scene import cloud_poses, link_clouds, load_arm, resolve_scene
-    from clearance.controller.experiment.arm_demo import POLE, _put_extra, check_server_model, plan_of
+    from clearance.controller.experiment.arm_demo import _put_extra, check_server_model
+    from clearance.controller.experiment.arm_plan import POLE, plan_of
     from clearance.controller.experiment.arm_report import path_deviation_m
-    from clearance.controller.experiment.demo import Proc
+    from clearance.controller.experiment.base.processes import Proc
     from clearance.controller.law import ControlLaw, Gains
     from clearance.controller.sim.arm_truth import arm_truth
     from clearance.proto.config import TransportConfig

@@ -228,7 +228,7 @@ def leg_summary(rec: LegRecord, goal: Sequence[float], margins: dict) -> dict:
 def run_scenario(sc: Scenario, vs: Sequence[Variant], out: Path, *, say: Any = print) -> dict:
     """Start a server for the scenario, put its scanned environment, run every variant's legs."""
     from clearance.client.client import Client
-    from clearance.controller.experiment.demo import Proc
+    from clearance.controller.experiment.base.processes import Proc
     from clearance.controller.law import solve_tcp_ik
     from clearance.controller.sim.groundtruth import truth_from_scene
     from clearance.proto.config import TransportConfig

@@ -7,7 +7,8 @@ forward path; the conventional controller hits the box; in the elbow run the
 conventional arm's body hits the pole while with avoidance the elbow goes
 another way and the TCP path stays within 5 mm of the conventional one; the
 moving obstacle, put by a second process at 10 Hz, is waited for without a
-contact; deadline misses as the crane's demo test tolerates them.
+contact; deadline misses as the crane's demo test tolerates them, one count as
+in the crane's. The demo runs with --no-strict: it exits 0 whatever its verdict.
 """
 from __future__ import annotations
 
@@ -17,6 +18,9 @@ import subprocess
 import sys
 
 import pytest
+from demo_reports import check_one_count, check_report_page
+
+from clearance.controller.experiment.base.acceptance import TIMING_CRITERION
 
 TOLERATED_MISS_FRACTION = 0.0 if os.environ.get("CLEARANCE_STRICT_DEADLINES") else 0.005
 
@@ -24,8 +28,8 @@ TOLERATED_MISS_FRACTION = 0.0 if os.environ.get("CLEARANCE_STRICT_DEADLINES") el
 @pytest.mark.timeout(400)
 def test_arm_demo_quick_meets_the_acceptance_figures(tmp_path):
     out = tmp_path / "report"
-    r = subprocess.run([sys.executable, "-m", "clearance.controller.experiment.demo", "--scene", "iiwa_table", "--quick",
-                        "--out", str(out)], capture_output=True, text=True, timeout=380,
+    r = subprocess.run([sys.executable, "-m", "clearance.controller.experiment.demo", "--scene", "iiwa_table",
+                        "--quick", "--no-strict", "--out", str(out)], capture_output=True, text=True, timeout=380,
                        env=dict(os.environ, PYTHONUNBUFFERED="1"))
     assert r.returncode == 0, f"demo failed ({r.returncode}):\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
     m = json.loads((out / "metrics.json").read_text())
@@ -34,7 +38,7 @@ def test_arm_demo_quick_meets_the_acceptance_figures(tmp_path):
     assert set(legs) == {("avoid", "forward"), ("avoid", "return"), ("conventional", "forward"),
                          ("conventional", "elbow"), ("avoid", "elbow"), ("avoid", "moving")}
     for name, c in crit.items():  # every criterion but the deadline verdict, which the machine decides
-        if not name.startswith("late cycles"):
+        if name != TIMING_CRITERION:
             assert c["pass"], (name, c)
     for leg in (("avoid", "forward"), ("avoid", "return"), ("avoid", "elbow"), ("avoid", "moving")):
         x = legs[leg]
@@ -51,11 +55,11 @@ def test_arm_demo_quick_meets_the_acceptance_figures(tmp_path):
     assert mv["intruder_puts"]["count"] > 50 and mv["intruder_puts"]["failed"] == 0
     assert 8.0 <= mv["intruder_puts"]["rate_hz"] <= 10.5
     assert mv["intruder_min_clearance_m"] >= 0.9 * m["scenario"]["run_time_cloud_margin_m"]
-    lc = m["totals"]["late_cycles_by_cause"]
-    assert lc["late_cycles"] == m["totals"]["deadline_miss_cycles"] and sum(lc["classes"].values()) == lc["late_cycles"]
+    check_one_count(m)
     misses, cycles = m["totals"]["deadline_misses"], m["totals"]["cycles_in_legs"]
     assert cycles > 3000
     assert misses <= TOLERATED_MISS_FRACTION * cycles, f"{misses} deadline misses in {cycles} cycles"
     for name in ("paths.png", "clearance.png", "joints.png", "timing.png", "elbow.png", "moving.png", "recording.npz"):
         assert (out / name).stat().st_size > 10_000, name
     assert "acceptance:" in r.stdout
+    check_report_page(out, m, ("paths.png", "clearance.png", "joints.png", "timing.png", "elbow.png", "moving.png"))

@@ -3,7 +3,9 @@
 Checks the acceptance figures of the metrics file: with avoidance both legs
 reach the goal within 2 cm without contact, keeping >= 0.9 x the safety
 distance, the return path <= 1.15 x the forward path; the conventional
-controller hits the obstacle; and deadline misses at 100 Hz.
+controller hits the obstacle; and deadline misses at 100 Hz, one count in the
+table, the causes and the controller's own counter. The demo runs strict (the
+default): its exit code is its verdict, 0 when the acceptance passed, 3 when not.
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ import threading
 import time
 
 import pytest
+from demo_reports import check_one_count, check_report_page
 
 #: Deadline misses tolerated by this test (the demo's own verdict is strict: zero).
 #: This machine's kernel is PREEMPT_NONE and shared: a bare SCHED_FIFO sleep loop
@@ -65,18 +68,22 @@ def test_demo_quick_meets_the_acceptance_figures(tmp_path):
     run = _Run([sys.executable, "-m", "clearance.controller.experiment.demo", "--quick", "--out", str(out), "--view",
                 "--view-port", "0"])
     url = run.wait_for("clearance demo: live view on http://127.0.0.1:", 120).split()[-1]
-    reader = WsReader(int(url.rsplit(":", 1)[1].strip("/")), keep=(b"controller: moving", b"grabber \xe2\x80\x93 environment: "))
+    reader = WsReader(int(url.rsplit(":", 1)[1].strip("/")),
+                      keep=(b"controller: moving", b"grabber \xe2\x80\x93 environment: "))
     try:
         rc, stdout, stderr = run.finish(240)
     finally:
         reader.close()
-    assert rc == 0, f"demo failed ({rc}):\n{stdout[-3000:]}\n{stderr[-3000:]}"
+    assert rc in (0, 3), f"demo failed ({rc}):\n{stdout[-3000:]}\n{stderr[-3000:]}"
     r = subprocess.CompletedProcess(run.proc.args, rc, stdout, stderr)
+    m = json.loads((out / "metrics.json").read_text())
+    verdict = m["acceptance"]["pass"]
+    assert rc == (0 if verdict else 3), (rc, verdict)
+    assert ("clearance demo: acceptance failed" in stderr) == (not verdict), stderr[-2000:]
     assert any(b"controller: moving, leg avoid-forward" in k for k in reader.kept), "the view never showed a leg"
     assert any(re.search(rb"grabber \xe2\x80\x93 environment: \d\.\d{3} m", k) for k in reader.kept)
     view_log = (out / "logs" / "view.log").read_text()
     assert "clearance view: server answering" in view_log and "Traceback" not in view_log
-    m = json.loads((out / "metrics.json").read_text())
     legs = {(x["controller"], x["leg"]): x for x in m["legs"]}
     margins = m["scenario"]["pair_margins_m"]
     for leg in ("forward", "return"):
@@ -98,11 +105,13 @@ def test_demo_quick_meets_the_acceptance_figures(tmp_path):
     misses, cycles = m["totals"]["deadline_misses"], m["totals"]["cycles_in_legs"]
     assert cycles > 2000
     assert misses <= TOLERATED_MISS_FRACTION * cycles, f"{misses} deadline misses in {cycles} cycles"
+    check_one_count(m)
     rtt = m["totals"]["server_rtt_ms"]
     assert rtt["p50"] < 3.0
     for name in ("paths.png", "clearance.png", "joints.png", "timing.png", "recording.npz", "modes.png"):
         assert (out / name).stat().st_size > 10_000, name
     assert "acceptance:" in r.stdout
+    check_report_page(out, m, ("paths.png", "clearance.png", "joints.png", "timing.png", "modes.png"))
     # the quick comparison (lockstep, real server): the three modes on the paper's forward leg
     comp = json.loads((out / "comparison.json").read_text())
     runs = {x["variant"]: x for x in comp["scenarios"][0]["runs"]}
@@ -113,3 +122,4 @@ def test_demo_quick_meets_the_acceptance_figures(tmp_path):
         assert x["below_safety_distance_steps"] == 0 and x["contact_steps"] == 0, (law, x)
     assert runs["safety filter (cbf)"]["filter_solve_ms"]["p50"] < 5.0
     assert "| safety filter (cbf) | forward |" in (out / "ablation.md").read_text()
+

@@ -1,0 +1,81 @@
+"""The demo reports' test helpers: recordings from the controller's pacing rule, and checks of a report folder.
+
+``loop`` runs controller/loop.py's pacing on a virtual clock: a cycle runs at its absolute tick; one whose
+command goes out after tick + period is a deadline miss, and one that overran whole periods skips those ticks
+(a miss each) and does not catch up; with the telemetry rows and status messages the loop publishes.
+``check_one_count`` and ``check_report_page`` check a demo's metrics.json and report.md.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from clearance.proto.control import TELEMETRY_FIELDS
+
+PERIOD = 0.01
+F = list(TELEMETRY_FIELDS)
+
+
+def loop(work_s: np.ndarray, rtt_s: np.ndarray | None = None, t0: float = 100.0, status_every: int = 10):
+    """The loop's pacing on a virtual clock: (telemetry rows with their cycle numbers, status rows
+    (stamp, cycle, the controller's count), the controller's count at the end)."""
+    tick, now, misses = t0 + PERIOD, t0, 0
+    rows, statuses = [], []
+    for k, w in enumerate(work_s, start=1):
+        now = max(now, tick)  # sleep until the tick (a late start stays late)
+        start = now
+        now = start + w
+        lateness = now - (tick + PERIOD)
+        if lateness > 0.0:
+            misses += 1
+        row = np.zeros(len(F) + 1)
+        row[F.index("stamp_s")], row[F.index("tick_s")], row[F.index("lateness_s")] = start, tick, lateness
+        row[F.index("rtt_s")] = 0.001 if rtt_s is None else rtt_s[k - 1]
+        row[F.index("work_s")], row[F.index("fresh")], row[len(F)] = w, 1.0, k
+        rows.append(row)
+        if k % status_every == 0:
+            statuses.append((start, float(k), float(misses)))
+        tick += PERIOD
+        if tick < now:  # overran a whole period: count the skipped ticks as misses, do not catch up
+            skipped = int((now - tick) // PERIOD) + 1
+            misses += skipped
+            tick += skipped * PERIOD
+    return np.array(rows), np.array(statuses, dtype=float).reshape(-1, 3), misses
+
+
+def recording(tel: np.ndarray, statuses: np.ndarray | None = None) -> dict:
+    return {"tel": tel, "tel_fields": np.array(TELEMETRY_FIELDS, dtype=str),
+            "status_counts": np.zeros((0, 3)) if statuses is None else statuses, "events": []}
+
+
+def work_times(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Mostly 1-3 ms; a few cycles 9-12 ms (late by a little), some 15-45 ms (overrunning whole periods)."""
+    w = rng.uniform(0.001, 0.003, n)
+    late = rng.random(n) < 0.03
+    w[late] = rng.uniform(0.009, 0.012, late.sum())
+    stall = rng.random(n) < 0.01
+    w[stall] = rng.uniform(0.015, 0.045, stall.sum())
+    return w
+
+
+def check_one_count(m: dict) -> None:
+    """The legs' deadline misses: one count in the table, the totals and the causes (both probes reported), and
+    the controller's own counter over the same cycles."""
+    tot, by = m["totals"], m["totals"]["late_cycles_by_cause"]
+    assert by["probes_reported"] == {"control": True, "server": True}
+    assert tot["deadline_misses"] == sum(x["deadline_misses"] for x in m["legs"]) == by["deadline_misses"] \
+        == sum(by["classes"].values()) == by["late_cycles"] + by["skipped_ticks"]
+    chk = tot["deadline_misses_controller_check"]
+    assert chk["processes"] and chk["agree"] is not False, chk
+    timing = next(c for c in m["acceptance"]["criteria"] if c["criterion"].startswith("deadline misses outside"))
+    assert timing["value"] == by["classes"]["late answer"] + by["classes"]["own work"]
+
+
+def check_report_page(out, m: dict, pictures: tuple[str, ...]) -> None:
+    """report.md: the verdict, a row per leg, every criterion, the pictures by relative links to files there."""
+    page = (out / "report.md").read_text()
+    assert page.splitlines()[0].endswith(f"acceptance {'PASS' if m['acceptance']['pass'] else 'FAIL'}")
+    assert sum(x.startswith(("| avoid |", "| conventional |")) for x in page.splitlines()) == len(m["legs"])
+    for c in m["acceptance"]["criteria"]:
+        assert c["criterion"] in page
+    for name in pictures:
+        assert f"]({name})" in page and (out / name).exists(), name
