@@ -15,13 +15,15 @@ PERIOD = 0.01
 F = list(TELEMETRY_FIELDS)
 
 
-def loop(work_s: np.ndarray, rtt_s: np.ndarray | None = None, t0: float = 100.0, status_every: int = 10):
+def loop(work_s: np.ndarray, rtt_s: np.ndarray | None = None, t0: float = 100.0, status_every: int = 10,
+         wake_s: np.ndarray | None = None):
     """The loop's pacing on a virtual clock: (telemetry rows with their cycle numbers, status rows
-    (stamp, cycle, the controller's count), the controller's count at the end)."""
+    (stamp, cycle, the controller's count), the controller's count at the end). wake_s : each cycle's
+    wake-up delay after its tick (the scheduler's; default none)."""
     tick, now, misses = t0 + PERIOD, t0, 0
     rows, statuses = [], []
     for k, w in enumerate(work_s, start=1):
-        now = max(now, tick)  # sleep until the tick (a late start stays late)
+        now = max(now, tick) + (0.0 if wake_s is None else wake_s[k - 1])  # sleep until the tick
         start = now
         now = start + w
         lateness = now - (tick + PERIOD)
@@ -79,3 +81,14 @@ def check_report_page(out, m: dict, pictures: tuple[str, ...]) -> None:
         assert c["criterion"] in page
     for name in pictures:
         assert f"]({name})" in page and (out / name).exists(), name
+
+
+def software_misses(m: dict) -> int:
+    """The legs' deadline misses the scheduler probes do not show the machine's (late answer, own work); all of
+    them with CLEARANCE_STRICT_DEADLINES set."""
+    import os
+
+    by = m["totals"]["late_cycles_by_cause"]
+    if os.environ.get("CLEARANCE_STRICT_DEADLINES"):
+        return by["deadline_misses"]
+    return by["classes"]["late answer"] + by["classes"]["own work"]

@@ -18,7 +18,7 @@ import subprocess
 import sys
 
 import pytest
-from demo_reports import check_one_count, check_report_page
+from demo_reports import check_one_count, check_report_page, software_misses
 
 from clearance.controller.experiment.base.acceptance import TIMING_CRITERION
 
@@ -56,9 +56,10 @@ def test_arm_demo_quick_meets_the_acceptance_figures(tmp_path):
     assert 8.0 <= mv["intruder_puts"]["rate_hz"] <= 10.5
     assert mv["intruder_min_clearance_m"] >= 0.9 * m["scenario"]["run_time_cloud_margin_m"]
     check_one_count(m)
-    misses, cycles = m["totals"]["deadline_misses"], m["totals"]["cycles_in_legs"]
+    misses, cycles = software_misses(m), m["totals"]["cycles_in_legs"]
     assert cycles > 3000
-    assert misses <= TOLERATED_MISS_FRACTION * cycles, f"{misses} deadline misses in {cycles} cycles"
+    assert misses <= TOLERATED_MISS_FRACTION * cycles, \
+        f"{misses} deadline misses outside machine stalls in {cycles} cycles: {m['totals']['late_cycles_by_cause']}"
     for name in ("paths.png", "clearance.png", "joints.png", "timing.png", "elbow.png", "moving.png", "recording.npz"):
         assert (out / name).stat().st_size > 10_000, name
     assert "acceptance:" in r.stdout

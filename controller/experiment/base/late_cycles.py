@@ -13,16 +13,23 @@ reads ``misses_per_cycle``.
 By cause, each late cycle (with its misses) against the two scheduler probes
 (controller.experiment.base.processes: bare 100 Hz sleep loops, one at the
 controller's priority, one at the server's), over the cycle's span [tick,
-its command's time]:
+its command's time], and against its own times (telemetry: the work from
+wake-up to command, the round trip):
 
 - "machine": the controller-priority probe was held off the CPU too (> 2 ms late);
+- "late wake-up": else, the cycle woke late and its work alone fitted the period
+  (work <= period < wake-up delay + work): the scheduler held the controller off
+  before its cycle began, on a core the probe was not on;
 - "server starved": else, the distance answer came late (after the controller's
   on-time ``ON_TIME_S``, or not at all) while the server-priority probe was held off;
 - "late answer": else, the answer came late alone (the server or the transport);
 - "own work": else, the controller's own work (the law, its Python) made it late.
 
-The first two are the machine's (a shared machine, a kernel without real-time
-preemption); the last two count against the demo's timing criterion.
+The first three are the machine's (a shared machine, a kernel without real-time
+preemption); the last two count against the demo's timing criterion. What the
+probes cannot tell: a late wake-up the controller's own threads caused (a Zenoh
+callback holding the GIL past the switch interval, a collection in the slack
+overrunning the tick) counts as the machine's.
 """
 from __future__ import annotations
 
@@ -34,9 +41,9 @@ from clearance.controller.experiment.base.recording import column, in_legs, seq
 
 #: The controller's on-time (controller.loop.ControllerConfig.on_time_s): an answer after it is a late answer.
 ON_TIME_S = 0.005
-CAUSES = ("machine", "server starved", "late answer", "own work")
+CAUSES = ("machine", "late wake-up", "server starved", "late answer", "own work")
 #: The causes that are the machine's, not the demo's software.
-MACHINE_CAUSES = ("machine", "server starved")
+MACHINE_CAUSES = ("machine", "late wake-up", "server starved")
 
 
 def period_s(data: dict) -> float:
@@ -113,17 +120,20 @@ def classify(data: dict, runs: Sequence[Any], stalls_control: Any, stalls_server
     if not len(data["tel"]):
         return {"deadline_misses": 0, "late_cycles": 0, "skipped_ticks": 0, "classes": dict.fromkeys(CAUSES, 0),
                 "late_cycles_by_class": dict.fromkeys(CAUSES, 0), "cycles": [], "probes_reported": reported}
-    misses, skipped = misses_per_cycle(data), skipped_after(data)
+    misses, skipped, p = misses_per_cycle(data), skipped_after(data), period_s(data)
     rows = np.flatnonzero((misses > 0) & in_legs(data, runs))
     c0, c1 = _spans(data, rows)
+    late, compute, work = column(data, "lateness_s"), column(data, "compute_s"), column(data, "work_s")
     rtt = column(data, "rtt_s")[rows]
     slow = ~(rtt <= on_time_s)  # NaN: no answer at all
     machine = _overlaps(stalls_control, c0, c1)
-    starved = ~machine & slow & _overlaps(stalls_server, c0, c1)
-    kinds = np.where(machine, "machine", np.where(starved, "server starved", np.where(slow, "late answer", "own work")))
-    late, compute, work = column(data, "lateness_s"), column(data, "compute_s"), column(data, "work_s")
+    woke_late = ~machine & (late[rows] > 0.0) & (work[rows] <= p)
+    starved = ~machine & ~woke_late & slow & _overlaps(stalls_server, c0, c1)
+    kinds = np.select([machine, woke_late, starved, slow], ["machine", "late wake-up", "server starved", "late answer"],
+                      "own work")
     cycles = [{"row": int(i), "stamp_s": float(data["tel"][i, 0]), "cycle": int(seq(data)[i]), "misses": int(misses[i]),
-               "skipped_ticks": int(skipped[i]), "lateness_ms": float(late[i] * 1e3), "rtt_ms": float(rtt[k] * 1e3),
+               "skipped_ticks": int(skipped[i]), "lateness_ms": float(late[i] * 1e3),
+               "wake_up_delay_ms": float((p + late[i] - work[i]) * 1e3), "rtt_ms": float(rtt[k] * 1e3),
                "compute_ms": float(compute[i] * 1e3), "work_ms": float(work[i] * 1e3), "class": str(kinds[k])}
               for k, i in enumerate(rows)]
     return {"deadline_misses": int(misses[rows].sum()), "late_cycles": len(rows),

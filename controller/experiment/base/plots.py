@@ -12,10 +12,11 @@ from clearance.controller.experiment.base.late_cycles import CAUSES, misses_per_
 from clearance.controller.experiment.base.recording import column, in_legs
 
 #: marker and colour of the marks: a late cycle of each cause, of the legs (no causes known), outside the legs
-_MARK_STYLE = {"machine": ("x", "0.45"), "server starved": ("x", "tab:purple"), "late answer": ("x", "tab:orange"),
-               "own work": ("x", "tab:red"), "legs": ("x", "tab:red"), "outside": ("+", "0.6")}
-CAUSE_LABELS = {"machine": "machine stall", "server starved": "server starved", "late answer": "late answer",
-                "own work": "controller's own work"}
+_MARK_STYLE = {"machine": ("x", "0.45"), "late wake-up": ("x", "tab:brown"), "server starved": ("x", "tab:purple"),
+               "late answer": ("x", "tab:orange"), "own work": ("x", "tab:red"), "legs": ("x", "tab:red"),
+               "outside": ("+", "0.6")}
+CAUSE_LABELS = {"machine": "machine stall", "late wake-up": "late wake-up", "server starved": "server starved",
+                "late answer": "late answer", "own work": "controller's own work"}
 
 
 def plot_timing(plt: Any, out: Path, data: dict, runs: Sequence[Any], by_cause: dict | None = None,

@@ -10,6 +10,7 @@ from clearance.controller.experiment.base.late_cycles import CAUSES
 
 #: What each cause means, in the report's words (controller.experiment.base.late_cycles).
 CAUSE_WORDS = {"machine": "machine stall (the controller-priority probe held off too)",
+               "late wake-up": "late wake-up (the cycle's work fitted the period; the probes were not held off)",
                "server starved": "late answer while the server-priority probe was held off",
                "late answer": "late answer alone", "own work": "the controller's own work"}
 LEG_COLUMNS = ("controller", "leg", "reached", "goal err m", "time s", "min clear m", "contacts", "penetr. m",

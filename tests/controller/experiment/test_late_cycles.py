@@ -89,12 +89,13 @@ def test_causes_follow_the_probes_and_the_answer():
     none = lc.classify(data, runs, [], [])
     assert none["deadline_misses"] == controller == (1 + 1) + (1 + 3)
     assert none["late_cycles"] == 2 and none["skipped_ticks"] == 1 + 3
-    assert none["classes"] == {"machine": 0, "server starved": 0, "late answer": 6, "own work": 0}
-    assert none["late_cycles_by_class"] == {"machine": 0, "server starved": 0, "late answer": 2, "own work": 0}
+    assert none["classes"] == {"machine": 0, "late wake-up": 0, "server starved": 0, "late answer": 6, "own work": 0}
+    assert none["late_cycles_by_class"] == {"machine": 0, "late wake-up": 0, "server starved": 0, "late answer": 2,
+                                            "own work": 0}
     machine = lc.classify(data, runs, stall, [])
     assert machine["classes"]["machine"] == 2 and machine["classes"]["late answer"] == 4
     starved = lc.classify(data, runs, [], [(tick[199] + 0.020, 0.010)])  # the server's probe, in the overrun
-    assert starved["classes"] == {"machine": 0, "server starved": 4, "late answer": 2, "own work": 0}
+    assert starved["classes"] == {"machine": 0, "late wake-up": 0, "server starved": 4, "late answer": 2, "own work": 0}
     assert lc.unexplained(starved) == 2 and lc.unexplained(machine) == 4
     # a stall that ends before the cycle's tick, or starts after its command, is not its cause
     apart = lc.classify(data, runs, [(tick[99] - 0.010, 0.009), (tick[99] + 0.0145, 0.002)], [])
@@ -104,9 +105,25 @@ def test_causes_follow_the_probes_and_the_answer():
 def test_a_fast_answer_makes_it_the_controllers_own_work_and_outside_the_legs_is_not_counted():
     data, _ = _one_late(0.001)
     by = lc.classify(data, [SimpleNamespace(t_start=100.0, t_end=101.5)], [], [])  # cycle 100 only
-    assert by["classes"] == {"machine": 0, "server starved": 0, "late answer": 0, "own work": 2}
+    assert by["classes"] == {"machine": 0, "late wake-up": 0, "server starved": 0, "late answer": 0, "own work": 2}
     assert [c["cycle"] for c in by["cycles"]] == [100] and by["cycles"][0]["lateness_ms"] == pytest.approx(4.0)
     assert by["cycles"][0]["misses"] == 2 and by["cycles"][0]["skipped_ticks"] == 1
+
+
+def test_a_cycle_woken_late_whose_work_fits_the_period_is_a_late_wake_up():
+    """Cycle 50 wakes 7 ms after its tick and works 4 ms (late by 1 ms, its work fitted); cycle 150 wakes 1 ms
+    late and works 11 ms (late by 2 ms: its work did not fit, with a fast answer: its own work)."""
+    w, wake = np.full(300, 0.002), np.zeros(300)
+    w[49], wake[49] = 0.004, 0.007
+    w[149], wake[149] = 0.011, 0.001
+    tel, statuses, controller = loop(w, wake_s=wake)
+    by = lc.classify(recording(tel, statuses), [SimpleNamespace(t_start=100.0, t_end=104.0)], [], [])
+    assert by["deadline_misses"] == controller == 4
+    assert by["classes"] == {"machine": 0, "late wake-up": 2, "server starved": 0, "late answer": 0, "own work": 2}
+    c50, c150 = by["cycles"]
+    assert c50["wake_up_delay_ms"] == pytest.approx(7.0) and c50["lateness_ms"] == pytest.approx(1.0)
+    assert c150["wake_up_delay_ms"] == pytest.approx(1.0) and c150["class"] == "own work"
+    assert lc.unexplained(by) == 2  # a late wake-up is the machine's
 
 
 def test_without_both_probes_no_miss_is_the_machines_and_the_criterion_fails():
