@@ -41,7 +41,7 @@ def plot_timing(plt: Any, out: Path, data: dict, runs: Sequence[Any], by_cause: 
         ax1.legend(fontsize=8)
         total = int(misses_per_cycle(data)[in_legs(data, runs)].sum())
         ax1.set_title(f"Control cycle timing: {total} deadline misses in the legs")
-        bins = np.logspace(-2, 1.5, 60)
+        bins = np.logspace(-2, 2.3, 70)  # to 200 ms: a cycle held off that long is shown, not dropped
         ax2.hist(work[np.isfinite(work)], bins=bins, alpha=0.6, label="cycle work (wake-up to command)")
         ax2.hist(rtt[np.isfinite(rtt)], bins=bins, alpha=0.6, label="server round trip")
         ax2.hist(column(data, "compute_s") * 1e3, bins=bins, alpha=0.6, label="law compute")
