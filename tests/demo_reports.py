@@ -16,10 +16,12 @@ F = list(TELEMETRY_FIELDS)
 
 
 def loop(work_s: np.ndarray, rtt_s: np.ndarray | None = None, t0: float = 100.0, status_every: int = 10,
-         wake_s: np.ndarray | None = None):
+         wake_s: np.ndarray | None = None, post_s: np.ndarray | None = None):
     """The loop's pacing on a virtual clock: (telemetry rows with their cycle numbers, status rows
-    (stamp, cycle, the controller's count), the controller's count at the end). wake_s : each cycle's
-    wake-up delay after its tick (the scheduler's; default none)."""
+    (stamp, cycle, the controller's count), the controller's count by the last cycle's command: the ticks
+    that cycle then skips are after the last telemetry, which cannot show them). wake_s : each cycle's
+    wake-up delay after its tick (the scheduler's; default none); post_s : each cycle's time after its
+    command and lateness are taken (publishing telemetry and status; default none)."""
     tick, now, misses = t0 + PERIOD, t0, 0
     rows, statuses = [], []
     for k, w in enumerate(work_s, start=1):
@@ -29,6 +31,7 @@ def loop(work_s: np.ndarray, rtt_s: np.ndarray | None = None, t0: float = 100.0,
         lateness = now - (tick + PERIOD)
         if lateness > 0.0:
             misses += 1
+        by_last_command = misses
         row = np.zeros(len(F) + 1)
         row[F.index("stamp_s")], row[F.index("tick_s")], row[F.index("lateness_s")] = start, tick, lateness
         row[F.index("rtt_s")] = 0.001 if rtt_s is None else rtt_s[k - 1]
@@ -36,12 +39,13 @@ def loop(work_s: np.ndarray, rtt_s: np.ndarray | None = None, t0: float = 100.0,
         rows.append(row)
         if k % status_every == 0:
             statuses.append((start, float(k), float(misses)))
+        now += 0.0 if post_s is None else post_s[k - 1]
         tick += PERIOD
         if tick < now:  # overran a whole period: count the skipped ticks as misses, do not catch up
             skipped = int((now - tick) // PERIOD) + 1
             misses += skipped
             tick += skipped * PERIOD
-    return np.array(rows), np.array(statuses, dtype=float).reshape(-1, 3), misses
+    return np.array(rows), np.array(statuses, dtype=float).reshape(-1, 3), by_last_command
 
 
 def recording(tel: np.ndarray, statuses: np.ndarray | None = None) -> dict:

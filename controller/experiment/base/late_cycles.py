@@ -112,14 +112,15 @@ def classify(data: dict, runs: Sequence[Any], stalls_control: Any, stalls_server
     """Every late cycle of the legs by cause (module docstring), with its deadline misses.
 
     stalls_control, stalls_server : the probes' "stalls_over_2ms" [(due time s, lateness s), ...], None when
-    that probe did not report. Returns {"deadline_misses", "late_cycles", "skipped_ticks", "classes" (misses by
-    cause), "late_cycles_by_class", "cycles" (one dict per late cycle; "row": its telemetry row in the recording),
-    "probes_reported"}.
+    that probe did not report. Returns {"deadline_misses" (= "late_cycles" + "skipped_ticks"), "late_cycles"
+    (commands after their deadline), "skipped_ticks", "classes" (misses by cause), "cycles_by_class", "cycles"
+    (one dict per cycle with misses: a late one, or one on time whose publishing ran into the next tick; "row":
+    its telemetry row in the recording), "probes_reported"}.
     """
     reported = {"control": stalls_control is not None, "server": stalls_server is not None}
     if not len(data["tel"]):
         return {"deadline_misses": 0, "late_cycles": 0, "skipped_ticks": 0, "classes": dict.fromkeys(CAUSES, 0),
-                "late_cycles_by_class": dict.fromkeys(CAUSES, 0), "cycles": [], "probes_reported": reported}
+                "cycles_by_class": dict.fromkeys(CAUSES, 0), "cycles": [], "probes_reported": reported}
     misses, skipped, p = misses_per_cycle(data), skipped_after(data), period_s(data)
     rows = np.flatnonzero((misses > 0) & in_legs(data, runs))
     c0, c1 = _spans(data, rows)
@@ -136,10 +137,10 @@ def classify(data: dict, runs: Sequence[Any], stalls_control: Any, stalls_server
                "wake_up_delay_ms": float((p + late[i] - work[i]) * 1e3), "rtt_ms": float(rtt[k] * 1e3),
                "compute_ms": float(compute[i] * 1e3), "work_ms": float(work[i] * 1e3), "class": str(kinds[k])}
               for k, i in enumerate(rows)]
-    return {"deadline_misses": int(misses[rows].sum()), "late_cycles": len(rows),
+    return {"deadline_misses": int(misses[rows].sum()), "late_cycles": int(np.sum(late[rows] > 0.0)),
             "skipped_ticks": int(skipped[rows].sum()),
             "classes": {c: int(misses[rows][kinds == c].sum()) for c in CAUSES},
-            "late_cycles_by_class": {c: int(np.sum(kinds == c)) for c in CAUSES},
+            "cycles_by_class": {c: int(np.sum(kinds == c)) for c in CAUSES},
             "cycles": cycles, "probes_reported": reported}
 
 

@@ -234,7 +234,7 @@ def _timing(data: dict, run: Any) -> dict:
     return {
         "cycles": int(w.sum()),
         "deadline_misses": int(misses_per_cycle(data)[w].sum()),
-        "late_cycles": int(np.sum(misses_per_cycle(data)[w] > 0)),
+        "late_cycles": int(np.sum(late > 0.0)),
         "skipped_ticks": int(skipped_after(data)[w].sum()),
         "telemetry_gaps": int(telemetry_gaps(data)[w].sum()),
         "lateness_max_ms": float(late.max() * 1e3) if len(late) else None,
@@ -287,7 +287,7 @@ def run_totals(data: dict, runs: Sequence[Any], legs: Sequence[dict], probes: di
         "deadline_misses_outside_legs": int(misses_per_cycle(data)[~legs_mask].sum()),
         "deadline_miss_cycles": by_cause["late_cycles"],
         "deadline_miss_cycles_during_probe_stalls":
-            by_cause["late_cycles_by_class"]["machine"] if stalls.get("probe") is not None else None,
+            by_cause["cycles_by_class"]["machine"] if stalls.get("probe") is not None else None,
         "late_cycles_by_cause": by_cause,
         "deadline_misses_controller_check": controller_check(data),
         "server_rtt_ms": percentiles_ms(column(data, "rtt_s")[fresh & legs_mask]),

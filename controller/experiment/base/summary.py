@@ -73,8 +73,8 @@ def timing_lines(metrics: dict) -> list[str]:
     lc = tot.get("late_cycles_by_cause")
     if lc is not None:
         causes = ", ".join(f"{lc['classes'][c]} {CAUSE_WORDS[c]}" for c in CAUSES if lc["classes"][c])
-        lines.append(f"deadline misses in the legs: {lc['deadline_misses']} ({_n(lc['late_cycles'], 'late cycle')}, "
-                     f"{_n(lc['skipped_ticks'], 'tick')} they skipped)" + (f"; by cause: {causes}" if causes else ""))
+        lines.append(f"deadline misses in the legs: {lc['deadline_misses']} ({_n(lc['late_cycles'], 'late cycle')} + "
+                     f"{_n(lc['skipped_ticks'], 'tick')} skipped)" + (f"; by cause: {causes}" if causes else ""))
     chk = tot.get("deadline_misses_controller_check")
     if chk and chk.get("agree") is False:
         lines.append(f"the controller's own count of deadline misses differs from the recording's: {chk['processes']}")

@@ -21,12 +21,17 @@ from clearance.controller.experiment.base.acceptance import TIMING_CRITERION, Ac
 @pytest.mark.parametrize("seed", range(8))
 def test_the_recording_counts_what_the_controller_counts(seed):
     rng = np.random.default_rng(seed)
-    tel, statuses, controller = loop(work_times(rng, 3000))
+    post = np.where(rng.random(3000) < 0.05, 0.003, 0.0002)  # publishing: sometimes past the deadline
+    tel, statuses, controller = loop(work_times(rng, 3000), post_s=post)
     data = recording(tel, statuses)
     misses = lc.misses_per_cycle(data)
-    # the controller's count after its last cycle includes the ticks that cycle skipped: so does the recording's
     assert misses.sum() == controller
-    assert lc.skipped_after(data).sum() > 0 and (lc.column(data, "lateness_s") > 0).sum() > 0  # both kinds ran
+    late = lc.column(data, "lateness_s") > 0
+    assert lc.skipped_after(data).sum() > 0 and late.sum() > 0  # both kinds ran
+    assert np.any(~late & (lc.skipped_after(data) > 0))  # and a cycle on time whose publishing ran into the next tick
+    by = lc.classify(data, [SimpleNamespace(t_start=0.0, t_end=1e9)], [], [])
+    assert by["deadline_misses"] == controller == by["late_cycles"] + by["skipped_ticks"]
+    assert by["late_cycles"] == late.sum() < len(by["cycles"])
     chk = lc.controller_check(data)
     assert chk["agree"] is True and len(chk["processes"]) == 1
     assert chk["processes"][0]["controller"] == chk["processes"][0]["recording"] > 0
@@ -90,7 +95,7 @@ def test_causes_follow_the_probes_and_the_answer():
     assert none["deadline_misses"] == controller == (1 + 1) + (1 + 3)
     assert none["late_cycles"] == 2 and none["skipped_ticks"] == 1 + 3
     assert none["classes"] == {"machine": 0, "late wake-up": 0, "server starved": 0, "late answer": 6, "own work": 0}
-    assert none["late_cycles_by_class"] == {"machine": 0, "late wake-up": 0, "server starved": 0, "late answer": 2,
+    assert none["cycles_by_class"] == {"machine": 0, "late wake-up": 0, "server starved": 0, "late answer": 2,
                                             "own work": 0}
     machine = lc.classify(data, runs, stall, [])
     assert machine["classes"]["machine"] == 2 and machine["classes"]["late answer"] == 4

@@ -22,7 +22,7 @@ F = list(TELEMETRY_FIELDS)
 
 def _crane_recording(seed: int) -> tuple[dict, list[LegRun], object]:
     """A recording of the paper's crane standing still at its start for 30 s (real model, real scenario),
-    with the cycles' timing of the loop's pacing (test_late_cycles._loop), and three legs in it."""
+    with the cycles' timing of the loop's pacing (demo_reports.loop), and three legs in it."""
     sc = report_scenario()
     rng = np.random.default_rng(seed)
     tel, statuses, _ = loop(work_times(rng, 3000), rtt_s=rng.choice([0.001, 0.0065], 3000, p=[0.9, 0.1]))
@@ -68,7 +68,7 @@ def test_one_count_of_deadline_misses_in_the_table_the_totals_the_causes_and_the
     assert tot["deadline_misses"] == sum(per_leg) == by["deadline_misses"] == sum(by["classes"].values())
     assert by["deadline_misses"] == by["late_cycles"] + by["skipped_ticks"]  # a late cycle and the ticks it ran into
     assert tot["deadline_miss_cycles"] == by["late_cycles"] == sum(x["late_cycles"] for x in m["legs"])
-    assert tot["deadline_miss_cycles_during_probe_stalls"] == by["late_cycles_by_class"]["machine"]
+    assert tot["deadline_miss_cycles_during_probe_stalls"] == by["cycles_by_class"]["machine"]
     # the picture marks the same misses: the legs' by cause, and the others outside the legs
     marks = miss_marks(data, runs, by)
     assert sum(k for kind, _, _, k in marks if kind != "outside") == tot["deadline_misses"]
@@ -80,8 +80,8 @@ def test_one_count_of_deadline_misses_in_the_table_the_totals_the_causes_and_the
     assert crit["deadline misses outside machine stalls (the scheduler probes), all legs"]["value"] == \
         by["classes"]["late answer"] + by["classes"]["own work"]
     text = summary_table(m)
-    assert f"deadline misses in the legs: {tot['deadline_misses']} ({by['late_cycles']} late cycles, " \
-           f"{by['skipped_ticks']} ticks they skipped)" in text
+    assert f"deadline misses in the legs: {tot['deadline_misses']} ({by['late_cycles']} late cycles + " \
+           f"{by['skipped_ticks']} ticks skipped)" in text
 
 
 def test_report_page_has_the_legs_the_acceptance_and_the_pictures_that_exist(tmp_path):
