@@ -190,7 +190,11 @@ def _elbow_summary(data: dict, kin: Any, plan: Any, runs: Sequence[Any], by: dic
     ra = next((r for r in runs if (r.controller, r.leg) == ("avoid", "elbow")), None)
     if not (ce and ae and rc and ra):
         return {}
-    Pc, Pa = _path(data, kin, rc), _path(data, kin, ra)
+    # both TCP paths end at the goal: a leg is REACHED anywhere within the law's goal tolerance, and where in it
+    # each leg stopped is not the shape of its path (the Hausdorff distance would count that gap, up to 2 tolerances)
+    goal = np.asarray(plan.elbow_goal, dtype=float)[None, :]
+    Pc, Pa = (np.vstack([P, goal]) if len(P) and r.t_reached is not None else P
+              for P, r in ((_path(data, kin, rc), rc), (_path(data, kin, ra), ra)))
     Ec, Ea = _link_path(data, kin, rc, _elbow_link(kin)), _link_path(data, kin, ra, _elbow_link(kin))
     chord = np.array([plan.elbow_start, plan.elbow_goal])
     return {"tcp_path_deviation_m": path_deviation_m(Pa, Pc),
