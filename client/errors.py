@@ -5,7 +5,7 @@ that sends requests raises the same ones); ClientError is RequestError.
 """
 from __future__ import annotations
 
-from clearance.proto.errors import NoServer, RequestTimeout, ServerError
+from clearance.proto.errors import NoServer, ReplyMismatch, RequestTimeout, ServerError
 from clearance.proto.errors import RequestError as ClientError
 
-__all__ = ["ClientError", "NoServer", "RequestTimeout", "ServerError"]
+__all__ = ["ClientError", "NoServer", "ReplyMismatch", "RequestTimeout", "ServerError"]

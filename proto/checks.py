@@ -101,3 +101,24 @@ def check_distance(value: Any, what: str, *, allow_zero: bool = True, allow_inf:
         lim = ">= 0" if allow_zero else "> 0"
         raise InvalidInput(f"{what}: expected a {'finite ' if not allow_inf else ''}number {lim} (metres), got {v!r}")
     return v
+
+
+def check_speed(value: Any, what: str) -> float:
+    """A speed bound in metres per second: a finite number >= 0 (an obstacle's, a cloud's)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise InvalidInput(f"{what}: expected a number of metres per second, got {_describe(value)}")
+    v = float(value)
+    if not (math.isfinite(v) and v >= 0.0):
+        raise InvalidInput(f"{what}: expected a finite number >= 0 (m/s), got {v!r}")
+    return v
+
+
+#: The largest request id (an unsigned 64-bit integer on the wire).
+MAX_REQUEST_ID = 2**64 - 1
+
+
+def check_request_id(value: Any, what: str = "request_id") -> int:
+    """A request id: an integer 0 .. 2**64 - 1 (a controller sends its cycle's sequence number)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= int(value) <= MAX_REQUEST_ID:
+        raise InvalidInput(f"{what}: expected an integer 0 .. 2**64 - 1, got {value!r}")
+    return int(value)

@@ -95,6 +95,14 @@ class RequestTimeout(RequestError):
     code = "timeout"
 
 
+class ReplyMismatch(RequestError):
+    """A reply that is not tied to the request it came back for: its echoed ``request_id``,
+    ``state_stamp_s`` or ``inputs_sha256`` differs from the request's, or is missing (a server
+    that does not echo: older than the client). ``str()`` says which field and both values."""
+
+    code = "reply_mismatch"
+
+
 class NoServer(RequestError):
     """No server answered: not running, wrong key (scene name / version), or denied by access control."""
 

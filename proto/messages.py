@@ -22,14 +22,21 @@ holds it to the schema).
 from __future__ import annotations
 
 import math
-from typing import Any, ClassVar, Optional
+from typing import Any, ClassVar, Mapping, Optional
 
 import numpy as np
 from msgspec import UNSET, Struct, UnsetType
 from msgspec.structs import force_setattr
 
 from clearance.proto import codec
-from clearance.proto.checks import check_distance, check_name, check_points, check_pose
+from clearance.proto.checks import (
+    check_distance,
+    check_name,
+    check_points,
+    check_pose,
+    check_request_id,
+    check_speed,
+)
 from clearance.proto.errors import InvalidInput, UnknownObject
 
 #: Tolerance on |q| - 1 of a pose quaternion; within it the quaternion is normalized.
@@ -43,6 +50,9 @@ DEFAULT_RANGE_M = 1.0
 METHODS = ("fast", "paper", "fcl", "brute")
 #: A server's cap on a request's payload unless configured otherwise, bytes.
 DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
+#: The speed bound of a sensor's live layer unless declared otherwise, m/s: ISO 13855's walking speed
+#: (serve-live's environment, the ROS 2 bridge's cloud, a world cloud replaced without a declared bound).
+LIVE_SPEED_BOUND_M_S = 1.6
 
 
 class Message(Struct, frozen=True):
@@ -169,6 +179,10 @@ class DistanceRequest(Message, frozen=True, omit_defaults=True):
     with_poses : the reply also carries ``poses``: T_world of every posed cloud the
         query used (the given poses and those of the robot's joints), e.g. for a
         viewer that draws the robot; such requests take the server's Python path.
+    request_id : an integer 0 .. 2**64 - 1 (a controller: its cycle's sequence number);
+        the reply echoes it and carries ``inputs_sha256`` (proto.digest). None: no echo.
+    state_stamp_s : the stamp of the joint state the request was made from (seconds, the
+        controller's clock); echoed as it came. None: not echoed.
     """
 
     poses: dict[str, Pose] | UnsetType = UNSET
@@ -181,8 +195,14 @@ class DistanceRequest(Message, frozen=True, omit_defaults=True):
     exact: bool = False
     method: Optional[str] = None
     with_poses: bool = False
+    request_id: Optional[int] = None
+    state_stamp_s: Optional[float] = None
 
     def __post_init__(self) -> None:
+        if self.request_id is not None:
+            force_setattr(self, "request_id", check_request_id(self.request_id))
+        if self.state_stamp_s is not None:
+            force_setattr(self, "state_stamp_s", _finite(float(self.state_stamp_s), "state_stamp_s"))
         if self.poses is UNSET:
             if self.robot is None:
                 raise InvalidInput("distance request: expected 'poses' (name -> pose) or 'robot' and 'q', got neither")
@@ -237,6 +257,9 @@ class PairResult(Message, frozen=True):
     lower_bound_m : = distance_m when finite, else a proven bound >= the range.
     point_a_world, point_b_world : (3,) float64 closest points, world frame; NaN when clear.
     direction_world : (3,) unit vector from point_b to point_a; zeros when clear or touching.
+    obstacle_speed_m_s : a bound on how fast the distance can shrink from motion the request did
+        not pose: the sum of the speed bounds (CloudInfo.speed_bound_m_s) of the pair's clouds that
+        the request's poses / robot joints do not pose, m/s (0.0 from a server that does not say).
     """
 
     a: str
@@ -248,6 +271,7 @@ class PairResult(Message, frozen=True):
     direction_world: np.ndarray
     margin_m: float
     within_margin: bool
+    obstacle_speed_m_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.distance_m is None:
@@ -262,7 +286,8 @@ class PairResult(Message, frozen=True):
     def mirrored(self) -> "PairResult":
         """The same answer seen from b: a and b, their points swapped, the direction reversed."""
         return PairResult(self.b, self.a, self.distance_m, self.lower_bound_m, self.point_b_world, self.point_a_world,
-                          -self.direction_world + 0.0, self.margin_m, self.within_margin)  # + 0.0: no -0.0
+                          -self.direction_world + 0.0, self.margin_m, self.within_margin,  # + 0.0: no -0.0
+                          self.obstacle_speed_m_s)
 
 
 def find_pair(pairs: Any, a: str, b: str) -> PairResult:
@@ -284,6 +309,9 @@ class DistanceReply(Message, frozen=True):
     compute_s : engine time in seconds; server_s : decode + compute + encode, seconds.
     min_distance_m : the smallest distance_m of the pairs (inf: none, or all clear);
         computed when not given.
+    request_id, inputs_sha256 : only when the request had a ``request_id``: it, echoed, and the
+        hex sha256 of the inputs the server used (proto.digest); otherwise unset, not on the wire.
+    state_stamp_s : only when the request had one: the joint state's stamp, echoed.
     poses : only when the request asked ``with_poses``: name -> Pose (``T_world_<name>``)
         of every posed cloud the query used; otherwise unset and not on the wire.
     """
@@ -294,6 +322,9 @@ class DistanceReply(Message, frozen=True):
     server_s: float = 0.0
     method: str = ""
     min_distance_m: Optional[float] = None
+    request_id: int | UnsetType = UNSET
+    state_stamp_s: float | UnsetType = UNSET
+    inputs_sha256: str | UnsetType = UNSET
     poses: dict[str, Pose] | UnsetType = UNSET
 
     def __post_init__(self) -> None:
@@ -314,21 +345,37 @@ class DistanceReply(Message, frozen=True):
 
     @classmethod
     def from_table(cls, specs: Any, table: np.ndarray, scene_version: int, compute_s: float, method: str,
-                   server_s: float, poses: Any = None) -> "DistanceReply":
+                   server_s: float, poses: Any = None, *, speeds: Any = None,
+                   echo: Mapping[str, Any] | None = None) -> "DistanceReply":
         """From the engine's compact result: specs (m pairs: a, b, margin_m), table (m, 11)
         float64 rows [distance_m, lower_bound_m, point_a_world (3), point_b_world (3),
         direction_world (3)]. The server's Python path. poses : name -> (4, 4) T_world for a
-        ``with_poses`` reply, or None."""
+        ``with_poses`` reply, or None. speeds : (m,) obstacle_speed_m_s per pair (None: 0.0).
+        echo : the fields answering the request's id and stamp (``echo_of``), or None."""
         rows = list(table[:, 2:11].reshape(-1, 3))  # (3,) rows: point_a, point_b, direction per pair
+        v = [0.0] * len(specs) if speeds is None else [float(x) for x in speeds]
         pairs = tuple(
             PairResult(p.a, p.b, float(d), float(lb), rows[3 * i], rows[3 * i + 1], rows[3 * i + 2], p.margin_m,
-                       bool(d <= p.margin_m))
+                       bool(d <= p.margin_m), v[i])
             for i, (p, d, lb) in enumerate(zip(specs, table[:, 0].tolist(), table[:, 1].tolist()))
         )
-        if poses is None:
-            return cls(pairs, int(scene_version), float(compute_s), float(server_s), method)
-        posed = {k: Pose(np.asarray(T, dtype=np.float64)) for k, T in poses.items()}
-        return cls(pairs, int(scene_version), float(compute_s), float(server_s), method, None, posed)
+        posed: Any = UNSET if poses is None else {k: Pose(np.asarray(T, dtype=np.float64)) for k, T in poses.items()}
+        return cls(pairs, int(scene_version), float(compute_s), float(server_s), method, None, poses=posed, **(echo or {}))
+
+
+def echo_of(req: DistanceRequest) -> dict[str, Any]:
+    """The reply fields that tie a reply to ``req``: request_id and inputs_sha256 (proto.digest) when it has an
+    id, state_stamp_s when it has a stamp; {} for a request with neither (an older client's)."""
+    from clearance.proto.digest import request_sha256
+
+    out: dict[str, Any] = {}
+    if req.request_id is not None:
+        out["request_id"] = req.request_id
+    if req.state_stamp_s is not None:
+        out["state_stamp_s"] = req.state_stamp_s
+    if req.request_id is not None:
+        out["inputs_sha256"] = request_sha256(req)
+    return out
 
 
 class DistanceBatchRequest(Message, frozen=True, omit_defaults=True):
@@ -410,7 +457,8 @@ class DistanceBatchReply(Message, frozen=True, omit_defaults=True):
     margin_m : (m,). distance_m : (k, m) metres, inf where clear (null in JSON);
     lower_bound_m : (k, m) proven bounds; min_distance_m : (k,) the smallest per
     configuration. point_a_world, point_b_world, direction_world : (k, m, 3)
-    when asked for (``points``), NaN where clear.
+    when asked for (``points``), NaN where clear. obstacle_speed_m_s : (m,) per pair, as
+    PairResult's (the same posed clouds in every configuration); () from older servers.
     """
 
     pairs: tuple[tuple[str, str], ...]
@@ -424,6 +472,7 @@ class DistanceBatchReply(Message, frozen=True, omit_defaults=True):
     point_a_world: Optional[np.ndarray] = None
     point_b_world: Optional[np.ndarray] = None
     direction_world: Optional[np.ndarray] = None
+    obstacle_speed_m_s: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         for f in ("distance_m", "lower_bound_m", "min_distance_m"):  # JSON's null: inf (distances are never NaN)
@@ -438,15 +487,16 @@ class DistanceBatchReply(Message, frozen=True, omit_defaults=True):
         return self.distance_m <= np.asarray(self.margin_m)
 
     @classmethod
-    def from_result(cls, res: Any, server_s: float = 0.0) -> "DistanceBatchReply":
-        """From an engine BatchResult (duck-typed)."""
+    def from_result(cls, res: Any, server_s: float = 0.0, speeds: Any = None) -> "DistanceBatchReply":
+        """From an engine BatchResult (duck-typed); speeds : (m,) obstacle_speed_m_s per pair (None: 0.0)."""
         pts = res.table.shape[2] == 11
         d = np.ascontiguousarray(res.table[:, :, 0])
+        v = tuple(0.0 for _ in res.specs) if speeds is None else tuple(float(x) for x in speeds)
         return cls(tuple((p.a, p.b) for p in res.specs), tuple(p.margin_m for p in res.specs), d,
                    np.ascontiguousarray(res.table[:, :, 1]),
                    d.min(axis=1) if d.shape[1] else np.full(len(d), math.inf), int(res.scene_version),
                    float(res.compute_s), float(server_s),
-                   *(np.ascontiguousarray(res.table[:, :, c:c + 3]) if pts else None for c in (2, 5, 8)))
+                   *(np.ascontiguousarray(res.table[:, :, c:c + 3]) if pts else None for c in (2, 5, 8)), v)
 
 
 #: The most distance evaluations one motion check may take (each a pair at one configuration).
@@ -498,6 +548,9 @@ class MotionCheckReply(Message, frozen=True, omit_defaults=True):
     evaluations : distance evaluations (pair-configurations) it took.
     pairs : the pairs checked, as (a, b) (the request's subset, or the default: every pair of
         a cloud the robot's joints pose against the world or the robot itself).
+    obstacle_speed_m_s : per pair of ``pairs``, as PairResult's: the verdict holds for the clouds
+        as they are; a pair's clouds the joints do not pose may move this fast (m/s). () from
+        older servers.
     """
 
     status: str
@@ -509,6 +562,7 @@ class MotionCheckReply(Message, frozen=True, omit_defaults=True):
     distance_m: Optional[float] = None
     t_undecided: Optional[float] = None
     server_s: float = 0.0
+    obstacle_speed_m_s: tuple[float, ...] = ()
 
     @property
     def safe(self) -> bool:
@@ -521,6 +575,8 @@ class CloudRequest(Message, frozen=True, omit_defaults=True):
     op "put" : add or atomically replace cloud <name> with ``points`` ((n, 3),
         float64, metres, in frame ``frame``; "world" = static); ``pairs`` are
         added / replaced (each must name this cloud). Replied only after the store write.
+        ``speed_bound_m_s`` : how fast the cloud's points can move (m/s, finite, >= 0); None:
+        the server's rule (CloudInfo.speed_bound_m_s).
     op "delete" : remove the cloud and every pair naming it.
     op "get" : the cloud's points and info.
     The cloud's name is the last part of the key, not a payload field.
@@ -532,12 +588,15 @@ class CloudRequest(Message, frozen=True, omit_defaults=True):
     points: Optional[np.ndarray] = None
     frame: str = WORLD_FRAME
     pairs: tuple[Pair, ...] = ()
+    speed_bound_m_s: Optional[float] = None
 
     def __post_init__(self) -> None:
         if self.op not in self.OPS:
             raise InvalidInput(f"op: expected one of {self.OPS}, got {self.op!r}")
         if self.op != "put":
             return
+        if self.speed_bound_m_s is not None:
+            force_setattr(self, "speed_bound_m_s", check_speed(self.speed_bound_m_s, "speed_bound_m_s"))
         if self.points is None:
             raise InvalidInput("cloud put: missing field 'points'")
         force_setattr(self, "points", check_points(self.points, "points"))
@@ -551,6 +610,9 @@ class CloudInfo(Message, frozen=True):
     centre_local_m, radius_m : a sphere in the cloud's own frame holding every point (centre:
         the middle of the points' bounding box), metres; None from a server that does not say
         (a controller uses it to bound how far a link can move while an answer is late).
+    speed_bound_m_s : how fast the cloud's points can move unposed, m/s: declared (a scene file, a
+        put, a live layer), else 0 for a static cloud and LIVE_SPEED_BOUND_M_S for a world cloud
+        replaced without a declared bound; None from a server that does not say.
     """
 
     name: str
@@ -560,6 +622,7 @@ class CloudInfo(Message, frozen=True):
     sha256: str
     centre_local_m: Optional[tuple[float, float, float]] = None
     radius_m: Optional[float] = None
+    speed_bound_m_s: Optional[float] = None
 
 
 class CloudReply(Message, frozen=True):

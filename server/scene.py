@@ -59,6 +59,8 @@ class SceneCloud:
     frame : the engine frame, "world" (static) or "<robot>.<link>".
     robot, link : the robot link it is attached to (None for world clouds).
     source : "generate:<generator>" or the resolved file path.
+    speed_bound_m_s : the declared bound on how fast its points move unposed (m/s), or None
+        (server.service.speeds: 0 as loaded).
     """
 
     name: str
@@ -67,6 +69,7 @@ class SceneCloud:
     robot: str | None
     link: str | None
     source: str
+    speed_bound_m_s: float | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -332,13 +335,15 @@ def _cloud(cname: str, t: Any, robots: Mapping[str, SceneRobot], base_dir: str) 
         raise InvalidInput(f"{w}.frame: expected 'world' (or robot + link), got {frame!r}")
 
     if fname is not None:
-        tables.check_keys(t, {"file", "points", "seed", "robot", "link", "frame"} | _POINT_FILE_FIELDS, w)
+        tables.check_keys(t, {"file", "points", "seed", "robot", "link", "frame", "speed_bound_m_s"} | _POINT_FILE_FIELDS, w)
         pts, source = _file_cloud(t, w, base_dir)
     else:
         pts, source = _generated_cloud(t, w, gen, model, link), f"generate:{gen}"
     pts = check_points(pts, f"{w}: points")
     pts.flags.writeable = False
-    return SceneCloud(cname, pts, frame, robot, link if robot is not None else None, source)
+    # how fast its points can move unposed (server.service.speeds); None: the server's rule (0 as loaded)
+    speed = tables.number(t, "speed_bound_m_s", w, sign=">= 0") if "speed_bound_m_s" in t else None
+    return SceneCloud(cname, pts, frame, robot, link if robot is not None else None, source, speed)
 
 
 def _generated_cloud(t: Mapping[str, Any], w: str, gen: Any, model: SceneRobot | None, link: str | None) -> np.ndarray:
@@ -354,7 +359,7 @@ def _generated_cloud(t: Mapping[str, Any], w: str, gen: Any, model: SceneRobot |
 
     if not isinstance(gen, str):
         raise InvalidInput(f"{w}.generate: expected one of {GENERATORS}, got {gen!r}")
-    common = {"generate", "robot", "link", "frame"}
+    common = {"generate", "robot", "link", "frame", "speed_bound_m_s"}
     if model is not None and model.kind != "dh" and gen != "environment_grid":
         raise InvalidInput(f"{w}.generate: {gen!r} makes crane parts; robot {model.name!r} is a URDF robot, whose link "
                            "clouds come from its URDF (attach other clouds with file = '<path>')")

@@ -25,6 +25,14 @@
  *       it, with its error messages. So this decides nothing about validity;
  *       it only skips work. t0: time.perf_counter() when the request arrived
  *       (CLOCK_MONOTONIC on Linux), for the reply's server_s.
+ *       A "request_id" (a uint) and a "state_stamp_s" (a finite number) may come
+ *       with either shape: the reply echoes them and, with an id, carries
+ *       "inputs_sha256", the hex sha256 of the inputs (proto/digest.py: the
+ *       same bytes, hashed by Python's hashlib).
+ *
+ *   WirePlan.set_obstacle_speeds(speeds)
+ *       Each pair's obstacle_speed_m_s (m floats >= 0; default 0.0), written in
+ *       every reply (server/service/speeds.py computes them).
  *
  * Why in C: at 100 Hz every request finds cold caches, and the Python decode,
  * glue and encode around the kernel cost ~3x the kernel itself (README
@@ -41,13 +49,15 @@
 
 /* The message schema's keys (proto/messages.py: DistanceRequest, DistanceReply, PairResult), in its
  * field order, which is the order the reply is written in; tests hold these equal to the schema. */
-const char *const WIRE_REQUEST_KEYS[] = {"poses", "robot", "q", NULL};
-const char *const WIRE_REPLY_KEYS[] = {"pairs", "scene_version", "compute_s", "server_s", "method", "min_distance_m", NULL};
+const char *const WIRE_REQUEST_KEYS[] = {"poses", "robot", "q", "request_id", "state_stamp_s", NULL};
+const char *const WIRE_REPLY_KEYS[] = {"pairs", "scene_version", "compute_s", "server_s", "method", "min_distance_m",
+                                       "request_id", "state_stamp_s", "inputs_sha256", NULL};
 const char *const WIRE_PAIR_KEYS[] = {"a", "b", "distance_m", "lower_bound_m", "point_a_world", "point_b_world",
-                                      "direction_world", "margin_m", "within_margin", NULL};
-enum { RQ_POSES, RQ_ROBOT, RQ_Q };
-enum { RP_PAIRS, RP_VERSION, RP_COMPUTE, RP_SERVER, RP_METHOD, RP_MIN, RP_COUNT };
-enum { PR_A, PR_B, PR_D, PR_LB, PR_PA, PR_PB, PR_DIR, PR_MARGIN, PR_WITHIN, PR_COUNT };
+                                      "direction_world", "margin_m", "within_margin", "obstacle_speed_m_s", NULL};
+enum { RQ_POSES, RQ_ROBOT, RQ_Q, RQ_ID, RQ_STAMP, RQ_COUNT };
+/* RP_COUNT: the keys every reply has; the echo (id, stamp, sha256) follows only when asked for */
+enum { RP_PAIRS, RP_VERSION, RP_COMPUTE, RP_SERVER, RP_METHOD, RP_MIN, RP_COUNT, RP_ID = RP_COUNT, RP_STAMP, RP_SHA };
+enum { PR_A, PR_B, PR_D, PR_LB, PR_PA, PR_PB, PR_DIR, PR_MARGIN, PR_WITHIN, PR_SPEED, PR_COUNT };
 
 PyObject *wire_keys(const char *const *keys) {
     Py_ssize_t n = 0;
@@ -82,6 +92,8 @@ typedef struct {
     Py_ssize_t *idx;      /* 2m stack slots: a0, b0, a1, b1, ... in [0, k] */
     double *cutoff;       /* m */
     double *margins;      /* m */
+    double *speeds;       /* m: obstacle_speed_m_s per pair (set_obstacle_speeds; 0.0 by default) */
+    Py_ssize_t *sorted;   /* k + e: the posed names' indices in sorted (byte) order, for the inputs' digest */
     Py_buffer hints;      /* int64 (m, 2), shared with the engine's plan */
     int have_hints;
     unsigned long long version;
@@ -235,14 +247,17 @@ static int rd_number(Rd *r, double *x) {
     return -1; /* wider integers, bools, ...: the Python path */
 }
 
+/* The stack slot of posed name j: the posed clouds at 0..k-1, the identity at k, the unused ones after it. */
+static inline Py_ssize_t pose_slot(const WirePlanObject *self, Py_ssize_t j) { return j < self->k ? j : j + 1; }
+
 /* {"poses": ...} map: poses into stack[0..k) (slot order of self->posed); 0, or -1 = not the
- * common shape. Poses of the unused clouds (self->posed[k..k+e)) are read and dropped, as the
- * Python path does. need_all: every posed cloud must have a pose (else none may: joint requests). */
+ * common shape. Poses of the unused clouds (self->posed[k..k+e)) are read into slots k+1.. (for
+ * the inputs' digest only; no pair uses them, as on the Python path). need_all: every posed cloud
+ * must have a pose (else none may: joint requests). */
 static int rd_poses(const WirePlanObject *self, Rd *r, double *stack, unsigned char *have, int need_all) {
     uint64_t np_, len;
     const unsigned char *s;
     const Py_ssize_t k = self->k, ke = self->k + self->e;
-    double unused[16];
     if (rd_head(r, 1, &np_) < 0) return -1;
     if (need_all ? (np_ < (uint64_t)k || np_ > (uint64_t)ke) : np_ != 0) return -1;
     memset(have, 0, (size_t)ke);
@@ -258,7 +273,7 @@ static int rd_poses(const WirePlanObject *self, Rd *r, double *stack, unsigned c
         have[slot] = 1;
         uint64_t nt;
         if (rd_head(r, 1, &nt) < 0 || nt != 1 || rd_str(r, &s, &len) < 0 || !str_is(s, len, "T")) return -1;
-        if (rd_pose_array(r, slot < k ? stack + 16 * slot : unused) < 0) return -1;
+        if (rd_pose_array(r, stack + 16 * pose_slot(self, slot)) < 0) return -1;
     }
     for (Py_ssize_t j = 0; need_all && j < k; j++)
         if (!have[j]) return -1; /* a posed cloud without a pose */
@@ -298,45 +313,154 @@ static int robot_poses(const WirePlanObject *self, const double *q, double *stac
     return 0;
 }
 
-/* The whole request: poses only, or the plan's robot with its joints (and an empty poses map). */
-static int rd_request(const WirePlanObject *self, Rd *r, double *stack, unsigned char *have) {
-    uint64_t n, len, nq;
-    const unsigned char *s;
-    int seen_poses = 0, seen_robot = 0, seen_q = 0;
+/* What a request asked besides its poses: the joints of a joint request, and the echo. */
+typedef struct {
+    int joints;           /* a joint request: q[0..dof) */
     double q[WIRE_SMALL];
-    if (rd_head(r, 1, &n) < 0 || n < 1 || n > 3) return -1;
+    int has_id, has_stamp;
+    uint64_t id;
+    double stamp;
+} WireAsk;
+
+/* One key's value of the request map; 0, or -1 = not the common shape. */
+static int rd_field(const WirePlanObject *self, Rd *r, int key, double *stack, unsigned char *have, WireAsk *ask,
+                    const unsigned char **poses_at) {
+    uint64_t len, nq;
+    const unsigned char *s;
+    switch (key) {
+    case RQ_POSES:
+        *poses_at = r->p;
+        if (rd_poses(self, r, stack, have, 1) < 0) { /* not a full pose set: maybe empty (joints) */
+            Rd again = {*poses_at, r->end};
+            if (rd_poses(self, &again, stack, have, 0) < 0) return -1;
+            r->p = again.p;
+            *poses_at = NULL; /* empty */
+        }
+        return 0;
+    case RQ_ROBOT:
+        return rd_str(r, &s, &len) < 0 || !self->has_robot || (uint64_t)self->robot.n != len ||
+                       memcmp(self->robot.s, s, (size_t)len) != 0
+                   ? -1
+                   : 0;
+    case RQ_Q:
+        if (rd_head(r, 0, &nq) < 0 || !self->has_robot || nq != (uint64_t)self->dof) return -1;
+        for (uint64_t j = 0; j < nq; j++)
+            if (rd_number(r, ask->q + j) < 0 || !isfinite(ask->q[j])) return -1;
+        /* a URDF robot's limits: outside them the Python path says which joint */
+        if (self->has_robot == WIRE_TREE && !tree_q_within(&((KinTreeObject *)self->ktree)->t, ask->q, self->q_tol))
+            return -1;
+        return 0;
+    case RQ_ID:
+        ask->has_id = 1;
+        return rd_uint(r, &ask->id);
+    case RQ_STAMP: /* a non-finite stamp: the Python path refuses it */
+        ask->has_stamp = 1;
+        return rd_number(r, &ask->stamp) < 0 || !isfinite(ask->stamp) ? -1 : 0;
+    }
+    return -1;
+}
+
+/* The whole request: poses only, or the plan's robot with its joints (and an empty poses map); each with an
+ * optional request id and state stamp. */
+static int rd_request(const WirePlanObject *self, Rd *r, double *stack, unsigned char *have, WireAsk *ask) {
+    uint64_t n, len;
+    const unsigned char *s;
+    int seen[RQ_COUNT] = {0};
+    if (rd_head(r, 1, &n) < 0 || n < 1 || n > RQ_COUNT) return -1;
     const unsigned char *poses_at = NULL; /* set when the poses map is a full pose set */
+    memset(have, 0, (size_t)(self->k + self->e));
     for (uint64_t i = 0; i < n; i++) {
         if (rd_str(r, &s, &len) < 0) return -1;
-        if (str_is(s, len, WIRE_REQUEST_KEYS[RQ_POSES])) {
-            if (seen_poses++) return -1;
-            poses_at = r->p;
-            if (rd_poses(self, r, stack, have, 1) < 0) { /* not a full pose set: maybe empty (joints) */
-                Rd again = {poses_at, r->end};
-                if (rd_poses(self, &again, stack, have, 0) < 0) return -1;
-                r->p = again.p;
-                poses_at = NULL; /* empty */
-            }
-        } else if (str_is(s, len, WIRE_REQUEST_KEYS[RQ_ROBOT])) {
-            if (seen_robot++ || rd_str(r, &s, &len) < 0 || !self->has_robot || (uint64_t)self->robot.n != len ||
-                memcmp(self->robot.s, s, (size_t)len) != 0)
-                return -1;
-        } else if (str_is(s, len, WIRE_REQUEST_KEYS[RQ_Q])) {
-            if (seen_q++ || rd_head(r, 0, &nq) < 0 || !self->has_robot || nq != (uint64_t)self->dof) return -1;
-            for (uint64_t j = 0; j < nq; j++)
-                if (rd_number(r, q + j) < 0 || !isfinite(q[j])) return -1;
-            /* a URDF robot's limits: outside them the Python path says which joint */
-            if (self->has_robot == WIRE_TREE && !tree_q_within(&((KinTreeObject *)self->ktree)->t, q, self->q_tol))
-                return -1;
-        } else
-            return -1;
+        int key = -1;
+        for (int j = 0; j < RQ_COUNT; j++)
+            if (str_is(s, len, WIRE_REQUEST_KEYS[j])) key = j;
+        if (key < 0 || seen[key]++ || rd_field(self, r, key, stack, have, ask, &poses_at) < 0) return -1;
     }
     if (r->p != r->end) return -1;
-    if (seen_robot || seen_q) {
-        if (!(seen_robot && seen_q) || poses_at != NULL) return -1; /* joints with poses: the Python path */
-        return robot_poses(self, q, stack);
+    if (seen[RQ_ROBOT] || seen[RQ_Q]) {
+        if (!(seen[RQ_ROBOT] && seen[RQ_Q]) || poses_at != NULL) return -1; /* joints with poses: the Python path */
+        ask->joints = 1;
+        return robot_poses(self, ask->q, stack);
     }
+    if (!seen[RQ_POSES]) return -1;
     return poses_at != NULL || self->k == 0 ? 0 : -1;
+}
+
+/* ------------------------------------------------------------ the inputs' digest (proto/digest.py) */
+static PyObject *sha256_of; /* hashlib.sha256, imported on first use */
+
+static unsigned char *put_le(unsigned char *p, uint64_t v, int n) {
+    for (int i = 0; i < n; i++, v >>= 8) *p++ = (unsigned char)(v & 0xff);
+    return p;
+}
+
+static unsigned char *put_f64(unsigned char *p, double x) {
+    uint64_t bits;
+    memcpy(&bits, &x, 8);
+    return put_le(p, bits, 8);
+}
+
+static unsigned char *put_bytes(unsigned char *p, const void *s, size_t n) {
+    memcpy(p, s, n);
+    return p + n;
+}
+
+/* The hex sha256 of the request's inputs into hex[64]: the robot and q of a joint request, then every pose
+ * given, in sorted name order. 0, or -1 with a Python error. */
+static int inputs_sha256(const WirePlanObject *self, const double *stack, const unsigned char *have,
+                         const WireAsk *ask, char *hex) {
+    const Py_ssize_t ke = self->k + self->e;
+    size_t cap = 16 + (size_t)self->robot.n + 8 * WIRE_SMALL + 16;
+    for (Py_ssize_t j = 0; j < ke; j++) cap += 6 + (size_t)self->posed[j].n + 128;
+    unsigned char small[4096], *buf = small;
+    if (cap > sizeof small && !(buf = PyMem_Malloc(cap))) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    unsigned char *p = buf;
+    if (ask->joints) {
+        p = put_bytes(p, "robot", 6); /* with its NUL */
+        p = put_bytes(p, self->robot.s, (size_t)self->robot.n);
+        *p++ = 0;
+        p = put_bytes(p, "q", 2);
+        p = put_le(p, (uint64_t)self->dof, 4);
+        for (Py_ssize_t j = 0; j < self->dof; j++) p = put_f64(p, ask->q[j]);
+    }
+    for (Py_ssize_t i = 0; i < ke; i++) {
+        Py_ssize_t j = self->sorted[i];
+        if (!have[j]) continue;
+        p = put_bytes(p, "pose", 5);
+        p = put_bytes(p, self->posed[j].s, (size_t)self->posed[j].n);
+        *p++ = 0;
+        const double *T = stack + 16 * pose_slot(self, j);
+        for (int e = 0; e < 16; e++) p = put_f64(p, T[e]);
+    }
+    PyObject *data = PyBytes_FromStringAndSize((const char *)buf, p - buf), *h = NULL, *dig = NULL;
+    if (buf != small) PyMem_Free(buf);
+    int rc = -1;
+    if (!data) return -1;
+    if (!sha256_of) {
+        PyObject *mod = PyImport_ImportModule("hashlib");
+        if (mod) {
+            sha256_of = PyObject_GetAttrString(mod, "sha256");
+            Py_DECREF(mod);
+        }
+    }
+    if (sha256_of && (h = PyObject_CallOneArg(sha256_of, data)) && (dig = PyObject_CallMethod(h, "digest", NULL)) &&
+        PyBytes_Check(dig) && PyBytes_GET_SIZE(dig) == 32) {
+        static const char X[] = "0123456789abcdef";
+        const unsigned char *d = (const unsigned char *)PyBytes_AS_STRING(dig);
+        for (int i = 0; i < 32; i++) {
+            hex[2 * i] = X[d[i] >> 4];
+            hex[2 * i + 1] = X[d[i] & 15];
+        }
+        rc = 0;
+    } else if (!PyErr_Occurred())
+        PyErr_SetString(PyExc_RuntimeError, "WirePlan: hashlib.sha256 gave no 32-byte digest");
+    Py_DECREF(data);
+    Py_XDECREF(h);
+    Py_XDECREF(dig);
+    return rc;
 }
 
 /* ------------------------------------------------------------ msgpack writing */
@@ -416,6 +540,12 @@ static double mono_s(void) {
 }
 
 /* ------------------------------------------------------------------- type */
+static int wstr_cmp(const WStr *x, const WStr *y) {
+    Py_ssize_t n = x->n < y->n ? x->n : y->n;
+    int c = memcmp(x->s, y->s, (size_t)n);
+    return c ? c : (x->n > y->n) - (x->n < y->n);
+}
+
 static void WirePlan_dealloc(WirePlanObject *self) {
     if (self->trees) {
         for (Py_ssize_t i = 0; i < 2 * self->m; i++) Py_XDECREF(self->trees[i]);
@@ -429,6 +559,8 @@ static void WirePlan_dealloc(WirePlanObject *self) {
     PyMem_Free(self->idx);
     PyMem_Free(self->cutoff);
     PyMem_Free(self->margins);
+    PyMem_Free(self->speeds);
+    PyMem_Free(self->sorted);
     PyMem_Free(self->robot_name);
     PyMem_Free(self->jc);
     PyMem_Free(self->src);
@@ -501,8 +633,10 @@ static int WirePlan_init(WirePlanObject *self, PyObject *args, PyObject *kw) {
     self->idx = PyMem_Calloc(2 * (size_t)m + 1, sizeof(Py_ssize_t));
     self->cutoff = PyMem_Calloc((size_t)m + 1, sizeof(double));
     self->margins = PyMem_Calloc((size_t)m + 1, sizeof(double));
+    self->speeds = PyMem_Calloc((size_t)m + 1, sizeof(double));
+    self->sorted = PyMem_Calloc((size_t)(k + e) + 1, sizeof(Py_ssize_t));
     if (!self->strings || !self->posed || !self->name_a || !self->name_b || !self->trees || !self->idx ||
-        !self->cutoff || !self->margins) {
+        !self->cutoff || !self->margins || !self->speeds || !self->sorted) {
         PyErr_NoMemory();
         goto done;
     }
@@ -525,6 +659,12 @@ static int WirePlan_init(WirePlanObject *self, PyObject *args, PyObject *kw) {
     meth = PyUnicode_AsUTF8AndSize(o_method, &n);
     memcpy(w, meth, (size_t)n);
     self->method = (WStr){w, n};
+    for (Py_ssize_t i = 0; i < k + e; i++) { /* insertion sort of the posed names, by bytes (as Python sorts ASCII) */
+        Py_ssize_t j = i;
+        for (; j > 0 && wstr_cmp(&self->posed[self->sorted[j - 1]], &self->posed[i]) > 0; j--)
+            self->sorted[j] = self->sorted[j - 1];
+        self->sorted[j] = i;
+    }
     for (Py_ssize_t i = 0; i < m; i++) {
         for (int s = 0; s < 2; s++) {
             PyObject *t = PySequence_Fast_GET_ITEM(seq[1 + s], i);
@@ -560,9 +700,9 @@ static int WirePlan_init(WirePlanObject *self, PyObject *args, PyObject *kw) {
     self->version = version;
     self->tol = tol;
     self->max_t = max_t;
-    /* top level: map, 6 keys (<= 15 bytes each), 4 float64 / uint64, the method;
-     * per pair: map, 9 keys (<= 16 bytes each), 2 names, 11 float64 + margin, 3 arrays, a bool */
-    self->reply_cap = 256 + self->method.n + 5 + m * 320 + names_len + 10 * m;
+    /* top level: map, 9 keys (<= 15 bytes each), 5 float64 / uint64, the method, a 64-byte digest;
+     * per pair: map, 10 keys (<= 19 bytes each), 2 names, 11 float64 + margin + speed, 3 arrays, a bool */
+    self->reply_cap = 400 + self->method.n + 5 + m * 320 + names_len + 10 * m;
     self->ready = 1;
     rc = 0;
 done:
@@ -591,23 +731,26 @@ static PyObject *WirePlan_reply(WirePlanObject *self, PyObject *const *args, Py_
     if (t0 == -1.0 && PyErr_Occurred()) return NULL;
     if (!PyBytes_Check(args[0])) Py_RETURN_NONE;
     const Py_ssize_t k = self->k, m = self->m, ke = self->k + self->e;
+    /* the pose stack: k posed slots, the identity, then the e unused ones (poses a request may carry) */
     double small_stack[16 * (WIRE_SMALL + 1)], small_T[32 * WIRE_SMALL], small_out[11 * WIRE_SMALL];
     unsigned char small_have[WIRE_SMALL];
     double *stack = small_stack, *T = small_T, *out = small_out;
     unsigned char *have = small_have;
     void *heap = NULL;
+    WireAsk ask = {0};
+    char sha[64];
     if (ke > WIRE_SMALL || m > WIRE_SMALL) {
-        size_t bytes = sizeof(double) * (16 * ((size_t)k + 1) + 32 * (size_t)m + 11 * (size_t)m) + (size_t)ke + 1;
+        size_t bytes = sizeof(double) * (16 * ((size_t)ke + 1) + 32 * (size_t)m + 11 * (size_t)m) + (size_t)ke + 1;
         if (!(heap = PyMem_Malloc(bytes))) return PyErr_NoMemory();
         stack = heap;
-        T = stack + 16 * ((size_t)k + 1);
+        T = stack + 16 * ((size_t)ke + 1);
         out = T + 32 * (size_t)m;
         have = (unsigned char *)(out + 11 * (size_t)m);
     }
     PyObject *result = NULL;
     Rd r = {(const unsigned char *)PyBytes_AS_STRING(args[0]),
             (const unsigned char *)PyBytes_AS_STRING(args[0]) + PyBytes_GET_SIZE(args[0])};
-    if (rd_request(self, &r, stack, have) < 0) goto fallback;
+    if (rd_request(self, &r, stack, have, &ask) < 0) goto fallback;
     double tc = mono_s();
     for (Py_ssize_t i = 0; i < k; i++)
         if (!rigid_ok(stack + 16 * i, self->tol, self->max_t)) goto fallback;
@@ -622,12 +765,13 @@ static PyObject *WirePlan_reply(WirePlanObject *self, PyObject *const *args, Py_
     solve_pairs(self->trees, T, 32, T + 16, 32, self->cutoff, hints, out, m);
     Py_END_ALLOW_THREADS
     double t1 = mono_s();
+    if (ask.has_id && inputs_sha256(self, stack, have, &ask, sha) < 0) goto done;
 
     result = PyBytes_FromStringAndSize(NULL, self->reply_cap);
     if (!result) goto done;
     unsigned char *p = (unsigned char *)PyBytes_AS_STRING(result);
     double dmin = INFINITY;
-    p = w_head(p, 1, RP_COUNT);
+    p = w_head(p, 1, RP_COUNT + 2 * ask.has_id + ask.has_stamp);
     p = W_KEY(p, WIRE_REPLY_KEYS, RP_PAIRS);
     p = w_head(p, 0, (uint64_t)m);
     for (Py_ssize_t i = 0; i < m; i++) {
@@ -652,6 +796,8 @@ static PyObject *WirePlan_reply(WirePlanObject *self, PyObject *const *args, Py_
         p = w_f64(p, self->margins[i]);
         p = W_KEY(p, WIRE_PAIR_KEYS, PR_WITHIN);
         *p++ = d <= self->margins[i] ? 0xc3 : 0xc2;
+        p = W_KEY(p, WIRE_PAIR_KEYS, PR_SPEED);
+        p = w_f64(p, self->speeds[i]);
     }
     p = W_KEY(p, WIRE_REPLY_KEYS, RP_VERSION);
     p = w_uint(p, self->version);
@@ -663,6 +809,18 @@ static PyObject *WirePlan_reply(WirePlanObject *self, PyObject *const *args, Py_
     p = w_str(p, self->method.s, self->method.n);
     p = W_KEY(p, WIRE_REPLY_KEYS, RP_MIN);
     p = w_f64(p, dmin);
+    if (ask.has_id) {
+        p = W_KEY(p, WIRE_REPLY_KEYS, RP_ID);
+        p = w_uint(p, ask.id);
+    }
+    if (ask.has_stamp) {
+        p = W_KEY(p, WIRE_REPLY_KEYS, RP_STAMP);
+        p = w_f64(p, ask.stamp);
+    }
+    if (ask.has_id) {
+        p = W_KEY(p, WIRE_REPLY_KEYS, RP_SHA);
+        p = w_str(p, sha, 64);
+    }
     {
         Py_ssize_t used = (Py_ssize_t)(p - (unsigned char *)PyBytes_AS_STRING(result));
         if (used > self->reply_cap) Py_FatalError("WirePlan.reply: reply bound exceeded"); /* a bug, not input */
@@ -845,6 +1003,39 @@ out:
     return ret;
 }
 
+PyDoc_STRVAR(WirePlan_set_obstacle_speeds_doc,
+             "set_obstacle_speeds(speeds) -> None\n\n"
+             "Each pair's obstacle_speed_m_s in the replies (m numbers >= 0, m/s; 0.0 until set).\n"
+             "Called before the first reply.");
+
+static PyObject *WirePlan_set_obstacle_speeds(WirePlanObject *self, PyObject *arg) {
+    if (!self->ready) {
+        PyErr_SetString(PyExc_RuntimeError, "WirePlan.set_obstacle_speeds: not initialised");
+        return NULL;
+    }
+    PyObject *seq = PySequence_Tuple(arg);
+    if (!seq) return NULL;
+    if (PyTuple_GET_SIZE(seq) != self->m) {
+        PyErr_Format(PyExc_ValueError, "WirePlan.set_obstacle_speeds: expected %zd speeds (one per pair), got %zd",
+                     self->m, PyTuple_GET_SIZE(seq));
+        Py_DECREF(seq);
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < self->m; i++) {
+        double v = PyFloat_AsDouble(PyTuple_GET_ITEM(seq, i));
+        if ((v == -1.0 && PyErr_Occurred()) || !(isfinite(v) && v >= 0.0)) {
+            if (!PyErr_Occurred())
+                PyErr_Format(PyExc_ValueError, "WirePlan.set_obstacle_speeds: speeds[%zd]: expected a finite number >= 0",
+                             i);
+            Py_DECREF(seq);
+            return NULL;
+        }
+        self->speeds[i] = v;
+    }
+    Py_DECREF(seq);
+    Py_RETURN_NONE;
+}
+
 static PyObject *WirePlan_get_robot(WirePlanObject *self, void *c) {
     if (!self->has_robot) Py_RETURN_NONE;
     return PyUnicode_FromStringAndSize(self->robot.s, self->robot.n);
@@ -866,6 +1057,7 @@ static PyMethodDef WirePlan_methods[] = {
     {"reply", (PyCFunction)(void (*)(void))WirePlan_reply, METH_FASTCALL, WirePlan_reply_doc},
     {"set_robot", (PyCFunction)WirePlan_set_robot, METH_VARARGS, WirePlan_set_robot_doc},
     {"set_tree_robot", (PyCFunction)WirePlan_set_tree_robot, METH_VARARGS, WirePlan_set_tree_robot_doc},
+    {"set_obstacle_speeds", (PyCFunction)WirePlan_set_obstacle_speeds, METH_O, WirePlan_set_obstacle_speeds_doc},
     {NULL, NULL, 0, NULL},
 };
 

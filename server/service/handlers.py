@@ -45,10 +45,12 @@ from clearance.proto.messages import (
     PairRange,
     RobotInfo,
     StatsReply,
+    echo_of,
 )
 from clearance.server.engine import DistanceEngine
 from clearance.server.model.robots import attached_clouds
 from clearance.server.service import hotpath
+from clearance.server.service.speeds import SpeedBounds, pair_speeds
 from clearance.server.service.store import CloudStore, StoredCloud, points_sha256
 
 log = logging.getLogger("clearance.server")
@@ -131,8 +133,14 @@ class Service:
         self._write_lock = threading.Lock()
         self._scene_clouds = set(getattr(scene, "clouds", {}) or {}) if scene is not None else set(engine.state.clouds)
         self._sha: "weakref.WeakKeyDictionary[Any, tuple]" = weakref.WeakKeyDictionary()  # cloud -> (sha256, centre, radius)
+        #: Each cloud's speed bound (server.service.speeds): the scene file's declared ones; a live layer
+        #: declares its own (``speeds.declare``) before it first swaps its cloud in.
+        self.speeds = SpeedBounds(self._scene_clouds | set(engine.state.clouds))
+        for c in (getattr(scene, "clouds", {}) or {}).values() if scene is not None else ():
+            if getattr(c, "speed_bound_m_s", None) is not None:
+                self.speeds.declare(c.name, c.speed_bound_m_s)
         #: The compiled path for the common distance requests (None: all go the Python way).
-        self._hot = hotpath.HotPath(engine, scene) if hot_path else None
+        self._hot = hotpath.HotPath(engine, scene, self.speeds) if hot_path else None
         self._frames: tuple[Any, dict[str, str]] | None = None  # (snapshot, its moving clouds' frames)
 
     # ------------------------------------------------------------ dispatch
@@ -211,9 +219,11 @@ class Service:
         # The numpy methods hold the GIL for long calls: they run in the worker
         # process. The compiled fast method releases it, even when exact.
         engine = self.slow_engine if self.slow_engine is not None and method != "fast" else self.engine
+        speeds = self.speeds.table  # read before the query: a put raises a bound before its swap
         res = engine.query(poses, pairs=req.pairs, margin_m=req.margin_m, method=method, exact=req.exact)
         return DistanceReply.from_table(res.specs, res.table, res.scene_version, res.compute_s, res.method,
-                                        time.perf_counter() - t0, poses if req.with_poses else None).encode(fmt)
+                                        time.perf_counter() - t0, poses if req.with_poses else None,
+                                        speeds=pair_speeds(res.specs, poses, speeds), echo=echo_of(req)).encode(fmt)
 
     def _robot_poses(self, req: DistanceRequest) -> dict[str, np.ndarray]:
         robots = getattr(self.scene, "robots", None) or {}
@@ -251,9 +261,11 @@ class Service:
             if clash:
                 raise InvalidInput(f"poses: {sorted(clash)} are posed by robot {req.robot!r}'s joints; give them once")
             poses.update(got)
+        speeds = self.speeds.table
         res = self.engine.query_batch(poses, pairs=req.pairs, margin_m=req.margin_m, exact=req.exact,
                                       points=req.points, range_m=req.range_m)
-        return DistanceBatchReply.from_result(res, time.perf_counter() - t0).encode(fmt)
+        return DistanceBatchReply.from_result(res, time.perf_counter() - t0, pair_speeds(res.specs, poses, speeds)
+                                              ).encode(fmt)
 
     def motion_check(self, data: bytes, fmt: str, t0: float | None = None) -> bytes:
         """Is the segment q0 -> q1 of a robot of the server clear, proven (server.engine.motion)?
@@ -297,10 +309,12 @@ class Service:
                           and p.a not in others and p.b not in others)
             if not pairs:
                 raise InvalidInput(f"robot {req.robot!r}: its clouds are in no monitored pair")
+        speeds = pair_speeds(pairs, links, self.speeds.table)  # the joints pose the robot's clouds, nothing else
         res = check_segment(self.engine, motion, q0, q1, pairs=pairs, margin_m=req.margin_m,
                             resolution=req.resolution, max_steps=req.max_evaluations)
         return MotionCheckReply(res.status, int(st.version), res.queries, tuple(tuple(p) for p in pairs), res.t_unsafe,
-                                res.pair, res.distance_m, res.t_undecided, time.perf_counter() - t0).encode(fmt)
+                                res.pair, res.distance_m, res.t_undecided, time.perf_counter() - t0,
+                                tuple(speeds)).encode(fmt)
 
     def _moving_frames(self) -> dict[str, str]:
         """cloud name -> frame of the current snapshot's moving clouds (cached per snapshot)."""
@@ -339,11 +353,20 @@ class Service:
         # The pairs naming this cloud after the put: kept ones, replaced by the new ones.
         new_keys = {(p.a, p.b) for p in new_pairs} | {(p.b, p.a) for p in new_pairs}
         kept = [Pair(p.a, p.b, p.margin_m) for p in st.pairs if name in (p.a, p.b) and (p.a, p.b) not in new_keys]
+        speed = self.speeds.bound_of_put(name, req.frame, req.speed_bound_m_s)
         if self.store is not None:  # durable before it is visible, and before the reply
-            self.store.put(StoredCloud(name, req.frame, req.points, tuple(kept) + new_pairs))
-        # cloud and its new pairs in one snapshot, its index built before the swap
-        cloud = self.engine.put_cloud(name, req.points, frame=req.frame,
-                                      pairs=[(p.a, p.b, p.margin_m) for p in new_pairs])
+            self.store.put(StoredCloud(name, req.frame, req.points, tuple(kept) + new_pairs, speed_bound_m_s=speed))
+        # cloud and its new pairs in one snapshot, its index built before the swap; a query meanwhile is told the
+        # larger of the old and the new bound
+        before = self.speeds.of(name)
+        self.speeds.before_put(name, speed)
+        try:
+            cloud = self.engine.put_cloud(name, req.points, frame=req.frame,
+                                          pairs=[(p.a, p.b, p.margin_m) for p in new_pairs])
+        except BaseException:
+            self.speeds.after_put(name, before)  # not put: the old cloud's bound
+            raise
+        self.speeds.after_put(name, speed)
         if self.default_method != "fast":
             self.warm_up(name)
         log.info("cloud %r put: %d points in frame %r, version %d, %d new pairs", name, cloud.size, req.frame,
@@ -382,6 +405,7 @@ class Service:
         if self.store is not None:
             self.store.delete(name, tombstone=name in self._scene_clouds)
         self.engine.delete_cloud(name)
+        self.speeds.forget(name)
         log.info("cloud %r deleted", name)
         return CloudReply("delete", name, self.engine.state.version, None).encode(fmt)
 
@@ -394,7 +418,7 @@ class Service:
             radius = float(np.sqrt(((p - centre) ** 2).sum(axis=1).max())) if len(p) else 0.0
             got = self._sha[c] = (points_sha256(p), tuple(float(x) for x in centre), radius)
         sha, centre, radius = got
-        return CloudInfo(c.name, c.frame, c.size, c.version, sha, centre, radius)
+        return CloudInfo(c.name, c.frame, c.size, c.version, sha, centre, radius, self.speeds.of(c.name))
 
     def objects_reply(self) -> ObjectsReply:
         st = self.engine.state
@@ -433,8 +457,13 @@ class Service:
             if r.deleted:
                 if r.name in self.engine.state.clouds:
                     self.engine.delete_cloud(r.name)
+                    self.speeds.forget(r.name)
             else:
+                speed = r.speed_bound_m_s  # older files: the rule for a put without a declared bound
+                speed = self.speeds.bound_of_put(r.name, r.frame, None) if speed is None else speed
+                self.speeds.before_put(r.name, speed)
                 self.engine.put_cloud(r.name, r.points_local, frame=r.frame)
+                self.speeds.after_put(r.name, speed)
         pairs: dict[frozenset, Pair] = {}
         for r in recs:
             for p in r.pairs:

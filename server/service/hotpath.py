@@ -8,19 +8,23 @@ built once per scene version: it parses the common request shapes (poses only,
 robot as a list -- the crane's DH chain or a URDF tree within its limits -- posed
 by forward kinematics in C), checks the poses, runs the
 monitored pairs with the fast method and writes the reply bytes that the
-Python path would write. Every other request -- and every bad one -- makes it
+Python path would write: each pair's obstacle_speed_m_s (server.service.speeds:
+the bounds of its world-frame clouds, which these requests never pose) and,
+for a request with a ``request_id``, the echo and the inputs' sha256
+(proto.digest). Every other request -- and every bad one -- makes it
 return None, and the Python path answers (with its error messages), so the
 two can never disagree on what is valid: tests/server/test_hotpath.py holds
 them byte-equal.
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Mapping
 
 from clearance.proto.checks import MAX_COORD_M, ORTHONORMAL_TOL
 from clearance.server.engine import DistanceEngine, methods
 from clearance.server.model.robots import LIMIT_TOL, attached_clouds
 from clearance.server.native import _native
+from clearance.server.service.speeds import pair_speeds
 
 #: Key of the WirePlan in the engine plan's per-method cache.
 _PREPARED_KEY = "wire"
@@ -35,18 +39,21 @@ PYTHON_PATH_REPLY_FIELDS = ("poses",)
 MAX_WIRE_DOF = 32
 
 
-def wire_plan(engine: DistanceEngine, scene: Any = None, st: Any = None) -> _native.WirePlan:
+def wire_plan(engine: DistanceEngine, scene: Any = None, st: Any = None,
+              speeds: Mapping[str, float] | None = None) -> _native.WirePlan:
     """The WirePlan of a snapshot (default: the engine's current one), built on first
     use and cached on its plan.
 
     scene : the Scene whose robot models joint requests name (None: joint
         requests take the Python path). One Service passes the same scene always.
+    speeds : cloud name -> speed bound, m/s (SpeedBounds.table; None: every cloud 0), read
+        for the pairs' world-frame clouds: the plan answers with it (a new table, a new plan).
     """
     st = engine.state if st is None else st
     plan = st.plan(st.pairs)
     got = plan.prepared.get(_PREPARED_KEY)
-    if got is not None and got[0] is scene:
-        return got[1]
+    if got is not None and got[0] is scene and got[1] is speeds:
+        return got[2]
     trees = plan.prepared.get("fast")
     if trees is None:
         trees = plan.prepared["fast"] = methods.fast.prepare(plan.clouds_a, plan.clouds_b)
@@ -61,8 +68,10 @@ def wire_plan(engine: DistanceEngine, scene: Any = None, st: Any = None) -> _nat
     if robot is not None:
         setter, args = robot
         getattr(wp, setter)(*args)
+    if speeds:  # a request of the hot path poses every moving cloud: only the world-frame ones count
+        wp.set_obstacle_speeds(pair_speeds(plan.specs, plan.posed, speeds))
     # plans are immutable per snapshot; two threads racing here build equal WirePlans
-    plan.prepared[_PREPARED_KEY] = (scene, wp)
+    plan.prepared[_PREPARED_KEY] = (scene, speeds, wp)
     return wp
 
 
@@ -101,9 +110,10 @@ class HotPath:
     specs hashes every spec, ~28 us with cold caches, a third of the whole call.
     """
 
-    def __init__(self, engine: DistanceEngine, scene: Any = None) -> None:
+    def __init__(self, engine: DistanceEngine, scene: Any = None, speeds: Any = None) -> None:
         self.engine, self.scene = engine, scene
-        self._last: tuple[Any, _native.WirePlan] | None = None
+        self.speeds = speeds  # a SpeedBounds (its table is read per request), or None: every cloud 0
+        self._last: tuple[Any, Any, _native.WirePlan] | None = None
 
     def reply(self, data: bytes, t0: float) -> bytes | None:
         """The msgpack reply to ``data`` (a msgpack distance request), or None when the
@@ -111,11 +121,12 @@ class HotPath:
 
         t0 : time.perf_counter() when the request arrived (the reply's server_s).
         """
+        table = None if self.speeds is None else self.speeds.table  # before the snapshot, as the Python path
         st = self.engine.state  # one snapshot for the whole request
         last = self._last
-        if last is None or last[0] is not st:
-            last = self._last = (st, wire_plan(self.engine, self.scene, st))
-        return last[1].reply(data, t0)
+        if last is None or last[0] is not st or last[1] is not table:
+            last = self._last = (st, table, wire_plan(self.engine, self.scene, st, table))
+        return last[2].reply(data, t0)
 
 
 def reply(engine: DistanceEngine, data: bytes, t0: float, scene: Any = None) -> bytes | None:

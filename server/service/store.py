@@ -1,7 +1,8 @@
 """Durable cloud store: one checksummed file per cloud, written atomically.
 
 A file is ``MAGIC`` + sha256 (32 bytes) of the rest + header length (u64 LE) +
-header (a msgpack map {name, frame, pairs, n_points, dtype "<f8", deleted}) +
+header (a msgpack map {name, frame, pairs, n_points, dtype "<f8", deleted, and speed_bound_m_s
+when the cloud has one}) +
 the points as raw little-endian float64, C order. The points are written and
 hashed straight from the array (no copies: big puts must not hold the GIL for
 long while the distance loop runs). Writes go to a temp
@@ -22,7 +23,7 @@ import msgpack
 import msgspec
 import numpy as np
 
-from clearance.proto.checks import check_name, check_points
+from clearance.proto.checks import check_name, check_points, check_speed
 from clearance.proto.errors import StoreError
 from clearance.proto.messages import Pair
 
@@ -42,6 +43,8 @@ class StoredCloud:
     points_local: np.ndarray | None
     pairs: tuple[Pair, ...] = ()
     deleted: bool = False
+    #: the cloud's speed bound when it was put (m/s, server.service.speeds); None: older files
+    speed_bound_m_s: float | None = None
 
 
 def points_sha256(points: np.ndarray) -> str:
@@ -64,9 +67,11 @@ class CloudStore:
     def put(self, rec: StoredCloud) -> None:
         """Write ``rec`` durably (atomic replace); raises StoreError on failure."""
         pts = np.zeros((0, 3), "<f8") if rec.deleted else np.ascontiguousarray(rec.points_local, dtype="<f8")
-        header = msgpack.packb({"name": rec.name, "frame": rec.frame, "pairs": [msgspec.to_builtins(p) for p in rec.pairs],
-                                "n_points": int(pts.shape[0]), "dtype": "<f8", "deleted": bool(rec.deleted)},
-                               use_bin_type=True)
+        head_map = {"name": rec.name, "frame": rec.frame, "pairs": [msgspec.to_builtins(p) for p in rec.pairs],
+                    "n_points": int(pts.shape[0]), "dtype": "<f8", "deleted": bool(rec.deleted)}
+        if rec.speed_bound_m_s is not None:
+            head_map["speed_bound_m_s"] = float(rec.speed_bound_m_s)
+        header = msgpack.packb(head_map, use_bin_type=True)
         head = struct.pack("<Q", len(header)) + header
         body = memoryview(pts.reshape(-1).view(np.uint8))
         h = hashlib.sha256(head)
@@ -151,8 +156,10 @@ class CloudStore:
             if body.get("dtype") != "<f8" or len(raw) != n * 24:
                 raise StoreError(f"points: expected {n} x 3 <f8 ({n * 24} bytes), got {len(raw)} bytes of {body.get('dtype')}")
             pts = check_points(np.frombuffer(raw, dtype="<f8").reshape(n, 3), "points")
+            speed = body.get("speed_bound_m_s")
+            speed = None if speed is None else check_speed(speed, "speed_bound_m_s")
         except StoreError:
             raise
         except Exception as exc:  # a valid checksum over a bad body: written by a bug
             raise StoreError(f"undecodable body ({type(exc).__name__}: {exc})") from None
-        return StoredCloud(name, frame, pts, pairs)
+        return StoredCloud(name, frame, pts, pairs, speed_bound_m_s=speed)
