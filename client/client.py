@@ -6,7 +6,13 @@
 
 Results mirror the engine's (DistanceReply ~ QueryResult, PairResult ~
 PairDistance). Timeouts are in seconds. Errors: ServerError (code, message),
-RequestTimeout, NoServer, all ClientError.
+RequestTimeout, NoServer, ReplyMismatch, all ClientError.
+
+Every distance request carries a request id (increasing per Client, or the
+caller's: a controller's cycle number) and the reply must echo it, with the
+joint state's stamp when one was given and the sha256 of the inputs
+(proto.digest); otherwise ``distance`` raises ReplyMismatch. ``tie_replies=False``
+sends no id and checks nothing (for servers older than this client).
 
 Routing (``clearance.proto.rpc``): by default every request goes to every
 matching server; a read takes the first reply, a write waits for every
@@ -18,9 +24,12 @@ from __future__ import annotations
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
+from msgspec import UNSET
 
 from clearance.proto import codec, keys
 from clearance.proto.config import TransportConfig
+from clearance.proto.digest import request_sha256
+from clearance.proto.errors import ReplyMismatch
 from clearance.proto.messages import (
     MOTION_CHECK_MAX_EVALUATIONS,
     CloudInfo,
@@ -44,6 +53,22 @@ from clearance.proto.rpc import DEFAULT_TIMEOUT_S, PUT_TIMEOUT_S, Requester
 BATCH_TIMEOUT_S = 10.0
 
 
+def check_tied(req: DistanceRequest, reply: DistanceReply) -> None:
+    """ReplyMismatch unless ``reply`` echoes ``req``'s request_id, its state_stamp_s (when it had one) and the
+    sha256 of its inputs (proto.digest); a reply without the echo is from a server that does not tie replies."""
+    want = {"request_id": req.request_id, "inputs_sha256": request_sha256(req)}
+    if req.state_stamp_s is not None:
+        want["state_stamp_s"] = req.state_stamp_s
+    for field, v in want.items():
+        got = getattr(reply, field)
+        if got is UNSET:
+            raise ReplyMismatch(f"distance reply: no {field} echoed (expected {v!r}): the server does not tie replies "
+                                "to requests (older than this client? Client(tie_replies=False) accepts that)")
+        if got != v:
+            raise ReplyMismatch(f"distance reply: {field} {got!r} is not the request's {v!r} (an answer to "
+                                "another question)")
+
+
 class Client:
     """A client of one scene's server.
 
@@ -57,6 +82,8 @@ class Client:
         reply, writes wait for all) or "best_matching" (one server Zenoh picks).
     client_id : the id the server's fair queue knows this client by (README
         "Fair service"; 1-64 of ``[A-Za-z0-9_.-]``); None: a new one per Client.
+    tie_replies : send a request id with every distance request and check that the reply
+        echoes it (module docstring); False: neither (servers older than this client).
     """
 
     def __init__(
@@ -70,7 +97,10 @@ class Client:
         use_querier: bool = True,
         target: str = "all",
         client_id: str | None = None,
+        tie_replies: bool = True,
     ) -> None:
+        self.tie_replies = tie_replies
+        self._last_id = 0  # the last request id this client made up
         self._rpc = Requester(session, transport=transport, scene=scene, timeout_s=timeout_s, fmt=fmt, target=target,
                               client_id=client_id)
         self.client_id = self._rpc.client_id
@@ -113,6 +143,8 @@ class Client:
         method: str | None = None,
         timeout_s: float | None = None,
         with_poses: bool = False,
+        request_id: int | None = None,
+        state_stamp_s: float | None = None,
     ) -> DistanceReply:
         """Shortest distance of every monitored pair (or of ``pairs``).
 
@@ -121,16 +153,28 @@ class Client:
             its joint vector (rad / m): in the robot's joint order, or a map joint name -> value.
         with_poses : the reply also carries the poses the server used (``reply.pose_matrices()``:
             the robot's link clouds posed from ``q``); off the server's compiled path.
+        request_id : the id to send (0 .. 2**64 - 1; a controller: its cycle's sequence number);
+            None: the next of this client's own, increasing ids. state_stamp_s : the stamp of
+            the joint state the request is made from (seconds), echoed by the reply.
+        Raises ReplyMismatch when the reply does not echo the id, the stamp or the inputs' sha256
+        (unless ``tie_replies`` is off).
         """
+        if self.tie_replies and request_id is None:
+            self._last_id += 1
+            request_id = self._last_id
         req = DistanceRequest(
             {k: Pose(v if type(v) is np.ndarray and v.dtype == np.float64 else np.asarray(v, dtype=np.float64))
              for k, v in (poses or {}).items()},
             robot, None if q is None else dict(q) if isinstance(q, Mapping) else np.asarray(q, dtype=np.float64),
             None if pairs is None else tuple((a, b) for a, b in pairs), margin_m, exact, method, with_poses,
+            request_id if self.tie_replies else None, state_stamp_s if self.tie_replies else None,
         )
         data = self._call(keys.distance(self.scene), req.encode(self.fmt), timeout_s,
                           self._querier if timeout_s is None else None)
-        return DistanceReply.decode(data, self.fmt_of_reply)
+        reply = DistanceReply.decode(data, self.fmt_of_reply)
+        if self.tie_replies:
+            check_tied(req, reply)
+        return reply
 
     def distance_batch(
         self,
@@ -189,13 +233,15 @@ class Client:
         return MotionCheckReply.decode(data, self.fmt_of_reply)
 
     def put_cloud(self, name: str, points: Any, *, frame: str = "world", pairs: Iterable[Pair | tuple] = (),
-                  timeout_s: float | None = PUT_TIMEOUT_S) -> CloudInfo:
+                  speed_bound_m_s: float | None = None, timeout_s: float | None = PUT_TIMEOUT_S) -> CloudInfo:
         """Add or replace cloud ``name``: points (n, 3) metres in ``frame``; pairs (a, b, margin_m).
 
+        speed_bound_m_s : how fast its points can move (m/s; a tracked obstacle's, a sensor's); None: the
+            server's rule (0 for a new cloud, the live default for a world cloud it replaces).
         Returns once the server has stored it durably.
         """
         ps = tuple(p if isinstance(p, Pair) else Pair(*p) for p in pairs)
-        req = CloudRequest("put", np.asarray(points, dtype=np.float64), frame, ps)
+        req = CloudRequest("put", np.asarray(points, dtype=np.float64), frame, ps, speed_bound_m_s)
         rep = CloudReply.decode(self._call(keys.cloud(self.scene, name), req.encode(self.fmt), timeout_s, write=True),
                                 self.fmt_of_reply)
         assert rep.cloud is not None

@@ -17,13 +17,23 @@ stop, exactly like a missing or late answer (README "Fail-safe"):
   (|point_a - point_b - d n| > 1e-5 m);
 - a margin (the pair's safety distance) that is NaN, inf or negative, or not
   the controller's own for that pair;
-- a monitored pair missing from the answer.
+- a monitored pair missing from the answer;
+- a pair answered twice (in either order): a near copy and a clear copy of one
+  pair must not let the clear one pass for it;
+- a monitored pair answered in the other order: the server answers every pair in
+  the order its scene lists it, which is the controller's (both read one scene
+  file), so (b, a) for (a, b) is names swapped over geometry that may not be;
+- with the robot's links given, a pair that is not monitored and names none of
+  them (outside the request: the law has no use for it and would misread it);
+- (``check_sides``) a closest point of a robot link outside that link's extent
+  sphere (the server's CloudInfo centre and radius, posed at the request's
+  joints): the point is not on that link, whatever the names say.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable, Mapping, Sequence, Union
+from typing import Any, Callable, Collection, Iterable, Mapping, Sequence, Union
 
 import numpy as np
 
@@ -132,25 +142,78 @@ def check_pair(pr: Any, *, seen_range_m: SeenRange) -> PairView:
 
 
 def check_pairs(pairs: Iterable[Any], *, seen_range_m: SeenRange,
-                expected: Sequence[tuple[str, str]] | Mapping[tuple[str, str], float] | None = None) -> list[PairView]:
-    """Every pair of an answer checked (check_pair; a PairView is already checked); with
-    ``expected`` (the controller's monitored pairs, either order), a monitored pair missing
-    from the answer is untrusted too, and with their margins (a map pair -> safety distance,
-    metres) a pair the server answers at another margin: the two models disagree, and the
-    controller's is the one its budget was made for."""
+                expected: Sequence[tuple[str, str]] | Mapping[tuple[str, str], float] | None = None,
+                links: Collection[str] | None = None) -> list[PairView]:
+    """Every pair of an answer checked (check_pair; a PairView is already checked), and none
+    answered twice (in either order). With ``expected`` (the controller's monitored pairs, in
+    the scene's order), a monitored pair missing from the answer is untrusted too, and one
+    answered in the other order (names swapped: module docstring), and with their margins (a
+    map pair -> safety distance, metres) a pair the server answers at another margin: the two
+    models disagree, and the controller's is the one its budget was made for. With ``links``
+    (the robot's link names) as well, a pair outside ``expected`` must name one of them (a
+    cloud put at run time with its pairs, e.g. a sensor's, is such a pair)."""
     out = [pr if type(pr) is PairView else check_pair(pr, seen_range_m=seen_range_m) for pr in pairs]
+    have: dict[frozenset, PairView] = {}
+    for p in out:
+        key = frozenset(p.key)
+        if key in have:
+            raise UntrustedDistance(f"pair ({p.a}, {p.b}) answered twice (as ({have[key].a}, {have[key].b}) too): "
+                                    "which one is the answer?")
+        have[key] = p
     if expected:
-        have = {frozenset(p.key): p for p in out}
-        missing = [f"({a}, {b})" for a, b in expected if frozenset((a, b)) not in have]
-        if missing:
-            raise UntrustedDistance(f"monitored pair(s) missing from the answer: {', '.join(missing)}")
-        if isinstance(expected, Mapping):
-            for (a, b), margin in expected.items():
-                got = have[frozenset((a, b))].margin_m
-                if abs(got - margin) > MARGIN_TOL_M:
-                    raise UntrustedDistance(f"pair ({a}, {b}): the server's margin {got} m is not the controller's "
-                                            f"{margin} m (the server's model of the scene differs)")
+        _check_expected(have, expected, links)
     return out
+
+
+def _check_expected(have: Mapping[frozenset, PairView],
+                    expected: Sequence[tuple[str, str]] | Mapping[tuple[str, str], float],
+                    links: Collection[str] | None) -> None:
+    """The answer's pairs (unordered key -> view) against the monitored ones (check_pairs)."""
+    missing = [f"({a}, {b})" for a, b in expected if frozenset((a, b)) not in have]
+    if missing:
+        raise UntrustedDistance(f"monitored pair(s) missing from the answer: {', '.join(missing)}")
+    for a, b in expected:
+        got = have[frozenset((a, b))]
+        if got.key != (a, b):
+            raise UntrustedDistance(f"pair ({a}, {b}) answered as ({got.a}, {got.b}): the server answers in the "
+                                    "scene's order, so its names are swapped (over geometry that may not be)")
+    if isinstance(expected, Mapping):
+        for (a, b), margin in expected.items():
+            got_m = have[frozenset((a, b))].margin_m
+            if abs(got_m - margin) > MARGIN_TOL_M:
+                raise UntrustedDistance(f"pair ({a}, {b}): the server's margin {got_m} m is not the controller's "
+                                        f"{margin} m (the server's model of the scene differs)")
+    if links is not None:
+        monitored = {frozenset(k) for k in expected}
+        for key, v in have.items():
+            if key not in monitored and v.a not in links and v.b not in links:
+                raise UntrustedDistance(f"pair ({v.a}, {v.b}) is not monitored and names none of the robot's links: "
+                                        "outside the request")
+
+
+#: Slack of the extent-sphere check, metres: float64 forward kinematics on two machines.
+SPHERE_TOL_M = 1e-6
+
+
+def check_sides(views: Iterable[PairView], spheres_world: Mapping[str, tuple[np.ndarray, float]]) -> None:
+    """UntrustedDistance when a pair's closest point on a robot link lies outside that link's extent sphere.
+
+    spheres_world : link name -> (centre (3,) world frame, radius m) at the joints the request was made at
+        (the server's CloudInfo centre_local_m / radius_m posed by the controller's kinematics:
+        ``continuity.link_spheres_world``). Sides without a sphere, and clear pairs, are not checked.
+    A swapped answer (names of one pair, points of the other side) fails here wherever the two sides' spheres
+    do not overlap at the point; ``check_pairs`` holds the names' order."""
+    for v in views:
+        if math.isinf(v.distance_m):
+            continue
+        for side, point in ((v.a, v.point_a), (v.b, v.point_b)):
+            sp = spheres_world.get(side)
+            if sp is None:
+                continue
+            off = float(np.linalg.norm(np.asarray(point, dtype=float) - sp[0]))
+            if not off <= sp[1] + SPHERE_TOL_M:
+                raise UntrustedDistance(f"pair ({v.a}, {v.b}): its closest point on {side} is {off:.4f} m from the "
+                                        f"link's centre, outside its extent (radius {sp[1]:.4f} m): not on {side}")
 
 
 def short_ranges(objects: Any, pairs: Iterable[tuple[str, str]], seen_range_m: SeenRange) -> list[str]:

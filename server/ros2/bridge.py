@@ -45,7 +45,9 @@ from clearance.proto.config import (
     command_main,
     zenoh_config,
 )
+from clearance.proto.checks import check_speed
 from clearance.proto.errors import ClearanceError, InvalidInput, RequestError
+from clearance.proto.messages import LIVE_SPEED_BOUND_M_S
 from clearance.proto.lifecycle import Lifecycle, configure_logging
 from clearance.server.ros2 import messages as rmsg
 from clearance.server.ros2.rmw import STYLES, Ros2Node, SampleInfo
@@ -177,6 +179,7 @@ class Bridge(Lifecycle):
         self.crop = crop_from_args(a, default_area=True)
         self.spacing_m = spacing_from_args(a)
         self.put_pairs = parse_pairs(a.pair, a.cloud)
+        self.speed_bound_m_s = check_speed(a.speed_bound_m_s, "--speed-bound-m-s")
         if not (math.isfinite(a.rate_hz) and a.rate_hz > 0):
             raise InvalidInput(f"--rate-hz: expected a number > 0, got {a.rate_hz}")
         self.requester = Requester(transport=TransportConfig.from_args(a), scene=a.scene_name or "paper",
@@ -319,7 +322,8 @@ class Bridge(Lifecycle):
             return self._drop("empty_after_crop", f"{a.cloud_topic}: no points left after the crop and the "
                                                   f"self-filter (of {len(pts)}): the environment is kept as it was")
         try:
-            put_cloud(self.requester, a.cloud, kept, frame="world", pairs=self.put_pairs)
+            put_cloud(self.requester, a.cloud, kept, frame="world", pairs=self.put_pairs,
+                      speed_bound_m_s=self.speed_bound_m_s)
         except (RequestError, ClearanceError) as exc:
             return self._drop("server", f"{a.cloud_topic}: the server refused the cloud ({type(exc).__name__}: {exc})")
         done_ns = time.time_ns()
@@ -447,6 +451,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--cloud", default="environment", help="the server's cloud the point clouds replace")
     c.add_argument("--pair", action="append", metavar="OTHER:MARGIN_M",
                    help="monitor (CLOUD, OTHER) with this margin (put with the cloud); repeatable")
+    c.add_argument("--speed-bound-m-s", type=float, default=LIVE_SPEED_BOUND_M_S, metavar="M_S",
+                   help="how fast the sensed obstacles can move, m/s, put with every cloud: the server reports it per "
+                        f"pair (default {LIVE_SPEED_BOUND_M_S:g}, ISO 13855's walking speed)")
     c.add_argument("--frame-pose", action="append", metavar="FRAME=x,y,z[,qx,qy,qz,qw]", default=None,
                    help="T_world_FRAME of a frame_id the clouds come in (metres; quaternion scalar last); repeatable")
     c.add_argument("--world-frame", default="world", help="the frame_id of the world (no pose needed; the markers' frame)")

@@ -30,12 +30,15 @@ def requester_from_args(args: argparse.Namespace) -> Any:
     return Requester(transport=TransportConfig.from_args(args), scene=args.scene_name or "paper", timeout_s=args.timeout_s)
 
 
-def put_cloud(requester: Any, name: str, points: Any, *, frame: str = "world", pairs: Any = ()) -> Any:
-    """Put cloud ``name`` ((n, 3) metres in ``frame``; pairs (a, b, margin_m)); its CloudInfo once stored."""
+def put_cloud(requester: Any, name: str, points: Any, *, frame: str = "world", pairs: Any = (),
+              speed_bound_m_s: float | None = None) -> Any:
+    """Put cloud ``name`` ((n, 3) metres in ``frame``; pairs (a, b, margin_m); speed_bound_m_s: how fast
+    its points can move, m/s, None: the server's rule); its CloudInfo once stored."""
     from clearance.proto import keys
     from clearance.proto.messages import CloudReply, CloudRequest, Pair
 
-    req = CloudRequest("put", points, frame, tuple(p if isinstance(p, Pair) else Pair(*p) for p in pairs))
+    req = CloudRequest("put", points, frame, tuple(p if isinstance(p, Pair) else Pair(*p) for p in pairs),
+                       speed_bound_m_s)
     data = requester.call(keys.cloud(requester.scene, name), req.encode(requester.fmt), write=True)
     return CloudReply.decode(data, requester.fmt).cloud
 
@@ -161,6 +164,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     b.add_argument("--world-frame", default="world", help="the frame_id that needs no --frame-pose")
     parser.add_argument("--pair", action="append", metavar="OTHER:MARGIN_M",
                         help="also monitor (NAME, OTHER) with this margin; repeatable")
+    parser.add_argument("--speed-bound-m-s", type=float, default=None, metavar="M_S",
+                        help="how fast the cloud's points can move, m/s (a tracked obstacle); default: the server's "
+                             "rule (0 for a new cloud, 1.6 for a world cloud it replaces)")
     parser.add_argument("--dry-run", action="store_true", help="read and process only; print the counts")
     parser.add_argument("--out", metavar="FILE", help="also write the processed cloud to FILE")
     parser.add_argument("--timeout-s", type=float, default=30.0)
@@ -180,6 +186,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         check_name(args.name, "--as")
         check_name(args.frame, "--frame")
+        if args.speed_bound_m_s is not None:
+            from clearance.proto.checks import check_speed
+
+            check_speed(args.speed_bound_m_s, "--speed-bound-m-s")
         scale = float(args.scale)
         if not (math.isfinite(scale) and scale > 0):
             raise InvalidInput(f"--scale: expected a finite number > 0, got {args.scale}")
@@ -214,11 +224,14 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         with requester_from_args(args) as r:
-            info = put_cloud(r, args.name, pts, frame=args.frame, pairs=parse_pairs(args.pair, args.name))
+            info = put_cloud(r, args.name, pts, frame=args.frame, pairs=parse_pairs(args.pair, args.name),
+                             speed_bound_m_s=args.speed_bound_m_s)
     except RequestError as exc:
         print(f"{prog}: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
-    print(f"cloud {info.name!r}: {info.n_points} points in frame {info.frame!r}, version {info.version}, sha256 {info.sha256[:12]}")
+    speed = "" if info.speed_bound_m_s is None else f", speed bound {info.speed_bound_m_s:g} m/s"
+    print(f"cloud {info.name!r}: {info.n_points} points in frame {info.frame!r}, version {info.version}, "
+          f"sha256 {info.sha256[:12]}{speed}")
     return 0
 
 

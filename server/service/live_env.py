@@ -64,6 +64,8 @@ class LiveConfig:
     worker : "thread" (processing on a thread of this process) or "process" (in
         a child process: the daemon's GIL, and so the distance queries, only
         see the swap).
+    speed_bound_m_s : how fast the sensed obstacles can move, m/s: the cloud's speed bound, which
+        the server reports per pair (server.service.speeds); default ISO 13855's walking speed.
     """
 
     cloud: str = "environment"
@@ -74,6 +76,7 @@ class LiveConfig:
     bin_rad: float = math.radians(0.2)
     max_age_s: float | None = None
     worker: str = "thread"
+    speed_bound_m_s: float = 1.6  # proto.messages.LIVE_SPEED_BOUND_M_S (not imported here: a quick --help)
 
     def __post_init__(self) -> None:
         from clearance.proto.checks import check_name
@@ -85,6 +88,9 @@ class LiveConfig:
             from clearance.server.scan.cloudproc import Crop
 
             object.__setattr__(self, "crop", Crop())
+        from clearance.proto.checks import check_speed
+
+        check_speed(self.speed_bound_m_s, "LiveConfig.speed_bound_m_s")
         for k in ("rate_hz", "spacing_m", "bin_rad"):
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -369,7 +375,7 @@ def live_config_from_args(args: argparse.Namespace) -> LiveConfig:
         r0, r1, half = (float(x) for x in args.live_area.split(","))
         crop = Crop(WorkingArea(r0, r1, math.radians(half)))
     return LiveConfig(cloud=args.live_cloud, rate_hz=args.live_rate_hz, spacing_m=args.live_spacing_m, crop=crop,
-                      worker=args.live_worker)
+                      worker=args.live_worker, speed_bound_m_s=args.live_speed_bound_m_s)
 
 
 def _server_class() -> type:
@@ -388,6 +394,8 @@ def _server_class() -> type:
         def startup(self) -> None:
             super().startup()
             robots = getattr(self.service.scene, "robots", None) or {}
+            # before its first swap: every pair of the live cloud is answered with its speed bound
+            self.service.speeds.declare(self.live_config.cloud, self.live_config.speed_bound_m_s)
             self.live = LiveEnvironment(self.service.engine, self.live_config, robots=robots)
             self.live.attach(self.session, self.service.scene_name)
 
@@ -413,6 +421,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--live-worker", choices=("process", "thread"), default="process",
                    help="where the scan processing runs (default process: off the daemon's GIL)")
     g.add_argument("--live-no-crop", action="store_true", help="keep every point (no working-area crop)")
+    g.add_argument("--live-speed-bound-m-s", type=float, default=1.6, metavar="M_S",
+                   help="how fast the sensed obstacles can move, m/s: reported per pair of the live cloud "
+                        "(default 1.6, ISO 13855's walking speed)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 import pytest
+from helpers import with_echo
 
 from clearance.controller.experiment.demo import Proc, free_port
 from clearance.controller.law import solve_tcp_ik
@@ -79,19 +80,19 @@ def world(tmp_path):
     st = {"delay_s": 0.0, "near_m": None, "commands": [], "status": [], "tel": [], "stop": False}
     objects = _objects_reply()
 
-    replies = {}  # near_m -> the reply's bytes, made once (the answers are the same every cycle)
+    replies = {}  # near_m -> the reply's map, made once (the answers are the same every cycle)
     for near in (None, 0.104, 0.13):
         pairs = _pairs(q, near)
-        replies[near] = codec.dumps({"pairs": pairs, "scene_version": 1, "compute_s": 1e-5, "server_s": 2e-5,
-                                     "method": "fast", "min_distance_m": min(p["distance_m"] for p in pairs)},
-                                    codec.MSGPACK)
+        replies[near] = {"pairs": pairs, "scene_version": 1, "compute_s": 1e-5, "server_s": 2e-5,
+                         "method": "fast", "min_distance_m": min(p["distance_m"] for p in pairs)}
 
     def on_distance(query):
         delay, near = st["delay_s"], st["near_m"]
         t_end = time.perf_counter() + delay
+        data = with_echo(replies[near], query.payload.to_bytes())  # tied to its request, as a server's
         while time.perf_counter() < t_end:  # a precise delay (sleep alone overshoots by ~1 ms here)
             time.sleep(0.0002)
-        query.reply(query.key_expr, replies[near], encoding=codec.MSGPACK)
+        query.reply(query.key_expr, data, encoding=codec.MSGPACK)
 
     def on_objects(query):
         query.reply(query.key_expr, objects, encoding=codec.MSGPACK)

@@ -67,7 +67,8 @@ def test_nan_never_counts_as_clear():
 
 
 def test_good_answers_pass_clear_and_touching_included():
-    views = check_pairs([pair(), pair(d=math.inf, lower=1.0), pair(d=0.0, n=(0.0, 0.0, 0.0))], seen_range_m=0.6)
+    views = check_pairs([pair(), pair(d=math.inf, lower=1.0, b="pole"), pair(d=0.0, n=(0.0, 0.0, 0.0), b="wall")],
+                        seen_range_m=0.6)
     assert views[0].n is not None and views[1].clear and views[2].n is None
 
 
@@ -76,10 +77,12 @@ def test_a_missing_monitored_pair_is_untrusted():
         check_pairs([pair()], seen_range_m=0.6, expected=[("grabber", "environment"), ("jib", "environment")])
 
 
-def test_a_pair_at_another_margin_than_the_controllers_is_untrusted_either_order_is_the_pair():
+def test_a_pair_at_another_margin_than_the_controllers_is_untrusted_and_its_order_is_held():
     m = pair().margin_m
-    # named the other way round by the controller: the same pair (a pair is unordered)
-    assert check_pairs([pair()], seen_range_m=0.6, expected={("environment", "grabber"): m})
+    assert check_pairs([pair()], seen_range_m=0.6, expected={("grabber", "environment"): m})
+    # answered the other way round: the server answers in the scene's order, so the names were swapped
+    with pytest.raises(UntrustedDistance, match=r"pair \(environment, grabber\) answered as \(grabber, environment\)"):
+        check_pairs([pair()], seen_range_m=0.6, expected={("environment", "grabber"): m})
     with pytest.raises(UntrustedDistance, match=r"pair \(grabber, environment\): the server's margin 0.0 m is not"):
         check_pairs([pair(margin=0.0)], seen_range_m=0.6, expected={("grabber", "environment"): m})
     # a list of names: the margins are not compared

@@ -16,6 +16,7 @@ import threading
 import time
 
 import pytest
+from helpers import with_echo
 
 from clearance.controller.experiment.demo import Proc, free_port
 from clearance.controller.law import solve_tcp_ik
@@ -84,7 +85,7 @@ def world(tmp_path):
             st["answers"].append((time.monotonic(), kind))
         reply = {"pairs": pairs, "scene_version": 1, "compute_s": 1e-5, "server_s": 2e-5, "method": "fast",
                  "min_distance_m": min(p["distance_m"] for p in pairs)}
-        query.reply(query.key_expr, codec.dumps(reply, codec.MSGPACK), encoding=codec.MSGPACK)
+        query.reply(query.key_expr, with_echo(reply, query.payload.to_bytes()), encoding=codec.MSGPACK)
 
     key = lambda leaf: control.crane_key(SCENE, "crane", leaf)  # noqa: E731
     decl = [session.declare_queryable(keys.distance(SCENE), on_query),
