@@ -360,7 +360,8 @@ class DistanceReply(Message, frozen=True):
             for i, (p, d, lb) in enumerate(zip(specs, table[:, 0].tolist(), table[:, 1].tolist()))
         )
         posed: Any = UNSET if poses is None else {k: Pose(np.asarray(T, dtype=np.float64)) for k, T in poses.items()}
-        return cls(pairs, int(scene_version), float(compute_s), float(server_s), method, None, poses=posed, **(echo or {}))
+        return cls(pairs, int(scene_version), float(compute_s), float(server_s), method, None, poses=posed,
+                   **(echo or {}))
 
 
 def echo_of(req: DistanceRequest) -> dict[str, Any]:

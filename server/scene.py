@@ -335,7 +335,8 @@ def _cloud(cname: str, t: Any, robots: Mapping[str, SceneRobot], base_dir: str) 
         raise InvalidInput(f"{w}.frame: expected 'world' (or robot + link), got {frame!r}")
 
     if fname is not None:
-        tables.check_keys(t, {"file", "points", "seed", "robot", "link", "frame", "speed_bound_m_s"} | _POINT_FILE_FIELDS, w)
+        tables.check_keys(t, {"file", "points", "seed", "robot", "link", "frame", "speed_bound_m_s"}
+                          | _POINT_FILE_FIELDS, w)
         pts, source = _file_cloud(t, w, base_dir)
     else:
         pts, source = _generated_cloud(t, w, gen, model, link), f"generate:{gen}"

@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from clearance.proto.checks import check_speed
 from clearance.proto.config import (
     TransportConfig,
     add_log_level_argument,
@@ -45,10 +46,9 @@ from clearance.proto.config import (
     command_main,
     zenoh_config,
 )
-from clearance.proto.checks import check_speed
 from clearance.proto.errors import ClearanceError, InvalidInput, RequestError
-from clearance.proto.messages import LIVE_SPEED_BOUND_M_S
 from clearance.proto.lifecycle import Lifecycle, configure_logging
+from clearance.proto.messages import LIVE_SPEED_BOUND_M_S
 from clearance.server.ros2 import messages as rmsg
 from clearance.server.ros2.rmw import STYLES, Ros2Node, SampleInfo
 

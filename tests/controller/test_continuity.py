@@ -79,7 +79,8 @@ def _truth(world, q, shift=None):
 
 
 def _sample(dists, q, qdot, t, version=1, speed=0.0):
-    prs = [PairResult(a, b, d, d, np.zeros(3), np.zeros(3), np.zeros(3), 0.1, False, speed) for (a, b), d in dists.items()]
+    z = np.zeros(3)
+    prs = [PairResult(a, b, d, d, z, z, z, 0.1, False, speed) for (a, b), d in dists.items()]
     return sample_of(prs, stamp_s=t, q=q, qdot=qdot, scene_version=version)
 
 

@@ -26,7 +26,8 @@ def _result(a, b, d, margin, rng):
 
 
 def _answer(rng):
-    return [_result(a, b, float(rng.choice([rng.uniform(0.0, 0.9), math.inf])), m, rng) for (a, b), m in MONITORED.items()]
+    return [_result(a, b, float(rng.choice([rng.uniform(0.0, 0.9), math.inf])), m, rng)
+            for (a, b), m in MONITORED.items()]
 
 
 def _mutate(kind, pairs, rng, i=None):
@@ -102,7 +103,8 @@ def test_a_cloud_put_at_run_time_with_pairs_to_the_links_is_accepted():
 def test_a_pair_answered_twice_is_refused_without_expected_too():
     """The law's own check (no monitored set): a near copy and a clear copy of one pair never pass."""
     rng = np.random.default_rng(5)
-    near, clear = _result("grabber", "environment", 0.02, 0.1, rng), _result("environment", "grabber", math.inf, 0.1, rng)
+    near = _result("grabber", "environment", 0.02, 0.1, rng)
+    clear = _result("environment", "grabber", math.inf, 0.1, rng)
     for pairs in ([near, clear], [clear, near], [near, near]):
         with pytest.raises(UntrustedDistance, match="answered twice"):
             check_pairs(pairs, seen_range_m=0.6)

@@ -16,7 +16,6 @@ from clearance.proto import codec
 from clearance.proto.digest import inputs_bytes
 from clearance.proto.messages import DistanceRequest
 from clearance.server.engine import DistanceEngine, PairSpec
-from clearance.server.service import hotpath
 from clearance.server.service.handlers import Service
 
 M = codec.MSGPACK
