@@ -32,8 +32,10 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(f"scene {o.scene!r} version {o.scene_version}, protocol v{o.protocol_version}, range {o.range_m} m, "
           f"default method {o.default_method}")
-    _table([("cloud", "frame", "points", "version", "sha256")]
-           + [(c.name, c.frame, c.n_points, c.version, c.sha256[:16]) for c in o.clouds])
+    # speed_m_s: how fast the cloud's points can move unposed (older servers: "-")
+    _table([("cloud", "frame", "points", "version", "sha256", "speed_m_s")]
+           + [(c.name, c.frame, c.n_points, c.version, c.sha256[:16],
+               "-" if c.speed_bound_m_s is None else f"{c.speed_bound_m_s:g}") for c in o.clouds])
     print()
     # range_m: how far the pair is computed (its own, issue 12, else the server's range)
     _table([("pair a", "pair b", "margin_m", "range_m")]

@@ -18,8 +18,9 @@ stop, exactly like a missing or late answer (README "Fail-safe"):
 - a margin (the pair's safety distance) that is NaN, inf or negative, or not
   the controller's own for that pair;
 - a monitored pair missing from the answer;
-- a pair answered twice (in either order): a near copy and a clear copy of one
-  pair must not let the clear one pass for it;
+- in an answer checked against the monitored pairs, a pair answered twice (in
+  either order): a near copy and a clear copy of one pair must not let the clear
+  one pass for it;
 - a monitored pair answered in the other order: the server answers every pair in
   the order its scene lists it, which is the controller's (both read one scene
   file), so (b, a) for (a, b) is names swapped over geometry that may not be;
@@ -144,23 +145,23 @@ def check_pair(pr: Any, *, seen_range_m: SeenRange) -> PairView:
 def check_pairs(pairs: Iterable[Any], *, seen_range_m: SeenRange,
                 expected: Sequence[tuple[str, str]] | Mapping[tuple[str, str], float] | None = None,
                 links: Collection[str] | None = None) -> list[PairView]:
-    """Every pair of an answer checked (check_pair; a PairView is already checked), and none
-    answered twice (in either order). With ``expected`` (the controller's monitored pairs, in
-    the scene's order), a monitored pair missing from the answer is untrusted too, and one
-    answered in the other order (names swapped: module docstring), and with their margins (a
+    """Every pair of an answer checked (check_pair; a PairView is already checked). With
+    ``expected`` (the controller's monitored pairs, in the scene's order: a server's answer),
+    a pair answered twice (in either order) is untrusted, a monitored pair missing from the
+    answer too, and one answered in the other order (names swapped: module docstring), and with their margins (a
     map pair -> safety distance, metres) a pair the server answers at another margin: the two
     models disagree, and the controller's is the one its budget was made for. With ``links``
     (the robot's link names) as well, a pair outside ``expected`` must name one of them (a
     cloud put at run time with its pairs, e.g. a sensor's, is such a pair)."""
     out = [pr if type(pr) is PairView else check_pair(pr, seen_range_m=seen_range_m) for pr in pairs]
-    have: dict[frozenset, PairView] = {}
-    for p in out:
-        key = frozenset(p.key)
-        if key in have:
-            raise UntrustedDistance(f"pair ({p.a}, {p.b}) answered twice (as ({have[key].a}, {have[key].b}) too): "
-                                    "which one is the answer?")
-        have[key] = p
     if expected:
+        have: dict[frozenset, PairView] = {}
+        for p in out:
+            key = frozenset(p.key)
+            if key in have:
+                raise UntrustedDistance(f"pair ({p.a}, {p.b}) answered twice (as ({have[key].a}, {have[key].b}) "
+                                        "too): which one is the answer?")
+            have[key] = p
         _check_expected(have, expected, links)
     return out
 

@@ -67,8 +67,7 @@ def test_nan_never_counts_as_clear():
 
 
 def test_good_answers_pass_clear_and_touching_included():
-    views = check_pairs([pair(), pair(d=math.inf, lower=1.0, b="pole"), pair(d=0.0, n=(0.0, 0.0, 0.0), b="wall")],
-                        seen_range_m=0.6)
+    views = check_pairs([pair(), pair(d=math.inf, lower=1.0), pair(d=0.0, n=(0.0, 0.0, 0.0))], seen_range_m=0.6)
     assert views[0].n is not None and views[1].clear and views[2].n is None
 
 

@@ -100,11 +100,33 @@ def test_a_cloud_put_at_run_time_with_pairs_to_the_links_is_accepted():
     check_pairs(_answer(rng) + [_result("environment", "pole", 0.2, 0.1, rng)], seen_range_m=0.6, expected=MONITORED)
 
 
-def test_a_pair_answered_twice_is_refused_without_expected_too():
-    """The law's own check (no monitored set): a near copy and a clear copy of one pair never pass."""
+def test_a_pair_answered_twice_is_refused_in_either_order_and_position():
+    """A server's answer (checked against the monitored pairs): a near copy and a clear copy never pass. (The
+    law's own call, without them, takes several views of one pair: its tests feed it several contact points.)"""
     rng = np.random.default_rng(5)
     near = _result("grabber", "environment", 0.02, 0.1, rng)
     clear = _result("environment", "grabber", math.inf, 0.1, rng)
-    for pairs in ([near, clear], [clear, near], [near, near]):
+    rest = [p for p in _answer(rng) if p.a != "grabber" or p.b != "environment"]
+    for twice in ([near, clear], [clear, near], [near, near]):
         with pytest.raises(UntrustedDistance, match="answered twice"):
-            check_pairs(pairs, seen_range_m=0.6)
+            check_pairs(twice + rest, seen_range_m=0.6, expected=MONITORED)
+        with pytest.raises(UntrustedDistance, match="answered twice"):
+            check_pairs(rest + twice, seen_range_m=0.6, expected=list(MONITORED))
+    assert len(check_pairs([near, near], seen_range_m=0.6)) == 2
+
+
+@pytest.mark.parametrize("scene, robot", [("paper", "crane"), ("iiwa_table", "iiwa")])
+def test_the_server_lists_every_pair_in_the_order_the_controller_expects(scene, robot):
+    """The order check stands on this: the server (server.scene) and the controller (its monitored pairs: the
+    scene file's for the crane, controller.arm_scene's rules for an arm) read one scene file into one order."""
+    from clearance.controller.arm_scene import is_urdf_robot, load_arm, resolve_scene
+    from clearance.server.scene import load_scene, scene_table
+
+    path = resolve_scene(scene)
+    table = scene_table(path)
+    if is_urdf_robot(table, robot):
+        expected = [(a, b) for a, b, _ in load_arm(table, robot, path).pairs]
+    else:
+        expected = [(p["a"], p["b"]) for p in table["pairs"]]
+    served = {frozenset((p.a, p.b)): (p.a, p.b) for p in load_scene(path).pairs}
+    assert expected and [served.get(frozenset(k)) for k in expected] == expected
