@@ -61,6 +61,8 @@ class SceneCloud:
     source : "generate:<generator>" or the resolved file path.
     solid : the closed solid the points sample (native.solids.Solid, in ``frame``): a URDF link's closed
         shapes, a ``solids`` cloud's boxes and cylinders; None for open surfaces (scans, mesh and point files).
+    speed_bound_m_s : the declared bound on how fast its points move unposed (m/s), or None
+        (server.service.speeds: 0 as loaded).
     """
 
     name: str
@@ -70,6 +72,7 @@ class SceneCloud:
     link: str | None
     source: str
     solid: Any = None
+    speed_bound_m_s: float | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -335,7 +338,8 @@ def _cloud(cname: str, t: Any, robots: Mapping[str, SceneRobot], base_dir: str) 
         raise InvalidInput(f"{w}.frame: expected 'world' (or robot + link), got {frame!r}")
 
     if fname is not None:
-        tables.check_keys(t, {"file", "points", "seed", "robot", "link", "frame"} | _POINT_FILE_FIELDS, w)
+        tables.check_keys(t, {"file", "points", "seed", "robot", "link", "frame", "speed_bound_m_s"}
+                          | _POINT_FILE_FIELDS, w)
         pts, source = _file_cloud(t, w, base_dir)
     else:
         pts, source = _generated_cloud(t, w, gen, model, link), f"generate:{gen}"
@@ -344,7 +348,9 @@ def _cloud(cname: str, t: Any, robots: Mapping[str, SceneRobot], base_dir: str) 
         pts, solid = pts
     pts = check_points(pts, f"{w}: points")
     pts.flags.writeable = False
-    return SceneCloud(cname, pts, frame, robot, link if robot is not None else None, source, solid)
+    # how fast its points can move unposed (server.service.speeds); None: the server's rule (0 as loaded)
+    speed = tables.number(t, "speed_bound_m_s", w, sign=">= 0") if "speed_bound_m_s" in t else None
+    return SceneCloud(cname, pts, frame, robot, link if robot is not None else None, source, solid, speed)
 
 
 def _generated_cloud(t: Mapping[str, Any], w: str, gen: Any, model: SceneRobot | None, link: str | None) -> np.ndarray:
@@ -360,7 +366,7 @@ def _generated_cloud(t: Mapping[str, Any], w: str, gen: Any, model: SceneRobot |
 
     if not isinstance(gen, str):
         raise InvalidInput(f"{w}.generate: expected one of {GENERATORS}, got {gen!r}")
-    common = {"generate", "robot", "link", "frame"}
+    common = {"generate", "robot", "link", "frame", "speed_bound_m_s"}
     if model is not None and model.kind != "dh" and gen != "environment_grid":
         raise InvalidInput(f"{w}.generate: {gen!r} makes crane parts; robot {model.name!r} is a URDF robot, whose link "
                            "clouds come from its URDF (attach other clouds with file = '<path>')")
