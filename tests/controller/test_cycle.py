@@ -80,16 +80,18 @@ STATE_DEFECTS = {"none": "no fresh joint state", "stale": "joint state too old",
 REQUEST_DEFECTS = {"no_reply": "no fresh distance answer (none came)",
                    "timeout": "no fresh distance answer (RequestTimeout", "no_server": "(NoServer",
                    "server_error": "(ServerError: [internal]", "no_request": "no distance request possible (ValueError"}
-TRUST_DEFECTS = {"nan_distance": "distance nan", "negative": "distance -0.01",
+TRUST_DEFECTS = {"nan_distance": "distance nan", "minus_inf": "distance -inf",
+                 "twice": "answered twice", "swapped": "answered as (environment, boom)",
                  "missing_pair": "missing from the answer", "other_margin": "is not the controller's",
                  "bad_direction": "direction of length 0.5", "points_disagree": "disagree with distance",
                  "short_bound": "only proven beyond 0.3"}
 #: answers the rules pass on time: every pair clear; the grabber 0.15-0.55 m from the environment; every pair
 #: 0.9 m away; the grabber 0.5 mm beyond its safety distance (tight: no late answer proves it); the grabber
-#: beyond its safety distance by what it can move in the answer's age plus 1 ms (marginal: proven late, but
-#: not for a command 2 ms later)
+#: beyond its safety distance by what it can move in the answer's age and 2 ms more, halfway (marginal: a
+#: late answer proves it, but not for a command 2 ms later). Penetrating (the grabber 1 cm inside the
+#: environment, the server's signed distance): trusted on time, never proven by a late answer.
 GOOD_ANSWERS = ("clear", "near", "far", "tight", "marginal")
-ANSWERS = GOOD_ANSWERS * 3 + tuple(REQUEST_DEFECTS) + tuple(TRUST_DEFECTS) + ("unknown_link",)
+ANSWERS = GOOD_ANSWERS * 3 + ("penetrating",) + tuple(REQUEST_DEFECTS) + tuple(TRUST_DEFECTS) + ("unknown_link",)
 #: on_time; old_poses: on time, for poses 21-28 ms old (late by age); late: 5.1-7 ms; late_overrun: late, and
 #: the law 4 ms (over its 2 ms allowance, within the bound); too_old: late, for poses over 30 ms old by the
 #: command; command_too_old: on time, the law done over 30 ms after the state
@@ -121,6 +123,7 @@ DEFECTS = {
     "unknown_link_late": {"answer": "unknown_link", "timing": "late"}, "too_old": {"timing": "too_old"},
     "command_too_old": {"timing": "command_too_old"}, "tight_late": {"answer": "tight", "timing": "late"},
     "tight_old_poses": {"answer": "tight", "timing": "old_poses"},
+    "penetrating_late": {"answer": "penetrating", "timing": "late"},
     "marginal_overrun": {"answer": "marginal", "timing": "late_overrun"},
     "extents_unknown": {"version2": True, "timing": "late"},
 }
@@ -217,7 +220,8 @@ def _reply(s: Spec, answer_age_s: float) -> DistanceReply:
     """The reply of the spec's answer kind, encoded and decoded as on the wire (answer_age_s: the age its poses
     will have by the core's check, for the marginal pair)."""
     g_margin = EXPECTED[("grabber", "environment")]
-    near = {"clear": math.inf, "near": 0.15 + 0.4 * s.u, "far": 0.9, "tight": g_margin + 0.0005}.get(s.answer, 0.3)
+    near = {"clear": math.inf, "near": 0.15 + 0.4 * s.u, "far": 0.9, "tight": g_margin + 0.0005,
+            "penetrating": -0.01}.get(s.answer, 0.3)
     if s.answer == "marginal":
         near = g_margin + (_moved(answer_age_s)["grabber"] + _moved(answer_age_s + 0.002)["grabber"]) / 2
     pairs = [_pair(a, b, m, near if (a, b) == ("grabber", "environment") else (0.9 if s.answer == "far" else math.inf))
@@ -225,8 +229,14 @@ def _reply(s: Spec, answer_age_s: float) -> DistanceReply:
     g = pairs[0]
     if s.answer == "nan_distance":
         g["distance_m"] = math.nan
-    elif s.answer == "negative":
-        g["distance_m"] = -0.01
+    elif s.answer == "minus_inf":
+        g["distance_m"] = -math.inf
+    elif s.answer == "twice":
+        pairs.append(dict(pairs[1]))
+    elif s.answer == "swapped":  # (boom, environment) as (environment, boom), its geometry mirrored
+        p1 = pairs[1]
+        pairs[1] = {**p1, "a": p1["b"], "b": p1["a"], "point_a_world": p1["point_b_world"],
+                    "point_b_world": p1["point_a_world"], "direction_world": [-x + 0.0 for x in p1["direction_world"]]}
     elif s.answer == "missing_pair":
         del pairs[1]
     elif s.answer == "other_margin":
@@ -297,7 +307,7 @@ def defect(s: Spec, late_answers: bool, has_goal: bool = True) -> str | None:
     if late_answers and (_late_rtt(s) or s.timing == "old_poses"):
         if s.version2:
             return "are not known yet"
-        if s.answer == "tight":
+        if s.answer in ("tight", "penetrating"):
             return "may have closed since, is not beyond its safety distance"
         if s.answer == "marginal" and s.timing == "late_overrun":
             return ", by the command "
