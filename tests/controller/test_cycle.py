@@ -1,14 +1,17 @@
 """The fail-safe at the decision core (controller/cycle.py), without processes: properties over sequences of cycles.
 
-Each cycle is generated with its defect named (hypothesis, derandomized): a joint state that is missing,
-stale, stamped ahead of the clock or NaN, or of the wrong length; a reply that is missing, an error of
-the request, untrusted (NaN or negative distance, a monitored pair missing, another margin, a bad
-direction, closest points that disagree, a clear pair not proven far enough), naming no link of the
-robot, too old for the budget, late and not proving its pairs safe (a pair 0.5 mm beyond its safety
-distance, or link extents unknown for its scene version), or a command older than the budget by the
-time the law is done. The crane of the paper scene, its real law (controller.law) and the real trust,
-budget and late-answer checks decide; replies are decoded from msgpack as the client decodes them; a
-scripted clock gives the two reads of the core's age checks.
+Each cycle is generated with its defect named: a joint state that is missing, stale, stamped ahead of
+the clock or NaN, or of the wrong length; a reply that is missing, an error of the request, untrusted
+(a NaN or -inf distance, a pair answered twice or in the other order, a monitored pair missing, another
+margin, a bad direction, closest points that disagree, a clear pair not proven far enough), naming no
+link of the robot, too old for the budget, late and not proving its pairs safe (a pair 0.5 mm beyond
+its safety distance, a penetrating pair, link extents unknown for its scene version, a pair proven for
+the answer's age but not for the command's), or a command older than the budget by the time the law is
+done. 120 seeded sequences cover every defect kind (checked); hypothesis searches combinations of
+several in one cycle (derandomized) and shrinks a failing sequence. The crane of the paper scene, its
+real law (controller.law) and the real trust, budget and late-answer checks decide; replies are
+decoded from msgpack as the client decodes them; a scripted clock gives the two reads of the core's
+age checks.
 
 The oracle is the rule as written, over the generator's labels (not the core's own flags): a cycle
 with a defect is a stop naming that defect; a stop holds until ``resume_after`` clean cycles in a row;
