@@ -6,7 +6,7 @@ whichever points are closest: a closest point that switches to another feature
 makes no jump in the distance). So between two answers, for the joint states
 stamped t0 and t1 = t0 + dt, a pair's distance can change by at most
 
-    bound = delta_a + delta_b + obstacle + tol_m
+    bound = delta_a + delta_b + obstacle + contact + tol_m
 
 - delta_link: how far any point of a robot link can have moved in dt from the
   earlier state (q0, q̇0): late_answer.MotionBound.per_link (joint speeds and
@@ -20,6 +20,11 @@ stamped t0 and t1 = t0 + dt, a pair's distance can change by at most
   replaced cloud samples the same surface anew, off by up to its point spacing
   (the closest-point switching reserve: only a re-sampling moves a distance
   without motion). A static pair (v = 0) has no reserve;
+- contact: 0, unless one answer says penetrating (d <= 0) and the other not:
+  then contact_m. A penetration is measured to the true surface of the other
+  side's solid (the server's signed distance, -depth), a positive distance
+  between the point samples, which stay up to their spacing apart where the
+  true surfaces touch: across the sign the reading may step by that much;
 - tol_m: float64 rounding of the two answers.
 
 A clear pair is only known to be beyond the law's influence distance s for it:
@@ -60,15 +65,18 @@ class Allowance:
 
     cloud_period_s : the longest a cloud that can move goes between updates (a 10 Hz sensor: 0.1 s).
     resample_m : how far a replaced cloud's sampling of a surface can differ from the last one's (its
-        point spacing: serve-live's default 0.03 m). tol_m : rounding.
+        point spacing: serve-live's default 0.03 m). contact_m : how far two sampled surfaces can be apart
+        where the true ones touch (the coarser sampling: link clouds 0.009 m, scene solids 0.015 m, scans
+        0.03 m), the step a pair's reading may take across penetration. tol_m : rounding.
     """
 
     cloud_period_s: float = 0.1
     resample_m: float = 0.03
+    contact_m: float = 0.03
     tol_m: float = TOL_M
 
     def __post_init__(self) -> None:
-        for f in ("cloud_period_s", "resample_m", "tol_m"):
+        for f in ("cloud_period_s", "resample_m", "contact_m", "tol_m"):
             v = getattr(self, f)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"Allowance.{f}: expected a finite number >= 0, got {v!r}")
@@ -105,12 +113,14 @@ def sample_of(pairs: Iterable[Any], *, stamp_s: float, q: Any, qdot: Any, scene_
 
 
 def change_bound_m(moved_a: float, moved_b: float, speed_m_s: float, dt_s: float, *, same_version: bool,
-                   allowance: Allowance = Allowance()) -> float:
-    """How much a pair's distance may change between two answers dt_s apart (module docstring), metres."""
+                   allowance: Allowance = Allowance(), across_contact: bool = False) -> float:
+    """How much a pair's distance may change between two answers dt_s apart (module docstring), metres.
+    across_contact : one answer penetrating (d <= 0), the other not."""
     obstacle = 0.0
     if not same_version and speed_m_s > 0.0:
         obstacle = speed_m_s * (dt_s + allowance.cloud_period_s) + allowance.resample_m
-    return moved_a + moved_b + obstacle + allowance.tol_m
+    contact = allowance.contact_m if across_contact else 0.0
+    return moved_a + moved_b + obstacle + contact + allowance.tol_m
 
 
 def check_continuity(prev: AnswerSample, now: AnswerSample, *, motion: Any, links: Collection[str],
@@ -136,7 +146,7 @@ def check_continuity(prev: AnswerSample, now: AnswerSample, *, motion: Any, link
         if unknown:
             raise UntrustedDistance(f"pair ({a}, {b}): no extent known for {', '.join(unknown)} (continuity)")
         bound = change_bound_m(moved.get(a, 0.0), moved.get(b, 0.0), max(v0, v1), dt, same_version=same,
-                               allowance=allowance)
+                               allowance=allowance, across_contact=(d0 <= 0.0) != (d1 <= 0.0))
         s = seen_range_of(seen_range_m, a, b)
         lo0, hi0 = (s, math.inf) if math.isinf(d0) else (d0, d0)
         lo1, hi1 = (s, math.inf) if math.isinf(d1) else (d1, d1)

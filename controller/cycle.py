@@ -24,15 +24,23 @@ when the cycle must not command (a ProtectiveStop or a ValueError from the check
    with one value per joint;
 2. ``check_answered``: the request got a reply, not an error (ClientError: no fresh answer;
    ValueError: no request possible);
-3. ``check_trust``: every pair checked and every monitored pair there at the controller's margin
-   (controller.trust.check_pairs);
-4. ``check_answer_age``: the answer's poses, by the command (the law's allowance included), no older
+3. ``check_tied``: the reply echoes this cycle's question: its request id, the joint state's stamp and
+   the digest of the inputs the server used (controller.echo.check_echo): a replayed, crossed or
+   untied reply is no answer;
+4. ``check_trust``: every pair checked, every monitored pair there once, in the scene's order, at the
+   controller's margin, no pair outside the request (controller.trust.check_pairs);
+5. ``check_consistent``: each pair's closest point on a robot link lies within that link's extent
+   sphere (controller.trust.check_sides), and each pair changed since the last answer by no more than
+   the robot and the obstacle can have moved (controller.continuity); the links' extents are the
+   answer's scene version's, else the newest known (they change only with a link cloud); none known
+   yet: a stop;
+6. ``check_answer_age``: the answer's poses, by the command (the law's allowance included), no older
    than the budget's bound (controller.budget.answer_age_bound_s);
-5. ``late_answer_rule``: an answer that came after ``on_time_s``, or for poses older than
+7. ``late_answer_rule``: an answer that came after ``on_time_s``, or for poses older than
    ``on_time_age_s``, is used only when it proves every pair safe less what the links can have moved
    since (controller.late_answer); the law then sees the reduced distances;
-6. ``run_law``: ControlLaw.step (it raises ProtectiveStop when it has no safe command);
-7. ``check_command_age``: the command's own age, the law's time included, within the bound; a late
+8. ``run_law``: ControlLaw.step (it raises ProtectiveStop when it has no safe command);
+9. ``check_command_age``: the command's own age, the law's time included, within the bound; a late
    answer proven again for that age when the law overran its allowance.
 
 Then ``resume_rule``: out of a stop only after ``resume_after`` consecutive fresh, trusted answers (a
@@ -70,8 +78,10 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from clearance.client.errors import ClientError
+from clearance.controller.continuity import Allowance, check_continuity, link_spheres_world, sample_of
+from clearance.controller.echo import check_echo
 from clearance.controller.late_answer import late_views
-from clearance.controller.trust import PairView, ProtectiveStop, UntrustedDistance, check_pairs
+from clearance.controller.trust import PairView, ProtectiveStop, UntrustedDistance, check_pairs, check_sides
 from clearance.proto.control import MODE_AVOID, PROTECTIVE_STOP
 
 #: The baseline's joint-state age limit (``late_answers`` off: the fixed rule, no answer-age bound), s.
@@ -99,6 +109,10 @@ class CycleConfig:
     answers in a row that end a stop. expected_pairs : the monitored pairs -> their margins (m), each
     in every answer at that margin. motion_for : scene version -> the links' MotionBound, or None
     while unknown (loop.LinkExtents.motion_for: it fetches an unknown version off the loop).
+    motion_latest : the newest MotionBound known, of any version, or None (the consistency checks:
+    the links' extents change only when a link cloud is replaced, a world cloud's update changes the
+    scene version). allowance : what the continuity check allows beyond the robot's motion
+    (controller.continuity.Allowance); None: no consistency checks (a test of other rules).
     clock : monotonic seconds, read by the two age checks that must count the core's own time.
     """
 
@@ -114,6 +128,8 @@ class CycleConfig:
     resume_after: int
     expected_pairs: Mapping[tuple[str, str], float]
     motion_for: Callable[[int], Any]
+    motion_latest: Callable[[], Any] = lambda: None
+    allowance: Allowance | None = None
     clock: Callable[[], float] = time.monotonic
 
 
@@ -135,7 +151,8 @@ class CycleInputs:
     control.Goal that came since the last cycle, or None. reply : the DistanceReply (pairs,
     scene_version), or None: not asked (a joint state the core refuses) or ``error`` instead (the
     ClientError the request raised; a ValueError: no request could be made). rtt_s : the request's
-    round trip, s (NaN: not asked).
+    round trip, s (NaN: not asked). question : the request's controller.echo.Question (its id, the joint
+    state's stamp, the inputs' digest) that the reply must echo; None: not checked (a test of other rules).
     """
 
     state: Any
@@ -144,6 +161,7 @@ class CycleInputs:
     reply: Any = None
     error: BaseException | None = None
     rtt_s: float = math.nan
+    question: Any = None
 
 
 @dataclass(frozen=True)
@@ -154,7 +172,8 @@ class Memory:
     fresh_run : consecutive cycles with a fresh, trusted answer (resume_rule). leg, mode : the last
     goal's (echoed in status and telemetry). refused : why the last goal was refused ("" if it was not).
     protective_stops : stops begun (a cycle that stops after one that commanded, or the first).
-    late_used : commands issued on a late answer.
+    late_used : commands issued on a late answer. last_sample : the last trusted answer
+    (controller.continuity.AnswerSample), the next one's baseline, or None.
     """
 
     stopped: bool = False
@@ -165,6 +184,7 @@ class Memory:
     refused: str = ""
     protective_stops: int = 0
     late_used: int = 0
+    last_sample: Any = None
 
 
 @dataclass
@@ -280,16 +300,48 @@ def check_answered(work: Work, config: CycleConfig) -> None:
     raise Stop(f"{what} ({type(exc).__name__}: {exc})")
 
 
+def check_tied(work: Work, config: CycleConfig) -> None:
+    """Step 3: the reply is the answer to this cycle's question (controller.echo.check_echo: the echoed
+    request id, joint-state stamp and inputs' digest); a replay of an earlier cycle's, a crossed one, or
+    one from a server that does not tie its replies, is no answer."""
+    if work.inputs.question is not None:
+        check_echo(work.inputs.reply, work.inputs.question)
+
+
 def check_trust(work: Work, config: CycleConfig) -> None:
-    """Step 3: every pair of the reply trusted (controller.trust.check_pairs: numbers, directions, closest
-    points, a clear pair proven beyond the law's influence distance) and every monitored pair there, at
-    the controller's margin."""
-    work.views = work.trusted = check_pairs(work.inputs.reply.pairs, seen_range_m=config.law.influence_m,
-                                            expected=config.expected_pairs)
+    """Step 4: every pair of the reply trusted (controller.trust.check_pairs: numbers, directions, closest
+    points, a clear pair proven beyond the law's influence distance), every monitored pair there once, in
+    the scene's order, at the controller's margin, and no pair naming none of the robot's links."""
+    law = config.law
+    work.views = work.trusted = check_pairs(work.inputs.reply.pairs, seen_range_m=law.influence_m,
+                                            expected=config.expected_pairs, links=law.kin.links)
+
+
+def check_consistent(work: Work, config: CycleConfig) -> None:
+    """Step 5: the pairs' closest points on the robot's links within those links' extent spheres
+    (controller.trust.check_sides: a pair whose names and geometry disagree), and no pair changed since
+    the last trusted answer by more than the robot's links and the obstacle's speed bound can have moved
+    it (controller.continuity.check_continuity: a pair at 0.15 m that reads clear a period later). This
+    answer becomes the next one's baseline, passed or refused (a genuine jump stops once). The links'
+    extents: the answer's scene version's, else the newest known; none known yet: a stop."""
+    if config.allowance is None:
+        return
+    st, reply, law = work.inputs.state, work.inputs.reply, config.law
+    sample = sample_of(reply.pairs, stamp_s=st.stamp_s, q=st.q, qdot=st.qdot, scene_version=reply.scene_version)
+    work.carry["last_sample"] = sample
+    motion = config.motion_for(reply.scene_version) or config.motion_latest()
+    if motion is None:
+        raise UntrustedDistance("the links' extents are not known yet: the answer cannot be checked against what "
+                                "the robot can have moved")
+    check_sides(work.trusted, link_spheres_world(motion, st.q))
+    prev = work.memory.last_sample
+    if prev is not None:
+        check_continuity(prev, sample, motion=motion, links=law.kin.links, seen_range_m=law.influence_m,
+                         allowance=config.allowance)
 
 
 def check_answer_age(work: Work, config: CycleConfig) -> None:
-    """Step 4: the answer's poses, by the time the command goes out (now, plus the law's allowance), at
+    """Step 6: the answer's poses, by the time the command goes out (now, plus the law's allowance), at
     most max_answer_age_s old: the budget's latency covers no older answer. Reads the clock."""
     st = work.inputs.state
     work.answer_age_s = age = config.clock() - st.stamp_s + config.law_allowance_s
@@ -301,7 +353,7 @@ def check_answer_age(work: Work, config: CycleConfig) -> None:
 
 
 def late_answer_rule(work: Work, config: CycleConfig) -> None:
-    """Step 5: a late answer (after on_time_s, or for poses older than on_time_age_s) only when every pair,
+    """Step 7: a late answer (after on_time_s, or for poses older than on_time_age_s) only when every pair,
     less what its links can have moved since its joint state (controller.late_answer), stays beyond its
     safety distance; the law then sees the reduced distances. The baseline (late_answers off) stops on
     every answer after on_time_s. Unknown link extents for the reply's scene version: a stop."""
@@ -329,7 +381,7 @@ def _prove_late(work: Work, config: CycleConfig, age_s: float, what: str) -> tup
 
 
 def run_law(work: Work, config: CycleConfig) -> None:
-    """Step 6: the law (controller.law.ControlLaw.step, eqs 3-11) on the joints and the checked pairs. It
+    """Step 8: the law (controller.law.ControlLaw.step, eqs 3-11) on the joints and the checked pairs. It
     runs while stopped too (its checks count); it raises ProtectiveStop when it has no safe command (a
     contact first seen without a direction, the safety filter infeasible), ValueError on pairs it cannot
     read (a pair naming no link of the model)."""
@@ -337,7 +389,7 @@ def run_law(work: Work, config: CycleConfig) -> None:
 
 
 def check_command_age(work: Work, config: CycleConfig) -> None:
-    """Step 7: the command acts on poses at most max_answer_age_s old when it goes out (now: the law's time
+    """Step 9: the command acts on poses at most max_answer_age_s old when it goes out (now: the law's time
     counts); a late answer is proven again for that age when the law took longer than its allowance.
     Reads the clock."""
     age_cmd = config.clock() - work.inputs.state.stamp_s
@@ -350,7 +402,8 @@ def check_command_age(work: Work, config: CycleConfig) -> None:
 
 #: The checks of one cycle, in order (module docstring). A new rule is one more entry.
 STEPS: tuple[Callable[[Work, CycleConfig], None], ...] = (
-    check_joint_state, check_answered, check_trust, check_answer_age, late_answer_rule, run_law, check_command_age)
+    check_joint_state, check_answered, check_tied, check_trust, check_consistent, check_answer_age, late_answer_rule,
+    run_law, check_command_age)
 
 
 def run_steps(work: Work, config: CycleConfig) -> str | None:

@@ -27,9 +27,13 @@ of tau = 50 ms, the rest being the period and the valve lag).
 Fail-safe: a cycle without a fresh distance answer (server gone, erroring, no
 answer within the wait, a late one that does not prove the pairs safe, one
 too old for the budget), with an answer that cannot be trusted
-(controller.trust: a NaN or negative distance, a bad direction, closest
-points that disagree with it, a bad margin, a monitored pair missing, a clear
-pair not proven beyond the law's influence distance), without a fresh joint
+(controller.trust: a NaN distance, a bad direction, closest points that
+disagree with it, a bad margin, a monitored pair missing or answered twice, a
+clear pair not proven beyond the law's influence distance), one not tied to
+its question (controller.echo: the request's id, the joint state's stamp and
+the inputs' digest echoed), one that disagrees with the last answer by more
+than the robot and the obstacles can have moved (controller.continuity), or
+whose closest points do not lie on their links, without a fresh joint
 state, or for which the law has no safe command (a contact first seen without
 a direction; the safety filter infeasible) commands zero velocity with the
 ``stop`` flag at once and reports PROTECTIVE_STOP; motion resumes only after
@@ -87,6 +91,9 @@ class ControlConfig:
     goal : an initial TCP goal (3,), world frame, metres (None: wait for one on Zenoh).
     record_path : write every cycle's record there (.npz) at exit.
     law_overrides : Gains fields to override (name -> value).
+    cloud_period_s : the longest a moving cloud (a sensor's live layer, a tracked object) goes between
+    updates on the server: the continuity check allows its obstacle's speed bound over that much more
+    than the time between two answers (controller.continuity.Allowance).
     """
 
     scene_path: str | None = None
@@ -104,6 +111,7 @@ class ControlConfig:
     mode: str = "avoid"
     record_path: str | None = None
     law_overrides: tuple[tuple[str, float], ...] = ()
+    cloud_period_s: float = 0.1
     transport: TransportConfig = field(default_factory=TransportConfig)
 
 
@@ -155,6 +163,12 @@ class LinkExtents:
         self._want.set()
         self._thread = threading.Thread(target=self._run, name="clearance-control-extents", daemon=True)
         self._thread.start()
+
+    def latest(self) -> Any:
+        """The newest MotionBound read, of whatever scene version (None before the first): the links' extents
+        change only when a link cloud is replaced, and a world cloud's update changes the scene version."""
+        with self._lock:
+            return self._motion
 
     def motion_for(self, scene_version: int) -> Any:
         with self._lock:
@@ -301,7 +315,8 @@ class Controller(Lifecycle):
 
     def _load_robot(self, table: dict, scene_path: Any) -> None:
         """The robot of the scene and its law: ``model``, ``law``, ``expected_pairs`` (the monitored pairs ->
-        their margins: each must be in every answer, at that margin) and ``_ask`` (q -> the distance reply)."""
+        their margins: each must be in every answer, at that margin) and ``_ask`` ((joint state, the cycle's
+        sequence number) -> (its controller.echo.Question, the distance reply tied to it))."""
         from clearance.controller.arm_scene import is_urdf_robot
 
         if is_urdf_robot(table, self.config.robot):
@@ -312,6 +327,7 @@ class Controller(Lifecycle):
     def _load_arm(self, table: dict, scene_path: Any) -> None:
         """A URDF arm (controller.arm_scene): the poses of its link clouds come from the controller's model."""
         from clearance.controller.arm_scene import cloud_poses, load_arm
+        from clearance.controller.echo import Question
         from clearance.controller.law import ControlLaw, arm_gains
 
         setup = load_arm(table, self.config.robot, scene_path)
@@ -320,11 +336,18 @@ class Controller(Lifecycle):
         self.law = ControlLaw(self.model, arm_gains(setup, dict(self.config.law_overrides)))
         self.expected_pairs = {(a, b): m for a, b, m in setup.pairs}
         clouds = setup.link_clouds_names
-        self._ask = lambda q: self.client.distance(poses=cloud_poses(setup, q, clouds))  # noqa: E731
+
+        def ask(st: Any, seq: int) -> tuple[Any, Any]:
+            poses = cloud_poses(setup, st.q, clouds)
+            question = Question.of(seq, st.stamp_s, poses=poses)
+            return question, self.client.distance(poses=poses, request_id=seq, state_stamp_s=st.stamp_s)
+
+        self._ask = ask
 
     def _load_crane(self, table: dict) -> None:
         """The scene's crane (its DH model; the server poses it from the joints); its pairs' ranges checked
         against the law's influence distances (an arm's: arm_gains checks them)."""
+        from clearance.controller.echo import Question
         from clearance.controller.law import ControlLaw, Gains
         from clearance.server.scene import robot_from_scene
 
@@ -339,7 +362,12 @@ class Controller(Lifecycle):
             if (a, b) in self.expected_pairs and r is not None and not r >= self.law.influence_m(a, b):
                 raise ValueError(f"pairs[{i}].range_m: expected >= the law's influence distance "
                                  f"{self.law.influence_m(a, b)} m for pair ({a}, {b}), got {r}")
-        self._ask = lambda q: self.client.distance(robot=cfg.robot, q=q)  # noqa: E731
+
+        def ask(st: Any, seq: int) -> tuple[Any, Any]:
+            question = Question.of(seq, st.stamp_s, robot=cfg.robot, q=st.q)
+            return question, self.client.distance(robot=cfg.robot, q=st.q, request_id=seq, state_stamp_s=st.stamp_s)
+
+        self._ask = ask
 
     def _check_timing(self) -> float:
         """The budget's answer-age bound (controller.budget), checked against the wait and the period."""
@@ -394,6 +422,7 @@ class Controller(Lifecycle):
     # -------------------------------------------------------------- the loop
     def cycle_config(self) -> Any:
         """The decision core's CycleConfig (controller.cycle) from the configuration and what startup set."""
+        from clearance.controller.continuity import Allowance
         from clearance.controller.cycle import CycleConfig, age_limits
 
         cfg = self.config
@@ -402,7 +431,8 @@ class Controller(Lifecycle):
                            on_time_age_s=cfg.on_time_age_s, late_answers=cfg.late_answers, state_limit_s=state_limit,
                            max_answer_age_s=max_age, law_allowance_s=cfg.law_allowance_s,
                            resume_after=cfg.resume_after, expected_pairs=self.expected_pairs,
-                           motion_for=self.extents.motion_for, clock=time.monotonic)
+                           motion_for=self.extents.motion_for, motion_latest=self.extents.latest,
+                           allowance=Allowance(cloud_period_s=cfg.cloud_period_s), clock=time.monotonic)
 
     def serve_forever(self) -> None:
         core = self.cycle_config()
@@ -426,9 +456,9 @@ class Controller(Lifecycle):
             self._goal_pending = None
         st = self._state
         now_mono = time.monotonic()
-        reply, error, rtt = self._request(st, now_mono, core)
+        question, reply, error, rtt = self._request(st, now_mono, core, seq)
         tc = pc()
-        d = decide(CycleInputs(st, now_mono, goal, reply, error, rtt), self.memory, core)
+        d = decide(CycleInputs(st, now_mono, goal, reply, error, rtt, question), self.memory, core)
         compute = pc() - tc
         self.pub_cmd.put(self._c.JointCommand(seq, time.monotonic(), d.qdot, d.stop).encode())
         self.memory = d.memory
@@ -441,20 +471,22 @@ class Controller(Lifecycle):
             log.log(level, "clearance control: %s", message)
         self._publish_status(d, now_mono, seq)
 
-    def _request(self, st: Any, now_mono: float, core: Any) -> tuple[Any, BaseException | None, float]:
-        """(reply, error, round trip s) of the distance request for the joint state; not asked (None, None,
-        NaN) for a joint state the core refuses (controller.cycle.joint_state_problem)."""
+    def _request(self, st: Any, now_mono: float, core: Any,
+                 seq: int) -> tuple[Any, Any, BaseException | None, float]:
+        """(question, reply, error, round trip s) of the distance request for the joint state, its id the cycle's
+        sequence number; not asked (None, None, None, NaN) for a joint state the core refuses
+        (controller.cycle.joint_state_problem)."""
         from clearance.client.errors import ClientError
         from clearance.controller.cycle import joint_state_problem
 
         if joint_state_problem(st, now_mono, core) is not None:
-            return None, None, math.nan
+            return None, None, None, math.nan
         tq = time.perf_counter()
         try:
-            reply = self._ask(st.q)
+            question, reply = self._ask(st, seq)
         except (ClientError, ValueError) as exc:  # ValueError: e.g. no poses of the arm's clouds for these joints
-            return None, exc, time.perf_counter() - tq
-        return reply, None, time.perf_counter() - tq
+            return None, None, exc, time.perf_counter() - tq
+        return question, reply, None, time.perf_counter() - tq
 
     def _record(self, seq: int, d: Any, row: tuple[float, ...]) -> None:
         """The cycle's record (CycleLog) and its telemetry (row: control.TELEMETRY_FIELDS)."""
@@ -520,6 +552,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="on: a late answer is used when it still proves every pair safe; off: the fixed rule "
                              "before (a 5 ms wait, every later answer a protective stop), the baseline (default on)")
     parser.add_argument("--resume-after", type=int, default=2, help="fresh answers needed to resume (default 2)")
+    parser.add_argument("--cloud-period-s", type=float, default=0.1,
+                        help="the longest a moving cloud (a sensor's live layer) goes between updates on the server: "
+                             "an answer may differ from the last by the obstacle's speed bound over that much more "
+                             "than the time between them (default 0.1 s; serve-live at 1 Hz: 1.0)")
     parser.add_argument("--goal", help="initial TCP goal x,y,z (metres, world frame); else wait for one on Zenoh")
     parser.add_argument("--law", choices=("avoid", "cbf", "paper", "conventional"), default="avoid",
                         help="law of the --goal: avoid (the full APF law), cbf (the safety filter), paper (the "
@@ -547,7 +583,7 @@ def config_from_args(args: argparse.Namespace) -> ControlConfig:
                          robot=args.robot,
                          period_s=args.period_s, query_timeout_s=args.query_timeout_s, on_time_s=args.on_time_s,
                          late_answers=args.late_answers == "on",
-                         resume_after=args.resume_after,
+                         resume_after=args.resume_after, cloud_period_s=args.cloud_period_s,
                          goal=goal, mode=args.law, record_path=args.record, law_overrides=tuple(overrides),
                          transport=TransportConfig.from_args(args))
 

@@ -606,9 +606,10 @@ class CloudInfo(Message, frozen=True):
     """One cloud: name, frame, point count, version (bumped on replace), sha256 of its points.
 
     sha256 : hex digest of the points as little-endian float64, C order ((n, 3) row-major).
-    centre_local_m, radius_m : a sphere in the cloud's own frame holding every point (centre:
-        the middle of the points' bounding box), metres; None from a server that does not say
-        (a controller uses it to bound how far a link can move while an answer is late).
+    centre_local_m, radius_m : a sphere in the cloud's own frame holding every point, and the cloud's
+        solid when it samples one (centre: the middle of the points' bounding box), metres; None from a
+        server that does not say (a controller uses it to bound how far a link can move while an
+        answer is late, and to check that a pair's closest point lies on its link).
     speed_bound_m_s : how fast the cloud's points can move unposed, m/s: declared (a scene file, a
         put, a live layer), else 0 for a static cloud and LIVE_SPEED_BOUND_M_S for a world cloud
         replaced without a declared bound; None from a server that does not say.

@@ -416,6 +416,11 @@ class Service:
             p = c.points_local
             centre = (p.min(axis=0) + p.max(axis=0)) / 2.0 if len(p) else np.zeros(3)
             radius = float(np.sqrt(((p - centre) ** 2).sum(axis=1).max())) if len(p) else 0.0
+            solid = getattr(c, "solid", None)
+            if solid is not None and len(solid.parts):  # the sphere holds the solid too: a penetrating pair's
+                # closest point on the true surface may lie between the samples (each part's bounding sphere)
+                parts = solid.parts
+                radius = max(radius, float((np.linalg.norm(parts[:, 16:19] - centre, axis=1) + parts[:, 19]).max()))
             got = self._sha[c] = (points_sha256(p), tuple(float(x) for x in centre), radius)
         sha, centre, radius = got
         return CloudInfo(c.name, c.frame, c.size, c.version, sha, centre, radius, self.speeds.of(c.name))

@@ -277,3 +277,15 @@ def test_true_closest_points_lie_in_their_link_spheres_and_swapped_ones_are_refu
             else:
                 check_sides([swapped], spheres)  # inside the sphere: the geometry cannot tell; the order check does
     assert checked > 60 and swapped_refused > checked // 2
+
+
+def test_a_reading_across_penetration_may_step_by_the_sampling():
+    """A penetration is measured to the true solid surface, a positive distance between point samples: across the
+    sign a pair may step by Allowance.contact_m more than the motion (the arm demo's conventional legs stepped
+    2.7 mm -> -1.7 mm in a period); on one side of it, no more than the motion."""
+    from clearance.controller.continuity import Allowance, change_bound_m
+
+    a = Allowance()
+    assert change_bound_m(0.001, 0.0, 0.0, 0.01, same_version=True, allowance=a, across_contact=True) == \
+        pytest.approx(0.001 + a.contact_m + a.tol_m)
+    assert change_bound_m(0.001, 0.0, 0.0, 0.01, same_version=True, allowance=a) == pytest.approx(0.001 + a.tol_m)

@@ -303,6 +303,8 @@ def defect(s: Spec, late_answers: bool, has_goal: bool = True) -> str | None:
         return REQUEST_DEFECTS[s.answer]
     if s.answer in TRUST_DEFECTS:
         return TRUST_DEFECTS[s.answer]
+    if s.answer == "unknown_link":  # the trust check holds every pair to the robot's links (and the request)
+        return "names none of the robot's links"
     if late_answers and s.timing == "too_old":
         return "too old for the budget"
     if _late_rtt(s) and not late_answers:
@@ -314,10 +316,6 @@ def defect(s: Spec, late_answers: bool, has_goal: bool = True) -> str | None:
             return "may have closed since, is not beyond its safety distance"
         if s.answer == "marginal" and s.timing == "late_overrun":
             return ", by the command "
-        if s.answer == "unknown_link":
-            return "no extent known for a robot link of pair (payload, environment)"
-    if s.answer == "unknown_link" and has_goal:
-        return "pair ('payload', 'environment') names no link of the robot"
     if late_answers and s.timing == "command_too_old":
         return "the command would act on poses"
     return None
@@ -533,8 +531,8 @@ def test_every_step_is_named_and_documented():
     import clearance.controller.cycle as cycle
 
     names = [f.__name__ for f in STEPS]
-    assert names == ["check_joint_state", "check_answered", "check_trust", "check_answer_age", "late_answer_rule",
-                     "run_law", "check_command_age"]
+    assert names == ["check_joint_state", "check_answered", "check_tied", "check_trust", "check_consistent",
+                     "check_answer_age", "late_answer_rule", "run_law", "check_command_age"]
     positions = [cycle.__doc__.index(f"``{n}``") for n in names]
     assert positions == sorted(positions) and all(f.__doc__ for f in STEPS)
 
@@ -568,3 +566,97 @@ def test_the_pacer_counts_a_late_cycle_and_the_ticks_it_skipped():
     skipped = round((pacer.tick - t_first) / 0.01) - 1
     assert skipped >= 2 and pacer.misses == 1 + skipped
     assert 0.0 < slack <= 0.01 and pacer.tick > time.perf_counter()
+
+
+# ---------------------------------------------------------------------- answers tied to their question
+def _tied(s: Spec, k: int, clock: ScriptedClock, **echo) -> CycleInputs:
+    """Cycle k's inputs with the question the shell asks and a reply that echoes it (``echo`` overrides a field
+    of the echo: request_id, state_stamp_s, inputs_sha256) or, with ``pairs``, a reply with those pairs."""
+    import msgspec
+
+    from clearance.controller.echo import Question
+
+    from clearance.controller.continuity import link_spheres_world
+
+    inputs, _ = inputs_of(s, k, clock)
+    st = inputs.state
+    question = Question.of(k, st.stamp_s, robot="crane", q=st.q)
+    fields = {"request_id": k, "state_stamp_s": st.stamp_s, "inputs_sha256": question.inputs_sha256, **echo}
+    centres = {a: c for a, (c, _) in link_spheres_world(MOTION, Q0).items()}
+    pairs = tuple(p if not math.isfinite(p.distance_m) else  # point a on its link: its extent sphere's centre
+                  msgspec.structs.replace(p, point_a_world=centres[p.a],
+                                          point_b_world=centres[p.a] - p.distance_m * np.asarray(p.direction_world))
+                  for p in inputs.reply.pairs)
+    reply = msgspec.structs.replace(inputs.reply, pairs=pairs, **fields)
+    return replace(inputs, question=question, reply=reply)
+
+
+def _checked_config(clock: ScriptedClock, *, motion=MOTION) -> CycleConfig:
+    """The loop's configuration with the consistency checks on (its default Allowance)."""
+    from clearance.controller.continuity import Allowance
+
+    return replace(config_of(1, True, clock), motion_latest=lambda: motion, allowance=Allowance())
+
+
+def _decide_all(cfg: CycleConfig, inputs: list) -> list:
+    """Each cycle's inputs made just before it is decided (they load the scripted clock): callables."""
+    memory, out = Memory(), []
+    for make in inputs:
+        d = decide(make(), memory, cfg)
+        memory = d.memory
+        out.append(d)
+    return out
+
+
+def test_a_reply_not_tied_to_this_cycles_question_is_a_stop():
+    """A replayed (an earlier cycle's id), untied (no id), re-stamped or re-computed (other inputs) reply is a
+    stop naming it; the same reply with the right echo commands."""
+    ok = Spec("fresh", "near", "on_time", "reach", 0.5, True, False)
+    cases = {None: None, "an earlier cycle's": {"request_id": 1}, "without the request's id": {"request_id": None},
+             "for the joint state stamped": {"state_stamp_s": 12.5},
+             "for other inputs": {"inputs_sha256": "0" * 64}}
+    for why, echo in cases.items():
+        clock = ScriptedClock()
+        cfg = _checked_config(clock)
+        ds = _decide_all(cfg, [lambda: _tied(ok, 2, clock), lambda: _tied(ok, 3, clock, **(echo or {}))])
+        assert not ds[0].stop, ds[0].reason
+        if why is None:
+            assert not ds[1].stop, ds[1].reason
+        else:
+            assert ds[1].stop and ("not this cycle's" if why == "an earlier cycle's" else why) in ds[1].reason, (why,
+                                                                                                          ds[1].reason)
+
+
+def test_an_answer_that_changed_more_than_anything_can_move_is_a_stop():
+    """Continuity at the core: the grabber's pair clear, then 0.15 m one period later (farther than the crane and a
+    static world can move it) is a stop; the same two answers far apart in time are not; with no link extents
+    known at all, no answer is checked and none is used."""
+    clear = Spec("fresh", "clear", "on_time", "reach", 0.5, True, False)
+    near = Spec("fresh", "near", "on_time", None, 0.0, True, False)  # 0.15 m
+    clock = ScriptedClock()
+    ds = _decide_all(_checked_config(clock), [lambda: _tied(clear, 2, clock), lambda: _tied(near, 3, clock)])
+    assert not ds[0].stop and ds[1].stop and "more than the" in ds[1].reason, ds[1].reason
+    clock = ScriptedClock()
+    ds = _decide_all(_checked_config(clock), [lambda: _tied(clear, 2, clock),
+                                               lambda: _tied(near, 300, clock)])  # 2.98 s later
+    assert not ds[1].stop, ds[1].reason
+    clock = ScriptedClock()
+    cfg = replace(_checked_config(clock, motion=None), motion_for=lambda v: None)
+    ds = _decide_all(cfg, [lambda: _tied(clear, 2, clock)])
+    assert ds[0].stop and "extents are not known yet" in ds[0].reason
+
+
+def test_a_closest_point_off_its_link_is_a_stop():
+    """A pair whose names and geometry disagree (its point on the grabber 5 m from the grabber) is a stop."""
+    import msgspec
+
+    ok = Spec("fresh", "near", "on_time", "reach", 0.5, True, False)
+    clock = ScriptedClock()
+    x = _tied(ok, 2, clock)
+    g = x.reply.pairs[0]
+    off = np.array([5.0, 0.0, 0.0])
+    moved = msgspec.structs.replace(g, point_a_world=np.asarray(g.point_a_world) + off,
+                                    point_b_world=np.asarray(g.point_b_world) + off)
+    x = replace(x, reply=msgspec.structs.replace(x.reply, pairs=(moved, *x.reply.pairs[1:])))
+    d = decide(x, Memory(), _checked_config(clock))
+    assert d.stop and "outside its extent" in d.reason, d.reason

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from clearance.controller.arm_scene import cloud_poses, load_arm, resolve_scene
+from clearance.controller.late_answer import LinkSphere, MotionBound
 from clearance.controller.law import ControlLaw, Gains
 from clearance.controller.loop import ControlConfig, Controller, CycleLog
 from clearance.proto import control
@@ -36,15 +37,24 @@ class _Publisher:
         self.msgs.append(payload)
 
 
-class _NoExtents:  # the late-answer rule then stops (no answer here is late, though)
+class _Extents:
+    """No answer here is late: the late-answer rule's extents of the answer's version stay unknown (it would
+    stop); the consistency checks get the newest known, a sphere of 0.5 m about every link's origin (the
+    answers are all clear: nothing of theirs lies on a link)."""
+
+    motion = MotionBound(SETUP.kin, {link: LinkSphere(np.zeros(3), 0.5) for link in SETUP.kin.links})
+
     def motion_for(self, version: int) -> None:
         return None
+
+    def latest(self) -> MotionBound:
+        return self.motion
 
 
 def _clear(a: str, b: str, m: float) -> SimpleNamespace:
     nan3 = np.full(3, np.nan)
     return SimpleNamespace(a=a, b=b, distance_m=math.inf, lower_bound_m=0.3, point_a_world=nan3,
-                           point_b_world=nan3, direction_world=np.zeros(3), margin_m=m)
+                           point_b_world=nan3, direction_world=np.zeros(3), margin_m=m, obstacle_speed_m_s=0.0)
 
 
 def _answer(margin_of=lambda a, b, m: m, extra=()) -> SimpleNamespace:
@@ -60,14 +70,14 @@ def _run(stamp, answer=_answer, q=Q0) -> dict:
     ctl.law = ControlLaw(SETUP.kin, Gains(**SETUP.gains))
     ctl.expected_pairs = {(a, b): m for a, b, m in SETUP.pairs}
     ctl.max_answer_age_s = 0.03
-    ctl.extents = _NoExtents()
+    ctl.extents = _Extents()
     ctl.pub_cmd, ctl.pub_status, ctl.pub_tel = _Publisher(), _Publisher(), _Publisher()
     ctl.log = CycleLog(control.TELEMETRY_FIELDS, SETUP.kin.dof)
     ctl._goal_pending = control.Goal((0.5, -0.2, 0.4), "avoid", "t")
 
-    def ask(qs):
-        cloud_poses(SETUP, qs, SETUP.link_clouds_names)  # what the real request computes before it is sent
-        return answer()
+    def ask(st, seq):  # (no question: the echo is the subject of test_untrusted_answers, over real processes)
+        cloud_poses(SETUP, st.q, SETUP.link_clouds_names)  # what the real request computes before it is sent
+        return None, answer()
 
     ctl._ask = ask
     seq = [0]
@@ -112,7 +122,7 @@ def test_a_joint_state_that_is_not_fresh_by_this_clock_stops(case, stamp):
     ("an answer with a pair naming no link of the arm", {"answer": lambda: _answer(extra=[
         SimpleNamespace(a="payload", b="table", distance_m=0.1, lower_bound_m=0.1,
                         point_a_world=np.array([0.5, 0.0, 0.1]), point_b_world=np.array([0.5, 0.0, 0.0]),
-                        direction_world=np.array([0.0, 0.0, 1.0]), margin_m=0.05)])}),
+                        direction_world=np.array([0.0, 0.0, 1.0]), margin_m=0.05, obstacle_speed_m_s=0.0)])}),
     ("an answer at another margin than the scene's", {"answer": lambda: _answer(margin_of=lambda a, b, m: 0.0)}),
 ])
 def test_input_the_loop_cannot_use_is_a_stop_not_its_end(case, kw):
