@@ -24,7 +24,9 @@ by at most
   over the links; s < 1/2, i.e. short ages).
 
 A pair's distance d (link a to an obstacle, or to link b of the same robot)
-then is at least d - delta_a (- delta_b) now. A late answer is used only when
+then is at least d - delta_a (- delta_b) - v_obs age now, v_obs the pair's
+obstacle speed bound (``obstacle_speed_m_s``: what its other side may have
+closed on its own since; 0 for static clouds). A late answer is used only when
 that still exceeds the pair's safety distance for every pair (a clear pair:
 its proven lower bound); the law then sees those reduced distances. Otherwise
 the cycle is a protective stop, as before. Answers older than the budget's
@@ -108,19 +110,21 @@ class MotionBound:
         return {link: v + second for link, v in first.items()}
 
 
-def reserve_m(view: PairView, moved: Mapping[str, float]) -> float:
-    """How much a pair's distance may have shrunk: the motion of its robot link(s)."""
-    return moved.get(view.a, 0.0) + moved.get(view.b, 0.0)
+def reserve_m(view: PairView, moved: Mapping[str, float], age_s: float = 0.0) -> float:
+    """How much a pair's distance may have shrunk in ``age_s``: the motion of its robot link(s) (``moved``),
+    and the obstacle's at its speed bound."""
+    return moved.get(view.a, 0.0) + moved.get(view.b, 0.0) + view.obstacle_speed_m_s * max(0.0, age_s)
 
 
 def late_views(views: Sequence[PairView], moved: Mapping[str, float], *, links: Any, seen_range_m: SeenRange,
-               what: str) -> tuple[list[PairView], float]:
+               what: str, age_s: float = 0.0) -> tuple[list[PairView], float]:
     """The pairs of a late answer, each distance reduced by what its link(s) may have moved
     since; UntrustedDistance (a protective stop) when a pair is then no longer proven beyond its
     safety distance, or a robot link of a pair (``links``: the robot's link names) has no
     known extent. A clear pair is proven beyond
     ``seen_range_m`` (controller.trust: one number, or per pair, the law's ``influence_m``) and stays clear. Returns (the views in the answer's
-    order, the largest reserve taken, m). ``what`` names the answer in the message."""
+    order, the largest reserve taken, m). ``what`` names the answer in the message; ``age_s`` the answer's age
+    (s), over which a pair's obstacle may have come on at its speed bound."""
     out = []
     worst = 0.0
     for v in views:
@@ -128,7 +132,7 @@ def late_views(views: Sequence[PairView], moved: Mapping[str, float], *, links: 
         if unknown or not (v.a in links or v.b in links):
             raise UntrustedDistance(f"{what}: no extent known for {', '.join(unknown) or 'a robot link'} "
                                     f"of pair ({v.a}, {v.b})")
-        r = reserve_m(v, moved)
+        r = reserve_m(v, moved, age_s)
         worst = max(worst, r)
         left = (seen_range_of(seen_range_m, v.a, v.b) if math.isinf(v.distance_m) else v.distance_m) - r
         if not left > v.margin_m:

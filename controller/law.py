@@ -54,7 +54,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from clearance.controller.budget import allowed_closing_speed, budget_scale
+from clearance.controller.budget import budget_scale, required_rate_m_s
+from clearance.controller.evade import retreat
 from clearance.controller.fields import (  # noqa: F401  (re-exported: the paper's pieces)
     activation,
     attraction,
@@ -65,6 +66,7 @@ from clearance.controller.fields import (  # noqa: F401  (re-exported: the paper
     repulsion,
 )
 from clearance.controller.linalg import (  # noqa: F401  (re-exported)
+    BALL_COS,
     common_scale,
     damped_from_svd,
     damped_lstsq,
@@ -75,7 +77,9 @@ from clearance.controller.linalg import (  # noqa: F401  (re-exported)
     scale_to_limits,
     truncated_pinv,
 )
+from clearance.controller.nullspace import keep_pairs_open
 from clearance.controller.robot import Frames, RobotKinematics, as_kinematics, distance_gradient, relative_jacobian  # noqa: F401
+from clearance.controller.stopping import brake_time_bounds_s, brake_time_s, closing_while_stopping_m, stop_ramp
 from clearance.controller.trust import NoSafeCommand, PairView, ProtectiveStop, UntrustedDistance, check_pairs  # noqa: F401
 from clearance.proto.errors import InvalidInput
 
@@ -87,7 +91,7 @@ MODE_CBF = "cbf"
 MODES = (MODE_AVOID, MODE_CONVENTIONAL, MODE_PAPER, MODE_CBF)
 
 #: States a step reports (the same strings as clearance.proto.control).
-IDLE, MOVING, REACHED, STALLED, ESCAPING = "idle", "moving", "reached", "stalled", "escaping"
+IDLE, MOVING, REACHED, STALLED, ESCAPING, EVADING = "idle", "moving", "reached", "stalled", "escaping", "evading"
 
 
 @dataclass(frozen=True)
@@ -182,8 +186,9 @@ class Gains:
         and room for a late answer), the period (10 ms), the valve lag (10 ms).
         The loop refuses older answers (controller.budget.answer_age_bound_s).
     actuator_lag_s : the part of latency_s the valves take to follow a command.
-    brake_m_s2 : the deceleration the budget counts on (<= tcp_acc_max_m_s2: the
-        law's own acceleration limit must allow it).
+    brake_m_s2 : the TCP's deceleration bound in a stop the budget counts on (the stop time
+        T = max(max_j |qdot_j| / a_max_j, |J_G qdot| / min(brake_m_s2, tcp_acc_max_m_s2)),
+        controller.stopping: the law's own acceleration limits allow that ramp).
     cbf_gamma : the filter's rate, 1/s: d' >= -gamma (d - d_safe).
     cbf_slide_reserve_s : the filter takes this many seconds of the closest points' sliding
         speed off the distance (closest-point switching of discrete clouds).
@@ -262,8 +267,11 @@ class LawOutput:
     qdot : (dof,) joint velocity command, rad/s / m/s: what is sent. pdot : (3,)
     the TCP velocity it commands (J_G qdot). p_tcp : (3,) world. error_m :
     |p_d - p| to the final goal. state : IDLE | MOVING | ESCAPING | REACHED |
-    STALLED. d_min_m : smallest pair distance seen (inf: all clear). scale : the
+    STALLED | EVADING. d_min_m : smallest pair distance seen (inf: all clear). scale : the
     command's overall reduction by the joint speed limits and the budget.
+    evading_pair : (a, b) of the pair whose row the retreat meets worst (EVADING only);
+    time_to_contact_s : that pair's distance over its closing speed at the obstacle's bound under
+    this command (v_obs - g.qdot; inf when it does not close).
     terms : named intermediate values (for tests and plots).
     """
 
@@ -275,6 +283,8 @@ class LawOutput:
     d_min_m: float = math.inf
     scale: float = 1.0
     terms: dict = field(default_factory=dict)
+    evading_pair: tuple[str, str] | None = None
+    time_to_contact_s: float = math.inf
 
 
 @dataclass
@@ -314,6 +324,9 @@ class ControlLaw:
         self.v_max = np.asarray(self.kin.v_max, dtype=float)
         self.a_max = np.asarray(self.kin.a_max, dtype=float)
         self.lower, self.upper = np.asarray(self.kin.lower, dtype=float), np.asarray(self.kin.upper, dtype=float)
+        #: the TCP's deceleration in the stop the budget counts on (controller.stopping): within what the
+        #: acceleration limit's rows (linalg.ball_rows, inside the ball of tcp_acc_max) always allow
+        self._a_tcp = min(gains.brake_m_s2, BALL_COS * gains.tcp_acc_max_m_s2)
         dof = self.kin.dof
         qc = gains.q_centre if gains.q_centre is not None else getattr(self.kin, "q_centre", None)
         self.q_centre = np.asarray((self.lower + self.upper) / 2.0 if qc is None else qc, dtype=float)
@@ -344,9 +357,10 @@ class ControlLaw:
         self._slow_s = 0.0
         self._rot_err = 0.0
 
-    def hold(self) -> None:
-        """The robot is held at rest (a protective stop): the next command starts from zero."""
-        self._qdot_prev = np.zeros(self.kin.dof)
+    def hold(self, qdot_now: np.ndarray | None = None) -> None:
+        """The robot is being stopped (a protective stop): the next command starts from ``qdot_now`` (dof,), the
+        stop ramp's command of this period (controller.stopping.StopRamp; None: at rest, zero)."""
+        self._qdot_prev = np.zeros(self.kin.dof) if qdot_now is None else np.asarray(qdot_now, dtype=float).copy()
 
     def set_goal(self, p_goal_world: Sequence[float] | None, mode: str = MODE_AVOID,
                  R_goal_world: Any = None) -> None:
@@ -385,35 +399,59 @@ class ControlLaw:
     def step(self, q: np.ndarray, pairs: Sequence[Any], dt: float) -> LawOutput:
         """One control period: q (dof,) measured joints; pairs: the server's answer (objects
         with a, b, distance_m, lower_bound_m, point_a_world, point_b_world, direction_world,
-        margin_m); dt: the period, s. Raises ProtectiveStop (UntrustedDistance, NoSafeCommand)
-        when no command can be trusted."""
-        g, F = self.g, self.features
+        margin_m, optionally obstacle_speed_m_s); dt: the period, s. Raises ProtectiveStop
+        (UntrustedDistance, NoSafeCommand) when no command can be trusted."""
         views = [self._canonical(v) for v in check_pairs(pairs, seen_range_m=self.influence_m)]
         q = np.asarray(q, dtype=float)
         fr = self.kin.frames(q)
         p = fr.p_tcp
         J_G = fr.tcp_jacobian()
         J_T = J_G if self.task_rows == 3 else np.vstack([J_G, fr.angular_jacobian()])  # the task's rows
-        dof = self.kin.dof
         d_min = min((v.distance_m for v in views), default=math.inf)
-        if self.goal is None:
-            self._qdot_prev = np.zeros(dof)
-            return LawOutput(np.zeros(dof), np.zeros(3), p, math.nan, IDLE, d_min)
-        avoid = self.mode != MODE_CONVENTIONAL
-        near = self._near_pairs(views, fr, avoid)
-        target = self._via if self._via is not None else self.goal
+        if self.goal is None:  # hold still: brought to rest along the path, within the limits
+            self._qdot_prev = stop_ramp(self._qdot_prev, self.a_max, dt, J_G, self._a_tcp)
+            return LawOutput(self._qdot_prev.copy(), J_G @ self._qdot_prev, p, math.nan, IDLE, d_min)
+        near = self._near_pairs(views, fr, self.mode != MODE_CONVENTIONAL)
         error = float(np.linalg.norm(self.goal - p))
+        qdot, terms = self._nominal(q, fr, J_G, J_T, near, dt)
+        scale = terms.get("joint_scale", 1.0)
+        worst = None
+        if self.mode == MODE_CBF:
+            qdot, worst = self._filtered(qdot, terms["v_task"], J_T, J_G, q, near, dt, terms)
+        else:
+            qdot = self._accel_limit(qdot, J_G, dt, terms)  # every mode: the limits on what goes out
+            if self.mode != MODE_CONVENTIONAL and self.features.budget and near:
+                qdot, s_b, worst = self._budgeted(qdot, J_G, q, near, dt, terms)
+                scale *= s_b
+        if not np.all(np.isfinite(qdot)):
+            raise NoSafeCommand(f"the law produced a non-finite command {qdot.tolist()}")
+        self._qdot_prev = qdot.copy()
+        pdot_cmd = J_G @ qdot
+        terms["pairs"] = near
+        out = LawOutput(qdot, pdot_cmd, p, error, self._state(pdot_cmd, error, dt, p), d_min, scale, terms)
+        if worst is not None:  # no command kept every row: the retreat
+            c = near[worst]
+            closing = c.view.obstacle_speed_m_s - float(c.grad @ qdot)
+            out.state, out.evading_pair = EVADING, c.view.key
+            out.time_to_contact_s = c.view.distance_m / closing if closing > 0.0 else math.inf
+        return out
 
-        # (8)-(11): the TCP task with the damped inverse, the rest in the null space
+    def _nominal(self, q: np.ndarray, fr: Any, J_G: np.ndarray, J_T: np.ndarray, near: Sequence[_Pair],
+                 dt: float) -> tuple[np.ndarray, dict]:
+        """The command before the output stage, eqs. (3)-(11) with the additions: the TCP task with the
+        damped inverse, the end-effector repulsion in the task (6), the body term and the posture terms in
+        the null space (11), none of which closes a near pair (controller.nullspace); the joint speed
+        limits. Returns (qdot (dof,), terms)."""
+        g, F = self.g, self.features
+        avoid = self.mode != MODE_CONVENTIONAL
+        dof, p = self.kin.dof, fr.p_tcp
         U, s, Vt = np.linalg.svd(J_T, full_matrices=True)
         m = J_T.shape[0]
         Jd = damped_from_svd(U[:, :m], s, Vt[:m], g.lambda_max_m, g.eps_m)
-        if F.exact:
-            r = int(np.sum(s > g.svd_rel_tol * s[0]))
-            N = np.eye(dof) - Vt[:r].T @ Vt[:r]
-        else:
-            N = np.eye(dof) - Jd @ J_T  # the paper's projector (leaks into the task when damped)
-
+        r = int(np.sum(s > g.svd_rel_tol * s[0]))
+        # the exact projector from the truncated inverse, or the paper's (leaks into the task when damped)
+        N = np.eye(dof) - Vt[:r].T @ Vt[:r] if F.exact else np.eye(dof) - Jd @ J_T
+        target = self._via if self._via is not None else self.goal
         pdot_G = attraction(p, target, g.k_v, g.pdot_max_m_s if F.cap else math.inf)  # (3)
         ee_sum, body = np.zeros(3), []
         if avoid:
@@ -435,34 +473,21 @@ class ControlLaw:
         if avoid and F.limits:
             z_post += self._limit_push(q)
         z_post = N @ z_post
-
+        if avoid and F.exact:  # no null-space term closes a pair inside its influence distance (any number)
+            held = [c.grad for c in near if c.view.distance_m < c.rho_0_m]
+            basis = Vt[r:].T
+            z_body, z_post = keep_pairs_open(z_body, basis, held), keep_pairs_open(z_post, basis, held)
         terms: dict = {"pdot_G": pdot_G, "ee_sum": ee_sum, "N": N, "z_body": z_body, "z_post": z_post,
-                       "qdot_task": qdot_task, "J_G": J_G, "J_task": J_T, "pdot_task": pdot, "v_task": v_task}
+                       "qdot_task": qdot_task, "J_G": J_G, "J_task": J_T, "pdot_task": pdot, "v_task": v_task,
+                       "qdot_law": qdot_task + z_body + z_post}
         if F.limits:
             qdot, beta, s_v = saturate_priority(qdot_task + z_body, z_post, self.v_max)
             qdot = self._limit_guard(q, qdot)
-            terms.update(beta_posture=beta, joint_scale=s_v)
+            terms.update(beta_posture=beta)
         else:
-            qdot, s_v = qdot_task + z_body + z_post, 1.0
-        scale = s_v
-        if self.mode == MODE_CBF:
-            qdot = self._filtered(qdot, v_task, J_T, q, near, dt, terms)
-        else:
-            if F.limits:
-                qdot = self._accel_limit(qdot, J_G, dt, terms)
-            if avoid and F.budget and near:
-                s_b, which = budget_scale(qdot, [c.grad for c in near], [c.view.distance_m for c in near],
-                                          [c.safe_m for c in near], g.latency_s, min(g.brake_m_s2, g.tcp_acc_max_m_s2))
-                qdot = qdot * s_b
-                scale *= s_b
-                terms.update(budget_scale=s_b, budget_pair=near[which].view.key if which >= 0 else None)
-        if not np.all(np.isfinite(qdot)):
-            raise NoSafeCommand(f"the law produced a non-finite command {qdot.tolist()}")
-        self._qdot_prev = qdot.copy()
-        pdot_cmd = J_G @ qdot
-        terms["pairs"] = near
-        state = self._state(pdot_cmd, error, dt, p)
-        return LawOutput(qdot, pdot_cmd, p, error, state, d_min, scale, terms)
+            qdot, s_v = scale_to_limits(qdot_task + z_body + z_post, self.v_max)  # what the drives can follow
+        terms["joint_scale"] = s_v
+        return qdot, terms
 
     # ------------------------------------------------------------ pieces
     def influence_m(self, a: str, b: str) -> float:
@@ -614,44 +639,106 @@ class ControlLaw:
         terms["acc_scale"] = s
         return self._qdot_prev + s * dq
 
-    def _filtered(self, qdot_nom: np.ndarray, pdot_nom: np.ndarray, J_G: np.ndarray, q: np.ndarray,
-                  near: Sequence[_Pair], dt: float, terms: dict) -> np.ndarray:
-        """The cbf mode: the nominal command through the safety filter's QP."""
+    def _brake_bounds(self, J_G: np.ndarray, dt: float) -> tuple[float, float]:
+        """(T_lo, T_hi) s: the stop time of any command within this step's acceleration limits."""
+        return brake_time_bounds_s(self._qdot_prev, self.a_max, dt, J_G, self._a_tcp, self.g.tcp_acc_max_m_s2)
+
+    def _budget_row(self, c: _Pair, T_lo: float, T_hi: float) -> float:
+        """r (m/s): the budget's row g . qdot >= r of pair c (controller.budget)."""
+        return required_rate_m_s(c.view.distance_m, c.safe_m, c.view.obstacle_speed_m_s, self.g.latency_s, T_lo, T_hi)
+
+    def _stop_ok(self, qdot: np.ndarray, J_G: np.ndarray, near: Sequence[_Pair]) -> bool:
+        """The budget itself at ``qdot``: a stop started now ends beyond every pair's safety distance."""
+        T = brake_time_s(qdot, self.a_max, J_G, self._a_tcp)
+        return all(closing_while_stopping_m(float(c.grad @ qdot), c.view.obstacle_speed_m_s, self.g.latency_s, T)
+                   <= max(c.view.distance_m - c.safe_m, 0.0) + 1e-12 for c in near)
+
+    def _box(self, q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """(lb, ub) (dof,): joint speeds, slowing to zero within limit_margin of a position limit, and the
+        acceleration box around the previous command (which it always holds)."""
+        m = self.g.limit_margin * (self.upper - self.lower)
+        ub = self.v_max * np.clip((self.upper - q) / m, 0.0, 1.0)
+        lb = -self.v_max * np.clip((q - self.lower) / m, 0.0, 1.0)
+        reach = self.a_max * dt
+        lo, hi = np.maximum(lb, self._qdot_prev - reach), np.minimum(ub, self._qdot_prev + reach)
+        # a joint closing on its limit faster than the box allows: at most as fast as before (the limits
+        # hold, and the previous command stays a choice: the retreat's programme is always feasible)
+        prev = self._qdot_prev
+        return np.minimum(lo, prev), np.maximum(hi, prev)
+
+    def _budgeted(self, qdot: np.ndarray, J_G: np.ndarray, q: np.ndarray, near: Sequence[_Pair], dt: float,
+                  terms: dict) -> tuple[np.ndarray, float, int | None]:
+        """The budget on the final command, within the acceleration limits (controller.budget): the command
+        scaled by one factor; when that leaves the limits, the blend of the hardest braking the limits allow
+        (controller.stopping's ramp) and the command; when that cannot meet the rows either (a moving obstacle
+        to recede from), the command within the limits closest to meeting them (controller.evade). Returns
+        (qdot, scale, the index of the pair the retreat meets worst, or None when every row is met)."""
+        T_lo, T_hi = self._brake_bounds(J_G, dt)
+        grads = np.array([c.grad for c in near])
+        req = np.array([self._budget_row(c, T_lo, T_hi) for c in near])
+        s_b, which = budget_scale(qdot, grads, req)
+        terms.update(budget_scale=s_b, budget_pair=near[which].view.key if which >= 0 else None)
+        lim = self.g.tcp_acc_max_m_s2 * dt
+        if s_b == s_b:  # not NaN
+            x = s_b * qdot
+            dq = x - self._qdot_prev
+            if (s_b == 1.0 or (np.all(np.abs(dq) <= self.a_max * dt + 1e-12)
+                               and float(np.linalg.norm(J_G @ dq)) <= lim + 1e-12)) and self._stop_ok(x, J_G, near):
+                return x, s_b, None
+        # the hardest braking the limits allow keeps the budget when the last command did (the rows are
+        # conservative in the stop time: the check is the budget itself), and so does part of the way to qdot
+        ramp = stop_ramp(self._qdot_prev, self.a_max, dt, J_G, self._a_tcp)
+        if self._stop_ok(ramp, J_G, near):
+            lam = _segment_max(ramp, qdot, grads, req) or 0.0
+            hi = 1.0
+            for _ in range(20):  # bisection on the budget itself, above what the rows give
+                mid = 0.5 * (lam + hi)
+                if self._stop_ok(ramp + mid * (qdot - ramp), J_G, near):
+                    lam = mid
+                else:
+                    hi = mid
+            x = ramp + lam * (qdot - ramp)
+            if self._stop_ok(x, J_G, near):
+                terms["budget_braking"] = 1.0 - lam
+                return x, min(1.0, float(np.linalg.norm(x)) / max(float(np.linalg.norm(qdot)), 1e-12)), None
+        lb, ub = self._box(q, dt)
+        ev = retreat(grads, req, lb, ub, qdot, J_tcp=J_G, qdot_prev=self._qdot_prev, dp_max=lim, solver=self._solver)
+        terms.update(retreat_slack_m_s=ev.slack_m_s, retreat_solve_s=ev.solve_s)
+        if ev.qdot is None:
+            raise NoSafeCommand("the retreat's programme failed")
+        return ev.qdot, 1.0, (ev.worst if ev.slack_m_s < -1e-9 else None)
+
+    def _filtered(self, qdot_nom: np.ndarray, v_task: np.ndarray, J_T: np.ndarray, J_G: np.ndarray, q: np.ndarray,
+                  near: Sequence[_Pair], dt: float, terms: dict) -> tuple[np.ndarray, int | None]:
+        """The cbf mode: the nominal command through the safety filter's QP; the retreat when it is infeasible.
+        Returns (qdot, the index of the pair the retreat meets worst, or None)."""
         g = self.g
-        decel = min(g.brake_m_s2, g.tcp_acc_max_m_s2)
-        alpha = []
+        T_lo, T_hi = self._brake_bounds(J_G, dt)
+        req = []
         for c in near:
             # Reserves, from the command already in force (the valves and the driver lag it):
-            # what the pair still closes during the latency; and the closest points sliding
-            # along each other: the server's closest pair then switches to another point
-            # pair, whose distance may shrink faster than the one the gradient describes
-            # (discrete clouds, a grabber turning with the slew). Both come off the distance
-            # the barrier sees; when they exceed it, the pair must recede (or, when it
-            # cannot, there is no safe command: a protective stop).
+            # what the pair still closes during the latency, the robot and the obstacle at its
+            # bound; and the closest points sliding along each other: the server's closest pair
+            # then switches to another point pair, whose distance may shrink faster than the one
+            # the gradient describes (discrete clouds, a grabber turning with the slew). All come
+            # off the distance the barrier sees; when they exceed it, the pair must recede.
             v_rel = c.J_rel @ self._qdot_prev
             v_n = float(c.n @ v_rel)
             v_t = float(np.linalg.norm(v_rel - v_n * c.n))
-            h = c.view.distance_m - c.safe_m - g.latency_s * max(0.0, -v_n) - g.cbf_slide_reserve_s * v_t
-            a = g.cbf_gamma * h
-            if h > 0.0:
-                a = min(a, allowed_closing_speed(c.view.distance_m, c.safe_m, g.latency_s, decel))
-            alpha.append(a)
-        span = self.upper - self.lower
-        m = g.limit_margin * span
-        ub = self.v_max * np.clip((self.upper - q) / m, 0.0, 1.0)
-        lb = -self.v_max * np.clip((q - self.lower) / m, 0.0, 1.0)
+            v_obs = c.view.obstacle_speed_m_s
+            h = c.view.distance_m - c.safe_m - g.latency_s * (max(0.0, -v_n) + v_obs) - g.cbf_slide_reserve_s * v_t
+            # the robust barrier d' = g.qdot - v_obs >= -gamma h, and the budget's row
+            req.append(max(-g.cbf_gamma * h + v_obs, self._budget_row(c, T_lo, T_hi)))
+        lb, ub = self._box(q, dt)
         grads = np.array([c.grad for c in near]).reshape(-1, self.kin.dof)
-        res = self._filter.solve(J_G, pdot_nom, qdot_nom, grads, np.array(alpha), lb, ub, qdot_prev=self._qdot_prev,
-                                 dq_max=self.a_max * dt, dp_max=g.tcp_acc_max_m_s2 * dt, w_task=g.cbf_w_task,
-                                 w_reg=g.cbf_w_reg)
-        terms.update(filter_solve_s=res.solve_s, filter_active=res.active, filter_relaxed=res.relaxed,
-                     filter_residual_m_s=res.residual_m_s, qdot_nominal=qdot_nom)
+        res = self._filter.solve(J_T, v_task, qdot_nom, grads, np.array(req), lb, ub, qdot_prev=self._qdot_prev,
+                                 dp_max=g.tcp_acc_max_m_s2 * dt, J_tcp=J_G, w_task=g.cbf_w_task, w_reg=g.cbf_w_reg)
+        terms.update(filter_solve_s=res.solve_s, filter_active=res.active, filter_evading=res.evading,
+                     filter_residual_m_s=res.residual_m_s, filter_slack_m_s=res.slack_m_s, qdot_nominal=qdot_nom,
+                     filter_required_m_s=np.array(req))
         if res.qdot is None:
-            worst = min(near, key=lambda c: c.view.distance_m - c.safe_m) if near else None
-            raise NoSafeCommand("safety filter infeasible" + (
-                f": pair ({worst.view.a}, {worst.view.b}) at {worst.view.distance_m:.3f} m, safety distance "
-                f"{worst.safe_m:.3f} m" if worst is not None else ""))
-        return res.qdot
+            raise NoSafeCommand("the safety filter's solver failed")
+        return res.qdot, (res.worst if res.evading and res.worst >= 0 else None)
 
     def _slide(self, key: tuple[str, str], pdot_G: np.ndarray, n: np.ndarray, rho: float, p: np.ndarray,
                start_m: float) -> np.ndarray:
@@ -731,6 +818,18 @@ class ControlLaw:
         else:
             self._slow_s = 0.0
         return ESCAPING if self._via is not None else MOVING
+
+
+def _segment_max(a: np.ndarray, b: np.ndarray, grads: np.ndarray, req: np.ndarray) -> float | None:
+    """The largest lam in [0, 1] with g_i . (a + lam (b - a)) >= r_i for every row; None when a itself fails."""
+    lam = 1.0
+    for gi, ri in zip(grads, req):
+        at_a, slope = float(gi @ a) - ri, float(gi @ (b - a))
+        if at_a < -1e-12:
+            return None
+        if at_a + slope < 0.0:
+            lam = min(lam, at_a / -slope)
+    return max(0.0, lam)
 
 
 # ------------------------------------------------------------------ helpers for set-up

@@ -116,3 +116,25 @@ def rotation_log(R: np.ndarray) -> np.ndarray:
     if float(a @ w) < 0.0:
         a = -a
     return a * angle
+
+
+def _ball_directions() -> np.ndarray:
+    d = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)],
+                 dtype=float)
+    return d / np.linalg.norm(d, axis=1)[:, None]
+
+
+#: The 26 unit directions of a cube's faces, edges and corners, and the cosine of the widest angle from any unit
+#: vector to the nearest of them (27.6 deg; 0.88645 found by optimisation, rounded down).
+BALL_DIRECTIONS = _ball_directions()
+BALL_COS = 0.886
+
+
+def ball_rows(J: np.ndarray, x0: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Linear rows G x <= h (G (26, n), h (26,)) inside the ball |J (x - x0)| <= radius (J (3, n)).
+
+    n_k . J (x - x0) <= radius * BALL_COS for the 26 directions n_k: every x meeting them is within the
+    ball (the nearest direction to J (x - x0) is within 27.6 deg of it), and every x within BALL_COS * radius
+    meets them. A norm limit (the TCP's acceleration) as rows a QP can hold."""
+    G = BALL_DIRECTIONS @ J
+    return G, radius * BALL_COS + G @ x0

@@ -261,6 +261,9 @@ class Controller(Lifecycle):
                                      f"{self.law.influence_m(a, b)} m for pair ({a}, {b}), got {r}")
             self._ask = lambda q: self.client.distance(robot=cfg.robot, q=q)  # noqa: E731
         self.session = open_session(cfg.transport, role="client")
+        from clearance.controller.stopping import StopRamp
+
+        self._stop_ramp = StopRamp(self.law.a_max)  # a protective stop's commands: to rest along the path
         # the budget's latency bounds the answers the loop may act on (controller.budget)
         self.max_answer_age_s = answer_age_bound_s(self.law.g.latency_s, cfg.period_s, self.law.g.actuator_lag_s)
         if not cfg.on_time_s <= cfg.query_timeout_s < cfg.period_s:
@@ -408,7 +411,7 @@ class Controller(Lifecycle):
                                                     f"{reply.scene_version} are not known yet")
                         moved = motion.per_link(st.q, st.qdot, answer_age)
                         views, reserve = late_views(views, moved, links=law.kin.links, seen_range_m=law.influence_m,
-                                                    what=what)
+                                                    what=what, age_s=answer_age)
                     out = law.step(np.asarray(st.q), views, period)  # stepped while stopped too: its checks count
                     age_cmd = time.monotonic() - st.stamp_s  # by the command, which goes out now
                     if age_cmd > max_age:
@@ -417,7 +420,7 @@ class Controller(Lifecycle):
                     if late and age_cmd > answer_age:  # the law overran its allowance: check again, for now
                         moved = motion.per_link(st.q, st.qdot, age_cmd)
                         _, reserve = late_views(checked, moved, links=law.kin.links, seen_range_m=law.influence_m,
-                                                what=f"{what}, by the command {age_cmd * 1e3:.1f} ms")
+                                                what=f"{what}, by the command {age_cmd * 1e3:.1f} ms", age_s=age_cmd)
                     if reserve > 0.0 and not stopped:
                         self.late_used += 1
                 except (ProtectiveStop, ValueError) as exc:  # ValueError: an answer the law cannot read (a
@@ -433,9 +436,9 @@ class Controller(Lifecycle):
                     self.protective_stops += 1
                     log.warning("clearance control: protective stop: %s", reason)
                     law.reset()
-                law.hold()  # at rest: the command after the stop ramps up from zero
+                qdot = tuple(self._stop_ramp.next(period).tolist())  # to rest along the path (stopping.py)
+                law.hold(qdot)  # the command after the stop starts from where the ramp is
                 stopped = True
-                qdot = zeros
                 self.pub_cmd.put(c.JointCommand(seq, time.monotonic(), qdot, True).encode())
                 state_name = c.PROTECTIVE_STOP
                 p = (math.nan,) * 3
@@ -450,6 +453,7 @@ class Controller(Lifecycle):
                     stopped = False
                     reason = ""
                 qdot = tuple(out.qdot.tolist())
+                self._stop_ramp.sent(out.qdot)
                 compute = pc() - tc
                 self.pub_cmd.put(c.JointCommand(seq, time.monotonic(), qdot, False).encode())
                 state_name = out.state
@@ -469,8 +473,9 @@ class Controller(Lifecycle):
             self.log.add(row, q_rec, qdot)
             self.pub_tel.put(c.Telemetry(seq, leg, mode, row, tuple(q_rec), qdot, dists).encode())
             if state_name != last_state or now_mono - last_status_t > 0.1:
+                ev = (out.evading_pair, out.time_to_contact_s) if out is not None and out.evading_pair else None
                 self.pub_status.put(c.Status(now_mono, state_name, leg, mode, err, reason if stopped else refused,
-                                             seq, self.misses, self.protective_stops).encode())
+                                             seq, self.misses, self.protective_stops, *c.evading_fields(ev)).encode())
                 if state_name != last_state:
                     log.info("clearance control: %s -> %s (leg %r, error %.3f m)", last_state, state_name, leg, err)
                 last_state, last_status_t = state_name, now_mono

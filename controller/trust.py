@@ -62,6 +62,8 @@ class PairView:
     n : (3,) unit direction from point_b to point_a, or None at contact (distance 0
     with a zero direction). point_a, point_b : (3,) (NaN when clear).
     margin_m : the pair's safety distance from the scene (the server echoes it).
+    obstacle_speed_m_s : a bound on how fast the distance can shrink from motion the request did not
+    pose (a moving obstacle, a live layer), m/s >= 0; 0 for static clouds and older servers.
     """
 
     a: str
@@ -71,6 +73,7 @@ class PairView:
     point_b: np.ndarray
     n: np.ndarray | None
     margin_m: float
+    obstacle_speed_m_s: float = 0.0
 
     @property
     def key(self) -> tuple[str, str]:
@@ -99,6 +102,10 @@ def check_pair(pr: Any, *, seen_range_m: SeenRange) -> PairView:
     margin = _number(getattr(pr, "margin_m", None))
     if not (math.isfinite(margin) and margin >= 0.0):
         raise UntrustedDistance(f"{name}: margin {getattr(pr, 'margin_m', None)!r} (expected a finite number >= 0)")
+    v_raw = getattr(pr, "obstacle_speed_m_s", 0.0)
+    v_obs = 0.0 if v_raw is None else _number(v_raw)
+    if not (math.isfinite(v_obs) and v_obs >= 0.0):
+        raise UntrustedDistance(f"{name}: obstacle_speed_m_s {v_raw!r} (expected a finite number >= 0, m/s)")
     if math.isinf(d):
         lb = _number(getattr(pr, "lower_bound_m", None))
         seen = seen_range_of(seen_range_m, getattr(pr, "a", None), getattr(pr, "b", None))
@@ -106,7 +113,7 @@ def check_pair(pr: Any, *, seen_range_m: SeenRange) -> PairView:
             raise UntrustedDistance(f"{name}: clear, but only proven beyond {lb!r} m, less than the law's "
                                     f"influence distance {seen} m for this pair")
         nan3 = np.full(3, math.nan)
-        return PairView(pr.a, pr.b, d, nan3, nan3, None, margin)
+        return PairView(pr.a, pr.b, d, nan3, nan3, None, margin, v_obs)
     try:
         pa = np.asarray(pr.point_a_world, dtype=float).reshape(3)
         pb = np.asarray(pr.point_b_world, dtype=float).reshape(3)
@@ -128,7 +135,7 @@ def check_pair(pr: Any, *, seen_range_m: SeenRange) -> PairView:
     if err > POINT_TOL_M:
         raise UntrustedDistance(f"{name}: closest points {pa_l}, {pb_l} disagree with distance {d} m along {n_l} "
                                 f"(off by {err:.3g} m)")
-    return PairView(pr.a, pr.b, d, pa, pb, unit, margin)
+    return PairView(pr.a, pr.b, d, pa, pb, unit, margin, v_obs)
 
 
 def check_pairs(pairs: Iterable[Any], *, seen_range_m: SeenRange,

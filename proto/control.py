@@ -42,8 +42,8 @@ MODE_CBF = "cbf"
 MODES = (MODE_AVOID, MODE_CONVENTIONAL, MODE_PAPER, MODE_CBF)
 
 #: Controller states reported in Status.state.
-IDLE, MOVING, REACHED, STALLED, PROTECTIVE_STOP, ESCAPING = (
-    "idle", "moving", "reached", "stalled", "protective_stop", "escaping")
+IDLE, MOVING, REACHED, STALLED, PROTECTIVE_STOP, ESCAPING, EVADING = (
+    "idle", "moving", "reached", "stalled", "protective_stop", "escaping", "evading")
 
 
 def crane_key(scene: str, robot: str, leaf: str) -> str:
@@ -129,8 +129,12 @@ class Goal(Message, frozen=True):
 class Status(Message, frozen=True):
     """Controller -> all: what the controller is doing.
 
-    state : IDLE | MOVING | ESCAPING | REACHED | STALLED | PROTECTIVE_STOP.
+    state : IDLE | MOVING | ESCAPING | REACHED | STALLED | PROTECTIVE_STOP | EVADING.
     error_m : |p_goal - p_TCP| (NaN without a goal). reason : free text for stops.
+    evading_pair : "a:b", the pair the retreat could not keep at its barrier (EVADING: no command kept every
+    pair's barrier, the robot takes the one that makes them recede fastest); "" otherwise.
+    time_to_contact_s : that pair's distance over its closing speed at the obstacle's speed bound under the
+    command sent (inf: it does not close, or not evading).
     """
 
     stamp_s: float
@@ -142,9 +146,20 @@ class Status(Message, frozen=True):
     cycles: int = 0
     deadline_misses: int = 0
     protective_stops: int = 0
+    evading_pair: str = ""
+    time_to_contact_s: Optional[float] = math.inf
 
     def __post_init__(self) -> None:
         force_setattr(self, "error_m", _or(self.error_m, math.nan))
+        force_setattr(self, "time_to_contact_s", _or(self.time_to_contact_s, math.inf))
+
+
+def evading_fields(ev: Optional[tuple]) -> tuple[str, float]:
+    """Status's (evading_pair, time_to_contact_s) from the law's ((a, b), seconds), or None when not evading."""
+    if ev is None:
+        return "", math.inf
+    (a, b), ttc = ev
+    return f"{a}:{b}", float(ttc)
 
 
 #: Telemetry row fields, in order (one float each; see Telemetry).
@@ -154,7 +169,7 @@ TELEMETRY_FIELDS = (
     "answer_age_s", "late_reserve_m",
 )
 #: Numeric codes of the controller states in telemetry rows.
-STATE_CODES = {IDLE: 0, MOVING: 1, ESCAPING: 2, REACHED: 3, STALLED: 4, PROTECTIVE_STOP: 5}
+STATE_CODES = {IDLE: 0, MOVING: 1, ESCAPING: 2, REACHED: 3, STALLED: 4, PROTECTIVE_STOP: 5, EVADING: 6}
 
 
 class Telemetry(Message, frozen=True):

@@ -55,12 +55,14 @@ def run_leg(kin: Any, law: Any, q0: Sequence[float], goal: Sequence[float], mode
     poses. A ProtectiveStop of the law (an untrusted answer, no safe command) stops the drives for that step
     (as the loop does). Ends hold_steps after REACHED, at STALLED (when stall_ends), or at timeout_s."""
     from clearance.controller.sim.arm_joints import ArmJointParams, KinematicArm
+    from clearance.controller.stopping import StopRamp
     from clearance.controller.trust import ProtectiveStop
 
     plant = KinematicArm.for_model(kin, q0, params or ArmJointParams())
     law.reset()
     law.set_goal(goal, mode)
     rec = LockstepRecord()
+    ramp = StopRamp(kin.a_max)  # a protective stop's commands, as the loop's
     t, after = 0.0, None
     n_max = int(round(timeout_s / PERIOD_S))
     for _ in range(n_max):
@@ -72,10 +74,11 @@ def run_leg(kin: Any, law: Any, q0: Sequence[float], goal: Sequence[float], mode
         try:
             out = law.step(q, pairs, PERIOD_S)
             qdot, stop, state = out.qdot, False, out.state
+            ramp.sent(qdot)
         except ProtectiveStop:
             law.reset()
-            law.hold()
-            qdot, stop, state = np.zeros(kin.dof), True, "protective_stop"
+            qdot, stop, state = ramp.next(PERIOD_S), True, "protective_stop"
+            law.hold(qdot)
             rec.stops += 1
         rec.compute_s.append(time.perf_counter() - t0)
         plant.advance(t + ACT_DELAY_S)

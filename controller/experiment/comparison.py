@@ -149,6 +149,7 @@ def run_leg(client: Any, model: Any, truth: Any, variant: Variant, q0: np.ndarra
     STALLED, or at the timeout."""
     from clearance.controller.law import ControlLaw, Gains
     from clearance.controller.sim.hydraulics import HydraulicCrane
+    from clearance.controller.stopping import StopRamp
     from clearance.controller.trust import ProtectiveStop
     from clearance.server.model.kinematics import tcp_position
 
@@ -156,7 +157,7 @@ def run_leg(client: Any, model: Any, truth: Any, variant: Variant, q0: np.ndarra
     law.set_goal(goal, variant.mode)
     crane = HydraulicCrane.for_model(model, q0)
     rec = LegRecord(truth.pair_names)
-    zeros = np.zeros(model.dof)
+    ramp = StopRamp(model.a_max)  # a protective stop's commands, as the loop's
     t, reached = 0.0, 0
     for _ in range(int(timeout_s / PERIOD_S)):
         crane.advance(t)
@@ -167,9 +168,11 @@ def run_leg(client: Any, model: Any, truth: Any, variant: Variant, q0: np.ndarra
             out = law.step(q, reply.pairs, PERIOD_S)
             cmd, stop, state = out.qdot, False, out.state
             solve = out.terms.get("filter_solve_s", math.nan)
+            ramp.sent(cmd)
         except ProtectiveStop as exc:
             law.reset()
-            cmd, stop, state, solve = zeros, True, "protective_stop", math.nan
+            cmd, stop, state, solve = ramp.next(PERIOD_S), True, "protective_stop", math.nan
+            law.hold(cmd)
             rec.stops.append((t, str(exc)))
         rec.law_s.append(time.perf_counter() - t0)
         crane.command(cmd, t + ACT_DELAY_S, stop=stop)

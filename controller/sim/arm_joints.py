@@ -6,7 +6,8 @@ Per joint, in sub-steps of ``substep_s`` (1 ms):
    is clipped to v_max;
 2. the drive follows it through a first-order lag, tau dv/dt = v_cmd - v (the
    velocity loop of a servo drive; exact step), its change per sub-step limited
-   to a_max dt;
+   to a_max dt by one factor for all joints (a change of speed keeps its
+   direction: braking is path-preserving, as controller.stopping assumes);
 3. end stops at the position limits (a joint at a limit does not move on into it);
 4. sensing: positions quantised to ``quant_rad``.
 
@@ -27,6 +28,8 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+
+from clearance.controller.linalg import common_scale
 
 
 @dataclass(frozen=True)
@@ -110,7 +113,7 @@ class KinematicArm:
         else:
             target = np.clip(self._cmd, -self.v_max, self.v_max)
             dv = (target - self.v) * (1.0 - math.exp(-dt / p.tau_s))
-            v = self.v + np.clip(dv, -self.a_max * dt, self.a_max * dt)
+            v = self.v + dv * common_scale(dv, self.a_max * dt)
         q = self.q + 0.5 * (self.v + v) * dt
         hit_hi, hit_lo = q >= self.upper, q <= self.lower
         v = np.where((hit_hi & (v > 0)) | (hit_lo & (v < 0)), 0.0, v)

@@ -3,11 +3,13 @@
 Per joint, in sub-steps of ``substep_s`` (1 ms) (control.md, "Hydraulic joint
 dynamics"):
 
-1. the valve driver (the crane's own electronics) ramps the velocity command
-   at a_max (a protective stop skips the ramp), clips it to v_max, and maps it
-   to a normalised valve command u in [-1, 1], compensating the deadband with
-   its calibrated estimate ``deadband_comp`` and the in/out flow asymmetry with
-   its nominal gains;
+1. the valve driver (the crane's own electronics) clips the velocity command
+   to v_max and ramps its reference towards it with every joint's change scaled
+   by one factor, as fast as the joint with least room (a_max_j dt) allows, so a
+   change of speed keeps the direction of motion (braking is path-preserving,
+   controller.stopping), and maps it to a normalised valve command u in [-1, 1],
+   compensating the deadband with its calibrated estimate ``deadband_comp`` and
+   the in/out flow asymmetry with its nominal gains;
 2. valve lag: tau du_s/dt = u - u_s (exact first-order step);
 3. deadband: u_eff = 0 for |u_s| < u0, else sign(u_s) (|u_s| - u0)/(1 - u0);
 4. pressure-compensated flow: joint speed linear in u_eff, with different
@@ -20,8 +22,13 @@ The cylinder geometry dL/dq of control.md is folded into the per-joint gain:
 the driver inverts the same geometry, so joint velocity is linear in the
 valve opening at every q. A watchdog brings the joints to rest (a protective
 stop) when no command has arrived for ``watchdog_s``. A stop (the command's
-stop flag or the watchdog) skips the driver's ramp and de-energises a cut-off
-valve that blocks the cylinders after its switching time (``stop_valve_s``).
+stop flag or the watchdog) is a category 2 stop (ISO 10218): the driver brings
+its reference to rest along the path at the slowest joint's a_max (the
+controller's stop commands are that same ramp, controller.stopping.StopRamp;
+the driver does not wait for them, so a silent controller gets the same stop),
+and once the reference is at rest it
+de-energises a cut-off valve that blocks the cylinders after its switching time
+(``stop_valve_s``).
 """
 from __future__ import annotations
 
@@ -30,6 +37,8 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+
+from clearance.controller.linalg import common_scale
 
 
 @dataclass(frozen=True)
@@ -122,6 +131,7 @@ class HydraulicCrane:
         self.rest_since_s = self.t  # when every joint last came to rest (None while moving)
         self._stop_since = -math.inf  # when the current stop began
         self._stopping = True
+        self._rest_ref_since: float | None = None  # when the driver's reference came to rest in a stop
 
     @classmethod
     def for_model(cls, model, q0: Sequence[float], params: HydraulicParams = HydraulicParams(), t0_s: float = 0.0) -> "HydraulicCrane":
@@ -158,18 +168,23 @@ class HydraulicCrane:
             if stop and not self._stopping:
                 self._stop_since = self.t
             self._stopping = stop
-            blocked = stop and p.stop_valve_s is not None and t_mid - self._stop_since >= p.stop_valve_s
+            at_rest = stop and not np.any(self.v_ref)
+            if at_rest and self._rest_ref_since is None:
+                self._rest_ref_since = self.t
+            elif not at_rest:
+                self._rest_ref_since = None
+            blocked = (at_rest and p.stop_valve_s is not None
+                       and t_mid - max(self._stop_since, self._rest_ref_since) >= p.stop_valve_s)
             self._substep(dt, stop=stop, blocked=blocked)
             self.t += dt
 
     def _substep(self, dt: float, *, stop: bool, blocked: bool = False) -> None:
         p = self.p
-        if stop:
-            self.v_ref = np.zeros_like(self.v_ref)
-        else:
-            cmd = np.clip(self._cmd, -self.v_max, self.v_max)
-            dv = np.clip(cmd - self.v_ref, -self.a_max * dt, self.a_max * dt)
-            self.v_ref = self.v_ref + dv
+        # a stop: to rest along the path at the slowest joint's rate (the controller's stop commands are that
+        # ramp; a stale command under the watchdog is not followed)
+        cmd = np.zeros_like(self.v_ref) if stop else np.clip(self._cmd, -self.v_max, self.v_max)
+        dv = cmd - self.v_ref
+        self.v_ref = self.v_ref + dv * common_scale(dv, self.a_max * dt)
         u = driver_command(self.v_ref, self.v_max, p.deadband_comp, 1.0, p.driver_gain_in)
         self.u_s = valve_lag_step(self.u_s, u, dt, p.tau_valve_s)
         ue = deadband(self.u_s, p.deadband)

@@ -9,7 +9,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from clearance.controller.budget import allowed_closing_speed, budget_scale, stopping_distance_m
+from clearance.controller.budget import budget_scale, required_rate_m_s
+from clearance.controller.stopping import brake_time_s, closing_while_stopping_m
 from clearance.controller.law import ControlLaw, Features, Gains, solve_tcp_ik
 from clearance.controller.sim.hydraulics import HydraulicCrane
 from clearance.server.model.kinematics import DEFAULT_CRANE, link_poses, tcp_position
@@ -17,39 +18,59 @@ from clearance.server.model.kinematics import DEFAULT_CRANE, link_poses, tcp_pos
 M = DEFAULT_CRANE
 
 
-def test_stopping_distance_and_its_inverse():
-    # the issue's figure: 0.3 m/s at 0.4 m/s^2 brakes over 0.1125 m, more than the 0.10 m safety distance
-    assert stopping_distance_m(0.3, 0.0, 0.4) == pytest.approx(0.1125)
-    assert stopping_distance_m(0.3, 0.04, 0.4) == pytest.approx(0.1245)
+def test_the_stop_closes_what_the_budget_says_and_its_row_keeps_it():
+    # static: closing at u, braking along the path at the pair's own deceleration a = u / T, is the classic
+    # u tau + u^2 / (2 a): the issue's figure, 0.3 m/s at 0.4 m/s^2 over 0.1125 m (+ 0.3 tau)
+    assert closing_while_stopping_m(-0.3, 0.0, 0.0, 0.3 / 0.4) == pytest.approx(0.1125)
+    assert closing_while_stopping_m(-0.3, 0.0, 0.04, 0.3 / 0.4) == pytest.approx(0.1245)
+    # an obstacle at 0.15 m/s closes through the latency and the stop, whatever the robot does
+    assert closing_while_stopping_m(0.0, 0.15, 0.05, 0.0) == pytest.approx(0.0075)
+    assert closing_while_stopping_m(0.15, 0.15, 0.05, 0.2) == pytest.approx(0.15 * 0.2 / 2)
     rng = np.random.default_rng(0)
-    for _ in range(1000):
-        tau, a, ds = rng.uniform(0, 0.1), rng.uniform(0.1, 2.0), rng.uniform(0.0, 0.3)
-        d = ds + rng.uniform(0.0, 1.0)
-        u = allowed_closing_speed(d, ds, tau, a)
-        assert stopping_distance_m(u, tau, a) == pytest.approx(d - ds, abs=1e-12)
-        assert allowed_closing_speed(d + 0.01, ds, tau, a) > u  # farther: faster allowed
-    assert allowed_closing_speed(0.1, 0.1, 0.04, 0.4) == 0.0
-    assert allowed_closing_speed(0.05, 0.1, 0.04, 0.4) == 0.0
+    for _ in range(2000):
+        tau, ds, v_obs = rng.uniform(0.005, 0.1), rng.uniform(0.0, 0.3), rng.choice([0.0, rng.uniform(0.0, 1.0)])
+        d = ds + rng.uniform(-0.05, 0.5)
+        T_lo = rng.uniform(0.0, 0.8)
+        T_hi = T_lo + rng.uniform(0.0, 0.2)
+        r = required_rate_m_s(d, ds, v_obs, tau, T_lo, T_hi)
+        H = max(d - ds, 0.0)
+        worst = max(closing_while_stopping_m(r, v_obs, tau, T) for T in np.linspace(T_lo, T_hi, 7))
+        assert worst <= H + 1e-12  # the row keeps every stop time of the range
+        assert max(closing_while_stopping_m(r - 1e-6, v_obs, tau, T) for T in (T_lo, T_hi)) > H  # and no more
+        if v_obs == 0.0:
+            assert r <= 0.0  # static: never a reason to recede
+        if v_obs * tau > H:
+            assert r > 0.0  # the obstacle would reach the safety distance even at rest: recede
 
 
-def test_budget_scale_slows_only_for_closing_pairs():
+def test_budget_scale_slows_only_for_closing_pairs_and_cannot_make_a_pair_recede():
     qdot = np.array([1.0, 0.0, 0.0, 0.0])
     receding = np.array([1.0, 0.0, 0.0, 0.0])
     closing = -receding
-    assert budget_scale(qdot, [receding], [0.101], [0.1], 0.04, 0.4) == (1.0, -1)
-    s, i = budget_scale(qdot, [receding, closing], [0.101, 0.2], [0.1, 0.1], 0.04, 0.4)
-    assert i == 1 and s == pytest.approx(allowed_closing_speed(0.2, 0.1, 0.04, 0.4))
+    assert budget_scale(qdot, [receding], [-0.2]) == (1.0, -1)
+    s, i = budget_scale(qdot, [receding, closing], [-0.5, -0.25])
+    assert i == 1 and s == pytest.approx(0.25)
+    s, i = budget_scale(qdot, [closing], [0.1])  # must recede at 0.1 m/s: no scale of a closing command does
+    assert math.isnan(s) and i == 0
+    s, i = budget_scale(qdot, [receding], [0.4])  # receding at 1 m/s, 0.4 needed: s = 1
+    assert s == 1.0
 
 
-def _pair(a, d, pa, n, margin=0.1):
+def _pair(a, d, pa, n, margin=0.1, v_obs=0.0):
     return SimpleNamespace(a=a, b="environment", distance_m=d, lower_bound_m=d, point_a_world=pa,
-                           point_b_world=pa - d * n, direction_world=n, margin_m=margin)
+                           point_b_world=pa - d * n, direction_world=n, margin_m=margin, obstacle_speed_m_s=v_obs)
 
 
-def test_the_final_command_closes_no_pair_faster_than_its_budget():
+def test_the_final_command_keeps_the_budget_within_the_acceleration_limits():
+    """Over random states, moving already, one pair at random: the command a stop can follow from to rest
+    beyond the safety distance (the budget itself, its exact stop time), every change within the joint and
+    TCP acceleration limits; where none does (an obstacle that comes on faster than braking allows), the
+    law says evading."""
     rng = np.random.default_rng(1)
     g = Gains()
-    for _ in range(2000):
+    a_tcp = min(g.brake_m_s2, 0.886 * g.tcp_acc_max_m_s2)
+    evading = kept = 0
+    for k in range(2000):
         q = M.lower + rng.random(4) * (M.upper - M.lower)
         link = rng.choice(["grabber", "jib", "telescope", "boom"])
         T = link_poses(M, q)[link]
@@ -57,12 +78,24 @@ def test_the_final_command_closes_no_pair_faster_than_its_budget():
         n = rng.normal(size=3)
         n /= np.linalg.norm(n)
         d = rng.uniform(0.05, 0.6)
+        v_obs = 0.0 if k % 2 else rng.uniform(0.0, 0.5)
         law = ControlLaw(M, g)
         law.set_goal(tcp_position(M, q) + rng.normal(scale=1.0, size=3))
-        law._qdot_prev = rng.uniform(-1, 1, size=4) * M.v_max  # moving already
-        out = law.step(q, [_pair(link, d, c, n)], 0.01)
-        closing = -float(out.terms["pairs"][0].grad @ out.qdot)
-        assert closing <= allowed_closing_speed(d, 0.1, g.latency_s, g.brake_m_s2) + 1e-12
+        prev = rng.uniform(-1, 1, size=4) * M.v_max  # moving already
+        law._qdot_prev = prev.copy()
+        out = law.step(q, [_pair(link, d, c, n, v_obs=v_obs)], 0.01)
+        J = out.terms["J_G"]
+        assert np.all(np.abs(out.qdot - prev) <= M.a_max * 0.01 + 1e-12)
+        assert np.linalg.norm(J @ (out.qdot - prev)) <= g.tcp_acc_max_m_s2 * 0.01 + 1e-9
+        assert np.all(np.abs(out.qdot) <= M.v_max + 1e-12)
+        if out.state == "evading":
+            evading += 1
+            continue
+        rate = float(out.terms["pairs"][0].grad @ out.qdot)
+        stop = closing_while_stopping_m(rate, v_obs, g.latency_s, brake_time_s(out.qdot, M.a_max, J, a_tcp))
+        assert stop <= max(d - 0.1, 0.0) + 1e-9, (k, stop, d)
+        kept += stop > 0.0  # a stop would close the pair: the budget is what bounds it
+    assert kept > 500 and 0 < evading < 1000, (kept, evading)
 
 
 def headon(features, mode="avoid", start=(1.6, 0.3, 1.0), wall_x=2.3, seconds=8.0):

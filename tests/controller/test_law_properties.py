@@ -268,7 +268,8 @@ def test_stall_detection_reads_the_commanded_speed():
 
 def test_a_receding_body_pair_does_not_slow_the_tcp():
     """A body pair the task motion already moves away from its obstacle: no body term, no
-    slow-down (MoveIt Servo's complaint). Compared with the same pair approaching."""
+    slow-down (MoveIt Servo's complaint). Compared with the same pair approaching. (Where the
+    centring term would close the pair it is held back: test_no_null_space_term_closes_a_near_pair.)"""
     rng = np.random.default_rng(6)
     found = 0
     for _ in range(400):
@@ -278,7 +279,7 @@ def test_a_receding_body_pair_does_not_slow_the_tcp():
         free = one_step(Features(), q, [], goal=goal)
         t = free.terms["qdot_task"]
         g0 = distance_gradient(Frames(M, q), KIN.links, "jib", "environment", c, c - [0, 0, 0.1], np.array([0, 0, 1.0]))
-        if g0 @ t < 0.05:  # want a case where the task lifts the jib point fast
+        if g0 @ t < 0.05 or g0 @ free.terms["z_post"] < 0.0:  # the task lifts the jib point fast, no centring closes
             continue
         found += 1
         out = one_step(Features(), q, [pair("jib", "environment", 0.3, c, [0.0, 0.0, 1.0])], goal=goal)
@@ -298,7 +299,8 @@ def test_a_receding_grabber_gets_no_extra_push():
 
 # ------------------------------------------------------------------ the paper mode
 def test_paper_mode_is_the_equations_as_written():
-    """(3) uncapped, (5) + (6) + (7), (11) with the damped projector; no limits, no filter."""
+    """(3) uncapped, (5) + (6) + (7), (11) with the damped projector; no filter, no limit terms: only the
+    joint speed and acceleration limits on what goes out (every mode)."""
     g = Gains()
     law = ControlLaw(M, g)
     q = Q_MID.copy()
@@ -315,4 +317,10 @@ def test_paper_mode_is_the_equations_as_written():
     N = np.eye(4) - Jd @ J
     J_O = fr.point_jacobian("jib", c)
     v_O = khatib_magnitude(0.2, g.eta_body, g.rho_0_m, g.rho_min_m) * np.array([0.0, 0.0, 1.0])
-    np.testing.assert_allclose(out.qdot, Jd @ pdot + N @ damped_pinv(J_O, g.lambda_max_m, g.eps_m) @ v_O, atol=1e-12)
+    law_qdot = Jd @ pdot + N @ damped_pinv(J_O, g.lambda_max_m, g.eps_m) @ v_O
+    np.testing.assert_allclose(out.terms["qdot_law"], law_qdot, atol=1e-12)
+    # what goes out: the equations' command within the joint speed and acceleration limits, one factor each
+    # (direction kept; from rest the acceleration limit is the first step's)
+    s = out.terms["joint_scale"] * out.terms["acc_scale"]
+    assert 0.0 < s < 1.0
+    np.testing.assert_allclose(out.qdot, s * law_qdot, atol=1e-12)

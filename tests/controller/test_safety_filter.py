@@ -8,7 +8,6 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from clearance.controller.budget import allowed_closing_speed
 from clearance.controller.law import ControlLaw, Features, Gains
 from clearance.controller.safety_filter import SafetyFilter
 from clearance.controller.trust import NoSafeCommand
@@ -18,18 +17,18 @@ M = DEFAULT_CRANE
 LINKS = ("grabber", "boom", "jib", "telescope")
 
 
-def _pair(a, d, pa, n, margin=0.1):
+def _pair(a, d, pa, n, margin=0.1, v_obs=0.0):
     return SimpleNamespace(a=a, b="environment", distance_m=d, lower_bound_m=d, point_a_world=pa,
-                           point_b_world=pa - d * n, direction_world=n, margin_m=margin)
+                           point_b_world=pa - d * n, direction_world=n, margin_m=margin, obstacle_speed_m_s=v_obs)
 
 
-def _random_pairs(rng, q, k, d_lo=0.1):
+def _random_pairs(rng, q, k, d_lo=0.1, v_obs=0.0):
     out = []
     for link in rng.choice(LINKS, size=k):
         T = link_poses(M, q)[link]
         c = T[:3, :3] @ rng.normal(scale=0.2, size=3) + T[:3, 3]
         n = rng.normal(size=3)
-        out.append(_pair(link, rng.uniform(d_lo, 0.8), c, n / np.linalg.norm(n)))
+        out.append(_pair(link, rng.uniform(d_lo, 0.8), c, n / np.linalg.norm(n), v_obs=v_obs))
     return out
 
 
@@ -45,7 +44,7 @@ def test_the_qp_agrees_with_quadprog():
         G = rng.normal(size=(6, 4))
         alpha = rng.uniform(0.0, 0.2, size=6)
         lb, ub = -np.full(4, 0.3), np.full(4, 0.3)
-        res = f.solve(J, pdot, qn, G, alpha, lb, ub)
+        res = f.solve(J, pdot, qn, G, -alpha, lb, ub)  # the rows g . qdot >= -alpha
         P = 2.0 * (J.T @ J + 1e-3 * np.eye(4))
         c = -2.0 * (J.T @ pdot + 1e-3 * qn)
         C = np.vstack([G, np.eye(4), -np.eye(4)]).T  # quadprog: C^T x >= b
@@ -57,26 +56,34 @@ def test_the_qp_agrees_with_quadprog():
 
 
 def test_cbf_command_satisfies_every_constraint_over_random_states():
+    """Every pair row (the robust barrier, the budget) holds, and the speed and acceleration limits hold
+    always; when no command meets the rows the filter retreats within the same limits (evading) and never
+    stops."""
     rng = np.random.default_rng(1)
     g = Gains()
-    stops = 0
-    for _ in range(500):
+    evading = 0
+    for k in range(500):
         q = M.lower + (0.05 + 0.9 * rng.random(4)) * (M.upper - M.lower)
         law = ControlLaw(M, g)
         law.set_goal(tcp_position(M, q) + rng.normal(scale=1.0, size=3), "cbf")
-        law._qdot_prev = rng.uniform(-0.5, 0.5, size=4) * M.v_max
-        pairs = _random_pairs(rng, q, rng.integers(1, 6))
-        try:
-            out = law.step(q, pairs, 0.01)
-        except NoSafeCommand:  # moving fast near an obstacle, the reserves demand more than the joints give
-            stops += 1
-            continue
-        for c in out.terms["pairs"]:
-            h = c.view.distance_m - c.safe_m
-            bound = min(g.cbf_gamma * h, allowed_closing_speed(c.view.distance_m, c.safe_m, g.latency_s, g.brake_m_s2))
-            assert -float(c.grad @ out.qdot) <= bound + 1e-7
+        prev = rng.uniform(-0.5, 0.5, size=4) * M.v_max
+        law._qdot_prev = prev.copy()
+        pairs = _random_pairs(rng, q, rng.integers(1, 6), v_obs=0.0 if k % 2 else 0.3)
+        out = law.step(q, pairs, 0.01)
         assert np.all(np.abs(out.qdot) <= M.v_max + 1e-9)
-    assert stops < 50, stops
+        assert np.all(np.abs(out.qdot - prev) <= M.a_max * 0.01 + 1e-9)  # never a reversal in one step
+        assert np.linalg.norm(out.terms["J_G"] @ (out.qdot - prev)) <= g.tcp_acc_max_m_s2 * 0.01 + 1e-9
+        rates = np.array([float(c.grad @ out.qdot) for c in out.terms["pairs"]])
+        req = out.terms["filter_required_m_s"]
+        if out.state == "evading":
+            evading += 1
+            assert out.evading_pair is not None and out.time_to_contact_s > 0.0
+            continue
+        assert np.all(rates >= req - 1e-7)
+        for c, r in zip(out.terms["pairs"], req):  # the row is at least the robust barrier
+            h = c.view.distance_m - c.safe_m
+            assert r >= -g.cbf_gamma * h + c.view.obstacle_speed_m_s - 1e-12
+    assert 0 < evading < 250, evading
 
 
 def test_cbf_follows_the_nominal_when_it_is_safe_and_gives_way_on_the_task_when_not():
@@ -110,11 +117,19 @@ def test_below_the_safety_distance_the_filter_makes_the_pair_recede():
     assert float(out.terms["pairs"][0].grad @ out.qdot) >= 2.0 * 0.03 - 1e-7
 
 
-def test_no_feasible_command_is_a_protective_stop():
-    """A pair below its safety distance on a link no joint moves (the base): nothing can make it
-    recede, so there is no safe command."""
+def test_no_feasible_command_is_a_retreat_not_a_stop():
+    """A pair below its safety distance on a link no joint moves (the base): nothing can make it recede, so
+    no command keeps its barrier. The law neither stops nor freezes: it says evading, names the pair, and
+    the retreat closes no other pair (the second stage: the hopeless pair licenses nothing)."""
     law = ControlLaw(M, Gains())
     q = np.array([math.radians(20), math.radians(30), math.radians(-60), 0.4])
-    law.set_goal(tcp_position(M, q) + [0.0, -1.0, 0.0], "cbf")
-    with pytest.raises(NoSafeCommand, match=r"infeasible.*\(base, environment\)"):
-        law.step(q, [_pair("base", 0.05, np.array([0.3, 0.0, 0.3]), np.array([1.0, 0.0, 0.0]))], 0.01)
+    p = tcp_position(M, q)
+    law.set_goal(p + [0.0, -1.0, 0.0], "cbf")
+    base = _pair("base", 0.05, np.array([0.3, 0.0, 0.3]), np.array([1.0, 0.0, 0.0]))
+    wall = _pair("grabber", 0.3, p, np.array([0.0, 1.0, 0.0]))
+    for _ in range(50):
+        out = law.step(q, [base, wall], 0.01)
+        assert out.state == "evading" and out.evading_pair == ("base", "environment")
+        assert out.time_to_contact_s == math.inf  # the base does not move, the obstacle is static
+        g_wall = out.terms["pairs"][1].grad
+        assert float(g_wall @ out.qdot) >= out.terms["filter_required_m_s"][1] - 1e-7

@@ -113,27 +113,67 @@ def test_watchdog_stops_the_joints_when_commands_stop():
     assert not c.watchdog and c.v[0] > 0.19  # still moving on the last command
     c.advance(t_last + 0.101)
     assert c.watchdog
-    c.advance(t_last + 0.101 + 0.03)
-    assert c.v[0] == 0.0  # the valve closed: below the deadband within 30 ms
+    # a category 2 stop: the driver ramps to rest at the joint's a_max (0.2 / 0.6 = 0.33 s), then blocks
+    c.advance(t_last + 0.101 + 0.2)
+    assert 0.0 < c.v[0] < 0.2 - 0.6 * 0.18
+    c.advance(t_last + 0.101 + 0.2 / 0.6 + 0.03)
+    assert c.v[0] == 0.0
     q = c.q.copy()
     c.advance(c.t + 1.0)
     np.testing.assert_array_equal(c.q, q)
 
 
-def test_protective_stop_closes_the_valves_at_once():
+def _direction_kept(c, until_s):
+    """Steps c to until_s; returns the smallest cosine between the joint velocity (scaled per joint by v_max)
+    and the one at the start, while moving."""
+    v0 = c.v / c.v_max
+    worst = 1.0
+    while c.t < until_s - 1e-9:
+        c.advance(c.t + 0.001)
+        v = c.v / c.v_max
+        if np.linalg.norm(v) > 0.05 * np.linalg.norm(v0):
+            worst = min(worst, float(v @ v0 / (np.linalg.norm(v) * np.linalg.norm(v0))))
+    return worst
+
+
+def test_protective_stop_brakes_along_the_path_at_the_slowest_joints_rate_then_blocks():
     c = crane()
-    run(c, np.array([0.25, 0.0, 0.1, 0.15]), 1.5)
+    v = np.array([0.25, -0.1, 0.1, 0.15])
+    run(c, v, 1.5)
     t_stop = c.t
     c.command(np.zeros(4), t_stop, stop=True)
-    c.advance(c.t + 0.02)
-    np.testing.assert_array_equal(c.v, np.zeros(4))  # within two 10 ms periods
-    assert t_stop < c.rest_since_s <= t_stop + 0.02
-    # an ordinary zero command ramps down at a_max instead
+    T = float(np.max(np.abs(v) / c.a_max))  # the slew: 0.25 / 0.6 = 0.42 s
+    assert _direction_kept(c, t_stop + T - 0.05) > 0.999  # path-preserving (the deadband compensated)
+    c.advance(t_stop + T + 0.03)
+    np.testing.assert_array_equal(c.v, np.zeros(4))
+    assert t_stop + T - 0.02 < c.rest_since_s <= t_stop + T + 0.03
+    q = c.q.copy()
+    c.advance(c.t + 0.5)
+    np.testing.assert_array_equal(c.q, q)  # blocked
+
+
+def test_the_driver_ramps_every_change_along_its_direction():
+    """Any change of speed is scaled by one factor (the joint with least room sets it): an ordinary zero
+    command brakes along the path too, and the stop command of the controller (its ramp) is followed."""
+    c = crane()
+    v = np.array([0.3, 0.0, 0.2, 0.1])
+    run(c, v, 1.5)
+    c.command(np.zeros(4), c.t)
+    assert _direction_kept(c, c.t + 0.4) > 0.999
+    from clearance.controller.stopping import StopRamp
+
     c2 = crane()
-    run(c2, np.array([0.25, 0.0, 0.0, 0.0]), 1.5)
-    c2.command(np.zeros(4), c2.t)
-    c2.advance(c2.t + 0.02)
-    assert c2.v[0] > 0.2
+    run(c2, v, 1.5)
+    ramp = StopRamp(c2.a_max)
+    ramp.sent(v)
+    T = float(np.max(np.abs(v) / c2.a_max))
+    t0 = c2.t
+    for _ in range(int(T / 0.01) + 5):
+        c2.command(ramp.next(0.01), c2.t, stop=True)
+        c2.advance(c2.t + 0.01)
+        expect = v * max(0.0, 1.0 - (c2.t - t0) / T)
+        assert np.all(np.abs(c2.v - expect) <= 0.02 * c2.v_max + 1e-9)  # within the valve lag
+    assert not np.any(c2.v)
 
 
 def test_commands_act_from_their_arrival_time():
@@ -141,9 +181,9 @@ def test_commands_act_from_their_arrival_time():
     run(c, np.array([0.3, 0, 0, 0]), 1.0)  # up to speed
     c.command(np.zeros(4), 1.005, stop=True)  # arrives half way through the next 10 ms
     c.advance(1.004)
-    assert c.v[0] > 0.29
+    assert c.v[0] == pytest.approx(0.3, abs=1e-9)
     c.advance(1.010)
-    assert c.v[0] < 0.01
+    assert 0.3 - 0.6 * 0.006 < c.v[0] < 0.3 - 0.6 * 0.003  # braking at a_max from 1.005 on
 
 
 def test_sensor_quantisation():
@@ -158,7 +198,8 @@ def test_cut_off_valve_blocks_the_cylinders_even_with_a_slow_spool():
         run(c, np.array([0.3, 0.0, 0.0, 0.0]), 2.0)
         t_stop = c.t
         c.command(np.zeros(4), t_stop, stop=True)
-        c.advance(t_stop + 0.02)
-        assert bool(c.v[0] == 0.0) is stopped
+        T = 0.3 / 0.6  # the driver's ramp to rest
+        c.advance(t_stop + T + 0.02)
+        assert bool(c.v[0] == 0.0) is stopped  # without the cut-off valve the slow spool lags the ramp
         if stopped:
-            assert c.rest_since_s == pytest.approx(t_stop + 0.008, abs=0.0011)
+            assert c.rest_since_s == pytest.approx(t_stop + T + 0.008, abs=0.0021)
