@@ -566,6 +566,7 @@ class ControlLaw:
             if filter_only:
                 continue
             safe = c.safe_m if F.pair_margins else g.safety_m
+            rho = rho - self._lead_m(c)  # a moving obstacle repels from where it will be
             v = repulsion(rho, c.n, g.eta_at(safe, not is_ee, c.rho_0_m), c.rho_0_m, g.rho_min_m)  # (5)
             vf = self._filt.get(key)
             vf = v * alpha if vf is None else vf + alpha * (v - vf)
@@ -643,8 +644,17 @@ class ControlLaw:
         """(T_lo, T_hi) s: the stop time of any command within this step's acceleration limits."""
         return brake_time_bounds_s(self._qdot_prev, self.a_max, dt, J_G, self._a_tcp, self.g.tcp_acc_max_m_s2)
 
+    def _lead_m(self, c: _Pair) -> float:
+        """How much nearer a moving obstacle counts (m): what it closes during the latency and while the robot
+        speeds up to recede as fast, v tau + v^2 / (2 a) (0 for a static one). Taken off the distance the
+        repulsion and the barrier see, so the retreat starts while the acceleration limits can still give it."""
+        v = c.view.obstacle_speed_m_s
+        return v * self.g.latency_s + v * v / (2.0 * self._a_tcp) if v > 0.0 else 0.0
+
     def _budget_row(self, c: _Pair, T_lo: float, T_hi: float) -> float:
-        """r (m/s): the budget's row g . qdot >= r of pair c (controller.budget)."""
+        """r (m/s): the budget's row g . qdot >= r of pair c (controller.budget). Its hold-off distance from a
+        moving obstacle (receding at the obstacle's speed v, the stop's T = v / a: v^2 / (2 a)) lies within
+        the repulsion's and the barrier's, which count the obstacle nearer by its lead (``_lead_m``)."""
         return required_rate_m_s(c.view.distance_m, c.safe_m, c.view.obstacle_speed_m_s, self.g.latency_s, T_lo, T_hi)
 
     def _stop_ok(self, qdot: np.ndarray, J_G: np.ndarray, near: Sequence[_Pair]) -> bool:
@@ -717,16 +727,16 @@ class ControlLaw:
         req = []
         for c in near:
             # Reserves, from the command already in force (the valves and the driver lag it):
-            # what the pair still closes during the latency, the robot and the obstacle at its
-            # bound; and the closest points sliding along each other: the server's closest pair
-            # then switches to another point pair, whose distance may shrink faster than the one
-            # the gradient describes (discrete clouds, a grabber turning with the slew). All come
-            # off the distance the barrier sees; when they exceed it, the pair must recede.
+            # what the pair still closes during the latency; the closest points sliding along
+            # each other: the server's closest pair then switches to another point pair, whose
+            # distance may shrink faster than the one the gradient describes (discrete clouds, a
+            # grabber turning with the slew); a moving obstacle's lead (_lead_m). All come off the
+            # distance the barrier sees; when they exceed it, the pair must recede.
             v_rel = c.J_rel @ self._qdot_prev
             v_n = float(c.n @ v_rel)
             v_t = float(np.linalg.norm(v_rel - v_n * c.n))
             v_obs = c.view.obstacle_speed_m_s
-            h = c.view.distance_m - c.safe_m - g.latency_s * (max(0.0, -v_n) + v_obs) - g.cbf_slide_reserve_s * v_t
+            h = c.view.distance_m - self._lead_m(c) - c.safe_m - g.latency_s * max(0.0, -v_n) - g.cbf_slide_reserve_s * v_t
             # the robust barrier d' = g.qdot - v_obs >= -gamma h, and the budget's row
             req.append(max(-g.cbf_gamma * h + v_obs, self._budget_row(c, T_lo, T_hi)))
         lb, ub = self._box(q, dt)

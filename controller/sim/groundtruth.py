@@ -99,6 +99,15 @@ class GroundTruth:
         """"a:b" per pair."""
         return tuple(f"{a}:{b}" for a, b in self.pairs)
 
+    def move_environment(self, name: str, T_world: np.ndarray) -> None:
+        """Place the environment's solid ``name`` at T_world (4, 4) (a moving obstacle); KeyError naming the
+        solids when there is none of that name."""
+        for s, o in zip(self.environment, self._env):
+            if s.name == name:
+                o.setTransform(_transform(np.asarray(T_world, dtype=float)))
+                return
+        raise KeyError(f"no environment solid named {name!r}; known: {[s.name for s in self.environment]}")
+
     def clearances(self, q: Sequence[float]) -> np.ndarray:
         """(m,) signed distance per pair at joints q, metres (negative: penetration depth)."""
         T = link_poses(self.model, q)
