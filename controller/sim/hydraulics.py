@@ -178,13 +178,17 @@ class HydraulicCrane:
             self._substep(dt, stop=stop, blocked=blocked)
             self.t += dt
 
-    def _substep(self, dt: float, *, stop: bool, blocked: bool = False) -> None:
-        p = self.p
-        # a stop: to rest along the path at the slowest joint's rate (the controller's stop commands are that
-        # ramp; a stale command under the watchdog is not followed)
+    def _reference(self, dt: float, *, stop: bool) -> np.ndarray:
+        """The driver's reference after one sub-step: towards the command, every joint's change scaled by one
+        factor. A stop: to rest along the path at the slowest joint's rate (the controller's stop commands are
+        that ramp; a stale command under the watchdog is not followed)."""
         cmd = np.zeros_like(self.v_ref) if stop else np.clip(self._cmd, -self.v_max, self.v_max)
         dv = cmd - self.v_ref
-        self.v_ref = self.v_ref + dv * common_scale(dv, self.a_max * dt)
+        return self.v_ref + dv * common_scale(dv, self.a_max * dt)
+
+    def _substep(self, dt: float, *, stop: bool, blocked: bool = False) -> None:
+        p = self.p
+        self.v_ref = self._reference(dt, stop=stop)
         u = driver_command(self.v_ref, self.v_max, p.deadband_comp, 1.0, p.driver_gain_in)
         self.u_s = valve_lag_step(self.u_s, u, dt, p.tau_valve_s)
         ue = deadband(self.u_s, p.deadband)
