@@ -23,8 +23,7 @@ Modes (``set_goal(p, mode)``):
     filter   a first-order filter on each pdot_Oi (tau ~ 40 ms);
     centring a weak joint-centring term in the null space (repeatable return);
     limits   joint speeds scaled by one factor, the task before the posture
-             term; a guard and a push at the position limits; joint and TCP
-             acceleration limits on the final command (what is really sent);
+             term; a guard and a push at the position limits;
     exact  the projector N = I - J+ J from the truncated (undamped)
              pseudo-inverse, and the body term as a damped least-squares
              solution of the pairs' distance rates *inside* the null space:
@@ -32,8 +31,12 @@ Modes (``set_goal(p, mode)``):
              sum_i N J~+_Oi pdot_Oi is not that: N J~+_O is not positive
              semi-definite through J_O, so the projected motion can move the
              point towards the obstacle (1,346 of 9,000 random cases);
-    budget   the final command closes no pair faster than the crane can stop
-             from before the pair's safety distance (controller.budget);
+    budget   a stop started on the final command ends beyond every pair's safety
+             distance, the pair's obstacle coming on at its speed bound all along
+             (controller.budget, controller.stopping): the command scaled by one
+             factor within the acceleration limits, else blended with the hardest
+             braking they allow; when neither keeps it (a moving obstacle to
+             recede from), the retreat (controller.evade) and the state EVADING;
     pair_margins  each pair's safety distance is its scene margin (the server
              echoes it): eta is sized there, the budget and the filter use it;
     receding a pair's repulsion only tops up what the rest of the command does
@@ -41,10 +44,21 @@ Modes (``set_goal(p, mode)``):
 ``cbf`` -- the nominal command of ``avoid`` without the repulsion terms
     (attraction, sliding, posture, limits) through the safety filter
     (controller.safety_filter): a QP keeps every pair's distance shrinking at
-    most exponentially towards its safety distance and within the budget; the
-    TCP task gives way, never the constraint. No feasible command: NoSafeCommand.
+    most exponentially towards its safety distance whatever its obstacle does
+    within its speed bound (the robust barrier g.qdot >= -gamma h + v_obs) and
+    within the budget, inside the speed and acceleration limits; the TCP task
+    gives way, never the constraint. No command meets every row: the retreat
+    within the same limits and the state EVADING (never a stop, never a freeze).
 ``conventional`` -- attraction, bound, task, limits: no avoidance at all
     (the demo's baseline).
+
+In every mode the command that goes out is within the joint speed limits (one
+factor) and the joint and TCP acceleration limits (one factor on the change:
+``_accel_limit``; in cbf the QP's rows); the budget works inside them. In avoid
+and cbf no null-space term (the body term, the posture / centring / limit push)
+closes a pair inside its influence distance (controller.nullspace), and a moving
+obstacle (a pair's ``obstacle_speed_m_s``) counts nearer by its lead, v tau +
+v^2 / (2 a), in the repulsion and the barrier (``_lead_m``).
 """
 from __future__ import annotations
 

@@ -261,9 +261,6 @@ class Controller(Lifecycle):
                                      f"{self.law.influence_m(a, b)} m for pair ({a}, {b}), got {r}")
             self._ask = lambda q: self.client.distance(robot=cfg.robot, q=q)  # noqa: E731
         self.session = open_session(cfg.transport, role="client")
-        from clearance.controller.stopping import StopRamp
-
-        self._stop_ramp = StopRamp(self.law.a_max)  # a protective stop's commands: to rest along the path
         # the budget's latency bounds the answers the loop may act on (controller.budget)
         self.max_answer_age_s = answer_age_bound_s(self.law.g.latency_s, cfg.period_s, self.law.g.actuator_lag_s)
         if not cfg.on_time_s <= cfg.query_timeout_s < cfg.period_s:
@@ -324,6 +321,9 @@ class Controller(Lifecycle):
 
         np, c, cfg = self._np, self._c, self.config
         law, ask = self.law, self._ask
+        from clearance.controller.stopping import StopRamp
+
+        stop_ramp = StopRamp(law.a_max)  # a protective stop's commands: to rest along the path
         period = cfg.period_s
         max_age = self.max_answer_age_s
         state_limit = max_age if cfg.state_timeout_s is None else cfg.state_timeout_s
@@ -436,7 +436,7 @@ class Controller(Lifecycle):
                     self.protective_stops += 1
                     log.warning("clearance control: protective stop: %s", reason)
                     law.reset()
-                qdot = tuple(self._stop_ramp.next(period).tolist())  # to rest along the path (stopping.py)
+                qdot = tuple(stop_ramp.next(period).tolist())  # to rest along the path (controller.stopping)
                 law.hold(qdot)  # the command after the stop starts from where the ramp is
                 stopped = True
                 self.pub_cmd.put(c.JointCommand(seq, time.monotonic(), qdot, True).encode())
@@ -453,7 +453,7 @@ class Controller(Lifecycle):
                     stopped = False
                     reason = ""
                 qdot = tuple(out.qdot.tolist())
-                self._stop_ramp.sent(out.qdot)
+                stop_ramp.sent(out.qdot)
                 compute = pc() - tc
                 self.pub_cmd.put(c.JointCommand(seq, time.monotonic(), qdot, False).encode())
                 state_name = out.state

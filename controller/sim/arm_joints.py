@@ -29,8 +29,6 @@ from typing import Sequence
 
 import numpy as np
 
-from clearance.controller.linalg import common_scale
-
 
 @dataclass(frozen=True)
 class ArmJointParams:
@@ -113,7 +111,8 @@ class KinematicArm:
         else:
             target = np.clip(self._cmd, -self.v_max, self.v_max)
             dv = (target - self.v) * (1.0 - math.exp(-dt / p.tau_s))
-            v = self.v + dv * common_scale(dv, self.a_max * dt)
+            over = float(np.max(np.abs(dv) / self.a_max)) / dt  # > 1: the joint with least room sets the factor
+            v = self.v + (dv if over <= 1.0 else dv / over)
         q = self.q + 0.5 * (self.v + v) * dt
         hit_hi, hit_lo = q >= self.upper, q <= self.lower
         v = np.where((hit_hi & (v > 0)) | (hit_lo & (v < 0)), 0.0, v)

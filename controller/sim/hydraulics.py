@@ -38,8 +38,6 @@ from typing import Sequence
 
 import numpy as np
 
-from clearance.controller.linalg import common_scale
-
 
 @dataclass(frozen=True)
 class HydraulicParams:
@@ -184,7 +182,8 @@ class HydraulicCrane:
         that ramp; a stale command under the watchdog is not followed)."""
         cmd = np.zeros_like(self.v_ref) if stop else np.clip(self._cmd, -self.v_max, self.v_max)
         dv = cmd - self.v_ref
-        return self.v_ref + dv * common_scale(dv, self.a_max * dt)
+        over = float(np.max(np.abs(dv) / self.a_max)) / dt  # > 1: the joint with least room sets the factor
+        return cmd if over <= 1.0 else self.v_ref + dv / over
 
     def _substep(self, dt: float, *, stop: bool, blocked: bool = False) -> None:
         p = self.p

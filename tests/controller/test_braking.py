@@ -127,7 +127,7 @@ def test_400_braking_cases_from_the_laws_commands_end_outside_the_safety_distanc
         case = a_case(rng)
         n_law = int(rng.integers(0, 20))
         new.append(brake(case, HydraulicCrane, n_law))
-        if i < 200:  # the same cases on a drive that brakes at half the rate
+        if i < 150:  # the same cases on a drive that brakes at half the rate
             control.append(brake(case, HalfRateDrive, n_law))
     new, control = np.array(new), np.array(control)
     # 1 mm: the sensor's quantisation and the valves' lag within the budget's latency

@@ -102,18 +102,28 @@ def test_killed_server_stops_the_crane_within_two_periods(rig):
     # within the cycle: the 7 ms wait for an answer (controller.loop: late answers up to it may still be
     # used), plus what a stall of this shared VM adds (the probe sees 2-6 ms stalls on an idle machine)
     assert t_miss - t_cycle <= QUERY_WAIT_S + 0.005
-    # every later cycle is a protective stop with zero velocity (no motion on stale distances)
+    # every later cycle is a protective stop, its command the stop ramp (controller.stopping): from the last
+    # command along its direction to rest at the slowest joint's a_max, never faster (no motion on stale
+    # distances: only braking)
+    v0 = np.array(next(t for t in reversed(tel) if t.row[0] < t_cycle).qdot_cmd)
+    a_max = np.array([0.6, 0.5, 0.6, 0.5])
+    T = float(np.max(np.abs(v0) / a_max))
+    prev = v0
     for t in after:
         if t.row[0] >= t_cycle:
             assert t.row[fresh_i] == 0.0
             assert t.row[control.TELEMETRY_FIELDS.index("state_code")] == control.STATE_CODES[control.PROTECTIVE_STOP]
-            assert t.qdot_cmd == (0.0,) * 4
-    # the simulator: at rest within two periods of the first missing answer, and stays there
+            cmd = np.array(t.qdot_cmd)
+            assert np.all(np.abs(cmd) <= np.abs(prev) + 1e-12) and np.all(cmd * v0 >= 0.0)  # braking, on the path
+            if np.any(cmd):
+                np.testing.assert_allclose(cmd / np.linalg.norm(cmd), v0 / np.linalg.norm(v0), atol=1e-9)
+            prev = cmd
+    assert not np.any(prev)
+    # the simulator: at rest once the ramp is down (T = max |v0_j| / a_max_j), and stays there
     rest = [s.rest_since_stamp_s for s in states if s.stamp_s > t_cycle and not math.isnan(s.rest_since_stamp_s)]
     assert rest, "the joints never came to rest"
     t_rest = rest[0]
-    assert t_rest - t_miss <= 2 * PERIOD_S, f"stopped {1e3 * (t_rest - t_miss):.1f} ms after the first missing answer"
-    assert t_rest - t_cycle <= 3 * PERIOD_S
+    assert t_rest - t_miss <= T + 3 * PERIOD_S, f"stopped {1e3 * (t_rest - t_miss):.1f} ms after the first missing answer"
     later = [s for s in states if s.stamp_s > t_rest + PERIOD_S]
     assert later and all(s.qdot == (0.0,) * 4 for s in later)
     q_end = np.array(later[-1].q)
@@ -142,5 +152,5 @@ def test_controller_resumes_only_after_fresh_answers(rig):
     # resume_after = 2: the cycle before resuming had a fresh answer and still held the stop
     assert seq[first_move - 1].row[fresh_i] == 1.0 and seq[first_move].row[fresh_i] == 1.0
     assert seq[first_move - 1].row[code_i] == control.STATE_CODES[control.PROTECTIVE_STOP]
-    assert all(t.qdot_cmd == (0.0,) * 4 for t in seq[:first_move])
+    assert all(t.qdot_cmd == (0.0,) * 4 for t in seq[:first_move])  # by then the stop ramp was down
     _wait(lambda: max(abs(v) for v in states[-1].qdot) > 0.01, 10, "the crane to move again")

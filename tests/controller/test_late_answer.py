@@ -133,3 +133,22 @@ def test_the_bound_grows_with_speed_and_age_and_is_zero_at_rest_now(clouds):
     for link in ("grabber", "boom", "jib", "telescope"):
         assert 0.0 < slow[link] < fast[link] and slow[link] < older[link]
     assert slow["base"] == pytest.approx(0.0, abs=1e-3)  # nothing moves the base (second-order slack only)
+
+
+def test_a_moving_obstacle_may_have_come_on_at_its_bound_since_the_answer():
+    """v_obs x age off a late answer's pair on top of the robot's own motion; a static pair loses only the
+    robot's; a clear pair of a moving cloud is proven less far by as much."""
+    from dataclasses import replace
+
+    moved = {"grabber": 0.01}
+    moving = replace(_view("grabber", 0.2), obstacle_speed_m_s=1.6)  # a live layer's default bound
+    out, worst = late_views([moving, _view("grabber", 0.3)], moved, links=KIN.links, seen_range_m=0.6,
+                            what="late answer", age_s=0.025)
+    assert [v.distance_m for v in out] == pytest.approx([0.2 - 0.01 - 0.04, 0.3 - 0.01])
+    assert worst == pytest.approx(0.05)
+    with pytest.raises(UntrustedDistance, match=r"less 0.050 m it may have closed since"):
+        late_views([replace(_view("grabber", 0.14), obstacle_speed_m_s=1.6)], moved, links=KIN.links,
+                   seen_range_m=0.6, what="late answer", age_s=0.025)
+    clear = replace(_view("grabber", math.inf), obstacle_speed_m_s=1.6)
+    with pytest.raises(UntrustedDistance, match="clear, less"):
+        late_views([clear], moved, links=KIN.links, seen_range_m=0.6, what="late answer", age_s=0.4)

@@ -161,7 +161,10 @@ def test_a_late_answer_is_used_only_when_its_clearance_less_the_motion_since_sta
     assert sum(_moving(c) for _, c in cmds) >= 0.7 * len(cmds) > 30, ("stopped on on-time answers", reasons)
     # late, 4 mm to spare: the grabber may have moved more than that: stops, saying why
     cmds, tel, reasons = _phase(st, LATE_S, 0.104)
-    assert cmds and all(c.stop and not any(c.qdot) for _, c in cmds), "moved on a late answer that proves nothing"
+    # every command a stop: the stop ramp from the last one to rest (controller.stopping), braking only
+    qd = [np.abs(np.array(c.qdot)) for _, c in cmds]
+    assert cmds and all(c.stop for _, c in cmds) and all(np.all(b <= a + 1e-12) for a, b in zip(qd, qd[1:])), \
+        "moved on a late answer that proves nothing"
     assert any("may have closed since, is not beyond its safety distance" in r for r in reasons), reasons
     # late, every pair far: used, with the reserve taken off
     cmds, tel, reasons = _phase(st, LATE_S, None, seconds=1.2)

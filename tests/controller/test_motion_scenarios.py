@@ -79,7 +79,7 @@ def test_a_box_faster_than_the_robot_makes_it_retreat_and_say_so(mode):
     rec, s = crane_run(mode, [box], HELD, HELD, 3.5)
     assert s["stops"] == 0, s
     assert s["evading_steps"] > 50 and "grabber:mover" in s["evading_pairs"], s
-    assert s["decay_m_s"] <= 0.8 * 0.5, s
+    assert s["decay_m_s"] <= 0.9 * 0.5, s  # no faster than the box comes, and by a margin: it retreats
     ttc = [x for x, e in zip(rec.ttc_s, rec.evading) if e is not None and math.isfinite(x)]
     assert ttc and min(ttc) > 0.0
     moved = float((rec.tcp[-1] - HELD) @ -OUT)

@@ -120,3 +120,29 @@ def test_per_pair_margins_are_read_eta_and_budget_use_them():
     for _ in range(50):
         out = law.step(Q, [pair(d=0.3, margin=0.3)], 0.01)
         assert out.terms["pairs"][0].grad @ out.qdot >= -1e-12
+
+
+@pytest.mark.parametrize("value", [math.nan, -0.1, math.inf, "fast", True])
+def test_an_obstacle_speed_that_is_not_a_finite_number_at_least_zero_is_untrusted(value):
+    bad = pair()
+    bad.obstacle_speed_m_s = value
+    with pytest.raises(UntrustedDistance, match=r"pair \(grabber, environment\): obstacle_speed_m_s"):
+        check_pair(bad, seen_range_m=0.6)
+    with pytest.raises(UntrustedDistance):
+        stepping_law().step(Q, [bad], 0.01)
+
+
+def test_an_obstacle_speed_absent_or_null_is_a_static_cloud_and_a_given_one_is_carried():
+    assert check_pair(pair(), seen_range_m=0.6).obstacle_speed_m_s == 0.0  # an older server: no field
+    p = pair()
+    p.obstacle_speed_m_s = None
+    assert check_pair(p, seen_range_m=0.6).obstacle_speed_m_s == 0.0
+    p.obstacle_speed_m_s = 1.6
+    assert check_pair(p, seen_range_m=0.6).obstacle_speed_m_s == 1.6
+    clear = pair(d=math.inf, lower=0.6)
+    clear.obstacle_speed_m_s = 0.5
+    assert check_pair(clear, seen_range_m=0.6).obstacle_speed_m_s == 0.5
+    # the law reads a pair in its canonical order with its bound
+    law = stepping_law()
+    out = law.step(Q, [p], 0.01)
+    assert out.terms["pairs"][0].view.obstacle_speed_m_s == 1.6

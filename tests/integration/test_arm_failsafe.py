@@ -103,9 +103,14 @@ def test_a_killed_server_stops_the_arm_on_its_path_and_keeps_it_there(rig):
     first_miss = next(t for t in after if t.row[fresh_i] == 0.0)
     t_cycle = first_miss.row[0]
     assert t_cycle - t_kill < 0.1
+    prev = None
     for t in after:
-        if t.row[0] >= t_cycle:  # every later cycle: a protective stop, zero command
-            assert t.row[code_i] == control.STATE_CODES[control.PROTECTIVE_STOP] and t.qdot_cmd == (0.0,) * 7
+        if t.row[0] >= t_cycle:  # every later cycle: a protective stop, its command the stop ramp (braking only)
+            assert t.row[code_i] == control.STATE_CODES[control.PROTECTIVE_STOP]
+            cmd = np.abs(np.array(t.qdot_cmd))
+            assert prev is None or np.all(cmd <= prev + 1e-12)
+            prev = cmd
+    assert prev is not None and not np.any(prev)
     moving = [s for s in states if t_kill - 0.2 < s.stamp_s < t_cycle]
     v0 = np.array(moving[-1].qdot)
     rest = [s.rest_since_stamp_s for s in states if s.stamp_s > t_cycle and not math.isnan(s.rest_since_stamp_s)]

@@ -142,7 +142,10 @@ def test_every_untrusted_answer_is_a_protective_stop_in_that_cycle(world):
         cmds = st["commands"][n0:]
         bad_cmds = [c for t, c in cmds if t > t_bad + 0.015 and t < t_bad + 0.3]  # one cycle in flight may be good
         assert bad_cmds, kind
-        assert all(c.stop and c.qdot == (0.0,) * 4 for c in bad_cmds), f"{kind}: moved on an untrusted answer"
+        # every command a stop: the stop ramp from the last good one to rest (controller.stopping), braking only
+        qd = [[abs(x) for x in c.qdot] for c in bad_cmds]
+        assert all(c.stop for c in bad_cmds) and all(all(y <= x + 1e-12 for x, y in zip(a, b)) for a, b in
+                                                      zip(qd, qd[1:])), f"{kind}: moved on an untrusted answer"
         # the first stop went out within two periods of the first bad answer
         t_first_bad = next(t for t, k in st["answers"] if k == kind)
         t_stop = next(t for t, c in cmds if c.stop)
