@@ -91,7 +91,7 @@ from clearance.controller.linalg import (  # noqa: F401  (re-exported)
     scale_to_limits,
     truncated_pinv,
 )
-from clearance.controller.nullspace import keep_pairs_open
+from clearance.controller.nullspace import keep_pairs_open, rates_within_cone
 from clearance.controller.robot import Frames, RobotKinematics, as_kinematics, distance_gradient, relative_jacobian  # noqa: F401
 from clearance.controller.stopping import brake_time_bounds_s, brake_time_s, closing_while_stopping_m, stop_ramp
 from clearance.controller.trust import NoSafeCommand, PairView, ProtectiveStop, UntrustedDistance, check_pairs  # noqa: F401
@@ -490,7 +490,9 @@ class ControlLaw:
         if avoid and F.exact:  # no null-space term closes a pair inside its influence distance (any number)
             held = [c.grad for c in near if c.view.distance_m < c.rho_0_m]
             basis = Vt[r:].T
-            z_body, z_post = keep_pairs_open(z_body, basis, held), keep_pairs_open(z_post, basis, held)
+            z_post = keep_pairs_open(z_post, basis, held)
+            if held and np.any(np.array(held) @ z_body < -1e-12):
+                z_body = self._body_in_cone(body, N, qdot_task, basis, held)
         terms: dict = {"pdot_G": pdot_G, "ee_sum": ee_sum, "N": N, "z_body": z_body, "z_post": z_post,
                        "qdot_task": qdot_task, "J_G": J_G, "J_task": J_T, "pdot_task": pdot, "v_task": v_task,
                        "qdot_law": qdot_task + z_body + z_post}
@@ -642,16 +644,49 @@ class ControlLaw:
             r = np.maximum(0.0, r - np.maximum(0.0, np.array([float(c.grad @ qdot_task) for c, _ in body])))
         return damped_lstsq(A, r, g.lambda_max_m, g.eps_m)
 
+    def _body_in_cone(self, body: Sequence[tuple[_Pair, np.ndarray]], N: np.ndarray, qdot_task: np.ndarray,
+                      basis: np.ndarray, held: Sequence[np.ndarray]) -> np.ndarray:
+        """The body term (11, exact) solved inside the null-space cone under which no near pair closes
+        (controller.nullspace.rates_within_cone)."""
+        g = self.g
+        A = np.array([c.grad @ N for c, _ in body])
+        r = np.array([float(np.linalg.norm(vf)) for _, vf in body])
+        if self.features.receding:
+            r = np.maximum(0.0, r - np.maximum(0.0, np.array([float(c.grad @ qdot_task) for c, _ in body])))
+        # damped at least at eps_m (the singular value below which the task's inverse is damped): inside the
+        # cone the directions left to push along are often the ones that move the rows little, and an
+        # undamped term swings the links along them (on the arm's elbow run the TCP's path bent 5.0 mm off the
+        # conventional one, 3.2 mm so)
+        return rates_within_cone(A, r, basis, np.array(held), g.eps_m ** 2, self._solver)
+
     def _accel_limit(self, qdot: np.ndarray, J_G: np.ndarray, dt: float, terms: dict) -> np.ndarray:
-        """The final command's change limited by one factor: |dq_j| <= a_max_j dt and
-        |J_G dq| <= tcp_acc_max dt (the direction of the change is kept)."""
+        """The final command's change within |dq_j| <= a_max_j dt and |J_G dq| <= tcp_acc_max dt.
+
+        The whole change by one factor s (its direction kept); then, where the joints have room left, more of
+        its task part (dq - N dq; the null-space part N dq moves no TCP), up to all of it: a null-space term
+        that jumps (a pair entering the cone of controller.nullspace) then does not drag the TCP off its
+        path, and gets no less than s of its own change. Without the exact projector (paper mode): s alone."""
         dq = qdot - self._qdot_prev
-        s = common_scale(dq, self.a_max * dt)
-        dp = float(np.linalg.norm(J_G @ dq))
         lim = self.g.tcp_acc_max_m_s2 * dt
-        if dp > lim:
-            s = min(s, lim / dp)
-        terms["acc_scale"] = s
+        room = self.a_max * dt
+        dp = float(np.linalg.norm(J_G @ dq))
+        s = min(common_scale(dq, room), lim / dp if dp > lim else 1.0)
+        N = terms.get("N") if self.features.exact else None
+        s_task = s
+        if N is not None and s < 1.0:
+            dq_null = N @ dq
+            dq_task = dq - dq_null
+            hi = min(1.0, lim / dp if dp > lim else 1.0)  # J_G dq_task = J_G dq
+            base = s * dq_null
+            for j in range(len(dq)):  # |s_task dq_task_j + base_j| <= room_j
+                t = dq_task[j]
+                if abs(t) > 1e-15:
+                    hi = min(hi, (room[j] - base[j] * np.sign(t)) / abs(t))
+            if hi > s:
+                s_task = hi
+                terms.update(acc_scale=s, acc_task_scale=s_task)
+                return self._qdot_prev + s_task * dq_task + base
+        terms.update(acc_scale=s, acc_task_scale=s_task)
         return self._qdot_prev + s * dq
 
     def _brake_bounds(self, J_G: np.ndarray, dt: float) -> tuple[float, float]:

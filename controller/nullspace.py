@@ -49,3 +49,27 @@ def keep_pairs_open(z_want: np.ndarray, basis: np.ndarray, grads: np.ndarray) ->
     if np.any(rates < -TOL_M_S):
         return np.zeros_like(z_want)
     return basis @ y
+
+
+def rates_within_cone(A: np.ndarray, r: np.ndarray, basis: np.ndarray, grads: np.ndarray, lambda2: float,
+                      solver: str = "daqp") -> np.ndarray:
+    """z* (dof,): the body term as a least-squares solution inside the cone, min |A z - r|^2 + lambda2 |z|^2
+    over z = basis y with grads @ z >= 0 (a small QP in y, qpsolvers + DAQP).
+
+    A : (p, dof) the body pairs' rows g_i^T N; r : (p,) their wanted rates; basis, grads as keep_pairs_open;
+    lambda2 : the damping (the unconstrained term's Chiaverini lambda^2). Projecting the unconstrained solution
+    instead would throw away more of what the rows ask for: a term that cannot push one pair without closing
+    another pushes as much as it can otherwise. Falls back to that projection if the solver fails."""
+    import qpsolvers
+
+    B = basis
+    M = np.asarray(A, dtype=float) @ B
+    k = B.shape[1]
+    P = 2.0 * (M.T @ M + (lambda2 + 1e-9) * np.eye(k))
+    c = -2.0 * M.T @ np.asarray(r, dtype=float)
+    G = -np.asarray(grads, dtype=float).reshape(-1, B.shape[0]) @ B
+    y = qpsolvers.solve_qp(P, c, G, np.zeros(len(G)), solver=solver)
+    if y is None or not np.all(np.isfinite(y)):
+        return keep_pairs_open(B @ np.linalg.lstsq(M, r, rcond=None)[0], B, grads)
+    z = B @ np.asarray(y, dtype=float)
+    return z if np.all(np.asarray(grads).reshape(-1, B.shape[0]) @ z >= -1e-9) else keep_pairs_open(z, B, grads)

@@ -5,7 +5,6 @@ And closed loop: the TCP held at its goal, the centring term at work, a pair nea
 one near a body link never come closer (the joints' own model, exact distances)."""
 from __future__ import annotations
 
-import math
 import os
 from types import SimpleNamespace
 

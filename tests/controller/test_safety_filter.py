@@ -83,7 +83,7 @@ def test_cbf_command_satisfies_every_constraint_over_random_states():
         for c, r in zip(out.terms["pairs"], req):  # the row is at least the robust barrier
             h = c.view.distance_m - c.safe_m
             assert r >= -g.cbf_gamma * h + c.view.obstacle_speed_m_s - 1e-12
-    assert 0 < evading < 250, evading
+    assert 0 < evading < 350, evading  # half the cases have a 0.3 m/s obstacle as near as 0.1 m, moving already
 
 
 def test_cbf_follows_the_nominal_when_it_is_safe_and_gives_way_on_the_task_when_not():
