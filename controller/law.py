@@ -52,9 +52,9 @@ Modes (``set_goal(p, mode)``):
 ``conventional`` -- attraction, bound, task, limits: no avoidance at all
     (the demo's baseline).
 
-In every mode the command that goes out is within the joint speed limits (one
-factor) and the joint and TCP acceleration limits (one factor on the change:
-``_accel_limit``; in cbf the QP's rows); the budget works inside them. In avoid
+In every mode but ``paper`` (the baseline, as written) the command that goes out
+is within the joint speed limits (one factor) and the joint and TCP acceleration
+limits (``_accel_limit``; in cbf the QP's rows); the budget works inside them. In avoid
 and cbf no null-space term (the body term, the posture / centring / limit push)
 closes a pair inside its influence distance (controller.nullspace), and a moving
 obstacle (a pair's ``obstacle_speed_m_s``) counts nearer by its lead, v tau +
@@ -433,7 +433,8 @@ class ControlLaw:
         if self.mode == MODE_CBF:
             qdot, worst = self._filtered(qdot, terms["v_task"], J_T, J_G, q, near, dt, terms)
         else:
-            qdot = self._accel_limit(qdot, J_G, dt, terms)  # every mode: the limits on what goes out
+            if self.features.limits:  # the limits on what goes out (every mode but the paper's as written)
+                qdot = self._accel_limit(qdot, J_G, dt, terms)
             if self.mode != MODE_CONVENTIONAL and self.features.budget and near:
                 qdot, s_b, worst = self._budgeted(qdot, J_G, q, near, dt, terms)
                 scale *= s_b
@@ -501,7 +502,7 @@ class ControlLaw:
             qdot = self._limit_guard(q, qdot)
             terms.update(beta_posture=beta)
         else:
-            qdot, s_v = scale_to_limits(qdot_task + z_body + z_post, self.v_max)  # what the drives can follow
+            qdot, s_v = qdot_task + z_body + z_post, 1.0
         terms["joint_scale"] = s_v
         return qdot, terms
 
@@ -738,12 +739,19 @@ class ControlLaw:
         s_b, which = budget_scale(qdot, grads, req)
         terms.update(budget_scale=s_b, budget_pair=near[which].view.key if which >= 0 else None)
         lim = self.g.tcp_acc_max_m_s2 * dt
+        limits = self.features.limits
         if s_b == s_b:  # not NaN
             x = s_b * qdot
             dq = x - self._qdot_prev
-            if (s_b == 1.0 or (np.all(np.abs(dq) <= self.a_max * dt + 1e-12)
-                               and float(np.linalg.norm(J_G @ dq)) <= lim + 1e-12)) and self._stop_ok(x, J_G, near):
+            if (s_b == 1.0 or not limits or (np.all(np.abs(dq) <= self.a_max * dt + 1e-12)
+                                             and float(np.linalg.norm(J_G @ dq)) <= lim + 1e-12)) \
+                    and self._stop_ok(x, J_G, near):
                 return x, s_b, None
+        if not limits:  # an ablation without the limits: the retreat within the joint speeds only
+            ev = retreat(grads, req, -self.v_max, self.v_max, qdot, solver=self._solver)
+            if ev.qdot is None:
+                raise NoSafeCommand("the retreat's programme failed")
+            return ev.qdot, 1.0, (ev.worst if ev.slack_m_s < -1e-9 else None)
         # the hardest braking the limits allow keeps the budget when the last command did (the rows are
         # conservative in the stop time: the check is the budget itself), and so does part of the way to qdot
         ramp = stop_ramp(self._qdot_prev, self.a_max, dt, J_G, self._a_tcp)

@@ -299,8 +299,8 @@ def test_a_receding_grabber_gets_no_extra_push():
 
 # ------------------------------------------------------------------ the paper mode
 def test_paper_mode_is_the_equations_as_written():
-    """(3) uncapped, (5) + (6) + (7), (11) with the damped projector; no filter, no limit terms: only the
-    joint speed and acceleration limits on what goes out (every mode)."""
+    """(3) uncapped, (5) + (6) + (7), (11) with the damped projector; no limits, no filter (the one mode
+    without the limits on what goes out: the baseline, as written)."""
     g = Gains()
     law = ControlLaw(M, g)
     q = Q_MID.copy()
@@ -317,10 +317,4 @@ def test_paper_mode_is_the_equations_as_written():
     N = np.eye(4) - Jd @ J
     J_O = fr.point_jacobian("jib", c)
     v_O = khatib_magnitude(0.2, g.eta_body, g.rho_0_m, g.rho_min_m) * np.array([0.0, 0.0, 1.0])
-    law_qdot = Jd @ pdot + N @ damped_pinv(J_O, g.lambda_max_m, g.eps_m) @ v_O
-    np.testing.assert_allclose(out.terms["qdot_law"], law_qdot, atol=1e-12)
-    # what goes out: the equations' command within the joint speed and acceleration limits, one factor each
-    # (direction kept; from rest the acceleration limit is the first step's)
-    s = out.terms["joint_scale"] * out.terms["acc_scale"]
-    assert 0.0 < s < 1.0
-    np.testing.assert_allclose(out.qdot, s * law_qdot, atol=1e-12)
+    np.testing.assert_allclose(out.qdot, Jd @ pdot + N @ damped_pinv(J_O, g.lambda_max_m, g.eps_m) @ v_O, atol=1e-12)

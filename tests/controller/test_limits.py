@@ -1,4 +1,5 @@
-"""Limits on what goes out (issue 23, item 3): in every mode, and with no goal, the final command is within
+"""Limits on what goes out (issue 23, item 3): in every mode (but the paper's equations as written, the
+baseline: test_law_properties.test_paper_mode_is_the_equations_as_written), and with no goal, the final command is within
 the joint speed limits and its change within the joint and TCP acceleration limits of the previous command,
 over random configurations, previous commands and pairs (static and moving), on the crane and the arm."""
 from __future__ import annotations
@@ -19,6 +20,7 @@ HERE = os.path.dirname(__file__)
 IIWA14 = os.path.normpath(os.path.join(HERE, "..", "..", "server", "scenes", "iiwa14", "iiwa14.urdf"))
 ARM = ArmKinematics(KinematicTree.from_robot(load_urdf(IIWA14), name="iiwa"), "iiwa_tool", (0.0, 0.0, 0.10),
                     a_max=[3.0] * 7)
+LIMITED = tuple(m for m in MODES if m != "paper")
 ROBOTS = {"crane": (DEFAULT_CRANE, Gains(), ("grabber", "boom", "jib", "telescope"), 0.1),
           "arm": (ARM, Gains(rho_0_m=0.25, tcp_acc_max_m_s2=0.8, brake_m_s2=0.8), ("iiwa_link_4", "iiwa_link_6",
                                                                                    "iiwa_tool"), 0.05)}
@@ -32,7 +34,7 @@ def test_the_final_command_is_within_the_speed_and_acceleration_limits_in_every_
     v_max, a_max = law0.v_max, law0.a_max
     counts = {}
     for k in range(800):
-        mode = (*MODES, None)[k % (len(MODES) + 1)]
+        mode = (*LIMITED, None)[k % (len(LIMITED) + 1)]
         q = law0.lower + rng.random(law0.kin.dof) * (law0.upper - law0.lower)
         law = ControlLaw(model, gains)
         fr = law.kin.frames(q)
@@ -59,4 +61,4 @@ def test_the_final_command_is_within_the_speed_and_acceleration_limits_in_every_
         assert np.all(np.abs(dq) <= a_max * 0.01 + 1e-9), (mode, dq / (a_max * 0.01))
         assert np.linalg.norm(fr.tcp_jacobian() @ dq) <= gains.tcp_acc_max_m_s2 * 0.01 + 1e-9, mode
         counts[(mode, out.state)] = counts.get((mode, out.state), 0) + 1
-    assert all(any(m == mode for m, _ in counts) for mode in (*MODES, None)), counts
+    assert all(any(m == mode for m, _ in counts) for mode in (*LIMITED, None)), counts
