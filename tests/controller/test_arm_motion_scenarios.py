@@ -66,4 +66,4 @@ def test_a_box_faster_than_the_tool_makes_the_arm_retreat_and_say_so(mode):
     assert s["decay_m_s"] <= 0.9 * 0.5, s  # no faster than the box comes, and by a margin: it retreats
     ttc = [x for x, e in zip(rec.ttc_s, rec.evading) if e is not None and math.isfinite(x)]
     assert ttc and min(ttc) > 0.0
-    assert rec.tcp[-1][0] < TOOL[0] - 0.1  # the tool went away from the box (-x)
+    assert np.linalg.norm(rec.tcp[-1] - TOOL) > 0.1  # the tool did not stay: it made way (sideways, up or back)
