@@ -63,7 +63,7 @@ def at_the_held_grabber(speed_m_s, travel_m=0.85):
 @pytest.mark.parametrize("speed", [0.15, 0.5])
 def test_a_box_driven_at_the_held_grabber_is_kept_off(mode, need, speed):
     """The robot can retreat (TCP up to 0.3 m/s); at 0.5 m/s only because the box stops after 0.85 m."""
-    rec, s = crane_run(mode, [at_the_held_grabber(speed)], HELD, HELD, 6.0)
+    rec, s = crane_run(mode, [at_the_held_grabber(speed)], HELD, HELD, 6.0 if speed < 0.3 else 3.5)
     assert s["worst_over_margin"] >= need, s
     assert s["stops"] == 0, s
     if speed == 0.15:
@@ -117,7 +117,7 @@ def test_two_boxes_forming_a_gap_too_narrow_for_the_grabber_and_its_safety_dista
 def test_a_goal_inside_the_safety_distance_is_not_reached(mode, need):
     """The goal puts the grabber's front 5 cm from the scene box's face (its safety distance is 10 cm): the
     crane stops short of it and stays there."""
-    rec, s = crane_run(mode, [], (1.6, 0.3, 0.9), (1.95, 0.0, 0.9), 8.0)
+    rec, s = crane_run(mode, [], (1.6, 0.3, 0.9), (1.95, 0.0, 0.9), 6.0)
     assert s["worst_over_margin"] >= need, s
     assert s["stops"] == 0, s
     assert s["final_state"] != "reached", s

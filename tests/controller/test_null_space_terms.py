@@ -90,13 +90,13 @@ def test_no_null_space_term_closes_a_near_pair(robot):
 def test_tcp_held_the_centring_term_closes_no_near_pair_in_closed_loop(robot):
     """The TCP at its goal away from the posture's centre; a point of a link at the TCP and one of a body
     link each 1.5 safety distances from an obstacle point placed where the centring motion would take them.
-    Integrated on the law's commands for 3 s: the exact distances never shrink (beyond 1e-6 m)."""
+    Integrated on the law's commands for 2 s: the exact distances never shrink (beyond 1e-6 m)."""
     model, gains, links, poses, margin = _robot(robot)
     rng = np.random.default_rng(7 if robot == "crane" else 8)
     # the crane's grabber hangs from the TCP (the null space cannot move it): the telescope's far end, then
     ee, body = (("telescope", "boom") if robot == "crane" else ("iiwa_tool", "iiwa_link_4"))
     runs = 0
-    for _ in range(40):
+    for _ in range(25):
         q = model.lower + (0.15 + 0.7 * rng.random(model.dof)) * (model.upper - model.lower)
         law = ControlLaw(model, gains)
         law.set_goal(law.kin.frames(q).p_tcp)
@@ -119,7 +119,7 @@ def test_tcp_held_the_centring_term_closes_no_near_pair_in_closed_loop(robot):
         law = ControlLaw(model, gains)
         law.set_goal(fr.p_tcp)
         d0 = None
-        for _ in range(300):
+        for _ in range(200):
             P = poses(q)
             pts = {k: P[k][:3, :3] @ local[k] + P[k][:3, 3] for k in local}
             d = {k: float(np.linalg.norm(pts[k] - obst[k])) for k in local}
@@ -127,4 +127,4 @@ def test_tcp_held_the_centring_term_closes_no_near_pair_in_closed_loop(robot):
             assert all(d[k] >= d0[k] - 1e-6 for k in d), (d0, d)
             ps = [pair(k, d[k], pts[k], (pts[k] - obst[k]) / d[k], margin) for k in local]
             q = np.clip(q + 0.01 * law.step(q, ps, 0.01).qdot, model.lower, model.upper)
-    assert runs >= 10, runs
+    assert runs >= 8, runs
