@@ -201,8 +201,8 @@ class Gains:
         The loop refuses older answers (controller.budget.answer_age_bound_s).
     actuator_lag_s : the part of latency_s the valves take to follow a command.
     brake_m_s2 : the TCP's deceleration bound in a stop the budget counts on (the stop time
-        T = max(max_j |qdot_j| / a_max_j, |J_G qdot| / min(brake_m_s2, tcp_acc_max_m_s2)),
-        controller.stopping: the law's own acceleration limits allow that ramp).
+        T = max(max_j |qdot_j| / a_max_j, |J_G qdot| / a_tcp), a_tcp = min(brake_m_s2, 0.886
+        tcp_acc_max_m_s2), controller.stopping: within what the acceleration limit's rows always allow).
     cbf_gamma : the filter's rate, 1/s: d' >= -gamma (d - d_safe).
     cbf_slide_reserve_s : the filter takes this many seconds of the closest points' sliding
         speed off the distance (closest-point switching of discrete clouds).
@@ -526,7 +526,8 @@ class ControlLaw:
         want_ee_first = not self._moved_by_joints(other)
         if a_ee == want_ee_first:
             return v
-        return PairView(v.b, v.a, v.distance_m, v.point_b, v.point_a, None if v.n is None else -v.n, v.margin_m)
+        return PairView(v.b, v.a, v.distance_m, v.point_b, v.point_a, None if v.n is None else -v.n, v.margin_m,
+                        v.obstacle_speed_m_s)
 
     def _moved_by_joints(self, name: str) -> bool:
         """True for a link of the robot that a controlled joint moves; False for a world cloud and a

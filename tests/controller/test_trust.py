@@ -142,7 +142,10 @@ def test_an_obstacle_speed_absent_or_null_is_a_static_cloud_and_a_given_one_is_c
     clear = pair(d=math.inf, lower=0.6)
     clear.obstacle_speed_m_s = 0.5
     assert check_pair(clear, seen_range_m=0.6).obstacle_speed_m_s == 0.5
-    # the law reads a pair in its canonical order with its bound
-    law = stepping_law()
-    out = law.step(Q, [p], 0.01)
-    assert out.terms["pairs"][0].view.obstacle_speed_m_s == 1.6
+    # the law reads a pair in its canonical order with its bound, either order named
+    for given in (p, pair(a="environment", b="grabber", n=(-1.0, 0.0, 0.0), pa=P - 0.3 * np.array([1.0, 0, 0]),
+                          pb=P)):
+        given.obstacle_speed_m_s = 1.6
+        out = stepping_law().step(Q, [given], 0.01)
+        assert out.terms["pairs"][0].view.key == ("grabber", "environment")
+        assert out.terms["pairs"][0].view.obstacle_speed_m_s == 1.6
