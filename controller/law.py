@@ -204,8 +204,8 @@ class Gains:
         T = max(max_j |qdot_j| / a_max_j, |J_G qdot| / a_tcp), a_tcp = min(brake_m_s2, 0.886
         tcp_acc_max_m_s2), controller.stopping: within what the acceleration limit's rows always allow).
     cbf_gamma : the filter's rate, 1/s: d' >= -gamma (d - d_safe).
-    cbf_slide_reserve_s : the filter takes this many seconds of the closest points' sliding
-        speed off the distance (closest-point switching of discrete clouds).
+    cbf_slide_reserve_s : the filter's barrier and the budget (both modes) take this many seconds of
+        the closest points' sliding speed off the distance (closest-point switching of discrete clouds).
     cbf_w_task, cbf_w_reg : weights of the TCP task and of the nominal joint
         velocity in the filter's objective.
     """
@@ -305,7 +305,8 @@ class LawOutput:
 class _Pair:
     """A checked pair within reach of the law: its view, direction, the relative point
     Jacobian J_rel (3, dof), the distance gradient g = n^T J_rel, the safety distance,
-    the influence distance (ControlLaw.influence_m)."""
+    the influence distance (ControlLaw.influence_m); closing_m_s and sliding_m_s: the speed
+    the closest points close along n and slide across it under the command in force."""
 
     view: PairView
     n: np.ndarray
@@ -313,6 +314,8 @@ class _Pair:
     grad: np.ndarray
     safe_m: float
     rho_0_m: float
+    closing_m_s: float = 0.0
+    sliding_m_s: float = 0.0
 
 
 class ControlLaw:
@@ -558,7 +561,10 @@ class ControlLaw:
             self._last_n[v.key] = n
             safe = v.margin_m if self.features.pair_margins else self.g.safety_m
             J_rel = relative_jacobian(fr, self.kin.links, v.a, v.b, v.point_a, v.point_b)
-            out.append(_Pair(v, n, J_rel, n @ J_rel, safe, self.influence_m(v.a, v.b)))
+            v_rel = J_rel @ self._qdot_prev
+            v_n = float(n @ v_rel)
+            out.append(_Pair(v, n, J_rel, n @ J_rel, safe, self.influence_m(v.a, v.b), max(0.0, -v_n),
+                             float(np.linalg.norm(v_rel - v_n * n))))
         for key in [k for k in self._last_n if k not in live]:
             del self._last_n[key]
         return out
@@ -709,10 +715,25 @@ class ControlLaw:
         return required_rate_m_s(c.view.distance_m, c.safe_m, c.view.obstacle_speed_m_s, self.g.latency_s, T_lo, T_hi)
 
     def _stop_ok(self, qdot: np.ndarray, J_G: np.ndarray, near: Sequence[_Pair]) -> bool:
-        """The budget itself at ``qdot``: a stop started now ends beyond every pair's safety distance."""
+        """The budget itself at ``qdot``: a stop started now ends beyond every pair's safety distance, for the
+        closest points' sliding speed too (``_sliding``)."""
         T = brake_time_s(qdot, self.a_max, J_G, self._a_tcp)
-        return all(closing_while_stopping_m(float(c.grad @ qdot), c.view.obstacle_speed_m_s, self.g.latency_s, T)
-                   <= max(c.view.distance_m - c.safe_m, 0.0) + 1e-12 for c in near)
+        tau = self.g.latency_s
+        for c in near:
+            H = max(c.view.distance_m - c.safe_m, 0.0) + 1e-12
+            if closing_while_stopping_m(float(c.grad @ qdot), c.view.obstacle_speed_m_s, tau, T) > H:
+                return False
+            if closing_while_stopping_m(-self._sliding(c, qdot), 0.0, tau, T) > H:
+                return False
+        return True
+
+    @staticmethod
+    def _sliding(c: _Pair, qdot: np.ndarray) -> float:
+        """The speed (m/s) the pair's closest points slide across its direction under qdot. The budget counts
+        it as closing too: at an edge or a corner the closest pair switches, and sliding becomes closing
+        (a grabber passing the top edge of a box it slid up)."""
+        v = c.J_rel @ qdot
+        return float(np.linalg.norm(v - float(c.n @ v) * c.n))
 
     def _box(self, q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """(lb, ub) (dof,): joint speeds, slowing to zero within limit_margin of a position limit, and the
@@ -738,6 +759,10 @@ class ControlLaw:
         grads = np.array([c.grad for c in near])
         req = np.array([self._budget_row(c, T_lo, T_hi) for c in near])
         s_b, which = budget_scale(qdot, grads, req)
+        for i, (c, r) in enumerate(zip(near, req)):  # sliding counts as closing (_sliding): one factor too
+            slide = self._sliding(c, qdot)
+            if s_b == s_b and r <= 0.0 and slide * s_b > -r:
+                s_b, which = -r / slide, i
         terms.update(budget_scale=s_b, budget_pair=near[which].view.key if which >= 0 else None)
         lim = self.g.tcp_acc_max_m_s2 * dt
         limits = self.features.limits
@@ -769,6 +794,9 @@ class ControlLaw:
             if self._stop_ok(x, J_G, near):
                 terms["budget_braking"] = 1.0 - lam
                 return x, min(1.0, float(np.linalg.norm(x)) / max(float(np.linalg.norm(qdot)), 1e-12)), None
+        elif _segment_max(ramp, qdot, grads, req) is not None:  # only the sliding is over: brake as hard as allowed
+            terms["budget_braking"] = 1.0
+            return ramp, min(1.0, float(np.linalg.norm(ramp)) / max(float(np.linalg.norm(qdot)), 1e-12)), None
         lb, ub = self._box(q, dt)
         ev = retreat(grads, req, lb, ub, qdot, J_tcp=J_G, qdot_prev=self._qdot_prev, dp_max=lim, solver=self._solver)
         terms.update(retreat_slack_m_s=ev.slack_m_s, retreat_solve_s=ev.solve_s)
@@ -790,11 +818,9 @@ class ControlLaw:
             # distance may shrink faster than the one the gradient describes (discrete clouds, a
             # grabber turning with the slew); a moving obstacle's lead (_lead_m). All come off the
             # distance the barrier sees; when they exceed it, the pair must recede.
-            v_rel = c.J_rel @ self._qdot_prev
-            v_n = float(c.n @ v_rel)
-            v_t = float(np.linalg.norm(v_rel - v_n * c.n))
             v_obs = c.view.obstacle_speed_m_s
-            h = c.view.distance_m - self._lead_m(c) - c.safe_m - g.latency_s * max(0.0, -v_n) - g.cbf_slide_reserve_s * v_t
+            h = (c.view.distance_m - self._lead_m(c) - c.safe_m - g.latency_s * c.closing_m_s
+                 - g.cbf_slide_reserve_s * c.sliding_m_s)
             # the robust barrier d' = g.qdot - v_obs >= -gamma h, and the budget's row
             req.append(max(-g.cbf_gamma * h + v_obs, self._budget_row(c, T_lo, T_hi)))
         lb, ub = self._box(q, dt)
