@@ -731,9 +731,12 @@ class ControlLaw:
     def _sliding(c: _Pair, qdot: np.ndarray) -> float:
         """The speed (m/s) the pair's closest points slide across its direction under qdot. The budget counts
         it as closing too: at an edge or a corner the closest pair switches, and sliding becomes closing
-        (a grabber passing the top edge of a box it slid up)."""
+        (a grabber passing the top edge of a box it slid up). Inside its safety distance, only what it slides
+        beyond what it recedes: a pair there may always move out, sliding no faster than it recedes."""
         v = c.J_rel @ qdot
-        return float(np.linalg.norm(v - float(c.n @ v) * c.n))
+        v_n = float(c.n @ v)
+        slide = float(np.linalg.norm(v - v_n * c.n))
+        return slide if c.view.distance_m > c.safe_m else max(0.0, slide - max(0.0, v_n))
 
     def _box(self, q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """(lb, ub) (dof,): joint speeds, slowing to zero within limit_margin of a position limit, and the
