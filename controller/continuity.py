@@ -8,9 +8,13 @@ stamped t0 and t1 = t0 + dt, a pair's distance can change by at most
 
     bound = delta_a + delta_b + obstacle + contact + tol_m
 
-- delta_link: how far any point of a robot link can have moved in dt from the
-  earlier state (q0, q̇0): late_answer.MotionBound.per_link (joint speeds and
-  acceleration limits x lever arms); 0 for a side that is not a robot link;
+- delta_link: how far any point of a robot link lies between the link posed at
+  the earlier answer's joints q0 and at the later one's q1:
+  late_answer.MotionBound.displacement_m (the link's extent sphere under the
+  two poses). The answers are tied to those joints (echo), and a distance is a
+  function of the poses alone, so this holds whatever the plant did between
+  them (a hydraulic joint that accelerates faster than the law's limit, a
+  state stamped late); 0 for a side that is not a robot link;
 - obstacle: 0 when both answers come from one scene version (every cloud the
   request does not pose is then the same, bit for bit); across a version
   change, for a pair whose obstacle_speed_m_s v is above 0 (a cloud that can
@@ -127,14 +131,14 @@ def check_continuity(prev: AnswerSample, now: AnswerSample, *, motion: Any, link
                      seen_range_m: SeenRange, allowance: Allowance = Allowance()) -> None:
     """UntrustedDistance when a pair of ``now`` is farther from its value in ``prev`` than can have moved.
 
-    motion : how far each robot link can have moved since a state (``per_link(q0, qdot0, dt_s)`` -> link ->
+    motion : how far each robot link lies between two joint vectors (``displacement_m(q0, q1)`` -> link ->
         metres: late_answer.MotionBound). links : the robot's link names (a side not among them is an
         obstacle). seen_range_m : what a clear pair is proven beyond (trust.SeenRange: the law's influence_m).
     Pairs in only one of the two answers are not compared."""
     dt = now.stamp_s - prev.stamp_s
     if not dt >= 0.0:
         raise UntrustedDistance(f"joint state stamped {now.stamp_s!r} s, before the last answer's {prev.stamp_s!r} s")
-    moved = motion.per_link(prev.q, prev.qdot, dt)
+    moved = motion.displacement_m(prev.q, now.q)
     earlier = {frozenset(k): v for k, v in prev.pairs.items()}
     same = now.scene_version == prev.scene_version
     for (a, b), (d1, v1) in now.pairs.items():

@@ -44,8 +44,11 @@ when the cycle must not command (a ProtectiveStop or a ValueError from the check
    answer proven again for that age when the law overran its allowance.
 
 Then ``resume_rule``: out of a stop only after ``resume_after`` consecutive fresh, trusted answers (a
-fresh answer is one that passed every step); while stopped the law is held at rest, so the first
-command after a stop starts from zero (the law's acceleration limit ramps it up).
+fresh answer is one that passed every step). A stop commands the path-preserving ramp to rest from the
+last command sent (controller.stopping.stop_ramp, ISO 10218 stop category 2: every joint slowed by one
+factor at the slowest joint's braking rate, as the budget assumes), with the stop flag; the law is held
+at the ramp's command, so the first command after a stop starts from where the ramp is (the law's
+acceleration limits hold across it).
 
 Time comes in as numbers (when the joint state was taken, the round trip), except at the two checks
 that must see the time after work the core itself does (the answer's age by the command after the
@@ -81,6 +84,7 @@ from clearance.client.errors import ClientError
 from clearance.controller.continuity import Allowance, check_continuity, link_spheres_world, sample_of
 from clearance.controller.echo import check_echo
 from clearance.controller.late_answer import late_views
+from clearance.controller.stopping import stop_ramp
 from clearance.controller.trust import PairView, ProtectiveStop, UntrustedDistance, check_pairs, check_sides
 from clearance.proto.control import MODE_AVOID, PROTECTIVE_STOP
 
@@ -173,7 +177,8 @@ class Memory:
     goal's (echoed in status and telemetry). refused : why the last goal was refused ("" if it was not).
     protective_stops : stops begun (a cycle that stops after one that commanded, or the first).
     late_used : commands issued on a late answer. last_sample : the last trusted answer
-    (controller.continuity.AnswerSample), the next one's baseline, or None.
+    (controller.continuity.AnswerSample), the next one's baseline, or None. last_qdot : (dof,) the
+    last command sent (the stop ramp starts from it), () before the first.
     """
 
     stopped: bool = False
@@ -185,6 +190,7 @@ class Memory:
     protective_stops: int = 0
     late_used: int = 0
     last_sample: Any = None
+    last_qdot: tuple[float, ...] = ()
 
 
 @dataclass
@@ -216,7 +222,7 @@ class Work:
 class Decision:
     """What the cycle does, and what the shell publishes, records and logs.
 
-    qdot : (dof,) the joint velocity command, rad/s / m/s (zeros on a stop). stop : a protective stop
+    qdot : (dof,) the joint velocity command, rad/s / m/s (on a stop the ramp's). stop : a protective stop
     (the command's stop flag). state : the controller state (the law's, or PROTECTIVE_STOP). reason : the
     stop's reason ("" while commanding). status_reason : what the status says (the stop's reason, else
     a goal's refusal). fresh : the answer passed every step. late : the command acts on a late answer.
@@ -377,7 +383,7 @@ def _prove_late(work: Work, config: CycleConfig, age_s: float, what: str) -> tup
     (the reduced views, the largest reserve taken, m); UntrustedDistance when a pair is no longer proven safe."""
     st, law = work.inputs.state, config.law
     moved = work.motion.per_link(st.q, st.qdot, age_s)
-    return late_views(work.trusted, moved, links=law.kin.links, seen_range_m=law.influence_m, what=what)
+    return late_views(work.trusted, moved, links=law.kin.links, seen_range_m=law.influence_m, what=what, age_s=age_s)
 
 
 def run_law(work: Work, config: CycleConfig) -> None:
@@ -449,17 +455,22 @@ def _common(work: Work, config: CycleConfig) -> dict[str, Any]:
 
 def _stop(work: Work, reason: str, fresh: bool, fresh_run: int, memory: Memory, config: CycleConfig,
           logs: tuple[tuple[int, str], ...]) -> Decision:
-    """A protective stop: zero with the stop flag. A stop that begins is counted and logged and resets the
-    law; every stop cycle holds the law at rest (the command after it ramps up from zero)."""
+    """A protective stop: the next step of the path-preserving ramp to rest from the last command sent
+    (controller.stopping.stop_ramp: zero once at rest), with the stop flag. A stop that begins is counted and
+    logged and resets the law; every stop cycle holds the law at the ramp's command."""
     stops = memory.protective_stops
     if not memory.stopped:
         stops += 1
         logs += ((logging.WARNING, f"protective stop: {reason}"),)
         config.law.reset()
-    config.law.hold()
-    memory = replace(memory, **work.carry, stopped=True, reason=reason, fresh_run=fresh_run, protective_stops=stops)
+    last = np.asarray(memory.last_qdot, dtype=float) if len(memory.last_qdot) == config.dof else np.zeros(config.dof)
+    ramp = stop_ramp(last, config.law.a_max, config.period_s)
+    config.law.hold(ramp)
+    qdot = tuple(ramp.tolist())
+    memory = replace(memory, **work.carry, stopped=True, reason=reason, fresh_run=fresh_run, protective_stops=stops,
+                     last_qdot=qdot)
     nan = math.nan
-    return Decision((0.0,) * config.dof, True, PROTECTIVE_STOP, reason, reason, fresh, False, p_tcp=(nan,) * 3,
+    return Decision(qdot, True, PROTECTIVE_STOP, reason, reason, fresh, False, p_tcp=(nan,) * 3,
                     pdot=(0.0,) * 3, error_m=nan, d_min_m=nan, distances_m=(), out=None, logs=logs, memory=memory,
                     **_common(work, config))
 
@@ -469,10 +480,11 @@ def _command(work: Work, fresh_run: int, memory: Memory, config: CycleConfig,
     """The law's command; the first after a stop says so."""
     if memory.stopped:
         logs += ((logging.INFO, f"resuming after {fresh_run} fresh answers"),)
-    memory = replace(memory, **work.carry, stopped=False, reason="", fresh_run=fresh_run,
-                     late_used=memory.late_used + (1 if work.late else 0))
     out = work.out
-    return Decision(tuple(out.qdot.tolist()), False, out.state, "", memory.refused, True, work.late,
+    qdot = tuple(out.qdot.tolist())
+    memory = replace(memory, **work.carry, stopped=False, reason="", fresh_run=fresh_run,
+                     late_used=memory.late_used + (1 if work.late else 0), last_qdot=qdot)
+    return Decision(qdot, False, out.state, "", memory.refused, True, work.late,
                     p_tcp=tuple(out.p_tcp.tolist()), pdot=tuple(out.pdot.tolist()), error_m=out.error_m,
                     d_min_m=out.d_min_m, distances_m=tuple(pr.distance_m for pr in work.inputs.reply.pairs), out=out,
                     logs=logs, memory=memory, **_common(work, config))

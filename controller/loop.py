@@ -303,6 +303,9 @@ class Controller(Lifecycle):
         self.client = Client(self.session, scene=cfg.scene_name, timeout_s=wait_s, use_querier=True,
                              client_id=f"control-{cfg.robot}-{os.getpid()}")
         self.extents = LinkExtents(self.client, self.law.kin, self._check_ranges)
+        from clearance.controller.law import warm_solvers
+
+        log.debug("clearance control: solvers warmed in %.1f ms", 1e3 * warm_solvers(self.model.dof))
         self._declare()
         if cfg.goal is not None:
             self._goal_pending = control.Goal(tuple(cfg.goal), cfg.mode, "cli")
@@ -498,9 +501,10 @@ class Controller(Lifecycle):
         """The status on a change of state and at least every 0.1 s; a change of state logged."""
         if d.state == self._last_state and now_mono - self._last_status_t <= 0.1:
             return
-        m = d.memory
+        m, out = d.memory, d.out
+        ev = (out.evading_pair, out.time_to_contact_s) if out is not None and out.evading_pair else None
         self.pub_status.put(self._c.Status(now_mono, d.state, m.leg, m.mode, d.error_m, d.status_reason, seq,
-                                           self.misses, m.protective_stops).encode())
+                                           self.misses, m.protective_stops, *self._c.evading_fields(ev)).encode())
         if d.state != self._last_state:
             log.info("clearance control: %s -> %s (leg %r, error %.3f m)", self._last_state, d.state, m.leg, d.error_m)
         self._last_state, self._last_status_t = d.state, now_mono

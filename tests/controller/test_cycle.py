@@ -351,12 +351,20 @@ def run(resume_after: int, late_answers: bool, cycles: list[Spec]) -> tuple[list
 
 
 # ---------------------------------------------------------------------- the properties
-def _from_rest(qdot: tuple[float, ...], law: ControlLaw) -> None:
-    """One period's acceleration from zero at most: joint by joint, and at the TCP."""
-    qd = np.asarray(qdot)
-    assert np.all(np.abs(qd) <= law.a_max * PERIOD_S * (1 + 1e-9)), (qd, law.a_max * PERIOD_S)
+def _one_step_from(qdot: tuple[float, ...], prev: np.ndarray, law: ControlLaw) -> None:
+    """One period's acceleration from the last command sent at most: joint by joint, and at the TCP."""
+    dq = np.asarray(qdot) - prev
+    assert np.all(np.abs(dq) <= law.a_max * PERIOD_S * (1 + 1e-9) + 1e-12), (dq, law.a_max * PERIOD_S)
     J = law.kin.frames(Q0).tcp_jacobian()
-    assert np.linalg.norm(J @ qd) <= law.g.tcp_acc_max_m_s2 * PERIOD_S * (1 + 1e-9)
+    assert np.linalg.norm(J @ dq) <= law.g.tcp_acc_max_m_s2 * PERIOD_S * (1 + 1e-9) + 1e-12
+
+
+def _ramp_from(qdot: tuple[float, ...], prev: np.ndarray, law: ControlLaw) -> None:
+    """A stop's command: the next step of the path-preserving ramp from the last command sent (braking only, on
+    the line to rest, controller.stopping.stop_ramp)."""
+    from clearance.controller.stopping import stop_ramp
+
+    assert np.array_equal(np.asarray(qdot), stop_ramp(prev, law.a_max, PERIOD_S)), (qdot, prev)
 
 
 def check_scenario(resume_after: int, late_answers: bool, cycles: list[Spec]) -> Counter:
@@ -364,6 +372,7 @@ def check_scenario(resume_after: int, late_answers: bool, cycles: list[Spec]) ->
     returns what it saw (defects by kind, held stops, resumes by resume_after, late commands)."""
     decisions, ages, cfg = run(resume_after, late_answers, cycles)
     seen: Counter = Counter()
+    prev = np.zeros(DOF)  # the last command sent
     stopped, run_len, stops_begun, late_commands, last_reason, has_goal = False, 0, 0, 0, "", False
     for k, (s, d) in enumerate(zip(cycles, decisions, strict=True)):
         has_goal = has_goal if s.goal is None else s.goal != "cancel"
@@ -379,29 +388,32 @@ def check_scenario(resume_after: int, late_answers: bool, cycles: list[Spec]) ->
             seen[why] += 1
         if stop:
             assert d.reason and d.status_reason == d.reason, where  # every stop carries its reason
-            assert d.qdot == (0.0,) * DOF and d.state == control.PROTECTIVE_STOP and d.distances_m == (), where
+            assert d.state == control.PROTECTIVE_STOP and d.distances_m == (), where
+            _ramp_from(d.qdot, prev, cfg.law)
             if why is None:
                 assert d.reason == last_reason, where  # a held stop keeps the reason it began with
                 seen["held"] += 1
             stops_begun += not stopped
         else:
-            _check_command(d, s, k, stopped, late_answers, ages[k], cfg, where)
+            _check_command(d, s, k, stopped, late_answers, ages[k], cfg, where, prev)
             late_commands += d.late
             seen[f"resumed, resume_after {resume_after}"] += stopped
             seen["late command"] += d.late
         stopped = stop
+        prev = np.asarray(d.qdot)
     m = decisions[-1].memory
     assert (m.stopped, m.fresh_run, m.protective_stops, m.late_used) == (stopped, run_len, stops_begun, late_commands)
     return seen
 
 
 def _check_command(d, s: Spec, k: int, after_stop: bool, late_answers: bool, ages: Ages, cfg: CycleConfig,
-                   where: tuple) -> None:
-    """A command: finite, the law's, from rest after a stop, late exactly when the rule says, its reserve."""
+                   where: tuple, prev: np.ndarray) -> None:
+    """A command: finite, the law's, from where the stop ramp is after a stop, late exactly when the rule says,
+    its reserve."""
     assert len(d.qdot) == DOF and all(math.isfinite(v) for v in d.qdot), where
     assert d.state != control.PROTECTIVE_STOP and d.reason == "", where
     if after_stop or k == 0:
-        _from_rest(d.qdot, cfg.law)  # a resumed command starts from rest
+        _one_step_from(d.qdot, prev, cfg.law)  # a resumed command starts from the ramp's (rest at k = 0)
     assert d.late == late_command(s, late_answers), where
     if d.late:  # the reserve taken: the pairs' motion by the later of the two ages
         moved = _moved(max(ages.answer_s, ages.command_s))
@@ -474,18 +486,21 @@ def test_resume_after_clean_answers_and_the_counters():
 
 
 def test_after_a_stop_the_law_starts_over():
-    """Resumed (resume_after 1: no held cycle steps the law), the command is a new law's first, bit for bit:
-    the stop reset its filters, directions and previous command (near pairs: the repulsion's filter counts)."""
+    """Resumed (resume_after 1: no held cycle steps the law) once the stop's ramp is at rest, the command is a new
+    law's first, bit for bit: the stop reset its filters, directions and previous command (near pairs: the
+    repulsion's filter counts)."""
     near = Spec("fresh", "near", "on_time", None, 0.3, True, False)
-    seq = [replace(near, goal="reach"), *[near] * 6, Spec("fresh", "timeout", "on_time", None, 0.3, True, False), near]
+    timeout = Spec("fresh", "timeout", "on_time", None, 0.3, True, False)
+    seq = [replace(near, goal="reach"), *[near] * 6, *[timeout] * 40, near]
     resumed, _, _ = run(1, True, seq)
     fresh, _, _ = run(1, True, [replace(near, goal="reach")])
-    assert resumed[-2].stop and not resumed[-1].stop
-    assert resumed[-1].qdot == fresh[0].qdot and resumed[-2 - 1].qdot != fresh[0].qdot
+    assert resumed[-2].stop and resumed[-2].qdot == (0.0,) * DOF and not resumed[-1].stop  # the ramp ended at rest
+    assert resumed[-1].qdot == fresh[0].qdot and resumed[6].qdot != fresh[0].qdot
 
 
 def test_a_goal_out_of_the_arms_reach_is_refused_and_it_holds_still_saying_why():
-    """The iiwa (its law refuses a goal beyond its reach): idle, zero commands, not a stop; the status says why."""
+    """The iiwa (its law refuses a goal beyond its reach): idle, braking to rest within the acceleration limits,
+    not a stop; the status says why."""
     from clearance.controller.arm_scene import load_arm, resolve_scene
 
     scene = resolve_scene("iiwa_table")
@@ -497,14 +512,19 @@ def test_a_goal_out_of_the_arms_reach_is_refused_and_it_holds_still_saying_why()
                                               "scene_version": 1}, codec.MSGPACK))
     state = control.JointState(1, 0.0, T0, tuple(q0), (0.0,) * 7)
     memory, decisions = Memory(), []
-    for goal in (control.Goal((0.5, -0.2, 0.4)), None, control.Goal((3.0, 0.0, 0.5)), None):
+    for goal in (control.Goal((0.5, -0.2, 0.4)), None, control.Goal((3.0, 0.0, 0.5)), *[None] * 60):
         d = decide(CycleInputs(state, T0, goal, reply, None, 0.001), memory, cfg)
         memory = d.memory
         decisions.append(d)
     assert not decisions[1].stop and any(v != 0.0 for v in decisions[1].qdot) and decisions[1].status_reason == ""
+    prev = np.asarray(decisions[1].qdot)
     for d in decisions[2:]:
-        assert not d.stop and d.qdot == (0.0,) * 7 and d.state == control.IDLE
+        assert not d.stop and d.state == control.IDLE
         assert d.status_reason.startswith("goal refused:") and d.memory.refused == d.status_reason
+        qd = np.asarray(d.qdot)  # slowing down, never faster than before, each step within the limits
+        assert np.all(np.abs(qd - prev) <= cfg.law.a_max * PERIOD_S * (1 + 1e-9)) and np.all(np.abs(qd) <= np.abs(prev))
+        prev = qd
+    assert decisions[-1].qdot == (0.0,) * 7
     assert decisions[2].logs[0][0] == logging.WARNING and "outside the workspace" in decisions[2].logs[0][1]
 
 
@@ -629,8 +649,9 @@ def test_a_reply_not_tied_to_this_cycles_question_is_a_stop():
 
 def test_an_answer_that_changed_more_than_anything_can_move_is_a_stop():
     """Continuity at the core: the grabber's pair clear, then 0.15 m one period later (farther than the crane and a
-    static world can move it) is a stop; the same two answers far apart in time are not; with no link extents
-    known at all, no answer is checked and none is used."""
+    static world can move it) is a stop; the same two answers far apart in time, at the same joints of one scene
+    version, too (the poses decide: nothing moved); with no link extents known at all, no answer is checked and
+    none is used."""
     clear = Spec("fresh", "clear", "on_time", "reach", 0.5, True, False)
     near = Spec("fresh", "near", "on_time", None, 0.0, True, False)  # 0.15 m
     clock = ScriptedClock()
@@ -639,7 +660,7 @@ def test_an_answer_that_changed_more_than_anything_can_move_is_a_stop():
     clock = ScriptedClock()
     ds = _decide_all(_checked_config(clock), [lambda: _tied(clear, 2, clock),
                                                lambda: _tied(near, 300, clock)])  # 2.98 s later
-    assert not ds[1].stop, ds[1].reason
+    assert ds[1].stop and "more than the" in ds[1].reason, ds[1].reason
     clock = ScriptedClock()
     cfg = replace(_checked_config(clock, motion=None), motion_for=lambda v: None)
     ds = _decide_all(cfg, [lambda: _tied(clear, 2, clock)])

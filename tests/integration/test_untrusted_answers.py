@@ -16,7 +16,7 @@ import threading
 import time
 
 import pytest
-from helpers import with_echo
+from helpers import paper_link_centre_world, paper_objects_reply, with_echo
 
 from clearance.controller.experiment.demo import Proc, free_port
 from clearance.controller.law import solve_tcp_ik
@@ -29,12 +29,18 @@ M = DEFAULT_CRANE
 
 
 def _good_pairs(q):
-    """Every monitored pair of the paper scene, far but within range (0.9 m away along +z); the
-    last one clear (beyond the 1 m range)."""
+    """Every monitored pair of the paper scene, far but within range (0.9 m away along +z, from the centre of
+    its link); the crane's own pairs and the last one clear (beyond the 1 m range)."""
     out = []
     P = link_poses(M, q)
+    links = set(P)
     for p in scene_table(None)["pairs"]:
-        pa = P[p["a"]][:3, 3]
+        pa = paper_link_centre_world(P, p["a"])
+        if p["b"] in links:
+            out.append({"a": p["a"], "b": p["b"], "distance_m": math.inf, "lower_bound_m": 1.0,
+                        "point_a_world": [math.nan] * 3, "point_b_world": [math.nan] * 3,
+                        "direction_world": [0.0, 0.0, 0.0], "margin_m": float(p["margin_m"]), "within_margin": False})
+            continue
         out.append({"a": p["a"], "b": p["b"], "distance_m": 0.9, "lower_bound_m": 0.9,
                     "point_a_world": pa.tolist(), "point_b_world": (pa - [0.0, 0.0, 0.9]).tolist(),
                     "direction_world": [0.0, 0.0, 1.0], "margin_m": float(p["margin_m"]), "within_margin": False})
@@ -43,7 +49,7 @@ def _good_pairs(q):
     return out
 
 
-def _spoil(pairs, kind):
+def _spoil(pairs, kind, q):
     p = pairs[0]
     if kind == "nan_distance":
         p["distance_m"] = math.nan
@@ -52,9 +58,9 @@ def _spoil(pairs, kind):
                  direction_world=[0.0, 0.0, 0.0])
     elif kind == "missing_pair":
         pairs.pop(0)
-    elif kind == "contact_without_direction":  # the pair that was clear until now: no direction ever seen
-        pa = pairs[0]["point_a_world"]
-        pairs[-1].update(distance_m=0.0, lower_bound_m=0.0, point_a_world=pa, point_b_world=pa,
+    elif kind == "contact_without_direction":  # a contact with no direction, at a point on the grabber
+        pa = paper_link_centre_world(link_poses(M, q), pairs[0]["a"]).tolist()
+        pairs[0].update(distance_m=0.0, lower_bound_m=0.0, point_a_world=pa, point_b_world=pa,
                          direction_world=[0.0, 0.0, 0.0])
     elif kind == "nan_margin":
         p["margin_m"] = math.nan
@@ -81,14 +87,17 @@ def world(tmp_path):
     def on_query(query):
         with lock:
             kind = st["kind"]
-            pairs = _good_pairs(q) if kind is None else _spoil(_good_pairs(q), kind)
+            pairs = _good_pairs(q) if kind is None else _spoil(_good_pairs(q), kind, q)
             st["answers"].append((time.monotonic(), kind))
         reply = {"pairs": pairs, "scene_version": 1, "compute_s": 1e-5, "server_s": 2e-5, "method": "fast",
                  "min_distance_m": min(p["distance_m"] for p in pairs)}
         query.reply(query.key_expr, with_echo(reply, query.payload.to_bytes()), encoding=codec.MSGPACK)
 
     key = lambda leaf: control.crane_key(SCENE, "crane", leaf)  # noqa: E731
+    objects = paper_objects_reply(SCENE)  # the links' extents: every answer's closest points are held to them
     decl = [session.declare_queryable(keys.distance(SCENE), on_query),
+            session.declare_queryable(keys.objects(SCENE), lambda qy: qy.reply(qy.key_expr, objects,
+                                                                             encoding=codec.MSGPACK)),
             session.declare_subscriber(key(control.COMMAND),
                                        lambda s: st["commands"].append((time.monotonic(), control.JointCommand.decode(
                                            s.payload.to_bytes())))),
@@ -143,7 +152,10 @@ def test_every_untrusted_answer_is_a_protective_stop_in_that_cycle(world):
         cmds = st["commands"][n0:]
         bad_cmds = [c for t, c in cmds if t > t_bad + 0.015 and t < t_bad + 0.3]  # one cycle in flight may be good
         assert bad_cmds, kind
-        assert all(c.stop and c.qdot == (0.0,) * 4 for c in bad_cmds), f"{kind}: moved on an untrusted answer"
+        # every command a stop: the stop ramp from the last good one to rest (controller.stopping), braking only
+        qd = [[abs(x) for x in c.qdot] for c in bad_cmds]
+        assert all(c.stop for c in bad_cmds) and all(all(y <= x + 1e-12 for x, y in zip(a, b)) for a, b in
+                                                      zip(qd, qd[1:])), f"{kind}: moved on an untrusted answer"
         # the first stop went out within two periods of the first bad answer
         t_first_bad = next(t for t, k in st["answers"] if k == kind)
         t_stop = next(t for t, c in cmds if c.stop)
@@ -153,6 +165,9 @@ def test_every_untrusted_answer_is_a_protective_stop_in_that_cycle(world):
         after = [(t, c) for t, c in st["commands"][n0:] if t > t_bad + 0.3]
         assert after[0][1].stop, (kind, [(round(t - t_bad, 4), c.stop) for t, c in st["commands"][n0:]][-40:])
     log = ctl.log()
-    for word in ("distance nan", "only proven beyond 0.3", "missing from the answer", "no direction", "margin nan"):
+    # a contact right after a far answer is refused as a jump no motion explains (controller.continuity), before
+    # the law would find it has no direction
+    for word in ("distance nan", "only proven beyond 0.3", "missing from the answer", "margin nan"):
         assert word in log, word
+    assert "no direction" in log or "then at 0.0000 m" in log
     assert ctl.alive
