@@ -113,7 +113,8 @@ def test_a_moving_obstacle_is_waited_for_and_never_touched(world):
         truth.move_world(INTRUDER, [solid_shape(spec.solid(t))[1]])
         if round(t / arm_lockstep.PERIOD_S) % 10 == 0:  # 10 Hz: a new scan of the obstacle
             pairs = [(l, INTRUDER, plan.margin_m) for l in links] if not puts else ()
-            c.put_cloud(INTRUDER, solids_cloud([spec.solid(t)], spec.spacing_m), pairs=pairs)
+            c.put_cloud(INTRUDER, solids_cloud([spec.solid(t)], spec.spacing_m), pairs=pairs,
+                        speed_bound_m_s=spec.speed_m_s)  # its true bound: undeclared, a re-put is 1.6 m/s
             puts.append(t)
 
     try:

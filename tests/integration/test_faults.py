@@ -119,7 +119,10 @@ def _stop_latency(cmds: Commands, t_fault: float) -> tuple[float, int]:
         first = next((r for r in after if r[1]), None)
         if first is not None:
             moving = [r for r in after if r[0] < first[0] and not r[1]]
-            assert all(q == 0.0 for q in first[2]), first
+            # a stop brakes (controller.stopping): each joint no faster than, and not against, the last command
+            last = next((r for r in reversed(cmds.rows) if r[0] < first[0] and not r[1]), None)
+            if last is not None:
+                assert all(abs(q) <= abs(p) + 1e-12 and q * p >= 0.0 for q, p in zip(first[2], last[2])), (first, last)
             return first[0] - t_fault, len(moving)
         time.sleep(0.01)
     raise AssertionError("no stop command after the fault")
@@ -163,7 +166,10 @@ def test_controller_stops_and_resumes_across_server_faults(daemon_factory, tmp_p
             latency, moving_after = _stop_latency(cmds, t_fault)
             time.sleep(0.5)
             held = cmds.since(t_fault + latency)
-            assert held and all(s and not any(q) for _, s, q in held), "moved while the server was down"
+            # every command a stop: the ramp from the last one down to rest (controller.stopping), braking only
+            assert held and all(s for _, s, _ in held) and not any(held[-1][2]), "moved while the server was down"
+            assert all(abs(b) <= abs(a) + 1e-12 for (_, _, qa), (_, _, qb) in zip(held, held[1:])
+                       for a, b in zip(qa, qb)), "sped up while the server was down"
             # the simulator's own view: the joints at rest while the server is down
             # (0.3 s after the fault: the hydraulics' lag has long run out by then)
             resting = cmds.states_since(t_fault + 0.3)
