@@ -28,12 +28,13 @@ from typing import Any
 
 from clearance.proto.config import (
     TransportConfig,
+    add_log_level_argument,
     add_transport_arguments,
     command_main,
     env,
     floats_arg,
 )
-from clearance.proto.lifecycle import Lifecycle, configure_logging
+from clearance.proto.lifecycle import Lifecycle, add_realtime_argument, configure_logging
 
 log = logging.getLogger("clearance.sim")
 
@@ -46,10 +47,11 @@ class SimConfig:
     q0 : initial joints (rad / m); None = all zero clipped into the limits.
     tcp0 : instead of q0, an initial TCP position (3,), world frame (posture by the law's IK).
     truth : compute and publish the ground truth (off: state only).
+    realtime : ``--realtime`` "auto" | "on" | "off" (proto.lifecycle.Realtime).
     """
 
     scene_path: str | None = None
-    scene_name: str = "paper"
+    scene_name: str | None = "paper"  # None: the name in the scene file (resolved at start-up)
     robot: str = "crane"
     q0: tuple[float, ...] | None = None
     tcp0: tuple[float, float, float] | None = None
@@ -60,6 +62,7 @@ class SimConfig:
     watchdog_s: float = 0.1
     truth: bool = True
     transport: TransportConfig = field(default_factory=TransportConfig)
+    realtime: str = "auto"
 
 
 class Simulator(Lifecycle):
@@ -77,12 +80,19 @@ class Simulator(Lifecycle):
         self.late_ticks = 0
 
     def startup(self) -> None:
+        from clearance.proto.session import build_config
+
+        build_config(self.config.transport, role="client")  # the flags first: a bad endpoint fails before the scene loads
+        import dataclasses
+
         import numpy as np
 
-        from clearance.controller.arm_scene import is_urdf_robot, resolve_scene
+        from clearance.controller.arm_scene import default_scene_name, is_urdf_robot, resolve_scene
         from clearance.proto import control
         from clearance.server.scene import scene_table
 
+        if self.config.scene_name is None:
+            self.config = dataclasses.replace(self.config, scene_name=default_scene_name(self.config.scene_path))
         cfg = self.config
         scene_path = resolve_scene(cfg.scene_path) if cfg.scene_path else None
         table = scene_table(scene_path)
@@ -164,8 +174,9 @@ class Simulator(Lifecycle):
         self._declared += [self.pub_state, self.pub_truth, self.pub_events]
         self._declared.append(self.session.declare_subscriber(key(control.COMMAND), self._on_command))
         self._bad_commands = 0
-        log.info("clearance sim: robot %r of scene %r, q0 %s, keys %s, period %.1f ms, pid %d", cfg.robot,
-                 cfg.scene_name, [round(float(x), 4) for x in self._q0], key("*"), cfg.period_s * 1e3, os.getpid())
+        log.info("clearance sim: robot %r of scene %r, q0 %s, keys %s, period %.1f ms, %s, pid %d", cfg.robot,
+                 cfg.scene_name, [round(float(x), 4) for x in self._q0], key("*"), cfg.period_s * 1e3,
+                 self.realtime_words(), os.getpid())
 
     def _on_command(self, sample: Any) -> None:
         t = time.monotonic() - self.t_origin  # arrival time on the simulator's clock
@@ -261,21 +272,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the driver's deadband compensation (default: = --deadband; 0 = none)")
     parser.add_argument("--watchdog-s", type=float, default=0.1, help="stop when commands are older (default 0.1 s)")
     parser.add_argument("--no-truth", action="store_true", help="do not compute the ground truth")
-    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_log_level_argument(parser)
+    add_realtime_argument(parser)
     add_transport_arguments(parser)
 
 
 def config_from_args(args: argparse.Namespace) -> SimConfig:
-    from clearance.controller.arm_scene import default_scene_name
-
     tcp0 = _floats(args.tcp0, "--tcp0")
     return SimConfig(
-        scene_path=args.scene, scene_name=args.scene_name or default_scene_name(args.scene), robot=args.robot,
+        scene_path=args.scene, scene_name=args.scene_name, robot=args.robot,
         q0=_floats(args.q0, "--q0"),
         tcp0=tcp0 if tcp0 is None else tuple(tcp0),  # type: ignore[arg-type]
         period_s=args.period_s, tau_valve_s=args.tau_valve_s, deadband=args.deadband,
         deadband_comp=args.deadband_comp, watchdog_s=args.watchdog_s, truth=not args.no_truth,
-        transport=TransportConfig.from_args(args),
+        transport=TransportConfig.from_args(args), realtime=args.realtime,
     )
 
 

@@ -19,6 +19,7 @@ import time
 from typing import Any
 
 from clearance.proto.errors import ClearanceError, InternalError
+from clearance.proto.lifecycle import at_normal_priority
 from clearance.server.engine import DistanceEngine, PairSpec, QueryResult
 
 log = logging.getLogger("clearance.server")
@@ -84,7 +85,8 @@ class SlowLane:
         parent, child = ctx.Pipe()
         proc = ctx.Process(target=_worker_main, args=(child, self.engine.range_m), daemon=True,
                            name="clearance-slow-lane")
-        proc.start()
+        with at_normal_priority():  # a worker of long numpy calls must not inherit SCHED_FIFO (--realtime)
+            proc.start()
         child.close()
         # The snapshot is read after _conn is set: a change made meanwhile is
         # either in it or sent after it (the worker skips versions it has).

@@ -1,11 +1,13 @@
-"""Start-up errors of every long-running command (issue 17, point 4): a bad or taken endpoint is one line on
-stderr that names the flag and the endpoint and says what is wrong in words, no source path of a
-dependency (Zenoh's Rust build), and exit code 1; nothing follows it (no ``stopped`` line).
+"""Start-up errors of every long-running command: a bad or taken endpoint is one bare line on stderr
+(``clearance <command>: cannot start: ...``, no log prefix) that names the flag and the endpoint and says
+what is wrong in words, no source path of a dependency (Zenoh's Rust build), and exit code 1; nothing
+follows it (no ``stopped`` line).
 
 Real processes, real sockets: the taken port is held by a listening socket of this test."""
 from __future__ import annotations
 
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -47,6 +49,7 @@ def _one_line(r: subprocess.CompletedProcess, label: str) -> str:
     assert len(lines) == 1, f"{label}: expected exactly one line on stderr, got {len(lines)}:\n{r.stderr[-2000:]}"
     assert r.stdout == "", f"{label}: stdout {r.stdout[-500:]!r}"
     line = lines[0]
+    assert re.match(r"clearance [a-z0-9-]+: cannot start: ", line), f"{label}: not the bare line: {line!r}"
     for bad in (".rs:", ".cargo", "ZError", "Traceback"):
         assert bad not in line, f"{label}: {bad!r} in {line!r}"
     return line
