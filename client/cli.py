@@ -11,7 +11,7 @@ import argparse
 import importlib
 import sys
 
-from clearance.proto.config import HelpFormatter
+from clearance.proto.config import LISTENING_COMMANDS, CommandParser, HelpFormatter, flag_hints
 
 #: name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -39,13 +39,19 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The parser; with ``only``, just that subcommand's module is imported."""
     parser = argparse.ArgumentParser(prog="clearance", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=CommandParser)
     for name, (module, help_) in SUBCOMMANDS.items():
-        p = sub.add_parser(name, help=help_, description=help_, formatter_class=HelpFormatter)
+        p = sub.add_parser(name, help=help_, description=help_, formatter_class=HelpFormatter,
+                           listens=f"clearance {name}" in LISTENING_COMMANDS)
         p.set_defaults(_module=module)
         if only is None or name == only:
             importlib.import_module(module).add_arguments(p)
     return parser
+
+
+def _subparser(parser: argparse.ArgumentParser, name: str) -> CommandParser:
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return action.choices[name]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -54,10 +60,20 @@ def main(argv: list[str] | None = None) -> int:
     # load the simulator, and a broken optional module must not break the rest.
     chosen = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(chosen if chosen in SUBCOMMANDS else "")
-    args = parser.parse_args(argv)
+    if chosen is not None and chosen not in SUBCOMMANDS:
+        import difflib
+
+        near = difflib.get_close_matches(chosen, list(SUBCOMMANDS), n=3)
+        parser.error(f"unknown command {chosen!r}" + (f": did you mean {' or '.join(near)}?" if near else
+                                                      f" (choose from {', '.join(SUBCOMMANDS)})"))
+    # Unknown flags are the chosen command's error (its usage, the close flags), not the top level's.
+    args, unknown = parser.parse_known_args(argv)
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
+    if unknown:
+        sub = _subparser(parser, args.command)
+        sub.error(flag_hints(sub, unknown, listens=sub.listens))
     return int(importlib.import_module(args._module).run(args) or 0)
 
 

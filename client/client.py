@@ -84,8 +84,11 @@ class Client:
 
     @classmethod
     def from_args(cls, args: Any, **kw: Any) -> "Client":
-        """From the shared transport flags (``--scene-name`` picks the scene; default "paper")."""
-        return cls(None, transport=TransportConfig.from_args(args), scene=args.scene_name or "paper", **kw)
+        """From the shared transport flags (``--scene-name`` picks the scene; without it, the one scene
+        whose server answers on the network: proto.discovery)."""
+        from clearance.proto.discovery import scene_from_args
+
+        return cls(None, transport=TransportConfig.from_args(args), scene=scene_from_args(args), **kw)
 
     def close(self) -> None:
         if self._querier is not None:

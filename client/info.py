@@ -3,30 +3,26 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 
 from clearance.client.query import _table
 from clearance.proto.config import add_transport_arguments
+from clearance.proto.lifecycle import one_shot
 
 
 # ---------------------------------------------------------------------- info
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--timeout-s", type=float, default=2.0)
+    parser.add_argument("--timeout-s", type=float, default=2.0, help="how long to wait for each reply, seconds")
     parser.add_argument("--json", action="store_true", help="print objects and stats as JSON")
     add_transport_arguments(parser)
 
 
+@one_shot("clearance info")
 def run(args: argparse.Namespace) -> int:
     from clearance.client.client import Client
-    from clearance.client.errors import ClientError
     from clearance.proto import codec
 
-    try:
-        with Client.from_args(args, timeout_s=args.timeout_s, use_querier=False) as c:
-            o, s = c.objects(), c.stats()
-    except ClientError as exc:
-        print(f"clearance info: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
+    with Client.from_args(args, timeout_s=args.timeout_s, use_querier=False) as c:
+        o, s = c.objects(), c.stats()
     if args.json:
         print(codec.encode({"objects": o, "stats": s}, codec.JSON).decode())
         return 0

@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from typing import Any
 
 from clearance.proto.config import add_transport_arguments
+from clearance.proto.lifecycle import one_shot
 from clearance.proto.messages import METHODS
 
 
@@ -21,8 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pair", action="append", default=None, metavar="A:B", help="only this pair; repeatable")
     parser.add_argument("--margin-m", type=float, default=None, help="margin override, metres")
     parser.add_argument("--exact", action="store_true", help="true distance however far (no range cutoff)")
-    parser.add_argument("--method", choices=METHODS, default=None)
-    parser.add_argument("--timeout-s", type=float, default=2.0)
+    parser.add_argument("--method", choices=METHODS, default=None,
+                        help="distance method (default: the server's, fast); the others are slower references")
+    parser.add_argument("--timeout-s", type=float, default=2.0, help="how long to wait for the reply, seconds")
     parser.add_argument("--json", action="store_true", help="print the reply as JSON")
     add_transport_arguments(parser)
 
@@ -35,7 +36,10 @@ def _parse_pose(text: str) -> tuple[str, Any]:
     name, sep, nums = text.partition("=")
     if not sep:
         raise SystemExit(f"--pose: expected NAME=NUMBERS, got {text!r}")
-    v = [float(x) for x in nums.split(",") if x.strip()]
+    try:
+        v = [float(x) for x in nums.split(",") if x.strip()]
+    except ValueError:
+        raise SystemExit(f"--pose {name}: expected 16 or 7 comma-separated numbers, got {nums!r}") from None
     if len(v) == 16:
         return name, np.array(v).reshape(4, 4)
     if len(v) == 7:
@@ -62,20 +66,16 @@ def _fmt_m(x: float) -> str:
     return "clear" if math.isinf(x) else "nan" if math.isnan(x) else f"{x:.4f}"
 
 
+@one_shot("clearance query")
 def run(args: argparse.Namespace) -> int:
     from clearance.client.client import Client
-    from clearance.client.errors import ClientError
 
     poses = dict(_parse_pose(p) for p in args.pose)
     q = None if args.q is None else _parse_q(args.q)
     pairs = None if args.pair is None else [tuple(p.split(":", 1)) for p in args.pair]
-    try:
-        with Client.from_args(args, timeout_s=args.timeout_s, use_querier=False) as c:
-            r = c.distance(poses, robot=args.robot, q=q, pairs=pairs, margin_m=args.margin_m, exact=args.exact,
-                           method=args.method)
-    except ClientError as exc:
-        print(f"clearance query: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
+    with Client.from_args(args, timeout_s=args.timeout_s, use_querier=False) as c:
+        r = c.distance(poses, robot=args.robot, q=q, pairs=pairs, margin_m=args.margin_m, exact=args.exact,
+                       method=args.method)
     if args.json:
         from clearance.proto import codec
 

@@ -35,10 +35,13 @@ def _env_list(name: str) -> list[str] | None:
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Every flag's help says its default: appended unless the text already says it ("default ...")."""
+    """Every flag's help says its default: appended unless the text already says it ("default ...");
+    a required flag says "(required)" instead."""
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
+        if action.required and action.option_strings:
+            return text if "required" in text else f"{text} (required)".strip()
         if "default" in text or action.default is argparse.SUPPRESS or not action.option_strings:
             return text
         if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
@@ -46,6 +49,52 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         if action.default is None or action.default == []:
             return f"{text} (default: none)".strip()
         return f"{text} (default: %(default)s)".strip()
+
+
+#: Flags people reach for that are spelled otherwise here: an endpoint is --listen (where a process
+#: listens) or --connect (where it connects), each a whole <protocol>/<host>:<port>.
+ENDPOINT_WORDS = ("--port", "--host", "--bind", "--address", "--addr", "--endpoint", "--server", "--router", "--url",
+                  "--peer")
+
+
+def flag_hints(parser: argparse.ArgumentParser, unknown: list[str], *, listens: bool) -> str:
+    """``unrecognized arguments: --port 7447 (--port: did you mean --listen?)``: the close flags of
+    ``parser`` for each unknown flag. listens : the command listens by default (a server), so an
+    endpoint word means --listen first; else --connect."""
+    import difflib
+
+    known = [o for a in parser._actions for o in a.option_strings if o.startswith("--")]
+    hints = []
+    for word in unknown:
+        flag = word.split("=", 1)[0]
+        if not flag.startswith("--"):
+            continue
+        near = difflib.get_close_matches(flag, known, n=1, cutoff=0.6)
+        if flag in ENDPOINT_WORDS:
+            near = [f for f in (("--listen", "--connect") if listens else ("--connect", "--listen")) if f in known][:1]
+        if near:
+            hints.append(f"{flag}: did you mean {' or '.join(near)}?")
+    text = f"unrecognized arguments: {' '.join(unknown)}"
+    return f"{text} ({'; '.join(hints)})" if hints else text
+
+
+class CommandParser(argparse.ArgumentParser):
+    """The parser of one command: an unknown flag is refused with this command's usage and the close
+    flags (``--port: did you mean --listen?``), not just "unrecognized arguments".
+
+    listens : the command listens by default (a server): endpoint words point to --listen.
+    """
+
+    def __init__(self, *a: Any, listens: bool = False, **kw: Any) -> None:
+        kw.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*a, **kw)
+        self.listens = listens
+
+    def parse_args(self, args: Any = None, namespace: Any = None) -> argparse.Namespace:  # type: ignore[override]
+        ns, unknown = self.parse_known_args(args, namespace)
+        if unknown:
+            self.error(flag_hints(self, unknown, listens=self.listens))
+        return ns
 
 
 def floats_arg(text: str, n: int | None, flag: str) -> tuple[float, ...]:
@@ -62,10 +111,14 @@ def floats_arg(text: str, n: int | None, flag: str) -> tuple[float, ...]:
     return v
 
 
+#: The commands that listen by default (servers): an endpoint word (--port) means --listen there.
+LISTENING_COMMANDS = ("clearance serve", "clearance serve-live", "clearance router")
+
+
 def command_main(prog: str, doc: str | None, add_arguments: Any, run: Any, argv: list[str] | None = None) -> int:
     """``main(argv)`` of a command module run on its own (``python -m ...``): the parser ``clearance <command>`` builds."""
-    parser = argparse.ArgumentParser(prog=prog, description=(doc or prog).strip().splitlines()[0],
-                                     formatter_class=HelpFormatter)
+    parser = CommandParser(prog=prog, description=(doc or prog).strip().splitlines()[0],
+                           listens=prog in LISTENING_COMMANDS)
     add_arguments(parser)
     return int(run(parser.parse_args(argv)) or 0)
 
@@ -92,7 +145,9 @@ def add_transport_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--scouting", action="store_true", default=bool(env("scouting")),
                    help="enable multicast scouting (off by default: explicit endpoints only)")
     g.add_argument("--scene-name", metavar="NAME", default=env("scene-name"),
-                   help="scene name in the key expressions (clients: default 'paper'; the server: its scene's name)")
+                   help="scene name in the key expressions (serve, sim, control: default the scene's own name "
+                        "(--empty: empty); one-shot clients such as query, info, upload: the one scene whose server "
+                        "answers on the network) [env CLEARANCE_SCENE_NAME]")
 
 
 @dataclass(frozen=True)

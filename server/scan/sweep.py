@@ -15,6 +15,7 @@ import time
 from typing import Any
 
 from clearance.proto.config import add_transport_arguments, command_main
+from clearance.proto.lifecycle import one_shot
 from clearance.server.scan.upload import (
     _floats,
     add_processing_arguments,
@@ -51,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     o.add_argument("--robot", default="crane",
                    help="the server's robot whose points it filters out, sent with each streamed line with the "
                         "joint state (default crane; 'none' for a server without robots)")
-    o.add_argument("--timeout-s", type=float, default=30.0)
+    o.add_argument("--timeout-s", type=float, default=30.0, help="how long to wait for each --put to be stored, seconds")
     add_processing_arguments(parser, default_area=True)
     parser.add_argument("--self-padding-m", type=float, default=0.10, help="padding of the crane self-filter boxes")
     add_transport_arguments(parser)
@@ -89,6 +90,7 @@ def build_scanner(args: argparse.Namespace) -> Any:
     return SimulatedScanner(params, world, args.seed)
 
 
+@one_shot("clearance scan")
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 

@@ -19,15 +19,18 @@ from typing import Any
 
 from clearance.proto.config import add_transport_arguments, command_main
 from clearance.proto.config import floats_arg as _floats
+from clearance.proto.lifecycle import one_shot
 
 
 # ------------------------------------------------------------------ the server, over Zenoh
 def requester_from_args(args: argparse.Namespace) -> Any:
-    """A proto.rpc.Requester from the shared transport flags and --timeout-s (scene: --scene-name or "paper")."""
+    """A proto.rpc.Requester from the shared transport flags and --timeout-s (scene: --scene-name, or the one
+    scene whose server answers on the network: proto.discovery)."""
     from clearance.proto.config import TransportConfig
+    from clearance.proto.discovery import scene_from_args
     from clearance.proto.rpc import Requester
 
-    return Requester(transport=TransportConfig.from_args(args), scene=args.scene_name or "paper", timeout_s=args.timeout_s)
+    return Requester(transport=TransportConfig.from_args(args), scene=scene_from_args(args), timeout_s=args.timeout_s)
 
 
 def put_cloud(requester: Any, name: str, points: Any, *, frame: str = "world", pairs: Any = ()) -> Any:
@@ -163,11 +166,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also monitor (NAME, OTHER) with this margin; repeatable")
     parser.add_argument("--dry-run", action="store_true", help="read and process only; print the counts")
     parser.add_argument("--out", metavar="FILE", help="also write the processed cloud to FILE")
-    parser.add_argument("--timeout-s", type=float, default=30.0)
+    parser.add_argument("--timeout-s", type=float, default=30.0,
+                        help="how long to wait for the server to store the cloud, seconds")
     add_processing_arguments(parser, default_area=False)
     add_transport_arguments(parser)
 
 
+@one_shot("clearance upload")
 def run(args: argparse.Namespace) -> int:
     import time
 
@@ -210,14 +215,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"origin auto: subtracted {o[0]:.0f},{o[1]:.0f},{o[2]:.0f} (reuse with --offset {o[0]:.0f},{o[1]:.0f},{o[2]:.0f})")
     if args.dry_run:
         return 0
-    from clearance.proto.errors import RequestError
-
-    try:
-        with requester_from_args(args) as r:
-            info = put_cloud(r, args.name, pts, frame=args.frame, pairs=parse_pairs(args.pair, args.name))
-    except RequestError as exc:
-        print(f"{prog}: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
+    with requester_from_args(args) as r:
+        info = put_cloud(r, args.name, pts, frame=args.frame, pairs=parse_pairs(args.pair, args.name))
     print(f"cloud {info.name!r}: {info.n_points} points in frame {info.frame!r}, version {info.version}, sha256 {info.sha256[:12]}")
     return 0
 
