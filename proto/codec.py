@@ -166,6 +166,8 @@ def _undecodable(data: bytes, fmt: str, exc: Exception) -> DecodeError:
 
 
 _AT = re.compile(r"^(.*) - at `\$(.*)`$", re.S)
+#: msgspec's "a key of the map at <path> is of the wrong type" (``... - at `key` in `$.poses```)
+_AT_KEY = re.compile(r"^Expected `([^`]*)`, got `([^`]*)` - at `key` in `\$(.*)`$", re.S)
 _MISSING = re.compile(r"Object missing required field `([^`]*)`")
 _EXPECTED = re.compile(r"Expected `([^`]*)`, got `([^`]*)`")
 #: msgspec's type names in words
@@ -179,6 +181,11 @@ def _words(names: str) -> str:
 
 def _readable(text: str) -> str:
     """A msgspec validation message in this package's words: ``<field path>: expected X, got Y``."""
+    k = _AT_KEY.match(text)
+    if k:  # a map key, not a value: name the map (the payload itself at the top)
+        path = k.group(3).lstrip(".")
+        what = "field names" if not path else "names"
+        return f"{path or 'payload'}: expected {what} as the map's keys ({_words(k.group(1))}), got {_words(k.group(2))}"
     m = _AT.match(text)
     msg, path = (m.group(1), m.group(2).lstrip(".")) if m else (text, "")
     msg = _MISSING.sub(lambda g: f"missing field {g.group(1)!r}", msg)

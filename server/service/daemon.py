@@ -36,7 +36,7 @@ from clearance.proto.config import (
     env,
 )
 from clearance.proto.errors import Busy, InvalidInput, PayloadTooLarge
-from clearance.proto.lifecycle import Lifecycle, configure_logging
+from clearance.proto.lifecycle import Lifecycle, add_realtime_argument, configure_logging
 from clearance.proto.messages import DEFAULT_MAX_PAYLOAD_BYTES, METHODS
 from clearance.server.service.fairqueue import FairQueue, client_id_of
 
@@ -96,6 +96,7 @@ class Config:
     urdf_path: str | None = None
     environment_path: str | None = None
     package_paths: tuple[str, ...] = ()
+    realtime: str = "auto"
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "Config":
@@ -113,6 +114,7 @@ class Config:
             urdf_path=args.urdf,
             environment_path=args.environment,
             package_paths=tuple(args.package_path or ()),
+            realtime=args.realtime,
         )
 
 
@@ -125,6 +127,26 @@ def load_scene(path: str | None) -> Any:
     return scene_mod.load_scene(path)
 
 
+def open_store(path: str) -> Any:
+    """The CloudStore of ``--store DIR`` (made when missing); InvalidInput naming the flag when DIR is a file,
+    cannot be made, or is not writable."""
+    from pathlib import Path
+
+    from clearance.server.service.store import CloudStore
+
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise InvalidInput(f"--store {path}: expected a directory (the durable cloud store; made when missing), "
+                           "got a file")
+    try:
+        store = CloudStore(p)
+    except OSError as exc:
+        raise InvalidInput(f"--store {path}: cannot make the directory: {(exc.strerror or str(exc)).lower()}") from None
+    if not os.access(p, os.W_OK | os.X_OK):
+        raise InvalidInput(f"--store {path}: expected a directory this process may write, got a read-only one")
+    return store
+
+
 def urdf_scene_of(cfg: Config) -> Any:
     """The scene of ``--urdf`` (scene.urdf_scene): refused beside --scene or --empty (one scene per server)."""
     from clearance.server.scene import urdf_scene
@@ -133,6 +155,19 @@ def urdf_scene_of(cfg: Config) -> Any:
         raise InvalidInput(f"--urdf {cfg.urdf_path}: give --urdf, --scene or --empty, not two of them")
     return urdf_scene(cfg.urdf_path, environment=cfg.environment_path, package_paths=cfg.package_paths,
                       range_m=cfg.range_m)
+
+
+def client_flags(listen: Any, scene: str) -> str:
+    """The flags a client on another process gives to reach a server listening on ``listen`` with scene
+    ``scene`` (an unspecified address, 0.0.0.0 or [::], is this host's name or address)."""
+    connect = []
+    for e in listen or ():
+        proto, _, addr = str(e).partition("/")
+        host, _, port = addr.rpartition(":")
+        if host in ("0.0.0.0", "[::]"):
+            addr = f"<this host>:{port}"
+        connect.append(f"--connect {proto}/{addr}")
+    return " ".join([*connect[:1], f"--scene-name {scene}"])
 
 
 class Server(Lifecycle):
@@ -159,7 +194,6 @@ class Server(Lifecycle):
     def _build_service(self) -> Any:
         from clearance.server.engine import DistanceEngine
         from clearance.server.service.handlers import Service
-        from clearance.server.service.store import CloudStore
 
         cfg = self.config
         scene, engine = self._scene, self._engine
@@ -175,7 +209,7 @@ class Server(Lifecycle):
                 scene = load_scene(cfg.scene_path)
                 engine = DistanceEngine.of_scene(scene)
         name = cfg.scene_name or getattr(scene, "name", None) or ("empty" if cfg.empty else "paper")
-        store = CloudStore(cfg.store_dir) if cfg.store_dir else None
+        store = open_store(cfg.store_dir) if cfg.store_dir else None
         svc = Service(engine, scene_name=name, scene=scene, store=store, default_method=cfg.default_method,
                       max_payload_bytes=cfg.max_payload_bytes, hot_path=cfg.hot_path)
         svc.restore()
@@ -226,17 +260,25 @@ class Server(Lifecycle):
         t.start()
         self._threads.append(t)
         self._declared.append(self.session.liveliness().declare_token(keys.alive(name)))
-        st = svc.engine.state
+        log.info("%s", self._start_line())
+        self.started.set()
+
+    def _start_line(self) -> str:
+        """Where it listens, what it serves, its real-time priority, and how a client reaches it."""
+        from clearance.proto import keys
+
+        svc, st = self.service, self.service.engine.state
+        name = svc.scene_name
         settings = dict(self.config.transport.zenoh_settings(role="server"))
         listen = settings.get("listen/endpoints")
         where = ", ".join(listen) if listen else f"the endpoints of {self.config.transport.config_file}"
         if settings.get("connect/endpoints"):  # e.g. client mode behind a router
             where += f" ({settings.get('mode', 'mode of the config file')} mode, connected to " \
                      f"{', '.join(settings['connect/endpoints'])})"
-        log.info("%s: scene %r (%d clouds, %d pairs, version %d) listening on %s, keys %s/*, "
-                 "default method %s, store %s, pid %d", self.process_name, name, len(st.clouds), len(st.pairs),
-                 st.version, where, keys.prefix(name), svc.default_method, self.config.store_dir or "none", os.getpid())
-        self.started.set()
+        return (f"{self.process_name}: scene {name!r} ({len(st.clouds)} clouds, {len(st.pairs)} pairs, version "
+                f"{st.version}) listening on {where}, keys {keys.prefix(name)}/*, default method {svc.default_method}, "
+                f"store {self.config.store_dir or 'none'}, {self.realtime_words()}, pid {os.getpid()}; "
+                f"clients reach it with {client_flags(listen, name)}")
 
     # ---------------------------------------------------------------- loops
     def _read(self, q: Any) -> tuple[bytes | None, str, Any]:
@@ -327,9 +369,6 @@ class Server(Lifecycle):
         """Serve distance queries round robin by client: before each query served, every query
         that has arrived in Zenoh's FIFO is sorted into its client's ring, so a query waits behind
         at most one query of each other client (and the one being served)."""
-        from clearance.proto.messages import DistanceRequest
-
-        svc = self.service
         fair = self._fair
         while True:
             if not len(fair):  # nothing sorted: wait for Zenoh
@@ -356,32 +395,46 @@ class Server(Lifecycle):
                 if err is not None:
                     self._send(q, err)
                     continue
-                out = svc.distance_hot(data, fmt, t0)  # the common request, in one compiled call
-                if out is not None:
-                    dt = time.perf_counter() - t0
-                    self._send_ok(q, out, fmt)
-                    svc.stats.ok(kind, dt)  # after the reply: off the round trip
-                    continue
-                try:
-                    req = DistanceRequest.decode(data, fmt)
-                except Exception:  # a refusal (or a bug): handle() decodes again and says which, as a reply
-                    self._send(q, svc.handle(kind, str(q.key_expr), data, fmt, t0))  # the error reply
-                    continue
-                if svc.is_slow(req):
-                    try:
-                        self._slow.put_nowait((q, req, fmt, t0))
-                        handed_off = True
-                    except queue.Full:
-                        exc = Busy(f"busy: {self._slow.maxsize} slow (exact / non-default method) "
-                                   "queries already queued; retry later")
-                        self._send(q, svc._error(kind, str(q.key_expr), exc, fmt))
-                    continue
-                self._send(q, svc.handle(kind, str(q.key_expr), req, fmt, t0))
+                handed_off = self._dispatch(kind, q, data, fmt, t0)
             except Exception:
                 log.exception("distance loop")
             finally:
                 if not handed_off:
                     q.drop()
+
+    def _dispatch(self, kind: str, q: Any, data: bytes, fmt: str, t0: float) -> bool:
+        """Answer one distance query: the compiled hot path, else decoded and validated here, then
+        answered inline or handed to the slow lane (True: handed off, the slow loop finalises it)."""
+        from clearance.proto.messages import DistanceRequest
+
+        svc = self.service
+        out = svc.distance_hot(data, fmt, t0)  # the common request, in one compiled call
+        if out is not None:
+            dt = time.perf_counter() - t0
+            self._send_ok(q, out, fmt)
+            svc.stats.ok(kind, dt)  # after the reply: off the round trip
+            return False
+        try:
+            req = DistanceRequest.decode(data, fmt)
+        except Exception:  # a refusal (or a bug): handle() decodes again and says which, as a reply
+            self._send(q, svc.handle(kind, str(q.key_expr), data, fmt, t0))  # the error reply
+            return False
+        if req.method is not None and req.method not in METHODS:
+            # refused before dispatch: an unknown method must not start the slow lane's worker first
+            exc = InvalidInput(f"method: expected one of {METHODS}, got {req.method!r}")
+            self._send(q, svc._error(kind, str(q.key_expr), exc, fmt))
+            return False
+        if svc.is_slow(req):
+            try:
+                self._slow.put_nowait((q, req, fmt, t0))
+                return True
+            except queue.Full:
+                exc = Busy(f"busy: {self._slow.maxsize} slow (exact / non-default method) queries already queued; "
+                           "retry later")
+                self._send(q, svc._error(kind, str(q.key_expr), exc, fmt))
+                return False
+        self._send(q, svc.handle(kind, str(q.key_expr), req, fmt, t0))
+        return False
 
     def _slow_loop(self) -> None:
         svc = self.service
@@ -448,6 +501,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="answer every distance request by the Python path (decode, engine, encode), "
                              "not the compiled one (a baseline, or to rule it out)")
     add_log_level_argument(parser)
+    add_realtime_argument(parser)
     add_transport_arguments(parser)
 
 

@@ -132,7 +132,11 @@ class CloudStore:
     def _read(self, p: Path) -> StoredCloud:
         blob = p.read_bytes()
         if not blob.startswith(MAGIC):
-            raise StoreError(f"bad magic (not a clearance cloud file, or truncated to {len(blob)} bytes)")
+            if len(blob) < len(MAGIC) and MAGIC.startswith(blob):
+                raise StoreError(f"truncated to {len(blob)} bytes (shorter than its {len(MAGIC)}-byte magic)")
+            at = next((i for i, (a, b) in enumerate(zip(blob, MAGIC)) if a != b), 0)
+            raise StoreError(f"bad magic: byte {at} of the first {len(MAGIC)} differs from {MAGIC!r} (not a clearance "
+                             f"cloud file, or its first bytes are damaged; {len(blob)} bytes)")
         digest, rest = blob[len(MAGIC) : len(MAGIC) + 32], memoryview(blob)[len(MAGIC) + 32 :]
         if len(digest) != 32 or hashlib.sha256(rest).digest() != digest:
             raise StoreError(f"checksum mismatch ({len(blob)} bytes: truncated or corrupted)")

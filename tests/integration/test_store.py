@@ -70,6 +70,25 @@ def test_damaged_store_files_are_reported_and_skipped(daemon_factory, client_fac
     assert "skipped 3 damaged files" in log
 
 
+def test_a_damaged_magic_is_not_called_truncated_and_a_short_file_is(tmp_path):
+    s = CloudStore(tmp_path)
+    for name in ("flipped", "short", "other"):
+        s.put(StoredCloud(name, "world", np.zeros((100, 3))))
+    full = s.path("flipped").stat().st_size
+    blob = bytearray(s.path("flipped").read_bytes())
+    blob[3] ^= 0x01
+    s.path("flipped").write_bytes(bytes(blob))
+    s.path("short").write_bytes(MAGIC[:7])
+    s.path("other").write_bytes(b"PK\x03\x04 a zip file, not a cloud")
+    recs, bad = s.load_all()
+    why = {p.stem: reason for p, reason in bad}
+    assert recs == [] and set(why) == {"flipped", "short", "other"}
+    assert why["flipped"].startswith("bad magic: byte 3 of the first") and f"{full} bytes" in why["flipped"]
+    assert "truncated" not in why["flipped"]
+    assert why["short"] == f"truncated to 7 bytes (shorter than its {len(MAGIC)}-byte magic)"
+    assert why["other"].startswith("bad magic: byte 0 of the first")
+
+
 def test_store_unit(tmp_path):
     s = CloudStore(tmp_path)
     pts = np.arange(12, dtype=float).reshape(4, 3)

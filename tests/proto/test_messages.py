@@ -220,6 +220,11 @@ def test_pose_forms():
         (msgpack.packb({"robot": "r", "q": [[1.0]]}), codec.MSGPACK, InvalidInput, "q: expected a list of finite"),
         (msgpack.packb({"poses": {"a": {"T": {"dtype": "<f8", "shape": [4, 4], "data": b"123"}}}}), codec.MSGPACK,
          InvalidInput, "needs 128 bytes"),
+        # a map key that is no string: the map is named (the payload itself at the top), not "`key` in `$`"
+        (msgpack.packb({1: 2, "poses": {}}), codec.MSGPACK, InvalidInput,
+         "payload: expected field names as the map's keys (a string), got an integer"),
+        (msgpack.packb({"poses": {7: {"T": np.eye(4).ravel().tolist()}}}), codec.MSGPACK, InvalidInput,
+         "poses: expected names as the map's keys (a string), got an integer"),
     ],
 )
 def test_distance_request_refusals(payload, fmt, err, fragment):
