@@ -30,6 +30,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "view-bench": ("clearance.client.view.bench", "benchmark: the server's 100 Hz answers with and without a view open"),
     "router": ("clearance.server.ops.router", "run a Zenoh router (like zenohd) for server, controller and simulator on different hosts"),
     "load-bench": ("clearance.server.bench.load", "load test: N client processes at 100 Hz while the environment is replaced"),
+    "stop-bench": ("clearance.server.bench.stops",
+                   "benchmark: protective stops of serve + sim + control beside busy processes, per --realtime mode"),
     "secure-init": ("clearance.server.ops.secure", "write passwords, certificates and the access-controlled Zenoh configs"),
     "ros2": ("clearance.server.ros2.bridge", "bridge a ROS 2 graph over Zenoh (rmw_zenoh): point clouds and joint states in, distances and markers out"),
     "ros2-bench": ("clearance.server.bench.ros2", "benchmark `clearance ros2`: a 300k-point PointCloud2 at 10 Hz against query latency"),

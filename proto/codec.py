@@ -185,7 +185,8 @@ def _readable(text: str) -> str:
     if k:  # a map key, not a value: name the map (the payload itself at the top)
         path = k.group(3).lstrip(".")
         what = "field names" if not path else "names"
-        return f"{path or 'payload'}: expected {what} as the map's keys ({_words(k.group(1))}), got {_words(k.group(2))}"
+        return (f"{path or 'payload'}: expected {what} as the map's keys ({_words(k.group(1))}), "
+                f"got {_words(k.group(2))}")
     m = _AT.match(text)
     msg, path = (m.group(1), m.group(2).lstrip(".")) if m else (text, "")
     msg = _MISSING.sub(lambda g: f"missing field {g.group(1)!r}", msg)

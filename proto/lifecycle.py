@@ -264,7 +264,7 @@ class Lifecycle:
         return mode if mode is not None else env("realtime", "auto") or "auto"
 
     def realtime_words(self) -> str:
-        """What --realtime gave this process, for its start line (e.g. "real-time auto: SCHED_FIFO 20, memory locked")."""
+        """What --realtime gave this process, for its start line ("real-time auto: SCHED_FIFO 20, memory locked")."""
         self._realtime_said = True
         return self.realtime.words() if self.realtime is not None else "real-time off"
 

@@ -82,7 +82,8 @@ class Simulator(Lifecycle):
     def startup(self) -> None:
         from clearance.proto.session import build_config
 
-        build_config(self.config.transport, role="client")  # the flags first: a bad endpoint fails before the scene loads
+        # the flags first: a bad endpoint fails before the scene (and numpy) loads
+        build_config(self.config.transport, role="client")
         import dataclasses
 
         import numpy as np

@@ -52,7 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     o.add_argument("--robot", default="crane",
                    help="the server's robot whose points it filters out, sent with each streamed line with the "
                         "joint state (default crane; 'none' for a server without robots)")
-    o.add_argument("--timeout-s", type=float, default=30.0, help="how long to wait for each --put to be stored, seconds")
+    o.add_argument("--timeout-s", type=float, default=30.0,
+                   help="how long to wait for each --put to be stored, seconds")
     add_processing_arguments(parser, default_area=True)
     parser.add_argument("--self-padding-m", type=float, default=0.10, help="padding of the crane self-filter boxes")
     add_transport_arguments(parser)

@@ -12,7 +12,8 @@ from clearance.client import cli
 from clearance.proto.config import HelpFormatter
 
 #: Flags of files this branch may not edit, without help text yet: (command, flag) -> the line that fixes it.
-PENDING_HELP = {("control", "--log-level"): "controller/loop.py: add_log_level_argument(parser) for its own --log-level"}
+PENDING_HELP = {("control", "--log-level"):
+                "controller/loop.py: add_log_level_argument(parser) for its own --log-level"}
 #: The real-time processes: each has --realtime (proto.lifecycle.REALTIME_PRIORITY).
 REALTIME_COMMANDS = ("serve", "serve-live", "sim", "control")
 
@@ -37,7 +38,8 @@ def test_every_flag_shows_its_default_or_that_it_is_required(name):
     for a in flags:
         text = fmt._get_help_string(a) % {"default": a.default}
         if a.required:
-            assert "(required)" in text and "default: none" not in text, f"clearance {name} {a.option_strings[0]}: {text!r}"
+            assert "(required)" in text and "default: none" not in text, \
+                f"clearance {name} {a.option_strings[0]}: {text!r}"
         else:
             assert "default" in text, f"clearance {name} {a.option_strings[0]}: {text!r}"
     assert "default" in sub.format_help()  # the formatter is the subparser's own

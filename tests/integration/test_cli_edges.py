@@ -85,7 +85,7 @@ def test_one_shot_commands_fail_in_one_line_with_exit_code_1(tmp_path, daemon_fa
         "bad port": (["--connect", "tcp/127.0.0.1:99999"], "TransportError: --connect tcp/127.0.0.1:99999: port 99999 "
                                                              "is not a number from 0 to 65535"),
         "nothing listening": (["--connect", nothing, "--scene-name", "paper"],
-                              f"NoServer: no server answered on clearance/paper/v1/"),
+                              "NoServer: no server answered on clearance/paper/v1/"),
         "wrong password": (["--config", str(secure / "wrong-password.json5"), "--scene-name", d.scene],
                            f"TransportError: authentication failed or server unreachable: {d.endpoint}"),
         "unknown user": (["--config", str(secure / "unknown-user.json5"), "--scene-name", d.scene],
@@ -129,7 +129,7 @@ def test_clients_without_a_scene_name_find_the_one_scene_and_are_told_when_there
     empty = _serve_empty(tmp_path, "empty")
     try:
         start = next(ln for ln in empty.log().splitlines() if "listening on" in ln)
-        assert f"scene 'empty'" in start and f"clients reach it with --connect {empty.endpoint} --scene-name empty" in \
+        assert "scene 'empty'" in start and f"clients reach it with --connect {empty.endpoint} --scene-name empty" in \
             start, start
         other = daemon_factory("--empty", scene="other")
         # a Zenoh node with no server behind it: connected, but no scene answers
@@ -146,7 +146,8 @@ def test_clients_without_a_scene_name_find_the_one_scene_and_are_told_when_there
             # then on they are one network, in which both scenes answer whichever endpoint a client connects to
             results.update(_run_all({
                 "two": ["info", "--connect", empty.endpoint, "--connect", other.endpoint],
-                "two, named": ["info", "--connect", empty.endpoint, "--connect", other.endpoint, "--scene-name", "other"],
+                "two, named": ["info", "--connect", empty.endpoint, "--connect", other.endpoint,
+                               "--scene-name", "other"],
             }))
         finally:
             bare.close()
@@ -179,7 +180,8 @@ def test_a_store_flag_naming_a_file_is_one_bare_line_naming_the_flag(tmp_path):
     assert line == (f"clearance serve: cannot start: --store {a_file}: expected a directory (the durable cloud store; "
                     "made when missing), got a file"), line
     line = _one_line(results["under a file"], "clearance serve", "under a file")
-    assert line == f"clearance serve: cannot start: --store {blocked / 'store'}: cannot make the directory: not a directory"
+    assert line == (f"clearance serve: cannot start: --store {blocked / 'store'}: cannot make the directory: "
+                    "not a directory")
 
 
 def test_an_unknown_method_is_refused_at_once_on_a_cold_server_without_starting_the_slow_lane(daemon_factory):

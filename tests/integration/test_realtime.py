@@ -26,9 +26,9 @@ class _Proc:
     def __init__(self, log, *argv: str, prefix: tuple[str, ...] = (), env: dict | None = None) -> None:
         self.log_path = log
         self._f = open(log, "wb")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
         self.proc = subprocess.Popen([*prefix, sys.executable, "-m", "clearance.client.cli", *argv], stdout=self._f,
-                                     stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
-                                     cwd="/")
+                                     stderr=subprocess.STDOUT, env=env, cwd="/")
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
@@ -97,9 +97,9 @@ def test_realtime_on_gives_every_thread_sched_fifo_and_locked_memory_and_workers
             assert _scheduling(p.proc.pid) == {(os.SCHED_FIFO, prio)}, (name, _scheduling(p.proc.pid))
             assert _locked_kib(p.proc.pid) >= LOCKED_KIB, (name, _locked_kib(p.proc.pid))
         # a brute-force query starts the slow lane's worker: a process of long numpy calls, at normal priority
-        q = subprocess.run([sys.executable, "-m", "clearance.client.cli", "query", "--connect", server_ep, "--scene-name",
-                            "rt", "--robot", "crane", "--q", "0,0,0,0", "--method", "brute", "--timeout-s", "30"],
-                           capture_output=True, text=True, timeout=60)
+        q = subprocess.run([sys.executable, "-m", "clearance.client.cli", "query", "--connect", server_ep,
+                            "--scene-name", "rt", "--robot", "crane", "--q", "0,0,0,0", "--method", "brute",
+                            "--timeout-s", "30"], capture_output=True, text=True, timeout=60)
         assert q.returncode == 0, q.stderr
         worker = int(serve.wait_for("slow lane: worker pid").split("worker pid ")[1].split()[0])
         assert _scheduling(worker) == {(os.SCHED_OTHER, 0)}
@@ -125,7 +125,8 @@ def test_realtime_off_leaves_the_process_as_it_was_started(tmp_path):
 def test_where_not_permitted_auto_says_why_and_on_is_one_bare_line(tmp_path):
     nobody = ("setpriv", "--reuid=65534", "--regid=65534", "--clear-groups")
     on = subprocess.run([*nobody, sys.executable, "-m", "clearance.client.cli", "serve", "--empty", "--realtime", "on",
-                         "--listen", f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=60, cwd="/")
+                         "--listen", f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=60,
+                        cwd="/")
     assert on.returncode == 1 and len(on.stderr.splitlines()) == 1, on.stderr
     assert on.stderr.startswith("clearance serve: cannot start: --realtime on: SCHED_FIFO not permitted (needs root"), \
         on.stderr
