@@ -8,14 +8,13 @@ source path of a dependency) and exit code 1, never a traceback, nor a
 collector before serving; a real-time loop collects in its slack time (SlackGC).
 
 Real-time priority (``--realtime auto|on|off``, default auto): once started,
-every thread of the process runs under SCHED_FIFO at the process's priority
-(REALTIME_PRIORITY) and its memory is locked (mlockall), each where this
-machine permits it; ``on`` makes a refusal a start-up error, ``off`` leaves
-the process as it was started (e.g. under ``chrt``). Children the process
-starts afterwards (worker processes) run at normal priority
-(SCHED_RESET_ON_FORK). One-shot commands (query, info, upload) share
-``one_shot``: any error of the request or the transport is one line on stderr
-and exit code 1.
+every thread of a real-time process (REALTIME_PRIORITY) runs under SCHED_FIFO
+at its priority and its memory is locked as it is touched (mlockall), each
+where this machine permits it; ``on`` makes a refusal a start-up error, ``off``
+leaves the process as it was started (e.g. under ``chrt``). A worker process
+started inside ``at_normal_priority`` runs at normal priority. One-shot
+commands (query, info, upload, scan) share ``one_shot``: any error of the
+request or the transport is one line on stderr and exit code 1.
 """
 from __future__ import annotations
 
@@ -106,7 +105,8 @@ class Realtime:
     mode : "auto" | "on" | "off".
     priority : the SCHED_FIFO priority ``apply`` gives every thread; None: the scheduling stays as started.
     started_as : the policy the process was started with, in words ("normal priority", "SCHED_FIFO 50").
-    lock_memory : ``apply`` locks all memory, present and future (mlockall).
+    lock_memory : ``apply`` locks all memory, present and future, as it is touched (mlockall with MCL_ONFAULT:
+        nothing used is paged out, and nothing unused, e.g. a thread's whole stack, is made resident).
     refused : what auto could not have here, in words.
     """
 
@@ -121,7 +121,7 @@ class Realtime:
         """What ``mode`` gives here; a ClearanceError when it is not a mode, or "on" is not permitted."""
         if mode not in REALTIME_MODES:
             raise ClearanceError(f"--realtime: expected one of {', '.join(REALTIME_MODES)}, got {mode!r}")
-        policy = os.sched_getscheduler(0)
+        policy = os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK  # the policy, not its flag
         started_as = _policy_words(policy, os.sched_getparam(0).sched_priority)
         if mode == "off":
             return cls(mode, None, started_as, False)
@@ -150,7 +150,7 @@ class Realtime:
                 raise ClearanceError(f"--realtime {self.mode}: mlockall: {os.strerror(ctypes.get_errno())}")
 
     def words(self) -> str:
-        """For the start line: "real-time SCHED_FIFO 20, memory locked", "real-time off (normal priority)", ..."""
+        """For the start line: "real-time auto: SCHED_FIFO 20, memory locked", "real-time off (normal priority)", ..."""
         if self.mode == "off":
             return f"real-time off ({self.started_as})"
         sched = f"SCHED_FIFO {self.priority}" if self.priority is not None else self.started_as
