@@ -71,6 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     # Unknown flags are the chosen command's error (its usage, the close flags), not the top level's.
     args, unknown = parser.parse_known_args(argv)
     if not getattr(args, "command", None):
+        if unknown:
+            parser.error(f"unrecognized arguments: {' '.join(unknown)} (a COMMAND comes first: clearance COMMAND --help)")
         parser.print_help()
         return 2
     if unknown:

@@ -116,3 +116,11 @@ def test_query_takes_q_in_joint_order_or_by_name():
     assert _parse_q("lbr_iiwa_joint_2=0.5,lbr_iiwa_joint_1=-1") == {"lbr_iiwa_joint_2": 0.5, "lbr_iiwa_joint_1": -1.0}
     with pytest.raises(SystemExit, match="--q: expected numbers or NAME=VALUE pairs"):
         _parse_q("j1=x")
+
+
+def test_a_flag_before_any_command_is_refused_not_ignored(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["--port=7447"])
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err.strip().endswith("unrecognized arguments: --port=7447 (a COMMAND comes first: "
+                                                    "clearance COMMAND --help)")
