@@ -90,6 +90,14 @@ def _stopped_line(log: Path) -> dict[str, int]:
     return dict(zip(("cycles", "deadline_misses", "protective_stops", "late_answers_used"), map(int, m.groups())))
 
 
+def _stop_reasons(log: Path) -> dict[str, int]:
+    """How often the controller logged each reason of a protective stop (numbers in the reason blanked)."""
+    from collections import Counter
+
+    reasons = re.findall(r"protective stop: ([^\n(]*)", log.read_text(errors="replace"))
+    return dict(Counter(re.sub(r"[\d.]+", "#", r).strip() for r in reasons))
+
+
 def _drive(session: Any, counts: _Counts, duration_s: float, goals: tuple[tuple[float, ...], ...]) -> None:
     """Goals in turn, the next one when the last is reached (or after 15 s), for ``duration_s``."""
     from clearance.proto import control
@@ -121,9 +129,9 @@ def run_mode(mode: str, duration_s: float, busy: int, out: Path) -> dict[str, An
         wait_for_log(logs["server"], "listening on", procs[0], 120.0)
         procs.append(_start(["sim", "--listen", ep["sim"], "--connect", ep["server"], "--scene-name", SCENE,
                              "--tcp0", ",".join(f"{x:.6f}" for x in GOAL_A), *rt], logs["sim"]))
+        wait_for_log(logs["sim"], "clearance sim: robot", procs[1], 120.0)  # its joint state flows first
         procs.append(_start(["control", "--listen", ep["control"], "--connect", ep["server"], "--connect", ep["sim"],
                              "--scene-name", SCENE], logs["control"], env={"CLEARANCE_REALTIME": mode}))
-        wait_for_log(logs["sim"], "clearance sim: robot", procs[1], 120.0)
         wait_for_log(logs["control"], "clearance control: real-time", procs[2], 120.0)
         burners = [subprocess.Popen([sys.executable, "-c", BUSY_CODE]) for _ in range(busy)]
         procs += burners
@@ -148,7 +156,7 @@ def run_mode(mode: str, duration_s: float, busy: int, out: Path) -> dict[str, An
             "loadavg_after": load_after, "commands": counts.commands, "stop_commands": counts.stop_commands,
             "stop_fraction": counts.stop_commands / counts.commands if counts.commands else math.nan,
             "stop_episodes": counts.episodes, "legs_reached": counts.reached,
-            "controller": _stopped_line(logs["control"]),
+            "controller": _stopped_line(logs["control"]), "stop_reasons": _stop_reasons(logs["control"]),
             "realtime": {k: v.split("real-time", 1)[1].split(", pid")[0].strip(" :;") for k, v in lines.items()}}
 
 
