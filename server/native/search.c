@@ -30,6 +30,7 @@
  */
 #include "search.h"
 #include "pool.h"
+#include "solid.h"
 
 #include <pthread.h>
 #include <stdlib.h>
@@ -668,8 +669,70 @@ static void release_bufs(Bufs *B) {
 
 static const double NaN_ = NAN;
 
+/* x_world = T x (row-major 4x4) */
+static inline void to_world(const double *T, const double *x, double *w) {
+    for (int k = 0; k < 3; k++) w[k] = T[4 * k] * x[0] + T[4 * k + 1] * x[1] + T[4 * k + 2] * x[2] + T[4 * k + 3];
+}
+
+/* Points of one cloud strictly inside the other's closed solid (solid.c): the pair is penetrating. The row
+ * becomes [-depth, -depth, pa, pb, dir]: pa - pb = -depth dir, dir the way a moves out of the contact (from
+ * a's point inside b's solid to b's surface, or from a's surface to b's point inside a's solid), the deeper
+ * of the two sides. The point search's row stands when neither side has a point inside. */
+static void penetration(const TreeObject *TA, const TreeObject *TB, const double *Ta, const double *Tb, const Rel *T,
+                        double *out) {
+    const double RT[9] = {T->R[0], T->R[3], T->R[6], T->R[1], T->R[4], T->R[7], T->R[2], T->R[5], T->R[8]};
+    int32_t ia = -1, ib = -1;
+    double sa[3], sb[3], da = 0.0, db = 0.0;
+    if (TB->parts) da = solid_depth(TA, TB, RT, T->tb, &ia, sb); /* a's points in b's frame: R^T x + t_b_a */
+    if (TA->parts) db = solid_depth(TB, TA, T->R, T->t, &ib, sa); /* b's points in a's frame: R x + t_a_b */
+    if (!(da > 0.0 || db > 0.0)) return;
+    double pa[3], pb[3];
+    if (da >= db) {
+        to_world(Ta, TA->pts + 3 * (size_t)ia, pa);
+        to_world(Tb, sb, pb);
+    } else {
+        to_world(Ta, sa, pa);
+        to_world(Tb, TB->pts + 3 * (size_t)ib, pb);
+    }
+    const double v[3] = {pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2]};
+    const double depth = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    out[0] = out[1] = -depth;
+    for (int k = 0; k < 3; k++) {
+        out[2 + k] = pa[k];
+        out[5 + k] = pb[k];
+        out[8 + k] = depth > 0.0 ? v[k] / depth : 0.0;
+    }
+}
+
+/* The broad phase: the two clouds' posed bounding spheres (each enclosing its points and its solid) farther apart
+ * than the cutoff make the pair clear at once, with the spheres' gap as its lower bound: a far pair costs two
+ * posed centres and a square root, before any relative pose, scratch or tree node is touched. 1 when clear. */
+static int far_apart(const TreeObject *TA, const TreeObject *TB, const double *Ta, const double *Tb, double cutoff,
+                     int64_t *hint, double *out) {
+    if (isinf(cutoff)) return 0;
+    const double *a = TA->nodes[0].c, *b = TB->nodes[0].c;
+    double v2 = 0.0;
+    for (int k = 0; k < 3; k++) {
+        const double ca = Ta[4 * k] * a[0] + Ta[4 * k + 1] * a[1] + Ta[4 * k + 2] * a[2] + Ta[4 * k + 3];
+        const double cb = Tb[4 * k] * b[0] + Tb[4 * k + 1] * b[1] + Tb[4 * k + 2] * b[2] + Tb[4 * k + 3];
+        v2 += (ca - cb) * (ca - cb);
+    }
+    const double tw = fabs(Ta[3]) + fabs(Ta[7]) + fabs(Ta[11]) + fabs(Tb[3]) + fabs(Tb[7]) + fabs(Tb[11]);
+    const double slack = REL_EPS * (1.0 + TA->scale + TB->scale + tw);
+    const double reach = TA->bound_r + TB->bound_r + cutoff + REL_EPS * (1.0 + cutoff) + 2.0 * slack;
+    if (v2 <= reach * reach) return 0;
+    const double gap = sqrt(v2) - TA->bound_r - TB->bound_r - slack; /* > the inflated cutoff */
+    out[0] = INFINITY;
+    out[1] = gap > cutoff ? gap : nextafter(cutoff, INFINITY);
+    for (int k = 2; k < 8; k++) out[k] = NAN;
+    out[8] = out[9] = out[10] = 0.0;
+    hint[0] = hint[1] = -1;
+    return 1;
+}
+
 void solve_one(const TreeObject *TA, const TreeObject *TB, const double *Ta, const double *Tb,
                       double cutoff, int64_t *hint, double *out) {
+    if (far_apart(TA, TB, Ta, Tb, cutoff, hint, out)) return;
     /* T_a_b = inv(T_world_a) T_world_b: R = Ra^T Rb, t = Ra^T (tb - ta) */
     Rel T;
     double dt[3] = {Tb[3] - Ta[3], Tb[7] - Ta[7], Tb[11] - Ta[11]};
@@ -736,6 +799,7 @@ void solve_one(const TreeObject *TA, const TreeObject *TB, const double *Ta, con
             }
             hint[0] = TA->perm[S.bi];
             hint[1] = TB->perm[S.bj];
+            if (TA->parts || TB->parts) penetration(TA, TB, Ta, Tb, &T, out);
             return;
         }
         /* (not reached in practice: local and world distances differ by less
@@ -751,6 +815,7 @@ void solve_one(const TreeObject *TA, const TreeObject *TB, const double *Ta, con
     out[8] = out[9] = out[10] = 0.0;
     hint[0] = -1;
     hint[1] = -1;
+    if (TA->parts || TB->parts) penetration(TA, TB, Ta, Tb, &T, out);
 }
 
 typedef struct {
