@@ -95,7 +95,7 @@ def _put_scanned_environment(cfg: DemoConfig, server_ep: str, out: Path) -> None
     pts = simulated_environment_cloud(load_scene(cfg.scene_path), seed=0)
     np.save(out / "environment.npy", pts)
     with Client.open(TransportConfig.client(server_ep), scene=cfg.scene_name) as c:
-        c.put_cloud("environment", pts)
+        c.put_cloud("environment", pts, speed_bound_m_s=0.0)  # a survey of a static site: nothing in it moves
     say(cfg, f"clearance demo: environment from a simulated scan, {len(pts)} points "
              f"({time.monotonic() - t0:.2f} s), put to the server")
 

@@ -112,7 +112,7 @@ def test_true_answers_of_one_scene_version_always_pass(world):
         d1, _ = _truth(world, q1)
         check_continuity(_sample(d0, q0, qdot0, 5.0), _sample(d1, q1, qdot0, 5.0 + dt), motion=mb, links=KIN.links,
                          seen_range_m=INFLUENCE)
-        moved = mb.per_link(q0, qdot0, dt)
+        moved = mb.displacement_m(q0, q1)
         for (a, b), v in d0.items():
             if math.isfinite(v) and math.isfinite(d1[(a, b)]):
                 bound = change_bound_m(moved.get(a, 0.0), moved.get(b, 0.0), 0.0, dt, same_version=True)
@@ -129,7 +129,7 @@ def test_an_answer_off_by_more_than_the_bound_is_refused_either_way(world):
         q1 = _motion(rng, q0, qdot0, DT)
         d0, _ = _truth(world, q0)
         d1, _ = _truth(world, q1)
-        moved = mb.per_link(q0, qdot0, DT)
+        moved = mb.displacement_m(q0, q1)
         for key, v in d0.items():
             if not math.isfinite(v):
                 continue
@@ -156,9 +156,14 @@ def test_a_pair_at_0_15_m_that_reads_clear_one_period_later_is_refused_and_the_r
         with pytest.raises(UntrustedDistance, match=r"pair \(grabber, environment\)"):
             check_continuity(_sample(first, q0, qdot0, 0.0), _sample(then, q0, qdot0, DT), motion=mb,
                              links=KIN.links, seen_range_m=INFLUENCE)
-    # far apart in time the robot can have come from beyond the influence distance: no refusal
-    check_continuity(_sample(clear, q0, qdot0, 0.0), _sample(near, q0, qdot0, 1.0), motion=mb, links=KIN.links,
+    # at joints far from the first the robot can have come from beyond the influence distance: no refusal
+    q1 = q0 + 0.5 * (M.upper - q0)
+    check_continuity(_sample(clear, q0, qdot0, 0.0), _sample(near, q1, qdot0, 1.0), motion=mb, links=KIN.links,
                      seen_range_m=INFLUENCE)
+    # at the same joints, one scene version, later or not: nothing moved, the reading cannot change
+    with pytest.raises(UntrustedDistance, match=r"pair \(grabber, environment\)"):
+        check_continuity(_sample(clear, q0, qdot0, 0.0), _sample(near, q0, qdot0, 1.0), motion=mb,
+                         links=KIN.links, seen_range_m=INFLUENCE)
 
 
 def test_an_obstacle_cloud_replaced_within_its_speed_bound_passes_beyond_it_is_refused(world):
@@ -181,7 +186,7 @@ def test_an_obstacle_cloud_replaced_within_its_speed_bound_passes_beyond_it_is_r
         d_ok, _ = _truth(world, q1, shift=step * n)  # the box came as near as its bound allows
         check_continuity(_sample(d0, q0, qdot0, 0.0, 1, v), _sample(d_ok, q1, qdot0, DT, 2, v), motion=mb,
                          links=KIN.links, seen_range_m=INFLUENCE, allowance=allow)
-        moved = mb.per_link(q0, qdot0, DT)
+        moved = mb.displacement_m(q0, q1)
         # beyond every bound: the closest pair alone comes >= far - moved nearer, more than moved + step
         far = step + 2 * moved["grabber"] + 2e-3
         if d0[key] - far < 0.0:
@@ -277,3 +282,47 @@ def test_true_closest_points_lie_in_their_link_spheres_and_swapped_ones_are_refu
             else:
                 check_sides([swapped], spheres)  # inside the sphere: the geometry cannot tell; the order check does
     assert checked > 60 and swapped_refused > checked // 2
+
+
+def test_a_reading_across_penetration_may_step_by_the_sampling():
+    """A penetration is measured to the true solid surface, a positive distance between point samples: across the
+    sign a pair may step by Allowance.contact_m more than the motion (the arm demo's conventional legs stepped
+    2.7 mm -> -1.7 mm in a period); on one side of it, no more than the motion."""
+    from clearance.controller.continuity import Allowance, change_bound_m
+
+    a = Allowance()
+    assert change_bound_m(0.001, 0.0, 0.0, 0.01, same_version=True, allowance=a, across_contact=True) == \
+        pytest.approx(0.001 + a.contact_m + a.tol_m)
+    assert change_bound_m(0.001, 0.0, 0.0, 0.01, same_version=True, allowance=a) == pytest.approx(0.001 + a.tol_m)
+
+
+def test_a_link_s_displacement_bounds_every_point_of_its_cloud_and_comes_near_it(world):
+    """MotionBound.displacement_m against the link clouds' own points posed at both joint vectors (brute force)."""
+    _, mb, (pts, _), _ = world
+    rng = np.random.default_rng(41)
+    worst = 0.0
+    for _ in range(200):
+        q0 = rng.uniform(M.lower, M.upper)
+        q1 = np.clip(q0 + rng.normal(scale=rng.choice([0.002, 0.05, 0.5]), size=M.dof), M.lower, M.upper)
+        P0, P1 = link_poses(M, q0), link_poses(M, q1)
+        bound = mb.displacement_m(q0, q1)
+        for link in mb.spheres:
+            moved = float(np.max(np.linalg.norm(_posed(pts, link, P1) - _posed(pts, link, P0), axis=1)))
+            assert moved <= bound[link] + 1e-9, (link, moved, bound[link])
+            if bound[link] > 1e-6:
+                worst = max(worst, moved / bound[link])
+    assert worst > 0.8  # not vacuous: the sphere bound is near the farthest point's motion
+
+
+def test_true_answers_pass_when_the_plant_moves_faster_than_the_law_s_limits(world):
+    """A hydraulic joint accelerating beyond a_max, a state stamped late: the poses decide, not the speeds."""
+    _, mb, _, _ = world
+    rng = np.random.default_rng(7)
+    for _ in range(40):
+        q0, _ = _random_state(rng)
+        q1 = np.clip(q0 + 3.0 * M.v_max * DT * rng.choice([-1.0, 1.0], size=M.dof), M.lower, M.upper)
+        d0, _ = _truth(world, q0)
+        d1, _ = _truth(world, q1)
+        # the state said "at rest": a speed-based bound would allow nothing beyond a_max dt^2 / 2
+        check_continuity(_sample(d0, q0, np.zeros(M.dof), 2.0), _sample(d1, q1, np.zeros(M.dof), 2.0 + DT),
+                         motion=mb, links=KIN.links, seen_range_m=INFLUENCE)  # raises if refused

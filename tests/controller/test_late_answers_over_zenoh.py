@@ -47,9 +47,17 @@ def _pairs(q, near_m: float | None):
     """Every monitored pair 0.9 m away along +z; with ``near_m`` the grabber-environment pair that close."""
     out = []
     P = link_poses(M, q)
+    clouds = load_scene(None).clouds
     for p in scene_table(None)["pairs"]:
         d = near_m if (near_m is not None and (p["a"], p["b"]) == ("grabber", "environment")) else 0.9
-        pa = P[p["a"]][:3, 3]
+        # the closest point on the link: the centre of its cloud (inside the extent the controller checks)
+        pts = clouds[p["a"]].points_local
+        pa = P[p["a"]][:3, :3] @ ((pts.min(axis=0) + pts.max(axis=0)) / 2.0) + P[p["a"]][:3, 3]
+        if d == 0.9:  # far: clear, proven beyond 0.9 m (as a server answers a pair beyond its range)
+            out.append({"a": p["a"], "b": p["b"], "distance_m": math.inf, "lower_bound_m": d,
+                        "point_a_world": [math.nan] * 3, "point_b_world": [math.nan] * 3,
+                        "direction_world": [math.nan] * 3, "margin_m": float(p["margin_m"]), "within_margin": False})
+            continue
         out.append({"a": p["a"], "b": p["b"], "distance_m": d, "lower_bound_m": d, "point_a_world": pa.tolist(),
                     "point_b_world": (pa - [0.0, 0.0, d]).tolist(), "direction_world": [0.0, 0.0, 1.0],
                     "margin_m": float(p["margin_m"]), "within_margin": False})
@@ -162,7 +170,10 @@ def test_a_late_answer_is_used_only_when_its_clearance_less_the_motion_since_sta
     assert sum(_moving(c) for _, c in cmds) >= 0.7 * len(cmds) > 30, ("stopped on on-time answers", reasons)
     # late, 4 mm to spare: the grabber may have moved more than that: stops, saying why
     cmds, tel, reasons = _phase(st, LATE_S, 0.104)
-    assert cmds and all(c.stop and not any(c.qdot) for _, c in cmds), "moved on a late answer that proves nothing"
+    # every command a stop: the stop ramp from the last one to rest (controller.stopping), braking only
+    qd = [np.abs(np.array(c.qdot)) for _, c in cmds]
+    assert cmds and all(c.stop for _, c in cmds) and all(np.all(b <= a + 1e-12) for a, b in zip(qd, qd[1:])), \
+        "moved on a late answer that proves nothing"
     assert any("may have closed since, is not beyond its safety distance" in r for r in reasons), reasons
     # late, every pair far: used, with the reserve taken off
     cmds, tel, reasons = _phase(st, LATE_S, None, seconds=1.2)

@@ -142,7 +142,8 @@ def test_controller_stops_and_resumes_across_server_faults(daemon_factory, tmp_p
     sc = scenario_of(DemoConfig())
     with Client.open(d.transport(), scene=SCENE) as c:
         wait_for_server(c)
-        c.put_cloud("environment", simulated_environment_cloud(load_scene(None), seed=0))  # as the demo does
+        c.put_cloud("environment", simulated_environment_cloud(load_scene(None), seed=0),
+                    speed_bound_m_s=0.0)  # as the demo does
         before = _checksums(c)
     ep_sim, ep_ctl = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
     procs = [

@@ -22,7 +22,7 @@ def test_the_scene_s_pair_ranges_reach_the_running_server(daemon_factory, client
     scene = load_scene("iiwa_table")
     full = DistanceEngine(scene.range_m)  # the same scene without pair ranges: the oracle
     for c in scene.clouds.values():
-        full.put_cloud(c.name, c.points_local, frame=c.frame)
+        full.put_cloud(c.name, c.points_local, frame=c.frame, solid=c.solid)  # the solids: a link in one penetrates
     full.set_pairs(scene.pairs)
     d = daemon_factory("--scene", "iiwa_table", scene="iiwa_table")
     c = client_factory(d)
