@@ -159,6 +159,12 @@ class ArmCase:
         return {link: tree_sweep_radii(self.tree, link, float(np.linalg.norm(self.clouds[link], axis=1).max()))
                 for link in self.links}
 
+    def native_robot(self, clouds) -> tuple[str, tuple] | None:
+        """How the joints pose ``clouds`` in C (engine.validity.NativeJoints): the tree's links, by name."""
+        if not set(clouds) <= set(self.links):
+            return None
+        return "set_tree", (self.tree.native, [self.tree.link_index(c) for c in clouds])
+
     # ------------------------------------------------------------ configurations
     def random_configurations(self, n: int, seed: int) -> np.ndarray:
         """(n, dof) uniform within the joint limits: a sampling planner's view."""

@@ -51,6 +51,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--motion", action="store_true",
                    help="certified motion checks instead: random segments of the scene's robot and the --robot arms")
     p.add_argument("--segments", type=int, default=200, help="segments per robot with --motion (default 200)")
+    p.add_argument("--validity", action="store_true",
+                   help="with --batch: validity (is every pair beyond its margin?) from joint vectors, coal's collision "
+                        "check beside; with --motion: certified 0.5 rad segments in C, validity mode and full")
     p.add_argument("--only-robots", action="store_true", help="skip the crane scene's tables (with --robot)")
     from clearance.server.bench import e2e
 
@@ -236,7 +239,18 @@ def run(args: argparse.Namespace) -> int:
 
     scene = load_scene(args.scene)
     fig: dict[str, Any] = {"machine": machine(), "seed": args.seed}
-    if args.motion:
+    if args.validity and (args.motion or args.batch):
+        from clearance.server.bench import validity
+
+        print(f"machine: {fig['machine']['cpu']}, {fig['machine']['cores']} cores, Python {fig['machine']['python']}")
+        arms = args.robot or ["iiwa", "panda"]
+        if args.motion:
+            fig["motion_validity"] = validity.run_motions(scene, arms, args.segments, args.seed)
+            validity.print_motions(fig["motion_validity"])
+        else:
+            fig["validity"] = validity.run_validity(scene, arms, args.batch_size, args.seed, max(1, args.threads))
+            validity.print_validity(fig["validity"])
+    elif args.motion:
         print(f"machine: {fig['machine']['cpu']}, {fig['machine']['cores']} cores, Python {fig['machine']['python']}")
         fig["motion"] = arm.run_motions(scene, args.robot or ["iiwa"], args.segments, args.seed)
         arm.print_motions(fig["motion"])

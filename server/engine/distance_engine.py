@@ -13,7 +13,7 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any, Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -40,6 +40,9 @@ from clearance.server.engine import methods
 from clearance.server.engine.cloud import Cloud
 from clearance.server.native import _native
 from clearance.server.native.solids import Solid
+
+if TYPE_CHECKING:
+    from clearance.server.engine.validity import RobotChecker, ValidityResult
 
 #: A monitored collision pair (a, b, margin_m): the wire's Pair, one type in process and on the wire.
 PairSpec = Pair
@@ -476,16 +479,8 @@ class DistanceEngine:
         st = self._state
         if not isinstance(exact, bool):
             raise InvalidInput(f"exact: expected a bool, got {type(exact).__name__}")
-        specs = self._select_pairs(st, pairs)
-        if margin_m is not None:
-            m = check_distance(margin_m, "margin_m")
-            if m > self.range_m and not exact:
-                raise InvalidInput(f"margin_m: expected <= the engine range {self.range_m} m (or exact=True), got {m}")
-            specs = tuple(PairSpec(p.a, p.b, m) for p in specs)
-        plan = st.plan(specs)
-        if plan.static and (type(poses) is dict or isinstance(poses, Mapping)) and not poses.keys().isdisjoint(plan.static):
-            plan = st.plan(specs, tuple(n for n in plan.static if n in poses))
-        stack = _batch_stack(st, plan.posed, poses)
+        specs = self.selected_specs(st, pairs, margin_m, exact=exact)
+        plan, stack = self.batch_plan(st, specs, poses)
         k, slots = stack.shape[0], stack.shape[1]
         trees = plan.prepared.get("fast")
         if trees is None:
@@ -498,6 +493,42 @@ class DistanceEngine:
                             plan.hints, out)
         out = out.reshape(k, len(specs), -1)
         return BatchResult(specs, out, st.version, time.perf_counter() - t0)
+
+    def validity_batch(
+        self, poses: Mapping[str, Any], *, pairs: Sequence[tuple[str, str]] | None = None, margin_m: float | None = None,
+    ) -> "ValidityResult":
+        """Is every pair beyond its margin at each of k configurations? (engine/validity.py: no distance is
+        computed; within includes penetration.) poses, pairs, margin_m as in ``query_batch``."""
+        from clearance.server.engine.validity import validity_batch
+
+        return validity_batch(self, poses, pairs=pairs, margin_m=margin_m)
+
+    def checker(self, model: Any, *, pairs: Sequence[tuple[str, str]] | None = None,
+                margin_m: float | None = None) -> "RobotChecker":
+        """A RobotChecker (engine/validity.py) of a robot's joint vectors and segments over the current
+        snapshot's pairs (or ``pairs``); model : engine.validity.NativeJoints."""
+        from clearance.server.engine.validity import RobotChecker
+
+        return RobotChecker(self, model, pairs=pairs, margin_m=margin_m)
+
+    def selected_specs(self, st: SceneState, pairs: Sequence[tuple[str, str]] | None, margin_m: float | None, *,
+                       exact: bool = False) -> tuple[PairSpec, ...]:
+        """The pairs a batch asks for (all monitored when None), with the margin override checked and applied."""
+        specs = self._select_pairs(st, pairs)
+        if margin_m is not None:
+            m = check_distance(margin_m, "margin_m")
+            if m > self.range_m and not exact:
+                raise InvalidInput(f"margin_m: expected <= the engine range {self.range_m} m (or exact=True), got {m}")
+            specs = tuple(PairSpec(p.a, p.b, m) for p in specs)
+        return specs
+
+    def batch_plan(self, st: SceneState, specs: tuple[PairSpec, ...], poses: Mapping[str, Any]) -> tuple[_Plan, np.ndarray]:
+        """The plan of a batch over ``specs`` and its checked pose stack (k, slots, 4, 4), identity last
+        (a world-frame cloud given a pose takes it)."""
+        plan = st.plan(specs)
+        if plan.static and (type(poses) is dict or isinstance(poses, Mapping)) and not poses.keys().isdisjoint(plan.static):
+            plan = st.plan(specs, tuple(n for n in plan.static if n in poses))
+        return plan, _batch_stack(st, plan.posed, poses)
 
     def _select_pairs(self, st: SceneState, pairs: Sequence[tuple[str, str]] | None) -> tuple[PairSpec, ...]:
         """The monitored pairs named by ``pairs`` (all when None). A pair is unordered: (b, a) names the

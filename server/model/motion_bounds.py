@@ -14,7 +14,7 @@ the grabber cloud's radius covers it. Joints after the link's frame do not move 
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -86,6 +86,24 @@ class RobotMotion:
         """The scene's robot with the scene's clouds attached to its links."""
         return cls(scene.robots[robot], {cloud: (link, scene.clouds[cloud].points_local)
                                          for cloud, link in scene._by_robot[robot]})
+
+    def native_robot(self, clouds: Sequence[str]) -> tuple[str, tuple] | None:
+        """How the joints pose ``clouds`` in C (engine.validity.NativeJoints, _native.Checker's setters): a URDF
+        tree's links, or the crane's DH frames (-1: the grabber, at the TCP with the slew's yaw); None when a
+        cloud is not attached to the robot."""
+        if not set(clouds) <= self._links.keys():
+            return None
+        links = [self._links[c] for c in clouds]
+        model = self.model
+        if model.kind == "urdf":
+            return "set_tree", (model.tree.native, [model.tree.link_index(link) for link in links])
+        grabber = model.grabber.name if model.grabber is not None else None
+        frame_of = dict(model.links)  # link -> DH frame
+        sources = [-1 if link == grabber else int(frame_of[link]) for link in links]
+        consts = np.array([[1.0 if rev else 0.0, th, d, a, ca, sa] for rev, th, d, a, ca, sa in model._c.joint_consts])
+        yaw_joint = model.grabber.yaw_joint if model.grabber is not None else 0
+        return "set_dh", (np.ascontiguousarray(model._c.T_world_base.reshape(-1)), np.ascontiguousarray(consts),
+                          sources, int(yaw_joint), float(model.base_yaw_rad))
 
     def poses(self, q: np.ndarray) -> Mapping[str, np.ndarray]:
         T = self.model.link_poses(q)

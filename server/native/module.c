@@ -7,6 +7,7 @@
  *   rigid.c       check_rigid: the batched rigid-transform check of query poses
  *   kinematics.c  DHChain, KinTree: the forward kinematics every path calls (DH chains, URDF trees)
  *   wire.c        WirePlan: the server's distance hot path, msgpack request to msgpack reply
+ *   validity.c    Checker: is every pair beyond its margin, for configurations and certified segments
  *   buffers.c     the buffer-protocol checks they share
  *
  * This unit only registers them.
@@ -15,6 +16,7 @@
 #include "rigid.h"
 #include "pool.h"
 #include "search.h"
+#include "validity.h"
 #include "wire.h"
 
 static PyMethodDef methods[] = {
@@ -62,7 +64,7 @@ PyMODINIT_FUNC PyInit__native(void) {
     search_init();
     if (add_type(m, "Tree", &TreeType) < 0 || add_type(m, "DHChain", &DHChainType) < 0 ||
         add_type(m, "KinTree", &KinTreeType) < 0 ||
-        add_type(m, "WirePlan", &WirePlanType) < 0 || add_keys(m, "WIRE_REQUEST_KEYS", WIRE_REQUEST_KEYS) < 0 ||
+        add_type(m, "WirePlan", &WirePlanType) < 0 || add_type(m, "Checker", &CheckerType) < 0 || add_keys(m, "WIRE_REQUEST_KEYS", WIRE_REQUEST_KEYS) < 0 ||
         add_keys(m, "WIRE_REPLY_KEYS", WIRE_REPLY_KEYS) < 0 || add_keys(m, "WIRE_PAIR_KEYS", WIRE_PAIR_KEYS) < 0) {
         Py_DECREF(m);
         return NULL;

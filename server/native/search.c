@@ -243,6 +243,7 @@ typedef struct {
     double lbmin2; /* min bound / distance of everything pruned or evaluated and rejected */
     int32_t bi, bj;
     int found;
+    int stop; /* validity: stop at the first point pair within the cutoff (any, not the closest) */
 } Search;
 
 /* The leaf kernels, in a portable and an AVX2 version each (picked at module init); both do
@@ -405,11 +406,13 @@ static void leaf_leaf(const TreeObject *TA, const TreeObject *TB, int32_t ia, in
                 }
                 best2 = m;
                 bj = j0 + j;
+                if (S->stop) goto done; /* validity: one pair within the cutoff answers the question */
             } else if (m < lbmin2) {
                 lbmin2 = m;
             }
         }
     }
+done:
     S->lbmin2 = lbmin2;
     if (bi >= 0) {
         S->best2 = best2;
@@ -436,6 +439,7 @@ static void brute_pair(const TreeObject *TA, const TreeObject *TB, const Rel *T,
                 S->bi = (int32_t)i;
                 S->bj = (int32_t)j;
                 S->found = 1;
+                if (S->stop) return;
             } else if (d2 < S->lbmin2) {
                 S->lbmin2 = d2;
             }
@@ -584,6 +588,7 @@ static void search_pair(const TreeObject *TA, const TreeObject *TB, const Rel *T
                                  nb->r <= BRUTE_RATIO * na->r)) {
             STAT(st_leafpairs);
             leaf_leaf(TA, TB, it.a, it.b, T, W, S);
+            if (S->stop && S->found) return;
             continue;
         }
         if (!leafa && !leafb && na->r <= BRUTE_RATIO * nb->r && nb->r <= BRUTE_RATIO * na->r) {
@@ -730,25 +735,82 @@ static int far_apart(const TreeObject *TA, const TreeObject *TB, const double *T
     return 1;
 }
 
-void solve_one(const TreeObject *TA, const TreeObject *TB, const double *Ta, const double *Tb,
-                      double cutoff, int64_t *hint, double *out) {
-    if (far_apart(TA, TB, Ta, Tb, cutoff, hint, out)) return;
-    /* T_a_b = inv(T_world_a) T_world_b: R = Ra^T Rb, t = Ra^T (tb - ta) */
-    Rel T;
+/* T_a_b = inv(T_world_a) T_world_b: R = Ra^T Rb, t = Ra^T (tb - ta), and the rounding slack of the bounds. */
+static void rel_pose(const TreeObject *TA, const TreeObject *TB, const double *Ta, const double *Tb, Rel *T) {
     double dt[3] = {Tb[3] - Ta[3], Tb[7] - Ta[7], Tb[11] - Ta[11]};
     for (int i = 0; i < 3; i++) {
         for (int j = 0; j < 3; j++) {
             double s = Ta[0 * 4 + i] * Tb[0 * 4 + j] + Ta[1 * 4 + i] * Tb[1 * 4 + j] + Ta[2 * 4 + i] * Tb[2 * 4 + j];
-            T.R[3 * i + j] = s;
-            T.A[3 * i + j] = fabs(s);
+            T->R[3 * i + j] = s;
+            T->A[3 * i + j] = fabs(s);
         }
-        T.t[i] = Ta[0 * 4 + i] * dt[0] + Ta[1 * 4 + i] * dt[1] + Ta[2 * 4 + i] * dt[2];
+        T->t[i] = Ta[0 * 4 + i] * dt[0] + Ta[1 * 4 + i] * dt[1] + Ta[2 * 4 + i] * dt[2];
     }
     for (int j = 0; j < 3; j++) /* t_b_a = -R^T t_a_b = Rb^T (ta - tb) */
-        T.tb[j] = -(Tb[0 * 4 + j] * dt[0] + Tb[1 * 4 + j] * dt[1] + Tb[2 * 4 + j] * dt[2]);
-    double tn = fabs(T.t[0]) + fabs(T.t[1]) + fabs(T.t[2]);
+        T->tb[j] = -(Tb[0 * 4 + j] * dt[0] + Tb[1 * 4 + j] * dt[1] + Tb[2 * 4 + j] * dt[2]);
+    double tn = fabs(T->t[0]) + fabs(T->t[1]) + fabs(T->t[2]);
     double tw = fabs(Ta[3]) + fabs(Ta[7]) + fabs(Ta[11]) + fabs(Tb[3]) + fabs(Tb[7]) + fabs(Tb[11]);
-    T.slack = REL_EPS * (1.0 + TA->scale + TB->scale + tn + tw);
+    T->slack = REL_EPS * (1.0 + TA->scale + TB->scale + tn + tw);
+}
+
+/* The warm start: the last closest pair (original indices, -1 none) under the new poses, the best so far when
+ * it lies within the cutoff. */
+static void warm_start(const TreeObject *TA, const TreeObject *TB, const Rel *T, const int64_t *hint, Search *S) {
+    int64_t hi_ = hint[0], hj = hint[1];
+    if (!(hi_ >= 0 && hj >= 0 && hi_ < TA->n && hj < TB->n)) return;
+    int32_t pi = TA->iperm[hi_], pj = TB->iperm[hj];
+    const double *p = TA->pts + 3 * (size_t)pi, *q = TB->pts + 3 * (size_t)pj;
+    const double *R = T->R;
+    double qx = R[0] * q[0] + R[1] * q[1] + R[2] * q[2] + T->t[0];
+    double qy = R[3] * q[0] + R[4] * q[1] + R[5] * q[2] + T->t[1];
+    double qz = R[6] * q[0] + R[7] * q[1] + R[8] * q[2] + T->t[2];
+    double dx = p[0] - qx, dy = p[1] - qy, dz = p[2] - qz;
+    double d2 = dx * dx + dy * dy + dz * dz;
+    if (d2 < S->best2) {
+        S->best2 = d2;
+        S->bi = pi;
+        S->bj = pj;
+        S->found = 1;
+    }
+}
+
+int solve_within(const TreeObject *TA, const TreeObject *TB, const double *Ta, const double *Tb, double cutoff,
+                 int64_t *hint) {
+    double row[11];
+    int64_t h[2] = {hint[0], hint[1]}; /* the broad phase clears a hint: keep it for the next configuration */
+    if (far_apart(TA, TB, Ta, Tb, cutoff, h, row)) return 0;
+    Rel T;
+    rel_pose(TA, TB, Ta, Tb, &T);
+    Search S;
+    const double cut_in = cutoff + REL_EPS * (1.0 + cutoff) + T.slack; /* as solve_one: a tie at the cutoff is within */
+    S.best2 = cut_in * cut_in;
+    S.lbmin2 = INFINITY;
+    S.bi = S.bj = -1;
+    S.found = 0;
+    S.stop = 1;
+    warm_start(TA, TB, &T, hint, &S);
+    if (!S.found) search_pair(TA, TB, &T, &S);
+    if (S.found) {
+        hint[0] = TA->perm[S.bi];
+        hint[1] = TB->perm[S.bj];
+        return 1;
+    }
+    /* no point pair within the cutoff: within only when points of one lie inside the other's solid */
+    if (TA->parts || TB->parts) {
+        const double RT[9] = {T.R[0], T.R[3], T.R[6], T.R[1], T.R[4], T.R[7], T.R[2], T.R[5], T.R[8]};
+        int32_t idx;
+        double surf[3];
+        if (TB->parts && solid_depth(TA, TB, RT, T.tb, &idx, surf) > 0.0) return 1;
+        if (TA->parts && solid_depth(TB, TA, T.R, T.t, &idx, surf) > 0.0) return 1;
+    }
+    return 0;
+}
+
+void solve_one(const TreeObject *TA, const TreeObject *TB, const double *Ta, const double *Tb,
+                      double cutoff, int64_t *hint, double *out) {
+    if (far_apart(TA, TB, Ta, Tb, cutoff, hint, out)) return;
+    Rel T;
+    rel_pose(TA, TB, Ta, Tb, &T);
 
     Search S;
     double cut_in = isinf(cutoff) ? INFINITY : cutoff + REL_EPS * (1.0 + cutoff) + T.slack;
@@ -756,25 +818,8 @@ void solve_one(const TreeObject *TA, const TreeObject *TB, const double *Ta, con
     S.lbmin2 = INFINITY;
     S.bi = S.bj = -1;
     S.found = 0;
-
-    /* warm start: the last closest pair under the new poses */
-    int64_t hi_ = hint[0], hj = hint[1];
-    if (hi_ >= 0 && hj >= 0 && hi_ < TA->n && hj < TB->n) {
-        int32_t pi = TA->iperm[hi_], pj = TB->iperm[hj];
-        const double *p = TA->pts + 3 * (size_t)pi, *q = TB->pts + 3 * (size_t)pj;
-        const double *R = T.R;
-        double qx = R[0] * q[0] + R[1] * q[1] + R[2] * q[2] + T.t[0];
-        double qy = R[3] * q[0] + R[4] * q[1] + R[5] * q[2] + T.t[1];
-        double qz = R[6] * q[0] + R[7] * q[1] + R[8] * q[2] + T.t[2];
-        double dx = p[0] - qx, dy = p[1] - qy, dz = p[2] - qz;
-        double d2 = dx * dx + dy * dy + dz * dz;
-        if (d2 < S.best2) {
-            S.best2 = d2;
-            S.bi = pi;
-            S.bj = pj;
-            S.found = 1;
-        }
-    }
+    S.stop = 0;
+    warm_start(TA, TB, &T, hint, &S);
 
     search_pair(TA, TB, &T, &S);
 

@@ -8,6 +8,13 @@
 void solve_one(const TreeObject *TA, const TreeObject *TB, const double *Ta, const double *Tb, double cutoff,
                int64_t *hint, double *out);
 
+/* Validity of one pair: 1 when its distance is <= cutoff (a point pair within it, ties at the cutoff
+ * included, or a point of one inside the other's solid), 0 when proven beyond it. The search stops at the
+ * first point pair within the cutoff (not the closest) and proves the rest with bounds only: no distance
+ * is computed. hint (2,) read and written: a point pair found within, kept when none is. */
+int solve_within(const TreeObject *TA, const TreeObject *TB, const double *Ta, const double *Tb, double cutoff,
+                 int64_t *hint);
+
 /* Picks the leaf kernel for this CPU (AVX2 or portable); called once at module init. */
 void search_init(void);
 
