@@ -16,6 +16,7 @@ ROOT = "clearance"
 DISTANCE = "distance"  # distance query (hot path)
 DISTANCE_BATCH = "distance_batch"  # k configurations in one request (planners, MPC)
 MOTION_CHECK = "motion_check"  # is a joint-space segment clear, proven (planners)
+PLAN = "plan"  # a collision-free joint-space path and its trajectory, planned on the server's checks
 CLOUD = "cloud"  # cloud/<name>: put / delete / get of one cloud (the server answers cloud/**)
 OBJECTS = "objects"  # list clouds, pairs, robots
 STATS = "stats"  # server counters and latency percentiles
@@ -41,6 +42,10 @@ def distance_batch(scene: str) -> str:
 
 def motion_check(scene: str) -> str:
     return f"{prefix(scene)}/{MOTION_CHECK}"
+
+
+def plan(scene: str) -> str:
+    return f"{prefix(scene)}/{PLAN}"
 
 
 def cloud(scene: str, name: str = "**") -> str:

@@ -351,6 +351,9 @@ class DistanceBatchRequest(Message, frozen=True, omit_defaults=True):
     exact: bool = False
     points: bool = False
     range_m: Optional[float] = None
+    #: True: only "is every pair beyond its margin?" per configuration (ValidityBatchReply): no distance is
+    #: computed, a configuration stops at its first pair proven within its margin (penetration included).
+    validity: bool = False
 
     def __post_init__(self) -> None:
         ks: dict[str, tuple] = {}
@@ -389,6 +392,9 @@ class DistanceBatchRequest(Message, frozen=True, omit_defaults=True):
             check_distance(self.margin_m, "margin_m")
         if self.range_m is not None:
             check_distance(self.range_m, "range_m", allow_zero=False)
+        if self.validity and (self.points or self.exact or self.range_m is not None):
+            raise InvalidInput("distance batch with 'validity': 'points', 'exact' and 'range_m' ask for distances; "
+                               "a validity batch computes none (leave them out)")
 
     def pose_matrices_shared(self) -> dict[str, np.ndarray]:
         """name -> T_world_<name> (4, 4) of the poses shared by every configuration."""
@@ -446,6 +452,41 @@ class DistanceBatchReply(Message, frozen=True, omit_defaults=True):
                    *(np.ascontiguousarray(res.table[:, :, c:c + 3]) if pts else None for c in (2, 5, 8)))
 
 
+class ValidityBatchReply(Message, frozen=True, omit_defaults=True):
+    """Reply of ``.../distance_batch`` with ``validity``: one answer per configuration.
+
+    pairs : the m pairs checked (a, b); margin_m : (m,). pair_index : (k,) int64, -1 where every pair is
+    beyond its margin (distance_m > margin_m; a penetration is within), else the index into ``pairs`` of a
+    pair proven within its margin there (one such pair, not necessarily the first). ``valid`` : (k,) bool.
+    """
+
+    pairs: tuple[tuple[str, str], ...]
+    margin_m: tuple[float, ...]
+    pair_index: np.ndarray
+    scene_version: int
+    compute_s: float = 0.0
+    server_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        a = np.asarray(self.pair_index)  # JSON's lists arrive as floats
+        whole = a.dtype.kind in "iu" or (a.dtype.kind == "f" and bool(np.all(np.isfinite(a) & (a == np.round(a)))))
+        if a.ndim != 1 or not whole or (a.size and (a.min() < -1 or a.max() >= len(self.pairs))):
+            raise InvalidInput(f"validity reply: pair_index: expected (k,) integers in -1..{len(self.pairs) - 1}, "
+                               f"got shape {a.shape} of {a.dtype}")
+        force_setattr(self, "pair_index", a.astype(np.int64))
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(k,) bool: every pair beyond its margin."""
+        return self.pair_index < 0
+
+    @classmethod
+    def from_result(cls, res: Any, server_s: float = 0.0) -> "ValidityBatchReply":
+        """From an engine ValidityResult (duck-typed)."""
+        return cls(tuple((p.a, p.b) for p in res.specs), tuple(p.margin_m for p in res.specs),
+                   np.ascontiguousarray(res.pair_index), int(res.scene_version), float(res.compute_s), float(server_s))
+
+
 #: The most distance evaluations one motion check may take (each a pair at one configuration).
 MOTION_CHECK_MAX_EVALUATIONS = 20_000
 
@@ -472,6 +513,9 @@ class MotionCheckRequest(Message, frozen=True, omit_defaults=True):
     margin_m: Optional[float] = None
     resolution: float = 1e-3
     max_evaluations: int = MOTION_CHECK_MAX_EVALUATIONS
+    #: True: a planner's yes / no -- stop at the first violation found (``t_unsafe`` is then a violating t,
+    #: not necessarily the earliest); the verdict safe / not safe is the same.
+    validity: bool = False
 
     def __post_init__(self) -> None:
         check_name(self.robot, "robot")
@@ -744,3 +788,105 @@ class ScanLineMessage(Message, frozen=True, omit_defaults=True):
         if Ta.size != 16:
             raise InvalidInput(f"scan line: T_world_mount: expected 16 numbers (4x4 row-major), got shape {Ta.shape}")
         force_setattr(self, "T_world_mount", check_pose(Ta.reshape(4, 4), "scan line: T_world_mount"))
+
+
+# ------------------------------------------------------------------ planning
+#: The planners a PlanRequest may name: OMPL's RRT-Connect (the first path, fast) and two asymptotically
+#: optimal ones that spend the whole time budget shortening it.
+PLANNERS = ("rrt_connect", "bitstar", "rrtstar")
+#: The longest planning time budget one request may ask for, seconds.
+PLAN_MAX_TIME_S = 60.0
+
+
+class PlanRequest(Message, frozen=True, omit_defaults=True):
+    """Key ``.../plan``: a collision-free joint-space path of a robot of the server from q_start to q_goal,
+    planned on the server's own certified checks (every segment proven clear of every pair's margin), shortcut,
+    and time-parameterised within the joint limits.
+
+    robot : a robot of the server; q_start, q_goal : (dof,) joint vectors (rad / m) or maps joint name ->
+        value, within the limits. planner : one of PLANNERS. time_limit_s : the planning budget (RRT-Connect
+        stops at its first path; the optimising planners use all of it). pairs, margin_m : as MotionCheckRequest's.
+    simplify : shortcut the path (OMPL's PathSimplifier, every new segment certified again).
+    velocity_scale, acceleration_scale : in (0, 1], fractions of the joint limits the trajectory may use.
+    sample_dt_s : the trajectory's sample period (0.01: a 100 Hz controller's), > 0.
+    tcp_link : the link whose origin the TCP positions give (default: the robot's tool point, the crane's TCP
+        frame or the URDF's last link).
+    """
+
+    robot: str
+    q_start: Any
+    q_goal: Any
+    planner: str = "rrt_connect"
+    time_limit_s: float = 1.0
+    pairs: Optional[tuple[tuple[str, str], ...]] = None
+    margin_m: Optional[float] = None
+    simplify: bool = True
+    velocity_scale: float = 1.0
+    acceleration_scale: float = 1.0
+    sample_dt_s: float = 0.01
+    tcp_link: Optional[str] = None
+
+    def __post_init__(self) -> None:
+        check_name(self.robot, "robot")
+        if self.planner not in PLANNERS:
+            raise InvalidInput(f"planner: expected one of {PLANNERS}, got {self.planner!r}")
+        if not (isinstance(self.time_limit_s, (int, float)) and 0.0 < self.time_limit_s <= PLAN_MAX_TIME_S):
+            raise InvalidInput(f"time_limit_s: expected a number in (0, {PLAN_MAX_TIME_S}], got {self.time_limit_s!r}")
+        for f in ("velocity_scale", "acceleration_scale"):
+            v = getattr(self, f)
+            if not (isinstance(v, (int, float)) and 0.0 < v <= 1.0):
+                raise InvalidInput(f"{f}: expected a number in (0, 1], got {v!r}")
+        if not (isinstance(self.sample_dt_s, (int, float)) and 0.0 < self.sample_dt_s <= 1.0):
+            raise InvalidInput(f"sample_dt_s: expected a number in (0, 1], got {self.sample_dt_s!r}")
+        if self.margin_m is not None:
+            check_distance(self.margin_m, "margin_m")
+        if self.tcp_link is not None:
+            check_name(self.tcp_link, "tcp_link")
+        for f in ("q_start", "q_goal"):
+            force_setattr(self, f, _q_from_wire(getattr(self, f), f))
+
+
+class PlanReply(Message, frozen=True, omit_defaults=True):
+    """Reply of ``.../plan``: the path as via points a controller can follow, and its sampled trajectory.
+
+    status : "solved" (a path, every segment certified clear: ``certified``), "failed" (none within the time
+        budget; the robot should hold), "invalid_start" / "invalid_goal" (a pair within its margin there:
+        ``pair``). message : a sentence saying why, when not solved.
+    joint_names : the order of every joint vector. waypoints_q : (n, dof) the via points, rad / m, q_start
+        first and q_goal last; each straight segment between two is certified clear. waypoints_t_s : (n,) the
+        time the trajectory passes each (it stops at each: the straight segments are kept exactly).
+        waypoints_tcp_world : (n, 3) the TCP position at each, world frame, metres.
+    t_s : (T,) sample times, sample_dt_s apart, 0 to duration_s; q, qd : (T, dof) positions and velocities
+        there, on the segments; tcp_world : (T, 3) the TCP there.
+    duration_s, length_rad : the trajectory's duration and the path's joint-space length (sum of |dq|_2).
+    planning_s, simplify_s, timing_s : the time each stage took. states_checked, motions_checked : validity
+        calls of the planner and the shortcutting. tcp_link : the link the TCP positions are of.
+    """
+
+    status: str
+    scene_version: int
+    planner: str
+    joint_names: tuple[str, ...] = ()
+    message: str = ""
+    certified: bool = False
+    pair: Optional[tuple[str, str]] = None
+    waypoints_q: Optional[np.ndarray] = None
+    waypoints_t_s: Optional[np.ndarray] = None
+    waypoints_tcp_world: Optional[np.ndarray] = None
+    t_s: Optional[np.ndarray] = None
+    q: Optional[np.ndarray] = None
+    qd: Optional[np.ndarray] = None
+    tcp_world: Optional[np.ndarray] = None
+    tcp_link: Optional[str] = None
+    duration_s: float = 0.0
+    length_rad: float = 0.0
+    planning_s: float = 0.0
+    simplify_s: float = 0.0
+    timing_s: float = 0.0
+    states_checked: int = 0
+    motions_checked: int = 0
+    server_s: float = 0.0
+
+    @property
+    def solved(self) -> bool:
+        return self.status == "solved"
