@@ -18,6 +18,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("clearance.server.bench.distance", "benchmark the distance methods on the paper's scenario"),
     "serve": ("clearance.server.service.daemon", "run the collision server daemon"),
     "query": ("clearance.client.query", "send one distance query to the server"),
+    "plan": ("clearance.server.plan.cli", "plan a collision-free path of a scene's robot on the server's certified checks"),
     "info": ("clearance.client.info", "list the server's clouds, pairs, robots and stats"),
     "scan": ("clearance.server.scan.sweep", "simulate a rotating 2D laser scan; save, put or stream it"),
     "upload": ("clearance.server.scan.upload", "put a point file (PLY, PCD, XYZ, CSV, NPY, LAS / LAZ, E57) to the server as a cloud"),

@@ -35,8 +35,11 @@ from clearance.proto.messages import (
     MotionCheckRequest,
     ObjectsReply,
     Pair,
+    PlanReply,
+    PlanRequest,
     Pose,
     StatsReply,
+    ValidityBatchReply,
 )
 from clearance.proto.rpc import DEFAULT_TIMEOUT_S, PUT_TIMEOUT_S, Requester
 
@@ -172,21 +175,78 @@ class Client:
         margin_m: float | None = None,
         resolution: float = 1e-3,
         max_evaluations: int = MOTION_CHECK_MAX_EVALUATIONS,
+        validity: bool = False,
         timeout_s: float | None = BATCH_TIMEOUT_S,
     ) -> MotionCheckReply:
         """Is the straight joint-space segment q0 -> q1 of ``robot`` clear of every pair's margin, proven?
 
         q0, q1 : (dof,) joint vectors (rad / m) or maps joint name -> value, within the limits.
         Returns ``status`` "safe" | "unsafe" (``t_unsafe``, ``pair``, ``distance_m``) | "undecided"
-        (``t_undecided``: a clearance too thin to prove at ``resolution``), t in [0, 1].
+        (``t_undecided``: a clearance too thin to prove at ``resolution``), t in [0, 1]. ``validity``: a
+        planner's yes / no, stopped at the first violation found (``t_unsafe`` a violating t, not the earliest).
         """
         def wire(q: Any) -> Any:
             return dict(q) if isinstance(q, Mapping) else np.asarray(q, dtype=np.float64)
 
         req = MotionCheckRequest(robot, wire(q0), wire(q1), None if pairs is None else tuple((a, b) for a, b in pairs),
-                                 margin_m, resolution, max_evaluations)
+                                 margin_m, resolution, max_evaluations, validity)
         data = self._call(keys.motion_check(self.scene), req.encode(self.fmt), timeout_s)
         return MotionCheckReply.decode(data, self.fmt_of_reply)
+
+    def validity_batch(
+        self,
+        robot: str | None = None,
+        q: Any = None,
+        *,
+        poses_batch: Mapping[str, Any] | None = None,
+        poses: Mapping[str, Any] | None = None,
+        pairs: Iterable[tuple[str, str]] | None = None,
+        margin_m: float | None = None,
+        timeout_s: float | None = BATCH_TIMEOUT_S,
+    ) -> ValidityBatchReply:
+        """Is every pair beyond its margin at each of k configurations? (``.../distance_batch`` with
+        ``validity``: no distance computed, penetration counted as within.) Arguments as ``distance_batch``'s.
+        Returns ``valid`` (k,) and ``pair_index`` (k,): -1, or a pair within its margin there."""
+        req = DistanceBatchRequest(
+            robot, None if q is None else np.asarray(q, dtype=np.float64),
+            {k: np.asarray(v, dtype=np.float64) for k, v in (poses_batch or {}).items()},
+            {k: Pose(np.asarray(v, dtype=np.float64)) for k, v in (poses or {}).items()},
+            None if pairs is None else tuple((a, b) for a, b in pairs), margin_m, validity=True,
+        )
+        data = self._call(keys.distance_batch(self.scene), req.encode(self.fmt), timeout_s)
+        return ValidityBatchReply.decode(data, self.fmt_of_reply)
+
+    def plan(
+        self,
+        robot: str,
+        q_start: Sequence[float] | Mapping[str, float],
+        q_goal: Sequence[float] | Mapping[str, float],
+        *,
+        planner: str = "rrt_connect",
+        time_limit_s: float = 1.0,
+        pairs: Iterable[tuple[str, str]] | None = None,
+        margin_m: float | None = None,
+        simplify: bool = True,
+        velocity_scale: float = 1.0,
+        acceleration_scale: float = 1.0,
+        sample_dt_s: float = 0.01,
+        tcp_link: str | None = None,
+        timeout_s: float | None = None,
+    ) -> PlanReply:
+        """A collision-free path of ``robot`` from q_start to q_goal, planned on the server's certified checks
+        (``.../plan``). Returns the via points (``waypoints_q``, ``waypoints_t_s``, ``waypoints_tcp_world``:
+        the robot rests at each) and the trajectory sampled every ``sample_dt_s`` (``t_s``, ``q``, ``qd``,
+        ``tcp_world``); ``status`` "solved", "failed" (hold), "invalid_start" / "invalid_goal" (``pair``).
+        timeout_s : default the planning budget plus the client's timeout."""
+        def wire(q: Any) -> Any:
+            return dict(q) if isinstance(q, Mapping) else np.asarray(q, dtype=np.float64)
+
+        req = PlanRequest(robot, wire(q_start), wire(q_goal), planner, time_limit_s,
+                          None if pairs is None else tuple((a, b) for a, b in pairs), margin_m, simplify,
+                          velocity_scale, acceleration_scale, sample_dt_s, tcp_link)
+        wait = time_limit_s + max(self.timeout_s, 2.0) if timeout_s is None else timeout_s
+        data = self._call(keys.plan(self.scene), req.encode(self.fmt), wait)
+        return PlanReply.decode(data, self.fmt_of_reply)
 
     def put_cloud(self, name: str, points: Any, *, frame: str = "world", pairs: Iterable[Pair | tuple] = (),
                   timeout_s: float | None = PUT_TIMEOUT_S) -> CloudInfo:

@@ -1,4 +1,4 @@
-"""`clearance bench --batch --validity` and `--motion --validity`: validity at planner rates, coal's collision check beside.
+"""`clearance bench --batch --validity` and `--motion --validity`: validity at planner rates, coal beside.
 
 Validity (engine/validity.py): is every pair beyond its margin, one bit per
 configuration, from joint vectors (forward kinematics in C, timed with it: a

@@ -495,7 +495,8 @@ class DistanceEngine:
         return BatchResult(specs, out, st.version, time.perf_counter() - t0)
 
     def validity_batch(
-        self, poses: Mapping[str, Any], *, pairs: Sequence[tuple[str, str]] | None = None, margin_m: float | None = None,
+        self, poses: Mapping[str, Any], *, pairs: Sequence[tuple[str, str]] | None = None,
+        margin_m: float | None = None,
     ) -> "ValidityResult":
         """Is every pair beyond its margin at each of k configurations? (engine/validity.py: no distance is
         computed; within includes penetration.) poses, pairs, margin_m as in ``query_batch``."""
@@ -522,7 +523,8 @@ class DistanceEngine:
             specs = tuple(PairSpec(p.a, p.b, m) for p in specs)
         return specs
 
-    def batch_plan(self, st: SceneState, specs: tuple[PairSpec, ...], poses: Mapping[str, Any]) -> tuple[_Plan, np.ndarray]:
+    def batch_plan(self, st: SceneState, specs: tuple[PairSpec, ...],
+                   poses: Mapping[str, Any]) -> tuple[_Plan, np.ndarray]:
         """The plan of a batch over ``specs`` and its checked pose stack (k, slots, 4, 4), identity last
         (a world-frame cloud given a pose takes it)."""
         plan = st.plan(specs)

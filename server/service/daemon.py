@@ -211,6 +211,7 @@ class Server(Lifecycle):
             ("distance", keys.distance(name), sort),
             ("distance_batch", keys.distance_batch(name), fifo(16)),  # its own loop: a long batch delays no query
             ("motion_check", keys.motion_check(name), fifo(16)),  # its own loop too (up to 20,000 evaluations)
+            ("plan", keys.plan(name), fifo(4)),  # its own loop: a plan takes up to its time budget
             ("cloud", keys.cloud(name), fifo(64)),
             ("objects", keys.objects(name), fifo(64)),
             ("stats", keys.stats(name), fifo(64)),

@@ -43,8 +43,10 @@ from clearance.proto.messages import (
     ObjectsReply,
     Pair,
     PairRange,
+    PlanRequest,
     RobotInfo,
     StatsReply,
+    ValidityBatchReply,
 )
 from clearance.server.engine import DistanceEngine
 from clearance.server.model.robots import attached_clouds
@@ -54,7 +56,7 @@ from clearance.server.service.store import CloudStore, StoredCloud, points_sha25
 log = logging.getLogger("clearance.server")
 
 #: Request kinds (the leaf of the key) the service answers.
-KINDS = ("distance", "distance_batch", "motion_check", "cloud", "objects", "stats")
+KINDS = ("distance", "distance_batch", "motion_check", "plan", "cloud", "objects", "stats")
 #: Distance latencies kept for the stats percentiles.
 STATS_WINDOW = 2000
 @dataclass(frozen=True)
@@ -149,6 +151,8 @@ class Service:
                 out = self.distance_batch(data, fmt, t0)
             elif kind == "motion_check":
                 out = self.motion_check(data, fmt, t0)
+            elif kind == "plan":
+                out = self.plan(data, fmt, t0)
             elif kind == "cloud":
                 out = self.cloud(key, data, fmt)
             elif kind == "objects":
@@ -235,6 +239,8 @@ class Service:
         arrays must fit in the payload limit too."""
         t0 = time.perf_counter() if t0 is None else t0
         req = DistanceBatchRequest.decode(data, fmt)
+        if req.validity:
+            return self.validity_batch(req, fmt, t0)
         m = len(req.pairs) if req.pairs is not None else len(self.engine.state.pairs)
         reply_bytes = req.k * m * 8 * (11 if req.points else 2) + 8 * req.k
         if reply_bytes > self.max_payload_bytes:
@@ -297,10 +303,48 @@ class Service:
                           and p.a not in others and p.b not in others)
             if not pairs:
                 raise InvalidInput(f"robot {req.robot!r}: its clouds are in no monitored pair")
-        res = check_segment(self.engine, motion, q0, q1, pairs=pairs, margin_m=req.margin_m,
-                            resolution=req.resolution, max_steps=req.max_evaluations)
+        if motion.native_robot(list(links)) is not None:  # the robot poses every cloud: the check in C
+            res = self.engine.checker(motion, pairs=pairs, margin_m=req.margin_m).segment(
+                q0, q1, resolution=req.resolution, max_steps=req.max_evaluations, first=req.validity)
+        else:
+            res = check_segment(self.engine, motion, q0, q1, pairs=pairs, margin_m=req.margin_m,
+                                resolution=req.resolution, max_steps=req.max_evaluations)
         return MotionCheckReply(res.status, int(st.version), res.queries, tuple(tuple(p) for p in pairs), res.t_unsafe,
                                 res.pair, res.distance_m, res.t_undecided, time.perf_counter() - t0).encode(fmt)
+
+    def validity_batch(self, req: DistanceBatchRequest, fmt: str, t0: float) -> bytes:
+        """A validity batch (``validity``): one answer per configuration, no distance computed
+        (server.engine.validity). Joint vectors alone are posed in C (a robot's checker); with poses too,
+        by the scene's kinematics and the pose path."""
+        poses: dict[str, Any] = {**req.pose_matrices_shared(), **req.poses_batch}
+        if req.robot is not None and not poses:
+            from clearance.server.plan.robot import PlanningRobot
+
+            robot = PlanningRobot.of(getattr(self.scene, "robots", None) or {}, req.robot, self.engine.state.clouds)
+            Q = np.array([robot.q_vector(q, f"q[{c}]") for c, q in enumerate(req.q)])
+            pairs = req.pairs if req.pairs is not None else robot.default_pairs(self.engine.state)
+            res = robot.checker(self.engine, pairs=pairs, margin_m=req.margin_m).valid(Q)
+            return ValidityBatchReply.from_result(res, time.perf_counter() - t0).encode(fmt)
+        if req.robot is not None:
+            robots = getattr(self.scene, "robots", None) or {}
+            if req.robot not in robots:
+                raise UnknownObject(f"robot: no robot model named {req.robot!r}; known: {sorted(robots)}")
+            per = [self.scene.poses_from_joints(req.robot, q) for q in req.q]
+            got = {name: np.stack([p[name] for p in per]) for name in per[0]}
+            clash = set(poses) & set(got)
+            if clash:
+                raise InvalidInput(f"poses: {sorted(clash)} are posed by robot {req.robot!r}'s joints; give them once")
+            poses.update(got)
+        res = self.engine.validity_batch(poses, pairs=req.pairs, margin_m=req.margin_m)
+        return ValidityBatchReply.from_result(res, time.perf_counter() - t0).encode(fmt)
+
+    def plan(self, data: bytes, fmt: str, t0: float | None = None) -> bytes:
+        """A path and its trajectory on the server's own checks (server.plan.solve), on the current snapshot."""
+        from clearance.server.plan.solve import solve
+
+        t0 = time.perf_counter() if t0 is None else t0
+        req = PlanRequest.decode(data, fmt)
+        return solve(self.engine, getattr(self.scene, "robots", None) or {}, req, t0).encode(fmt)
 
     def _moving_frames(self) -> dict[str, str]:
         """cloud name -> frame of the current snapshot's moving clouds (cached per snapshot)."""
