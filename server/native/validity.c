@@ -203,10 +203,12 @@ static int advance_pair(const CheckerObject *C, Py_ssize_t p, const double *q0, 
         R->evals++;
         const double d = isfinite(row[0]) ? row[0] : row[1], clearance = d - margin;
         if (clearance <= 0.0) {
-            *stop = t;
-            R->t_unsafe = t;
-            R->pair = p;
-            R->distance = row[0];
+            if (!(t >= R->t_unsafe)) { /* the earliest; at a tie the pair first in order (NaN: none yet) */
+                *stop = t;
+                R->t_unsafe = t;
+                R->pair = p;
+                R->distance = row[0];
+            }
             return 1;
         }
         /* (1 - 1e-9): the bound is exact arithmetic, d carries rounding */
@@ -547,7 +549,11 @@ static PyObject *Checker_motion(CheckerObject *self, PyObject *args) {
     if (q1 && !order) PyErr_NoMemory();
     if (order) {
         Motion R;
-        start_order(self, order);
+        if (first) {
+            start_order(self, order); /* a planner's yes / no: the pair found within last goes first */
+        } else {
+            for (Py_ssize_t p = 0; p < self->m; p++) order[p] = (int32_t)p; /* the answer of engine/motion.py */
+        }
         Py_BEGIN_ALLOW_THREADS
         run_motion(self, q0, q1, res, max_evals, first, order, scratch, &R);
         Py_END_ALLOW_THREADS

@@ -4,9 +4,9 @@ OMPL (the ``ompl`` wheel, 2.x nanobind bindings; the ``[plan]`` extra) samples a
 it asks about is answered by the engine's RobotChecker (``valid``: every pair beyond its margin, penetration
 included) and every motion by the certified segment check in C (``segment(..., first=True)``: conservative
 advancement, a violation found ends it). A segment left "undecided" (a clearance too thin to prove at the
-resolution) counts as invalid: a path is only made of proven segments. The path is then shortcut: OMPL's
-``reduceVertices`` (random shortcuts), then a greedy pass that joins each via point to the farthest later one
-it reaches by a certified segment; the result's segments are certified once more, with the full check.
+resolution) counts as invalid: a path is only made of proven segments. The path is then shortcut by a greedy
+pass that joins each via point to the farthest later one it reaches by a certified segment; the result's
+segments are certified once more, with the full check.
 
 A straight start -> goal segment that certifies is the answer at once (no sampling).
 """

@@ -68,7 +68,9 @@ def _check_against_brute(c: Client, oracle: BruteOracle, robot: str, Q: np.ndarr
             a, b = r.pair
             d = oracle.distance(q0 + r.t_unsafe * (q1 - q0), a, b)
             m = margins.get((a, b), margins.get((b, a)))
-            assert d <= m and abs(d - r.distance_m) <= 1e-9, (d, r)
+            # a penetrating pair (a link inside another's solid) answers -depth, which the point distances
+            # cannot show: then the server's distance is <= 0 and the points are within the margin
+            assert d <= m and (abs(d - r.distance_m) <= 1e-9 or r.distance_m <= 0.0), (d, r)
             if r.t_undecided is None:  # every t before the violation is proven clear
                 assert (clear[t < r.t_unsafe - 1e-12] > 0).all()
         else:

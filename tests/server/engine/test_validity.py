@@ -108,8 +108,9 @@ def test_segments_are_certified_against_dense_exact_distances(case):
                 assert not within[t < full.t_unsafe].any(), "a violation before the first one reported"
         if first.status == "unsafe":  # a violation where it says
             assert _exact_within(engine, motion, [q0 + first.t_unsafe * (q1 - q0)])[0]
-        py = check_segment(engine, motion, q0, q1)  # the Python check on the same segment agrees
-        assert (py.status == "safe") == (full.status == "safe") or "undecided" in (py.status, full.status)
+        py = check_segment(engine, motion, q0, q1)  # the Python check: the same evaluations, the same answer
+        assert (py.status, py.t_unsafe, py.pair, py.t_undecided, py.queries) == \
+            (full.status, full.t_unsafe, full.pair, full.t_undecided, full.queries)
     assert "safe" in seen
 
 
