@@ -54,6 +54,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--validity", action="store_true",
                    help="with --batch: validity (is every pair beyond its margin?) from joint vectors, coal's collision "
                         "check beside; with --motion: certified 0.5 rad segments in C, validity mode and full")
+    p.add_argument("--plan", action="store_true",
+                   help="plan around each shipped scene's obstacle, --segments // 20 runs per planner (the [plan] extra)")
     p.add_argument("--only-robots", action="store_true", help="skip the crane scene's tables (with --robot)")
     from clearance.server.bench import e2e
 
@@ -239,7 +241,13 @@ def run(args: argparse.Namespace) -> int:
 
     scene = load_scene(args.scene)
     fig: dict[str, Any] = {"machine": machine(), "seed": args.seed}
-    if args.validity and (args.motion or args.batch):
+    if args.plan:
+        from clearance.server.bench import validity
+
+        print(f"machine: {fig['machine']['cpu']}, {fig['machine']['cores']} cores, Python {fig['machine']['python']}")
+        fig["plan"] = validity.run_plans(max(1, args.segments // 20), ("rrt_connect", "bitstar"), 2.0)
+        validity.print_plans(fig["plan"])
+    elif args.validity and (args.motion or args.batch):
         from clearance.server.bench import validity
 
         print(f"machine: {fig['machine']['cpu']}, {fig['machine']['cores']} cores, Python {fig['machine']['python']}")

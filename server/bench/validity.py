@@ -220,3 +220,57 @@ def print_motions(fig: dict[str, Any], step: float = 0.5) -> None:
             print(f"  {name:<16} {mode:<9} {r['segments']:>8} {v['safe']:>5} {v['unsafe']:>6} {v['undecided']:>6} "
                   f"{s['evaluations_p50']:>9.0f} {s['p50_ms']:7.3f} {s['p99_ms']:7.3f} "
                   f"{r['disagreements_with_sampling'] if mode == 'full' else '':>5}")
+
+
+# ------------------------------------------------------------------ planning
+#: scene -> (start, goal): both valid, the straight segment between them unsafe (the crane's box, the iiwa's
+#: floor box, the table and its obstacles; found by a seeded search). tests/server/plan uses them too.
+PLAN_PROBLEMS = {
+    "paper": ([-0.8905, 0.0415, -0.9778, 0.5129], [2.6057, 0.6667, -1.7766, 0.7438]),
+    "iiwa": ([2.6291, 0.0474, 2.8261, -1.7558, 0.6371, -0.5174, 1.8442],
+             [-1.9314, 1.5567, 0.2608, 1.6848, -0.1356, -0.2911, 1.7651]),
+    "iiwa_table": ([-1.3471, -0.0458, -1.785, -0.8508, 2.781, -0.1571, 0.0855],
+                   [-1.1867, -2.0588, 1.2758, 2.0311, -1.8146, 0.5793, 0.3735]),
+}
+
+
+def run_plans(runs: int = 10, planners: tuple[str, ...] = ("rrt_connect",), time_limit_s: float = 5.0
+              ) -> dict[str, Any]:
+    """Each scene's problem planned ``runs`` times per planner (server.plan.solve, in process)."""
+    from clearance.proto.messages import PlanRequest
+    from clearance.server.engine import DistanceEngine
+    from clearance.server.plan.solve import solve
+    from clearance.server.scene import load_scene
+
+    fig: dict[str, Any] = {}
+    for name, (start, goal) in PLAN_PROBLEMS.items():
+        scene = load_scene(name)
+        engine = DistanceEngine.of_scene(scene)
+        robot = next(iter(scene.robots))
+        for planner in planners:
+            reps = [solve(engine, scene.robots, PlanRequest(robot, start, goal, planner=planner,
+                                                            time_limit_s=time_limit_s)) for _ in range(runs)]
+            ok = [r for r in reps if r.solved]
+            fig[f"{name} ({robot}), {planner}"] = {
+                "runs": runs, "solved": len(ok), "certified": sum(r.certified for r in ok),
+                "planning_ms_p50": float(np.median([r.planning_s for r in reps]) * 1e3),
+                "planning_ms_max": float(max(r.planning_s for r in reps) * 1e3),
+                "simplify_ms_p50": float(np.median([r.simplify_s for r in ok]) * 1e3) if ok else math.nan,
+                "via_points_p50": float(np.median([len(r.waypoints_q) for r in ok])) if ok else math.nan,
+                "length_rad_p50": float(np.median([r.length_rad for r in ok])) if ok else math.nan,
+                "duration_s_p50": float(np.median([r.duration_s for r in ok])) if ok else math.nan,
+                "states_p50": float(np.median([r.states_checked for r in reps])),
+                "segments_p50": float(np.median([r.motions_checked for r in reps])),
+            }
+    return fig
+
+
+def print_plans(fig: dict[str, Any]) -> None:
+    print("\nplanning around each scene's obstacle (server.plan.solve in process; straight segment blocked)")
+    hdr = (f"  {'case':<34} {'solved':>7} {'plan ms p50':>11} {'max':>7} {'shortcut ms':>11} {'via':>4} "
+           f"{'rad':>6} {'traj s':>6} {'states':>6} {'segments':>8}")
+    print(hdr + "\n  " + "-" * (len(hdr) - 2))
+    for name, r in fig.items():
+        print(f"  {name:<34} {r['solved']:>3}/{r['runs']:<3} {r['planning_ms_p50']:11.1f} {r['planning_ms_max']:7.1f} "
+              f"{r['simplify_ms_p50']:11.1f} {r['via_points_p50']:4.0f} {r['length_rad_p50']:6.2f} "
+              f"{r['duration_s_p50']:6.1f} {r['states_p50']:6.0f} {r['segments_p50']:8.0f}")

@@ -14,6 +14,7 @@ from scene_oracle import SceneOracle
 
 from clearance.proto.errors import InvalidInput
 from clearance.proto.messages import PlanRequest
+from clearance.server.bench.validity import PLAN_PROBLEMS
 from clearance.server.engine import DistanceEngine
 from clearance.server.plan.robot import PlanningRobot
 from clearance.server.plan.solve import solve
@@ -23,14 +24,7 @@ from clearance.server.scene import load_scene
 pytest.importorskip("ompl")
 pytest.importorskip("ruckig")
 
-#: scene -> (start, goal): both valid, the straight segment between them unsafe (found by a seeded search).
-PROBLEMS = {
-    "paper": ([-0.8905, 0.0415, -0.9778, 0.5129], [2.6057, 0.6667, -1.7766, 0.7438]),
-    "iiwa": ([2.6291, 0.0474, 2.8261, -1.7558, 0.6371, -0.5174, 1.8442],
-             [-1.9314, 1.5567, 0.2608, 1.6848, -0.1356, -0.2911, 1.7651]),
-    "iiwa_table": ([-1.3471, -0.0458, -1.785, -0.8508, 2.781, -0.1571, 0.0855],
-                   [-1.1867, -2.0588, 1.2758, 2.0311, -1.8146, 0.5793, 0.3735]),
-}
+PROBLEMS = PLAN_PROBLEMS  # start / goal: both valid, the straight segment between them unsafe
 STEP_RAD = 0.01
 
 
