@@ -237,14 +237,15 @@ class Client:
         (``.../plan``). Returns the via points (``waypoints_q``, ``waypoints_t_s``, ``waypoints_tcp_world``:
         the robot rests at each) and the trajectory sampled every ``sample_dt_s`` (``t_s``, ``q``, ``qd``,
         ``tcp_world``); ``status`` "solved", "failed" (hold), "invalid_start" / "invalid_goal" (``pair``).
-        timeout_s : default the planning budget plus the client's timeout."""
+        timeout_s : default the planning budget plus 30 s (the server's plan worker loads the scene with the
+            first plan)."""
         def wire(q: Any) -> Any:
             return dict(q) if isinstance(q, Mapping) else np.asarray(q, dtype=np.float64)
 
         req = PlanRequest(robot, wire(q_start), wire(q_goal), planner, time_limit_s,
                           None if pairs is None else tuple((a, b) for a, b in pairs), margin_m, simplify,
                           velocity_scale, acceleration_scale, sample_dt_s, tcp_link)
-        wait = time_limit_s + max(self.timeout_s, 2.0) if timeout_s is None else timeout_s
+        wait = time_limit_s + 30.0 if timeout_s is None else timeout_s
         data = self._call(keys.plan(self.scene), req.encode(self.fmt), wait)
         return PlanReply.decode(data, self.fmt_of_reply)
 

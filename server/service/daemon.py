@@ -197,6 +197,10 @@ class Server(Lifecycle):
             from clearance.server.service.slowlane import SlowLane
 
             svc.slow_engine = SlowLane(svc.engine)  # its worker starts with the first slow query
+            if self.config.urdf_path is None and not self.config.empty:  # robots from the scene file
+                from clearance.server.service.planlane import PlanLane
+
+                svc.plan_lane = PlanLane(svc.engine, self.config.scene_path)  # started by the first plan
         self.session = open_session(self.config.transport, role="server")
         self._declared.append(watch_sessions(self.session, log))
         name = svc.scene_name
@@ -417,6 +421,8 @@ class Server(Lifecycle):
             t.join(timeout=5.0)
         if self.service is not None and self.service.slow_engine is not None:
             self.service.slow_engine.close()
+        if self.service is not None and self.service.plan_lane is not None:
+            self.service.plan_lane.close()
         if self.session is not None:
             self.session.close()
             self.session = None

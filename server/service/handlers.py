@@ -130,6 +130,8 @@ class Service:
         #: Where slow requests run (a SlowLane worker process, set by the daemon);
         #: None: in this process.
         self.slow_engine: Any = None
+        #: Where plans run (a PlanLane worker process, set by the daemon); None: in this process.
+        self.plan_lane: Any = None
         self._write_lock = threading.Lock()
         self._scene_clouds = set(getattr(scene, "clouds", {}) or {}) if scene is not None else set(engine.state.clouds)
         self._sha: "weakref.WeakKeyDictionary[Any, tuple]" = weakref.WeakKeyDictionary()  # cloud -> (sha256, centre, radius)
@@ -343,7 +345,9 @@ class Service:
         from clearance.server.plan.solve import solve
 
         t0 = time.perf_counter() if t0 is None else t0
-        req = PlanRequest.decode(data, fmt)
+        req = PlanRequest.decode(data, fmt)  # bad input refused here, before a worker is involved
+        if self.plan_lane is not None:  # off this process's GIL (server/service/planlane.py)
+            return self.plan_lane.plan(data, fmt, t0)
         return solve(self.engine, getattr(self.scene, "robots", None) or {}, req, t0).encode(fmt)
 
     def _moving_frames(self) -> dict[str, str]:

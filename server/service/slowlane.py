@@ -24,6 +24,25 @@ from clearance.server.engine import DistanceEngine, PairSpec, QueryResult
 log = logging.getLogger("clearance.server")
 
 
+def apply_mirror(engine: DistanceEngine, msg: tuple) -> bool:
+    """A "snapshot" or "change" message applied to a worker's mirror (True), or False: not one of those."""
+    kind = msg[0]
+    if kind == "snapshot":
+        engine.load_snapshot(*msg[1:])
+    elif kind == "change":
+        op, args, version = msg[1:]
+        if version <= engine.state.version:
+            return True  # already in the snapshot
+        if op == "put_cloud":
+            name, pts, frame, pairs, solid = args
+            engine.put_cloud(name, pts, frame=frame, pairs=pairs, solid=solid)
+        else:
+            getattr(engine, op)(*args)
+    else:
+        return False
+    return True
+
+
 def _worker_main(conn: Any, range_m: float) -> None:
     """The child: apply snapshot and changes in order; answer queries."""
     try:  # slow work yields the CPU to the distance lane (2 cores are shared)
@@ -37,18 +56,9 @@ def _worker_main(conn: Any, range_m: float) -> None:
         except (EOFError, OSError):
             return
         kind = msg[0]
-        if kind == "snapshot":
-            engine.load_snapshot(*msg[1:])
-        elif kind == "change":
-            op, args, version = msg[1:]
-            if version <= engine.state.version:
-                continue  # already in the snapshot
-            if op == "put_cloud":
-                name, pts, frame, pairs, solid = args
-                engine.put_cloud(name, pts, frame=frame, pairs=pairs, solid=solid)
-            else:
-                getattr(engine, op)(*args)
-        elif kind == "query":
+        if apply_mirror(engine, msg):
+            continue
+        if kind == "query":
             poses, kw = msg[1:]
             try:
                 r = engine.query(poses, **kw)
@@ -64,6 +74,12 @@ class SlowLane:
 
     engine : the daemon's DistanceEngine (the source of truth; mirrored).
     """
+
+    #: The child's main function and its arguments after the pipe (a subclass answers other requests).
+    worker = staticmethod(_worker_main)
+
+    def worker_args(self) -> tuple:
+        return (self.engine.range_m,)
 
     def __init__(self, engine: DistanceEngine) -> None:
         self.engine = engine
@@ -82,8 +98,8 @@ class SlowLane:
         t0 = time.perf_counter()
         ctx = multiprocessing.get_context("spawn")  # never fork a process with Zenoh threads
         parent, child = ctx.Pipe()
-        proc = ctx.Process(target=_worker_main, args=(child, self.engine.range_m), daemon=True,
-                           name="clearance-slow-lane")
+        proc = ctx.Process(target=self.worker, args=(child, *self.worker_args()), daemon=True,
+                           name=f"clearance-{type(self).__name__.lower()}")
         proc.start()
         child.close()
         # The snapshot is read after _conn is set: a change made meanwhile is
