@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 import pytest
+from helpers import with_echo
 
 from clearance.controller.experiment.demo import Proc, free_port
 from clearance.controller.law import solve_tcp_ik
@@ -46,9 +47,17 @@ def _pairs(q, near_m: float | None):
     """Every monitored pair 0.9 m away along +z; with ``near_m`` the grabber-environment pair that close."""
     out = []
     P = link_poses(M, q)
+    clouds = load_scene(None).clouds
     for p in scene_table(None)["pairs"]:
         d = near_m if (near_m is not None and (p["a"], p["b"]) == ("grabber", "environment")) else 0.9
-        pa = P[p["a"]][:3, 3]
+        # the closest point on the link: the centre of its cloud (inside the extent the controller checks)
+        pts = clouds[p["a"]].points_local
+        pa = P[p["a"]][:3, :3] @ ((pts.min(axis=0) + pts.max(axis=0)) / 2.0) + P[p["a"]][:3, 3]
+        if d == 0.9:  # far: clear, proven beyond 0.9 m (as a server answers a pair beyond its range)
+            out.append({"a": p["a"], "b": p["b"], "distance_m": math.inf, "lower_bound_m": d,
+                        "point_a_world": [math.nan] * 3, "point_b_world": [math.nan] * 3,
+                        "direction_world": [math.nan] * 3, "margin_m": float(p["margin_m"]), "within_margin": False})
+            continue
         out.append({"a": p["a"], "b": p["b"], "distance_m": d, "lower_bound_m": d, "point_a_world": pa.tolist(),
                     "point_b_world": (pa - [0.0, 0.0, d]).tolist(), "direction_world": [0.0, 0.0, 1.0],
                     "margin_m": float(p["margin_m"]), "within_margin": False})
@@ -79,19 +88,19 @@ def world(tmp_path):
     st = {"delay_s": 0.0, "near_m": None, "commands": [], "status": [], "tel": [], "stop": False}
     objects = _objects_reply()
 
-    replies = {}  # near_m -> the reply's bytes, made once (the answers are the same every cycle)
+    replies = {}  # near_m -> the reply's map, made once (the answers are the same every cycle)
     for near in (None, 0.104, 0.13):
         pairs = _pairs(q, near)
-        replies[near] = codec.dumps({"pairs": pairs, "scene_version": 1, "compute_s": 1e-5, "server_s": 2e-5,
-                                     "method": "fast", "min_distance_m": min(p["distance_m"] for p in pairs)},
-                                    codec.MSGPACK)
+        replies[near] = {"pairs": pairs, "scene_version": 1, "compute_s": 1e-5, "server_s": 2e-5,
+                         "method": "fast", "min_distance_m": min(p["distance_m"] for p in pairs)}
 
     def on_distance(query):
         delay, near = st["delay_s"], st["near_m"]
         t_end = time.perf_counter() + delay
+        data = with_echo(replies[near], query.payload.to_bytes())  # tied to its request, as a server's
         while time.perf_counter() < t_end:  # a precise delay (sleep alone overshoots by ~1 ms here)
             time.sleep(0.0002)
-        query.reply(query.key_expr, replies[near], encoding=codec.MSGPACK)
+        query.reply(query.key_expr, data, encoding=codec.MSGPACK)
 
     def on_objects(query):
         query.reply(query.key_expr, objects, encoding=codec.MSGPACK)
@@ -161,7 +170,10 @@ def test_a_late_answer_is_used_only_when_its_clearance_less_the_motion_since_sta
     assert sum(_moving(c) for _, c in cmds) >= 0.7 * len(cmds) > 30, ("stopped on on-time answers", reasons)
     # late, 4 mm to spare: the grabber may have moved more than that: stops, saying why
     cmds, tel, reasons = _phase(st, LATE_S, 0.104)
-    assert cmds and all(c.stop and not any(c.qdot) for _, c in cmds), "moved on a late answer that proves nothing"
+    # every command a stop: the stop ramp from the last one to rest (controller.stopping), braking only
+    qd = [np.abs(np.array(c.qdot)) for _, c in cmds]
+    assert cmds and all(c.stop for _, c in cmds) and all(np.all(b <= a + 1e-12) for a, b in zip(qd, qd[1:])), \
+        "moved on a late answer that proves nothing"
     assert any("may have closed since, is not beyond its safety distance" in r for r in reasons), reasons
     # late, every pair far: used, with the reserve taken off
     cmds, tel, reasons = _phase(st, LATE_S, None, seconds=1.2)

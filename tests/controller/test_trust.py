@@ -102,10 +102,12 @@ def test_a_missing_monitored_pair_is_untrusted():
         check_pairs([pair()], seen_range_m=0.6, expected=[("grabber", "environment"), ("jib", "environment")])
 
 
-def test_a_pair_at_another_margin_than_the_controllers_is_untrusted_either_order_is_the_pair():
+def test_a_pair_at_another_margin_than_the_controllers_is_untrusted_and_its_order_is_held():
     m = pair().margin_m
-    # named the other way round by the controller: the same pair (a pair is unordered)
-    assert check_pairs([pair()], seen_range_m=0.6, expected={("environment", "grabber"): m})
+    assert check_pairs([pair()], seen_range_m=0.6, expected={("grabber", "environment"): m})
+    # answered the other way round: the server answers in the scene's order, so the names were swapped
+    with pytest.raises(UntrustedDistance, match=r"pair \(environment, grabber\) answered as \(grabber, environment\)"):
+        check_pairs([pair()], seen_range_m=0.6, expected={("environment", "grabber"): m})
     with pytest.raises(UntrustedDistance, match=r"pair \(grabber, environment\): the server's margin 0.0 m is not"):
         check_pairs([pair(margin=0.0)], seen_range_m=0.6, expected={("grabber", "environment"): m})
     # a list of names: the margins are not compared
@@ -146,3 +148,32 @@ def test_per_pair_margins_are_read_eta_and_budget_use_them():
     for _ in range(50):
         out = law.step(Q, [pair(d=0.3, margin=0.3)], 0.01)
         assert out.terms["pairs"][0].grad @ out.qdot >= -1e-12
+
+
+@pytest.mark.parametrize("value", [math.nan, -0.1, math.inf, "fast", True])
+def test_an_obstacle_speed_that_is_not_a_finite_number_at_least_zero_is_untrusted(value):
+    bad = pair()
+    bad.obstacle_speed_m_s = value
+    with pytest.raises(UntrustedDistance, match=r"pair \(grabber, environment\): obstacle_speed_m_s"):
+        check_pair(bad, seen_range_m=0.6)
+    with pytest.raises(UntrustedDistance):
+        stepping_law().step(Q, [bad], 0.01)
+
+
+def test_an_obstacle_speed_absent_or_null_is_a_static_cloud_and_a_given_one_is_carried():
+    assert check_pair(pair(), seen_range_m=0.6).obstacle_speed_m_s == 0.0  # an older server: no field
+    p = pair()
+    p.obstacle_speed_m_s = None
+    assert check_pair(p, seen_range_m=0.6).obstacle_speed_m_s == 0.0
+    p.obstacle_speed_m_s = 1.6
+    assert check_pair(p, seen_range_m=0.6).obstacle_speed_m_s == 1.6
+    clear = pair(d=math.inf, lower=0.6)
+    clear.obstacle_speed_m_s = 0.5
+    assert check_pair(clear, seen_range_m=0.6).obstacle_speed_m_s == 0.5
+    # the law reads a pair in its canonical order with its bound, either order named
+    for given in (p, pair(a="environment", b="grabber", n=(-1.0, 0.0, 0.0), pa=P - 0.3 * np.array([1.0, 0, 0]),
+                          pb=P)):
+        given.obstacle_speed_m_s = 1.6
+        out = stepping_law().step(Q, [given], 0.01)
+        assert out.terms["pairs"][0].view.key == ("grabber", "environment")
+        assert out.terms["pairs"][0].view.obstacle_speed_m_s == 1.6

@@ -36,11 +36,25 @@ class BruteOracle:
             T = poses.get(name)
             return pts if T is None else pts @ T[:3, :3].T + T[:3, 3]
 
+        # a side's points inside the other's closed solid: penetrating, -depth of the deepest (the server's signed
+        # distance; Solid.depth is held against coal in tests/server/engine/test_penetration.py)
+        depth = max(self._depth(world(a), b, poses), self._depth(world(b), a, poses))
+        if depth > 0.0:
+            return -depth
         if b in poses and a not in poses:  # query the moving side against the static side's tree
             a, b = b, a
         if b in poses:  # both move: a tree of b's world points
             return float(cKDTree(world(b)).query(world(a))[0].min())
         return float(self.trees[b].query(world(a))[0].min())
+
+    def _depth(self, points_world: np.ndarray, name: str, poses) -> float:
+        """How deep the deepest of points_world (n, 3) lies inside cloud ``name``'s solid (0: none inside)."""
+        solid = self.scene.clouds[name].solid
+        if solid is None:
+            return 0.0
+        T = poses.get(name)
+        local = points_world if T is None else (points_world - T[:3, 3]) @ T[:3, :3]
+        return float(solid.depth(local)[0].max(initial=0.0))
 
     def clearances(self, q0, q1, pairs) -> tuple[np.ndarray, np.ndarray]:
         """(t (DENSE + 1,), (DENSE + 1, m) distance - margin) along the segment."""

@@ -60,6 +60,27 @@ def test_validity_batches_and_segments_over_zenoh(daemon_factory, client_factory
         assert (full.status == "safe") == (first.status == "safe")
 
 
+def test_validity_replies_carry_each_pairs_obstacle_speed(daemon_factory, client_factory):
+    """The verdicts hold for the clouds as they are: a validity batch and a validity segment (posed in C) say how
+    fast each pair's unposed clouds may move, as a distance batch does; a world cloud replaced without a declared
+    bound is read as live (LIVE_SPEED_BOUND_M_S), the robot's own pairs stay at 0."""
+    from clearance.proto.messages import LIVE_SPEED_BOUND_M_S
+
+    d = daemon_factory()
+    c = client_factory(d)
+    Q = random_configurations(DEFAULT_CRANE, 8, seed=5)
+    assert set(c.validity_batch("crane", Q).obstacle_speed_m_s) == {0.0}  # the scene's survey: static
+    _, pts = c.get_cloud("environment")
+    c.put_cloud("environment", pts)  # no bound declared: a live layer's
+    want = {p: LIVE_SPEED_BOUND_M_S if "environment" in p else 0.0 for p in c.distance_batch(robot="crane", q=Q).pairs}
+    assert LIVE_SPEED_BOUND_M_S in want.values() and 0.0 in want.values()
+    v = c.validity_batch("crane", Q)
+    assert dict(zip(v.pairs, v.obstacle_speed_m_s)) == want
+    m = c.motion_check("crane", Q[0], Q[1], validity=True)
+    assert dict(zip(m.pairs, m.obstacle_speed_m_s)) == {p: want[p] for p in m.pairs}
+    assert d.alive
+
+
 def test_bad_plans_and_validity_batches_name_the_field(daemon_factory, client_factory):
     d = daemon_factory()
     c = client_factory(d)
