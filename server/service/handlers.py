@@ -43,8 +43,10 @@ from clearance.proto.messages import (
     ObjectsReply,
     Pair,
     PairRange,
+    PlanRequest,
     RobotInfo,
     StatsReply,
+    ValidityBatchReply,
     echo_of,
 )
 from clearance.server.engine import DistanceEngine
@@ -56,7 +58,7 @@ from clearance.server.service.store import CloudStore, StoredCloud, points_sha25
 log = logging.getLogger("clearance.server")
 
 #: Request kinds (the leaf of the key) the service answers.
-KINDS = ("distance", "distance_batch", "motion_check", "cloud", "objects", "stats")
+KINDS = ("distance", "distance_batch", "motion_check", "plan", "cloud", "objects", "stats")
 #: Distance latencies kept for the stats percentiles.
 STATS_WINDOW = 2000
 @dataclass(frozen=True)
@@ -130,6 +132,8 @@ class Service:
         #: Where slow requests run (a SlowLane worker process, set by the daemon);
         #: None: in this process.
         self.slow_engine: Any = None
+        #: Where plans run (a PlanLane worker process, set by the daemon); None: in this process.
+        self.plan_lane: Any = None
         self._write_lock = threading.Lock()
         self._scene_clouds = set(getattr(scene, "clouds", {}) or {}) if scene is not None else set(engine.state.clouds)
         self._sha: "weakref.WeakKeyDictionary[Any, tuple]" = weakref.WeakKeyDictionary()  # cloud -> (sha256, centre, radius)
@@ -157,6 +161,8 @@ class Service:
                 out = self.distance_batch(data, fmt, t0)
             elif kind == "motion_check":
                 out = self.motion_check(data, fmt, t0)
+            elif kind == "plan":
+                out = self.plan(data, fmt, t0)
             elif kind == "cloud":
                 out = self.cloud(key, data, fmt)
             elif kind == "objects":
@@ -245,6 +251,8 @@ class Service:
         arrays must fit in the payload limit too."""
         t0 = time.perf_counter() if t0 is None else t0
         req = DistanceBatchRequest.decode(data, fmt)
+        if req.validity:
+            return self.validity_batch(req, fmt, t0)
         m = len(req.pairs) if req.pairs is not None else len(self.engine.state.pairs)
         reply_bytes = req.k * m * 8 * (11 if req.points else 2) + 8 * req.k
         if reply_bytes > self.max_payload_bytes:
@@ -310,11 +318,55 @@ class Service:
             if not pairs:
                 raise InvalidInput(f"robot {req.robot!r}: its clouds are in no monitored pair")
         speeds = pair_speeds(pairs, links, self.speeds.table)  # the joints pose the robot's clouds, nothing else
-        res = check_segment(self.engine, motion, q0, q1, pairs=pairs, margin_m=req.margin_m,
-                            resolution=req.resolution, max_steps=req.max_evaluations)
+        if motion.native_robot(list(links)) is not None:  # the robot poses every cloud: the check in C
+            res = self.engine.checker(motion, pairs=pairs, margin_m=req.margin_m).segment(
+                q0, q1, resolution=req.resolution, max_steps=req.max_evaluations, first=req.validity)
+        else:
+            res = check_segment(self.engine, motion, q0, q1, pairs=pairs, margin_m=req.margin_m,
+                                resolution=req.resolution, max_steps=req.max_evaluations)
         return MotionCheckReply(res.status, int(st.version), res.queries, tuple(tuple(p) for p in pairs), res.t_unsafe,
                                 res.pair, res.distance_m, res.t_undecided, time.perf_counter() - t0,
                                 tuple(speeds)).encode(fmt)
+
+    def validity_batch(self, req: DistanceBatchRequest, fmt: str, t0: float) -> bytes:
+        """A validity batch (``validity``): one answer per configuration, no distance computed
+        (server.engine.validity). Joint vectors alone are posed in C (a robot's checker); with poses too,
+        by the scene's kinematics and the pose path."""
+        poses: dict[str, Any] = {**req.pose_matrices_shared(), **req.poses_batch}
+        if req.robot is not None and not poses:
+            from clearance.server.plan.robot import PlanningRobot
+
+            robot = PlanningRobot.of(getattr(self.scene, "robots", None) or {}, req.robot, self.engine.state.clouds)
+            Q = np.array([robot.q_vector(q, f"q[{c}]") for c, q in enumerate(req.q)])
+            pairs = req.pairs if req.pairs is not None else robot.default_pairs(self.engine.state)
+            speeds = self.speeds.table  # read before the check, as a distance batch's
+            res = robot.checker(self.engine, pairs=pairs, margin_m=req.margin_m).valid(Q)
+            return ValidityBatchReply.from_result(res, time.perf_counter() - t0, pair_speeds(
+                res.specs, robot.motion.sweep_radii.keys(), speeds)).encode(fmt)
+        if req.robot is not None:
+            robots = getattr(self.scene, "robots", None) or {}
+            if req.robot not in robots:
+                raise UnknownObject(f"robot: no robot model named {req.robot!r}; known: {sorted(robots)}")
+            per = [self.scene.poses_from_joints(req.robot, q) for q in req.q]
+            got = {name: np.stack([p[name] for p in per]) for name in per[0]}
+            clash = set(poses) & set(got)
+            if clash:
+                raise InvalidInput(f"poses: {sorted(clash)} are posed by robot {req.robot!r}'s joints; give them once")
+            poses.update(got)
+        speeds = self.speeds.table
+        res = self.engine.validity_batch(poses, pairs=req.pairs, margin_m=req.margin_m)
+        return ValidityBatchReply.from_result(res, time.perf_counter() - t0, pair_speeds(res.specs, poses, speeds)
+                                              ).encode(fmt)
+
+    def plan(self, data: bytes, fmt: str, t0: float | None = None) -> bytes:
+        """A path and its trajectory on the server's own checks (server.plan.solve), on the current snapshot."""
+        from clearance.server.plan.solve import solve
+
+        t0 = time.perf_counter() if t0 is None else t0
+        req = PlanRequest.decode(data, fmt)  # bad input refused here, before a worker is involved
+        if self.plan_lane is not None:  # off this process's GIL (server/service/planlane.py)
+            return self.plan_lane.plan(data, fmt, t0)
+        return solve(self.engine, getattr(self.scene, "robots", None) or {}, req, t0).encode(fmt)
 
     def _moving_frames(self) -> dict[str, str]:
         """cloud name -> frame of the current snapshot's moving clouds (cached per snapshot)."""
