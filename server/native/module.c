@@ -7,10 +7,12 @@
  *   rigid.c       check_rigid: the batched rigid-transform check of query poses
  *   kinematics.c  DHChain, KinTree: the forward kinematics every path calls (DH chains, URDF trees)
  *   wire.c        WirePlan: the server's distance hot path, msgpack request to msgpack reply
+ *   bodyfilter.c  body_filter: the robot's own points in a cloud (containment in and shadow behind its links)
  *   buffers.c     the buffer-protocol checks they share
  *
  * This unit only registers them.
  */
+#include "bodyfilter.h"
 #include "kinematics.h"
 #include "rigid.h"
 #include "pool.h"
@@ -23,6 +25,7 @@ static PyMethodDef methods[] = {
     {"set_threads", (PyCFunction)set_threads, METH_VARARGS, set_threads_doc},
     {"get_threads", (PyCFunction)get_threads, METH_NOARGS, "get_threads() -> int: the kernel's threads (see set_threads)"},
     {"check_rigid", (PyCFunction)check_rigid, METH_VARARGS, check_rigid_doc},
+    {"body_filter", (PyCFunction)body_filter, METH_VARARGS, body_filter_doc},
 #ifdef CLEARANCE_STATS
     {"_stats", (PyCFunction)search_stats, METH_NOARGS, "debug counters since the last call (reset)"},
 #endif

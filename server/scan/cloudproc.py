@@ -1,4 +1,4 @@
-"""Point cloud processing for scans: crop, the crane's self-filter, minimum-spacing downsampling, streaming.
+"""Point cloud processing for scans: crop, the robot's self-filter (selffilter.py), minimum-spacing downsampling.
 
 Downsampling guarantees both (``spacing_m`` = s):
 
@@ -27,12 +27,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from clearance.proto.errors import InvalidInput
-from clearance.server.model.kinematics import CraneModel, link_poses
 from clearance.server.model.scenario import GRID_SPACING_M, WorkingArea
+from clearance.server.scan.selffilter import SELF_PADDING_M, SelfFilter
 
-#: Default padding around each crane link's box for the self-filter, metres
-#: (covers the grabber's free swing, range noise and the coarse link meshes).
-SELF_PADDING_M = 0.10
+__all__ = ["SELF_PADDING_M", "SelfFilter", "Crop", "NO_CROP", "downsample", "downsample_indices", "SpacingFilter",
+           "process_points", "process_chunks", "PipelineStats", "ScanPipeline"]
+
 #: Cell side of the downsampling, in spacings: larger cells lose fewer points at
 #: cell borders (a denser result) but need more rounds; 3 is about the knee.
 CELL_FACTOR = 3
@@ -85,40 +85,8 @@ NO_CROP = Crop(area=None, z_min_m=-math.inf, z_max_m=math.inf)
 
 
 # ------------------------------------------------------------------ self-filter
-class SelfFilter:
-    """Removes the crane's own points: each link's mesh box in its link frame, enlarged by padding_m.
-
-    model : the robot model; links : the links to filter (default: all with
-    geometry, grabber included); padding_m : metres added on every side.
-    The link boxes are the tight boxes of meshes.link_mesh in the link frames
-    (conservative: a bit more than the link itself is removed).
-    """
-
-    def __init__(self, model: CraneModel, *, padding_m: float = SELF_PADDING_M, links: Sequence[str] | None = None) -> None:
-        from clearance.server.model.meshes import link_mesh
-
-        self.model = model
-        self.padding_m = float(padding_m)
-        self.links = tuple(links) if links is not None else model.link_names
-        boxes = []
-        for link in self.links:
-            lo, hi = np.asarray(link_mesh(model, link).bounds, dtype=np.float64)
-            boxes.append((lo - self.padding_m, hi + self.padding_m))
-        self._boxes = boxes
-
-    def mask(self, points_world: np.ndarray, q: Sequence[float]) -> np.ndarray:
-        """(n,) bool: True for the points that are not on the crane at joint state q ((dof,) rad / m)."""
-        poses = link_poses(self.model, q)
-        keep = np.ones(len(points_world), dtype=bool)
-        for link, (lo, hi) in zip(self.links, self._boxes):
-            T = poses[link]
-            p_link = (points_world - T[:3, 3]) @ T[:3, :3]  # R^T (p - t), row-wise
-            keep &= ~((p_link >= lo) & (p_link <= hi)).all(axis=1)
-        return keep
-
-    def apply(self, points_world: np.ndarray, q: Sequence[float]) -> np.ndarray:
-        return points_world[self.mask(points_world, q)]
-
+# SelfFilter (any served robot: containment and shadow) lives in selffilter.py; imported here for the
+# pipelines below and the callers that know it from here.
 
 # ------------------------------------------------------------------ downsampling
 def _select(points: np.ndarray, spacing_m: float, kept: Sequence[cKDTree]) -> np.ndarray:
@@ -232,12 +200,15 @@ def process_points(
     spacing_m: float | None = GRID_SPACING_M,
     self_filter: SelfFilter | None = None,
     q: Sequence[float] | None = None,
+    origin_world: Sequence[float] | None = None,
 ) -> np.ndarray:
     """Crop, self-filter (when given with q) and downsample a whole cloud; (m, 3) float64.
 
-    crop None keeps everything; spacing_m None keeps every point.
+    crop None keeps everything; spacing_m None keeps every point. origin_world : (3,) the sensor's
+    origin, for the self-filter's shadow test (None: containment only).
     """
-    return process_chunks((points_world,), crop=crop, spacing_m=spacing_m, self_filter=self_filter, q=q)
+    return process_chunks((points_world,), crop=crop, spacing_m=spacing_m, self_filter=self_filter, q=q,
+                          origin_world=origin_world)
 
 
 def process_chunks(
@@ -247,6 +218,7 @@ def process_chunks(
     spacing_m: float | None = GRID_SPACING_M,
     self_filter: SelfFilter | None = None,
     q: Sequence[float] | None = None,
+    origin_world: Sequence[float] | None = None,
 ) -> np.ndarray:
     """process_points over a cloud that comes in chunks ((m_i, 3) each; a point file read in parts), (k, 3) float64.
 
@@ -262,7 +234,7 @@ def process_chunks(
         if crop is not None:
             p = crop.apply(p)
         if self_filter is not None and q is not None:
-            p = self_filter.apply(p, q)
+            p = self_filter.apply(p, q, origin_world=origin_world)
         if not len(p):
             continue
         if sf is not None:
@@ -293,7 +265,7 @@ class ScanPipeline:
     """Raw scan lines in, a downsampled environment cloud out, line by line.
 
     params : the scanner (ScannerParams: mount pose, scan angles).
-    crop : region kept (None = all); self_filter : removes the crane's points
+    crop : region kept (None = all); self_filter : removes the robot's points
         at each line's joint state (lines without q are not self-filtered).
     spacing_m : minimum spacing of the cloud (None = no downsampling).
     batch_points : points buffered before a downsampling step (1 = every line
