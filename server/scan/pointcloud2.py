@@ -88,6 +88,12 @@ def finite_columns(msg: Any) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray],
 
     Raises CloudMessageError (cause "fields", "layout", "row_step", "truncated", "empty").
     """
+    cols, finite, n_bad = _finite_columns(msg)
+    return cols, n_bad
+
+
+def _records(msg: Any) -> tuple[np.ndarray, int, int, int, int]:
+    """(data (uint8), height, width, point_step, row_step) of a PointCloud2 whose layout holds x, y, z; checked."""
     fields = _xyz_fields(msg)
     h, w = int(msg.height), int(msg.width)
     step, row = int(msg.point_step), int(msg.row_step)
@@ -105,6 +111,13 @@ def finite_columns(msg: Any) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray],
         cause = "truncated" if len(data) < h * row else "layout"
         raise CloudMessageError(cause, f"PointCloud2: data: expected height x row_step = {h} x {row} = {h * row} bytes, "
                                        f"got {len(data)}{' (truncated)' if cause == 'truncated' else ''}")
+    return data, h, w, step, row
+
+
+def _finite_columns(msg: Any) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], np.ndarray | None, int]:
+    """((x, y, z) finite, the finite mask over the records (None: all finite), the count dropped)."""
+    data, h, w, step, row = _records(msg)
+    fields = _xyz_fields(msg)
     # One strided view per coordinate over the records (any offsets, padding, byte order), each
     # converted to a contiguous float64 column in one pass: no per-point Python, no record copy.
     cols = [np.ndarray((h, w), dtype=dt, buffer=data, offset=off, strides=(row, step)).astype(np.float64).reshape(-1)
@@ -119,7 +132,52 @@ def finite_columns(msg: Any) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray],
         raise CloudMessageError("empty", f"PointCloud2: all {h * w} points have non-finite coordinates (no returns)")
     if n_bad:
         cols = [c[finite] for c in cols]
-    return (cols[0], cols[1], cols[2]), n_bad
+    return (cols[0], cols[1], cols[2]), (finite if n_bad else None), n_bad
+
+
+#: Per-point time fields, looked for in this order by time_field "auto" (Ouster, Velodyne, Hesai / others).
+TIME_FIELDS = ("t", "time", "timestamp")
+
+
+def point_times_ns(msg: Any, name: str, finite: np.ndarray | None) -> np.ndarray:
+    """(n,) int64: each point's time relative to the header stamp, ns, for the points of ``finite`` (None: all).
+
+    The field's datatype says its unit: an integer field counts nanoseconds since the stamp (Ouster ``t``), a
+    FLOAT32 one seconds since the stamp (Velodyne ``time``, negative before it), a FLOAT64 one seconds since the
+    stamp, or since the epoch when its values exceed 1e6 s (``timestamp``). CloudMessageError("fields") when the
+    field is missing, repeated, of count > 1, or not finite.
+    """
+    data, h, w, step, row = _records(msg)
+    got = [f for f in msg.fields if f.name == name]
+    if len(got) != 1 or got[0].count != 1 or got[0].datatype not in DATATYPES:
+        raise CloudMessageError("fields", f"PointCloud2: time field {name!r}: expected one field of count 1, got "
+                                          f"{[(f.name, f.datatype, f.count) for f in got]}")
+    f = got[0]
+    _, size, kind = DATATYPES[f.datatype]
+    if f.offset + size > step:
+        raise CloudMessageError("layout", f"PointCloud2: time field {name!r} at offset {f.offset} is past point_step {step}")
+    dt = np.dtype(kind).newbyteorder(">" if msg.is_bigendian else "<")
+    v = np.ndarray((h, w), dtype=dt, buffer=data, offset=f.offset, strides=(row, step)).reshape(-1)
+    if finite is not None:
+        v = v[finite]
+    if kind[0] in "iu":
+        return v.astype(np.int64)
+    t = v.astype(np.float64)
+    if not np.isfinite(t).all():
+        raise CloudMessageError("fields", f"PointCloud2: time field {name!r} has non-finite values")
+    if kind == "f8" and len(t) and np.abs(t).max() > 1e6:  # absolute seconds since the epoch
+        return np.round(t * 1e9).astype(np.int64) - stamp_ns(msg)
+    return np.round(t * 1e9).astype(np.int64)
+
+
+def time_field_of(msg: Any, choice: str) -> str | None:
+    """The per-point time field to use: ``choice`` itself, the first of TIME_FIELDS present for "auto", or None ("")."""
+    if not choice:
+        return None
+    names = {f.name for f in msg.fields}
+    if choice == "auto":
+        return next((n for n in TIME_FIELDS if n in names), None)
+    return choice
 
 
 def xyz_local(msg: Any) -> tuple[np.ndarray, int]:
@@ -223,6 +281,33 @@ def _transform_columns(T: np.ndarray, cols: tuple[np.ndarray, np.ndarray, np.nda
     return out
 
 
+def timed_points_world(msg: Any, frames: FrameTable, time_field: str | None) -> tuple[np.ndarray, int, np.ndarray | None]:
+    """points_world and, when ``time_field`` names a field, each point's time since the header stamp ((n,) int64 ns)."""
+    T = frames.T_world(str(msg.header.frame_id))
+    cols, finite, n_bad = _finite_columns(msg)
+    p = _placed(T, cols)
+    return p, n_bad, None if time_field is None else point_times_ns(msg, time_field, finite)
+
+
+def _placed(T: np.ndarray, cols: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    p = np.stack(cols, axis=1) if np.array_equal(T, np.eye(4)) else _transform_columns(T, cols)
+    check_extent(p)
+    return p
+
+
+def check_extent(p: np.ndarray) -> None:
+    """CloudMessageError("coordinates") for world points beyond +-1e6 m (the server's limit)."""
+    extent = float(np.abs(p).max()) if len(p) else 0.0
+    if extent > MAX_COORD_M:
+        raise CloudMessageError("coordinates", f"PointCloud2: expected coordinates within +-{MAX_COORD_M:g} m of the "
+                                               f"world origin, got |{extent:.6g}| m")
+
+
+def transform_columns(T_world_frame: np.ndarray, cols: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """(n, 3) world points of the columns x, y, z ((n,) each) in a frame (see _transform_columns)."""
+    return _transform_columns(T_world_frame, cols)
+
+
 def points_world(msg: Any, frames: FrameTable) -> tuple[np.ndarray, int]:
     """(points (n, 3) float64 in the world frame, points dropped as non-finite) of a PointCloud2.
 
@@ -231,9 +316,4 @@ def points_world(msg: Any, frames: FrameTable) -> tuple[np.ndarray, int]:
     """
     T = frames.T_world(str(msg.header.frame_id))
     cols, n_bad = finite_columns(msg)
-    p = np.stack(cols, axis=1) if np.array_equal(T, np.eye(4)) else _transform_columns(T, cols)
-    extent = float(np.abs(p).max())
-    if extent > MAX_COORD_M:
-        raise CloudMessageError("coordinates", f"PointCloud2: expected coordinates within +-{MAX_COORD_M:g} m of the "
-                                               f"world origin, got |{extent:.6g}| m")
-    return p, n_bad
+    return _placed(T, cols), n_bad

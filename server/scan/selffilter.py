@@ -37,6 +37,9 @@ from clearance.proto.errors import InvalidInput
 
 #: Default padding of the crane's links, metres (covers the grabber's free swing, range noise, the coarse meshes).
 SELF_PADDING_M = 0.10
+#: Default padding of a URDF robot's links, metres (an arm's scale: below its safety distance, above 3 sigma of a
+#: depth camera's 1 cm noise).
+URDF_PADDING_M = 0.03
 #: Planes of a hull piece at most (the cost of a point near the robot grows with it).
 MAX_PLANES = 32
 SPHERE, CYLINDER, BOX, POLYTOPE = 0, 1, 2, 3
@@ -166,6 +169,11 @@ def robot_pieces(model: Any) -> list[Piece]:
     """The pieces of any served robot: a UrdfRobot (kind "urdf") or a CraneModel (kind "dh")."""
     kind = getattr(model, "kind", "dh")
     return urdf_pieces(model.robot) if kind == "urdf" else crane_pieces(model)
+
+
+def default_padding_m(model: Any) -> float:
+    """The default padding of a robot's links: SELF_PADDING_M for a DH crane, URDF_PADDING_M for a URDF robot."""
+    return URDF_PADDING_M if getattr(model, "kind", "dh") == "urdf" else SELF_PADDING_M
 
 
 def _check_pad(v: Any, what: str) -> float:

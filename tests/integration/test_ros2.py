@@ -28,7 +28,10 @@ from scipy.spatial import cKDTree  # noqa: E402
 from scipy.spatial.distance import cdist  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
+import selffilter_oracle  # noqa: E402
+
 from clearance.client.client import Client  # noqa: E402
+from clearance.server.scan.selffilter import SelfFilter  # noqa: E402
 from clearance.server.scene import load_scene  # noqa: E402
 
 Q = np.array([math.radians(10.0), 0.25, -1.0, 0.3])  # the grabber about 0.5 m above the floor
@@ -210,8 +213,11 @@ def test_a_point_cloud_becomes_the_environment_and_distances_come_back_as_marker
     robot = np.vstack(list(robot_points_world(scene, Q).values()))
     assert cKDTree(robot).query(env)[0].min() > 0.02  # the robot's own points are gone (self-filter)
     inside = seen[((seen >= CROP_LO) & (seen <= CROP_HI)).all(axis=1)]
-    far = inside[cKDTree(robot).query(inside)[0] > 0.4]
-    assert len(far) > 1000 and cKDTree(env).query(far)[0].max() <= SPACING_M  # coverage of what was kept
+    # what the sensor could not have seen (behind the crane from its origin) is removed too: the shadow test
+    codes, _ = selffilter_oracle.classify(SelfFilter(scene.robots["crane"]), inside, Q, T_WORLD_OS[:3, 3])
+    assert (codes == 2).sum() > 50
+    far = inside[(cKDTree(robot).query(inside)[0] > 0.4) & (codes == 0)]
+    assert len(far) > 500 and cKDTree(env).query(far)[0].max() <= SPACING_M  # coverage of what was kept
     # The distances of that environment, at the joint state, against brute force.
     grabber = robot_points_world(scene, Q)["grabber"]
     brute = cdist(grabber, env).min()
