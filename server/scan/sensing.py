@@ -5,7 +5,7 @@ depth image placed by its frame's pose) with its header stamp, the sensor's
 origin (the frame's origin: for the self-filter's shadow test) and, for a
 spinning LiDAR, each point's time since the stamp. ``StampedFilter`` poses the
 robot for it from a JointStateBuffer: at the stamp, or per time block of
-``block_s`` (each block at its middle) when the points carry times. ``process``
+``block_s`` (each block at its points' mean time) when the points carry times. ``process``
 then crops, self-filters and downsamples it. The ROS 2 bridge and ``clearance
 upload`` (a bag's cloud with the bag's joint states) share it.
 """
@@ -22,7 +22,7 @@ from clearance.proto.errors import InvalidInput
 from clearance.server.scan.joint_buffer import JointStateBuffer
 from clearance.server.scan.selffilter import CONTAINED, SHADOWED, SelfFilter
 
-#: Per-point times are grouped into blocks of this many seconds, each posed at its middle
+#: Per-point times are grouped into blocks of this many seconds, each posed at its points' mean time
 #: (an Ouster's 2048 columns in 0.1 s: 100 columns a block; 1.5 rad/s moves a link 1 m out by 4 mm in 2.5 ms).
 BLOCK_S = 0.005
 
@@ -80,11 +80,10 @@ class StampedFilter:
         if frame.t_rel_ns is None or not len(frame.t_rel_ns):
             return self.buffer.at(frame.stamp_ns)[None, :], None
         t = frame.t_rel_ns
-        t0 = int(t.min())
-        block = (t - t0) // self.block_ns
-        blocks, group = np.unique(block, return_inverse=True)
-        mid = np.minimum(t0 + blocks * self.block_ns + self.block_ns // 2, int(t.max()))
-        return self.buffer.at_many(frame.stamp_ns + mid), group
+        blocks, group = np.unique((t - t.min()) // self.block_ns, return_inverse=True)
+        # each block at its points' mean time (a column block of one time: exactly that time)
+        mean = np.bincount(group, weights=t.astype(np.float64)) / np.bincount(group)
+        return self.buffer.at_many(frame.stamp_ns + np.round(mean).astype(np.int64)), group
 
     def classify(self, frame: SensorFrame, Q: np.ndarray, group: np.ndarray | None) -> np.ndarray:
         """(n,) codes of selffilter (KEPT, CONTAINED, SHADOWED) of the frame's points at Q."""
