@@ -218,6 +218,31 @@ class SelfFilter:
         self.last_counts = (0, 0)
         self.origin_inside: tuple[str, ...] = ()
 
+    # -------------------------------------------------------------- pickling (a worker process gets a copy)
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        model = state.pop("model")
+        if getattr(model, "kind", "dh") == "urdf":  # the kinematics only: a URDF robot's tree, as its fields
+            import dataclasses
+
+            tree = model.tree
+            fields = {f.name: getattr(tree, f.name) for f in dataclasses.fields(tree) if f.init}
+            fields["mimic_joints"] = dict(fields["mimic_joints"])
+            state["_urdf_tree"] = (model.name, fields)
+        else:
+            state["_dh_model"] = model
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        tree = state.pop("_urdf_tree", None)
+        model = state.pop("_dh_model", None)
+        self.__dict__.update(state)
+        if tree is not None:
+            from clearance.server.model.tree_kinematics import KinematicTree
+
+            model = _TreeModel(tree[0], KinematicTree(**tree[1]))
+        self.model = model
+
     def pad_of(self, link: str) -> tuple[float, float]:
         """(containment, shadow) padding of a link, metres."""
         pc = self.link_padding_m.get(link, self.padding_m)
@@ -309,3 +334,16 @@ def _group_order(group: np.ndarray | None, n_groups: int, n: int) -> tuple[np.nd
     order = np.argsort(g, kind="stable").astype(np.int64, copy=False)
     bounds = np.searchsorted(g[order], np.arange(n_groups + 1)).astype(np.int64)
     return order, bounds
+
+
+@dataclass(frozen=True, eq=False)
+class _TreeModel:
+    """What a SelfFilter uses of a URDF robot once it crossed to another process: its name and kinematic tree."""
+
+    name: str
+    tree: Any
+    kind: str = "urdf"
+
+    @property
+    def dof(self) -> int:
+        return self.tree.dof

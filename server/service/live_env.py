@@ -56,7 +56,8 @@ class LiveConfig:
     cloud : the engine cloud it owns (world frame). rate_hz : rebuilds per second
         (only when new lines came). spacing_m : minimum spacing of the cloud.
     crop : region kept (a cloudproc.Crop); None = the paper's working area.
-    self_padding_m : padding of the crane's self-filter boxes.
+    self_padding_m : padding of the robot's self-filter (selffilter.py; None: 0.1 m for a DH crane, 0.03 m for a
+        URDF robot).
     bin_rad : lines whose encoder angles fall into one bin of this width replace
         each other (about the shaft's step between lines).
     max_age_s : lines older than this behind the newest line (by t_s) are
@@ -70,7 +71,7 @@ class LiveConfig:
     rate_hz: float = 1.0
     spacing_m: float = 0.03
     crop: Any = None
-    self_padding_m: float = 0.10
+    self_padding_m: float | None = None
     bin_rad: float = math.radians(0.2)
     max_age_s: float | None = None
     worker: str = "thread"
@@ -109,14 +110,14 @@ class LiveStats:
 class LiveEnvironment:
     """Receives scan lines, keeps the newest per encoder bin, swaps a rebuilt cloud into ``engine``.
 
-    engine : the DistanceEngine. robots : robot name -> CraneModel, for the
+    engine : the DistanceEngine. robots : robot name -> the scene's robot (a CraneModel or a UrdfRobot), for the
     self-filter of lines that name a robot. Call ``start()`` for the worker
     thread (or drive ``add`` / ``rebuild`` by hand in tests), ``attach(session,
     scene)`` to subscribe on Zenoh, ``close()`` to stop.
     """
 
     def __init__(self, engine: Any, config: LiveConfig | None = None, *, robots: Mapping[str, Any] | None = None,
-                 on_swap: Callable[[Any], None] | None = None) -> None:
+                 on_swap: Callable[[Any], None] | None = None, filters: Mapping[str, Any] | None = None) -> None:
         self.engine = engine
         self.config = config if config is not None else LiveConfig()
         self.robots = dict(robots or {})
@@ -125,7 +126,7 @@ class LiveEnvironment:
         self._bins: dict[int, tuple[float, Any]] = {}  # bin -> (t_s, points_world (m, 3))
         self._newest_t = -math.inf
         self._dirty = False
-        self._filters: dict[str, Any] = {}  # robot -> cloudproc.SelfFilter
+        self._filters: dict[str, Any] = dict(filters or {})  # robot -> selffilter.SelfFilter
         self._inbox: queue.Queue = queue.Queue(maxsize=INBOX_LINES)
         self._stop = threading.Event()
         self._got_none = False
@@ -141,25 +142,28 @@ class LiveEnvironment:
         self.stats.points_in += len(p)
         p = self.config.crop.apply(p)
         if msg.robot is not None:
-            model = self.robots.get(msg.robot)
+            model = self.robots.get(msg.robot, self._filters.get(msg.robot))
             if model is None:
                 raise InvalidInput(f"scan line: no robot named {msg.robot!r} for the self-filter; known: {sorted(self.robots)}")
-            if getattr(model, "kind", "dh") != "dh":  # issue 16: URDF robots are served, their scans not filtered yet
-                raise InvalidInput(f"scan line: robot {msg.robot!r} is a URDF robot; the self-filter removes DH cranes' "
-                                   "points only (send no robot, or crop its points before)")
         if msg.robot is not None and len(p):
-            sf = self._filters.get(msg.robot)
-            if sf is None:
-                from clearance.server.scan.cloudproc import SelfFilter
-
-                sf = self._filters[msg.robot] = SelfFilter(self.robots[msg.robot], padding_m=self.config.self_padding_m)
-            p = sf.apply(p, msg.q)
+            p = self._filter(msg.robot).apply(p, msg.q)
         b = int(math.floor(msg.encoder_rad / self.config.bin_rad))
         self._bins[b] = (msg.t_s, p)
         self._newest_t = max(self._newest_t, msg.t_s)
         self._dirty = True
         self.stats.lines += 1
         return len(p)
+
+    def _filter(self, robot: str) -> Any:
+        """The robot's SelfFilter (selffilter.py: any served robot), built on first use."""
+        sf = self._filters.get(robot)
+        if sf is None:
+            from clearance.server.scan.selffilter import SelfFilter, default_padding_m
+
+            model = self.robots[robot]
+            pad = default_padding_m(model) if self.config.self_padding_m is None else self.config.self_padding_m
+            sf = self._filters[robot] = SelfFilter(model, padding_m=pad)
+        return sf
 
     def submit(self, payload: bytes, fmt: str = _MSGPACK) -> None:
         """Queue one encoded line for the worker thread (what the Zenoh callback calls; never blocks).
@@ -265,7 +269,9 @@ class LiveEnvironment:
             ctx = mp.get_context("spawn")  # never fork a process holding a Zenoh session
             self._inbox = ctx.Queue(maxsize=INBOX_LINES)
             self._outbox = ctx.Queue()
-            self._proc = ctx.Process(target=_process_main, args=(self._inbox, self._outbox, self.config, self.robots),
+            # the child gets each robot's self-filter (picklable: its pieces and kinematics), not the robot
+            filters = {name: self._filter(name) for name in self.robots}
+            self._proc = ctx.Process(target=_process_main, args=(self._inbox, self._outbox, self.config, filters),
                                      name="clearance-live-worker", daemon=True)
             self._proc.start()
             target = self._receive
@@ -333,12 +339,12 @@ class LiveEnvironment:
             self._thread = None
 
 
-def _process_main(inbox: Any, outbox: Any, config: LiveConfig, robots: Mapping[str, Any]) -> None:
+def _process_main(inbox: Any, outbox: Any, config: LiveConfig, filters: Mapping[str, Any]) -> None:
     """The child of process mode: lines in, downsampled clouds (with the counters) out."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
-    live = LiveEnvironment(None, config, robots=robots)
+    live = LiveEnvironment(None, config, filters=filters)
     live._inbox = inbox
     fields = ("lines", "refused", "dropped", "points_in")
 

@@ -27,6 +27,7 @@ from clearance.server.scan.scanner import (
     message_points_world,
     scan_line_message,
 )
+from clearance.server.scan.cloudproc import NO_CROP
 from clearance.server.service.live_env import LiveConfig, LiveEnvironment
 
 pytestmark = pytest.mark.timeout(180)
@@ -256,3 +257,35 @@ def test_close_with_a_full_inbox_stops_the_worker_process_cleanly():
     proc = live._proc
     live.close()
     assert proc.exitcode == 0, f"the worker was terminated (exit code {proc.exitcode}), not stopped"
+
+
+def test_a_urdf_robots_own_points_leave_its_scan_lines_in_either_worker():
+    """Lines naming the iiwa: its points (on its links at the line's q) are removed, the rest kept; the process
+    worker gets the robot's self-filter across the spawn (its pieces and kinematic tree)."""
+    from clearance.server.scan.selffilter import SelfFilter
+    from clearance.server.scene import load_scene, resolve_scene_path
+
+    arm = load_scene(resolve_scene_path("iiwa_table")).robots["iiwa"]
+    q = (0.2, 0.5, 0.0, -1.2, 0.0, 0.8, 0.0)
+    sf = SelfFilter(arm, padding_m=0.03)
+    rng = np.random.default_rng(4)
+    _, sphere = sf.placed(np.array([q]))
+    on_arm = np.vstack([c[:3] + rng.normal(0, 0.02, (40, 3)) for c in sphere[0]])
+    on_arm = on_arm[sf.classify(on_arm, q) == 1]
+    floor = np.c_[rng.uniform(1.9, 2.6, (500, 2)), np.zeros(500)]
+    for worker in ("thread", "process"):
+        e = DistanceEngine(1.0)
+        live = LiveEnvironment(e, LiveConfig(rate_hz=20.0, worker=worker, spacing_m=1e-6, crop=NO_CROP),
+                               robots={"iiwa": arm})
+        live.start()
+        try:
+            for k, pts in enumerate((on_arm, floor)):
+                live.submit(ScanLineMessage(float(k), 0.01 * k, robot="iiwa", q=q, points_world=pts).encode())
+            deadline = time.monotonic() + 30
+            while "environment" not in e.state.clouds and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(0.3)
+            got = e.state.clouds["environment"].points_local
+        finally:
+            live.close()
+        assert len(got) == len(floor) and cdist(got, floor).min(axis=1).max() < 1e-12, worker
