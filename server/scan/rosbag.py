@@ -95,14 +95,20 @@ class BagSource:
                 return bytes(raw)
         raise self._fail(f"topic {self.topic!r}: message {self.message} not found (the bag holds fewer than its index)")
 
-    def chunks(self, origin_m: np.ndarray) -> Iterator[np.ndarray]:
+    def read_message(self) -> Any:
+        """The selected PointCloud2 message, deserialised (frame_id and stamp_ns set)."""
         raw = self._raw()
         try:
             msg = typestore().deserialize_cdr(raw, POINTCLOUD2)
         except Exception as exc:
             raise self._fail(f"topic {self.topic!r} message {self.message}: not a decodable {POINTCLOUD2} "
                              f"({type(exc).__name__}: {exc})") from None
-        self.frame_id, self.stamp_ns = str(msg.header.frame_id), int(msg.header.stamp.sec) * 10**9 + int(msg.header.stamp.nanosec)
+        self.frame_id = str(msg.header.frame_id)
+        self.stamp_ns = int(msg.header.stamp.sec) * 10**9 + int(msg.header.stamp.nanosec)
+        return msg
+
+    def chunks(self, origin_m: np.ndarray) -> Iterator[np.ndarray]:
+        msg = self.read_message()
         try:
             if self.frames is None:
                 pts, self.n_dropped = xyz_local(msg)
@@ -121,3 +127,33 @@ class BagSource:
             except Exception:
                 pass
             self._reader = None
+
+
+JOINT_STATE = "sensor_msgs/msg/JointState"
+
+
+def bag_joint_states(path: str, topic: str, fail: Fail) -> list[tuple[int, dict[str, float]]]:
+    """Every sensor_msgs/msg/JointState of ``topic`` in a bag: (stamp ns, joint name -> position), in bag order.
+
+    A message without a stamp (0) is dated by the bag's receive time.
+    """
+    from rosbags.rosbag2 import Reader
+
+    out = []
+    with Reader(path) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        if not conns:
+            raise fail(f"--joint-topic {topic!r}: no such topic in the bag; it has "
+                       f"{sorted({f'{c.topic} ({c.msgtype})' for c in reader.connections})}")
+        if any(c.msgtype != JOINT_STATE for c in conns):
+            raise fail(f"--joint-topic {topic!r}: expected {JOINT_STATE} messages, got {sorted({c.msgtype for c in conns})}")
+        ts = typestore()
+        for _, t_bag, raw in reader.messages(connections=conns):
+            msg = ts.deserialize_cdr(bytes(raw), JOINT_STATE)
+            stamp = int(msg.header.stamp.sec) * 10**9 + int(msg.header.stamp.nanosec)
+            pos = np.asarray(msg.position, dtype=np.float64).reshape(-1)
+            if len(pos) != len(msg.name) or not np.isfinite(pos).all():
+                raise fail(f"--joint-topic {topic!r}: a JointState with {len(msg.name)} names and {len(pos)} positions "
+                           "(or a non-finite one)")
+            out.append((stamp or int(t_bag), dict(zip(msg.name, pos.tolist()))))
+    return out

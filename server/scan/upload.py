@@ -159,6 +159,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="place the message's frame_id in the world (metres; quaternion scalar last); repeatable; "
                         "without it the points stay in the message's own frame")
     b.add_argument("--world-frame", default="world", help="the frame_id that needs no --frame-pose")
+    j = parser.add_argument_group("the robot's own points out of a bag's cloud, at its stamp (ROS 2 bags)")
+    j.add_argument("--joint-topic", default=None,
+                   help="the bag's sensor_msgs/msg/JointState topic: self-filter the cloud at its stamp from them")
+    j.add_argument("--scene", default=None, help="the scene file (or a shipped scene's name) with the robot")
+    j.add_argument("--robot", default=None, help="the scene's robot (default: its only one)")
+    j.add_argument("--self-padding-m", type=float, default=None,
+                   help="padding of its links (default 0.1 m for a DH crane, 0.03 m for a URDF robot)")
+    j.add_argument("--no-shadow", action="store_true", help="no shadow test from the cloud's frame origin")
     parser.add_argument("--pair", action="append", metavar="OTHER:MARGIN_M",
                         help="also monitor (NAME, OTHER) with this margin; repeatable")
     parser.add_argument("--dry-run", action="store_true", help="read and process only; print the counts")
@@ -166,6 +174,65 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout-s", type=float, default=30.0)
     add_processing_arguments(parser, default_area=False)
     add_transport_arguments(parser)
+
+
+def self_filtered_bag_cloud(args: argparse.Namespace, stream: Any, crop: Any) -> Any:
+    """The bag's cloud with the robot's own points out, posed at its stamp (per time block when its points carry
+    times) from the bag's joint states: cropped, self-filtered (scan/sensing.py), downsampled; (n, 3) world points."""
+    from clearance.proto.errors import InvalidInput
+    from clearance.server.scan.joint_buffer import JointStateBuffer, StampOutOfRange
+    from clearance.server.scan.pointcloud2 import CloudMessageError, FrameTable, time_field_of, timed_points_world
+    from clearance.server.scan.rosbag import bag_joint_states
+    from clearance.server.scan.selffilter import SelfFilter, default_padding_m
+    from clearance.server.scan.sensing import SensorFrame, StampedFilter, process
+
+    bag = getattr(stream, "_source", None)
+    if stream.fmt != "rosbag" or bag is None:
+        raise InvalidInput(f"--joint-topic: {args.file} is not a ROS 2 bag")
+    if args.offset is not None or args.origin is not None or args.scale != 1.0:
+        raise InvalidInput("--joint-topic: the cloud is filtered in the world frame: --offset, --origin and --scale "
+                           "do not apply")
+    model = _scene_robot(args.scene, args.robot)
+    fail = lambda what: InvalidInput(f"{args.file}: {what}")  # noqa: E731
+    buffer = JointStateBuffer(model.joint_names, horizon_s=3600.0, ahead_s=0.05)  # the whole bag is at hand
+    states = bag_joint_states(args.file, args.joint_topic, fail)
+    for stamp, positions in sorted(states, key=lambda s: s[0]):
+        buffer.add(stamp, positions)
+    msg = bag.read_message()
+    frames = bag.frames or FrameTable(world_frame=str(msg.header.frame_id))
+    try:
+        p, n_bad, t_rel = timed_points_world(msg, frames, time_field_of(msg, "auto"))
+        T = frames.T_world(str(msg.header.frame_id))
+    except CloudMessageError as exc:
+        raise fail(f"topic {bag.topic!r} message {bag.message}: {exc}") from None
+    bag.n_read, bag.n_dropped = len(p) + n_bad, n_bad
+    pad = default_padding_m(model) if args.self_padding_m is None else args.self_padding_m
+    stamped = StampedFilter(SelfFilter(model, padding_m=pad), buffer, shadow=not args.no_shadow)
+    try:
+        res = process(SensorFrame(p, bag.stamp_ns, T[:3, 3].copy(), t_rel, n_bad), crop=crop,
+                      spacing_m=spacing_from_args(args), stamped=stamped)
+    except StampOutOfRange as exc:
+        raise fail(f"the robot cannot be posed at the cloud's stamp from {args.joint_topic!r} ({len(states)} joint "
+                   f"states): {exc}") from None
+    print(f"  self-filter of robot {model.name!r} at the cloud's stamp: {res.n_contained} points on it, "
+          f"{res.n_shadowed} seen through it, removed")
+    return res.points_world
+
+
+def _scene_robot(scene: str | None, name: str | None) -> Any:
+    """A scene's robot (a CraneModel or a UrdfRobot) by name, or its only one."""
+    from clearance.proto.errors import InvalidInput
+    from clearance.server.scene import load_scene, resolve_scene_path
+
+    sc = load_scene(None if scene is None else resolve_scene_path(scene))
+    robots = dict(sc.robots)
+    if name is None:
+        if len(robots) != 1:
+            raise InvalidInput(f"--robot: the scene has {len(robots)} robots ({sorted(robots)}): name one")
+        name = next(iter(robots))
+    if name not in robots:
+        raise InvalidInput(f"--robot {name!r}: the scene has no such robot; it has {sorted(robots)}")
+    return robots[name]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -187,8 +254,11 @@ def run(args: argparse.Namespace) -> int:
         crop = crop_from_args(args, default_area=False)
         t0 = time.perf_counter()
         with open_points(args.file, args.format, **options) as stream:
-            chunks = stream if scale == 1.0 else (c * scale for c in stream)
-            pts = process_chunks(chunks, crop=crop, spacing_m=spacing_from_args(args))
+            if args.joint_topic is not None:
+                pts = self_filtered_bag_cloud(args, stream, crop)
+            else:
+                chunks = stream if scale == 1.0 else (c * scale for c in stream)
+                pts = process_chunks(chunks, crop=crop, spacing_m=spacing_from_args(args))
         if not len(pts):
             raise InvalidInput(f"{args.file}: no points left after cropping ({stream.n_points} read)")
         dt = time.perf_counter() - t0

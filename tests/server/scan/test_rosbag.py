@@ -122,3 +122,70 @@ def test_upload_reads_a_bag(tmp_path, clouds):
     r = subprocess.run([sys.executable, "-m", "clearance.client.cli", "upload", str(bag), "--topic", "/nope",
                         "--as", "environment", "--dry-run"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 1 and "no topic '/nope'" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_upload_self_filters_a_bags_cloud_at_its_stamp_from_the_bags_joint_states(tmp_path):
+    """A recorded camera frame of the iiwa while it moves: the robot posed at the cloud's stamp by interpolating the
+    bag's joint states (100 Hz, stamped), brute force over the message's points as the oracle."""
+    import selffilter_oracle
+    from scipy.spatial import cKDTree
+
+    from clearance.server.scan.depth_image import Camera
+    from clearance.server.scan.depth_render import DepthCamera, Solid, look_at, solids_of_pieces
+    from clearance.server.scan.pointcloud2 import parse_frame_pose
+    from clearance.server.scan.selffilter import BOX, SelfFilter
+    from clearance.server.scene import load_scene, resolve_scene_path
+
+    arm = load_scene(resolve_scene_path("iiwa_table")).robots["iiwa"]
+    sf = SelfFilter(arm, padding_m=0.03)
+    q_of = lambda t_s: np.deg2rad([0, 30, 0, -80, 0, 70, 0]) + 1.2 * (t_s - 1700000000.0)  # noqa: E731 (1.2 rad/s)
+    stamps = 1700000000 * 10**9 + np.arange(60) * 10_000_000
+    t_cloud = int(stamps[31] + 4_000_000)  # between two joint states
+    cam = Camera(120, 90, 100.0, 100.0, 59.5, 44.5, "cam")
+    T_txt = look_at([1.4, 0.6, 0.9], [0.3, 0.0, 0.45])
+    from scipy.spatial.transform import Rotation
+
+    pose = "cam=" + ",".join(f"{v:.17g}" for v in [*T_txt[:3, 3], *Rotation.from_matrix(T_txt[:3, :3]).as_quat()])
+    T_world_cam = parse_frame_pose(pose)[1]
+    dc = DepthCamera(cam, T_world_cam)
+    table = np.eye(4)
+    table[:3, 3] = (0.35, 0.0, -0.02)
+    dc.static([Solid(BOX, (0.65, 0.8, 0.02), table)])
+    z = dc.render(solids_of_pieces(sf.pieces, sf.link_frames(q_of(t_cloud * 1e-9)[None])[0], sf.links),
+                  np.random.default_rng(1)).reshape(-1)
+    p_cam = np.c_[cam.rays * z[:, None], z]
+    pc = pointcloud2(p_cam, 0, frame="cam")
+    pc.header.stamp = T["builtin_interfaces/msg/Time"](sec=t_cloud // 10**9, nanosec=t_cloud % 10**9)
+    bag = tmp_path / "rec"
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c = w.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=TS)
+        j = w.add_connection("/joint_states", "sensor_msgs/msg/JointState", typestore=TS)
+        for t in stamps:
+            js = T["sensor_msgs/msg/JointState"](
+                header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=int(t // 10**9),
+                                                                                       nanosec=int(t % 10**9)), frame_id=""),
+                name=list(arm.joint_names), position=q_of(t * 1e-9), velocity=np.zeros(0), effort=np.zeros(0))
+            w.write(j, int(t), TS.serialize_cdr(js, j.msgtype))
+        w.write(c, t_cloud + 50_000_000, TS.serialize_cdr(pc, c.msgtype))
+    out = tmp_path / "env.npy"
+    cmd = [sys.executable, "-m", "clearance.client.cli", "upload", str(bag), "--topic", "/points", "--as", "camera",
+           "--frame-pose", pose, "--joint-topic", "/joint_states", "--scene", "iiwa_table", "--spacing-m", "0",
+           "--dry-run", "--out", str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr
+    assert "self-filter of robot 'iiwa' at the cloud's stamp" in r.stdout
+    got = np.load(out)
+    seen = p_cam[np.isfinite(z)].astype(np.float32).astype(np.float64) @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+    i0 = np.searchsorted(stamps, t_cloud) - 1
+    w_ = (t_cloud - stamps[i0]) / (stamps[i0 + 1] - stamps[i0])
+    q = (1 - w_) * q_of(stamps[i0] * 1e-9) + w_ * q_of(stamps[i0 + 1] * 1e-9)
+    codes, margin = selffilter_oracle.classify(sf, seen, q, T_world_cam[:3, 3])
+    sure = margin > 1e-6
+    assert (codes == 1).sum() > 100
+    d, i = cKDTree(seen).query(got)
+    assert d.max() < 1e-9 and not (sure[i] & (codes[i] != 0)).any()
+    assert cKDTree(got).query(seen[sure & (codes == 0)])[0].max() < 1e-9
+    bad = [sys.executable, "-m", "clearance.client.cli", "upload", str(bag), "--topic", "/points", "--as", "camera",
+           "--frame-pose", pose, "--joint-topic", "/points", "--scene", "iiwa_table", "--dry-run"]
+    r = subprocess.run(bad, capture_output=True, text=True, timeout=180)
+    assert r.returncode == 1 and "expected sensor_msgs/msg/JointState messages" in r.stderr
