@@ -664,7 +664,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     rb.add_argument("--link-padding", action="append", metavar="LINK=METRES", default=None,
                     help="a link's own padding; repeatable")
     rb.add_argument("--shadow-padding-m", type=float, default=None,
-                    help="padding of the shadow test (default: each link's padding)")
+                    help="padding of the shadow test (default 0.01 m)")
     rb.add_argument("--no-shadow", action="store_true",
                     help="no shadow test (points seen through the robot from the frame's origin are kept)")
     rb.add_argument("--filter-at", choices=("stamp", "latest"), default="stamp",

@@ -13,7 +13,8 @@ by ``padding_m`` (per link overridable). A point is removed when
 - it is **shadowed** (when the sensor's origin is known): the segment from the
   origin to the point meets a piece padded by ``shadow_padding_m``, i.e. the
   sensor could only have seen it through the robot (a ghost of a link that
-  moved, a mixed pixel at its silhouette), as robot_body_filter does for ROS.
+  moved, a mixed pixel at its silhouette), as robot_body_filter does for ROS
+  (its padding by default 1 cm, less than the containment's).
   A piece whose shadow shape holds the origin (a camera on the link) is left out
   of the shadow test: every ray would start in it.
 
@@ -40,6 +41,10 @@ SELF_PADDING_M = 0.10
 #: Default padding of a URDF robot's links, metres (an arm's scale: below its safety distance, above 3 sigma of a
 #: depth camera's 1 cm noise).
 URDF_PADDING_M = 0.03
+#: Default padding of the shadow test, metres: a point seen through a link needs less margin than one near it (the
+#: link's silhouette's mixed pixels and the pose's error at the stamp); the containment padding there would take the
+#: environment behind the link's padded outline (1.5 % of a depth frame's far points at 3 cm, 0.5 % at 1 cm).
+SHADOW_PADDING_M = 0.01
 #: Planes of a hull piece at most (the cost of a point near the robot grows with it).
 MAX_PLANES = 32
 SPHERE, CYLINDER, BOX, POLYTOPE = 0, 1, 2, 3
@@ -187,7 +192,7 @@ class SelfFilter:
 
     model : a UrdfRobot or a CraneModel (model/robots.py's SceneRobot). padding_m : metres around every
     piece (the containment test); link_padding_m : link -> metres, overriding it per link.
-    shadow_padding_m : the shadow test's padding (None: each link's containment padding).
+    shadow_padding_m : the shadow test's padding (None: SHADOW_PADDING_M).
     links : the links filtered (default: every link with geometry).
     After each call, ``last_counts`` is (contained, shadowed) and ``origin_inside`` names the pieces the
     origin was in (left out of that call's shadow test).
@@ -246,7 +251,7 @@ class SelfFilter:
     def pad_of(self, link: str) -> tuple[float, float]:
         """(containment, shadow) padding of a link, metres."""
         pc = self.link_padding_m.get(link, self.padding_m)
-        return pc, pc if self.shadow_padding_m is None else self.shadow_padding_m
+        return pc, SHADOW_PADDING_M if self.shadow_padding_m is None else self.shadow_padding_m
 
     def _build_tables(self) -> None:
         shape, planes, centre, radius = [], [], [], []
