@@ -80,7 +80,8 @@ def scene_parts(width: int = WIDTH) -> tuple[Any, Any, Any, Any]:
         return T
 
     dc.static([Solid(BOX, (0.65, 0.8, 0.02), at(0.35, 0.0, -0.02)), Solid(BOX, (0.08, 0.10, 0.15), at(0.58, 0.0, 0.15)),
-               Solid(CYLINDER, (0.03, 0.225, 0.0), at(0.85, -0.55, 0.225)), Solid(BOX, (4.0, 4.0, 0.01), at(0, 0, -0.76))])
+               Solid(CYLINDER, (0.03, 0.225, 0.0), at(0.85, -0.55, 0.225)),
+               Solid(BOX, (4.0, 4.0, 0.01), at(0, 0, -0.76))])
     return arm, SelfFilter(arm, padding_m=PAD_M), dc, cam
 
 
@@ -155,7 +156,7 @@ def accuracy_part(args: argparse.Namespace) -> dict[str, Any]:
     out: dict[str, Any] = {"age_ms": args.age_ms, "padding_m": PAD_M, "frames": args.frames}
     for speed in (0.5, 1.0, 1.5):
         q_of, _ = _motion(speed)
-        buf = JointStateBuffer(arm.joint_names)
+        buf = JointStateBuffer(arm.joint_names, horizon_s=3600.0)  # every state added before the frames
         t_js = np.arange(0.0, args.frames / 30.0 + 1.0, 0.01)
         for t in t_js:
             buf.add(int(round(t * 1e9)), dict(zip(arm.joint_names, q_of(t).tolist())))
@@ -311,8 +312,8 @@ def e2e_part(args: argparse.Namespace) -> dict[str, Any]:
                          "--frame-pose", pose, "--no-crop", "--crop-box=" + CROP_BOX, "--pairs-like", "table",
                          "--self-padding-m", str(PAD_M), "--stats-out", stats_path])
         wait_for_log(logs["bridge"], "; ready", procs["bridge"], 120.0)
-        cam = start("camera", [sys.executable, "-m", "clearance.server.bench.sense", "--camera-child", "--connect", ros_ep,
-                               "--width", str(args.width), "--camera-hz", str(args.camera_hz)],
+        cam = start("camera", [sys.executable, "-m", "clearance.server.bench.sense", "--camera-child",
+                               "--connect", ros_ep, "--width", str(args.width), "--camera-hz", str(args.camera_hz)],
                     stdin=subprocess.PIPE, text=True)
         wait_for_log(logs["camera"], "; ready", cam, 300.0)
         if rt:

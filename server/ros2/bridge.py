@@ -262,13 +262,14 @@ class Bridge(Lifecycle):
                                f"server's {served[a.robot].n_joints}: give the server's scene file with --scene")
         rename = dict(_pairs_of(a.joint_name, "--joint-name", "ROS_NAME=MODEL_JOINT"))
         continuous = tuple(j["name"] for j in self.model.joint_table() if j["type"] == "continuous")
-        self.joints = JointStates(tuple(self.model.joint_names), rename, continuous=continuous, horizon_s=a.joint_buffer_s,
-                                  ahead_s=a.joint_ahead_s, max_gap_s=a.joint_gap_s)
+        self.joints = JointStates(tuple(self.model.joint_names), rename, continuous=continuous,
+                                  horizon_s=a.joint_buffer_s, ahead_s=a.joint_ahead_s, max_gap_s=a.joint_gap_s)
         if a.no_self_filter:
             return
         pads = {k: float(v) for k, v in _pairs_of(a.link_padding, "--link-padding", "LINK=METRES")}
         pad = default_padding_m(self.model) if a.self_padding_m is None else a.self_padding_m
-        self.self_filter = SelfFilter(self.model, padding_m=pad, link_padding_m=pads, shadow_padding_m=a.shadow_padding_m)
+        self.self_filter = SelfFilter(self.model, padding_m=pad, link_padding_m=pads,
+                                      shadow_padding_m=a.shadow_padding_m)
         self.stamped = StampedFilter(self.self_filter, self.joints.buffer, shadow=not a.no_shadow,
                                      block_s=a.time_block_s)
         log.info("self-filter of robot %r: %d pieces of %d links, padding %g m%s, shadow test %s, at each frame's %s",
@@ -591,7 +592,8 @@ def _pairs_of(items: list[str] | None, flag: str, form: str) -> list[tuple[str, 
     return out
 
 
-def live_pairs(layer: str, pair_flags: list[str] | None, like: list[str] | None, objs: Any) -> list[tuple[str, str, float]]:
+def live_pairs(layer: str, pair_flags: list[str] | None, like: list[str] | None,
+               objs: Any) -> list[tuple[str, str, float]]:
     """The pairs put with a live layer: --pair OTHER:MARGIN_M, and every monitored pair of each --pairs-like cloud
     (a static map's: the layer is monitored against what the map is, at the same margins)."""
     from clearance.server.scan.upload import parse_pairs
@@ -660,7 +662,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     help="joint states older than this are stale (no distances; the latest-state self-filter)")
     rb.add_argument("--no-self-filter", action="store_true", help="keep the robot's own points in the cloud")
     rb.add_argument("--self-padding-m", type=float, default=None,
-                    help="padding of the self-filter's link pieces (default 0.1 m for a DH crane, 0.03 m for a URDF robot)")
+                    help="padding of the self-filter's link pieces (default 0.1 m for a DH crane, 0.03 m for a URDF "
+                         "robot)")
     rb.add_argument("--link-padding", action="append", metavar="LINK=METRES", default=None,
                     help="a link's own padding; repeatable")
     rb.add_argument("--shadow-padding-m", type=float, default=None,

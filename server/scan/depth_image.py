@@ -1,4 +1,4 @@
-"""Depth images to points: sensor_msgs/msg/Image (16UC1 millimetres, 32FC1 metres) through its CameraInfo's pinhole model.
+"""Depth images to points: sensor_msgs/msg/Image (16UC1 mm, 32FC1 m) through its CameraInfo's pinhole model.
 
 The messages are any objects with the ROS fields (rosbags dataclasses, as
 deserialised from CDR). ``Camera.from_info(info)`` checks a CameraInfo once:

@@ -126,7 +126,8 @@ class JointStateBuffer:
         oldest = max(int(t[0]), int(t[-1]) - self.horizon_ns)
         if s.min() < oldest:
             raise StampOutOfRange("too_old", f"stamp {int(s.min())} ns is {(oldest - s.min()) * 1e-9:.3f} s before the "
-                                             f"oldest state of joint {name!r} kept ({self.horizon_ns * 1e-9:g} s buffer)")
+                                             f"oldest state of joint {name!r} kept "
+                                             f"({self.horizon_ns * 1e-9:g} s buffer)")
         if s.max() > t[-1] + self.ahead_ns:
             raise StampOutOfRange("too_new", f"stamp {int(s.max())} ns is {(s.max() - t[-1]) * 1e-9:.3f} s past the "
                                              f"newest state of joint {name!r} (at most {self.ahead_ns * 1e-9:g} s)")

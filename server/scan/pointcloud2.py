@@ -155,7 +155,8 @@ def point_times_ns(msg: Any, name: str, finite: np.ndarray | None) -> np.ndarray
     f = got[0]
     _, size, kind = DATATYPES[f.datatype]
     if f.offset + size > step:
-        raise CloudMessageError("layout", f"PointCloud2: time field {name!r} at offset {f.offset} is past point_step {step}")
+        raise CloudMessageError("layout", f"PointCloud2: time field {name!r} at offset {f.offset} is past point_step "
+                                          f"{step}")
     dt = np.dtype(kind).newbyteorder(">" if msg.is_bigendian else "<")
     v = np.ndarray((h, w), dtype=dt, buffer=data, offset=f.offset, strides=(row, step)).reshape(-1)
     if finite is not None:
@@ -281,7 +282,8 @@ def _transform_columns(T: np.ndarray, cols: tuple[np.ndarray, np.ndarray, np.nda
     return out
 
 
-def timed_points_world(msg: Any, frames: FrameTable, time_field: str | None) -> tuple[np.ndarray, int, np.ndarray | None]:
+def timed_points_world(msg: Any, frames: FrameTable,
+                       time_field: str | None) -> tuple[np.ndarray, int, np.ndarray | None]:
     """points_world and, when ``time_field`` names a field, each point's time since the header stamp ((n,) int64 ns)."""
     T = frames.T_world(str(msg.header.frame_id))
     cols, finite, n_bad = _finite_columns(msg)

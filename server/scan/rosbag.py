@@ -146,7 +146,8 @@ def bag_joint_states(path: str, topic: str, fail: Fail) -> list[tuple[int, dict[
             raise fail(f"--joint-topic {topic!r}: no such topic in the bag; it has "
                        f"{sorted({f'{c.topic} ({c.msgtype})' for c in reader.connections})}")
         if any(c.msgtype != JOINT_STATE for c in conns):
-            raise fail(f"--joint-topic {topic!r}: expected {JOINT_STATE} messages, got {sorted({c.msgtype for c in conns})}")
+            got = sorted({c.msgtype for c in conns})
+            raise fail(f"--joint-topic {topic!r}: expected {JOINT_STATE} messages, got {got}")
         ts = typestore()
         for _, t_bag, raw in reader.messages(connections=conns):
             msg = ts.deserialize_cdr(bytes(raw), JOINT_STATE)

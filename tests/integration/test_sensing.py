@@ -150,7 +150,7 @@ def camera_info(T, frame_id=CAM.frame_id, k=None):
 
 
 def depth_image(world, t_ns, *, encoding="16UC1", step=None, data=None):
-    arm, sf, robot = world["arm"], world["sf"], world["robot"]
+    sf, robot = world["sf"], world["robot"]
     frames = sf.link_frames(q_true(t_ns)[None])[0]
     depth = world["camera"].render(solids_of_pieces(sf.pieces, frames, sf.links), np.random.default_rng(t_ns % 2**32))
     raw = depth_u16(depth).tobytes() if data is None else data
@@ -168,8 +168,11 @@ def put_and_get(world, name, send):
     client = world["client"]
     before = layer(client, name)
     send()
-    wait_until(lambda: (lambda c: c is not None and (before is None or c.version > before.version))(layer(client, name)),
-               30, f"the {name} layer")
+    def newer():
+        c = layer(client, name)
+        return c is not None and (before is None or c.version > before.version)
+
+    wait_until(newer, 30, f"the {name} layer")
     return client.get_cloud(name)[1]
 
 
