@@ -20,7 +20,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "query": ("clearance.client.query", "send one distance query to the server"),
     "info": ("clearance.client.info", "list the server's clouds, pairs, robots and stats"),
     "scan": ("clearance.server.scan.sweep", "simulate a rotating 2D laser scan; save, put or stream it"),
-    "upload": ("clearance.server.scan.upload", "put a point file (PLY, PCD, XYZ, CSV, NPY, LAS / LAZ, E57) to the server as a cloud"),
+    "upload": ("clearance.server.ros2.bag_upload", "put a point file (PLY, PCD, XYZ, CSV, NPY, LAS / LAZ, E57) to the server as a cloud"),
     "serve-live": ("clearance.server.service.live_env", "run the server with a live environment rebuilt from streamed scans"),
     "scan-bench": ("clearance.server.bench.scan", "benchmark the scan pipeline and queries during live updates"),
     "sim": ("clearance.controller.sim.simulator", "run the simulator of the crane or a URDF arm (joints, ground truth, watchdog)"),

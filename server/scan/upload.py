@@ -176,9 +176,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_transport_arguments(parser)
 
 
-def self_filtered_bag_cloud(args: argparse.Namespace, stream: Any, crop: Any) -> Any:
+def self_filtered_bag_cloud(args: argparse.Namespace, stream: Any, crop: Any, robot_of: Any) -> Any:
     """The bag's cloud with the robot's own points out, posed at its stamp (per time block when its points carry
-    times) from the bag's joint states: cropped, self-filtered (scan/sensing.py), downsampled; (n, 3) world points."""
+    times) from the bag's joint states: cropped, self-filtered (scan/sensing.py), downsampled; (n, 3) world points.
+
+    robot_of : (scene, robot name or None) -> the robot model (the scene layer reads scene files, above this one).
+    """
     from clearance.proto.errors import InvalidInput
     from clearance.server.scan.joint_buffer import JointStateBuffer, StampOutOfRange
     from clearance.server.scan.pointcloud2 import CloudMessageError, FrameTable, time_field_of, timed_points_world
@@ -192,7 +195,9 @@ def self_filtered_bag_cloud(args: argparse.Namespace, stream: Any, crop: Any) ->
     if args.offset is not None or args.origin is not None or args.scale != 1.0:
         raise InvalidInput("--joint-topic: the cloud is filtered in the world frame: --offset, --origin and --scale "
                            "do not apply")
-    model = _scene_robot(args.scene, args.robot)
+    if robot_of is None:
+        raise InvalidInput("--joint-topic: run it as `clearance upload` (the robot comes from the scene file)")
+    model = robot_of(args.scene, args.robot)
     fail = lambda what: InvalidInput(f"{args.file}: {what}")  # noqa: E731
     buffer = JointStateBuffer(model.joint_names, horizon_s=3600.0, ahead_s=0.05)  # the whole bag is at hand
     states = bag_joint_states(args.file, args.joint_topic, fail)
@@ -219,23 +224,8 @@ def self_filtered_bag_cloud(args: argparse.Namespace, stream: Any, crop: Any) ->
     return res.points_world
 
 
-def _scene_robot(scene: str | None, name: str | None) -> Any:
-    """A scene's robot (a CraneModel or a UrdfRobot) by name, or its only one."""
-    from clearance.proto.errors import InvalidInput
-    from clearance.server.scene import load_scene, resolve_scene_path
-
-    sc = load_scene(None if scene is None else resolve_scene_path(scene))
-    robots = dict(sc.robots)
-    if name is None:
-        if len(robots) != 1:
-            raise InvalidInput(f"--robot: the scene has {len(robots)} robots ({sorted(robots)}): name one")
-        name = next(iter(robots))
-    if name not in robots:
-        raise InvalidInput(f"--robot {name!r}: the scene has no such robot; it has {sorted(robots)}")
-    return robots[name]
-
-
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, robot_of: Any = None) -> int:
+    """The upload; robot_of (scene, robot) -> model gives the robot of --joint-topic (see self_filtered_bag_cloud)."""
     import time
 
     from clearance.proto.checks import check_name
@@ -255,7 +245,7 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         with open_points(args.file, args.format, **options) as stream:
             if args.joint_topic is not None:
-                pts = self_filtered_bag_cloud(args, stream, crop)
+                pts = self_filtered_bag_cloud(args, stream, crop, robot_of)
             else:
                 chunks = stream if scale == 1.0 else (c * scale for c in stream)
                 pts = process_chunks(chunks, crop=crop, spacing_m=spacing_from_args(args))
