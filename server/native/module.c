@@ -8,15 +8,19 @@
  *   kinematics.c  DHChain, KinTree: the forward kinematics every path calls (DH chains, URDF trees)
  *   wire.c        WirePlan: the server's distance hot path, msgpack request to msgpack reply
  *   bodyfilter.c  body_filter: the robot's own points in a cloud (containment in and shadow behind its links)
+ *   framecrop.c   crop_mask, depth_world: a sensor frame's points in the world and cropped (depth pixels in one pass)
+ *   spacing.c     spacing_select: the minimum-spacing subset of a cloud that covers it (the sequential greedy)
  *   buffers.c     the buffer-protocol checks they share
  *
  * This unit only registers them.
  */
 #include "bodyfilter.h"
+#include "framecrop.h"
 #include "kinematics.h"
 #include "rigid.h"
 #include "pool.h"
 #include "search.h"
+#include "spacing.h"
 #include "wire.h"
 
 static PyMethodDef methods[] = {
@@ -26,6 +30,9 @@ static PyMethodDef methods[] = {
     {"get_threads", (PyCFunction)get_threads, METH_NOARGS, "get_threads() -> int: the kernel's threads (see set_threads)"},
     {"check_rigid", (PyCFunction)check_rigid, METH_VARARGS, check_rigid_doc},
     {"body_filter", (PyCFunction)body_filter, METH_VARARGS, body_filter_doc},
+    {"crop_mask", (PyCFunction)crop_mask, METH_VARARGS, crop_mask_doc},
+    {"depth_world", (PyCFunction)depth_world, METH_VARARGS, depth_world_doc},
+    {"spacing_select", (PyCFunction)spacing_select, METH_VARARGS, spacing_select_doc},
 #ifdef CLEARANCE_STATS
     {"_stats", (PyCFunction)search_stats, METH_NOARGS, "debug counters since the last call (reset)"},
 #endif

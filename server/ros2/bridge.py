@@ -213,6 +213,7 @@ class Bridge(Lifecycle):
         from clearance.proto import keys
         from clearance.proto.messages import Empty, ObjectsReply
         from clearance.proto.rpc import Requester
+        from clearance.server.scan.cloudproc import NO_CROP
         from clearance.server.scan.pointcloud2 import FrameTable
         from clearance.server.scan.upload import crop_from_args, spacing_from_args
 
@@ -222,6 +223,7 @@ class Bridge(Lifecycle):
             os.nice(a.nice)
         self.frames = FrameTable.parse(a.frame_pose or (), world_frame=a.world_frame)
         self.crop = crop_from_args(a, default_area=True)
+        self.region = (self.crop or NO_CROP).region()  # the depth images' crop, applied as they are placed
         self.spacing_m = spacing_from_args(a)
         if a.depth_topic and a.cloud_topic and a.depth_cloud == a.cloud:
             raise InvalidInput(f"--depth-cloud {a.depth_cloud!r}: the depth camera's layer needs a name of its own "
@@ -392,9 +394,11 @@ class Bridge(Lifecycle):
         return self._put_layer(a.cloud_topic, a.cloud, frame, info)
 
     def ingest_depth(self, raw: bytes, info: SampleInfo) -> bool:
-        """Decode one depth Image, make it points through the CameraInfo, place, process and put it."""
-        from clearance.server.scan.depth_image import DepthImageError, depth_points
-        from clearance.server.scan.pointcloud2 import CloudMessageError, check_extent, stamp_ns, transform_columns
+        """Decode one depth Image, make it world points through the CameraInfo, cropped as they are placed (one pass
+        in C), self-filter, space and put it."""
+        from clearance.proto.checks import MAX_COORD_M
+        from clearance.server.scan.depth_image import DepthImageError, depth_points_world
+        from clearance.server.scan.pointcloud2 import CloudMessageError, stamp_ns
         from clearance.server.scan.sensing import SensorFrame
 
         a = self.args
@@ -411,13 +415,14 @@ class Bridge(Lifecycle):
         frame_id = str(msg.header.frame_id) or cam.frame_id
         try:
             T = self.frames.T_world(frame_id)
-            cols, n_bad = depth_points(msg, cam)
-            pts = transform_columns(T, cols)
-            check_extent(pts)
+            got = depth_points_world(msg, cam, T, self.region)
         except (DepthImageError, CloudMessageError) as exc:
             return self._drop(exc.cause, f"{a.depth_topic}: {str(exc).replace('PointCloud2: ', 'Image: ')}")
-        frame = SensorFrame(pts, stamp_ns(msg), T[:3, 3].copy(), None, n_bad)
-        return self._put_layer(a.depth_topic, a.depth_cloud, frame, info)
+        if got.extent_m > MAX_COORD_M:
+            return self._drop("coordinates", f"{a.depth_topic}: Image: expected coordinates within +-{MAX_COORD_M:g} m "
+                                             f"of the world origin, got |{got.extent_m:.6g}| m")
+        frame = SensorFrame(got.points_world, stamp_ns(msg), T[:3, 3].copy(), None, got.no_return, got.outside)
+        return self._put_layer(a.depth_topic, a.depth_cloud, frame, info, cropped=True)
 
     def _pose(self, frame: Any) -> tuple[np.ndarray, np.ndarray | None]:
         """The joint states to filter a frame at: at its stamp (waiting up to --joint-wait-s for the state after
@@ -436,13 +441,13 @@ class Bridge(Lifecycle):
                 raise
         return self.stamped.joint_states(frame)
 
-    def _process(self, topic: str, frame: Any) -> Any:
+    def _process(self, topic: str, frame: Any, crop: Any) -> Any:
         """sensing.process with the robot's filter; None when the frame is dropped (its cause logged)."""
         from clearance.server.scan.sensing import process
 
         a = self.args
         try:
-            return process(frame, crop=self.crop, spacing_m=self.spacing_m, stamped=self.stamped, pose=self._pose)
+            return process(frame, crop=crop, spacing_m=self.spacing_m, stamped=self.stamped, pose=self._pose)
         except StampOutOfRange as exc:
             if not a.unfiltered_ok:
                 self._drop(f"stamp_{exc.cause}", f"{topic}: the robot cannot be posed at the frame's stamp ({exc}); "
@@ -451,15 +456,16 @@ class Bridge(Lifecycle):
             self.causes.note(f"unfiltered_{exc.cause}", f"{topic}: put unfiltered (--unfiltered-ok): the robot cannot "
                                                         f"be posed at the frame's stamp ({exc})")
             self.stats.frames_unfiltered += 1
-            return process(frame, crop=self.crop, spacing_m=self.spacing_m)
+            return process(frame, crop=crop, spacing_m=self.spacing_m)
 
-    def _put_layer(self, topic: str, layer: str, frame: Any, info: SampleInfo) -> bool:
+    def _put_layer(self, topic: str, layer: str, frame: Any, info: SampleInfo, *, cropped: bool = False) -> bool:
+        """Process a frame (cropped: already) and put it as its layer; False when it was dropped (its cause logged)."""
         from clearance.server.scan.upload import put_cloud
 
         st = self.stats
-        st.points_in += len(frame.points_world) + frame.n_dropped
+        st.points_in += len(frame.points_world) + frame.n_dropped + frame.n_outside
         st.points_nonfinite += frame.n_dropped
-        res = self._process(topic, frame)
+        res = self._process(topic, frame, None if cropped else self.crop)
         if res is None:
             return False
         if res.Q is not None:

@@ -3,19 +3,21 @@
 Downsampling guarantees both (``spacing_m`` = s):
 
 - spacing: no two kept points are closer than s;
-- coverage: every input point lies within s of a kept point
+- coverage: every input point lies closer than s to a kept point
   (a maximal independent set of the "closer than s" graph).
 
-It is a greedy selection made parallel: the space is cut into cubic cells of
-side 3 s, processed in 8 phases (cell index modulo 2 on each axis). Two cells
-of one phase are more than s apart, so all the cells of a phase are decided
-at once: first the points already within s of a kept point are dropped (one
-vectorised KD-tree query), then in rounds every cell keeps its first free
-point (input order: scan order) and drops its points within s of it, until
-none is left: a sequential greedy inside each cell, all cells at once.
+It is the sequential greedy in input order (scan order): a point is kept when
+no point kept before it is closer than s. The kept points sit in a hash grid
+of cells of side s, so each point looks at its cell and the 26 around it
+(server/native/spacing.c): 83k points of a depth frame to 3 cm in about 2 ms.
+A batch added to a SpacingFilter is greedy against everything kept before.
 
 A guaranteed minimum spacing packs fewer points than a grid of the same
-pitch: about 0.65 of a 3 cm grid's count on the paper's scanned scene.
+pitch: the paper's simulated sweep keeps 3995 points at 3 cm, 0.47 of the
+3 cm voxels it occupies; on a line, one point per spacing.
+
+The crop and the depth image's pixels placed in the world run in C too
+(server/native/framecrop.c): one pass, no (n, 3) temporaries.
 """
 from __future__ import annotations
 
@@ -24,7 +26,6 @@ from dataclasses import dataclass, field
 from typing import Iterable, Sequence
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from clearance.proto.errors import InvalidInput
 from clearance.server.model.scenario import GRID_SPACING_M, WorkingArea
@@ -32,13 +33,6 @@ from clearance.server.scan.selffilter import SELF_PADDING_M, SelfFilter
 
 __all__ = ["SELF_PADDING_M", "SelfFilter", "Crop", "NO_CROP", "downsample", "downsample_indices", "SpacingFilter",
            "process_points", "process_chunks", "PipelineStats", "ScanPipeline"]
-
-#: Cell side of the downsampling, in spacings: larger cells lose fewer points at
-#: cell borders (a denser result) but need more rounds; 3 is about the knee.
-CELL_FACTOR = 3
-#: Above this many query points the KD-tree queries use every core.
-_PARALLEL_QUERY = 20000
-
 
 def _check_spacing(spacing_m: float) -> float:
     if isinstance(spacing_m, bool) or not isinstance(spacing_m, (int, float)) or not math.isfinite(spacing_m) or spacing_m <= 0.0:
@@ -62,20 +56,27 @@ class Crop:
     z_min_m: float = -0.10
     z_max_m: float = 4.0
 
+    def region(self) -> np.ndarray:
+        """(11,) float64, the C kernels' table: z_min, z_max, box lo (3), box hi (3), r_min, r_max, half angle
+        (no box: +-inf; no area: 0, inf, inf)."""
+        a = self.area
+        lo = (-math.inf,) * 3 if self.box_lo_m is None else self.box_lo_m
+        hi = (math.inf,) * 3 if self.box_hi_m is None else self.box_hi_m
+        area = (0.0, math.inf, math.inf) if a is None else (a.r_min_m, a.r_max_m, a.half_angle_rad)
+        return np.array([self.z_min_m, self.z_max_m, *lo, *hi, *area], dtype=np.float64)
+
     def mask(self, points_world: np.ndarray) -> np.ndarray:
-        """(n,) bool: True for the points inside the region."""
-        p = points_world
-        keep = (p[:, 2] >= self.z_min_m) & (p[:, 2] <= self.z_max_m)
-        if self.area is not None:
-            a = self.area
-            r2 = p[:, 0] ** 2 + p[:, 1] ** 2
-            keep &= (r2 >= a.r_min_m**2) & (r2 <= a.r_max_m**2)
-            keep &= np.abs(np.arctan2(p[:, 1], p[:, 0])) <= a.half_angle_rad
-        if self.box_lo_m is not None:
-            keep &= (p >= np.asarray(self.box_lo_m)).all(axis=1)
-        if self.box_hi_m is not None:
-            keep &= (p <= np.asarray(self.box_hi_m)).all(axis=1)
-        return keep
+        """(n,) bool: True for the points inside the region (points_world (n, 3) float64, world frame; NaN: out).
+
+        The working area's angle is tested as x >= cos(half angle) |(x, y)|, i.e. |atan2(y, x)| <= half angle
+        (server/native/framecrop.c).
+        """
+        from clearance.server.native import _native
+
+        p = np.ascontiguousarray(points_world, dtype=np.float64).reshape(-1, 3)
+        out = np.empty(len(p), dtype=np.uint8)
+        _native.crop_mask(p, self.region(), out)
+        return out.view(bool)
 
     def apply(self, points_world: np.ndarray) -> np.ndarray:
         return points_world[self.mask(points_world)]
@@ -89,55 +90,17 @@ NO_CROP = Crop(area=None, z_min_m=-math.inf, z_max_m=math.inf)
 # pipelines below and the callers that know it from here.
 
 # ------------------------------------------------------------------ downsampling
-def _select(points: np.ndarray, spacing_m: float, kept: Sequence[cKDTree]) -> np.ndarray:
-    """Indices (sorted) of the points to keep; none within spacing_m of each other or of ``kept``."""
-    n = len(points)
-    if n == 0:
-        return np.zeros(0, dtype=np.int64)
-    s = spacing_m
-    ijk = np.floor(points / (s * CELL_FACTOR * (1.0 + 1e-9))).astype(np.int64)
-    ijk -= ijk.min(axis=0)
-    dims = ijk.max(axis=0) + 1
-    if float(np.prod(dims.astype(np.float64))) >= 2.0**62:
-        raise InvalidInput(f"downsample: the cloud spans too many {s} m cells ({dims.tolist()}); "
-                           "crop it first or use a larger spacing")
-    key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
-    phase = (ijk[:, 0] % 2) * 4 + (ijk[:, 1] % 2) * 2 + ijk[:, 2] % 2
-    order = np.lexsort((key, phase))  # stable: input order within a cell
-    bounds = np.searchsorted(phase[order], np.arange(9))
-    picked: list[np.ndarray] = []
-    new_tree: cKDTree | None = None
-    n_in_tree = n_picked = 0
-    for ph in range(8):
-        a, b = bounds[ph], bounds[ph + 1]
-        if a == b:
-            continue
-        idx = order[a:b]
-        # Points already within s of a point kept before (other batches, earlier phases).
-        if n_picked != n_in_tree:
-            new_tree = cKDTree(points[np.concatenate(picked)])
-            n_in_tree = n_picked
-        covered = np.zeros(len(idx), dtype=bool)
-        workers = -1 if len(idx) > _PARALLEL_QUERY else 1
-        for tree in (*kept, new_tree):
-            if tree is not None and tree.n:
-                d, _ = tree.query(points[idx], k=1, distance_upper_bound=s, workers=workers)
-                covered |= d < s
-        free = idx[~covered]
-        # Rounds: every cell of the phase keeps its first free point, which covers
-        # the cell's points within s; until no cell has a free point left.
-        while len(free):
-            k = key[free]
-            new_run = np.r_[True, k[1:] != k[:-1]]
-            picks = free[new_run]
-            picked.append(picks)
-            n_picked += len(picks)
-            pick_of = points[picks][np.cumsum(new_run) - 1]
-            d2 = ((points[free] - pick_of) ** 2).sum(axis=1)
-            free = free[d2 >= s * s]
-    if not picked:
-        return np.zeros(0, dtype=np.int64)
-    return np.sort(np.concatenate(picked))
+def _select(points: np.ndarray, spacing_m: float, prior: np.ndarray) -> np.ndarray:
+    """Indices (ascending) of the points kept by the greedy: none closer than spacing_m to one kept before it or to
+    ``prior`` ((m, 3), kept before)."""
+    from clearance.server.native import _native
+
+    out = np.empty(len(points), dtype=np.uint8)
+    try:
+        _native.spacing_select(points, spacing_m, prior, out)
+    except ValueError as exc:
+        raise InvalidInput(f"downsample: {exc}; crop the cloud first or use a larger spacing") from None
+    return np.flatnonzero(out)
 
 
 def downsample_indices(points: np.ndarray, spacing_m: float = GRID_SPACING_M) -> np.ndarray:
@@ -145,13 +108,17 @@ def downsample_indices(points: np.ndarray, spacing_m: float = GRID_SPACING_M) ->
 
     points : (n, 3) float64, metres, any frame. See the module docstring for the guarantees.
     """
-    return _select(np.ascontiguousarray(points, dtype=np.float64), _check_spacing(spacing_m), ())
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    return _select(pts, _check_spacing(spacing_m), _NONE)
 
 
 def downsample(points: np.ndarray, spacing_m: float = GRID_SPACING_M) -> np.ndarray:
     """(m, 3) float64: the points kept by downsample_indices."""
-    pts = np.ascontiguousarray(points, dtype=np.float64)
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     return pts[downsample_indices(pts, spacing_m)]
+
+
+_NONE = np.zeros((0, 3))
 
 
 class SpacingFilter:
@@ -165,21 +132,16 @@ class SpacingFilter:
         self.spacing_m = _check_spacing(spacing_m)
         self._chunks: list[np.ndarray] = []
         self._n = 0
-        self._tree: cKDTree | None = None
-        self._tree_n = 0
 
     def __len__(self) -> int:
         return self._n
 
     def add(self, points: np.ndarray) -> np.ndarray:
         """Add (m, 3) points; returns the ones newly kept ((k, 3) float64)."""
-        pts = np.ascontiguousarray(points, dtype=np.float64)
+        pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         if not len(pts):
             return pts
-        if self._tree_n != self._n:
-            self._tree = cKDTree(self.points())
-            self._tree_n = self._n
-        got = pts[_select(pts, self.spacing_m, () if self._tree is None else (self._tree,))]
+        got = pts[_select(pts, self.spacing_m, self.points())]
         if len(got):
             self._chunks.append(got)
             self._n += len(got)

@@ -9,7 +9,9 @@ pixels are not on the pinhole rays (rectify it first: image_proc's
 ``rectify`` node, or a driver's ``image_rect_raw``). ``depth_points(img, cam)``
 then gives, vectorised, the points of the valid pixels in the image's (optical)
 frame: x right, y down, z forward, metres, ``(u - cx) z / fx``, ``(v - cy) z / fy``,
-``z``; zero, NaN and infinite depths (no return) dropped.
+``z``; zero, NaN and infinite depths (no return) dropped. ``depth_points_world(img, cam,
+T_world_camera, crop)`` does the same and places the points in the world and crops them in one pass in C
+(server/native/framecrop.c; the same points bit for bit): the bridge's path.
 
 Every refusal is a ``DepthImageError`` with a ``cause`` (one of CAUSES), so a
 stream of bad images can be logged once per cause.
@@ -41,7 +43,7 @@ class Camera:
     """A pinhole camera: image size (pixels), intrinsics (pixels), the frame of its images.
 
     rays : (height * width, 2) float64, (u - cx) / fx and (v - cy) / fy of every pixel in row-major order
-    (a point at depth z is ``(rx z, ry z, z)``).
+    (a point at depth z is ``(rx z, ry z, z)``); ray_u (width,), ray_v (height,) the same per column and row.
     """
 
     width: int
@@ -52,6 +54,8 @@ class Camera:
     cy: float
     frame_id: str = ""
     rays: np.ndarray = field(init=False, repr=False)
+    ray_u: np.ndarray = field(init=False, repr=False)
+    ray_v: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         u = (np.arange(self.width) - self.cx) / self.fx
@@ -59,8 +63,11 @@ class Camera:
         rays = np.empty((self.height * self.width, 2))
         rays[:, 0] = np.tile(u, self.height)
         rays[:, 1] = np.repeat(v, self.width)
-        rays.setflags(write=False)
+        for a in (rays, u, v):
+            a.setflags(write=False)
         object.__setattr__(self, "rays", rays)
+        object.__setattr__(self, "ray_u", u)
+        object.__setattr__(self, "ray_v", v)
 
     @classmethod
     def from_info(cls, info: Any) -> "Camera":
@@ -88,8 +95,8 @@ class Camera:
             other.width, other.height, other.fx, other.fy, other.cx, other.cy)
 
 
-def depth_metres(img: Any) -> np.ndarray:
-    """(height * width,) float32 or float64 depth in metres of a depth Image, row-major; DepthImageError otherwise."""
+def _pixels(img: Any) -> tuple[str, float, int, int, int, Any]:
+    """(numpy kind, metres per unit, width, height, step, data) of a depth Image, checked; DepthImageError otherwise."""
     enc = str(img.encoding)
     if enc not in ENCODINGS:
         raise DepthImageError("encoding", f"Image: encoding {enc!r}: expected a depth image, one of "
@@ -106,11 +113,23 @@ def depth_metres(img: Any) -> np.ndarray:
     n = len(data)
     if n != step * h:
         raise DepthImageError("size", f"Image: data: expected step x height = {step} x {h} = {step * h} bytes, got {n}")
+    return kind, scale, w, h, step, data
+
+
+def depth_metres(img: Any) -> np.ndarray:
+    """(height * width,) float32 depth in metres of a depth Image, row-major; DepthImageError otherwise."""
+    kind, scale, w, h, step, data = _pixels(img)
     dt = np.dtype(kind).newbyteorder(">" if img.is_bigendian else "<")
-    px = np.ndarray((h, w), dtype=dt, buffer=data, strides=(step, size))
+    px = np.ndarray((h, w), dtype=dt, buffer=data, strides=(step, int(kind[1])))
     if kind == "u2":
         return px.astype(np.float32).reshape(-1) * np.float32(scale)
     return px.astype(np.float32).reshape(-1)
+
+
+def _check_fits(img: Any, cam: Camera) -> None:
+    if (int(img.width), int(img.height)) != (cam.width, cam.height):
+        raise DepthImageError("size", f"Image: {int(img.width)} x {int(img.height)} pixels, but its CameraInfo says "
+                                      f"{cam.width} x {cam.height}")
 
 
 def depth_points(img: Any, cam: Camera) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], int]:
@@ -118,9 +137,7 @@ def depth_points(img: Any, cam: Camera) -> tuple[tuple[np.ndarray, np.ndarray, n
 
     DepthImageError when the image does not fit the camera (size) or cannot be read.
     """
-    if (int(img.width), int(img.height)) != (cam.width, cam.height):
-        raise DepthImageError("size", f"Image: {int(img.width)} x {int(img.height)} pixels, but its CameraInfo says "
-                                      f"{cam.width} x {cam.height}")
+    _check_fits(img, cam)
     z = depth_metres(img)
     valid = np.flatnonzero((z > 0) & np.isfinite(z))  # 0: no return (16UC1); NaN / inf: no return (32FC1)
     if not len(valid):
@@ -128,3 +145,36 @@ def depth_points(img: Any, cam: Camera) -> tuple[tuple[np.ndarray, np.ndarray, n
     zv = z[valid].astype(np.float64)
     r = cam.rays[valid]
     return (r[:, 0] * zv, r[:, 1] * zv, zv), int(len(z) - len(valid))
+
+
+@dataclass(frozen=True, eq=False)
+class WorldPoints:
+    """A depth image's points in the world: points_world (n, 3) float64, metres, row-major pixel order; pixels without
+    a return; points outside the crop; extent_m, the largest |coordinate| of the points."""
+
+    points_world: np.ndarray
+    no_return: int
+    outside: int
+    extent_m: float
+
+
+def depth_points_world(img: Any, cam: Camera, T_world_camera: np.ndarray, region: np.ndarray) -> WorldPoints:
+    """The points of a depth Image's pixels with a return, placed in the world and cropped in one pass (C).
+
+    T_world_camera : (4, 4) float64, the image's optical frame in the world. region : (11,) float64, a crop's table
+    (scan/cloudproc.py Crop.region). The points are depth_points' placed by T_world_camera (the same arithmetic,
+    bit for bit) and kept where Crop.mask is True. DepthImageError as depth_points, and "empty" when no pixel has a
+    depth.
+    """
+    from clearance.server.native import _native
+
+    _check_fits(img, cam)
+    kind, _, w, h, step, data = _pixels(img)
+    out = np.empty((w * h, 3), dtype=np.float64)
+    T = np.ascontiguousarray(T_world_camera, dtype=np.float64)
+    n, no_return, outside, extent = _native.depth_world(data, w, h, step, 0 if kind == "u2" else 1,
+                                                        bool(img.is_bigendian), cam.ray_u, cam.ray_v, T,
+                                                        np.ascontiguousarray(region, dtype=np.float64), out)
+    if no_return == w * h:
+        raise DepthImageError("empty", f"Image: none of its {w * h} pixels has a depth (all zero or NaN)")
+    return WorldPoints(out[:n], int(no_return), int(outside), float(extent))

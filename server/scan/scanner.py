@@ -429,8 +429,8 @@ def simulated_environment_cloud(scene_or_params: object = None, seed: int = 0) -
     scene (clearance.server.scene.Scene: its first robot is the crane in the
     scan, parked at PARKED_Q). seed : the range noise. The occluded regions
     (the box's back and far side, the floor behind it) have no points. The
-    paper's set-up gives about 3600 points at 3 cm (a guaranteed minimum
-    spacing packs fewer points than a 3 cm grid; 2.4 cm gives about 5500)
+    paper's set-up gives about 4000 points at 3 cm (a guaranteed minimum
+    spacing packs fewer points than a 3 cm grid)
     in about 0.3-0.4 s (ray casting is 0.3 s of it).
     """
     from clearance.server.scan.cloudproc import Crop, SelfFilter, process_points

@@ -33,6 +33,7 @@ class SensorFrame:
 
     origin_world : (3,) the sensor's origin (None: unknown, no shadow test). t_rel_ns : (n,) int64, each point's
     time since the stamp (None: all at the stamp). n_dropped : points without a return (NaN, zero depth).
+    n_outside : points the crop took before (a depth image cropped as it was placed: depth_points_world).
     """
 
     points_world: np.ndarray
@@ -40,10 +41,12 @@ class SensorFrame:
     origin_world: np.ndarray | None = None
     t_rel_ns: np.ndarray | None = None
     n_dropped: int = 0
+    n_outside: int = 0
 
     def subset(self, mask: np.ndarray) -> "SensorFrame":
         t = None if self.t_rel_ns is None else self.t_rel_ns[mask]
-        return SensorFrame(self.points_world[mask], self.stamp_ns, self.origin_world, t, self.n_dropped)
+        return SensorFrame(self.points_world[mask], self.stamp_ns, self.origin_world, t, self.n_dropped,
+                           self.n_outside + len(self.points_world) - int(np.count_nonzero(mask)))
 
 
 @dataclass
@@ -98,11 +101,12 @@ def process(frame: SensorFrame, *, crop: Any = None, spacing_m: float | None = N
 
     stamped : the robot's filter (None: nothing is removed as the robot's). pose : the cropped frame -> (Q (G, dof),
     group (n,) or None), or None to leave this frame unfiltered; default stamped.joint_states, which raises
-    StampOutOfRange when the buffer cannot pose the frame (so does this, then).
+    StampOutOfRange when the buffer cannot pose the frame (so does this, then). A frame cropped before (n_outside)
+    counts its points in n_in.
     """
     from clearance.server.scan.cloudproc import downsample
 
-    n_in = len(frame.points_world)
+    n_in = len(frame.points_world) + frame.n_outside
     if crop is not None:
         frame = frame.subset(crop.mask(frame.points_world))
     res = FrameResult(frame.points_world, n_in, len(frame.points_world))
