@@ -15,7 +15,10 @@ Three parts (``--part``, default all):
   self-filter at each frame's stamp, a crop around the table, 3 cm spacing), a camera stand-in (this module,
   ``--camera-child``: 16UC1 640 x 480 frames at 30 Hz of the arm at rest, re-stamped as sent, CameraInfo, joint
   states at 100 Hz), and this process querying the arm's pairs at 100 Hz, in blocks without and with frames.
-  Figures: frame stamp to swap (the bridge's counters), the bridge's CPU, the query p99 ratio.
+  Where SCHED_FIFO is permitted: the querier at 40, the server at 20, the bridge and the camera stand-in at
+  ``--bridge-priority`` (10: the sensor pipeline below the distance server, above everything else; a bridge at
+  the server's own priority holds a core a whole frame long while a query waits). Figures: frame stamp to swap
+  (the bridge's counters), the bridge's CPU, the query p99 ratio (and each block's p99).
 """
 from __future__ import annotations
 
@@ -53,6 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=WIDTH, help="the camera's pixels across (height: 3/4 of it)")
     parser.add_argument("--realtime", choices=("auto", "on", "off"), default="auto",
                         help="SCHED_FIFO for the server (20) and the querier (40) where permitted (e2e)")
+    parser.add_argument("--bridge-priority", type=int, default=10,
+                        help="with --realtime: the SCHED_FIFO priority of the bridge and the camera stand-in, below "
+                             "the server's 20 (0: normal scheduling); without: they run as this process does")
     g = parser.add_argument_group("the camera stand-in (run by the bench itself)")
     g.add_argument("--camera-child", action="store_true", help=argparse.SUPPRESS)
     g.add_argument("--connect", default=None, help=argparse.SUPPRESS)
@@ -264,6 +270,16 @@ def run_camera_child(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sched_preexec(priority: int) -> Any:
+    """A child's preexec_fn: SCHED_FIFO at ``priority``, or normal scheduling for 0 (not this process's FIFO)."""
+    def apply() -> None:
+        if priority > 0:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        else:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return apply
+
+
 def e2e_part(args: argparse.Namespace) -> dict[str, Any]:
     """The processes of the module docstring, blocks without and with frames; the figures."""
     import numpy as np
@@ -280,6 +296,7 @@ def e2e_part(args: argparse.Namespace) -> dict[str, Any]:
     rt = args.realtime != "off" and realtime_permitted()
     if args.realtime == "on" and not rt:
         raise RuntimeError("--realtime on: SCHED_FIFO is not permitted here")
+    pipeline = _sched_preexec(args.bridge_priority) if rt else None
     scene, path = "sensebench", resolve_scene_path("iiwa_table")
     ep, ros_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     tmp = tempfile.mkdtemp(prefix="clearance-sense-bench-")
@@ -300,6 +317,7 @@ def e2e_part(args: argparse.Namespace) -> dict[str, Any]:
         return procs[name]
 
     lat: dict[str, list[float]] = {"idle": [], "frames": []}
+    block_p99: dict[str, list[float]] = {"idle": [], "frames": []}
     cpu: dict[str, dict[str, float]] = {"idle": {}, "frames": {}}
     wall = {"idle": 0.0, "frames": 0.0}
     load = [os.getloadavg()[0]]
@@ -310,11 +328,11 @@ def e2e_part(args: argparse.Namespace) -> dict[str, Any]:
         start("bridge", [*me, "ros2", "--connect", ep, "--scene-name", scene, "--ros-listen", ros_ep, "--scene", path,
                          "--robot", "iiwa", "--cloud-topic", "", "--depth-topic", "/camera/depth/image_rect_raw",
                          "--frame-pose", pose, "--no-crop", "--crop-box=" + CROP_BOX, "--pairs-like", "table",
-                         "--self-padding-m", str(PAD_M), "--stats-out", stats_path])
+                         "--self-padding-m", str(PAD_M), "--stats-out", stats_path], preexec_fn=pipeline)
         wait_for_log(logs["bridge"], "; ready", procs["bridge"], 120.0)
         cam = start("camera", [sys.executable, "-m", "clearance.server.bench.sense", "--camera-child",
                                "--connect", ros_ep, "--width", str(args.width), "--camera-hz", str(args.camera_hz)],
-                    stdin=subprocess.PIPE, text=True)
+                    stdin=subprocess.PIPE, text=True, preexec_fn=pipeline)
         wait_for_log(logs["camera"], "; ready", cam, 300.0)
         if rt:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(40))
@@ -338,6 +356,7 @@ def e2e_part(args: argparse.Namespace) -> dict[str, Any]:
                     DistanceReply.decode(c.call(keys.distance(scene), payload, querier=querier))
                     lat[kind].append(time.perf_counter() - t0)
                 wall[kind] += time.monotonic() - w0
+                block_p99[kind].append(round(_pct(lat[kind][-n_block:], 99) * 1e3, 3))
                 c1 = {n: _cpu_s(p.pid) for n, p in procs.items()}
                 for n in c0:
                     cpu[kind][n] = cpu[kind].get(n, 0.0) + c1[n] - c0[n]
@@ -360,11 +379,13 @@ def e2e_part(args: argparse.Namespace) -> dict[str, Any]:
     with open(stats_path) as f:
         bridge = json.load(f)
     out: dict[str, Any] = {"pixels": args.width * (args.width * 3 // 4), "camera_hz": args.camera_hz, "sched_fifo": rt,
+                           "bridge_priority": args.bridge_priority if rt else None,
                            "load_average_1min_start_end": load}
     for kind in ("idle", "frames"):
         out[f"query_{kind}_p50_ms"] = _pct(lat[kind], 50) * 1e3
         out[f"query_{kind}_p99_ms"] = _pct(lat[kind], 99) * 1e3
         out[f"cpu_{kind}_percent"] = {n: round(100.0 * v / wall[kind], 1) for n, v in cpu[kind].items()}
+        out[f"query_{kind}_p99_ms_per_block"] = block_p99[kind]
     out["p99_ratio"] = out["query_frames_p99_ms"] / out["query_idle_p99_ms"]
     for k in ("clouds_in", "clouds_swapped", "clouds_superseded", "clouds_dropped", "points_kept_last",
               "self_contained_last", "self_shadowed_last", "dropped_by_cause"):

@@ -109,33 +109,56 @@ typedef struct {
     double extent;
 } DepthJob;
 
-static void depth_run(DepthJob *J) {
-    const double *T = J->T;
-    int size = J->f32 ? 4 : 2;
-    double *o = J->out, extent = 0.0;
-    for (Py_ssize_t v = 0; v < J->height; v++) {
-        const unsigned char *row = J->data + v * J->step;
-        double ry = J->rv[v];
+/* A row's depths in metres (0: no return) into z. */
+static void row_depths(const DepthJob *J, const unsigned char *restrict row, double *restrict z) {
+    if (!J->f32 && !J->swap) { /* 16UC1 little-endian, the usual case: a loop the compiler vectorises */
+        const float mm_m = J->mm;
         for (Py_ssize_t u = 0; u < J->width; u++) {
-            double z = depth_at(row + u * size, J->f32, J->swap, J->mm);
-            if (!(z > 0.0)) {
-                J->no_return++;
-                continue;
+            uint16_t mm;
+            memcpy(&mm, row + 2 * u, 2);
+            z[u] = (double)((float)mm * mm_m);
+        }
+        return;
+    }
+    for (Py_ssize_t u = 0; u < J->width; u++) z[u] = depth_at(row + u * (J->f32 ? 4 : 2), J->f32, J->swap, J->mm);
+}
+
+/* Row by row: the depths, the world points of the whole row (vectorised arithmetic), then the ones with a return
+ * and in the region written out in order. */
+static void depth_run(DepthJob *J, double *buf) {
+    const double T0 = J->T[0], T1 = J->T[1], T2 = J->T[2], T3 = J->T[3], T4 = J->T[4], T5 = J->T[5], T6 = J->T[6],
+                 T7 = J->T[7], T8 = J->T[8], T9 = J->T[9], T10 = J->T[10], T11 = J->T[11];
+    const Py_ssize_t w = J->width;
+    double *restrict z = buf, *restrict wx = buf + w, *restrict wy = buf + 2 * w, *restrict wz = buf + 3 * w;
+    const double *restrict ru = J->ru;
+    double *o = J->out, extent = 0.0;
+    Py_ssize_t no_return = 0, outside = 0;
+    for (Py_ssize_t v = 0; v < J->height; v++) {
+        row_depths(J, J->data + v * J->step, z);
+        const double ry = J->rv[v];
+        for (Py_ssize_t u = 0; u < w; u++) {
+            double x = ru[u] * z[u], y = ry * z[u];
+            wx[u] = T0 * x + T1 * y + T2 * z[u] + T3;
+            wy[u] = T4 * x + T5 * y + T6 * z[u] + T7;
+            wz[u] = T8 * x + T9 * y + T10 * z[u] + T11;
+        }
+        for (Py_ssize_t u = 0; u < w; u++) {
+            if (!(z[u] > 0.0)) {
+                no_return++;
+            } else if (!in_region(&J->R, wx[u], wy[u], wz[u])) {
+                outside++;
+            } else {
+                o[0] = wx[u], o[1] = wy[u], o[2] = wz[u];
+                o += 3;
+                double a = fabs(wx[u]), b = fabs(wy[u]), c = fabs(wz[u]);
+                a = a > b ? a : b;
+                a = a > c ? a : c;
+                extent = a > extent ? a : extent;
             }
-            double x = J->ru[u] * z, y = ry * z;
-            double wx = T[0] * x + T[1] * y + T[2] * z + T[3];
-            double wy = T[4] * x + T[5] * y + T[6] * z + T[7];
-            double wz = T[8] * x + T[9] * y + T[10] * z + T[11];
-            if (!in_region(&J->R, wx, wy, wz)) {
-                J->outside++;
-                continue;
-            }
-            o[0] = wx, o[1] = wy, o[2] = wz;
-            o += 3;
-            extent = fmax(extent, fmax(fabs(wx), fmax(fabs(wy), fabs(wz))));
         }
     }
     J->n_out = (o - J->out) / 3;
+    J->no_return = no_return, J->outside = outside;
     J->extent = extent;
 }
 
@@ -173,9 +196,15 @@ PyObject *depth_world(PyObject *mod, PyObject *args) {
     J.f32 = kind, J.mm = 0.001f;
     J.swap = big ? 1 : 0; /* the extension is built for little-endian hosts (format_is's convention) */
     region_of(v[4].buf, &J.R);
+    double *buf = PyMem_RawMalloc(4 * (size_t)J.width * sizeof(double));
+    if (!buf) {
+        PyErr_NoMemory();
+        goto done;
+    }
     Py_BEGIN_ALLOW_THREADS
-    depth_run(&J);
+    depth_run(&J, buf);
     Py_END_ALLOW_THREADS
+    PyMem_RawFree(buf);
     result = Py_BuildValue("(nnnd)", J.n_out, J.no_return, J.outside, J.extent);
 done:
     for (int k = 0; k < 6; k++)
