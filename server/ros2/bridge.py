@@ -4,7 +4,9 @@ In:
 - ``sensor_msgs/msg/PointCloud2`` on ``--cloud-topic``: each message becomes the
   server's live layer ``--cloud`` (world frame). x, y, z of any
   layout (pointcloud2.py), NaN points dropped, placed in the world by
-  ``--frame-pose FRAME=...`` (frame_id -> T_world_frame), cropped, the robot's
+  ``--frame-pose FRAME=...`` (frame_id -> T_world_frame) or, for a sensor on
+  the robot, by ``--frame-link FRAME=LINK:...`` (the link posed at the frame's
+  stamp, per time block: scan/mounts.py), cropped, the robot's
   own points removed at the cloud's stamp (per time block when the points carry
   their own times: Ouster ``t``, Velodyne ``time``), downsampled to ``--spacing-m``,
   and put to the server (an atomic replace: queries see the old cloud or the
@@ -238,6 +240,7 @@ class Bridge(Lifecycle):
         self.put_pairs = {layer: live_pairs(layer, a.pair, a.pairs_like, objs) for layer in (a.cloud, a.depth_cloud)}
         if a.robot:
             self._load_robot(objs)
+        self.mounts = self._mounts()
         self.node = Ros2Node(self._ros_side(), node=a.node_name, namespace=a.ros_namespace, domain_id=a.domain_id,
                              style=a.key_style, distro=a.ros_distro)
         self._declare()
@@ -278,6 +281,21 @@ class Bridge(Lifecycle):
                  a.robot, len(self.self_filter.pieces), len(self.self_filter.links), pad,
                  f" ({len(pads)} links their own)" if pads else "", "off" if a.no_shadow else "on",
                  "stamp" if a.filter_at == "stamp" else "latest joint state")
+
+    def _mounts(self) -> Any:
+        """The --frame-link frames (scan/mounts.py LinkFrames; none without them)."""
+        from clearance.server.scan.mounts import LinkFrames
+
+        a = self.args
+        if a.frame_link and self.model is None:
+            raise InvalidInput("--frame-link needs --robot (the robot whose link carries the frame)")
+        if not a.frame_link:
+            return {}
+        mounts = LinkFrames.parse(self.model, a.frame_link, taken=(*self.frames.poses, a.world_frame))
+        for fl in mounts.frames.values():
+            log.info("frame %r on link %r of robot %r: placed by the link at each frame's %s", fl.frame_id, fl.link,
+                     a.robot, "stamp" if a.filter_at == "stamp" else "latest joint state")
+        return mounts
 
     def _ros_side(self) -> Any:
         """The Zenoh session of the ROS graph: its own when a --ros-* transport flag is given, else the server's."""
@@ -385,6 +403,8 @@ class Bridge(Lifecycle):
         except Exception as exc:
             return self._drop("cdr", f"{a.cloud_topic}: not a decodable PointCloud2 ({len(raw)} bytes; "
                                      f"{type(exc).__name__}: {exc})")
+        if str(msg.header.frame_id) in self.mounts:
+            return self._ingest_mounted(msg, info)
         try:
             pts, n_bad, t_rel = timed_points_world(msg, self.frames, time_field_of(msg, a.point_time_field))
             T = self.frames.T_world(str(msg.header.frame_id))
@@ -393,9 +413,55 @@ class Bridge(Lifecycle):
         frame = SensorFrame(pts, stamp_ns(msg), T[:3, 3].copy(), t_rel, n_bad)
         return self._put_layer(a.cloud_topic, a.cloud, frame, info)
 
+    def _ingest_mounted(self, msg: Any, info: SampleInfo) -> bool:
+        """A PointCloud2 in a frame on a robot link: posed at its stamp (per time block), placed by the link at those
+        joint states (each block by its own, its origin for the shadow test), then processed as any."""
+        from clearance.server.scan.pointcloud2 import (
+            CloudMessageError,
+            check_extent,
+            stamp_ns,
+            time_field_of,
+            timed_columns,
+        )
+        from clearance.server.scan.sensing import SensorFrame, place_mounted
+
+        a = self.args
+        frame_id = str(msg.header.frame_id)
+        try:
+            cols, n_bad, t_rel = timed_columns(msg, time_field_of(msg, a.point_time_field))
+        except CloudMessageError as exc:
+            return self._drop(exc.cause, f"{a.cloud_topic}: {exc}")
+        local = SensorFrame(np.empty((len(cols[0]), 0)), stamp_ns(msg), None, t_rel, n_bad)
+        posed = self._mount_pose(a.cloud_topic, frame_id, local)
+        if posed is None:
+            return False
+        T = self.mounts.T_world(frame_id, posed[0])
+        pts = place_mounted(cols, T, posed[1])
+        try:
+            check_extent(pts)
+        except CloudMessageError as exc:
+            return self._drop(exc.cause, f"{a.cloud_topic}: {exc}")
+        origin = T[0, :3, 3].copy() if posed[1] is None else T[:, :3, 3].copy()
+        frame = SensorFrame(pts, local.stamp_ns, origin, t_rel, n_bad, 0, posed)
+        return self._put_layer(a.cloud_topic, a.cloud, frame, info)
+
+    def _mount_pose(self, topic: str, frame_id: str, frame: Any) -> tuple[np.ndarray, np.ndarray | None] | None:
+        """The joint states that place a frame on a robot link (at its stamp, per time block); None when the buffer
+        cannot pose it: dropped and logged, whatever --unfiltered-ok says (a frame its link cannot place has no
+        place in the world)."""
+        from clearance.server.scan.joint_buffer import StampOutOfRange
+
+        try:
+            return self._pose(frame)
+        except StampOutOfRange as exc:
+            link = self.mounts.frames[frame_id.lstrip("/")].link
+            self._drop(f"mount_{exc.cause}", f"{topic}: frame {frame_id!r} on link {link!r} cannot be placed: the "
+                                             f"robot cannot be posed at the frame's stamp ({exc})")
+            return None
+
     def ingest_depth(self, raw: bytes, info: SampleInfo) -> bool:
         """Decode one depth Image, make it world points through the CameraInfo, cropped as they are placed (one pass
-        in C), self-filter, space and put it."""
+        in C), self-filter, space and put it. A camera on a robot link is placed by the link at the image's stamp."""
         from clearance.proto.checks import MAX_COORD_M
         from clearance.server.scan.depth_image import DepthImageError, depth_points_world
         from clearance.server.scan.pointcloud2 import CloudMessageError, stamp_ns
@@ -412,34 +478,43 @@ class Bridge(Lifecycle):
         if cam is None:
             return self._drop("no_camera_info", f"{a.depth_topic}: no usable CameraInfo on {self.camera_info_topic} "
                                                 "yet: the image cannot be made points")
-        frame_id = str(msg.header.frame_id) or cam.frame_id
+        frame_id, stamp, posed = str(msg.header.frame_id) or cam.frame_id, stamp_ns(msg), None
         try:
-            T = self.frames.T_world(frame_id)
+            if frame_id in self.mounts:
+                posed = self._mount_pose(a.depth_topic, frame_id, SensorFrame(np.empty((0, 3)), stamp))
+                if posed is None:
+                    return False
+                T = self.mounts.T_world(frame_id, posed[0])[0]
+            else:
+                T = self.frames.T_world(frame_id)
             got = depth_points_world(msg, cam, T, self.region)
         except (DepthImageError, CloudMessageError) as exc:
             return self._drop(exc.cause, f"{a.depth_topic}: {str(exc).replace('PointCloud2: ', 'Image: ')}")
         if got.extent_m > MAX_COORD_M:
             return self._drop("coordinates", f"{a.depth_topic}: Image: expected coordinates within +-{MAX_COORD_M:g} m "
                                              f"of the world origin, got |{got.extent_m:.6g}| m")
-        frame = SensorFrame(got.points_world, stamp_ns(msg), T[:3, 3].copy(), None, got.no_return, got.outside)
+        frame = SensorFrame(got.points_world, stamp, T[:3, 3].copy(), None, got.no_return, got.outside, posed)
         return self._put_layer(a.depth_topic, a.depth_cloud, frame, info, cropped=True)
 
     def _pose(self, frame: Any) -> tuple[np.ndarray, np.ndarray | None]:
         """The joint states to filter a frame at: at its stamp (waiting up to --joint-wait-s for the state after
         it), or the latest with --filter-at latest; StampOutOfRange when there are none."""
+        from clearance.server.scan.sensing import joint_states_of
+
         a = self.args
         if a.filter_at == "latest":
             got = self.joints.latest(a.joint_timeout_s)
             if got is None:
                 raise StampOutOfRange("no_joint_state", f"no joint state younger than {a.joint_timeout_s:g} s")
             return got[0][None, :], None
+        block_ns = max(int(a.time_block_s * 1e9), 1)
         try:
-            return self.stamped.joint_states(frame)
+            return joint_states_of(self.joints.buffer, frame, block_ns)
         except StampOutOfRange as exc:
             end = frame.stamp_ns + (int(frame.t_rel_ns.max()) if frame.t_rel_ns is not None else 0)
             if exc.cause not in ("too_new", "no_joint_state") or not self.joints.wait_for(end, a.joint_wait_s):
                 raise
-        return self.stamped.joint_states(frame)
+        return joint_states_of(self.joints.buffer, frame, block_ns)
 
     def _process(self, topic: str, frame: Any, crop: Any) -> Any:
         """sensing.process with the robot's filter; None when the frame is dropped (its cause logged)."""
@@ -657,6 +732,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "repeatable")
     c.add_argument("--frame-pose", action="append", metavar="FRAME=x,y,z[,qx,qy,qz,qw]", default=None,
                    help="T_world_FRAME of a frame_id the clouds come in (metres; quaternion scalar last); repeatable")
+    c.add_argument("--frame-link", action="append", metavar="FRAME=LINK:x,y,z[,qx,qy,qz,qw]", default=None,
+                   help="a frame_id fixed to a link of --robot (a wrist camera): T_LINK_FRAME; the frame is placed by "
+                        "the link at each frame's stamp; repeatable")
     c.add_argument("--world-frame", default="world", help="the frame_id of the world (no pose needed; the markers' frame)")
     add_processing_arguments(parser, default_area=True)
     rb = parser.add_argument_group("the robot")

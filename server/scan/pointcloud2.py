@@ -282,6 +282,14 @@ def _transform_columns(T: np.ndarray, cols: tuple[np.ndarray, np.ndarray, np.nda
     return out
 
 
+def timed_columns(msg: Any, time_field: str | None) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], int,
+                                                              np.ndarray | None]:
+    """((x, y, z) finite (n,) each in the message's frame, the points dropped as non-finite, each point's time since
+    the stamp ((n,) int64 ns) or None): a frame mounted on a robot link is placed after it is posed (scan/mounts.py)."""
+    cols, finite, n_bad = _finite_columns(msg)
+    return cols, n_bad, None if time_field is None else point_times_ns(msg, time_field, finite)
+
+
 def timed_points_world(msg: Any, frames: FrameTable,
                        time_field: str | None) -> tuple[np.ndarray, int, np.ndarray | None]:
     """points_world and, when ``time_field`` names a field, each point's time since the header stamp ((n,) int64 ns)."""

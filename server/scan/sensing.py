@@ -8,6 +8,12 @@ robot for it from a JointStateBuffer: at the stamp, or per time block of
 ``block_s`` (each block at its points' mean time) when the points carry times. ``process``
 then crops, self-filters and downsamples it. The ROS 2 bridge and ``clearance
 upload`` (a bag's cloud with the bag's joint states) share it.
+
+A frame mounted on a robot link (scan/mounts.py: a wrist camera) is posed
+first (``joint_states_of``), placed by its link at those joint states
+(``place_mounted``: each time block by its own, with its own origin), and
+carries them (``posed``), so the self-filter runs at the very states that
+placed it.
 """
 from __future__ import annotations
 
@@ -34,6 +40,8 @@ class SensorFrame:
     origin_world : (3,) the sensor's origin (None: unknown, no shadow test). t_rel_ns : (n,) int64, each point's
     time since the stamp (None: all at the stamp). n_dropped : points without a return (NaN, zero depth).
     n_outside : points the crop took before (a depth image cropped as it was placed: depth_points_world).
+    posed : (Q (G, dof), group (n,) int or None), the joint states that placed a mounted frame (None: posed by
+    ``process``'s pose); origin_world is then (G, 3) with a group, one origin per joint state.
     """
 
     points_world: np.ndarray
@@ -42,13 +50,17 @@ class SensorFrame:
     t_rel_ns: np.ndarray | None = None
     n_dropped: int = 0
     n_outside: int = 0
+    posed: tuple[np.ndarray, np.ndarray | None] | None = None
 
     def subset(self, mask: np.ndarray) -> "SensorFrame":
         """The frame's points where mask ((n,) bool) is True (np.compress: a quarter of boolean indexing's time)."""
         t = None if self.t_rel_ns is None else self.t_rel_ns[mask]
         pts = np.compress(mask, self.points_world, axis=0)
+        posed = self.posed
+        if posed is not None and posed[1] is not None:
+            posed = (posed[0], posed[1][mask])
         return SensorFrame(pts, self.stamp_ns, self.origin_world, t, self.n_dropped,
-                           self.n_outside + len(self.points_world) - len(pts))
+                           self.n_outside + len(self.points_world) - len(pts), posed)
 
 
 @dataclass
@@ -82,18 +94,50 @@ class StampedFilter:
 
     def joint_states(self, frame: SensorFrame) -> tuple[np.ndarray, np.ndarray | None]:
         """(Q (G, dof), group (n,) int or None) for the frame; StampOutOfRange when the buffer cannot pose it."""
-        if frame.t_rel_ns is None or not len(frame.t_rel_ns):
-            return self.buffer.at(frame.stamp_ns)[None, :], None
-        t = frame.t_rel_ns
-        blocks, group = np.unique((t - t.min()) // self.block_ns, return_inverse=True)
-        # each block at its points' mean time (a column block of one time: exactly that time)
-        mean = np.bincount(group, weights=t.astype(np.float64)) / np.bincount(group)
-        return self.buffer.at_many(frame.stamp_ns + np.round(mean).astype(np.int64)), group
+        return joint_states_of(self.buffer, frame, self.block_ns)
 
     def classify(self, frame: SensorFrame, Q: np.ndarray, group: np.ndarray | None) -> np.ndarray:
-        """(n,) codes of selffilter (KEPT, CONTAINED, SHADOWED) of the frame's points at Q."""
+        """(n,) codes of selffilter (KEPT, CONTAINED, SHADOWED) of the frame's points at Q (per group, with one
+        origin per group when the frame has them: a mounted sensor's time blocks)."""
         origin = frame.origin_world if self.shadow else None
-        return self.self_filter.classify(frame.points_world, Q, origin_world=origin, group=group)
+        if origin is None or np.ndim(origin) == 1:
+            return self.self_filter.classify(frame.points_world, Q, origin_world=origin, group=group)
+        if group is None:
+            return self.self_filter.classify(frame.points_world, Q, origin_world=origin[0])
+        codes = np.zeros(len(frame.points_world), dtype=np.uint8)
+        for g in range(len(Q)):  # the shadow test's origin moves with the link: one call per block
+            mine = np.flatnonzero(group == g)
+            if len(mine):
+                codes[mine] = self.self_filter.classify(frame.points_world[mine], Q[g], origin_world=origin[g])
+        return codes
+
+
+def joint_states_of(buffer: JointStateBuffer, frame: SensorFrame,
+                    block_ns: int = int(BLOCK_S * 1e9)) -> tuple[np.ndarray, np.ndarray | None]:
+    """(Q (G, dof), group (n,) int or None): the joint states at the frame's stamp, or one per time block of block_ns
+    (each at its points' mean time) when its points carry times; StampOutOfRange when the buffer cannot pose it."""
+    if frame.t_rel_ns is None or not len(frame.t_rel_ns):
+        return buffer.at(frame.stamp_ns)[None, :], None
+    t = frame.t_rel_ns
+    _, group = np.unique((t - t.min()) // block_ns, return_inverse=True)
+    # each block at its points' mean time (a column block of one time: exactly that time)
+    mean = np.bincount(group, weights=t.astype(np.float64)) / np.bincount(group)
+    return buffer.at_many(frame.stamp_ns + np.round(mean).astype(np.int64)), group
+
+
+def place_mounted(cols: tuple[np.ndarray, np.ndarray, np.ndarray], T_world_frame: np.ndarray,
+                  group: np.ndarray | None) -> np.ndarray:
+    """(n, 3) world points of a mounted frame's columns x, y, z ((n,) each, frame coordinates) placed by
+    T_world_frame (G, 4, 4), point i by T_world_frame[group[i]] (group None: G = 1)."""
+    from clearance.server.scan.pointcloud2 import transform_columns
+
+    if group is None:
+        return transform_columns(T_world_frame[0], cols)
+    out = np.empty((len(cols[0]), 3), dtype=np.float64)
+    for g in range(len(T_world_frame)):
+        mine = np.flatnonzero(group == g)
+        out[mine] = transform_columns(T_world_frame[g], tuple(c[mine] for c in cols))
+    return out
 
 
 def process(frame: SensorFrame, *, crop: Any = None, spacing_m: float | None = None,
@@ -104,7 +148,7 @@ def process(frame: SensorFrame, *, crop: Any = None, spacing_m: float | None = N
     stamped : the robot's filter (None: nothing is removed as the robot's). pose : the cropped frame -> (Q (G, dof),
     group (n,) or None), or None to leave this frame unfiltered; default stamped.joint_states, which raises
     StampOutOfRange when the buffer cannot pose the frame (so does this, then). A frame cropped before (n_outside)
-    counts its points in n_in.
+    counts its points in n_in; a frame that carries its joint states (posed: mounted) is filtered at those.
     """
     from clearance.server.scan.cloudproc import downsample
 
@@ -112,10 +156,10 @@ def process(frame: SensorFrame, *, crop: Any = None, spacing_m: float | None = N
     if crop is not None:
         frame = frame.subset(crop.mask(frame.points_world))
     res = FrameResult(frame.points_world, n_in, len(frame.points_world))
-    posed = None
-    if stamped is not None and len(frame.points_world):
+    posed = frame.posed
+    if posed is None and stamped is not None and len(frame.points_world):
         posed = (pose or stamped.joint_states)(frame)
-    if posed is not None:
+    if posed is not None and stamped is not None:
         Q, group = posed
         t0 = time.perf_counter()
         codes = stamped.classify(frame, Q, group)

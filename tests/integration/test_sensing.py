@@ -40,6 +40,11 @@ CAM = Camera(160, 120, 130.0, 130.0, 79.5, 59.5, "cam_optical")
 _T = look_at([1.5, 0.75, 1.0], [0.35, 0.0, 0.45])
 FRAME_POSE = "cam_optical=" + ",".join(f"{v:.17g}" for v in [*_T[:3, 3], *Rotation.from_matrix(_T[:3, :3]).as_quat()])
 T_WORLD_CAM = parse_frame_pose(FRAME_POSE)[1]  # as the bridge reads it
+# A wrist camera on iiwa_link_7: beside the link's cylinder (r 5 cm; its origin inside the 1 cm shadow padding, so
+# that piece is left out of the shadow test), looking along the tool, tilted 20 degrees toward it (the tool in view).
+_R_LINK_WRIST = Rotation.from_euler("y", -20.0, degrees=True)
+WRIST_LINK = "wrist_optical=iiwa_link_7:0.055,0,0.04," + ",".join(f"{v:.17g}" for v in _R_LINK_WRIST.as_quat())
+T_LINK7_WRIST = parse_frame_pose("x=" + WRIST_LINK.split(":", 1)[1])[1]
 TOPICS = {"depth": "/s/cam/depth/image_rect_raw", "info": "/s/cam/depth/camera_info", "points": "/s/points",
           "joints": "/s/joint_states", "markers": "/s/markers", "distances": "/s/distances"}
 Q0 = np.deg2rad([10.0, 30.0, -10.0, -80.0, 10.0, 60.0, 0.0])
@@ -95,10 +100,10 @@ class Robot:
 
     def q_interpolated(self, stamps_ns) -> np.ndarray:
         """(G, dof): each joint interpolated linearly between the published samples around each stamp."""
-        with self.lock:
-            t = np.array([s[0] for s in self.samples], dtype=np.float64)
+        with self.lock:  # times relative to T_START in integer ns first: float64 epoch ns are 256 ns coarse
+            t = (np.array([s[0] for s in self.samples], dtype=np.int64) - T_START).astype(np.float64)
             Q = np.array([s[1] for s in self.samples])
-        s = np.asarray(stamps_ns, dtype=np.float64).reshape(-1)
+        s = (np.asarray(stamps_ns, dtype=np.int64).reshape(-1) - T_START).astype(np.float64)
         assert t[0] <= s.min() and s.max() <= t[-1]
         return np.stack([np.interp(s, t, Q[:, k]) for k in range(Q.shape[1])], axis=1)
 
@@ -121,7 +126,7 @@ def world(tmp_path_factory):
             "points": peer.publisher(TOPICS["points"], "sensor_msgs/msg/PointCloud2", "itest_lidar")}
     bridge = Bridge(Path(tmp / "bridge.log"), daemon, "--ros-connect", peer.endpoint, "--scene", SCENE_FILE,
                     "--robot", "iiwa", "--frame-pose", FRAME_POSE, "--no-crop", "--spacing-m", "0",
-                    "--self-padding-m", str(PAD), "--pairs-like", "table", "--rate-hz", "5",
+                    "--self-padding-m", str(PAD), "--pairs-like", "table", "--rate-hz", "5", "--frame-link", WRIST_LINK,
                     "--depth-topic", TOPICS["depth"], "--cloud-topic", TOPICS["points"], "--cloud", "lidar",
                     "--joint-topic", TOPICS["joints"], "--markers-topic", TOPICS["markers"],
                     "--distances-topic", TOPICS["distances"])
@@ -257,6 +262,129 @@ def test_a_spinning_lidars_points_are_filtered_at_their_own_times(world):
     # posed at the stamp alone, the later blocks would have been filtered otherwise (the arm had moved)
     at_stamp = world["sf"].classify(p_world, Q[0], origin_world=T_WORLD_CAM[:3, 3])
     assert ((at_stamp != codes) & (block > 0)).sum() > 20
+
+
+# ------------------------------------------------------------------ a camera on the robot
+def link7_oracle(world, Q):
+    """T_world_iiwa_link_7 (G, 4, 4) from pinocchio (kinematics we did not write) at joint states Q (G, dof)."""
+    from urdf_oracles import pinocchio_frames
+
+    arm = world["arm"]
+    F = pinocchio_frames(arm.robot.path, arm.tree, np.asarray(Q))
+    return F[:, arm.tree.link_index("iiwa_link_7")]
+
+
+def wrist_depth(world, t_ns):
+    """A depth image of the wrist camera at the arm's true pose at t_ns (the scene and the arm seen from the wrist)."""
+    sf, robot = world["sf"], world["robot"]
+    q = q_true(t_ns)
+    cam = DepthCamera(CAM, link7_oracle(world, q[None])[0] @ T_LINK7_WRIST, noise_m=0.01)
+    cam.static(scene_solids())
+    frames = sf.link_frames(q[None])[0]
+    depth = cam.render(solids_of_pieces(sf.pieces, frames, sf.links), np.random.default_rng(t_ns % 2**32))
+    T = robot.T
+    return T["sensor_msgs/msg/Image"](header=robot.header(t_ns, "wrist_optical"), height=CAM.height, width=CAM.width,
+                                      encoding="16UC1", is_bigendian=0, step=CAM.width * 2,
+                                      data=np.frombuffer(depth_u16(depth).tobytes(), dtype=np.uint8))
+
+
+def test_a_wrist_camera_is_placed_by_its_link_at_the_images_stamp_and_its_arm_filtered(world):
+    """--frame-link: the image's points placed by iiwa_link_7 posed at the stamp (interpolated joint states; the
+    link's pose from pinocchio), the arm's own points (the tool in view) removed point for point as brute force does
+    from the moving camera's origin; the link holding the camera is left out of the shadow test."""
+    robot, pubs = world["robot"], world["pubs"]
+    wait_until(lambda: len(robot.samples) > 50, 10, "joint states")
+    publish(pubs["info"], camera_info(robot.T))
+    time.sleep(0.3)
+    t_f = time.time_ns() - LATENCY_NS
+    img = wrist_depth(world, t_f)
+    got = put_and_get(world, "camera", lambda: publish(pubs["depth"], img))
+    z = np.frombuffer(img.data.tobytes(), "<u2").astype(np.float32) * np.float32(0.001)
+    ok = z > 0
+    zv = z[ok].astype(np.float64)
+    p_cam = np.c_[CAM.rays[ok, 0] * zv, CAM.rays[ok, 1] * zv, zv]
+    Q = robot.q_interpolated([t_f])
+    T_world_wrist = link7_oracle(world, Q)[0] @ T_LINK7_WRIST
+    p_world = p_cam @ T_world_wrist[:3, :3].T + T_world_wrist[:3, 3]
+    sf = world["sf"]
+    codes = np.zeros(len(p_world), np.uint8)
+    codes[:], margin = selffilter_oracle.classify(sf, p_world, Q[0], T_world_wrist[:3, 3])
+    sure = margin > 1e-6
+    d, i = cKDTree(p_world).query(got)
+    assert d.max() < 1e-9  # every kept point is an input point, placed where the link was at the stamp
+    assert not (sure[i] & (codes[i] != 0)).any()
+    want = np.flatnonzero(sure & (codes == 0))
+    assert cKDTree(got).query(p_world[want])[0].max() < 1e-9
+    assert (codes == 1).sum() > 100  # the tool was in view and is gone
+    sf.classify(p_world[:1], Q[0], origin_world=T_world_wrist[:3, 3])
+    assert any("iiwa_link_7" in s for s in sf.origin_inside)  # the camera's own link: no shadow test from inside it
+    # placed by the frame pose at the latest state instead, the image would sit elsewhere: the stamp mattered
+    T_late = link7_oracle(world, robot.q_interpolated([robot.samples[-1][0]]))[0] @ T_LINK7_WRIST
+    assert np.abs(T_late[:3, 3] - T_world_wrist[:3, 3]).max() > 0.003
+
+
+def test_a_lidar_on_the_arm_places_each_time_block_by_its_own_link_pose(world):
+    """A PointCloud2 in the wrist frame whose column blocks were seen 40 ms apart: each block placed by the link at
+    its own time, and filtered there from that block's origin."""
+    robot = world["robot"]
+    t_f = time.time_ns() - 4 * BLOCK_NS - LATENCY_NS
+    blocks = 4
+    cols = np.arange(CAM.width) * blocks // CAM.width
+    depth = np.full((CAM.height, CAM.width), np.nan, np.float32)
+    for b in range(blocks):  # each block as the wrist camera saw it at its time (the link moved in between)
+        raw = np.frombuffer(wrist_depth(world, t_f + b * BLOCK_NS).data.tobytes(), "<u2").reshape(CAM.height, -1)
+        zb = raw.astype(np.float32) * np.float32(0.001)
+        zb[raw == 0] = np.nan
+        depth[:, cols == b] = zb[:, cols == b]
+    z = depth.reshape(-1)
+    p_cam = np.c_[CAM.rays[:, 0] * z, CAM.rays[:, 1] * z, z].astype(np.float32)
+    t_rel = np.tile(cols * BLOCK_NS + 1000, CAM.height).astype("<u4")
+    dt = np.dtype({"names": ["x", "y", "z", "t"], "formats": ["<f4", "<f4", "<f4", "<u4"], "offsets": [0, 4, 8, 12],
+                   "itemsize": 16})
+    rec = np.zeros(len(z), dt)
+    rec["x"], rec["y"], rec["z"], rec["t"] = p_cam[:, 0], p_cam[:, 1], p_cam[:, 2], t_rel
+    T = robot.T
+    PF = T["sensor_msgs/msg/PointField"]
+    msg = T["sensor_msgs/msg/PointCloud2"](
+        header=robot.header(t_f, "wrist_optical"), height=CAM.height, width=CAM.width,
+        fields=[PF(name=n, offset=o, datatype=d, count=1) for n, o, d in (("x", 0, 7), ("y", 4, 7), ("z", 8, 7),
+                                                                          ("t", 12, 6))],
+        is_bigendian=False, point_step=16, row_step=16 * CAM.width, data=np.frombuffer(rec.tobytes(), np.uint8),
+        is_dense=False)
+    got = put_and_get(world, "lidar", lambda: publish(world["pubs"]["points"], msg))
+    ok = np.isfinite(p_cam).all(axis=1)
+    block = cols[np.tile(np.arange(CAM.width), CAM.height)][ok]
+    Q = robot.q_interpolated(t_f + np.arange(blocks) * BLOCK_NS + 1000)
+    T_blocks = link7_oracle(world, Q) @ T_LINK7_WRIST
+    pc = p_cam[ok].astype(np.float64)
+    p_world = np.einsum("nij,nj->ni", T_blocks[block, :3, :3], pc) + T_blocks[block, :3, 3]
+    sf = world["sf"]
+    codes, margin = np.zeros(len(pc), np.uint8), np.zeros(len(pc))
+    for g in range(blocks):
+        mine = block == g
+        codes[mine], margin[mine] = selffilter_oracle.classify(sf, p_world[mine], Q[g], T_blocks[g, :3, 3])
+    sure = margin > 1e-6
+    d, i = cKDTree(p_world).query(got)
+    assert d.max() < 1e-9
+    assert not (sure[i] & (codes[i] != 0)).any()
+    want = np.flatnonzero(sure & (codes == 0))
+    assert cKDTree(got).query(p_world[want])[0].max() < 1e-9
+    assert (codes == 1).sum() > 100
+    # placed by the stamp's link pose alone, the later blocks would have been elsewhere
+    T0 = T_blocks[0]
+    at_stamp = pc @ T0[:3, :3].T + T0[:3, 3]
+    assert np.linalg.norm(at_stamp[block == 3] - p_world[block == 3], axis=1).min() > 1e-3
+
+
+def test_a_wrist_image_its_link_cannot_be_posed_for_is_dropped_and_logged(world):
+    bridge, pubs, client = world["bridge"], world["pubs"], world["client"]
+    before = layer(client, "camera")
+    publish(pubs["depth"], wrist_depth(world, time.time_ns() - 5 * 10**9))
+    wait_until(lambda: "cannot be placed" in bridge.log(), 10, "the wrist frame's drop")
+    line = next(ln for ln in bridge.log().splitlines() if "cannot be placed" in ln)
+    assert "frame 'wrist_optical' on link 'iiwa_link_7'" in line and "(mount_too_old;" in line
+    after = layer(client, "camera")
+    assert (after.version, after.sha256) == (before.version, before.sha256)
 
 
 def test_bad_images_are_dropped_and_logged_once_each_and_the_layer_stays(world):
