@@ -24,6 +24,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "serve-live": ("clearance.server.service.live_env", "run the server with a live environment rebuilt from streamed scans"),
     "scan-bench": ("clearance.server.bench.scan", "benchmark the scan pipeline and queries during live updates"),
     "sim": ("clearance.controller.sim.simulator", "run the simulator of the crane or a URDF arm (joints, ground truth, watchdog)"),
+    "camera-sim": ("clearance.controller.sim.camera", "simulate a depth camera seeing the simulated arm and a walking person (ROS 2 Image over rmw_zenoh)"),
     "control": ("clearance.controller.loop", "run the 10 ms collision-avoidance controller"),
     "demo": ("clearance.controller.experiment.demo", "run the paper's experiment end to end and write a report"),
     "view": ("clearance.client.view.app", "serve a live 3D view of a running server in the browser (the [view] extra)"),

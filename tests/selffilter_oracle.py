@@ -87,3 +87,13 @@ def classify(sf, points_world: np.ndarray, q: np.ndarray, origin_world=None) -> 
     codes = np.where(contained, 1, np.where(shadowed, 2, 0)).astype(np.uint8)
     return codes, margin
 
+
+
+def distance_to_robot(sf, points_world: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(n,) each point's exact distance to the nearest of the robot's (unpadded) pieces at q, 0 inside; metres."""
+    F = sf.link_frames(np.asarray(q, float)[None])[0]
+    out = np.full(len(points_world), np.inf)
+    for piece in sf.pieces:
+        T = F[sf.links.index(piece.link)] @ piece.T_link_piece
+        out = np.minimum(out, _outside_distance(piece, (points_world - T[:3, 3]) @ T[:3, :3]))
+    return out

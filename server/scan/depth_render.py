@@ -127,6 +127,17 @@ class DepthCamera:
         """Render these solids once: every later frame sees them (a table, a wall)."""
         self._base = self._cast(solids, np.full(self.camera.width * self.camera.height, np.inf))
 
+    def cast(self, solids: Iterable[Solid]) -> np.ndarray:
+        """(height, width) float64 noise-free depth of these solids alone (inf: none of them on the pixel's ray):
+        which pixels see which part of a scene (a person's share of an image, the robot's)."""
+        return self._cast(solids, np.full(self.camera.width * self.camera.height, np.inf)).reshape(
+            self.camera.height, self.camera.width)
+
+    @property
+    def static_depth(self) -> np.ndarray:
+        """(height, width) float64 noise-free depth of the static solids (inf: none)."""
+        return self._base.reshape(self.camera.height, self.camera.width)
+
     def render(self, solids: Iterable[Solid], rng: np.random.Generator | None = None) -> np.ndarray:
         """(height, width) float32 depth in metres of the static solids and these, noise added; NaN: no return."""
         depth = self._cast(solids, self._base.copy())
