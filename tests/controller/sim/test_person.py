@@ -85,6 +85,7 @@ def test_the_true_distance_is_the_closest_surface_points_exact_distance_to_the_a
     rng = np.random.default_rng(4)
     q0 = setup.kin.q_centre
     apart = 0
+    truth = PersonTruth(setup, Person(np.zeros((1, 2)), 1.0, floor_z_m=-0.76))  # the arm's shapes, loaded once
     # the person beside the arm, the arm reaching toward them: distances from contact-near to a metre
     for k in range(6):
         xy = np.array([-0.55 - 0.1 * k, rng.uniform(-0.6, 0.6)])
@@ -92,7 +93,7 @@ def test_the_true_distance_is_the_closest_surface_points_exact_distance_to_the_a
         q = q0 + rng.uniform(-0.5, 0.5, len(q0))
         q[0] = rng.choice([-1.0, 1.0]) * 2.8  # turned toward -x, where the person stands (within the joint's limits)
         q = np.clip(q, setup.kin.lower, setup.kin.upper)
-        truth = PersonTruth(setup, p)
+        truth.person = p  # the same body and head, elsewhere
         d, link = truth.distance(0.0, q)
         pts = _surface_samples(p, 0.0)
         brute = selffilter_oracle.distance_to_robot(sf, pts, q).min()
