@@ -59,6 +59,10 @@ class SceneCloud:
     frame : the engine frame, "world" (static) or "<robot>.<link>".
     robot, link : the robot link it is attached to (None for world clouds).
     source : "generate:<generator>" or the resolved file path.
+    solid : the closed solid the points sample (native.solids.Solid, in ``frame``): a URDF link's closed
+        shapes, a ``solids`` cloud's boxes and cylinders; None for open surfaces (scans, mesh and point files).
+    speed_bound_m_s : the declared bound on how fast its points move unposed (m/s), or None
+        (server.service.speeds: 0 as loaded).
     """
 
     name: str
@@ -67,6 +71,8 @@ class SceneCloud:
     robot: str | None
     link: str | None
     source: str
+    solid: Any = None
+    speed_bound_m_s: float | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -332,13 +338,19 @@ def _cloud(cname: str, t: Any, robots: Mapping[str, SceneRobot], base_dir: str) 
         raise InvalidInput(f"{w}.frame: expected 'world' (or robot + link), got {frame!r}")
 
     if fname is not None:
-        tables.check_keys(t, {"file", "points", "seed", "robot", "link", "frame"} | _POINT_FILE_FIELDS, w)
+        tables.check_keys(t, {"file", "points", "seed", "robot", "link", "frame", "speed_bound_m_s"}
+                          | _POINT_FILE_FIELDS, w)
         pts, source = _file_cloud(t, w, base_dir)
     else:
         pts, source = _generated_cloud(t, w, gen, model, link), f"generate:{gen}"
+    solid = None
+    if isinstance(pts, tuple):  # a generator of closed surfaces gives their solid too
+        pts, solid = pts
     pts = check_points(pts, f"{w}: points")
     pts.flags.writeable = False
-    return SceneCloud(cname, pts, frame, robot, link if robot is not None else None, source)
+    # how fast its points can move unposed (server.service.speeds); None: the server's rule (0 as loaded)
+    speed = tables.number(t, "speed_bound_m_s", w, sign=">= 0") if "speed_bound_m_s" in t else None
+    return SceneCloud(cname, pts, frame, robot, link if robot is not None else None, source, solid, speed)
 
 
 def _generated_cloud(t: Mapping[str, Any], w: str, gen: Any, model: SceneRobot | None, link: str | None) -> np.ndarray:
@@ -354,7 +366,7 @@ def _generated_cloud(t: Mapping[str, Any], w: str, gen: Any, model: SceneRobot |
 
     if not isinstance(gen, str):
         raise InvalidInput(f"{w}.generate: expected one of {GENERATORS}, got {gen!r}")
-    common = {"generate", "robot", "link", "frame"}
+    common = {"generate", "robot", "link", "frame", "speed_bound_m_s"}
     if model is not None and model.kind != "dh" and gen != "environment_grid":
         raise InvalidInput(f"{w}.generate: {gen!r} makes crane parts; robot {model.name!r} is a URDF robot, whose link "
                            "clouds come from its URDF (attach other clouds with file = '<path>')")
@@ -406,12 +418,13 @@ def _generated_cloud(t: Mapping[str, Any], w: str, gen: Any, model: SceneRobot |
             raise InvalidInput(f"{w}.spacing_m: expected >= 0.001 m (finer grids are too large), got {spacing}")
         return environment_grid_cloud(spacing_m=spacing, box=box, area=area, scanner_xyz_m=scanner)
     if gen == "solids":
-        from clearance.server.model.solids import parse_solids, solids_cloud
+        from clearance.server.model.solids import parse_solids, solids_cloud, solids_solid
 
         tables.check_keys(t, common | {"solids", "spacing_m"}, w)
         if model is not None:
             raise InvalidInput(f"{w}.robot: solids make a world cloud (frame = 'world')")
-        return solids_cloud(parse_solids(t.get("solids"), f"{w}.solids"), tables.number(t, "spacing_m", w, 0.02, sign="> 0"))
+        solids = parse_solids(t.get("solids"), f"{w}.solids")
+        return solids_cloud(solids, tables.number(t, "spacing_m", w, 0.02, sign="> 0")), solids_solid(solids)
     raise InvalidInput(f"{w}.generate: unknown generator {gen!r}; expected one of {GENERATORS}")
 
 
@@ -593,7 +606,7 @@ def _urdf_path(v: Any, w: str, base_dir: str, package_paths: tuple[str, ...]) ->
     try:
         path = PackageSearch.from_sources(package_paths).resolve(v, base_dir)
     except UnresolvedPackage as exc:
-        raise InvalidInput(f"{w}: {v}: unknown package {exc.package!r} (searched {', '.join(exc.searched)}; give "
+        raise InvalidInput(f"{w}: {v}: unknown package {exc.package!r} (searched {exc.places()}; give "
                            "package_paths, or set ROS_PACKAGE_PATH / AMENT_PREFIX_PATH)") from None
     except ValueError as exc:
         raise InvalidInput(f"{w}: {v}: {exc}") from None
@@ -627,7 +640,7 @@ def _build_urdf_robot(name: str, o: _UrdfOptions, w: str) -> Any:
     try:
         return build_urdf_robot(o.urdf, name=name, T_world_base=o.T_world_base, package_paths=o.package_paths,
                                 spacing_m=o.spacing_m, seed=o.seed, self_collision_margin_m=o.decision_margin_m,
-                                self_collision_samples=o.samples, cache_dir=o.cache_dir)
+                                self_collision_samples=o.samples, cache_dir=o.cache_dir, self_margin_m=o.self_margin_m)
     except URDFError as exc:  # kept as the cause: urdf_scene reports the URDF's own line
         raise InvalidInput(f"{w}.urdf: {exc}") from exc
 
@@ -640,7 +653,8 @@ def _add_link_clouds(rname: str, robot: Any, o: _UrdfOptions, clouds: dict[str, 
         if cname in clouds:
             raise InvalidInput(f"robots.{rname}: the cloud of link {lc.link!r} would be named {cname!r}, which "
                                f"{clouds[cname].source} already is; set cloud_prefix (e.g. cloud_prefix = '{rname}_')")
-        clouds[cname] = SceneCloud(cname, lc.points_link, lc.frame, rname, lc.link, f"urdf:{robot.robot.path}#{lc.link}")
+        clouds[cname] = SceneCloud(cname, lc.points_link, lc.frame, rname, lc.link, f"urdf:{robot.robot.path}#{lc.link}",
+                                   lc.solid)
 
 
 def _generated_pairs(rname: str, robot: Any, o: _UrdfOptions, clouds: Mapping[str, SceneCloud]
@@ -656,7 +670,9 @@ def _generated_pairs(rname: str, robot: Any, o: _UrdfOptions, clouds: Mapping[st
                 raise InvalidInput(f"{w}.env_clouds: {c!r} is not a world-frame cloud; those are {[x.name for x in world]}")
         world = [clouds[c] for c in o.env_clouds]
     sc = robot.self_collision
-    records = [GeneratedPair(cloud_of[a], cloud_of[b], "self", True) for a, b in sc.checked]
+    lowered = {frozenset((cloud_of[a], cloud_of[b])): m for (a, b), m in getattr(sc, "lowered", {}).items()}
+    records = [GeneratedPair(cloud_of[a], cloud_of[b], "self", True,
+                             "margin" if frozenset((cloud_of[a], cloud_of[b])) in lowered else "") for a, b in sc.checked]
     records += [GeneratedPair(cloud_of[a], cloud_of[b], "self", False, r) for (a, b), r in sc.disabled.items()]
     for link, cname in cloud_of.items():
         fixed = robot.tree.is_fixed_to_base(link)  # its distance to a world cloud never changes: nothing to watch
@@ -670,7 +686,7 @@ def _generated_pairs(rname: str, robot: Any, o: _UrdfOptions, clouds: Mapping[st
                                "(name two of its links, or a link and a world cloud)")
         g = records[k]
         records[k] = GeneratedPair(g.a, g.b, g.kind, False, "scene")
-    pairs = [(Pair(g.a, g.b, o.self_margin_m), o.self_range_m) if g.kind == "self" else
+    pairs = [(Pair(g.a, g.b, lowered.get(frozenset((g.a, g.b)), o.self_margin_m)), o.self_range_m) if g.kind == "self" else
              (Pair(g.a, g.b, o.env_margin_m), o.env_range_m) for g in records if g.monitored]
     return tuple(records), pairs
 

@@ -104,7 +104,8 @@ def run(args: argparse.Namespace) -> int:
             pairs = [(l, args.name, args.margin_m) for l in links] if k == 0 else ()
             tq = time.monotonic()
             try:
-                c.put_cloud(args.name, pts, pairs=pairs)
+                # its true speed bound: the barrier and the budget count on it (an undeclared re-put is 1.6 m/s)
+                c.put_cloud(args.name, pts, pairs=pairs, speed_bound_m_s=spec.speed_m_s)
                 ok = True
             except Exception as exc:  # a put that fails is logged; the next one tries again
                 ok = False

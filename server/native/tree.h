@@ -20,12 +20,18 @@ typedef struct {
     int32_t node_count;
     int32_t depth;     /* levels (a single leaf: 1) */
     double scale;      /* max |coordinate| + max radius, for the rounding slack */
+    double bound_r;    /* a sphere about nodes[0].c enclosing the points and the solid (the broad phase's) */
     Node *nodes;
     double *pts;       /* (n, 3) reordered */
     double *soa;       /* (3, n) the same points by coordinate (x block, y block, z block): the leaf kernels' */
     int64_t *perm;     /* reordered position -> original index */
     int32_t *iperm;    /* original index -> reordered position */
     int building;      /* __init__ in progress (the GIL is released while building) */
+    /* The closed solid the points sample, or none (nparts 0: an open surface, a scan): convex parts
+     * (solid.h records) in the points' frame, set once by Tree.set_solid before any query. */
+    int32_t nparts, nplanes;
+    double *parts;     /* (nparts, SOLID_PART_STRIDE) */
+    double *planes;    /* (nplanes, 4): n (unit, outward), d: inside n . x < d (convex meshes' faces) */
 } TreeObject;
 
 extern PyTypeObject TreeType;

@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from clearance.proto.checks import check_speed
 from clearance.proto.config import (
     TransportConfig,
     add_log_level_argument,
@@ -56,6 +57,7 @@ from clearance.proto.config import (
 )
 from clearance.proto.errors import ClearanceError, InvalidInput, RequestError
 from clearance.proto.lifecycle import Lifecycle, configure_logging
+from clearance.proto.messages import LIVE_SPEED_BOUND_M_S
 from clearance.server.ros2 import messages as rmsg
 from clearance.server.ros2.rmw import STYLES, Ros2Node, SampleInfo
 from clearance.server.scan.joint_buffer import AHEAD_S, HORIZON_S, MAX_GAP_S, JointStateBuffer, StampOutOfRange
@@ -230,6 +232,7 @@ class Bridge(Lifecycle):
         if a.depth_topic and a.cloud_topic and a.depth_cloud == a.cloud:
             raise InvalidInput(f"--depth-cloud {a.depth_cloud!r}: the depth camera's layer needs a name of its own "
                                "(the point clouds go to --cloud)")
+        self.speed_bound_m_s = check_speed(a.speed_bound_m_s, "--speed-bound-m-s")  # every layer's, put with it
         if not (math.isfinite(a.rate_hz) and a.rate_hz > 0):
             raise InvalidInput(f"--rate-hz: expected a number > 0, got {a.rate_hz}")
         self.requester = Requester(transport=TransportConfig.from_args(a), scene=a.scene_name or "paper",
@@ -551,7 +554,8 @@ class Bridge(Lifecycle):
             return self._drop("empty_after_crop", f"{topic}: no points left after the crop and the "
                                                   f"self-filter (of {res.n_in}): the layer is kept as it was")
         try:
-            put_cloud(self.requester, layer, kept, frame="world", pairs=self.put_pairs[layer])
+            put_cloud(self.requester, layer, kept, frame="world", pairs=self.put_pairs[layer],
+                      speed_bound_m_s=self.speed_bound_m_s)
         except (RequestError, ClearanceError) as exc:
             return self._drop("server", f"{topic}: the server refused the cloud ({type(exc).__name__}: {exc})")
         done_ns = time.time_ns()
@@ -730,6 +734,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--pairs-like", action="append", metavar="CLOUD", default=None,
                    help="monitor each layer against what the server's CLOUD (a static map) is, at its margins; "
                         "repeatable")
+    c.add_argument("--speed-bound-m-s", type=float, default=LIVE_SPEED_BOUND_M_S, metavar="M_S",
+                   help="how fast the sensed obstacles can move, m/s, put with every layer (point clouds and depth "
+                        f"images): the server reports it per pair (default {LIVE_SPEED_BOUND_M_S:g}, ISO 13855's "
+                        "walking speed)")
     c.add_argument("--frame-pose", action="append", metavar="FRAME=x,y,z[,qx,qy,qz,qw]", default=None,
                    help="T_world_FRAME of a frame_id the clouds come in (metres; quaternion scalar last); repeatable")
     c.add_argument("--frame-link", action="append", metavar="FRAME=LINK:x,y,z[,qx,qy,qz,qw]", default=None,

@@ -29,6 +29,7 @@ from scipy.spatial import cKDTree  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from clearance.client.client import Client  # noqa: E402
+from clearance.proto.messages import LIVE_SPEED_BOUND_M_S  # noqa: E402
 from clearance.server.scan.depth_image import Camera  # noqa: E402
 from clearance.server.scan.depth_render import DepthCamera, Solid, depth_u16, look_at, solids_of_pieces  # noqa: E402
 from clearance.server.scan.pointcloud2 import parse_frame_pose  # noqa: E402
@@ -169,6 +170,13 @@ def layer(client, name):
     return next((c for c in client.objects().clouds if c.name == name), None)
 
 
+def assert_pairs_move(world, name):
+    """Every answered pair of layer ``name`` carries the walking speed as its obstacle's speed."""
+    r = world["client"].distance(robot="iiwa", q=Q0.tolist())
+    speeds = [p.obstacle_speed_m_s for p in r.pairs if name in (p.a, p.b)]
+    assert speeds and all(v == LIVE_SPEED_BOUND_M_S for v in speeds), speeds
+
+
 def put_and_get(world, name, send):
     client = world["client"]
     before = layer(client, name)
@@ -224,6 +232,9 @@ def test_a_depth_image_becomes_its_layer_without_the_arm_at_its_stamp(world):
     # the layer is monitored as the table is: against every arm link the table is paired with
     pairs = {frozenset((p.a, p.b)) for p in world["client"].objects().pairs}
     assert {frozenset(("camera", "iiwa_link_3")), frozenset(("camera", "iiwa_link_7"))} <= pairs
+    # a new cloud the server would read as static: the bridge puts it with the walking speed, its pairs carry it
+    assert layer(world["client"], "camera").speed_bound_m_s == LIVE_SPEED_BOUND_M_S
+    assert_pairs_move(world, "camera")
 
 
 def test_a_spinning_lidars_points_are_filtered_at_their_own_times(world):
@@ -262,6 +273,8 @@ def test_a_spinning_lidars_points_are_filtered_at_their_own_times(world):
     # posed at the stamp alone, the later blocks would have been filtered otherwise (the arm had moved)
     at_stamp = world["sf"].classify(p_world, Q[0], origin_world=T_WORLD_CAM[:3, 3])
     assert ((at_stamp != codes) & (block > 0)).sum() > 20
+    assert layer(world["client"], "lidar").speed_bound_m_s == LIVE_SPEED_BOUND_M_S
+    assert_pairs_move(world, "lidar")
 
 
 # ------------------------------------------------------------------ a camera on the robot
