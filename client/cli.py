@@ -21,10 +21,11 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "plan": ("clearance.server.plan.cli", "plan a collision-free path of a scene's robot on the server's certified checks"),
     "info": ("clearance.client.info", "list the server's clouds, pairs, robots and stats"),
     "scan": ("clearance.server.scan.sweep", "simulate a rotating 2D laser scan; save, put or stream it"),
-    "upload": ("clearance.server.scan.upload", "put a point file (PLY, PCD, XYZ, CSV, NPY, LAS / LAZ, E57) to the server as a cloud"),
+    "upload": ("clearance.server.ros2.bag_upload", "put a point file (PLY, PCD, XYZ, CSV, NPY, LAS / LAZ, E57) to the server as a cloud"),
     "serve-live": ("clearance.server.service.live_env", "run the server with a live environment rebuilt from streamed scans"),
     "scan-bench": ("clearance.server.bench.scan", "benchmark the scan pipeline and queries during live updates"),
     "sim": ("clearance.controller.sim.simulator", "run the simulator of the crane or a URDF arm (joints, ground truth, watchdog)"),
+    "camera-sim": ("clearance.controller.sim.camera", "simulate a depth camera seeing the simulated arm and a walking person (ROS 2 Image over rmw_zenoh)"),
     "control": ("clearance.controller.loop", "run the 10 ms collision-avoidance controller"),
     "demo": ("clearance.controller.experiment.demo", "run the paper's experiment end to end and write a report"),
     "view": ("clearance.client.view.app", "serve a live 3D view of a running server in the browser (the [view] extra)"),
@@ -36,6 +37,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "secure-init": ("clearance.server.ops.secure", "write passwords, certificates and the access-controlled Zenoh configs"),
     "ros2": ("clearance.server.ros2.bridge", "bridge a ROS 2 graph over Zenoh (rmw_zenoh): point clouds and joint states in, distances and markers out"),
     "ros2-bench": ("clearance.server.bench.ros2", "benchmark `clearance ros2`: a 300k-point PointCloud2 at 10 Hz against query latency"),
+    "sense-bench": ("clearance.server.bench.sense", "benchmark sensing: the arm's self-filter, its accuracy at joint speeds, 30 Hz depth through `clearance ros2`"),
 }
 
 
