@@ -381,7 +381,8 @@ class ControlLaw:
 
     def set_goal(self, p_goal_world: Sequence[float] | None, mode: str = MODE_AVOID,
                  R_goal_world: Any = None) -> None:
-        """A new TCP goal (3,) world frame, metres (None: hold still), and the law's mode; resets the stall logic.
+        """A new TCP goal (3,) world frame, metres (None: hold still), and the law's mode; resets the stall logic
+        and the vortex senses (each pair's is chosen again on the way to the new goal).
 
         A goal the robot cannot reach (``kin.check_goal``: farther than its reach) raises
         a ValueError saying so, and the law holds still. Pose task: R_goal_world (3, 3) the
@@ -400,6 +401,11 @@ class ControlLaw:
         self.goal = None if p_goal_world is None else np.asarray(p_goal_world, dtype=float).copy()
         self.mode = mode
         self._via: np.ndarray | None = None
+        # A new goal is a new approach: each pair's vortex sense is picked again for the new attraction (one kept
+        # from the last leg, the pair still within its activation range at rest, turns the robot the wrong way
+        # round the obstacle: the crane's return leg went outward round the box front into a trap).
+        if hasattr(self, "_sense"):
+            self._sense.clear()
         self._stalls = 0
         self._slow_s = 0.0
         self._stalled = False

@@ -322,7 +322,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth-out", metavar="FILE", default=None, help="one JSON line of ground truth per frame")
     parser.add_argument("--ros-connect", action="append", metavar="ENDPOINT", default=None,
                         help="a separate session for the ROS graph connects here (default: the same session)")
-    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                        help="the log's level (default INFO)")
     add_transport_arguments(parser)
 
 

@@ -45,7 +45,8 @@ CROP_BOX = "-0.5,-1.0,-0.1,1.2,1.0,1.6"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="FILE", help="write the figures as JSON")
-    parser.add_argument("--part", choices=("all", "filter", "accuracy", "e2e"), default="all")
+    parser.add_argument("--part", choices=("all", "filter", "accuracy", "e2e"), default="all",
+                        help="which benchmark to run (default all): the self-filter, its accuracy, or end to end")
     parser.add_argument("--repeats", type=int, default=50, help="runs of the filter part")
     parser.add_argument("--frames", type=int, default=60, help="frames of the accuracy part, per speed")
     parser.add_argument("--age-ms", type=float, default=30.0, help="a frame's age when it is filtered (accuracy)")

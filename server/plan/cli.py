@@ -18,7 +18,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="start joint vector, comma-separated (rad / m) or NAME=VALUE pairs (default: the middle "
                         "of each joint's limits)")
     p.add_argument("--goal", required=True, metavar="Q", help="goal joint vector, as --start")
-    p.add_argument("--planner", choices=PLANNERS, default="rrt_connect")
+    p.add_argument("--planner", choices=PLANNERS, default="rrt_connect",
+                   help="the OMPL planner (default rrt_connect: the fastest to a first path)")
     p.add_argument("--time-limit-s", type=float, default=2.0, help="planning budget, seconds (default 2)")
     p.add_argument("--margin-m", type=float, default=None, help="every pair's margin instead of its own, metres")
     p.add_argument("--no-simplify", action="store_true", help="keep the planner's path as it is (no shortcutting)")

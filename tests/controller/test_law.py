@@ -261,3 +261,21 @@ def test_ik_reaches_the_paper_start():
     assert np.all(q >= M.lower) and np.all(q <= M.upper)
     with pytest.raises(ValueError):
         solve_tcp_ik(M, [9.0, 0.0, 1.0], (M.lower + M.upper) / 2, max_iter=300)
+
+
+def test_a_new_goal_picks_the_vortex_sense_again():
+    """A pair still within its activation range when a leg ends keeps no sense into the next leg: going back, the
+    vortex turns towards the new goal's side, not the old one's (a kept sense took the crane's return leg round
+    the wrong side of the box into a trap). The obstacle's face across x, the goals either side along y."""
+    p = tcp_position(M, Q_MID)
+    wall = [pair("grabber", "environment", 0.3, p, [1.0, 0.0, 0.0])]  # the TCP 0.3 m off a face whose normal is +x
+    law = _law()
+    law.set_goal(p + np.array([-2.0, -0.6, 0.0]))  # into the face, a little to -y: turns to -y
+    first = law.step(Q_MID, wall, 0.01).terms["pdot_G"]
+    law.set_goal(p + np.array([-2.0, 0.6, 0.0]))  # the same face, the goal now to +y: must turn to +y
+    again = law.step(Q_MID, wall, 0.01).terms["pdot_G"]
+    fresh = _law()
+    fresh.set_goal(p + np.array([-2.0, 0.6, 0.0]))
+    alone = fresh.step(Q_MID, wall, 0.01).terms["pdot_G"]
+    assert first[1] < 0.0 < again[1]
+    np.testing.assert_allclose(again, alone, atol=1e-12)  # as a law that never saw the first goal
