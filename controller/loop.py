@@ -64,11 +64,12 @@ from typing import Any
 
 from clearance.proto.config import (
     TransportConfig,
+    add_log_level_argument,
     add_transport_arguments,
     command_main,
     env,
 )
-from clearance.proto.lifecycle import Lifecycle, SlackGC, configure_logging
+from clearance.proto.lifecycle import Lifecycle, SlackGC, add_realtime_argument, configure_logging
 
 log = logging.getLogger("clearance.control")
 
@@ -91,6 +92,7 @@ class ControlConfig:
     goal : an initial TCP goal (3,), world frame, metres (None: wait for one on Zenoh).
     record_path : write every cycle's record there (.npz) at exit.
     law_overrides : Gains fields to override (name -> value).
+    realtime : ``--realtime`` "auto" | "on" | "off" (proto.lifecycle.Realtime; SCHED_FIFO 40 where permitted).
     cloud_period_s : the longest a moving cloud (a sensor's live layer, a tracked object) goes between
     updates on the server: the continuity check allows its obstacle's speed bound over that much more
     than the time between two answers (controller.continuity.Allowance).
@@ -111,6 +113,7 @@ class ControlConfig:
     mode: str = "avoid"
     record_path: str | None = None
     law_overrides: tuple[tuple[str, float], ...] = ()
+    realtime: str = "auto"
     cloud_period_s: float = 0.1
     transport: TransportConfig = field(default_factory=TransportConfig)
 
@@ -567,7 +570,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", metavar="FILE.npz", help="write every cycle's record here at exit")
     parser.add_argument("--gain", action="append", default=[], metavar="NAME=VALUE",
                         help="override a law gain (controller.law.Gains field), repeatable")
-    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_log_level_argument(parser)
+    add_realtime_argument(parser)
     add_transport_arguments(parser)
 
 
@@ -589,7 +593,7 @@ def config_from_args(args: argparse.Namespace) -> ControlConfig:
                          late_answers=args.late_answers == "on",
                          resume_after=args.resume_after, cloud_period_s=args.cloud_period_s,
                          goal=goal, mode=args.law, record_path=args.record, law_overrides=tuple(overrides),
-                         transport=TransportConfig.from_args(args))
+                         transport=TransportConfig.from_args(args), realtime=args.realtime)
 
 
 def run(args: argparse.Namespace) -> int:

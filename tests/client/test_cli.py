@@ -12,8 +12,7 @@ from clearance.client import cli
 from clearance.proto.config import HelpFormatter
 
 #: Flags of files this branch may not edit, without help text yet: (command, flag) -> the line that fixes it.
-PENDING_HELP = {("control", "--log-level"):
-                "controller/loop.py: add_log_level_argument(parser) for its own --log-level"}
+PENDING_HELP: dict = {}  # (command, flag) -> why its help text is still missing (none now)
 #: The real-time processes: each has --realtime (proto.lifecycle.REALTIME_PRIORITY).
 REALTIME_COMMANDS = ("serve", "serve-live", "sim", "control")
 
@@ -60,9 +59,7 @@ def test_required_flags_say_required_in_the_usage_text():
     assert "(required)" in init and "(default: none)" not in init.split("--out", 1)[1].split("--", 1)[0]
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(
-    strict=True, reason="controller/loop.py: add_realtime_argument(parser), ControlConfig.realtime = args.realtime"))
-    if n == "control" else n for n in REALTIME_COMMANDS])
+@pytest.mark.parametrize("name", REALTIME_COMMANDS)
 def test_every_real_time_process_has_the_realtime_flag_default_auto(name):
     sub = _subparsers(cli.build_parser(only=name))[name]
     flag = next((a for a in sub._actions if "--realtime" in a.option_strings), None)
