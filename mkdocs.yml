@@ -82,10 +82,12 @@ nav:
   - Getting started: getting-started.md
   - Your own robot and scenes: robots.md
   - Point files and sensors: sensors.md
+  - Sensing and the self-filter: sensing.md
   - The collision server: server.md
   - Wire protocol v1: protocol.md
   - The distance engine: engine.md
   - The controller and the law: controller.md
+  - Planning: planning.md
   - The paper's experiment: experiment.md
   - ROS 2: ros2.md
   - The live view: view.md
