@@ -21,7 +21,6 @@ opens them all.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import nnls
 
 #: A rate g . z above -this counts as not closing (m/s): the solution's rounding.
 TOL_M_S = 1e-12
@@ -42,6 +41,8 @@ def keep_pairs_open(z_want: np.ndarray, basis: np.ndarray, grads: np.ndarray) ->
     A = G @ basis
     if np.all(A @ y0 >= -TOL_M_S):
         return basis @ y0
+    from scipy.optimize import nnls  # [control]: a controller host's extra, not the base install's
+
     lam, _ = nnls(A.T, -y0)
     y = y0 + A.T @ lam
     # NNLS stops at its own tolerance: a row it left closing by more than rounding gets no motion at all
