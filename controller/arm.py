@@ -56,7 +56,7 @@ class ArmFrames:
     R_tcp : (3, 3) the TCP link's orientation in the world.
     """
 
-    __slots__ = ("arm", "F", "p_tcp", "R_tcp", "_axes", "_origins")
+    __slots__ = ("arm", "F", "p_tcp", "R_tcp", "_A", "_C")
 
     def __init__(self, arm: "ArmKinematics", q: Sequence[float]) -> None:
         self.arm = arm
@@ -64,31 +64,36 @@ class ArmFrames:
         T = self.F[arm.tcp_index]
         self.R_tcp = T[:3, :3].copy()
         self.p_tcp = T[:3, 3] + self.R_tcp @ arm.tcp_offset_m
-        # the world axis and origin of every link's joint, computed once per cycle
-        self._axes = np.einsum("kij,kj->ki", self.F[:, :3, :3], arm.tree.axis)
-        self._origins = self.F[:, :3, 3]
+        # Every link's Jacobian is linear in its point: column j of J(link, p) = A_j x p + C_j, with A_j the sum of
+        # m a over the link's revolute ancestors driven by q_j (a their world axes, m the mimic multipliers) and C_j
+        # the sum of -m a x o (o their origins), plus m a of the prismatic ones. (A, C) (n_links, 3, dof) of every
+        # link at once, per cycle: one product with the chain's incidence (ArmKinematics.incidence).
+        axes = np.einsum("kij,kj->ki", self.F[:, :3, :3], arm.tree.axis) * arm.multiplier_links[:, None]
+        rev = arm.revolute_links[:, None]
+        ma = np.where(rev, axes, 0.0)
+        mc = np.where(rev, -np.cross(axes, self.F[:, :3, 3]), axes)
+        S = arm.incidence  # (n_links, n_links, dof): S[l, k, j] = 1 when ancestor k of l moves it by q_j
+        self._A = np.einsum("ki,lkj->lij", ma, S)
+        self._C = np.einsum("ki,lkj->lij", mc, S)
 
     def point_jacobian(self, link: str, point_world: np.ndarray) -> np.ndarray:
         """(3, dof) position Jacobian of a point fixed to ``link`` (world frame, metres): dp = J dq."""
-        arm = self.arm
-        k, rev, mult, cols, unique = arm.chain_of(link)
-        J = np.zeros((3, arm.dof))
-        if not len(k):
-            return J
-        a = self._axes[k].T  # (3, n): written out, np.cross costs ~30 us a call at this size
-        r = np.asarray(point_world, dtype=float)[:, None] - self._origins[k].T
-        c = np.empty_like(r)
-        c[0] = a[1] * r[2] - a[2] * r[1]
-        c[1] = a[2] * r[0] - a[0] * r[2]
-        c[2] = a[0] * r[1] - a[1] * r[0]
-        c = np.where(rev, c, a) * mult
-        if unique:
-            J[:, cols] = c
-        else:
-            np.add.at(J.T, cols, c.T)  # add: a mimic joint and its source may both move the link
-        return J
+        i = self.arm.tree.link_index(link)
+        return self.point_jacobians(np.array([i]), np.asarray(point_world, dtype=float).reshape(1, 3))[0]
 
     link_point_jacobian = point_jacobian
+
+    def point_jacobians(self, link_indices: np.ndarray, points_world: np.ndarray) -> np.ndarray:
+        """(K, 3, dof) the position Jacobians of K points (K, 3) world, each fixed to the tree's link of
+        ``link_indices`` (K,) (``tree.link_index``), in one call."""
+        A, C = self._A[link_indices], self._C[link_indices]
+        P = np.asarray(points_world, dtype=float)[:, :, None]
+        J = np.empty_like(A)
+        J[:, 0] = A[:, 1] * P[:, 2] - A[:, 2] * P[:, 1]
+        J[:, 1] = A[:, 2] * P[:, 0] - A[:, 0] * P[:, 2]
+        J[:, 2] = A[:, 0] * P[:, 1] - A[:, 1] * P[:, 0]
+        J += C
+        return J
 
     def tcp_jacobian(self) -> np.ndarray:
         """(3, dof) the TCP point's position Jacobian."""
@@ -96,11 +101,7 @@ class ArmFrames:
 
     def angular_jacobian(self) -> np.ndarray:
         """(3, dof) the TCP link's angular velocity Jacobian: w = J_w dq (world frame)."""
-        arm = self.arm
-        k, rev, mult, cols, _ = arm.chain_of(arm.tcp_link)
-        J = np.zeros((3, arm.dof))
-        np.add.at(J.T, cols, (np.where(rev, self._axes[k].T, 0.0) * mult).T)
-        return J
+        return self._A[self.arm.tcp_index].copy()
 
     def task_jacobian(self) -> np.ndarray:
         """(m, dof): the TCP's position rows, and for the pose task its angular rows under them."""
@@ -156,6 +157,14 @@ class ArmKinematics:
         self.column_of_link = np.where(tree.q_index >= 0, col[np.maximum(tree.q_index, 0)], -1)
         self.revolute_links = tree.joint_type == JOINT_REVOLUTE
         self._chain_anc = {}
+        self.multiplier_links = np.asarray(tree.multiplier, dtype=float)
+        #: (n_links, n_links, dof): 1 at [l, k, j] when link k is an ancestor of link l whose joint q_j drives
+        #: (the controlled joints' incidence: ArmFrames sums the chain's axes with it)
+        self.incidence = np.zeros((len(tree.link_names), len(tree.link_names), self.dof))
+        for li in range(len(tree.link_names)):
+            k = self._ancestors[li]
+            k = k[self.column_of_link[k] >= 0]
+            self.incidence[li, k, self.column_of_link[k]] = 1.0
         self._set_limits(lower, upper, v_max, a_max)
         self.posture_weights = np.ones(self.dof) if posture_weights is None else _vector(
             posture_weights, self.dof, "posture_weights", tree.name)

@@ -92,7 +92,14 @@ from clearance.controller.linalg import (  # noqa: F401  (re-exported)
     truncated_pinv,
 )
 from clearance.controller.nullspace import keep_pairs_open, rates_within_cone
-from clearance.controller.robot import Frames, RobotKinematics, as_kinematics, distance_gradient, relative_jacobian  # noqa: F401
+from clearance.controller.robot import (  # noqa: F401
+    Frames,
+    RobotKinematics,
+    as_kinematics,
+    distance_gradient,
+    relative_jacobian,
+    relative_jacobians,
+)
 from clearance.controller.stopping import brake_time_bounds_s, brake_time_s, closing_while_stopping_m, stop_ramp
 from clearance.controller.trust import NoSafeCommand, PairView, ProtectiveStop, UntrustedDistance, check_pairs  # noqa: F401
 from clearance.proto.errors import InvalidInput
@@ -546,8 +553,8 @@ class ControlLaw:
         """The pairs with a finite distance, each with its direction, distance gradient and
         safety distance. At contact (distance 0, no direction in the answer) the pair's last
         direction is used; a contact first seen without one is a protective stop."""
-        out = []
         live = set()
+        kept: list[tuple[PairView, np.ndarray]] = []
         for v in views:
             live.add(v.key)
             if v.clear:
@@ -559,14 +566,23 @@ class ControlLaw:
                 raise UntrustedDistance(f"pair ({v.a}, {v.b}): contact (distance 0) first seen with no direction: "
                                         "no known way out")
             self._last_n[v.key] = n
-            safe = v.margin_m if self.features.pair_margins else self.g.safety_m
-            J_rel = relative_jacobian(fr, self.kin.links, v.a, v.b, v.point_a, v.point_b)
-            v_rel = J_rel @ self._qdot_prev
-            v_n = float(n @ v_rel)
-            out.append(_Pair(v, n, J_rel, n @ J_rel, safe, self.influence_m(v.a, v.b), max(0.0, -v_n),
-                             float(np.linalg.norm(v_rel - v_n * n))))
+            kept.append((v, n))
         for key in [k for k in self._last_n if k not in live]:
             del self._last_n[key]
+        if not kept:
+            return []
+        # every near pair's relative point Jacobian in one call (controller.robot.relative_jacobians)
+        J_rel = relative_jacobians(fr, self.kin.links, [(v.a, v.b, v.point_a, v.point_b) for v, _ in kept])
+        ns = np.array([n for _, n in kept])
+        grads = np.einsum("ki,kid->kd", ns, J_rel)
+        v_rel = J_rel @ self._qdot_prev  # (K, 3)
+        v_n = np.einsum("ki,ki->k", ns, v_rel)
+        slide = np.sqrt(np.maximum(0.0, np.einsum("ki,ki->k", v_rel, v_rel) - v_n * v_n))
+        out = []
+        for i, (v, n) in enumerate(kept):
+            safe = v.margin_m if self.features.pair_margins else self.g.safety_m
+            out.append(_Pair(v, n, J_rel[i], grads[i], safe, self.influence_m(v.a, v.b), max(0.0, -float(v_n[i])),
+                             float(slide[i])))
         return out
 
     def _repulsion(self, near: Sequence[_Pair], pdot_G: np.ndarray, p: np.ndarray, dt: float,

@@ -149,6 +149,33 @@ def relative_jacobian(fr: RobotFrames, robot_links: frozenset, a: str, b: str, p
     return J
 
 
+def relative_jacobians(fr: RobotFrames, robot_links: frozenset, pairs: Sequence[tuple[str, str, np.ndarray,
+                                                                                   np.ndarray]]) -> np.ndarray:
+    """(K, 3, dof): ``relative_jacobian`` of K pairs (a, b, point_a, point_b) at once. Frames with
+    ``point_jacobians`` (controller.arm) give every robot side's Jacobian in one call; others pair by pair."""
+    batch = getattr(fr, "point_jacobians", None)
+    if batch is None:
+        return np.array([relative_jacobian(fr, robot_links, a, b, pa, pb) for a, b, pa, pb in pairs]).reshape(
+            len(pairs), 3, -1)
+    index = fr.arm.tree.link_index
+    sides, points, sign, owner = [], [], [], []
+    for i, (a, b, pa, pb) in enumerate(pairs):
+        a_in, b_in = a in robot_links, b in robot_links
+        if not (a_in or b_in):
+            raise ValueError(f"pair ({a!r}, {b!r}) names no link of the robot")
+        for name, point, s, inside in ((a, pa, 1.0, a_in), (b, pb, -1.0, b_in)):
+            if inside:
+                sides.append(index(name))
+                points.append(point)
+                sign.append(s)
+                owner.append(i)
+    J = batch(np.array(sides, dtype=np.int64), np.array(points, dtype=float).reshape(-1, 3))
+    J *= np.array(sign)[:, None, None]
+    out = np.zeros((len(pairs),) + J.shape[1:])
+    np.add.at(out, np.array(owner, dtype=np.int64), J)
+    return out
+
+
 def distance_gradient(fr: RobotFrames, robot_links: frozenset, a: str, b: str, point_a: np.ndarray,
                       point_b: np.ndarray, n: np.ndarray) -> np.ndarray:
     """g (dof,): the first-order rate of a pair's distance, d' = g . qdot.
