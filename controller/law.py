@@ -325,6 +325,31 @@ class _Pair:
     sliding_m_s: float = 0.0
 
 
+class _NearStack:
+    """The near pairs of one step as arrays (K pairs): J_rel (K, 3, dof), n (K, 3), grads (K, dof), v_obs (K,),
+    H (K,) the room above the safety distance (m, >= 1e-12), inside (K,) True within the safety distance."""
+
+    __slots__ = ("J_rel", "n", "grads", "v_obs", "H", "inside")
+
+    def __init__(self, near: Sequence[_Pair]) -> None:
+        self.J_rel = np.array([c.J_rel for c in near])
+        self.n = np.array([c.n for c in near])
+        self.grads = np.array([c.grad for c in near])
+        self.v_obs = np.array([c.view.obstacle_speed_m_s for c in near])
+        d = np.array([c.view.distance_m for c in near])
+        safe = np.array([c.safe_m for c in near])
+        self.H = np.maximum(d - safe, 0.0) + 1e-12
+        self.inside = ~(d > safe)
+
+    def sliding(self, qdot: np.ndarray) -> np.ndarray:
+        """(K,) ControlLaw._sliding of every pair under qdot (dof,)."""
+        v = self.J_rel @ qdot
+        v_n = np.einsum("ki,ki->k", self.n, v)
+        w = v - v_n[:, None] * self.n
+        slide = np.sqrt(np.einsum("ki,ki->k", w, w))
+        return np.where(self.inside, np.maximum(0.0, slide - np.maximum(0.0, v_n)), slide)
+
+
 class ControlLaw:
     """The stateful law: per-pair filters and directions, vortex senses, the previous
     command (acceleration limits), stall detection.
@@ -366,6 +391,7 @@ class ControlLaw:
         self._features_avoid = features
         self._solver = solver
         self._filter: Any = None
+        self._stack_of: tuple[Any, _NearStack] | None = None
         self.goal: np.ndarray | None = None
         self.R_goal: np.ndarray | None = None
         self.set_goal(None)
@@ -732,16 +758,24 @@ class ControlLaw:
 
     def _stop_ok(self, qdot: np.ndarray, J_G: np.ndarray, near: Sequence[_Pair]) -> bool:
         """The budget itself at ``qdot``: a stop started now ends beyond every pair's safety distance, for the
-        closest points' sliding speed too (``_sliding``)."""
+        closest points' sliding speed too (``_sliding``). Every pair at once (``_NearStack``)."""
+        if not near:
+            return True
+        st = self._stack(near)
         T = brake_time_s(qdot, self.a_max, J_G, self._a_tcp)
         tau = self.g.latency_s
-        for c in near:
-            H = max(c.view.distance_m - c.safe_m, 0.0) + 1e-12
-            if closing_while_stopping_m(float(c.grad @ qdot), c.view.obstacle_speed_m_s, tau, T) > H:
-                return False
-            if closing_while_stopping_m(-self._sliding(c, qdot), 0.0, tau, T) > H:
-                return False
-        return True
+        if np.any(closing_while_stopping_m(st.grads @ qdot, st.v_obs, tau, T) > st.H):
+            return False
+        return not np.any(closing_while_stopping_m(-st.sliding(qdot), 0.0, tau, T) > st.H)
+
+    def _stack(self, near: Sequence[_Pair]) -> "_NearStack":
+        """The near pairs' arrays, built once per step (the list ``near`` is the step's own)."""
+        cached = self._stack_of
+        if cached is not None and cached[0] is near:
+            return cached[1]
+        st = _NearStack(near)
+        self._stack_of = (near, st)
+        return st
 
     @staticmethod
     def _sliding(c: _Pair, qdot: np.ndarray) -> float:
@@ -778,8 +812,8 @@ class ControlLaw:
         grads = np.array([c.grad for c in near])
         req = np.array([self._budget_row(c, T_lo, T_hi) for c in near])
         s_b, which = budget_scale(qdot, grads, req)
-        for i, (c, r) in enumerate(zip(near, req)):  # sliding counts as closing (_sliding): one factor too
-            slide = self._sliding(c, qdot)
+        slides = self._stack(near).sliding(qdot)
+        for i, (slide, r) in enumerate(zip(slides.tolist(), req.tolist())):  # sliding counts as closing too
             if s_b == s_b and r <= 0.0 and slide * s_b > -r:
                 s_b, which = -r / slide, i
         terms.update(budget_scale=s_b, budget_pair=near[which].view.key if which >= 0 else None)
