@@ -56,7 +56,7 @@ class ArmFrames:
     R_tcp : (3, 3) the TCP link's orientation in the world.
     """
 
-    __slots__ = ("arm", "F", "p_tcp", "R_tcp", "_A", "_C")
+    __slots__ = ("arm", "F", "p_tcp", "R_tcp", "_M")
 
     def __init__(self, arm: "ArmKinematics", q: Sequence[float]) -> None:
         self.arm = arm
@@ -66,33 +66,34 @@ class ArmFrames:
         self.p_tcp = T[:3, 3] + self.R_tcp @ arm.tcp_offset_m
         # Every link's Jacobian is linear in its point: column j of J(link, p) = A_j x p + C_j, with A_j the sum of
         # m a over the link's revolute ancestors driven by q_j (a their world axes, m the mimic multipliers) and C_j
-        # the sum of -m a x o (o their origins), plus m a of the prismatic ones. (A, C) (n_links, 3, dof) of every
-        # link at once, per cycle: one product with the chain's incidence (ArmKinematics.incidence).
-        axes = np.einsum("kij,kj->ki", self.F[:, :3, :3], arm.tree.axis) * arm.multiplier_links[:, None]
-        rev = arm.revolute_links[:, None]
-        ma = np.where(rev, axes, 0.0)
-        mc = np.where(rev, -np.cross(axes, self.F[:, :3, 3]), axes)
-        S = arm.incidence  # (n_links, n_links, dof): S[l, k, j] = 1 when ancestor k of l moves it by q_j
-        self._A = np.einsum("ki,lkj->lij", ma, S)
-        self._C = np.einsum("ki,lkj->lij", mc, S)
+        # the sum of -m a x o (o their origins), plus m a of the prismatic ones. _M (6, n_links, dof): A (rows 0-2)
+        # and C (rows 3-5) of every link at once, per cycle: one product with the chain's incidence.
+        a = np.einsum("kij,kj->ik", self.F[:, :3, :3], arm.tree.axis) * arm.multiplier_links  # (3, n_links)
+        o = self.F[:, :3, 3].T
+        rev = arm.revolute_links
+        ax_o = np.array([a[1] * o[2] - a[2] * o[1], a[2] * o[0] - a[0] * o[2], a[0] * o[1] - a[1] * o[0]])
+        rows = np.concatenate([np.where(rev, a, 0.0), np.where(rev, -ax_o, a)])  # (6, n_links)
+        n = len(rev)
+        self._M = (rows @ arm.incidence_flat).reshape(6, n, arm.dof)
 
     def point_jacobian(self, link: str, point_world: np.ndarray) -> np.ndarray:
         """(3, dof) position Jacobian of a point fixed to ``link`` (world frame, metres): dp = J dq."""
-        i = self.arm.tree.link_index(link)
-        return self.point_jacobians(np.array([i]), np.asarray(point_world, dtype=float).reshape(1, 3))[0]
+        M = self._M[:, self.arm.tree.link_index(link)]
+        p = np.asarray(point_world, dtype=float).reshape(3)
+        return np.array([M[1] * p[2] - M[2] * p[1] + M[3], M[2] * p[0] - M[0] * p[2] + M[4],
+                         M[0] * p[1] - M[1] * p[0] + M[5]])
 
     link_point_jacobian = point_jacobian
 
     def point_jacobians(self, link_indices: np.ndarray, points_world: np.ndarray) -> np.ndarray:
         """(K, 3, dof) the position Jacobians of K points (K, 3) world, each fixed to the tree's link of
         ``link_indices`` (K,) (``tree.link_index``), in one call."""
-        A, C = self._A[link_indices], self._C[link_indices]
-        P = np.asarray(points_world, dtype=float)[:, :, None]
-        J = np.empty_like(A)
-        J[:, 0] = A[:, 1] * P[:, 2] - A[:, 2] * P[:, 1]
-        J[:, 1] = A[:, 2] * P[:, 0] - A[:, 0] * P[:, 2]
-        J[:, 2] = A[:, 0] * P[:, 1] - A[:, 1] * P[:, 0]
-        J += C
+        M = self._M[:, link_indices]  # (6, K, dof)
+        P = np.asarray(points_world, dtype=float).T[:, :, None]  # (3, K, 1)
+        J = np.empty((len(link_indices), 3, self.arm.dof))
+        J[:, 0] = M[1] * P[2] - M[2] * P[1] + M[3]
+        J[:, 1] = M[2] * P[0] - M[0] * P[2] + M[4]
+        J[:, 2] = M[0] * P[1] - M[1] * P[0] + M[5]
         return J
 
     def tcp_jacobian(self) -> np.ndarray:
@@ -101,7 +102,7 @@ class ArmFrames:
 
     def angular_jacobian(self) -> np.ndarray:
         """(3, dof) the TCP link's angular velocity Jacobian: w = J_w dq (world frame)."""
-        return self._A[self.arm.tcp_index].copy()
+        return self._M[:3, self.arm.tcp_index].copy()
 
     def task_jacobian(self) -> np.ndarray:
         """(m, dof): the TCP's position rows, and for the pose task its angular rows under them."""
@@ -165,6 +166,7 @@ class ArmKinematics:
             k = self._ancestors[li]
             k = k[self.column_of_link[k] >= 0]
             self.incidence[li, k, self.column_of_link[k]] = 1.0
+        self.incidence_flat = np.ascontiguousarray(self.incidence.transpose(1, 0, 2).reshape(len(tree.link_names), -1))
         self._set_limits(lower, upper, v_max, a_max)
         self.posture_weights = np.ones(self.dof) if posture_weights is None else _vector(
             posture_weights, self.dof, "posture_weights", tree.name)

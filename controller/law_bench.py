@@ -6,7 +6,8 @@ synthetic answer of the scene's monitored pairs, rebuilt at every step from the 
 the pair's influence distance and its direction seeded per pair), the others clear (proven beyond
 their influence distance). Every pair goes through the trust check in ``step`` as the loop passes
 it (the views already checked: ``check_pairs`` once, as controller.cycle does). The answer is built
-outside the timed call; only ``step`` is timed (perf_counter), p50 / p99 / max in microseconds.
+outside the timed call; only ``step`` is timed: wall time (perf_counter) p50 / p99 / max, and the thread's
+CPU time (thread_time) p50 / p99, which a shared machine's preemption does not inflate, in microseconds.
 
     python -m clearance.controller.law_bench [--steps 2000] [--near 0 3 6 10] [--robot crane iiwa]
         [--mode avoid cbf]
@@ -106,11 +107,11 @@ def run(robot: str, mode: str, near: int, steps: int, seed: int = 1) -> dict[str
     p0 = law.kin.frames(q).p_tcp
     law.set_goal(p0 + np.array([0.0, -0.3, 0.0]) * (1.0 if robot == "iiwa" else 3.0), mode)
     answer = _Answer(law, pairs, near, seed)
-    times, seen, stops = [], [], 0
+    times, cpu, seen, stops = [], [], [], 0
     dt = 0.01
     for _ in range(steps):
         views = check_pairs(answer.at(q), seen_range_m=law.influence_m)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             out = law.step(q, views, dt)
         except ProtectiveStop:
@@ -118,11 +119,13 @@ def run(robot: str, mode: str, near: int, steps: int, seed: int = 1) -> dict[str
             law.hold()
             continue
         times.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
         seen.append(len(out.terms.get("pairs", ())))
         q = np.clip(q + out.qdot * dt, law.lower, law.upper)
-    t = np.array(times) * 1e6
+    t, c = np.array(times) * 1e6, np.array(cpu) * 1e6
     return {"steps": float(len(t)), "stops": float(stops), "near": float(np.mean(seen)) if seen else 0.0,
-            "p50_us": float(np.percentile(t, 50)), "p99_us": float(np.percentile(t, 99)), "max_us": float(t.max())}
+            "p50_us": float(np.percentile(t, 50)), "p99_us": float(np.percentile(t, 99)), "max_us": float(t.max()),
+            "cpu_p50_us": float(np.percentile(c, 50)), "cpu_p99_us": float(np.percentile(c, 99))}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -142,7 +145,8 @@ def main(argv: list[str] | None = None) -> int:
                 with open("/proc/loadavg") as fh:
                     load = " ".join(fh.read().split()[:3])
                 print(f"{robot:5s} {mode:6s} near {k:2d} (law saw {r['near']:.1f}, stops {r['stops']:.0f})  "
-                      f"step p50 {r['p50_us']:6.0f} us  p99 {r['p99_us']:6.0f} us  max {r['max_us']:6.0f} us  "
+                      f"step p50 {r['p50_us']:5.0f} us p99 {r['p99_us']:6.0f} us max {r['max_us']:6.0f} us; "
+                      f"cpu p50 {r['cpu_p50_us']:5.0f} us p99 {r['cpu_p99_us']:5.0f} us  "
                       f"(load {load})", flush=True)
     return 0
 
