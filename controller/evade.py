@@ -51,26 +51,26 @@ def retreat(grads: np.ndarray, required_m_s: np.ndarray, lb: np.ndarray, ub: np.
     """The retreat above. grads (m, dof), required_m_s (m,): the rows g_i . qdot >= r_i. lb, ub (dof,): joint
     bounds (speed, position and the per-joint acceleration box). J_tcp (3, dof), qdot_prev, dp_max (m/s): the
     TCP's change of velocity in one period within dp_max (omitted when None)."""
-    import qpsolvers
+    from clearance.controller import qp  # DAQP directly, any other backend through qpsolvers
 
     G = np.asarray(grads, dtype=float).reshape(-1, len(qdot_nom))
     r = np.asarray(required_m_s, dtype=float).reshape(-1)
     t0 = time.perf_counter()
-    x = _stage(qpsolvers, solver, G, r, lb, ub, qdot_nom, J_tcp, qdot_prev, dp_max, fixed=None)
+    x = _stage(qp, solver, G, r, lb, ub, qdot_nom, J_tcp, qdot_prev, dp_max, fixed=None)
     if x is None or not len(r):
         return Retreat(x, 0.0, -1, time.perf_counter() - t0)
     slack = G @ x - r
     t_star = float(slack.min())
     binding = slack <= t_star + BINDING_TOL_M_S
     if t_star < 0.0 and not binding.all():
-        x2 = _stage(qpsolvers, solver, G, r, lb, ub, qdot_nom, J_tcp, qdot_prev, dp_max, fixed=(binding, t_star))
+        x2 = _stage(qp, solver, G, r, lb, ub, qdot_nom, J_tcp, qdot_prev, dp_max, fixed=(binding, t_star))
         if x2 is not None:
             x = x2
             slack = G @ x - r
     return Retreat(x, float(slack.min()), int(np.argmin(slack)), time.perf_counter() - t0)
 
 
-def _stage(qpsolvers, solver, G, r, lb, ub, qdot_nom, J_tcp, qdot_prev, dp_max, fixed) -> np.ndarray | None:
+def _stage(qp, solver, G, r, lb, ub, qdot_nom, J_tcp, qdot_prev, dp_max, fixed) -> np.ndarray | None:
     """One LP stage in (qdot, t); ``fixed`` = (mask, t*): those rows held at slack >= t*, the others maximised."""
     dof = len(qdot_nom)
     m = len(r)
@@ -91,7 +91,7 @@ def _stage(qpsolvers, solver, G, r, lb, ub, qdot_nom, J_tcp, qdot_prev, dp_max, 
     Gm, hm = np.vstack(rows), np.concatenate(hs)
     t_lo = -1e3  # bounded below: the programme has a finite optimum whatever the rows
     lo, hi = np.r_[lb, t_lo], np.r_[ub, 0.0]
-    x = qpsolvers.solve_qp(P, c, Gm, hm, lb=lo, ub=hi, solver=solver)
+    x = qp.solve_qp(P, c, Gm, hm, lb=lo, ub=hi, solver=solver)
     if x is None or not np.all(np.isfinite(x)):
         return None
     return np.clip(np.asarray(x[:dof], dtype=float), lb, ub)  # the solver's tolerance off the bounds

@@ -60,7 +60,7 @@ def rates_within_cone(A: np.ndarray, r: np.ndarray, basis: np.ndarray, grads: np
     lambda2 : the damping (the unconstrained term's Chiaverini lambda^2). Projecting the unconstrained solution
     instead would throw away more of what the rows ask for: a term that cannot push one pair without closing
     another pushes as much as it can otherwise. Falls back to that projection if the solver fails."""
-    import qpsolvers
+    from clearance.controller import qp  # DAQP directly, any other backend through qpsolvers
 
     B = basis
     M = np.asarray(A, dtype=float) @ B
@@ -68,7 +68,7 @@ def rates_within_cone(A: np.ndarray, r: np.ndarray, basis: np.ndarray, grads: np
     P = 2.0 * (M.T @ M + (lambda2 + 1e-9) * np.eye(k))
     c = -2.0 * M.T @ np.asarray(r, dtype=float)
     G = -np.asarray(grads, dtype=float).reshape(-1, B.shape[0]) @ B
-    y = qpsolvers.solve_qp(P, c, G, np.zeros(len(G)), solver=solver)
+    y = qp.solve_qp(P, c, G, np.zeros(len(G)), solver=solver)
     if y is None or not np.all(np.isfinite(y)):
         return keep_pairs_open(B @ np.linalg.lstsq(M, r, rcond=None)[0], B, grads)
     z = B @ np.asarray(y, dtype=float)

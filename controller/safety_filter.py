@@ -63,7 +63,9 @@ class SafetyFilter:
         if solver not in qpsolvers.available_solvers:
             raise ValueError(f"QP solver {solver!r} is not installed; available: {qpsolvers.available_solvers}")
         self.solver = solver
-        self._solve_qp = qpsolvers.solve_qp
+        from clearance.controller.qp import solve_qp
+
+        self._solve_qp = solve_qp  # DAQP directly (controller.qp), any other backend through qpsolvers
 
     def solve(self, J_G: np.ndarray, pdot_nom: np.ndarray, qdot_nom: np.ndarray, grads: np.ndarray,
               required: np.ndarray, lb: np.ndarray, ub: np.ndarray, *, qdot_prev: np.ndarray | None = None,
