@@ -392,6 +392,7 @@ class ControlLaw:
         self._solver = solver
         self._filter: Any = None
         self._stack_of: tuple[Any, _NearStack] | None = None
+        self._swap_of: dict[tuple[str, str], bool] = {}  # _canonical's decision per pair
         self.goal: np.ndarray | None = None
         self.R_goal: np.ndarray | None = None
         self.set_goal(None)
@@ -555,14 +556,14 @@ class ControlLaw:
         a link the joints move, a body pair (its null-space term moves the other link), that link
         first. The generated self pairs name the end-effector link second, so (link_0, tool) would
         otherwise push the tool only through the null space, which cannot move it."""
-        a_ee, b_ee = v.a in self.ee_links, v.b in self.ee_links
-        if a_ee == b_ee:
+        swap = self._swap_of.get(v.key)
+        if swap is None:  # a property of the names alone: decided once per pair
+            a_ee, b_ee = v.a in self.ee_links, v.b in self.ee_links
+            swap = a_ee != b_ee and a_ee != (not self._moved_by_joints(v.b if a_ee else v.a))
+            self._swap_of[v.key] = swap
+        if not swap:
             return v
-        other = v.b if a_ee else v.a
-        want_ee_first = not self._moved_by_joints(other)
-        if a_ee == want_ee_first:
-            return v
-        return PairView(v.b, v.a, v.distance_m, v.point_b, v.point_a, None if v.n is None else -v.n, v.margin_m,
+        return PairView.of(v.b, v.a, v.distance_m, v.point_b, v.point_a, None if v.n is None else -v.n, v.margin_m,
                         v.obstacle_speed_m_s)
 
     def _moved_by_joints(self, name: str) -> bool:

@@ -46,6 +46,9 @@ UNIT_TOL = 1e-6
 POINT_TOL_M = 1e-5
 #: A pair's margin as the server echoes it against the controller's (both read from one scene file).
 MARGIN_TOL_M = 1e-9
+#: The points of every clear pair's view: one read-only array, not three allocations a pair a cycle.
+_NAN3 = np.full(3, math.nan)
+_NAN3.flags.writeable = False
 
 
 #: How far a clear pair must be proven clear, metres: one number for every pair, or pair (a, b) -> metres.
@@ -89,6 +92,16 @@ class PairView:
     margin_m: float
     obstacle_speed_m_s: float = 0.0
 
+    @classmethod
+    def of(cls, a: str, b: str, distance_m: float, point_a: np.ndarray, point_b: np.ndarray, n: np.ndarray | None,
+           margin_m: float, obstacle_speed_m_s: float = 0.0) -> "PairView":
+        """The same as the constructor, without the frozen dataclass's per-field ``object.__setattr__`` (a view
+        is made per pair per cycle: ~5 us each that way); for the checks' own, already validated, fields."""
+        v = object.__new__(cls)
+        v.__dict__.update(a=a, b=b, distance_m=distance_m, point_a=point_a, point_b=point_b, n=n, margin_m=margin_m,
+                          obstacle_speed_m_s=obstacle_speed_m_s)
+        return v
+
     @property
     def key(self) -> tuple[str, str]:
         return (self.a, self.b)
@@ -127,8 +140,7 @@ def check_pair(pr: Any, *, seen_range_m: SeenRange) -> PairView:
         if not lb >= seen:  # also NaN
             raise UntrustedDistance(f"{name}: clear, but only proven beyond {lb!r} m, less than the law's "
                                     f"influence distance {seen} m for this pair")
-        nan3 = np.full(3, math.nan)
-        return PairView(pr.a, pr.b, d, nan3, nan3, None, margin, v_obs)
+        return PairView.of(pr.a, pr.b, d, _NAN3, _NAN3, None, margin, v_obs)
     try:
         pa = np.asarray(pr.point_a_world, dtype=float).reshape(3)
         pb = np.asarray(pr.point_b_world, dtype=float).reshape(3)
@@ -150,7 +162,7 @@ def check_pair(pr: Any, *, seen_range_m: SeenRange) -> PairView:
     if err > POINT_TOL_M:
         raise UntrustedDistance(f"{name}: closest points {pa_l}, {pb_l} disagree with distance {d} m along {n_l} "
                                 f"(off by {err:.3g} m)")
-    return PairView(pr.a, pr.b, d, pa, pb, unit, margin, v_obs)
+    return PairView.of(pr.a, pr.b, d, pa, pb, unit, margin, v_obs)
 
 
 def check_pairs(pairs: Iterable[Any], *, seen_range_m: SeenRange,
