@@ -463,7 +463,7 @@ class ControlLaw:
             self._qdot_prev = stop_ramp(self._qdot_prev, self.a_max, dt, J_G, self._a_tcp)
             return LawOutput(self._qdot_prev.copy(), J_G @ self._qdot_prev, p, math.nan, IDLE, d_min)
         near = self._near_pairs(views, fr, self.mode != MODE_CONVENTIONAL)
-        error = float(np.linalg.norm(self.goal - p))
+        error = _norm(self.goal - p)
         qdot, terms = self._nominal(q, fr, J_G, J_T, near, dt)
         scale = terms.get("joint_scale", 1.0)
         worst = None
@@ -515,7 +515,7 @@ class ControlLaw:
             if self.R_goal is None:
                 self.R_goal = fr.R_tcp.copy()
             e_R = rotation_log(self.R_goal @ fr.R_tcp.T)
-            self._rot_err = float(np.linalg.norm(e_R))
+            self._rot_err = _norm(e_R)
             v_task = np.r_[pdot, bound_velocity(g.k_w * e_R, g.w_max_rad_s)]
         qdot_task = Jd @ v_task
         z_body = self._body_term(body, fr, N, qdot_task)
@@ -663,7 +663,7 @@ class ControlLaw:
             ww = float(w @ w)
             if ww < 1e-12:
                 continue  # the task cannot move this point away (left to the budget and the stall logic)
-            r = float(np.linalg.norm(vf))
+            r = _norm(vf)
             if self.features.receding:
                 r = max(0.0, r - max(0.0, float(w @ pdot_G)))
             out += (r / ww) * w
@@ -690,7 +690,7 @@ class ControlLaw:
                 z += N @ (damped_pinv(c.J_rel, g.lambda_max_m, g.eps_m) @ vf)  # (11)
             return z
         A = np.array([c.grad @ N for c, _ in body])
-        r = np.array([float(np.linalg.norm(vf)) for _, vf in body])
+        r = np.array([_norm(vf) for _, vf in body])
         if self.features.receding:
             r = np.maximum(0.0, r - np.maximum(0.0, np.array([float(c.grad @ qdot_task) for c, _ in body])))
         return damped_lstsq(A, r, g.lambda_max_m, g.eps_m)
@@ -701,7 +701,7 @@ class ControlLaw:
         (controller.nullspace.rates_within_cone)."""
         g = self.g
         A = np.array([c.grad @ N for c, _ in body])
-        r = np.array([float(np.linalg.norm(vf)) for _, vf in body])
+        r = np.array([_norm(vf) for _, vf in body])
         if self.features.receding:
             r = np.maximum(0.0, r - np.maximum(0.0, np.array([float(c.grad @ qdot_task) for c, _ in body])))
         # damped at least at eps_m (the singular value below which the task's inverse is damped): inside the
@@ -720,7 +720,7 @@ class ControlLaw:
         dq = qdot - self._qdot_prev
         lim = self.g.tcp_acc_max_m_s2 * dt
         room = self.a_max * dt
-        dp = float(np.linalg.norm(J_G @ dq))
+        dp = _norm(J_G @ dq)
         s = min(common_scale(dq, room), lim / dp if dp > lim else 1.0)
         N = terms.get("N") if self.features.exact else None
         s_task = s
@@ -786,7 +786,7 @@ class ControlLaw:
         beyond what it recedes: a pair there may always move out, sliding no faster than it recedes."""
         v = c.J_rel @ qdot
         v_n = float(c.n @ v)
-        slide = float(np.linalg.norm(v - v_n * c.n))
+        slide = _norm(v - v_n * c.n)
         return slide if c.view.distance_m > c.safe_m else max(0.0, slide - max(0.0, v_n))
 
     def _box(self, q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -824,7 +824,7 @@ class ControlLaw:
             x = s_b * qdot
             dq = x - self._qdot_prev
             if (s_b == 1.0 or not limits or (np.all(np.abs(dq) <= self.a_max * dt + 1e-12)
-                                             and float(np.linalg.norm(J_G @ dq)) <= lim + 1e-12)) \
+                                             and _norm(J_G @ dq) <= lim + 1e-12)) \
                     and self._stop_ok(x, J_G, near):
                 return x, s_b, None
         if not limits:  # an ablation without the limits: the retreat within the joint speeds only
@@ -847,10 +847,10 @@ class ControlLaw:
             x = ramp + lam * (qdot - ramp)
             if self._stop_ok(x, J_G, near):
                 terms["budget_braking"] = 1.0 - lam
-                return x, min(1.0, float(np.linalg.norm(x)) / max(float(np.linalg.norm(qdot)), 1e-12)), None
+                return x, min(1.0, _norm(x) / max(_norm(qdot), 1e-12)), None
         elif _segment_max(ramp, qdot, grads, req) is not None:  # only the sliding is over: brake as hard as allowed
             terms["budget_braking"] = 1.0
-            return ramp, min(1.0, float(np.linalg.norm(ramp)) / max(float(np.linalg.norm(qdot)), 1e-12)), None
+            return ramp, min(1.0, _norm(ramp) / max(_norm(qdot), 1e-12)), None
         lb, ub = self._box(q, dt)
         ev = retreat(grads, req, lb, ub, qdot, J_tcp=J_G, qdot_prev=self._qdot_prev, dp_max=lim, solver=self._solver)
         terms.update(retreat_slack_m_s=ev.slack_m_s, retreat_solve_s=ev.solve_s)
@@ -910,7 +910,7 @@ class ControlLaw:
         if not g.vortex:
             return out
         t = np.array([-n[1], n[0], 0.0])  # z x n
-        tn = float(np.linalg.norm(t))
+        tn = _norm(t)
         if tn < 0.5:  # a floor or a top face: no sideways sense to pick (and none locked from noise)
             return out
         s = self._sense.get(key)
@@ -919,7 +919,7 @@ class ControlLaw:
             a_t = pdot_G + into * n  # the attraction's tangential part
             r = p - self.base_world
             inward = -(r[0] * tu[0] + r[1] * tu[1]) / max(math.hypot(r[0], r[1]), 1e-9)
-            score = float(a_t @ tu) / max(float(np.linalg.norm(pdot_G)), 1e-9) + 0.3 * inward
+            score = float(a_t @ tu) / max(_norm(pdot_G), 1e-9) + 0.3 * inward
             s = 1.0 if score >= 0.0 else -1.0
             self._sense[key] = s
         return out + h * into * s * t  # |t| = horizontal part of n: fades for floors and tops
@@ -943,8 +943,8 @@ class ControlLaw:
 
     def _state(self, pdot: np.ndarray, error: float, dt: float, p: np.ndarray) -> str:
         g = self.g
-        speed = float(np.linalg.norm(pdot))
-        if self._via is not None and float(np.linalg.norm(self._via - p)) < 0.05:
+        speed = _norm(pdot)
+        if self._via is not None and _norm(self._via - p) < 0.05:
             self._via = None  # via-point passed: on to the goal
             self._slow_s = 0.0
         if error < g.goal_tol_m and speed < g.reached_speed_m_s and (
@@ -966,6 +966,11 @@ class ControlLaw:
         else:
             self._slow_s = 0.0
         return ESCAPING if self._via is not None else MOVING
+
+
+def _norm(v: np.ndarray) -> float:
+    """|v| of a vector, as np.linalg.norm computes it (sqrt of the dot product), without its dispatch."""
+    return math.sqrt(float(v @ v))
 
 
 def warm_solvers(dof: int) -> float:
@@ -1054,11 +1059,11 @@ def solve_tcp_ik(model: Any, p_world: Sequence[float], q_seed: Sequence[float], 
                 break
             free &= ~out
         q = np.clip(q + dq, lo, hi)
-        if float(np.linalg.norm(e)) < tol_m and (dq_prev is not None and float(np.linalg.norm(dq)) < 1e-7):
+        if _norm(e) < tol_m and (dq_prev is not None and _norm(dq) < 1e-7):
             return q
         dq_prev = dq
     fr = law.kin.frames(q)
-    err = float(np.linalg.norm(target - fr.p_tcp))
+    err = _norm(target - fr.p_tcp)
     if err < 1e-4:
         return q
     raise ValueError(f"solve_tcp_ik: no configuration puts the TCP at {list(target)} (closest {err:.4f} m away)")

@@ -31,7 +31,7 @@ def test_direct_daqp_equals_qpsolvers_on_random_programmes():
         P, c, G, h, lb, ub = _problem(rng, n, m, feasible)
         box = i % 3 != 0
         args = (P, c, G if len(h) else None, h if len(h) else None)
-        kw = dict(lb=lb, ub=ub) if box else {}
+        kw = {"lb": lb, "ub": ub} if box else {}
         got = solve_qp(*args, **kw)
         want = qpsolvers.solve_qp(*args, solver="daqp", **kw)
         ref = qpsolvers.solve_qp(*args, solver="quadprog", **kw)
