@@ -92,7 +92,14 @@ from clearance.controller.linalg import (  # noqa: F401  (re-exported)
     truncated_pinv,
 )
 from clearance.controller.nullspace import keep_pairs_open, rates_within_cone
-from clearance.controller.robot import Frames, RobotKinematics, as_kinematics, distance_gradient, relative_jacobian  # noqa: F401
+from clearance.controller.robot import (  # noqa: F401
+    Frames,
+    RobotKinematics,
+    as_kinematics,
+    distance_gradient,
+    relative_jacobian,
+    relative_jacobians,
+)
 from clearance.controller.stopping import brake_time_bounds_s, brake_time_s, closing_while_stopping_m, stop_ramp
 from clearance.controller.trust import NoSafeCommand, PairView, ProtectiveStop, UntrustedDistance, check_pairs  # noqa: F401
 from clearance.proto.errors import InvalidInput
@@ -318,6 +325,31 @@ class _Pair:
     sliding_m_s: float = 0.0
 
 
+class _NearStack:
+    """The near pairs of one step as arrays (K pairs): J_rel (K, 3, dof), n (K, 3), grads (K, dof), v_obs (K,),
+    H (K,) the room above the safety distance (m, >= 1e-12), inside (K,) True within the safety distance."""
+
+    __slots__ = ("J_rel", "n", "grads", "v_obs", "H", "inside")
+
+    def __init__(self, near: Sequence[_Pair]) -> None:
+        self.J_rel = np.array([c.J_rel for c in near])
+        self.n = np.array([c.n for c in near])
+        self.grads = np.array([c.grad for c in near])
+        self.v_obs = np.array([c.view.obstacle_speed_m_s for c in near])
+        d = np.array([c.view.distance_m for c in near])
+        safe = np.array([c.safe_m for c in near])
+        self.H = np.maximum(d - safe, 0.0) + 1e-12
+        self.inside = ~(d > safe)
+
+    def sliding(self, qdot: np.ndarray) -> np.ndarray:
+        """(K,) ControlLaw._sliding of every pair under qdot (dof,)."""
+        v = self.J_rel @ qdot
+        v_n = np.einsum("ki,ki->k", self.n, v)
+        w = v - v_n[:, None] * self.n
+        slide = np.sqrt(np.einsum("ki,ki->k", w, w))
+        return np.where(self.inside, np.maximum(0.0, slide - np.maximum(0.0, v_n)), slide)
+
+
 class ControlLaw:
     """The stateful law: per-pair filters and directions, vortex senses, the previous
     command (acceleration limits), stall detection.
@@ -359,6 +391,8 @@ class ControlLaw:
         self._features_avoid = features
         self._solver = solver
         self._filter: Any = None
+        self._stack_of: tuple[Any, _NearStack] | None = None
+        self._swap_of: dict[tuple[str, str], bool] = {}  # _canonical's decision per pair
         self.goal: np.ndarray | None = None
         self.R_goal: np.ndarray | None = None
         self.set_goal(None)
@@ -435,7 +469,7 @@ class ControlLaw:
             self._qdot_prev = stop_ramp(self._qdot_prev, self.a_max, dt, J_G, self._a_tcp)
             return LawOutput(self._qdot_prev.copy(), J_G @ self._qdot_prev, p, math.nan, IDLE, d_min)
         near = self._near_pairs(views, fr, self.mode != MODE_CONVENTIONAL)
-        error = float(np.linalg.norm(self.goal - p))
+        error = _norm(self.goal - p)
         qdot, terms = self._nominal(q, fr, J_G, J_T, near, dt)
         scale = terms.get("joint_scale", 1.0)
         worst = None
@@ -487,7 +521,7 @@ class ControlLaw:
             if self.R_goal is None:
                 self.R_goal = fr.R_tcp.copy()
             e_R = rotation_log(self.R_goal @ fr.R_tcp.T)
-            self._rot_err = float(np.linalg.norm(e_R))
+            self._rot_err = _norm(e_R)
             v_task = np.r_[pdot, bound_velocity(g.k_w * e_R, g.w_max_rad_s)]
         qdot_task = Jd @ v_task
         z_body = self._body_term(body, fr, N, qdot_task)
@@ -528,14 +562,14 @@ class ControlLaw:
         a link the joints move, a body pair (its null-space term moves the other link), that link
         first. The generated self pairs name the end-effector link second, so (link_0, tool) would
         otherwise push the tool only through the null space, which cannot move it."""
-        a_ee, b_ee = v.a in self.ee_links, v.b in self.ee_links
-        if a_ee == b_ee:
+        swap = self._swap_of.get(v.key)
+        if swap is None:  # a property of the names alone: decided once per pair
+            a_ee, b_ee = v.a in self.ee_links, v.b in self.ee_links
+            swap = a_ee != b_ee and a_ee != (not self._moved_by_joints(v.b if a_ee else v.a))
+            self._swap_of[v.key] = swap
+        if not swap:
             return v
-        other = v.b if a_ee else v.a
-        want_ee_first = not self._moved_by_joints(other)
-        if a_ee == want_ee_first:
-            return v
-        return PairView(v.b, v.a, v.distance_m, v.point_b, v.point_a, None if v.n is None else -v.n, v.margin_m,
+        return PairView.of(v.b, v.a, v.distance_m, v.point_b, v.point_a, None if v.n is None else -v.n, v.margin_m,
                         v.obstacle_speed_m_s)
 
     def _moved_by_joints(self, name: str) -> bool:
@@ -552,8 +586,8 @@ class ControlLaw:
         """The pairs with a finite distance, each with its direction, distance gradient and
         safety distance. At contact (distance 0, no direction in the answer) the pair's last
         direction is used; a contact first seen without one is a protective stop."""
-        out = []
         live = set()
+        kept: list[tuple[PairView, np.ndarray]] = []
         for v in views:
             live.add(v.key)
             if v.clear:
@@ -565,14 +599,23 @@ class ControlLaw:
                 raise UntrustedDistance(f"pair ({v.a}, {v.b}): contact (distance 0) first seen with no direction: "
                                         "no known way out")
             self._last_n[v.key] = n
-            safe = v.margin_m if self.features.pair_margins else self.g.safety_m
-            J_rel = relative_jacobian(fr, self.kin.links, v.a, v.b, v.point_a, v.point_b)
-            v_rel = J_rel @ self._qdot_prev
-            v_n = float(n @ v_rel)
-            out.append(_Pair(v, n, J_rel, n @ J_rel, safe, self.influence_m(v.a, v.b), max(0.0, -v_n),
-                             float(np.linalg.norm(v_rel - v_n * n))))
+            kept.append((v, n))
         for key in [k for k in self._last_n if k not in live]:
             del self._last_n[key]
+        if not kept:
+            return []
+        # every near pair's relative point Jacobian in one call (controller.robot.relative_jacobians)
+        J_rel = relative_jacobians(fr, self.kin.links, [(v.a, v.b, v.point_a, v.point_b) for v, _ in kept])
+        ns = np.array([n for _, n in kept])
+        grads = np.einsum("ki,kid->kd", ns, J_rel)
+        v_rel = J_rel @ self._qdot_prev  # (K, 3)
+        v_n = np.einsum("ki,ki->k", ns, v_rel)
+        slide = np.sqrt(np.maximum(0.0, np.einsum("ki,ki->k", v_rel, v_rel) - v_n * v_n))
+        out = []
+        for i, (v, n) in enumerate(kept):
+            safe = v.margin_m if self.features.pair_margins else self.g.safety_m
+            out.append(_Pair(v, n, J_rel[i], grads[i], safe, self.influence_m(v.a, v.b), max(0.0, -float(v_n[i])),
+                             float(slide[i])))
         return out
 
     def _repulsion(self, near: Sequence[_Pair], pdot_G: np.ndarray, p: np.ndarray, dt: float,
@@ -626,7 +669,7 @@ class ControlLaw:
             ww = float(w @ w)
             if ww < 1e-12:
                 continue  # the task cannot move this point away (left to the budget and the stall logic)
-            r = float(np.linalg.norm(vf))
+            r = _norm(vf)
             if self.features.receding:
                 r = max(0.0, r - max(0.0, float(w @ pdot_G)))
             out += (r / ww) * w
@@ -653,7 +696,7 @@ class ControlLaw:
                 z += N @ (damped_pinv(c.J_rel, g.lambda_max_m, g.eps_m) @ vf)  # (11)
             return z
         A = np.array([c.grad @ N for c, _ in body])
-        r = np.array([float(np.linalg.norm(vf)) for _, vf in body])
+        r = np.array([_norm(vf) for _, vf in body])
         if self.features.receding:
             r = np.maximum(0.0, r - np.maximum(0.0, np.array([float(c.grad @ qdot_task) for c, _ in body])))
         return damped_lstsq(A, r, g.lambda_max_m, g.eps_m)
@@ -664,7 +707,7 @@ class ControlLaw:
         (controller.nullspace.rates_within_cone)."""
         g = self.g
         A = np.array([c.grad @ N for c, _ in body])
-        r = np.array([float(np.linalg.norm(vf)) for _, vf in body])
+        r = np.array([_norm(vf) for _, vf in body])
         if self.features.receding:
             r = np.maximum(0.0, r - np.maximum(0.0, np.array([float(c.grad @ qdot_task) for c, _ in body])))
         # damped at least at eps_m (the singular value below which the task's inverse is damped): inside the
@@ -683,7 +726,7 @@ class ControlLaw:
         dq = qdot - self._qdot_prev
         lim = self.g.tcp_acc_max_m_s2 * dt
         room = self.a_max * dt
-        dp = float(np.linalg.norm(J_G @ dq))
+        dp = _norm(J_G @ dq)
         s = min(common_scale(dq, room), lim / dp if dp > lim else 1.0)
         N = terms.get("N") if self.features.exact else None
         s_task = s
@@ -722,16 +765,24 @@ class ControlLaw:
 
     def _stop_ok(self, qdot: np.ndarray, J_G: np.ndarray, near: Sequence[_Pair]) -> bool:
         """The budget itself at ``qdot``: a stop started now ends beyond every pair's safety distance, for the
-        closest points' sliding speed too (``_sliding``)."""
+        closest points' sliding speed too (``_sliding``). Every pair at once (``_NearStack``)."""
+        if not near:
+            return True
+        st = self._stack(near)
         T = brake_time_s(qdot, self.a_max, J_G, self._a_tcp)
         tau = self.g.latency_s
-        for c in near:
-            H = max(c.view.distance_m - c.safe_m, 0.0) + 1e-12
-            if closing_while_stopping_m(float(c.grad @ qdot), c.view.obstacle_speed_m_s, tau, T) > H:
-                return False
-            if closing_while_stopping_m(-self._sliding(c, qdot), 0.0, tau, T) > H:
-                return False
-        return True
+        if np.any(closing_while_stopping_m(st.grads @ qdot, st.v_obs, tau, T) > st.H):
+            return False
+        return not np.any(closing_while_stopping_m(-st.sliding(qdot), 0.0, tau, T) > st.H)
+
+    def _stack(self, near: Sequence[_Pair]) -> "_NearStack":
+        """The near pairs' arrays, built once per step (the list ``near`` is the step's own)."""
+        cached = self._stack_of
+        if cached is not None and cached[0] is near:
+            return cached[1]
+        st = _NearStack(near)
+        self._stack_of = (near, st)
+        return st
 
     @staticmethod
     def _sliding(c: _Pair, qdot: np.ndarray) -> float:
@@ -741,7 +792,7 @@ class ControlLaw:
         beyond what it recedes: a pair there may always move out, sliding no faster than it recedes."""
         v = c.J_rel @ qdot
         v_n = float(c.n @ v)
-        slide = float(np.linalg.norm(v - v_n * c.n))
+        slide = _norm(v - v_n * c.n)
         return slide if c.view.distance_m > c.safe_m else max(0.0, slide - max(0.0, v_n))
 
     def _box(self, q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -768,8 +819,8 @@ class ControlLaw:
         grads = np.array([c.grad for c in near])
         req = np.array([self._budget_row(c, T_lo, T_hi) for c in near])
         s_b, which = budget_scale(qdot, grads, req)
-        for i, (c, r) in enumerate(zip(near, req)):  # sliding counts as closing (_sliding): one factor too
-            slide = self._sliding(c, qdot)
+        slides = self._stack(near).sliding(qdot)
+        for i, (slide, r) in enumerate(zip(slides.tolist(), req.tolist())):  # sliding counts as closing too
             if s_b == s_b and r <= 0.0 and slide * s_b > -r:
                 s_b, which = -r / slide, i
         terms.update(budget_scale=s_b, budget_pair=near[which].view.key if which >= 0 else None)
@@ -779,7 +830,7 @@ class ControlLaw:
             x = s_b * qdot
             dq = x - self._qdot_prev
             if (s_b == 1.0 or not limits or (np.all(np.abs(dq) <= self.a_max * dt + 1e-12)
-                                             and float(np.linalg.norm(J_G @ dq)) <= lim + 1e-12)) \
+                                             and _norm(J_G @ dq) <= lim + 1e-12)) \
                     and self._stop_ok(x, J_G, near):
                 return x, s_b, None
         if not limits:  # an ablation without the limits: the retreat within the joint speeds only
@@ -802,10 +853,10 @@ class ControlLaw:
             x = ramp + lam * (qdot - ramp)
             if self._stop_ok(x, J_G, near):
                 terms["budget_braking"] = 1.0 - lam
-                return x, min(1.0, float(np.linalg.norm(x)) / max(float(np.linalg.norm(qdot)), 1e-12)), None
+                return x, min(1.0, _norm(x) / max(_norm(qdot), 1e-12)), None
         elif _segment_max(ramp, qdot, grads, req) is not None:  # only the sliding is over: brake as hard as allowed
             terms["budget_braking"] = 1.0
-            return ramp, min(1.0, float(np.linalg.norm(ramp)) / max(float(np.linalg.norm(qdot)), 1e-12)), None
+            return ramp, min(1.0, _norm(ramp) / max(_norm(qdot), 1e-12)), None
         lb, ub = self._box(q, dt)
         ev = retreat(grads, req, lb, ub, qdot, J_tcp=J_G, qdot_prev=self._qdot_prev, dp_max=lim, solver=self._solver)
         terms.update(retreat_slack_m_s=ev.slack_m_s, retreat_solve_s=ev.solve_s)
@@ -865,7 +916,7 @@ class ControlLaw:
         if not g.vortex:
             return out
         t = np.array([-n[1], n[0], 0.0])  # z x n
-        tn = float(np.linalg.norm(t))
+        tn = _norm(t)
         if tn < 0.5:  # a floor or a top face: no sideways sense to pick (and none locked from noise)
             return out
         s = self._sense.get(key)
@@ -874,7 +925,7 @@ class ControlLaw:
             a_t = pdot_G + into * n  # the attraction's tangential part
             r = p - self.base_world
             inward = -(r[0] * tu[0] + r[1] * tu[1]) / max(math.hypot(r[0], r[1]), 1e-9)
-            score = float(a_t @ tu) / max(float(np.linalg.norm(pdot_G)), 1e-9) + 0.3 * inward
+            score = float(a_t @ tu) / max(_norm(pdot_G), 1e-9) + 0.3 * inward
             s = 1.0 if score >= 0.0 else -1.0
             self._sense[key] = s
         return out + h * into * s * t  # |t| = horizontal part of n: fades for floors and tops
@@ -898,8 +949,8 @@ class ControlLaw:
 
     def _state(self, pdot: np.ndarray, error: float, dt: float, p: np.ndarray) -> str:
         g = self.g
-        speed = float(np.linalg.norm(pdot))
-        if self._via is not None and float(np.linalg.norm(self._via - p)) < 0.05:
+        speed = _norm(pdot)
+        if self._via is not None and _norm(self._via - p) < 0.05:
             self._via = None  # via-point passed: on to the goal
             self._slow_s = 0.0
         if error < g.goal_tol_m and speed < g.reached_speed_m_s and (
@@ -921,6 +972,11 @@ class ControlLaw:
         else:
             self._slow_s = 0.0
         return ESCAPING if self._via is not None else MOVING
+
+
+def _norm(v: np.ndarray) -> float:
+    """|v| of a vector, as np.linalg.norm computes it (sqrt of the dot product), without its dispatch."""
+    return math.sqrt(float(v @ v))
 
 
 def warm_solvers(dof: int) -> float:
@@ -1009,11 +1065,11 @@ def solve_tcp_ik(model: Any, p_world: Sequence[float], q_seed: Sequence[float], 
                 break
             free &= ~out
         q = np.clip(q + dq, lo, hi)
-        if float(np.linalg.norm(e)) < tol_m and (dq_prev is not None and float(np.linalg.norm(dq)) < 1e-7):
+        if _norm(e) < tol_m and (dq_prev is not None and _norm(dq) < 1e-7):
             return q
         dq_prev = dq
     fr = law.kin.frames(q)
-    err = float(np.linalg.norm(target - fr.p_tcp))
+    err = _norm(target - fr.p_tcp)
     if err < 1e-4:
         return q
     raise ValueError(f"solve_tcp_ik: no configuration puts the TCP at {list(target)} (closest {err:.4f} m away)")
