@@ -40,7 +40,8 @@ REALTIME_MODES = ("auto", "on", "off")
 #: The real-time processes and their SCHED_FIFO priority, as `clearance demo` gives them: the controller
 #: above the simulator above the server (each waits on the one below it only while it sleeps). Every
 #: other process (the router, the view, the ROS 2 bridge) runs as it was started.
-REALTIME_PRIORITY = {"clearance serve": 20, "clearance serve-live": 20, "clearance sim": 30, "clearance control": 40}
+REALTIME_PRIORITY = {"clearance serve": 20, "clearance serve-live": 20, "clearance sim": 30, "clearance control": 40,
+                     "clearance ros2-control": 40}
 _CAP_IPC_LOCK = 14  # capability bit: may lock memory beyond RLIMIT_MEMLOCK
 _MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
 
