@@ -38,6 +38,9 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "ros2": ("clearance.server.ros2.bridge", "bridge a ROS 2 graph over Zenoh (rmw_zenoh): point clouds and joint states in, distances and markers out"),
     "ros2-control": ("clearance.server.ros2.control_bridge",
                      "the controller's state, goal, command and status as ROS 2 topics (rmw_zenoh) for ros2_control"),
+    "ros2-sim": ("clearance.server.ros2.robot_sim",
+                 "a simulated robot behind ROS 2 (rmw_zenoh): joint states out, ros2_control's velocity or trajectory "
+                 "commands in"),
     "ros2-bench": ("clearance.server.bench.ros2", "benchmark `clearance ros2`: a 300k-point PointCloud2 at 10 Hz against query latency"),
     "sense-bench": ("clearance.server.bench.sense", "benchmark sensing: the arm's self-filter, its accuracy at joint speeds, 30 Hz depth through `clearance ros2`"),
 }

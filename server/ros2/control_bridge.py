@@ -50,6 +50,9 @@ from clearance.server.ros2.rmw import STYLES, Ros2Node
 log = logging.getLogger("clearance.server.ros2.control")
 
 VELOCITY, TRAJECTORY = "velocity", "trajectory"
+#: What a command with the stop flag becomes: zero velocity / a hold at once, or the controller's own stop ramp
+#: (its stop-flagged commands, forwarded while each only brakes: no joint faster than, or reversing from, the last).
+STOP_ZERO, STOP_RAMP = "zero", "ramp"
 COMMAND_TYPES = (VELOCITY, TRAJECTORY)
 FLOAT64_MULTI_ARRAY = "std_msgs/msg/Float64MultiArray"
 JOINT_TRAJECTORY = "trajectory_msgs/msg/JointTrajectory"
@@ -162,8 +165,10 @@ class CommandGate:
     """
 
     def __init__(self, order: JointOrder, types: Any, send: Any, *, command_type: str, timeout_s: float,
-                 lead_s: float, joint_timeout_s: float, causes: CauseLog) -> None:
+                 lead_s: float, joint_timeout_s: float, causes: CauseLog, stop_command: str = STOP_ZERO) -> None:
         self.order, self.types, self.send = order, types, send
+        self.stop_command = stop_command
+        self.last_out = np.zeros(len(order.model_joints))  # the velocities last sent (model order; 0 after a safe)
         self.command_type, self.timeout_s, self.lead_s = command_type, timeout_s, lead_s
         self.joint_timeout_s, self.causes = joint_timeout_s, causes
         self.lock = threading.Lock()
@@ -188,14 +193,22 @@ class CommandGate:
             if self.silent:
                 self.silent = False
                 log.info("ros2-control: commands arrive again: forwarded")
-            if stop:
-                self.counts["stop_commands"] += 1
-                return self._safe(now_s)
-            if len(qdot) != len(self.order.model_joints):
+            if len(qdot) != len(self.order.model_joints) and not stop:
                 self.causes.report("command_length", f"command: expected {len(self.order.model_joints)} joint "
                                                      f"velocities, got {len(qdot)}: zero / hold sent instead")
                 return self._safe(now_s)
+            if stop:
+                self.counts["stop_commands"] += 1
+                if not (self.stop_command == STOP_RAMP and self._braking(qdot)):
+                    return self._safe(now_s)
             self._forward(qdot, now_s)
+
+    def _braking(self, qdot: Sequence[float]) -> bool:
+        """A stop ramp's step: every joint as fast as the last command sent or slower, in the same sense."""
+        v = np.asarray(qdot, dtype=np.float64)
+        if v.shape != self.last_out.shape or not np.isfinite(v).all():
+            return False
+        return bool(np.all((np.abs(v) <= np.abs(self.last_out) + 1e-12) & (v * self.last_out >= 0.0)))
 
     def tick(self, now_s: float) -> None:
         """The watchdog: zero / hold while stopped, or while the commands are silent beyond the timeout."""
@@ -208,11 +221,12 @@ class CommandGate:
                     log.warning("ros2-control: no command for %.3f s (> --command-timeout-s %g): zero / hold sent "
                                 "every period until commands come", since, self.timeout_s)
                 self._safe(now_s)
-            elif self.stopped:
-                self._safe(now_s)
+            elif self.stopped and not np.any(self.last_out):
+                self._safe(now_s)  # (a stop ramp forwarded with --stop-command ramp is the controller's to send)
 
     def _forward(self, qdot: Sequence[float], now_s: float) -> None:
         v = self.order.to_driver(qdot)
+        self.last_out = np.asarray(qdot, dtype=np.float64)
         if self.command_type == VELOCITY:
             self.hold_q = None
             self.counts["commands_out"] += 1
@@ -230,6 +244,7 @@ class CommandGate:
     def _safe(self, now_s: float) -> None:
         """Zero velocity, or a hold of the position measured when the hold began (nothing to hold: nothing sent)."""
         n = len(self.order.model_joints)
+        self.last_out = np.zeros(n)
         if self.command_type == VELOCITY:
             self.counts["safe_out"] += 1
             return self.send(velocity_message(self.types, [0.0] * n))
@@ -296,7 +311,7 @@ class ControlBridge(Lifecycle):
                              style=a.key_style, distro=a.ros_distro)
         self.gate = CommandGate(self.order, self.node.types, self._send, command_type=a.command_type,
                                 timeout_s=a.command_timeout_s, lead_s=a.trajectory_lead_s,
-                                joint_timeout_s=a.joint_timeout_s, causes=self.causes)
+                                joint_timeout_s=a.joint_timeout_s, causes=self.causes, stop_command=a.stop_command)
         self._declare()
         self._thread = threading.Thread(target=self._watchdog, name="clearance-ros2-control-watchdog", daemon=True)
         self._thread.start()
@@ -531,6 +546,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="a ROS joint name that differs from the model's joint name; repeatable")
     d.add_argument("--command-timeout-s", type=float, default=0.05,
                    help="no controller command for this long: zero velocity / hold every period (default 0.05 s)")
+    d.add_argument("--stop-command", choices=(STOP_ZERO, STOP_RAMP), default=STOP_ZERO,
+                   help="a protective stop: zero velocity / hold at once (zero), or the controller's stop ramp "
+                        "forwarded while it only brakes, zero / hold otherwise and at its end (ramp)")
     d.add_argument("--period-s", type=float, default=0.01,
                    help="the watchdog's period: zero / hold re-sent this often while stopped or silent (default 0.01)")
     d.add_argument("--trajectory-lead-s", type=float, default=0.05,
@@ -545,6 +563,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--world-frame", default="world", help="the goals' frame_id (empty is taken as it too)")
     g.add_argument("--goal-mode", choices=MODES, default=MODE_AVOID, help="the mode of the goals put to the controller")
     g.add_argument("--goal-leg", default="ros2", help="the leg label of the goals (echoed in status)")
+    add_graph_arguments(parser, node_default="clearance_control")
+    parser.add_argument("--stats-out", metavar="FILE", default=None, help="write the counters here at exit")
+    add_realtime_argument(parser)
+    add_log_level_argument(parser)
+    add_transport_arguments(parser)
+
+
+def add_graph_arguments(parser: argparse.ArgumentParser, *, node_default: str, separate_session: bool = True) -> None:
+    """The ROS 2 graph's flags: domain, key style, distribution, node name and namespace; with separate_session the
+    --ros-* transport flags of a session of its own (else the process's one session is the graph's)."""
     r = parser.add_argument_group("ROS 2 graph (rmw_zenoh)")
     r.add_argument("--domain-id", type=int, default=int(os.environ.get("ROS_DOMAIN_ID") or 0),
                    help="ROS_DOMAIN_ID, the first chunk of every key (default: $ROS_DOMAIN_ID or 0)")
@@ -552,8 +580,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="rmw_zenoh: ROS 2 nodes on rmw_zenoh_cpp; ros2dds: through zenoh-bridge-ros2dds")
     r.add_argument("--ros-distro", choices=("jazzy", "kilted"), default="kilted",
                    help="message definitions (type hashes) of this distribution")
-    r.add_argument("--node-name", default="clearance_control", help="the node's name in `ros2 node list`")
+    r.add_argument("--node-name", default=node_default, help="the node's name in `ros2 node list`")
     r.add_argument("--ros-namespace", default="/", help="the node's namespace (relative topics resolve in it)")
+    if not separate_session:
+        return
     r.add_argument("--ros-mode", choices=("peer", "client"), default=None,
                    help="a separate Zenoh session for the ROS graph, in this mode (default: the controller's session)")
     r.add_argument("--ros-connect", action="append", metavar="ENDPOINT", default=None,
@@ -561,16 +591,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     r.add_argument("--ros-listen", action="append", metavar="ENDPOINT", default=None,
                    help="the ROS graph's session listens here; repeatable")
     r.add_argument("--ros-config", metavar="FILE", default=None, help="Zenoh JSON5 config of the ROS graph's session")
-    parser.add_argument("--stats-out", metavar="FILE", default=None, help="write the counters here at exit")
-    add_realtime_argument(parser)
-    add_log_level_argument(parser)
-    add_transport_arguments(parser)
+
+
+def default_command_topic(command_type: str) -> str:
+    """The command topic of the ros2_control controller of a command type, under its usual name."""
+    return ("/forward_velocity_controller/commands" if command_type == VELOCITY
+            else "/joint_trajectory_controller/joint_trajectory")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.command_topic is None:
-        args.command_topic = ("/forward_velocity_controller/commands" if args.command_type == VELOCITY
-                              else "/joint_trajectory_controller/joint_trajectory")
+        args.command_topic = default_command_topic(args.command_type)
     return ControlBridge(args).run()
 
 
