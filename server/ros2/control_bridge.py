@@ -538,8 +538,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="diagnostic_msgs/msg/DiagnosticArray of the controller's status out")
     d = parser.add_argument_group("the driver")
     d.add_argument("--command-type", choices=COMMAND_TYPES, default=VELOCITY,
-                   help="velocity: std_msgs/msg/Float64MultiArray (JointGroupVelocityController); trajectory: one-point "
-                        "trajectory_msgs/msg/JointTrajectory (JointTrajectoryController, position-controlled arms)")
+                   help="velocity: std_msgs/msg/Float64MultiArray (JointGroupVelocityController); trajectory: "
+                        "one-point trajectory_msgs/msg/JointTrajectory (JointTrajectoryController, position-controlled "
+                        "arms)")
     d.add_argument("--joint-names", default=None, metavar="A,B,...",
                    help="the driver's joints in its order, ROS names (default: the scene robot's joints in order)")
     d.add_argument("--joint-name", action="append", metavar="ROS_NAME=MODEL_JOINT", default=None,

@@ -186,15 +186,16 @@ class RobotSim(Lifecycle):
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", default="crane", help="the scene's robot simulated (its joints and limits)")
-    parser.add_argument("--scene", default=None, help="the scene file with the robot's model (default: the paper scene)")
+    parser.add_argument("--scene", default=None,
+                        help="the scene file with the robot's model (default: the paper scene)")
     parser.add_argument("--joint-names", default=None, metavar="A,B,...",
                         help="the joints in the published (and velocity command) order (default: the model's)")
     parser.add_argument("--q0", default=None, metavar="Q,Q,...",
                         help="the start position in the --joint-names order (default: the middle of each range)")
     parser.add_argument("--joint-topic", default="/joint_states", help="sensor_msgs/msg/JointState out")
     parser.add_argument("--command-type", choices=COMMAND_TYPES, default=VELOCITY,
-                        help="velocity: Float64MultiArray (a JointGroupVelocityController); trajectory: JointTrajectory "
-                             "(a JointTrajectoryController)")
+                        help="velocity: Float64MultiArray (a JointGroupVelocityController); trajectory: "
+                             "JointTrajectory (a JointTrajectoryController)")
     parser.add_argument("--command-topic", default=None, help="the commands in (default: the ros2_control controller's "
                                                               "topic of the command type, as `clearance ros2-control`)")
     parser.add_argument("--rate-hz", type=float, default=100.0, help="joint states published per second")

@@ -1,4 +1,4 @@
-"""`clearance ros2-control` between the controller's Zenoh keys and zenoh-ros2-sdk (ROBOTIS), over real Zenoh on loopback.
+"""`clearance ros2-control` between the controller's Zenoh keys and zenoh-ros2-sdk (ROBOTIS), on loopback.
 
 The SDK is the ROS 2 side (an rmw_zenoh implementation no one here wrote): the robot's joint-state publisher, a
 goal publisher and the driver's command subscriber (ros2_control's topics and types). This test process is the
@@ -34,7 +34,8 @@ DRIVER_V = ("telescope", "slew", "tilt", "lift")  # the velocity driver's order
 DRIVER_T = ("lift", "slew", "telescope", "tilt")  # the trajectory driver's order
 Q = (0.1, 0.25, -1.0, 0.3)  # model order
 JS, PS = "sensor_msgs/msg/JointState", "geometry_msgs/msg/PointStamped"
-F64, JT, DA = "std_msgs/msg/Float64MultiArray", "trajectory_msgs/msg/JointTrajectory", "diagnostic_msgs/msg/DiagnosticArray"
+F64, JT = "std_msgs/msg/Float64MultiArray", "trajectory_msgs/msg/JointTrajectory"
+DA = "diagnostic_msgs/msg/DiagnosticArray"
 LEAD_S = 0.05
 
 
@@ -95,8 +96,9 @@ class Controller:
         self.states, self.goals = Stream(), Stream()
         self.pub_cmd, self.pub_status, self.pub_tel = (session.declare_publisher(key(x))
                                                        for x in (c.COMMAND, c.STATUS, c.TELEMETRY))
-        self.subs = [session.declare_subscriber(key(c.STATE), lambda s: self.states(c.JointState.decode(s.payload.to_bytes()))),
-                     session.declare_subscriber(key(c.GOAL), lambda s: self.goals(c.Goal.decode(s.payload.to_bytes())))]
+        self.subs = [
+            session.declare_subscriber(key(c.STATE), lambda s: self.states(c.JointState.decode(s.payload.to_bytes()))),
+            session.declare_subscriber(key(c.GOAL), lambda s: self.goals(c.Goal.decode(s.payload.to_bytes())))]
         self.seq = 0
 
     def command(self, qdot, stop=False) -> float:
@@ -133,7 +135,8 @@ def loop(tmp_path_factory):
                 "--status-topic", "/itest/ctl/status", "--joint-names", ",".join(DRIVER_V), "--command-timeout-s", "0.3")
     bt = Bridge(tmp / "trajectory.log", ctl_ep, "itestctl2", *common, "--command-type", "trajectory",
                 "--command-topic", "/itest/ctl/trajectory", "--status-topic", "/itest/ctl/status2",
-                "--joint-names", ",".join(DRIVER_T), "--trajectory-lead-s", str(LEAD_S), "--command-timeout-s", "0.3")
+                "--joint-names", ",".join(DRIVER_T), "--trajectory-lead-s", str(LEAD_S),
+                "--command-timeout-s", "0.3")
     world = dict(T=T, ctl_v=ctl_v, ctl_t=ctl_t, cmd_v=cmd_v, cmd_t=cmd_t, status=status, js_pub=js_pub,
                  goal_pub=goal_pub, bv=bv, bt=bt)
     stop = threading.Event()
