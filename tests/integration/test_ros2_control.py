@@ -132,7 +132,8 @@ def loop(tmp_path_factory):
     goal_pub = peer.publisher("/itest/ctl/goal", PS, "itest_ctl_goal")
     common = ("--joint-topic", "/itest/ctl/joint_states", "--goal-topic", "/itest/ctl/goal")
     bv = Bridge(tmp / "velocity.log", ctl_ep, "itestctl", *common, "--command-topic", "/itest/ctl/velocity",
-                "--status-topic", "/itest/ctl/status", "--joint-names", ",".join(DRIVER_V), "--command-timeout-s", "0.3")
+                "--status-topic", "/itest/ctl/status", "--joint-names", ",".join(DRIVER_V),
+                "--command-timeout-s", "0.3")
     bt = Bridge(tmp / "trajectory.log", ctl_ep, "itestctl2", *common, "--command-type", "trajectory",
                 "--command-topic", "/itest/ctl/trajectory", "--status-topic", "/itest/ctl/status2",
                 "--joint-names", ",".join(DRIVER_T), "--trajectory-lead-s", str(LEAD_S),
