@@ -36,6 +36,7 @@ import math
 import os
 import threading
 import time
+from collections import deque
 from typing import Any, Sequence
 
 import numpy as np
@@ -289,8 +290,11 @@ class ControlBridge(Lifecycle):
         self._send_lock = threading.Lock()
         self.seq = 0
         self.pair_names: list[str] | None = None
+        self._relearn = threading.Event()  # the pair names are to be asked of the server
+        self._relearn.set()
         self.nearest: tuple[str, float] | None = None
         self.counts = {"joint_states_in": 0, "goals_in": 0, "status_in": 0}
+        self.hop_s: deque = deque(maxlen=10_000)  # controller command stamp -> its ROS message put, seconds
 
     def startup(self) -> None:
         import zenoh
@@ -415,6 +419,7 @@ class ControlBridge(Lifecycle):
             self.causes.report("command_decode", f"controller command: undecodable ({exc}): zero / hold sent")
             return self.gate.command((), True, now)
         self.gate.command(cmd.qdot, cmd.stop, now)
+        self.hop_s.append(time.monotonic() - cmd.stamp_s)  # the controller's send to this put (one clock: one host)
 
     def _on_status(self, sample: Any) -> None:
         from clearance.proto import control as c
@@ -440,23 +445,29 @@ class ControlBridge(Lifecycle):
             return
         i = int(np.nanargmin(np.where(np.isfinite(d), d, np.inf)))
         names = self.pair_names
-        self.nearest = (names[i] if names is not None and i < len(names) else f"#{i}", float(d[i]))
+        if names is None or len(names) != len(d):  # not known yet, or the server's pairs changed: learn them again
+            self._relearn.set()
+            names = None
+        self.nearest = (names[i] if names is not None else f"#{i}", float(d[i]))
 
     def _learn_pairs(self) -> None:
-        """The server's monitored pairs, in its order (the order of the controller's distances), when it answers."""
+        """The server's monitored pairs, in its order (the order of the controller's distances): at start and
+        whenever the telemetry's distances stop matching them."""
         from clearance.proto import keys
         from clearance.proto.messages import Empty, ObjectsReply
         from clearance.proto.rpc import Requester
 
         req = Requester(self.session, scene=self.scene_name, timeout_s=2.0)
         while not self.should_exit.is_set():
+            if not self._relearn.wait(0.5):
+                continue
             try:
                 objs = ObjectsReply.decode(req.call(keys.objects(self.scene_name), Empty().encode()))
                 self.pair_names = [f"{p.a}:{p.b}" for p in objs.pairs]
-                return
+                self._relearn.clear()
             except Exception as exc:
                 log.debug("ros2-control: the server's pairs: %s", exc)
-            self.should_exit.wait(2.0)
+            self.should_exit.wait(2.0)  # at most one objects request every 2 s
 
     # -------------------------------------------------------------- running
     def _watchdog(self) -> None:
@@ -492,7 +503,10 @@ class ControlBridge(Lifecycle):
         for s in (self._ros_session, self.session):
             if s is not None:
                 s.close()
-        summary = {**self.counts, **(self.gate.counts if self.gate else {}), "dropped_by_cause": self.causes.counts}
+        hop = np.asarray(self.hop_s)
+        summary = {**self.counts, **(self.gate.counts if self.gate else {}), "dropped_by_cause": self.causes.counts,
+                   **{f"hop_p{p}_s": (float(np.percentile(hop, p)) if len(hop) else None) for p in (50, 99)},
+                   "hop_max_s": float(hop.max()) if len(hop) else None, "hop_n": len(hop)}
         log.info("clearance ros2-control: %s", json.dumps(summary))
         if self.args.stats_out:
             with open(self.args.stats_out, "w") as f:

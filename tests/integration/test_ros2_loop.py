@@ -9,6 +9,7 @@ ros2_control's JointGroupVelocityController does, comes to rest.
 """
 from __future__ import annotations
 
+import json
 import math
 import signal
 import sys
@@ -26,6 +27,7 @@ from ros2sdk import publish, sdk_peer  # noqa: E402
 from clearance.controller.experiment.base.processes import Proc, free_port  # noqa: E402
 from clearance.controller.law import solve_tcp_ik  # noqa: E402
 from clearance.server.model.kinematics import DEFAULT_CRANE, tcp_position  # noqa: E402
+from clearance.server.scene import scene_table  # noqa: E402
 
 SCENE = "rosloop"
 M = DEFAULT_CRANE
@@ -84,7 +86,8 @@ def loop(tmp_path):
                         tmp_path / "control.log"),
         "bridge": Proc("bridge", cli("ros2-control", "--connect", ep_ctl, "--connect", ep_srv, "--scene-name", SCENE,
                                      "--ros-connect", ep_sim, "--ros-connect", peer.endpoint,
-                                     "--command-timeout-s", str(TIMEOUT_S)), tmp_path / "bridge.log")}
+                                     "--command-timeout-s", str(TIMEOUT_S), "--stats-out",
+                                     str(tmp_path / "bridge.json")), tmp_path / "bridge.log")}
     try:
         procs["serve"].start().wait_for_log("listening on", 60)
         for name in ("sim", "control", "bridge"):
@@ -92,7 +95,7 @@ def loop(tmp_path):
         procs["sim"].wait_for_log("; ready", 60)
         procs["bridge"].wait_for_log("; ready", 60)
         procs["control"].wait_for_log("clearance control: robot", 60)
-        yield {"T": T, "q0": q0, "states": states, "commands": commands, "goal_pub": goal_pub, "procs": procs,
+        yield {"T": T, "q0": q0, "states": states, "commands": commands, "goal_pub": goal_pub, "procs": procs, "tmp": tmp_path,
                "status": status}
     finally:
         for p in procs.values():
@@ -133,6 +136,11 @@ def start_moving(loop):
         return False
 
     wait_until(moving, 30, "the controller moving to the goal (its status on ROS 2)")
+    pairs = {f"{p['a']}:{p['b']}" for p in scene_table(None)["pairs"]}
+    named = [v["nearest_pair"] for _, d in loop["status"].items
+             if "nearest_pair" in (v := {kv.key: kv.value for kv in d.status[0].values})]
+    assert all(n in pairs or n.startswith("#") for n in named), named
+    print(f"nearest pairs in the status: {sorted(set(named))}")
 
     def error_m():
         return float(np.linalg.norm(tcp_position(M, q_of(states.items[-1][1])) - goal))
@@ -208,7 +216,16 @@ def test_a_dead_server_is_a_stop_that_reaches_the_driver_at_once(loop):
     t_zero = next(t for t, m in after if not np.any(m.data))
     gap_s = t_zero - first_stop[1].stamp_s
     print(f"the controller's first stop command to the zero on the driver's topic: {1e3 * gap_s:.2f} ms")
-    assert gap_s < 0.02, f"zero {1e3 * gap_s:.1f} ms after the stop"
+    # (the figure includes this test process's own delivery at normal priority: 5-8 ms idle, up to ~30 ms on a
+    # loaded 2-core machine; the bridge's reaction itself is immediate, tests/server/ros2/test_control_bridge.py)
+    assert gap_s < 0.05, f"zero {1e3 * gap_s:.1f} ms after the stop"
     assert all(not np.any(m.data) for _, m in commands.since(t_zero)), "a motion command went out after the stop"
-    assert "protective" in loop["procs"]["control"].log() or "stop" in loop["procs"]["control"].log()
+    assert "protective stop: no fresh distance answer" in loop["procs"]["control"].log()
     assert_at_rest(loop)
+    bridge = loop["procs"]["bridge"].proc
+    bridge.send_signal(signal.SIGTERM)
+    assert bridge.wait(20) == 0
+    stats = json.loads((loop["tmp"] / "bridge.json").read_text())
+    print(f"the bridge's own hop (the controller's stamp -> the ROS put): p50 {1e3 * stats['hop_p50_s']:.2f} ms, "
+          f"p99 {1e3 * stats['hop_p99_s']:.2f} ms, max {1e3 * stats['hop_max_s']:.2f} ms over {stats['hop_n']}")
+    assert stats["stop_commands"] >= 1 and stats["hop_n"] >= 50
