@@ -95,8 +95,8 @@ def loop(tmp_path):
         procs["sim"].wait_for_log("; ready", 60)
         procs["bridge"].wait_for_log("; ready", 60)
         procs["control"].wait_for_log("clearance control: robot", 60)
-        yield {"T": T, "q0": q0, "states": states, "commands": commands, "goal_pub": goal_pub, "procs": procs, "tmp": tmp_path,
-               "status": status}
+        yield {"T": T, "q0": q0, "states": states, "commands": commands, "goal_pub": goal_pub, "procs": procs,
+               "tmp": tmp_path, "status": status}
     finally:
         for p in procs.values():
             if p.proc is not None and p.proc.poll() is None:
