@@ -81,7 +81,7 @@ def loop(tmp_path):
     procs = {
         "serve": Proc("serve", cli("serve", "--listen", ep_srv, "--scene-name", SCENE), tmp_path / "serve.log"),
         "sim": Proc("sim", cli("ros2-sim", "--listen", ep_sim, "--connect", peer.endpoint,
-                               "--q0", ",".join(repr(float(x)) for x in q0)), tmp_path / "sim.log"),
+                               "--q0=" + ",".join(repr(float(x)) for x in q0)), tmp_path / "sim.log"),
         "control": Proc("control", cli("control", "--listen", ep_ctl, "--connect", ep_srv, "--scene-name", SCENE),
                         tmp_path / "control.log"),
         "bridge": Proc("bridge", cli("ros2-control", "--connect", ep_ctl, "--connect", ep_srv, "--scene-name", SCENE,
