@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
            + [(c.name, c.frame, c.n_points, c.version, c.sha256[:16],
                "-" if c.speed_bound_m_s is None else f"{c.speed_bound_m_s:g}") for c in o.clouds])
     print()
-    # range_m: how far the pair is computed (its own, issue 12, else the server's range)
+    # range_m: how far the pair is computed (its own, else the server's range)
     _table([("pair a", "pair b", "margin_m", "range_m")]
            + [(p.a, p.b, f"{p.margin_m:.3f}", f"{o.range_of(p.a, p.b):.3f}") for p in o.pairs])
     if o.robots:
@@ -57,7 +57,7 @@ def _limit(x: float | None) -> str:
 
 
 def _robot(r) -> None:
-    """A robot's joints (the order of q) and the pairs generated for it, disabled ones with the reason (issue 16)."""
+    """A robot's joints (the order of q) and the pairs generated for it, disabled ones with the reason."""
     if r.joints:
         print(f"\nrobot {r.name!r}: joints, in the order of q (rad / m; '-': none)")
         _table([("joint", "type", "lower", "upper", "velocity_max", "acceleration_max", "effort_max")]

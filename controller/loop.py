@@ -83,7 +83,7 @@ class ControlConfig:
     on_time_s, on_time_age_s : an answer that came within on_time_s and whose
     poses are at most on_time_age_s old by the command is on time; any other
     must pass the late-answer check (module docstring). late_answers : False
-    restores the fixed rule before issue 17, the baseline (a 5 ms wait, every
+    restores the fixed rule, the baseline (a 5 ms wait, every
     answer after on_time_s a stop, joint states up to 50 ms old, no age bound). state_timeout_s : a joint state older
     than this is stale (None: the answer-age bound of the budget).
     law_allowance_s : the time the law may take between the answer's check and

@@ -170,7 +170,7 @@ class DistanceRequest(Message, frozen=True, omit_defaults=True):
         become Poses. ``pose_matrices()`` gives name -> (4, 4).
     robot, q : a robot model of the server and its joint vector: (dof,) float64
         in the robot's joint order (radians / metres), or a map joint name ->
-        value naming every joint (issue 16; kept as a dict[str, float]); the
+        value naming every joint (kept as a dict[str, float]); the
         server turns it into poses of the clouds attached to the robot's links
         (frame ``<robot>.<link>``). May be combined with ``poses`` for other objects.
     pairs : optional subset of the monitored pairs, as (a, b).
@@ -188,7 +188,7 @@ class DistanceRequest(Message, frozen=True, omit_defaults=True):
 
     poses: dict[str, Pose] | UnsetType = UNSET
     robot: Optional[str] = None
-    # A list / array of numbers, or a map joint name -> number (issue 16). Typed Any: msgspec refuses a union
+    # A list / array of numbers, or a map joint name -> number. Typed Any: msgspec refuses a union
     # of the array type (decoded by a hook) with a map; _q_from_wire checks either form.
     q: Any = None
     pairs: Optional[tuple[tuple[str, str], ...]] = None
@@ -725,7 +725,7 @@ class RobotInfo(Message, frozen=True):
     kind : "dh" (a standard-DH crane) or "urdf". joints : in the order of q.
     clouds : the clouds its joints pose now (frame ``<robot>.<link>``, run-time ones too).
     links : every link a cloud may be attached to. generated_pairs : URDF robots' generated pairs.
-    source : the URDF file. Fields after ``clouds`` were added in issue 16 (defaults: older servers).
+    source : the URDF file. Fields after ``clouds`` were added later (defaults: older servers).
     """
 
     name: str
@@ -751,7 +751,7 @@ class ObjectsReply(Message, frozen=True):
     """Reply of ``.../objects``: clouds, pairs and robots of the current scene snapshot.
 
     range_m : distances up to this are exact; beyond it a pair is clear (inf).
-    pair_ranges : the pairs with a range of their own, below range_m (issue 12; absent from older servers:
+    pair_ranges : the pairs with a range of their own, below range_m (absent from older servers:
         every pair at range_m).
     """
 

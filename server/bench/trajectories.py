@@ -1,5 +1,5 @@
 """The benchmarks' poses: seeded crane configurations near and far from the environment, and paths through them;
-for a URDF robot (issue 16), paths through random configurations that keep it above the floor and out of contact."""
+for a URDF robot, paths through random configurations that keep it above the floor and out of contact."""
 from __future__ import annotations
 
 import math

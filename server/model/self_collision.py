@@ -9,10 +9,10 @@ mesh-mesh tests, each pair of links with geometry starting enabled:
 2. **default**: the links touch at the default configuration (every joint at 0,
    or mid-range where 0 is outside its limits).
 3. **always**: batches of 200 uniform random configurations within the limits;
-   a pair in contact -- or, with ``margin_m`` > 0, within the margin (issue 16) --
+   a pair in contact -- or, with ``margin_m`` > 0, within the margin --
    in more than ``int(200 * always_fraction)`` of a batch (191 of 200 at the
    default 0.95) is disabled; batches repeat until one disables nothing.
-   **At the monitoring margin** (``monitor_margin_m``, the scene's self_margin_m; issue 25): a pair
+   **At the monitoring margin** (``monitor_margin_m``, the scene's self_margin_m): a pair
    within it in more than that share of the last batch would read "within margin" at every query
    and hold the controller's repulsion on for ever, telling it nothing (UR10's forearm and wrist_2,
    19 mm apart at q = 0): it stays monitored at a **lowered margin**, the distance it keeps in all

@@ -75,7 +75,7 @@ class Config:
         hold this process's GIL.
     hot_path : answer the common distance requests by one compiled call
         (server/service/hotpath.py); False (``--no-hot-path``): all take the Python path.
-    urdf_path, environment_path, package_paths : ``--urdf`` (issue 16): serve this URDF robot without a
+    urdf_path, environment_path, package_paths : ``--urdf``: serve this URDF robot without a
         scene file (scene.urdf_scene), with the points of ``--environment`` as the world cloud.
     """
 
@@ -198,7 +198,7 @@ class Server(Lifecycle):
         cfg = self.config
         scene, engine = self._scene, self._engine
         if engine is None:
-            if cfg.urdf_path is not None:  # issue 16: a URDF robot without a scene file
+            if cfg.urdf_path is not None:  # a URDF robot without a scene file
                 scene = urdf_scene_of(cfg)
                 engine = DistanceEngine.of_scene(scene)
             elif cfg.environment_path is not None or cfg.package_paths:

@@ -377,7 +377,7 @@ class Service:
         return got[1]
 
     def _check_frame(self, frame: str) -> None:
-        """A frame "<robot>.<link>" of a scene robot must name one of its links (issue 16: a cloud in it is
+        """A frame "<robot>.<link>" of a scene robot must name one of its links (a cloud in it is
         posed by the robot's joints); any other frame is posed by ``poses`` as before."""
         for name, model in (getattr(self.scene, "robots", None) or {}).items():
             if frame.startswith(name + ".") and frame[len(name) + 1:] not in model.link_names:
@@ -483,7 +483,7 @@ class Service:
         frames = {n: c.frame for n, c in st.clouds.items()}
         generated = getattr(self.scene, "generated_pairs", None) or {}
         for name, model in (getattr(self.scene, "robots", None) or {}).items():
-            # issue 16: the joints (order of q, types, limits), the links clouds may attach to, the clouds its
+            # the joints (order of q, types, limits), the links clouds may attach to, the clouds its
             # joints pose now, and a URDF robot's generated pairs with the reason each disabled one was
             robots.append(RobotInfo(
                 name, model.dof, tuple(attached_clouds(model, frames)), model.kind,

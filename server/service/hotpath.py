@@ -79,7 +79,7 @@ def _robot_for(st: Any, posed: tuple[str, ...], scene: Any) -> tuple | None:
     """(WirePlan setter name, its arguments) for the scene robot whose links pose every posed cloud, or None.
 
     Only when the Python path would give the same answer: a cloud is posed by a robot's joints when its frame
-    is "<robot>.<link>" of one of its links (issue 16: clouds put at run time too), so every posed cloud of the
+    is "<robot>.<link>" of one of its links (clouds put at run time too), so every posed cloud of the
     pairs must be one of those of one robot. A URDF robot's tree (set_tree_robot) or the crane's DH chain and
     grabber (set_robot).
     """
