@@ -44,6 +44,8 @@ MODES = (MODE_AVOID, MODE_CONVENTIONAL, MODE_PAPER, MODE_CBF)
 #: Controller states reported in Status.state.
 IDLE, MOVING, REACHED, STALLED, PROTECTIVE_STOP, ESCAPING, EVADING = (
     "idle", "moving", "reached", "stalled", "protective_stop", "escaping", "evading")
+#: The controller's fallback (controller.fallback): holding while a plan is asked for; on a plan's via points.
+PLANNING, FOLLOWING = "planning", "following"
 
 
 def crane_key(scene: str, robot: str, leaf: str) -> str:
@@ -129,7 +131,7 @@ class Goal(Message, frozen=True):
 class Status(Message, frozen=True):
     """Controller -> all: what the controller is doing.
 
-    state : IDLE | MOVING | ESCAPING | REACHED | STALLED | PROTECTIVE_STOP | EVADING.
+    state : IDLE | MOVING | ESCAPING | REACHED | STALLED | PROTECTIVE_STOP | EVADING | PLANNING | FOLLOWING.
     error_m : |p_goal - p_TCP| (NaN without a goal). reason : free text for stops.
     evading_pair : "a:b", the pair the retreat could not keep at its barrier (EVADING: no command kept every
     pair's barrier, the robot takes the one that makes them recede fastest); "" otherwise.
@@ -169,7 +171,8 @@ TELEMETRY_FIELDS = (
     "answer_age_s", "late_reserve_m",
 )
 #: Numeric codes of the controller states in telemetry rows.
-STATE_CODES = {IDLE: 0, MOVING: 1, ESCAPING: 2, REACHED: 3, STALLED: 4, PROTECTIVE_STOP: 5, EVADING: 6}
+STATE_CODES = {IDLE: 0, MOVING: 1, ESCAPING: 2, REACHED: 3, STALLED: 4, PROTECTIVE_STOP: 5, EVADING: 6, PLANNING: 7,
+               FOLLOWING: 8}
 
 
 class Telemetry(Message, frozen=True):

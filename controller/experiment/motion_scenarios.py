@@ -110,15 +110,20 @@ class MotionRecord:
 def run_motion(plant: Any, kin: Any, law: Any, goal: Sequence[float] | None, mode: str,
                query: Callable[[dict], Sequence[Any]], poses: Callable[[np.ndarray], dict], movers: Sequence[Mover],
                truth: Any, move: Callable[[str, np.ndarray], None], *, duration_s: float, act_delay_s: float = 0.002,
-               settle_s: float = 0.0) -> MotionRecord:
+               settle_s: float = 0.0, fallback: Any = None) -> MotionRecord:
     """Run the scenario for duration_s from the plant's state: the law towards ``goal`` in ``mode``; every step
     the movers placed (request and truth), the query, the law, the command. settle_s: steps before t = 0 (the
-    movers at their start) for the robot to reach and hold its goal."""
+    movers at their start) for the robot to reach and hold its goal. fallback : a controller.fallback.Fallback
+    (told the goal, asked for each step's goal, shown each step's state, as the loop does), or None."""
     from clearance.controller.stopping import StopRamp
     from clearance.controller.trust import ProtectiveStop
 
     law.reset()
     law.set_goal(goal, mode)
+    if fallback is not None and goal is not None:
+        from clearance.proto.control import Goal
+
+        fallback.new_goal(Goal(tuple(float(x) for x in goal), mode, "lockstep"))
     ramp = StopRamp(kin.a_max)
     speeds = {m.name: m.bound_m_s for m in movers}
     rec = MotionRecord()
@@ -133,6 +138,8 @@ def run_motion(plant: Any, kin: Any, law: Any, goal: Sequence[float] | None, mod
         q = plant.measured_q()
         pairs = with_obstacle_speeds(query(P), speeds)
         t0 = time.perf_counter()
+        if fallback is not None:
+            _fallback_goal(fallback, law)
         try:
             out = law.step(q, pairs, PERIOD_S)
             qdot, stop, state = out.qdot, False, out.state
@@ -144,6 +151,9 @@ def run_motion(plant: Any, kin: Any, law: Any, goal: Sequence[float] | None, mod
             law.hold(qdot)
             rec.stops.append((t, str(exc)))
         rec.law_s.append(time.perf_counter() - t0)
+        if fallback is not None:
+            fallback.observe(state, q, kin.frames(q).p_tcp)
+            state = fallback.status_state(state)
         plant.advance(t + settle_s + act_delay_s)
         plant.command(qdot, t + settle_s + act_delay_s, stop=stop)
         plant.advance(t + settle_s + PERIOD_S)
@@ -160,6 +170,14 @@ def run_motion(plant: Any, kin: Any, law: Any, goal: Sequence[float] | None, mod
             rec.ttc_s.append(ttc)
             rec.qdot.append(np.asarray(qdot, dtype=float).copy())
     return rec
+
+
+def _fallback_goal(fallback: Any, law: Any) -> None:
+    """The fallback's goal of the step to the law (a via point, the user's goal, or a hold), as the cycle's
+    take_goal gives it."""
+    g = fallback.goal_for_cycle()
+    if g is not None:
+        law.set_goal(g.p_world if len(g.p_world) == 3 else None, g.mode)
 
 
 def summary(rec: MotionRecord, pair_names: Sequence[str], margins_m: Mapping[str, float]) -> dict:

@@ -1,0 +1,245 @@
+"""The fallback when the law stalls: a plan from the server, followed as via points by the reactive law.
+
+The law (controller.law) is local: in a trap (a U-shaped obstacle, a wall with a window, a goal behind
+a box) it ends in ``stalled``. Then the shell asks the server for a collision-free joint-space path from
+the current joints to the goal (``Client.plan``, ``.../plan``, in a worker thread: never on the 10 ms
+loop) and the law follows it: each via point of the plan's TCP path becomes the law's goal in turn (the
+next when the TCP is within ``tol_m`` of it), the user's goal last. The law's avoidance stays active
+against whatever moved since the plan (the plan is certified against the scene as it was); every answer
+still goes through every check of controller.cycle: this module only chooses the goals the cycle is given.
+
+While the plan is being computed the robot holds still (the law's goal is cancelled: the law's hold,
+its avoidance still on). A plan that fails (no path within its budget, an invalid start or goal, no
+joints for the goal, an error or a timeout of the request) is reported (``reason``, a log line) and the
+robot holds. A goal gets at most ``max_plans`` plans (a stall on a plan's via point asks again from
+there); after that a stall is reported as the law's.
+
+``Fallback`` is pure (no I/O, no threads, no clock): the shell gives it each new goal (``new_goal``),
+asks it for the goal of the cycle (``goal_for_cycle``) and shows it each decision (``observe``).
+Planning goes through a planner object with ``start(q_start, p_goal)`` and ``poll() -> PlanResult | None``:
+``ThreadPlanner`` (the shell's: a worker thread over any plan function) or ``InlinePlanner`` (a
+lockstep run's: the plan computed at once).
+"""
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from clearance.proto.control import FOLLOWING as S_FOLLOWING
+from clearance.proto.control import PLANNING as S_PLANNING
+from clearance.proto.control import PROTECTIVE_STOP, REACHED, STALLED, Goal
+
+#: Fallback phases: off (the user's goal, the law alone), planning (holding, a plan asked for),
+#: following (on the plan's via points; the user's goal is the last one), failed (holding, reported).
+OFF, PLANNING, FOLLOWING, FAILED = "off", "planning", "following", "failed"
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """What a plan request gave: ``reply`` (proto.messages.PlanReply) or ``error`` (why it did not come:
+    the request's exception, a timeout, no joints for the goal), and the wall time it took (s)."""
+
+    reply: Any = None
+    error: str = ""
+    elapsed_s: float = float("nan")
+
+
+def via_points(tcp_world: np.ndarray, p_goal: Sequence[float], spacing_m: float) -> list[np.ndarray]:
+    """The TCP points the law is sent to, in order: along the plan's sampled TCP path tcp_world (T, 3)
+    (world, m), a point each time the path has gone ``spacing_m`` farther (arc length) since the last,
+    then the user's goal p_goal (3,) last (the plan ends at joints whose TCP is there)."""
+    path = np.asarray(tcp_world, dtype=float).reshape(-1, 3)
+    out: list[np.ndarray] = []
+    run = 0.0
+    for a, b in zip(path[:-1], path[1:]):
+        run += float(np.linalg.norm(b - a))
+        if run >= spacing_m:
+            out.append(b.copy())
+            run = 0.0
+    goal = np.asarray(p_goal, dtype=float)
+    if out and float(np.linalg.norm(out[-1] - goal)) < 0.5 * spacing_m:
+        out.pop()  # too close to the goal to be a step of its own
+    return out + [goal]
+
+
+class Fallback:
+    """The fallback's state machine (module docstring).
+
+    planner : ``start(q_start (dof,), p_goal (3,))`` and ``poll() -> PlanResult | None``. tol_m : a via point
+    is passed when the TCP is this close to it (m). spacing_m : the via points' spacing along the plan's
+    TCP path (m). max_plans : plans per goal. enabled : False: the law alone (a stall is the law's).
+    """
+
+    def __init__(self, planner: Any, *, tol_m: float = 0.08, spacing_m: float = 0.3, max_plans: int = 2,
+                 enabled: bool = True) -> None:
+        self.planner, self.tol_m, self.spacing_m, self.max_plans = planner, tol_m, spacing_m, max_plans
+        self.enabled = enabled
+        self.phase, self.reason = OFF, ""
+        self.user: Goal | None = None
+        self.vias: list[np.ndarray] = []
+        self.plans = 0
+        self.last: PlanResult | None = None
+        self._out: Goal | None = None
+        self._logs: list[tuple[int, str]] = []
+
+    def new_goal(self, goal: Goal) -> None:
+        """A goal from outside: the law alone again, the plan count reset."""
+        self.user = goal if len(goal.p_world) == 3 else None
+        self.phase, self.reason, self.vias, self.plans, self._out = OFF, "", [], 0, None
+
+    def goal_for_cycle(self) -> Goal | None:
+        """The goal the fallback sets for this cycle (a via point, the user's goal, or a hold), or None."""
+        out, self._out = self._out, None
+        return out
+
+    def logs(self) -> list[tuple[int, str]]:
+        """(logging level, message) said since the last call."""
+        out, self._logs = self._logs, []
+        return out
+
+    def status_state(self, state: str) -> str:
+        """The state to report for the law's ``state``: ``planning`` while a plan is asked for, ``following``
+        on a via point before the goal, ``stalled`` after a failed plan; a protective stop always as such."""
+        if state == PROTECTIVE_STOP or self.phase == OFF:
+            return state
+        if self.phase == FAILED:
+            return STALLED
+        if self.phase == PLANNING:
+            return S_PLANNING
+        return S_FOLLOWING if len(self.vias) > 1 else state
+
+    def observe(self, state: str, q: Sequence[float], p_tcp: Sequence[float]) -> None:
+        """One decision seen: the law's (or the stop's) ``state``, the joints q (dof,) and TCP p_tcp (3,)."""
+        if self.user is None or not self.enabled:
+            return
+        if self.phase == PLANNING:
+            self._poll()
+        elif state == PROTECTIVE_STOP:
+            return
+        elif self.phase == FOLLOWING:
+            self._follow(state, q, p_tcp)
+        elif self.phase == OFF and state == STALLED:
+            self._ask(q, "the law stalled")
+
+    def _ask(self, q: Sequence[float], why: str) -> None:
+        if self.plans >= self.max_plans:
+            self._fail(f"{why}; no plan left for this goal ({self.plans} asked)")
+            return
+        self.plans += 1
+        self.phase, self.reason = PLANNING, f"fallback: {why}, planning"
+        self._out = Goal((), self.user.mode, self.user.leg)  # hold while the plan comes
+        self._logs.append((logging.INFO, f"fallback: {why} {self._goal_text()}; asking for plan {self.plans} from "
+                                         f"q = {np.round(np.asarray(q, dtype=float), 4).tolist()}"))
+        self.planner.start(np.asarray(q, dtype=float), np.asarray(self.user.p_world, dtype=float))
+
+    def _poll(self) -> None:
+        res = self.planner.poll()
+        if res is None:
+            return
+        self.last = res
+        rep = res.reply
+        if res.error or rep is None or rep.status != "solved":
+            why = res.error or (f"{rep.status}: {rep.message}" if rep is not None else "no reply")
+            self._fail(f"plan failed after {res.elapsed_s:.2f} s ({why})")
+            return
+        self.vias = via_points(np.asarray(rep.tcp_world), self.user.p_world, self.spacing_m)
+        self.phase, self.reason = FOLLOWING, ""
+        self._logs.append((logging.INFO, f"fallback: plan {self.plans} in {res.elapsed_s:.2f} s ({rep.planner}, "
+                                         f"{len(rep.waypoints_q)} via joints, {rep.duration_s:.1f} s): following "
+                                         f"{len(self.vias)} TCP via points to {self._goal_text()}"))
+        self._send()
+
+    def _follow(self, state: str, q: Sequence[float], p_tcp: Sequence[float]) -> None:
+        final = len(self.vias) == 1
+        if state == STALLED:
+            self._ask(q, "the law stalled on the plan" if not final else "the law stalled again")
+        elif not final and float(np.linalg.norm(np.asarray(p_tcp, dtype=float) - self.vias[0])) < self.tol_m:
+            self.vias.pop(0)
+            self._send()
+        elif final and state == REACHED:
+            self.phase = OFF  # done: the law alone on the user's goal
+
+    def _send(self) -> None:
+        self._out = Goal(tuple(float(x) for x in self.vias[0]), self.user.mode, self.user.leg)
+
+    def _fail(self, why: str) -> None:
+        self.phase, self.reason = FAILED, f"fallback: {why}; holding"
+        self._out = Goal((), self.user.mode, self.user.leg)
+        self._logs.append((logging.WARNING, f"{self.reason} ({self._goal_text()})"))
+
+    def _goal_text(self) -> str:
+        return f"goal {[round(float(x), 3) for x in self.user.p_world]} (leg {self.user.leg!r})"
+
+
+def goal_joints(model: Any, p_goal: Sequence[float], q_seed: Sequence[float]) -> np.ndarray:
+    """Joints (dof,) with the TCP at p_goal (3,), from the seed's side (controller.law.solve_tcp_ik: the
+    redundancy by the posture term); ValueError when none is found."""
+    from clearance.controller.law import solve_tcp_ik
+
+    return solve_tcp_ik(model, p_goal, q_seed)
+
+
+def plan_function(model: Any, plan_q: Callable[[np.ndarray, np.ndarray], Any]) -> Callable[..., Any]:
+    """(q_start, p_goal) -> PlanReply: the goal's joints (goal_joints, seeded at q_start), then
+    plan_q(q_start, q_goal) (``Client.plan`` over Zenoh, or the engine's planner in process)."""
+    def plan(q_start: np.ndarray, p_goal: np.ndarray) -> Any:
+        return plan_q(q_start, goal_joints(model, p_goal, q_start))
+
+    return plan
+
+
+class InlinePlanner:
+    """The plan computed at once by ``plan(q_start, p_goal)`` (a lockstep run: no wall time passes)."""
+
+    def __init__(self, plan: Callable[[np.ndarray, np.ndarray], Any]) -> None:
+        self._plan, self._result = plan, None
+
+    def start(self, q_start: np.ndarray, p_goal: np.ndarray) -> None:
+        self._result = _run(self._plan, q_start, p_goal)
+
+    def poll(self) -> PlanResult | None:
+        out, self._result = self._result, None
+        return out
+
+
+class ThreadPlanner:
+    """``plan(q_start, p_goal)`` in a worker thread (the loop polls; it never waits). A plan not back within
+    ``timeout_s`` is given up (its thread left to end on its own; its answer is dropped)."""
+
+    def __init__(self, plan: Callable[[np.ndarray, np.ndarray], Any], timeout_s: float, clock: Callable[[], float]):
+        self._plan, self.timeout_s, self._clock = plan, timeout_s, clock
+        self._box: list | None = None
+        self._t0 = 0.0
+
+    def start(self, q_start: np.ndarray, p_goal: np.ndarray) -> None:
+        box: list = []
+        self._box, self._t0 = box, self._clock()
+        threading.Thread(target=lambda: box.append(_run(self._plan, q_start, p_goal)), name="clearance-control-plan",
+                         daemon=True).start()
+
+    def poll(self) -> PlanResult | None:
+        if self._box is None:
+            return None
+        if self._box:
+            out, self._box = self._box[0], None
+            return out
+        waited = self._clock() - self._t0
+        if waited > self.timeout_s:
+            self._box = None
+            return PlanResult(error=f"no plan within {self.timeout_s:.1f} s", elapsed_s=waited)
+        return None
+
+
+def _run(plan: Callable[[np.ndarray, np.ndarray], Any], q_start: np.ndarray, p_goal: np.ndarray) -> PlanResult:
+    import time
+
+    t0 = time.perf_counter()
+    try:
+        return PlanResult(reply=plan(q_start, p_goal), elapsed_s=time.perf_counter() - t0)
+    except Exception as exc:  # the request's error, no joints for the goal: reported, the robot holds
+        return PlanResult(error=f"{type(exc).__name__}: {exc}", elapsed_s=time.perf_counter() - t0)
+
