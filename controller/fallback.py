@@ -11,7 +11,8 @@ still goes through every check of controller.cycle: this module only chooses the
 While the plan is being computed the robot holds still (the law's goal is cancelled: the law's hold,
 its avoidance still on). A plan that fails (no path within its budget, an invalid start or goal, no
 joints for the goal, an error or a timeout of the request) is reported (``reason``, a log line) and the
-robot holds. A goal gets at most ``max_plans`` plans (a stall on a plan's via point asks again from
+robot holds. With ``plan_first`` every goal is planned for at once (a goal known to be behind an
+obstacle), before the law has moved. A goal gets at most ``max_plans`` plans (a stall on a plan's via point asks again from
 there); after that a stall is reported as the law's.
 
 ``Fallback`` is pure (no I/O, no threads, no clock): the shell gives it each new goal (``new_goal``),
@@ -72,12 +73,13 @@ class Fallback:
     planner : ``start(q_start (dof,), p_goal (3,))`` and ``poll() -> PlanResult | None``. tol_m : a via point
     is passed when the TCP is this close to it (m). spacing_m : the via points' spacing along the plan's
     TCP path (m). max_plans : plans per goal. enabled : False: the law alone (a stall is the law's).
+    plan_first : every goal is planned for before the law moves (the goal is known to be behind an obstacle).
     """
 
-    def __init__(self, planner: Any, *, tol_m: float = 0.08, spacing_m: float = 0.3, max_plans: int = 2,
-                 enabled: bool = True) -> None:
+    def __init__(self, planner: Any, *, tol_m: float = 0.1, spacing_m: float = 0.15, max_plans: int = 2,
+                 enabled: bool = True, plan_first: bool = False) -> None:
         self.planner, self.tol_m, self.spacing_m, self.max_plans = planner, tol_m, spacing_m, max_plans
-        self.enabled = enabled
+        self.enabled, self.plan_first = enabled, plan_first
         self.phase, self.reason = OFF, ""
         self.user: Goal | None = None
         self.vias: list[np.ndarray] = []
@@ -122,6 +124,8 @@ class Fallback:
             return
         elif self.phase == FOLLOWING:
             self._follow(state, q, p_tcp)
+        elif self.phase == OFF and self.plan_first and self.plans == 0:
+            self._ask(q, "the goal is behind an obstacle")
         elif self.phase == OFF and state == STALLED:
             self._ask(q, "the law stalled")
 

@@ -94,6 +94,9 @@ class ControlConfig:
     cloud_period_s : the longest a moving cloud (a sensor's live layer, a tracked object) goes between
     updates on the server: the continuity check allows its obstacle's speed bound over that much more
     than the time between two answers (controller.continuity.Allowance).
+    fallback : "stall": when the law stalls, a plan from the server followed as via points
+    (controller.fallback); "first": every goal planned for before the law moves; "off": the law alone.
+    plan_time_limit_s : the plan's budget on the server (the request waits 5 s more, then the robot holds).
     """
 
     scene_path: str | None = None
@@ -112,6 +115,8 @@ class ControlConfig:
     record_path: str | None = None
     law_overrides: tuple[tuple[str, float], ...] = ()
     cloud_period_s: float = 0.1
+    fallback: str = "stall"
+    plan_time_limit_s: float = 2.0
     transport: TransportConfig = field(default_factory=TransportConfig)
 
 
@@ -307,6 +312,7 @@ class Controller(Lifecycle):
 
         log.debug("clearance control: solvers warmed in %.1f ms", 1e3 * warm_solvers(self.model.dof))
         self._declare()
+        self.fallback = self._make_fallback()
         if cfg.goal is not None:
             self._goal_pending = control.Goal(tuple(cfg.goal), cfg.mode, "cli")
         self.log = CycleLog(control.TELEMETRY_FIELDS, self.model.dof)
@@ -315,6 +321,19 @@ class Controller(Lifecycle):
                  "waited for up to %.1f ms, none older than %.1f ms (budget latency %.0f ms), keys %s, pid %d",
                  cfg.robot, cfg.scene_name, cfg.period_s * 1e3, cfg.on_time_s * 1e3, cfg.query_timeout_s * 1e3,
                  self.max_answer_age_s * 1e3, self.law.g.latency_s * 1e3, self._key("*"), os.getpid())
+
+    def _make_fallback(self) -> Any:
+        """The fallback (controller.fallback): plans by ``Client.plan`` in a worker thread, off the loop."""
+        from clearance.controller.fallback import Fallback, ThreadPlanner, plan_function
+
+        cfg = self.config
+
+        def plan_q(q_start: Any, q_goal: Any) -> Any:
+            return self.client.plan(cfg.robot, q_start, q_goal, time_limit_s=cfg.plan_time_limit_s,
+                                    timeout_s=cfg.plan_time_limit_s + 5.0)
+
+        planner = ThreadPlanner(plan_function(self.model, plan_q), cfg.plan_time_limit_s + 6.0, time.monotonic)
+        return Fallback(planner, enabled=cfg.fallback != "off", plan_first=cfg.fallback == "first")
 
     def _load_robot(self, table: dict, scene_path: Any) -> None:
         """The robot of the scene and its law: ``model``, ``law``, ``expected_pairs`` (the monitored pairs ->
@@ -457,6 +476,9 @@ class Controller(Lifecycle):
         goal = self._goal_pending
         if goal is not None:  # (cleared only when one came: a goal arriving meanwhile is kept for the next cycle)
             self._goal_pending = None
+            self.fallback.new_goal(goal)
+        else:
+            goal = self.fallback.goal_for_cycle()  # a plan's via point, or a hold while a plan comes
         st = self._state
         now_mono = time.monotonic()
         question, reply, error, rtt = self._request(st, now_mono, core, seq)
@@ -465,12 +487,13 @@ class Controller(Lifecycle):
         compute = pc() - tc
         self.pub_cmd.put(self._c.JointCommand(seq, time.monotonic(), d.qdot, d.stop).encode())
         self.memory = d.memory
+        self.fallback.observe(d.state, d.q, d.p_tcp)
         t_work = pc()
         lateness = self._pacer.lateness(t_work)
         self._record(seq, d, (now_mono, tick, d.state_age_s, rtt, compute, t_work - t0, lateness,
                               1.0 if d.fresh else 0.0, float(self._c.STATE_CODES.get(d.state, -1)), *d.p_tcp, *d.pdot,
                               d.error_m, d.d_min_m, d.answer_age_s, d.reserve_m))
-        for level, message in d.logs:
+        for level, message in (*d.logs, *self.fallback.logs()):
             log.log(level, "clearance control: %s", message)
         self._publish_status(d, now_mono, seq)
 
@@ -499,15 +522,17 @@ class Controller(Lifecycle):
 
     def _publish_status(self, d: Any, now_mono: float, seq: int) -> None:
         """The status on a change of state and at least every 0.1 s; a change of state logged."""
-        if d.state == self._last_state and now_mono - self._last_status_t <= 0.1:
+        state = self.fallback.status_state(d.state)
+        if state == self._last_state and now_mono - self._last_status_t <= 0.1:
             return
         m, out = d.memory, d.out
+        reason = d.status_reason or self.fallback.reason
         ev = (out.evading_pair, out.time_to_contact_s) if out is not None and out.evading_pair else None
-        self.pub_status.put(self._c.Status(now_mono, d.state, m.leg, m.mode, d.error_m, d.status_reason, seq,
+        self.pub_status.put(self._c.Status(now_mono, state, m.leg, m.mode, d.error_m, reason, seq,
                                            self.misses, m.protective_stops, *self._c.evading_fields(ev)).encode())
-        if d.state != self._last_state:
-            log.info("clearance control: %s -> %s (leg %r, error %.3f m)", self._last_state, d.state, m.leg, d.error_m)
-        self._last_state, self._last_status_t = d.state, now_mono
+        if state != self._last_state:
+            log.info("clearance control: %s -> %s (leg %r, error %.3f m)", self._last_state, state, m.leg, d.error_m)
+        self._last_state, self._last_status_t = state, now_mono
 
     # -------------------------------------------------------------- shutdown
     def shutdown(self) -> None:
@@ -560,6 +585,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the longest a moving cloud (a sensor's live layer) goes between updates on the server: "
                              "an answer may differ from the last by the obstacle's speed bound over that much more "
                              "than the time between them (default 0.1 s; serve-live at 1 Hz: 1.0)")
+    parser.add_argument("--fallback", choices=("stall", "first", "off"), default="stall",
+                        help="stall: when the law stalls, ask the server for a plan and follow it as via points; "
+                             "first: plan every goal before moving; off: the law alone (default stall)")
+    parser.add_argument("--plan-time-limit-s", type=float, default=2.0,
+                        help="the fallback's planning budget on the server (default 2.0 s)")
     parser.add_argument("--goal", help="initial TCP goal x,y,z (metres, world frame); else wait for one on Zenoh")
     parser.add_argument("--law", choices=("avoid", "cbf", "paper", "conventional"), default="avoid",
                         help="law of the --goal: avoid (the full APF law), cbf (the safety filter), paper (the "
@@ -588,6 +618,7 @@ def config_from_args(args: argparse.Namespace) -> ControlConfig:
                          period_s=args.period_s, query_timeout_s=args.query_timeout_s, on_time_s=args.on_time_s,
                          late_answers=args.late_answers == "on",
                          resume_after=args.resume_after, cloud_period_s=args.cloud_period_s,
+                         fallback=args.fallback, plan_time_limit_s=args.plan_time_limit_s,
                          goal=goal, mode=args.law, record_path=args.record, law_overrides=tuple(overrides),
                          transport=TransportConfig.from_args(args))
 

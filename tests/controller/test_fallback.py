@@ -1,0 +1,117 @@
+"""The fallback when the law stalls (controller.fallback): a plan from the engine's own planner (in process, as
+the server's plan worker runs it), followed as TCP via points by the reactive law, in lockstep with the crane's
+hydraulics and fcl's true solids. The trap: a wall 1.3 m tall across the crane's way from +30 to -30 deg of
+slew, from 0.6 m to 3.6 m out (the TCP's 0.6 m rise does not clear it); `avoid` alone stalls in front of it."""
+from __future__ import annotations
+
+import math
+import time
+
+import fcl
+import numpy as np
+import pytest
+
+from clearance.controller.experiment.motion_scenarios import Mover, run_motion, summary
+from clearance.controller.fallback import (FAILED, FOLLOWING, OFF, PLANNING, Fallback, InlinePlanner, PlanResult,
+                                           ThreadPlanner, plan_function, via_points)
+from clearance.controller.law import ControlLaw, Gains, solve_tcp_ik
+from clearance.controller.robot import as_kinematics
+from clearance.controller.sim.groundtruth import GroundTruth, Solid, box_and_floor
+from clearance.controller.sim.hydraulics import HydraulicCrane
+from clearance.proto.control import PLANNING as S_PLANNING
+from clearance.proto.control import STALLED, Goal
+from clearance.proto.messages import PlanRequest
+from clearance.server.engine import DistanceEngine
+from clearance.server.model.scenario import BoxObstacle
+from clearance.server.scene import load_scene
+
+SCENE = load_scene(None)
+MODEL = SCENE.robot("crane")
+LINKS = ("grabber", "boom", "jib", "telescope")
+WALL = Mover("wall", (3.0, 0.1, 1.3), (2.1, 0.0, 0.65))
+A = math.radians(30.0)
+START, GOAL = (2.5 * math.cos(A), 2.5 * math.sin(A), 1.0), (2.5 * math.cos(A), -2.5 * math.sin(A), 1.0)
+
+
+def trap():
+    """(engine with the wall paired with the crane's links at 0.10 m, truth with the box, floor and wall)."""
+    eng = DistanceEngine.of_scene(SCENE)
+    eng.put_cloud(WALL.name, WALL.points_local(0.03), pairs=[(link, WALL.name, 0.10) for link in LINKS])
+    env = box_and_floor(BoxObstacle()) + [Solid(WALL.name, fcl.Box(*WALL.size_m), WALL.T_world(0.0))]
+    pairs = [(link, "environment") for link in LINKS] + [("grabber", "column"), ("grabber", "boom")]
+    return eng, GroundTruth(MODEL, pairs, environment=env)
+
+
+def in_process_planner(eng, time_limit_s=2.0):
+    from clearance.server.plan.solve import solve
+
+    return plan_function(MODEL, lambda qs, qg: solve(eng, SCENE.robots, PlanRequest("crane", qs, qg,
+                                                                                     time_limit_s=time_limit_s)))
+
+
+def run(fallback, duration_s):
+    eng, truth = trap()
+    q0 = solve_tcp_ik(MODEL, START, (MODEL.lower + MODEL.upper) / 2)
+    fb = None if fallback is None else fallback(eng)
+    rec = run_motion(HydraulicCrane.for_model(MODEL, q0), as_kinematics(MODEL), ControlLaw(MODEL, Gains()), GOAL,
+                     "avoid", lambda P: eng.query(P).pairs, lambda q: SCENE.poses_from_joints("crane", q), [WALL],
+                     truth, truth.move_environment, duration_s=duration_s, fallback=fb)
+    margins = {f"{a}:{b}": (0.05 if b != "environment" else 0.10) for a, b in truth.pairs} \
+        if hasattr(truth, "pairs") else {p: (0.05 if not p.endswith("environment") else 0.10) for p in truth.pair_names}
+    return rec, summary(rec, truth.pair_names, margins), fb
+
+
+def test_via_points_follow_the_path_at_their_spacing_and_end_at_the_goal():
+    path = np.c_[np.linspace(0.0, 1.0, 101), np.zeros(101), np.zeros(101)]
+    v = via_points(path, (1.0, 0.0, 0.0), 0.25)
+    assert np.allclose([p[0] for p in v], [0.25, 0.5, 0.75, 1.0], atol=0.011)
+    assert np.allclose(v[-1], (1.0, 0.0, 0.0))
+    assert len(via_points(path[:5], (1.0, 0.0, 0.0), 0.25)) == 1  # a short path: the goal alone
+
+
+@pytest.mark.slow
+def test_avoid_alone_stalls_at_the_wall():
+    """The trap is one: the law alone ends stalled, the goal not reached (~8 s)."""
+    rec, s, _ = run(None, 15.0)
+    assert rec.state[-1] == STALLED
+    assert float(np.linalg.norm(rec.tcp[-1] - np.asarray(GOAL))) > 1.0
+
+
+def test_a_plan_that_fails_is_reported_and_the_robot_holds():
+    """A goal inside the wall: the planner says invalid_goal (or no joints); the fallback reports it, holds
+    (the law's goal cancelled) and says stalled."""
+    eng, _ = trap()
+    fb = Fallback(InlinePlanner(in_process_planner(eng)))
+    q0 = solve_tcp_ik(MODEL, START, (MODEL.lower + MODEL.upper) / 2)
+    fb.new_goal(Goal((2.1, 0.0, 0.9), "avoid", "trap"))
+    fb.observe(STALLED, q0, START)
+    assert fb.phase == PLANNING and fb.status_state(STALLED) == S_PLANNING
+    hold = fb.goal_for_cycle()
+    assert hold is not None and hold.p_world == ()
+    fb.observe("idle", q0, START)
+    assert fb.phase == FAILED, fb.reason
+    assert "plan failed" in fb.reason and fb.status_state("idle") == STALLED
+    assert fb.goal_for_cycle().p_world == ()
+    assert any(level == 30 for level, _ in fb.logs())
+
+
+def test_a_plan_not_back_within_its_timeout_is_given_up():
+    planner = ThreadPlanner(lambda q, p: time.sleep(1.0), timeout_s=0.2, clock=time.monotonic)
+    planner.start(np.zeros(4), np.zeros(3))
+    assert planner.poll() is None
+    time.sleep(0.3)
+    res = planner.poll()
+    assert isinstance(res, PlanResult) and "no plan within" in res.error
+
+
+def test_a_new_goal_ends_the_fallback():
+    eng, _ = trap()
+    fb = Fallback(InlinePlanner(in_process_planner(eng)), plan_first=True)
+    q0 = solve_tcp_ik(MODEL, START, (MODEL.lower + MODEL.upper) / 2)
+    fb.new_goal(Goal(GOAL, "avoid", "trap"))
+    fb.observe("moving", q0, START)
+    fb.observe("idle", q0, START)
+    assert fb.phase == FOLLOWING and fb.status_state("moving") == "following"
+    assert fb.goal_for_cycle().p_world != ()
+    fb.new_goal(Goal(START, "avoid", "back"))
+    assert fb.phase == OFF and fb.goal_for_cycle() is None
