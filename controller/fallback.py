@@ -70,15 +70,15 @@ def via_points(tcp_world: np.ndarray, p_goal: Sequence[float], spacing_m: float)
 class Fallback:
     """The fallback's state machine (module docstring).
 
-    planner : ``start(q_start (dof,), p_goal (3,))`` and ``poll() -> PlanResult | None``. tol_m : a via point
-    is passed when the TCP is this close to it (m). spacing_m : the via points' spacing along the plan's
-    TCP path (m). max_plans : plans per goal. enabled : False: the law alone (a stall is the law's).
+    planner : ``start(q_start (dof,), p_goal (3,))`` and ``poll() -> PlanResult | None``. lookahead_m : the law's
+    goal is the first via point at least this far from the TCP (pure pursuit: the law moves at its speed
+    bound, not slowing at each via point), m. spacing_m : the via points' spacing along the plan's TCP path (m). max_plans : plans per goal. enabled : False: the law alone (a stall is the law's).
     plan_first : every goal is planned for before the law moves (the goal is known to be behind an obstacle).
     """
 
-    def __init__(self, planner: Any, *, tol_m: float = 0.1, spacing_m: float = 0.15, max_plans: int = 2,
+    def __init__(self, planner: Any, *, lookahead_m: float = 0.35, spacing_m: float = 0.1, max_plans: int = 2,
                  enabled: bool = True, plan_first: bool = False) -> None:
-        self.planner, self.tol_m, self.spacing_m, self.max_plans = planner, tol_m, spacing_m, max_plans
+        self.planner, self.lookahead_m, self.spacing_m, self.max_plans = planner, lookahead_m, spacing_m, max_plans
         self.enabled, self.plan_first = enabled, plan_first
         self.phase, self.reason = OFF, ""
         self.user: Goal | None = None
@@ -158,14 +158,19 @@ class Fallback:
         self._send()
 
     def _follow(self, state: str, q: Sequence[float], p_tcp: Sequence[float]) -> None:
-        final = len(self.vias) == 1
         if state == STALLED:
-            self._ask(q, "the law stalled on the plan" if not final else "the law stalled again")
-        elif not final and float(np.linalg.norm(np.asarray(p_tcp, dtype=float) - self.vias[0])) < self.tol_m:
-            self.vias.pop(0)
-            self._send()
-        elif final and state == REACHED:
+            self._ask(q, "the law stalled on the plan" if len(self.vias) > 1 else "the law stalled again")
+            return
+        if len(self.vias) == 1 and state == REACHED:
             self.phase = OFF  # done: the law alone on the user's goal
+            return
+        p = np.asarray(p_tcp, dtype=float)
+        passed = 0
+        while len(self.vias) - passed > 1 and float(np.linalg.norm(p - self.vias[passed])) < self.lookahead_m:
+            passed += 1
+        if passed:  # a new goal only when it moved on (a pinned robot keeps its goal: the law's stall shows)
+            del self.vias[:passed]
+            self._send()
 
     def _send(self) -> None:
         self._out = Goal(tuple(float(x) for x in self.vias[0]), self.user.mode, self.user.leg)

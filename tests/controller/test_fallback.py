@@ -1,7 +1,9 @@
 """The fallback when the law stalls (controller.fallback): a plan from the engine's own planner (in process, as
 the server's plan worker runs it), followed as TCP via points by the reactive law, in lockstep with the crane's
 hydraulics and fcl's true solids. The trap: a wall 1.3 m tall across the crane's way from +30 to -30 deg of
-slew, from 0.6 m to 3.6 m out (the TCP's 0.6 m rise does not clear it); `avoid` alone stalls in front of it."""
+slew, from 0.8 m to 3.6 m out (the TCP's 0.6 m rise does not clear it); `avoid` alone stalls in front of it.
+The ground is a cloud too (the paper scene's scanned floor covers only the box's surroundings; a plan around
+the back would otherwise run the grabber through the true floor)."""
 from __future__ import annotations
 
 import math
@@ -28,16 +30,19 @@ from clearance.server.scene import load_scene
 SCENE = load_scene(None)
 MODEL = SCENE.robot("crane")
 LINKS = ("grabber", "boom", "jib", "telescope")
-WALL = Mover("wall", (3.0, 0.1, 1.3), (2.1, 0.0, 0.65))
+WALL = Mover("wall", (2.8, 0.1, 1.3), (2.2, 0.0, 0.65))
+GROUND = Mover("ground", (8.0, 8.0, 0.1), (0.0, 0.0, -0.05))
 A = math.radians(30.0)
 START, GOAL = (2.5 * math.cos(A), 2.5 * math.sin(A), 1.0), (2.5 * math.cos(A), -2.5 * math.sin(A), 1.0)
 
 
 def trap():
-    """(engine with the wall paired with the crane's links at 0.10 m, truth with the box, floor and wall)."""
+    """(engine with the wall and the ground paired with the crane's links at 0.10 m, truth with the box, floor,
+    wall and ground as solids)."""
     eng = DistanceEngine.of_scene(SCENE)
-    eng.put_cloud(WALL.name, WALL.points_local(0.03), pairs=[(link, WALL.name, 0.10) for link in LINKS])
-    env = box_and_floor(BoxObstacle()) + [Solid(WALL.name, fcl.Box(*WALL.size_m), WALL.T_world(0.0))]
+    for m, spacing in ((WALL, 0.03), (GROUND, 0.1)):
+        eng.put_cloud(m.name, m.points_local(spacing), pairs=[(link, m.name, 0.10) for link in LINKS])
+    env = box_and_floor(BoxObstacle()) + [Solid(m.name, fcl.Box(*m.size_m), m.T_world(0.0)) for m in (WALL, GROUND)]
     pairs = [(link, "environment") for link in LINKS] + [("grabber", "column"), ("grabber", "boom")]
     return eng, GroundTruth(MODEL, pairs, environment=env)
 
@@ -54,10 +59,9 @@ def run(fallback, duration_s):
     q0 = solve_tcp_ik(MODEL, START, (MODEL.lower + MODEL.upper) / 2)
     fb = None if fallback is None else fallback(eng)
     rec = run_motion(HydraulicCrane.for_model(MODEL, q0), as_kinematics(MODEL), ControlLaw(MODEL, Gains()), GOAL,
-                     "avoid", lambda P: eng.query(P).pairs, lambda q: SCENE.poses_from_joints("crane", q), [WALL],
-                     truth, truth.move_environment, duration_s=duration_s, fallback=fb)
-    margins = {f"{a}:{b}": (0.05 if b != "environment" else 0.10) for a, b in truth.pairs} \
-        if hasattr(truth, "pairs") else {p: (0.05 if not p.endswith("environment") else 0.10) for p in truth.pair_names}
+                     "avoid", lambda P: eng.query(P).pairs, lambda q: SCENE.poses_from_joints("crane", q),
+                     [WALL, GROUND], truth, truth.move_environment, duration_s=duration_s, fallback=fb)
+    margins = {p: (0.10 if p.endswith(":environment") else 0.05) for p in truth.pair_names}
     return rec, summary(rec, truth.pair_names, margins), fb
 
 
@@ -115,3 +119,25 @@ def test_a_new_goal_ends_the_fallback():
     assert fb.goal_for_cycle().p_world != ()
     fb.new_goal(Goal(START, "avoid", "back"))
     assert fb.phase == OFF and fb.goal_for_cycle() is None
+
+
+@pytest.mark.slow
+def test_the_fallback_plans_past_the_wall_and_the_law_reaches_the_goal():
+    """Stall -> plan (RRT-Connect in process, OMPL seeded) -> the law on the plan's via points -> reached; no
+    protective stop. The smallest true clearance is the law's own, at the stall in front of the wall (0.88x of
+    the boom's 0.10 m in this run: what `avoid` keeps, >= 0.85x); following the plan keeps at least that
+    (~25 s on this machine)."""
+    from ompl import util as ou
+
+    ou.RNG.setSeed(1)
+    rec, s, fb = run(lambda eng: Fallback(InlinePlanner(in_process_planner(eng))), 40.0)
+    err = np.linalg.norm(np.asarray(rec.tcp) - np.asarray(GOAL), axis=1)
+    assert fb.plans >= 1 and fb.last is not None and fb.last.reply.status == "solved", fb.reason
+    assert "planning" in rec.state and "following" in rec.state
+    assert err[-1] < 0.02 and rec.state[-1] == "reached", (err[-1], rec.state[-1], fb.reason)
+    assert fb.phase == OFF
+    assert s["stops"] == 0, s
+    assert s["worst_over_margin"] >= 0.85, s
+    i0 = rec.state.index("planning")
+    stall_min = float(np.min(np.asarray(rec.truth)[:i0]))
+    assert float(np.min(np.asarray(rec.truth)[i0:])) >= stall_min - 1e-3  # the plan goes no nearer than the stall
