@@ -96,7 +96,7 @@ class ControlConfig:
     than the time between two answers (controller.continuity.Allowance).
     fallback : "stall": when the law stalls, a plan from the server followed as via points
     (controller.fallback); "first": every goal planned for before the law moves; "off": the law alone.
-    plan_time_limit_s : the plan's budget on the server (the request waits 5 s more, then the robot holds).
+    plan_time_limit_s : the plan's budget on the server (the request waits 30 s more: the server's plan worker loads the scene with its first plan; the robot holds meanwhile).
     """
 
     scene_path: str | None = None
@@ -330,9 +330,9 @@ class Controller(Lifecycle):
 
         def plan_q(q_start: Any, q_goal: Any) -> Any:
             return self.client.plan(cfg.robot, q_start, q_goal, time_limit_s=cfg.plan_time_limit_s,
-                                    timeout_s=cfg.plan_time_limit_s + 5.0)
+                                    timeout_s=cfg.plan_time_limit_s + 30.0)
 
-        planner = ThreadPlanner(plan_function(self.model, plan_q), cfg.plan_time_limit_s + 6.0, time.monotonic)
+        planner = ThreadPlanner(plan_function(self.model, plan_q), cfg.plan_time_limit_s + 31.0, time.monotonic)
         return Fallback(planner, enabled=cfg.fallback != "off", plan_first=cfg.fallback == "first")
 
     def _load_robot(self, table: dict, scene_path: Any) -> None:
