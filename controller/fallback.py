@@ -11,7 +11,9 @@ still goes through every check of controller.cycle: this module only chooses the
 While the plan is being computed the robot holds still (the law's goal is cancelled: the law's hold,
 its avoidance still on). A plan that fails (no path within its budget, an invalid start or goal, no
 joints for the goal, an error or a timeout of the request) is reported (``reason``, a log line) and the
-robot holds. With ``plan_first`` every goal is planned for at once (a goal known to be behind an
+robot holds. A stall rests at the safety distance (there a plan's start is within its margin, and the
+law's budget lets only receding through), so the TCP is first backed off ``backoff_m`` away from the goal,
+then the plan is asked for. With ``plan_first`` every goal is planned for at once (a goal known to be behind an
 obstacle), before the law has moved. A goal gets at most ``max_plans`` plans (a stall on a plan's via point asks again from
 there); after that a stall is reported as the law's.
 
@@ -36,7 +38,9 @@ from clearance.proto.control import PROTECTIVE_STOP, REACHED, STALLED, Goal
 
 #: Fallback phases: off (the user's goal, the law alone), planning (holding, a plan asked for),
 #: following (on the plan's via points; the user's goal is the last one), failed (holding, reported).
-OFF, PLANNING, FOLLOWING, FAILED = "off", "planning", "following", "failed"
+#: backing: a stall rests at the safety distance (where a plan's start is within its margin and the law's
+#: budget lets nothing but receding through): first back the TCP off, away from the goal, then plan.
+OFF, BACKING, PLANNING, FOLLOWING, FAILED = "off", "backing", "planning", "following", "failed"
 
 
 @dataclass(frozen=True)
@@ -74,12 +78,16 @@ class Fallback:
     goal is the first via point at least this far from the TCP (pure pursuit: the law moves at its speed
     bound, not slowing at each via point), m. spacing_m : the via points' spacing along the plan's TCP path (m). max_plans : plans per goal. enabled : False: the law alone (a stall is the law's).
     plan_first : every goal is planned for before the law moves (the goal is known to be behind an obstacle).
+    backoff_m : on a stall the TCP is first sent this far back, away from the goal (0: plan at once);
+    backoff_s : the longest the back-off takes (then the plan is asked for from wherever the robot is).
     """
 
     def __init__(self, planner: Any, *, lookahead_m: float = 0.35, spacing_m: float = 0.1, max_plans: int = 2,
-                 enabled: bool = True, plan_first: bool = False) -> None:
+                 enabled: bool = True, plan_first: bool = False, backoff_m: float = 0.25,
+                 backoff_s: float = 2.0) -> None:
         self.planner, self.lookahead_m, self.spacing_m, self.max_plans = planner, lookahead_m, spacing_m, max_plans
-        self.enabled, self.plan_first = enabled, plan_first
+        self.enabled, self.plan_first, self.backoff_m, self.backoff_s = enabled, plan_first, backoff_m, backoff_s
+        self._backing: tuple[np.ndarray, float, str] | None = None  # (target (3,), seconds left, why)
         self.phase, self.reason = OFF, ""
         self.user: Goal | None = None
         self.vias: list[np.ndarray] = []
@@ -91,7 +99,7 @@ class Fallback:
     def new_goal(self, goal: Goal) -> None:
         """A goal from outside: the law alone again, the plan count reset."""
         self.user = goal if len(goal.p_world) == 3 else None
-        self.phase, self.reason, self.vias, self.plans, self._out = OFF, "", [], 0, None
+        self.phase, self.reason, self.vias, self.plans, self._out, self._backing = OFF, "", [], 0, None, None
 
     def goal_for_cycle(self) -> Goal | None:
         """The goal the fallback sets for this cycle (a via point, the user's goal, or a hold), or None."""
@@ -110,24 +118,49 @@ class Fallback:
             return state
         if self.phase == FAILED:
             return STALLED
-        if self.phase == PLANNING:
+        if self.phase in (PLANNING, BACKING):
             return S_PLANNING
         return S_FOLLOWING if len(self.vias) > 1 else state
 
-    def observe(self, state: str, q: Sequence[float], p_tcp: Sequence[float]) -> None:
-        """One decision seen: the law's (or the stop's) ``state``, the joints q (dof,) and TCP p_tcp (3,)."""
+    def observe(self, state: str, q: Sequence[float], p_tcp: Sequence[float], dt_s: float = 0.01) -> None:
+        """One decision seen: the law's (or the stop's) ``state``, the joints q (dof,) and TCP p_tcp (3,);
+        dt_s : the control period (the back-off's clock)."""
         if self.user is None or not self.enabled:
             return
         if self.phase == PLANNING:
             self._poll()
         elif state == PROTECTIVE_STOP:
             return
+        elif self.phase == BACKING:
+            self._back(state, q, p_tcp, dt_s)
         elif self.phase == FOLLOWING:
             self._follow(state, q, p_tcp)
         elif self.phase == OFF and self.plan_first and self.plans == 0:
             self._ask(q, "the goal is behind an obstacle")
         elif self.phase == OFF and state == STALLED:
-            self._ask(q, "the law stalled")
+            self._back_off(q, p_tcp, "the law stalled")
+
+    def _back_off(self, q: Sequence[float], p_tcp: Sequence[float], why: str) -> None:
+        """Send the TCP backoff_m away from the goal (the law recedes from what it rests against), then plan."""
+        p = np.asarray(p_tcp, dtype=float)
+        away = p - np.asarray(self.user.p_world, dtype=float)
+        n = float(np.linalg.norm(away))
+        if self.backoff_m <= 0.0 or n < 1e-9 or self.plans >= self.max_plans:
+            self._ask(q, why)
+            return
+        target = p + self.backoff_m * away / n
+        self.phase, self.reason, self._backing = BACKING, f"fallback: {why}, backing off", (target, self.backoff_s, why)
+        self._out = Goal(tuple(float(x) for x in target), self.user.mode, self.user.leg)
+        self._logs.append((logging.INFO, f"fallback: {why} {self._goal_text()}; backing off "
+                                         f"{self.backoff_m:.2f} m to {np.round(target, 3).tolist()} first"))
+
+    def _back(self, state: str, q: Sequence[float], p_tcp: Sequence[float], dt_s: float) -> None:
+        target, left, why = self._backing
+        left -= dt_s
+        self._backing = (target, left, why)
+        near = float(np.linalg.norm(np.asarray(p_tcp, dtype=float) - target)) < 0.05
+        if near or left <= 0.0 or state in (STALLED, REACHED):
+            self._ask(q, why)
 
     def _ask(self, q: Sequence[float], why: str) -> None:
         if self.plans >= self.max_plans:
@@ -159,7 +192,7 @@ class Fallback:
 
     def _follow(self, state: str, q: Sequence[float], p_tcp: Sequence[float]) -> None:
         if state == STALLED:
-            self._ask(q, "the law stalled on the plan" if len(self.vias) > 1 else "the law stalled again")
+            self._back_off(q, p_tcp, "the law stalled on the plan" if len(self.vias) > 1 else "the law stalled again")
             return
         if len(self.vias) == 1 and state == REACHED:
             self.phase = OFF  # done: the law alone on the user's goal

@@ -487,7 +487,7 @@ class Controller(Lifecycle):
         compute = pc() - tc
         self.pub_cmd.put(self._c.JointCommand(seq, time.monotonic(), d.qdot, d.stop).encode())
         self.memory = d.memory
-        self.fallback.observe(d.state, d.q, d.p_tcp)
+        self.fallback.observe(d.state, d.q, d.p_tcp, self.config.period_s)
         t_work = pc()
         lateness = self._pacer.lateness(t_work)
         self._record(seq, d, (now_mono, tick, d.state_age_s, rtt, compute, t_work - t0, lateness,

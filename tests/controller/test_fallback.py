@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from clearance.controller.experiment.motion_scenarios import Mover, run_motion, summary
-from clearance.controller.fallback import (FAILED, FOLLOWING, OFF, PLANNING, Fallback, InlinePlanner, PlanResult,
+from clearance.controller.fallback import (BACKING, FAILED, FOLLOWING, OFF, PLANNING, Fallback, InlinePlanner, PlanResult,
                                            ThreadPlanner, plan_function, via_points)
 from clearance.controller.law import ControlLaw, Gains, solve_tcp_ik
 from clearance.controller.robot import as_kinematics
@@ -82,13 +82,20 @@ def test_avoid_alone_stalls_at_the_wall():
 
 
 def test_a_plan_that_fails_is_reported_and_the_robot_holds():
-    """A goal inside the wall: the planner says invalid_goal (or no joints); the fallback reports it, holds
-    (the law's goal cancelled) and says stalled."""
+    """A goal inside the wall: on the stall the TCP is first backed off 0.25 m away from the goal, then the
+    planner says invalid_goal (or no joints); the fallback reports it, holds (the law's goal cancelled) and
+    says stalled."""
     eng, _ = trap()
     fb = Fallback(InlinePlanner(in_process_planner(eng)))
     q0 = solve_tcp_ik(MODEL, START, (MODEL.lower + MODEL.upper) / 2)
-    fb.new_goal(Goal((2.1, 0.0, 0.9), "avoid", "trap"))
+    target = (2.1, 0.0, 0.9)
+    fb.new_goal(Goal(target, "avoid", "trap"))
     fb.observe(STALLED, q0, START)
+    assert fb.phase == BACKING and fb.status_state(STALLED) == S_PLANNING
+    back = np.asarray(fb.goal_for_cycle().p_world)
+    assert np.isclose(np.linalg.norm(back - START), 0.25)
+    assert np.linalg.norm(back - target) > np.linalg.norm(np.asarray(START) - target)
+    fb.observe("moving", q0, back)  # there: now the plan
     assert fb.phase == PLANNING and fb.status_state(STALLED) == S_PLANNING
     hold = fb.goal_for_cycle()
     assert hold is not None and hold.p_world == ()
