@@ -27,8 +27,10 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from itertools import pairwise
+from typing import Any
 
 import numpy as np
 
@@ -60,7 +62,7 @@ def via_points(tcp_world: np.ndarray, p_goal: Sequence[float], spacing_m: float)
     path = np.asarray(tcp_world, dtype=float).reshape(-1, 3)
     out: list[np.ndarray] = []
     run = 0.0
-    for a, b in zip(path[:-1], path[1:]):
+    for a, b in pairwise(path):
         run += float(np.linalg.norm(b - a))
         if run >= spacing_m:
             out.append(b.copy())
@@ -151,8 +153,8 @@ class Fallback:
         target = p + self.backoff_m * away / n
         self.phase, self.reason, self._backing = BACKING, f"fallback: {why}, backing off", (target, self.backoff_s, why)
         self._out = Goal(tuple(float(x) for x in target), self.user.mode, self.user.leg)
-        self._logs.append((logging.INFO, f"fallback: {why} {self._goal_text()}; backing off "
-                                         f"{self.backoff_m:.2f} m to {np.round(target, 3).tolist()} first"))
+        self._logs.append((logging.INFO, (f"fallback: {why} {self._goal_text()}; backing off "
+                                          f"{self.backoff_m:.2f} m to {np.round(target, 3).tolist()} first")))
 
     def _back(self, state: str, q: Sequence[float], p_tcp: Sequence[float], dt_s: float) -> None:
         target, left, why = self._backing
@@ -169,8 +171,8 @@ class Fallback:
         self.plans += 1
         self.phase, self.reason = PLANNING, f"fallback: {why}, planning"
         self._out = Goal((), self.user.mode, self.user.leg)  # hold while the plan comes
-        self._logs.append((logging.INFO, f"fallback: {why} {self._goal_text()}; asking for plan {self.plans} from "
-                                         f"q = {np.round(np.asarray(q, dtype=float), 4).tolist()}"))
+        self._logs.append((logging.INFO, (f"fallback: {why} {self._goal_text()}; asking for plan {self.plans} from "
+                                          f"q = {np.round(np.asarray(q, dtype=float), 4).tolist()}")))
         self.planner.start(np.asarray(q, dtype=float), np.asarray(self.user.p_world, dtype=float))
 
     def _poll(self) -> None:
@@ -185,9 +187,9 @@ class Fallback:
             return
         self.vias = via_points(np.asarray(rep.tcp_world), self.user.p_world, self.spacing_m)
         self.phase, self.reason = FOLLOWING, ""
-        self._logs.append((logging.INFO, f"fallback: plan {self.plans} in {res.elapsed_s:.2f} s ({rep.planner}, "
-                                         f"{len(rep.waypoints_q)} via joints, {rep.duration_s:.1f} s): following "
-                                         f"{len(self.vias)} TCP via points to {self._goal_text()}"))
+        self._logs.append((logging.INFO, (f"fallback: plan {self.plans} in {res.elapsed_s:.2f} s ({rep.planner}, "
+                                          f"{len(rep.waypoints_q)} via joints, {rep.duration_s:.1f} s): following "
+                                          f"{len(self.vias)} TCP via points to {self._goal_text()}")))
         self._send()
 
     def _follow(self, state: str, q: Sequence[float], p_tcp: Sequence[float]) -> None:
@@ -282,6 +284,6 @@ def _run(plan: Callable[[np.ndarray, np.ndarray], Any], q_start: np.ndarray, p_g
     t0 = time.perf_counter()
     try:
         return PlanResult(reply=plan(q_start, p_goal), elapsed_s=time.perf_counter() - t0)
-    except Exception as exc:  # the request's error, no joints for the goal: reported, the robot holds
+    except Exception as exc:  # noqa: BLE001  (any: the request's error, no joints for the goal: reported, the robot holds)
         return PlanResult(error=f"{type(exc).__name__}: {exc}", elapsed_s=time.perf_counter() - t0)
 

@@ -120,10 +120,7 @@ def run_motion(plant: Any, kin: Any, law: Any, goal: Sequence[float] | None, mod
 
     law.reset()
     law.set_goal(goal, mode)
-    if fallback is not None and goal is not None:
-        from clearance.proto.control import Goal
-
-        fallback.new_goal(Goal(tuple(float(x) for x in goal), mode, "lockstep"))
+    _fallback_goal(fallback, law, goal, mode)
     ramp = StopRamp(kin.a_max)
     speeds = {m.name: m.bound_m_s for m in movers}
     rec = MotionRecord()
@@ -138,8 +135,7 @@ def run_motion(plant: Any, kin: Any, law: Any, goal: Sequence[float] | None, mod
         q = plant.measured_q()
         pairs = with_obstacle_speeds(query(P), speeds)
         t0 = time.perf_counter()
-        if fallback is not None:
-            _fallback_goal(fallback, law)
+        _fallback_goal(fallback, law)
         try:
             out = law.step(q, pairs, PERIOD_S)
             qdot, stop, state = out.qdot, False, out.state
@@ -172,9 +168,16 @@ def run_motion(plant: Any, kin: Any, law: Any, goal: Sequence[float] | None, mod
     return rec
 
 
-def _fallback_goal(fallback: Any, law: Any) -> None:
-    """The fallback's goal of the step to the law (a via point, the user's goal, or a hold), as the cycle's
-    take_goal gives it."""
+def _fallback_goal(fallback: Any, law: Any, goal: Sequence[float] | None = None, mode: str = "") -> None:
+    """With ``goal``: the run's goal told to the fallback (None: none). Else the fallback's goal of the step to
+    the law (a via point, the user's goal, or a hold), as the cycle's take_goal gives it."""
+    if fallback is None:
+        return
+    if goal is not None:
+        from clearance.proto.control import Goal
+
+        fallback.new_goal(Goal(tuple(float(x) for x in goal), mode, "lockstep"))
+        return
     g = fallback.goal_for_cycle()
     if g is not None:
         law.set_goal(g.p_world if len(g.p_world) == 3 else None, g.mode)

@@ -14,8 +14,19 @@ import numpy as np
 import pytest
 
 from clearance.controller.experiment.motion_scenarios import Mover, run_motion, summary
-from clearance.controller.fallback import (BACKING, FAILED, FOLLOWING, OFF, PLANNING, Fallback, InlinePlanner, PlanResult,
-                                           ThreadPlanner, plan_function, via_points)
+from clearance.controller.fallback import (
+    BACKING,
+    FAILED,
+    FOLLOWING,
+    OFF,
+    PLANNING,
+    Fallback,
+    InlinePlanner,
+    PlanResult,
+    ThreadPlanner,
+    plan_function,
+    via_points,
+)
 from clearance.controller.law import ControlLaw, Gains, solve_tcp_ik
 from clearance.controller.robot import as_kinematics
 from clearance.controller.sim.groundtruth import GroundTruth, Solid, box_and_floor
@@ -76,7 +87,7 @@ def test_via_points_follow_the_path_at_their_spacing_and_end_at_the_goal():
 @pytest.mark.slow
 def test_avoid_alone_stalls_at_the_wall():
     """The trap is one: the law alone ends stalled, the goal not reached (~8 s)."""
-    rec, s, _ = run(None, 15.0)
+    rec, _, _ = run(None, 15.0)
     assert rec.state[-1] == STALLED
     assert float(np.linalg.norm(rec.tcp[-1] - np.asarray(GOAL))) > 1.0
 

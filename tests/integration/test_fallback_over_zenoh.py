@@ -52,7 +52,7 @@ def test_stall_plan_follow_reached_over_zenoh(tmp_path):
             client.put_cloud(m.name, pts, pairs=[(link, m.name, 0.10) for link in LINKS])
         for p in procs[1:]:
             p.start()
-        key = lambda leaf: control.crane_key(SCENE, "crane", leaf)  # noqa: E731
+        key = lambda leaf: control.crane_key(SCENE, "crane", leaf)
         sub = session.declare_subscriber(key(control.STATUS),
                                          lambda s: statuses.append(control.Status.decode(s.payload.to_bytes())))
         pub = session.declare_publisher(key(control.GOAL))
