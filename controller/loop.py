@@ -273,6 +273,9 @@ class Controller(Lifecycle):
         self._pacer: Pacer | None = None
         self._last_state, self._last_status_t = "idle", 0.0  # the status last published (its state, time)
         self.extents: Any = None
+        from clearance.controller.fallback import Fallback
+
+        self.fallback = Fallback(None, enabled=False)  # the law alone until startup makes the real one
 
     @property
     def misses(self) -> int:
