@@ -980,10 +980,11 @@ def _norm(v: np.ndarray) -> float:
 
 
 def warm_solvers(dof: int) -> float:
-    """Solve one tiny problem of each of the law's QP / LP solvers (the retreat LP, the body term's cone QP,
-    the safety filter), so that their imports and first-call set-up (~15-25 ms each for DAQP through
-    qpsolvers) happen before the control loop starts, not in the first cycle that needs them: a cycle that long
-    makes its command act on poses older than the budget covers (a protective stop). Returns the seconds spent."""
+    """Solve one tiny problem of each of the law's QP / LP solvers (the retreat LP, the body term's cone QP and
+    its NNLS projection, the safety filter), so that their imports and first-call set-up (~15-25 ms for DAQP,
+    ~240 ms for scipy.optimize's import) happen before the control loop starts, not in the first cycle that
+    needs them: a cycle that long makes its command act on poses older than the budget covers (a protective
+    stop). Returns the seconds spent."""
     import time
 
     from clearance.controller.safety_filter import SafetyFilter
@@ -994,6 +995,7 @@ def warm_solvers(dof: int) -> float:
     lb, ub = -np.ones(dof), np.ones(dof)
     retreat(g, np.array([0.1]), lb, ub, np.zeros(dof))
     rates_within_cone(eye[:1], np.array([0.1]), eye[:, : max(1, dof - 1)], g, 1e-3)
+    keep_pairs_open(-np.ones(dof), eye, g)  # a wanted motion that closes the pair: the NNLS projection
     SafetyFilter().solve(eye[:1], np.array([0.1]), np.zeros(dof), g, np.array([0.0]), lb, ub)
     return time.perf_counter() - t0
 

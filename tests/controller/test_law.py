@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import textwrap
 from types import SimpleNamespace
 
 import numpy as np
@@ -279,3 +280,28 @@ def test_a_new_goal_picks_the_vortex_sense_again():
     alone = fresh.step(Q_MID, wall, 0.01).terms["pdot_G"]
     assert first[1] < 0.0 < again[1]
     np.testing.assert_allclose(again, alone, atol=1e-12)  # as a law that never saw the first goal
+
+
+def test_warming_the_solvers_imports_everything_the_loop_would_import_in_its_first_near_cycle():
+    """In a fresh interpreter: after warm_solvers, the first body-term cone, NNLS projection, retreat and safety
+    filter of a cycle import nothing more (a first import inside the 10 ms loop took 240 ms: a protective stop)."""
+    import subprocess
+    import sys
+
+    code = textwrap.dedent("""
+        import sys, numpy as np
+        from clearance.controller.law import warm_solvers
+        warm_solvers(4)
+        before = set(sys.modules)
+        from clearance.controller import evade, nullspace, safety_filter
+        eye = np.eye(4); g = eye[:1] + 0.1
+        nullspace.keep_pairs_open(-np.ones(4), eye, g)
+        nullspace.rates_within_cone(eye[:1], np.array([0.1]), eye[:, :3], g, 1e-3)
+        evade.retreat(g, np.array([0.1]), -np.ones(4), np.ones(4), np.zeros(4))
+        safety_filter.SafetyFilter().solve(eye[:1], np.array([0.1]), np.zeros(4), g, np.array([0.0]), -np.ones(4),
+                                           np.ones(4))
+        print(sorted(m for m in set(sys.modules) - before if not m.startswith("clearance")))
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout
