@@ -211,7 +211,9 @@ def test_the_servers_layer_holds_the_persons_sensed_points_not_the_arms_own_at_t
                       for i, r in enumerate(recs)), reverse=True)
         (n_person, i), (n_next, _) = fit[0], fit[1]
         rec = recs[i]
-        walking = person.start_s < rec["t_s"] < person.end_s
+        # walking: at least half a frame period (3 Hz) after the start, where a frame differs from every earlier one
+        # (a frame stamped at the start itself, 0.1 ms either side, is the standing person of the frames before it)
+        walking = person.start_s + 0.5 / 3.0 < rec["t_s"] < person.end_s
         if not walking or rec.get("person_pixels", 0) < 200 or rec.get("arm_pixels", 0) < 100:
             continue  # the person standing (every frame alike), or not well in view, or the arm not in view
         checked += 1
