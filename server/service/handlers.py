@@ -13,7 +13,7 @@ import time
 import weakref
 from collections import Counter, deque
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -246,6 +246,19 @@ class Service:
         poses.update(got)
         return poses
 
+    def _batch_joint_poses(self, req: Any, poses: Mapping[str, Any]) -> dict[str, np.ndarray]:
+        """A batch's clouds posed by ``req.robot``'s joint vectors ``req.q``: name -> (k, 4, 4) T_world_cloud.
+        UnknownObject for a robot the scene has not; InvalidInput for a cloud ``poses`` poses already."""
+        robots = getattr(self.scene, "robots", None) or {}
+        if req.robot not in robots:
+            raise UnknownObject(f"robot: no robot model named {req.robot!r}; known: {sorted(robots)}")
+        per = [self.scene.poses_from_joints(req.robot, q) for q in req.q]
+        got = {name: np.stack([p[name] for p in per]) for name in per[0]}
+        clash = set(poses) & set(got)
+        if clash:
+            raise InvalidInput(f"poses: {sorted(clash)} are posed by robot {req.robot!r}'s joints; give them once")
+        return got
+
     def distance_batch(self, data: bytes, fmt: str, t0: float | None = None) -> bytes:
         """k configurations in one compiled call (DistanceEngine.query_batch); the reply's (k, m)
         arrays must fit in the payload limit too."""
@@ -260,15 +273,7 @@ class Service:
                                f"~{reply_bytes} bytes, more than the {self.max_payload_bytes} allowed; split the batch")
         poses: dict[str, Any] = {**req.pose_matrices_shared(), **req.poses_batch}
         if req.robot is not None:
-            robots = getattr(self.scene, "robots", None) or {}
-            if req.robot not in robots:
-                raise UnknownObject(f"robot: no robot model named {req.robot!r}; known: {sorted(robots)}")
-            per = [self.scene.poses_from_joints(req.robot, q) for q in req.q]
-            got = {name: np.stack([p[name] for p in per]) for name in per[0]}
-            clash = set(poses) & set(got)
-            if clash:
-                raise InvalidInput(f"poses: {sorted(clash)} are posed by robot {req.robot!r}'s joints; give them once")
-            poses.update(got)
+            poses.update(self._batch_joint_poses(req, poses))
         speeds = self.speeds.table
         res = self.engine.query_batch(poses, pairs=req.pairs, margin_m=req.margin_m, exact=req.exact,
                                       points=req.points, range_m=req.range_m)
@@ -344,15 +349,7 @@ class Service:
             return ValidityBatchReply.from_result(res, time.perf_counter() - t0, pair_speeds(
                 res.specs, robot.motion.sweep_radii.keys(), speeds)).encode(fmt)
         if req.robot is not None:
-            robots = getattr(self.scene, "robots", None) or {}
-            if req.robot not in robots:
-                raise UnknownObject(f"robot: no robot model named {req.robot!r}; known: {sorted(robots)}")
-            per = [self.scene.poses_from_joints(req.robot, q) for q in req.q]
-            got = {name: np.stack([p[name] for p in per]) for name in per[0]}
-            clash = set(poses) & set(got)
-            if clash:
-                raise InvalidInput(f"poses: {sorted(clash)} are posed by robot {req.robot!r}'s joints; give them once")
-            poses.update(got)
+            poses.update(self._batch_joint_poses(req, poses))
         speeds = self.speeds.table
         res = self.engine.validity_batch(poses, pairs=req.pairs, margin_m=req.margin_m)
         return ValidityBatchReply.from_result(res, time.perf_counter() - t0, pair_speeds(res.specs, poses, speeds)
