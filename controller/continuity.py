@@ -186,6 +186,5 @@ class Continuity:
 def link_spheres_world(motion: Any, q: Any) -> dict[str, tuple[np.ndarray, float]]:
     """link -> (centre (3,) world frame, radius m) of each link's extent sphere (a MotionBound's spheres, from
     the server's CloudInfo) at joints q: what trust.check_sides holds each pair's robot side to."""
-    poses = motion.kin.link_poses(q)
-    return {link: (poses[link][:3, :3] @ sp.centre_local + poses[link][:3, 3], float(sp.radius_m))
-            for link, sp in motion.spheres.items() if link in poses}
+    _, centres = motion.sphere_poses(q)
+    return {link: (c, float(motion.spheres[link].radius_m)) for link, c in zip(motion.spheres, centres)}

@@ -9,9 +9,11 @@ against whatever moved since the plan (the plan is certified against the scene a
 still goes through every check of controller.cycle: this module only chooses the goals the cycle is given.
 
 While the plan is being computed the robot holds still (the law's goal is cancelled: the law's hold,
-its avoidance still on). A plan that fails (no path within its budget, an invalid start or goal, no
-joints for the goal, an error or a timeout of the request) is reported (``reason``, a log line) and the
-robot holds. A stall rests at the safety distance (there a plan's start is within its margin, and the
+its avoidance still on). A plan whose search ran out of time (no path within its budget, or the request's
+timeout: on a loaded machine the same search takes longer) is asked for again at once with twice the budget;
+a start within its margin is backed off from again, then asked for again (both while plans are left). Any
+other failure (an invalid goal, no joints for the goal, an error of the request), or the last plan's, is
+reported (``reason``, a log line) and the robot holds. A stall rests at the safety distance (there a plan's start is within its margin, and the
 law's budget lets only receding through), so the TCP is first backed off ``backoff_m`` away from the goal,
 then the plan is asked for. With ``plan_first`` every goal is planned for at once (a goal known to be behind an
 obstacle), before the law has moved. A goal gets at most ``max_plans`` plans (a stall on a plan's via point asks again from
@@ -19,7 +21,8 @@ there); after that a stall is reported as the law's.
 
 ``Fallback`` is pure (no I/O, no threads, no clock): the shell gives it each new goal (``new_goal``),
 asks it for the goal of the cycle (``goal_for_cycle``) and shows it each decision (``observe``).
-Planning goes through a planner object with ``start(q_start, p_goal)`` and ``poll() -> PlanResult | None``:
+Planning goes through a planner object with ``start(q_start, p_goal, time_scale)`` (time_scale: the factor on the
+plan's time budget) and ``poll() -> PlanResult | None``:
 ``ThreadPlanner`` (the shell's: a worker thread over any plan function) or ``InlinePlanner`` (a
 lockstep run's: the plan computed at once).
 """
@@ -43,6 +46,8 @@ from clearance.proto.control import PROTECTIVE_STOP, REACHED, STALLED, Goal
 #: backing: a stall rests at the safety distance (where a plan's start is within its margin and the law's
 #: budget lets nothing but receding through): first back the TCP off, away from the goal, then plan.
 OFF, BACKING, PLANNING, FOLLOWING, FAILED = "off", "backing", "planning", "following", "failed"
+#: The start of a ThreadPlanner's error when the plan did not come back in time.
+TIMED_OUT = "no plan within"
 
 
 @dataclass(frozen=True)
@@ -76,7 +81,7 @@ def via_points(tcp_world: np.ndarray, p_goal: Sequence[float], spacing_m: float)
 class Fallback:
     """The fallback's state machine (module docstring).
 
-    planner : ``start(q_start (dof,), p_goal (3,))`` and ``poll() -> PlanResult | None``. lookahead_m : the law's
+    planner : ``start(q_start (dof,), p_goal (3,), time_scale)`` and ``poll() -> PlanResult | None``. lookahead_m : the law's
     goal is the first via point at least this far from the TCP (pure pursuit: the law moves at its speed
     bound, not slowing at each via point), m. spacing_m : the via points' spacing along the plan's TCP path (m). max_plans : plans per goal. enabled : False: the law alone (a stall is the law's).
     plan_first : every goal is planned for before the law moves (the goal is known to be behind an obstacle).
@@ -84,7 +89,7 @@ class Fallback:
     backoff_s : the longest the back-off takes (then the plan is asked for from wherever the robot is).
     """
 
-    def __init__(self, planner: Any, *, lookahead_m: float = 0.35, spacing_m: float = 0.1, max_plans: int = 2,
+    def __init__(self, planner: Any, *, lookahead_m: float = 0.35, spacing_m: float = 0.1, max_plans: int = 3,
                  enabled: bool = True, plan_first: bool = False, backoff_m: float = 0.25,
                  backoff_s: float = 2.0) -> None:
         self.planner, self.lookahead_m, self.spacing_m, self.max_plans = planner, lookahead_m, spacing_m, max_plans
@@ -95,6 +100,7 @@ class Fallback:
         self.vias: list[np.ndarray] = []
         self.plans = 0
         self.last: PlanResult | None = None
+        self._time_scale = 1.0
         self._out: Goal | None = None
         self._logs: list[tuple[int, str]] = []
 
@@ -130,7 +136,7 @@ class Fallback:
         if self.user is None or not self.enabled:
             return
         if self.phase == PLANNING:
-            self._poll()
+            self._poll(q, p_tcp)
         elif state == PROTECTIVE_STOP:
             return
         elif self.phase == BACKING:
@@ -164,7 +170,7 @@ class Fallback:
         if near or left <= 0.0 or state in (STALLED, REACHED):
             self._ask(q, why)
 
-    def _ask(self, q: Sequence[float], why: str) -> None:
+    def _ask(self, q: Sequence[float], why: str, time_scale: float = 1.0) -> None:
         if self.plans >= self.max_plans:
             self._fail(f"{why}; no plan left for this goal ({self.plans} asked)")
             return
@@ -173,9 +179,10 @@ class Fallback:
         self._out = Goal((), self.user.mode, self.user.leg)  # hold while the plan comes
         self._logs.append((logging.INFO, (f"fallback: {why} {self._goal_text()}; asking for plan {self.plans} from "
                                           f"q = {np.round(np.asarray(q, dtype=float), 4).tolist()}")))
-        self.planner.start(np.asarray(q, dtype=float), np.asarray(self.user.p_world, dtype=float))
+        self._time_scale = time_scale
+        self.planner.start(np.asarray(q, dtype=float), np.asarray(self.user.p_world, dtype=float), time_scale)
 
-    def _poll(self) -> None:
+    def _poll(self, q: Sequence[float], p_tcp: Sequence[float]) -> None:
         res = self.planner.poll()
         if res is None:
             return
@@ -183,7 +190,16 @@ class Fallback:
         rep = res.reply
         if res.error or rep is None or rep.status != "solved":
             why = res.error or (f"{rep.status}: {rep.message}" if rep is not None else "no reply")
-            self._fail(f"plan failed after {res.elapsed_s:.2f} s ({why})")
+            failed = f"plan {self.plans} failed after {res.elapsed_s:.2f} s ({why})"
+            out_of_time = (rep is not None and rep.status == "failed") or res.error.startswith(TIMED_OUT)
+            if self.plans < self.max_plans and out_of_time:
+                self._logs.append((logging.INFO, f"fallback: {failed}; asking again with twice the time"))
+                self._ask(q, "the last plan ran out of time", 2.0 * self._time_scale)
+            elif self.plans < self.max_plans and rep is not None and rep.status == "invalid_start":
+                self._logs.append((logging.INFO, f"fallback: {failed}; backing off again"))
+                self._back_off(q, p_tcp, "the plan's start was within its margin")
+            else:
+                self._fail(failed.replace(f"plan {self.plans} failed", "plan failed"))
             return
         self.vias = via_points(np.asarray(rep.tcp_world), self.user.p_world, self.spacing_m)
         self.phase, self.reason = FOLLOWING, ""
@@ -227,23 +243,24 @@ def goal_joints(model: Any, p_goal: Sequence[float], q_seed: Sequence[float]) ->
     return solve_tcp_ik(model, p_goal, q_seed)
 
 
-def plan_function(model: Any, plan_q: Callable[[np.ndarray, np.ndarray], Any]) -> Callable[..., Any]:
-    """(q_start, p_goal) -> PlanReply: the goal's joints (goal_joints, seeded at q_start), then
-    plan_q(q_start, q_goal) (``Client.plan`` over Zenoh, or the engine's planner in process)."""
-    def plan(q_start: np.ndarray, p_goal: np.ndarray) -> Any:
-        return plan_q(q_start, goal_joints(model, p_goal, q_start))
+def plan_function(model: Any, plan_q: Callable[[np.ndarray, np.ndarray, float], Any]) -> Callable[..., Any]:
+    """(q_start, p_goal, time_scale) -> PlanReply: the goal's joints (goal_joints, seeded at q_start), then
+    plan_q(q_start, q_goal, time_scale) (``Client.plan`` over Zenoh, or the engine's planner in process; time_scale
+    multiplies its time budget)."""
+    def plan(q_start: np.ndarray, p_goal: np.ndarray, time_scale: float = 1.0) -> Any:
+        return plan_q(q_start, goal_joints(model, p_goal, q_start), time_scale)
 
     return plan
 
 
 class InlinePlanner:
-    """The plan computed at once by ``plan(q_start, p_goal)`` (a lockstep run: no wall time passes)."""
+    """The plan computed at once by ``plan(q_start, p_goal, time_scale)`` (a lockstep run: no wall time passes)."""
 
     def __init__(self, plan: Callable[[np.ndarray, np.ndarray], Any]) -> None:
         self._plan, self._result = plan, None
 
-    def start(self, q_start: np.ndarray, p_goal: np.ndarray) -> None:
-        self._result = _run(self._plan, q_start, p_goal)
+    def start(self, q_start: np.ndarray, p_goal: np.ndarray, time_scale: float = 1.0) -> None:
+        self._result = _run(self._plan, q_start, p_goal, time_scale)
 
     def poll(self) -> PlanResult | None:
         out, self._result = self._result, None
@@ -251,19 +268,22 @@ class InlinePlanner:
 
 
 class ThreadPlanner:
-    """``plan(q_start, p_goal)`` in a worker thread (the loop polls; it never waits). A plan not back within
-    ``timeout_s`` is given up (its thread left to end on its own; its answer is dropped)."""
+    """``plan(q_start, p_goal, time_scale)`` in a worker thread (the loop polls; it never waits). A plan not back
+    within ``timeout_s`` (plus ``budget_s`` (time_scale - 1): a plan asked for with more time is waited for that much
+    longer; budget_s is the plan's time budget at scale 1) is given up (its thread left to end on its own; its
+    answer is dropped)."""
 
-    def __init__(self, plan: Callable[[np.ndarray, np.ndarray], Any], timeout_s: float, clock: Callable[[], float]):
-        self._plan, self.timeout_s, self._clock = plan, timeout_s, clock
+    def __init__(self, plan: Callable[..., Any], timeout_s: float, clock: Callable[[], float],
+                 budget_s: float = 0.0) -> None:
+        self._plan, self.timeout_s, self._clock, self.budget_s = plan, timeout_s, clock, budget_s
         self._box: list | None = None
-        self._t0 = 0.0
+        self._t0, self._scale = 0.0, 1.0
 
-    def start(self, q_start: np.ndarray, p_goal: np.ndarray) -> None:
+    def start(self, q_start: np.ndarray, p_goal: np.ndarray, time_scale: float = 1.0) -> None:
         box: list = []
-        self._box, self._t0 = box, self._clock()
-        threading.Thread(target=lambda: box.append(_run(self._plan, q_start, p_goal)), name="clearance-control-plan",
-                         daemon=True).start()
+        self._box, self._t0, self._scale = box, self._clock(), time_scale
+        threading.Thread(target=lambda: box.append(_run(self._plan, q_start, p_goal, time_scale)),
+                         name="clearance-control-plan", daemon=True).start()
 
     def poll(self) -> PlanResult | None:
         if self._box is None:
@@ -272,18 +292,19 @@ class ThreadPlanner:
             out, self._box = self._box[0], None
             return out
         waited = self._clock() - self._t0
-        if waited > self.timeout_s:
+        limit_s = self.timeout_s + self.budget_s * (self._scale - 1.0)
+        if waited > limit_s:
             self._box = None
-            return PlanResult(error=f"no plan within {self.timeout_s:.1f} s", elapsed_s=waited)
+            return PlanResult(error=f"{TIMED_OUT} {limit_s:.1f} s", elapsed_s=waited)
         return None
 
 
-def _run(plan: Callable[[np.ndarray, np.ndarray], Any], q_start: np.ndarray, p_goal: np.ndarray) -> PlanResult:
+def _run(plan: Callable[..., Any], q_start: np.ndarray, p_goal: np.ndarray, time_scale: float) -> PlanResult:
     import time
 
     t0 = time.perf_counter()
     try:
-        return PlanResult(reply=plan(q_start, p_goal), elapsed_s=time.perf_counter() - t0)
+        return PlanResult(reply=plan(q_start, p_goal, time_scale), elapsed_s=time.perf_counter() - t0)
     except Exception as exc:  # noqa: BLE001  (any: the request's error, no joints for the goal: reported, the robot holds)
         return PlanResult(error=f"{type(exc).__name__}: {exc}", elapsed_s=time.perf_counter() - t0)
 

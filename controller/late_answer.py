@@ -75,6 +75,30 @@ class MotionBound:
         self.revolute = np.asarray(revolute, dtype=bool)
         self.v_max = np.asarray(kin.v_max, dtype=float)
         self.a_max = np.asarray(kin.a_max, dtype=float)
+        # the spheres stacked (names in order, centres (L, 3) link frame, radii (L,)): one product per pose
+        self._names = list(self.spheres)
+        self._c_local = np.array([self.spheres[n].centre_local for n in self._names], dtype=float).reshape(-1, 3)
+        self._r = np.array([self.spheres[n].radius_m for n in self._names], dtype=float)
+        self._memo: list[tuple[bytes, tuple[np.ndarray, np.ndarray]]] = []
+
+    def sphere_poses(self, q: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """(R (L, 3, 3) T_world_link's rotations, c (L, 3) the spheres' centres, world frame, m) at joints q,
+        the links in ``spheres`` order. The last few joint vectors are remembered: a cycle asks for the same q
+        up to three times (the continuity check's two answers, the sides' check), the next cycle for its q again."""
+        key = np.asarray(q, dtype=float).tobytes()
+        for k, v in self._memo:
+            if k == key:
+                return v
+        poses = self.kin.link_poses(q)
+        if self._names:
+            T = np.stack([poses[n] for n in self._names])
+            R = T[:, :3, :3]
+            c = np.einsum("lij,lj->li", R, self._c_local) + T[:, :3, 3]
+        else:
+            R, c = np.zeros((0, 3, 3)), np.zeros((0, 3))
+        R.flags.writeable = c.flags.writeable = False  # shared by every caller of this q
+        self._memo = [(key, (R, c))] + self._memo[:3]
+        return R, c
 
     def levers(self, q0: Sequence[float]) -> tuple[dict[str, np.ndarray], float]:
         """Per link the lever arms L (dof,) at q0, and R, the diameter of the robot's link spheres (m)."""
@@ -102,16 +126,12 @@ class MotionBound:
         u of the sphere moves by (R1 - R0) u + t1 - t0, at most |c1 - c0| + ||R1 - R0|| r, where
         ||R1 - R0|| = ||R1 R0^T - I|| = 2 sin(theta / 2), theta the angle of the relative rotation. It
         depends on the two poses alone: no joint speed, acceleration or path enters."""
-        P0, P1 = self.kin.link_poses(q0), self.kin.link_poses(q1)
-        out: dict[str, float] = {}
-        for link, sp in self.spheres.items():
-            T0, T1 = P0[link], P1[link]
-            c0 = T0[:3, :3] @ sp.centre_local + T0[:3, 3]
-            c1 = T1[:3, :3] @ sp.centre_local + T1[:3, 3]
-            cos_t = (float(np.trace(T1[:3, :3] @ T0[:3, :3].T)) - 1.0) / 2.0
-            rot = math.sqrt(max(0.0, 2.0 - 2.0 * min(1.0, cos_t)))  # 2 sin(theta/2) = sqrt(2 - 2 cos theta)
-            out[link] = float(np.linalg.norm(c1 - c0)) + rot * sp.radius_m
-        return out
+        R0, c0 = self.sphere_poses(q0)
+        R1, c1 = self.sphere_poses(q1)
+        cos_t = (np.einsum("lij,lij->l", R1, R0) - 1.0) / 2.0  # trace(R1 R0^T) = sum of the elementwise product
+        rot = np.sqrt(np.maximum(0.0, 2.0 - 2.0 * np.minimum(1.0, cos_t)))  # 2 sin(theta/2) = sqrt(2 - 2 cos theta)
+        moved = np.linalg.norm(c1 - c0, axis=1) + rot * self._r
+        return dict(zip(self._names, moved.tolist()))
 
     def per_link(self, q0: Sequence[float], qdot0: Sequence[float], age_s: float) -> dict[str, float]:
         """Link name -> the farthest any of its points can have moved since (q0, q̇0), age_s later (m)."""

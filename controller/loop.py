@@ -334,11 +334,12 @@ class Controller(Lifecycle):
 
         cfg = self.config
 
-        def plan_q(q_start: Any, q_goal: Any) -> Any:
-            return self.client.plan(cfg.robot, q_start, q_goal, time_limit_s=cfg.plan_time_limit_s,
-                                    timeout_s=cfg.plan_time_limit_s + 30.0)
+        def plan_q(q_start: Any, q_goal: Any, time_scale: float) -> Any:
+            budget_s = cfg.plan_time_limit_s * time_scale
+            return self.client.plan(cfg.robot, q_start, q_goal, time_limit_s=budget_s, timeout_s=budget_s + 30.0)
 
-        planner = ThreadPlanner(plan_function(self.model, plan_q), cfg.plan_time_limit_s + 31.0, time.monotonic)
+        planner = ThreadPlanner(plan_function(self.model, plan_q), cfg.plan_time_limit_s + 31.0, time.monotonic,
+                                budget_s=cfg.plan_time_limit_s)
         return Fallback(planner, enabled=cfg.fallback != "off", plan_first=cfg.fallback == "first")
 
     def _load_robot(self, table: dict, scene_path: Any) -> None:

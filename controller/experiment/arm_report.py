@@ -57,6 +57,9 @@ PICTURES = (("paths.png", "TCP paths round the box: top and front view"),
 LINKS = (("metrics.json", "every figure of the run"), ("recording.npz", "the raw recording"))
 
 
+#: The elbow run's criterion: the TCP path with avoidance against the conventional one.
+ELBOW_CRITERION = f"elbow: TCP path with avoidance within {ELBOW_TCP_DEVIATION_M} m of the conventional one"
+
 def _states(data: dict, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray]:
     """(stamps (n,), Q (n, dof)) of the simulator's joint states in [t0, t1]."""
     S = data["state"]
@@ -220,7 +223,7 @@ def acceptance(by: dict, elbow: dict, totals: dict, setup: Any) -> Acceptance:
     acc.hit("elbow, conventional: the arm's body hits the pole",
             [c for c in (ce["contacts"]["episodes"] if ce else []) if c["pair"].endswith(f":{POLE}")])
     dev = elbow.get("tcp_path_deviation_m")
-    acc.check(f"elbow: TCP path with avoidance within {ELBOW_TCP_DEVIATION_M} m of the conventional one", dev,
+    acc.check(ELBOW_CRITERION, dev,
               ELBOW_TCP_DEVIATION_M, dev is not None and dev <= ELBOW_TCP_DEVIATION_M)
     acc.clean_leg("moving obstacle, avoid", by.get(("avoid", "moving")), GOAL_TOL_M)
     acc.timing(totals["late_cycles_by_cause"])

@@ -61,8 +61,8 @@ def trap():
 def in_process_planner(eng, time_limit_s=2.0):
     from clearance.server.plan.solve import solve
 
-    return plan_function(MODEL, lambda qs, qg: solve(eng, SCENE.robots, PlanRequest("crane", qs, qg,
-                                                                                     time_limit_s=time_limit_s)))
+    return plan_function(MODEL, lambda qs, qg, scale: solve(eng, SCENE.robots, PlanRequest(
+        "crane", qs, qg, time_limit_s=time_limit_s * scale)))
 
 
 def run(fallback, duration_s):
@@ -117,13 +117,44 @@ def test_a_plan_that_fails_is_reported_and_the_robot_holds():
     assert any(level == 30 for level, _ in fb.logs())
 
 
+def test_a_search_out_of_time_is_asked_for_again_with_twice_the_time():
+    """A loaded machine: the first search (the engine's planner, given a budget too short to find the way past
+    the wall) ends "failed"; the fallback asks again at once with twice the budget (here: enough), and follows."""
+    from clearance.server.plan.solve import solve
+
+    eng, _ = trap()
+    scales: list[float] = []
+
+    def plan_q(qs, qg, scale):
+        scales.append(scale)
+        return solve(eng, SCENE.robots, PlanRequest("crane", qs, qg, time_limit_s=1e-4 if scale == 1.0 else 2.0))
+
+    fb = Fallback(InlinePlanner(plan_function(MODEL, plan_q)), plan_first=True)
+    q0 = solve_tcp_ik(MODEL, START, (MODEL.lower + MODEL.upper) / 2)
+    fb.new_goal(Goal(GOAL, "avoid", "trap"))
+    fb.observe("moving", q0, START)  # plan 1 asked for
+    fb.observe("idle", q0, START)  # its answer: out of time -> plan 2
+    assert fb.phase == PLANNING and fb.plans == 2 and scales == [1.0, 2.0], (fb.phase, fb.reason, scales)
+    said = [m for _, m in fb.logs()]
+    assert any("plan 1 failed" in m and "twice the time" in m for m in said), said
+    fb.observe("idle", q0, START)
+    assert fb.phase == FOLLOWING and fb.last.reply.status == "solved", fb.reason
+
+
 def test_a_plan_not_back_within_its_timeout_is_given_up():
-    planner = ThreadPlanner(lambda q, p: time.sleep(1.0), timeout_s=0.2, clock=time.monotonic)
+    planner = ThreadPlanner(lambda q, p, scale: time.sleep(1.0), timeout_s=0.2, clock=time.monotonic)
     planner.start(np.zeros(4), np.zeros(3))
     assert planner.poll() is None
     time.sleep(0.3)
     res = planner.poll()
     assert isinstance(res, PlanResult) and "no plan within" in res.error
+    # asked for with twice the time (a budget of 0.5 s at scale 1): waited for 0.5 s longer
+    planner = ThreadPlanner(lambda q, p, scale: time.sleep(1.0), timeout_s=0.2, clock=time.monotonic, budget_s=0.5)
+    planner.start(np.zeros(4), np.zeros(3), time_scale=2.0)
+    time.sleep(0.3)
+    assert planner.poll() is None
+    time.sleep(0.5)
+    assert "no plan within 0.7 s" in planner.poll().error
 
 
 def test_a_new_goal_ends_the_fallback():

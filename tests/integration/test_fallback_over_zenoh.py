@@ -67,8 +67,9 @@ def test_stall_plan_follow_reached_over_zenoh(tmp_path):
             time.sleep(0.1)
         seen = [s.state for s in statuses if s.leg == "trap"]
         log = (tmp_path / "control.log").read_text()
-        assert control.PLANNING in seen and control.FOLLOWING in seen, (sorted(set(seen)), log[-2000:])
-        assert seen[-1] == control.REACHED, (sorted(set(seen)), log[-2000:])
+        said = "\n".join(line for line in log.splitlines() if "fallback" in line or "WARNING" in line)
+        assert control.PLANNING in seen and control.FOLLOWING in seen, (sorted(set(seen)), said[-4000:])
+        assert seen[-1] == control.REACHED, (sorted(set(seen)), said[-4000:])
         assert "fallback: plan 1 in" in log
         # (protective stops may come between: a late or missing distance answer on a loaded machine is one)
         sub.undeclare()
