@@ -58,6 +58,9 @@ class _Extents:
     def motion_for(self, version: int) -> Any:
         return self._motion if version == 1 else None
 
+    def latest(self) -> Any:
+        return self._motion
+
 
 def _motion_bound(kin: Any) -> Any:
     from clearance.controller.late_answer import LinkSphere, MotionBound
@@ -71,22 +74,24 @@ def _motion_bound(kin: Any) -> Any:
     return MotionBound(kin, spheres)
 
 
-def _answer(model: Any, q: Any, pairs: list[dict]) -> Any:
-    """The scene's pairs at the link origins of q: (grabber, environment) NEAR_M away along +z, the rest clear."""
-    from clearance.server.model.kinematics import link_poses
+def _answer(motion: Any, q: Any, pairs: list[dict]) -> Any:
+    """The scene's pairs at joints q: (grabber, environment) NEAR_M away along +z from the centre of the grabber's
+    extent sphere (a point of the link, as the server's closest points are), the rest clear."""
+    from clearance.controller.continuity import link_spheres_world
 
-    P = link_poses(model, q)
+    centres = {link: c for link, (c, _) in link_spheres_world(motion, q).items()}
     out = []
     for p in pairs:
-        pa = P[p["a"]][:3, 3]
+        pa = centres.get(p["a"], np.zeros(3))
         if (p["a"], p["b"]) == ("grabber", "environment"):
             out.append(SimpleNamespace(a=p["a"], b=p["b"], distance_m=NEAR_M, lower_bound_m=NEAR_M, point_a_world=pa,
                                        point_b_world=pa - (0.0, 0.0, NEAR_M), direction_world=np.array([0.0, 0.0, 1.0]),
-                                       margin_m=float(p["margin_m"])))
+                                       margin_m=float(p["margin_m"]), obstacle_speed_m_s=0.0))
         else:
             nan3 = np.full(3, math.nan)
             out.append(SimpleNamespace(a=p["a"], b=p["b"], distance_m=math.inf, lower_bound_m=0.7, point_a_world=nan3,
-                                       point_b_world=nan3, direction_world=np.zeros(3), margin_m=float(p["margin_m"])))
+                                       point_b_world=nan3, direction_world=np.zeros(3), margin_m=float(p["margin_m"]),
+                                       obstacle_speed_m_s=0.0))
     return SimpleNamespace(pairs=out, scene_version=1)
 
 
@@ -112,11 +117,16 @@ def _controller(late_s: float) -> tuple[Any, Any]:
 
     ctl._goal_pending = control.Goal(tuple((tcp_position(ctl.model, q0) + (0.0, -1.0, 0.0)).tolist()), "avoid", "b")
 
-    def ask(q: Any) -> Any:
+    def ask(st: Any, seq: int) -> tuple[Any, Any]:  # the loop's (question, reply), the reply tied to it
+        from clearance.controller.echo import Question
+
+        question = Question.of(seq, st.stamp_s, robot="crane", q=st.q)
         t_end = time.perf_counter() + late_s
         while time.perf_counter() < t_end:
             pass
-        return _answer(ctl.model, q, table["pairs"])
+        reply = _answer(ctl.extents.latest(), st.q, table["pairs"])
+        reply.request_id, reply.state_stamp_s, reply.inputs_sha256 = seq, float(st.stamp_s), question.inputs_sha256
+        return question, reply
 
     ctl._ask = ask
     return ctl, q0
@@ -184,7 +194,7 @@ def core_overhead(n: int = 200, rounds: int = 50) -> tuple[float, float]:
                       late_answers=True, state_limit_s=state_limit, max_answer_age_s=max_age, law_allowance_s=0.002,
                       resume_after=2, expected_pairs=expected, motion_for=lambda v: None, clock=lambda: 100.001)
     inputs = CycleInputs(control.JointState(1, 0.0, 100.0, tuple(q0), (0.0,) * model.dof), 100.0, None,
-                         _answer(model, q0, table["pairs"]), None, 0.0005)
+                         _answer(_motion_bound(laws[0].kin), q0, table["pairs"]), None, 0.0005)
     memory = Memory()
 
     def core() -> None:
