@@ -80,6 +80,7 @@ class MotionBound:
         self._c_local = np.array([self.spheres[n].centre_local for n in self._names], dtype=float).reshape(-1, 3)
         self._r = np.array([self.spheres[n].radius_m for n in self._names], dtype=float)
         self._memo: list[tuple[bytes, tuple[np.ndarray, np.ndarray]]] = []
+        self._levers: tuple[bytes, tuple[dict[str, np.ndarray], float]] | None = None
 
     def sphere_poses(self, q: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
         """(R (L, 3, 3) T_world_link's rotations, c (L, 3) the spheres' centres, world frame, m) at joints q,
@@ -101,7 +102,16 @@ class MotionBound:
         return R, c
 
     def levers(self, q0: Sequence[float]) -> tuple[dict[str, np.ndarray], float]:
-        """Per link the lever arms L (dof,) at q0, and R, the diameter of the robot's link spheres (m)."""
+        """Per link the lever arms L (dof,) at q0, and R, the diameter of the robot's link spheres (m). The last
+        joint vector's are remembered (a late answer is proven for its age, then again for the command's)."""
+        key = np.asarray(q0, dtype=float).tobytes()
+        if self._levers is not None and self._levers[0] == key:
+            return self._levers[1]
+        out = self._levers_at(q0)
+        self._levers = (key, out)
+        return out
+
+    def _levers_at(self, q0: Sequence[float]) -> tuple[dict[str, np.ndarray], float]:
         fr = self.kin.frames(q0)
         poses = self.kin.link_poses(q0)
         out: dict[str, np.ndarray] = {}
@@ -116,7 +126,11 @@ class MotionBound:
             omega = np.stack([Jy[2], -Jx[2], Jx[1]])
             out[link] = np.linalg.norm(Jc, axis=0) + np.linalg.norm(omega, axis=0) * sp.radius_m
             centres.append((c, sp.radius_m))
-        R = max((float(np.linalg.norm(ca - cb)) + ra + rb for ca, ra in centres for cb, rb in centres), default=0.0)
+        if not centres:
+            return out, 0.0
+        C = np.array([c for c, _ in centres])
+        r = np.array([r for _, r in centres])
+        R = float((np.linalg.norm(C[:, None, :] - C[None, :, :], axis=2) + r[:, None] + r[None, :]).max())
         return out, R
 
     def displacement_m(self, q0: Sequence[float], q1: Sequence[float]) -> dict[str, float]:

@@ -108,6 +108,9 @@ MODE_AVOID = "avoid"
 MODE_CONVENTIONAL = "conventional"
 MODE_PAPER = "paper"
 MODE_CBF = "cbf"
+#: The braking search of the budget (ControlLaw._budgeted): the blend of the hardest braking and the command is
+#: tried at this many points at once, this many times refined (the kept blend within 1e-3 of the boundary).
+BRAKE_SEARCH_POINTS, BRAKE_SEARCH_ROUNDS = 10, 3
 #: Every mode a goal may ask for (the same strings as clearance.proto.control.MODES).
 MODES = (MODE_AVOID, MODE_CONVENTIONAL, MODE_PAPER, MODE_CBF)
 
@@ -348,6 +351,14 @@ class _NearStack:
         w = v - v_n[:, None] * self.n
         slide = np.sqrt(np.einsum("ki,ki->k", w, w))
         return np.where(self.inside, np.maximum(0.0, slide - np.maximum(0.0, v_n)), slide)
+
+    def sliding_many(self, X: np.ndarray) -> np.ndarray:
+        """(m, K) ``sliding`` of every pair under each of m commands X (m, dof)."""
+        v = np.einsum("kid,md->mki", self.J_rel, X)
+        v_n = np.einsum("ki,mki->mk", self.n, v)
+        w = v - v_n[:, :, None] * self.n[None]
+        slide = np.sqrt(np.einsum("mki,mki->mk", w, w))
+        return np.where(self.inside[None], np.maximum(0.0, slide - np.maximum(0.0, v_n)), slide)
 
 
 class ControlLaw:
@@ -766,14 +777,21 @@ class ControlLaw:
     def _stop_ok(self, qdot: np.ndarray, J_G: np.ndarray, near: Sequence[_Pair]) -> bool:
         """The budget itself at ``qdot``: a stop started now ends beyond every pair's safety distance, for the
         closest points' sliding speed too (``_sliding``). Every pair at once (``_NearStack``)."""
+        return bool(self._stops_ok(np.asarray(qdot, dtype=float)[None, :], J_G, near)[0])
+
+    def _stops_ok(self, X: np.ndarray, J_G: np.ndarray, near: Sequence[_Pair]) -> np.ndarray:
+        """(m,) bool: ``_stop_ok`` of each of m commands X (m, dof), in one pass (the braking search's candidates).
+        T per command as controller.stopping.brake_time_s (the slowest joint's ramp, the TCP's deceleration)."""
         if not near:
-            return True
+            return np.ones(len(X), dtype=bool)
         st = self._stack(near)
-        T = brake_time_s(qdot, self.a_max, J_G, self._a_tcp)
+        T = np.max(np.abs(X) / self.a_max, axis=1)
+        if self._a_tcp is not None:
+            T = np.maximum(T, np.linalg.norm(X @ J_G.T, axis=1) / self._a_tcp)
         tau = self.g.latency_s
-        if np.any(closing_while_stopping_m(st.grads @ qdot, st.v_obs, tau, T) > st.H):
-            return False
-        return not np.any(closing_while_stopping_m(-st.sliding(qdot), 0.0, tau, T) > st.H)
+        closing = closing_while_stopping_m(X @ st.grads.T, st.v_obs, tau, T[:, None]) > st.H  # (m, K)
+        sliding = closing_while_stopping_m(-st.sliding_many(X), 0.0, tau, T[:, None]) > st.H
+        return ~np.any(closing | sliding, axis=1)
 
     def _stack(self, near: Sequence[_Pair]) -> "_NearStack":
         """The near pairs' arrays, built once per step (the list ``near`` is the step's own)."""
@@ -843,14 +861,16 @@ class ControlLaw:
         ramp = stop_ramp(self._qdot_prev, self.a_max, dt, J_G, self._a_tcp)
         if self._stop_ok(ramp, J_G, near):
             lam = _segment_max(ramp, qdot, grads, req) or 0.0
-            hi = 1.0
-            for _ in range(20):  # bisection on the budget itself, above what the rows give
-                mid = 0.5 * (lam + hi)
-                if self._stop_ok(ramp + mid * (qdot - ramp), J_G, near):
-                    lam = mid
-                else:
-                    hi = mid
-            x = ramp + lam * (qdot - ramp)
+            hi, step = 1.0, qdot - ramp
+            for _ in range(BRAKE_SEARCH_ROUNDS):  # the budget itself on a grid above what the rows give, refined
+                grid = lam + (hi - lam) * np.arange(1, BRAKE_SEARCH_POINTS + 1) / BRAKE_SEARCH_POINTS
+                ok = self._stops_ok(ramp + grid[:, None] * step, J_G, near)
+                first_bad = int(np.argmin(ok)) if not ok.all() else len(grid)
+                if first_bad == len(grid):
+                    lam = hi = float(grid[-1])
+                    break
+                lam, hi = (float(grid[first_bad - 1]) if first_bad else lam), float(grid[first_bad])
+            x = ramp + lam * step
             if self._stop_ok(x, J_G, near):
                 terms["budget_braking"] = 1.0 - lam
                 return x, min(1.0, _norm(x) / max(_norm(qdot), 1e-12)), None

@@ -134,3 +134,40 @@ def test_400_braking_cases_from_the_laws_commands_end_outside_the_safety_distanc
     assert new.min() >= SAFE_M - 1e-3, (int(np.sum(new < SAFE_M - 1e-3)), new.min())
     assert new.min() < SAFE_M + 0.02  # the cases are at the budget's edge
     assert np.sum(control < SAFE_M - 1e-3) > 0, control.min()  # the test tells a stop the budget does not cover
+
+
+def test_the_budgets_batched_stop_check_is_the_stop_check_of_each_command():
+    """ControlLaw._stops_ok (the braking search's candidates in one pass) against the budget written out per
+    command (controller.stopping.brake_time_s, controller.budget.closing_while_stopping_m, the pairs' sliding), on
+    the engine's own near pairs of the paper scene at random joints and random commands (seeded)."""
+    from clearance.controller.stopping import brake_time_s, closing_while_stopping_m
+    from clearance.server.engine import DistanceEngine
+    from clearance.server.scene import load_scene
+
+    scene = load_scene(None)
+    eng = DistanceEngine.of_scene(scene)
+    rng = np.random.default_rng(11)
+    checked = 0
+    for _ in range(60):
+        q = M.lower + (0.1 + 0.8 * rng.random(4)) * (M.upper - M.lower)
+        law = ControlLaw(M, Gains())
+        fr = Frames(M, q)
+        views = check_pairs(eng.query(scene.poses_from_joints("crane", q)).pairs, seen_range_m=law.influence_m)
+        near = law._near_pairs([law._canonical(v) for v in views], fr, True)
+        if not near:
+            continue
+        J_G = fr.tcp_jacobian()
+        X = rng.uniform(-1.0, 1.0, size=(25, 4)) * M.v_max * rng.uniform(0.01, 1.0, size=(25, 1))
+        st = law._stack(near)
+        want = []
+        for x in X:
+            T = brake_time_s(x, law.a_max, J_G, law._a_tcp)
+            tau = law.g.latency_s
+            bad = (np.any(closing_while_stopping_m(st.grads @ x, st.v_obs, tau, T) > st.H)
+                   or np.any(closing_while_stopping_m(-st.sliding(x), 0.0, tau, T) > st.H))
+            want.append(not bad)
+        got = law._stops_ok(X, J_G, near)
+        assert got.tolist() == want
+        assert [law._stop_ok(x, J_G, near) for x in X] == want
+        checked += int(len(want) > 0 and 0 < sum(want) < len(want))
+    assert checked >= 5  # cases with commands on both sides of the budget
