@@ -21,6 +21,7 @@ CLOUD = "cloud"  # cloud/<name>: put / delete / get of one cloud (the server ans
 OBJECTS = "objects"  # list clouds, pairs, robots
 STATS = "stats"  # server counters and latency percentiles
 ALIVE = "alive"  # liveliness token of a running server
+JOINT_STATE = "joint_state"  # joint_state/<robot>: a robot's latest joints (Zenoh put / subscriber, not a query)
 SCAN = "scan"  # scan/<cloud>: scan lines of a live environment (Zenoh put / subscriber, not a query)
 #: The selector parameter carrying a requester's client id (``.../distance?client=<id>``): the
 #: server queues distance queries per id (fair service; README "Wire protocol", "Fair service").
@@ -69,6 +70,21 @@ def alive(scene: str) -> str:
 def scan(scene: str, cloud: str = "*") -> str:
     """``.../scan/<cloud>``; the default ``*`` is what a live server subscribes to."""
     return f"{prefix(scene)}/{SCAN}/{cloud if cloud == '*' else check_name(cloud, 'cloud name')}"
+
+
+def joint_state(scene: str, robot: str = "*") -> str:
+    """``.../joint_state/<robot>``; the default ``*`` is what the server subscribes to."""
+    return f"{prefix(scene)}/{JOINT_STATE}/{robot if robot == '*' else check_name(robot, 'robot name')}"
+
+
+def robot_name_from_key(key: str) -> str:
+    """The ``<robot>`` of a ``.../joint_state/<robot>`` key (validated)."""
+    head, sep, name = str(key).rpartition(f"/{JOINT_STATE}/")
+    if not sep:
+        from clearance.proto.errors import InvalidInput
+
+        raise InvalidInput(f"key: expected .../{JOINT_STATE}/<robot>, got {key!r}")
+    return check_name(name, "robot name (from the key)")
 
 
 def cloud_name_from_key(key: str) -> str:

@@ -256,7 +256,11 @@ class PairResult(Message, frozen=True):
     direction_world : (3,) unit vector from point_b to point_a; zeros when clear or touching.
     obstacle_speed_m_s : a bound on how fast the distance can shrink from motion the request did
         not pose: the sum of the speed bounds (CloudInfo.speed_bound_m_s) of the pair's clouds that
-        the request's poses / robot joints do not pose, m/s (0.0 from a server that does not say).
+        the request's poses / robot joints do not pose, m/s (0.0 from a server that does not say). For a
+        cross pair (a link of another robot, posed at that robot's latest state): that robot's link speed bound.
+    obstacle_state_age_s : only on a cross pair: the age of the other robot's state it was posed at, seconds
+        on the server's clock since the state arrived; inf (JSON null) when that robot has no state yet -- then
+        the pair is not computed: distance_m = lower_bound_m = 0, NaN points, within_margin (never clear).
     """
 
     a: str
@@ -269,8 +273,11 @@ class PairResult(Message, frozen=True):
     margin_m: float
     within_margin: bool
     obstacle_speed_m_s: float = 0.0
+    obstacle_state_age_s: Optional[float] | UnsetType = UNSET
 
     def __post_init__(self) -> None:
+        if self.obstacle_state_age_s is None:
+            force_setattr(self, "obstacle_state_age_s", math.inf)
         if self.distance_m is None:
             force_setattr(self, "distance_m", math.inf)
         if self.lower_bound_m is None:
@@ -284,7 +291,7 @@ class PairResult(Message, frozen=True):
         """The same answer seen from b: a and b, their points swapped, the direction reversed."""
         return PairResult(self.b, self.a, self.distance_m, self.lower_bound_m, self.point_b_world, self.point_a_world,
                           -self.direction_world + 0.0, self.margin_m, self.within_margin,  # + 0.0: no -0.0
-                          self.obstacle_speed_m_s)
+                          self.obstacle_speed_m_s, self.obstacle_state_age_s)
 
 
 def find_pair(pairs: Any, a: str, b: str) -> PairResult:
@@ -706,9 +713,36 @@ class JointInfo(Message, frozen=True):
     effort_max: Optional[float] = None
 
 
+#: The version of the JointState message (its ``version`` field); a server refuses any other.
+JOINT_STATE_VERSION = 1
+
+
+class JointState(Message, frozen=True):
+    """Zenoh put on ``.../joint_state/<robot>``: a robot's latest joints, for the cross pairs of the other robots.
+
+    q : (dof,) float64 in the robot's joint order (rad / m), or a map joint name -> value naming every joint;
+        checked by the robot model (its joint count and limits) on arrival.
+    stamp_s : the state's stamp on the sender's clock (seconds), kept with it; None: none.
+    version : JOINT_STATE_VERSION (a server refuses another).
+    """
+
+    q: Any
+    stamp_s: Optional[float] = None
+    version: int = JOINT_STATE_VERSION
+
+    def __post_init__(self) -> None:
+        if self.version != JOINT_STATE_VERSION:
+            raise InvalidInput(f"joint_state: expected version {JOINT_STATE_VERSION}, got {self.version!r}")
+        if self.stamp_s is not None:
+            force_setattr(self, "stamp_s", _finite(float(self.stamp_s), "stamp_s"))
+        if self.q is None:
+            raise InvalidInput("joint_state: missing field 'q'")
+        force_setattr(self, "q", _q_from_wire(self.q))
+
+
 class GeneratedPair(Message, frozen=True):
     """A collision pair the server generated for a URDF robot: clouds a and b, ``kind`` "self" (two links)
-    or "environment" (a link and a world cloud), monitored or not; ``reason`` why not (empty when monitored):
+    or "environment" (a link and a world cloud) or "cross" (links of two robots), monitored or not; ``reason`` why not (empty when monitored):
     "adjacent", "default", "always", "never" (MoveIt's steps), "scene" (the scene file disabled it),
     "fixed" (a link fixed to the base: its distance to the world never changes)."""
 

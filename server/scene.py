@@ -241,6 +241,11 @@ def parse_scene(data: Mapping[str, Any], *, base_dir: str = ".", path: str | Non
             pairs[frozenset((p.a, p.b))] = p
             if r is not None:
                 ranges[frozenset((p.a, p.b))] = r
+    for rname in urdf_options:
+        for p, r in _cross_generated(rname, robots, urdf_options, generated, range_m):
+            pairs[frozenset((p.a, p.b))] = p
+            if r is not None:
+                ranges[frozenset((p.a, p.b))] = r
     listed, listed_ranges = _listed_pairs(data, clouds, range_m)
     for key, p in listed.items():  # the scene's word wins over a generated pair: its margin, or a disabled one,
         pairs[key] = p             # and its range (none given: the scene's)
@@ -513,7 +518,13 @@ URDF_FIELDS: Mapping[str, str] = {
                                "contact, as MoveIt); > 0 also disables pairs within it in every sample ('always')",
     "self_collision_cache": "a folder keeping self-collision results between starts, relative to the scene file; "
                             "true: $XDG_CACHE_HOME/clearance (default false: computed at every start)",
-    "disable_pairs": "generated pairs not to monitor, [[a, b], ...] by link or cloud names (reason 'scene')",
+    "disable_pairs": "generated pairs not to monitor, [[a, b], ...] by link or cloud names (reason 'scene'); a cross "
+                     "pair by its two cloud names",
+    "cross_margin_m": "the margin of the cross pairs (each link x each link of another robot of the scene), metres; "
+                      "the first robot's of the two (default 0.05)",
+    "cross_range_m": "the cross pairs' own range (>= cross_margin_m, <= range_m; default: range_m); also their reach "
+                     "in the 'never' step",
+    "cross_samples": "random configuration pairs of the cross pairs' 'never' step (default 2000)",
 }
 DEFAULT_SELF_MARGIN_M = 0.05
 DEFAULT_ENV_MARGIN_M = 0.10
@@ -536,6 +547,9 @@ class _UrdfOptions:
     decision_margin_m: float
     cache_dir: str | None
     disable_pairs: tuple[tuple[str, str], ...]
+    cross_margin_m: float = DEFAULT_SELF_MARGIN_M
+    cross_range_m: float | None = None
+    cross_samples: int = 2000
 
 
 def rpy_matrix(rpy: Any) -> np.ndarray:
@@ -595,7 +609,17 @@ def _urdf_options(t: Mapping[str, Any], w: str, base_dir: str, range_m: float) -
         decision_margin_m=tables.number(t, "self_collision_margin_m", w, 0.0, sign=">= 0"),
         cache_dir=_cache_option(t.get("self_collision_cache", False), f"{w}.self_collision_cache", base_dir),
         disable_pairs=_name_pairs(t.get("disable_pairs", []), f"{w}.disable_pairs"),
+        **_cross_options(t, w, range_m),
     )
+
+
+def _cross_options(t: Mapping[str, Any], w: str, range_m: float) -> dict[str, Any]:
+    margin = tables.number(t, "cross_margin_m", w, DEFAULT_SELF_MARGIN_M, sign=">= 0")
+    if margin > range_m:
+        raise InvalidInput(f"{w}.cross_margin_m: expected <= range_m = {range_m} m, got {margin}")
+    return {"cross_margin_m": margin,
+            "cross_range_m": _pair_range(t, "cross_range_m", w, margin, "cross_margin_m", range_m),
+            "cross_samples": tables.integer(t, "cross_samples", w, 2000, minimum=1)}
 
 
 def _urdf_path(v: Any, w: str, base_dir: str, package_paths: tuple[str, ...]) -> str:
@@ -681,6 +705,8 @@ def _generated_pairs(rname: str, robot: Any, o: _UrdfOptions, clouds: Mapping[st
     for i, (a, b) in enumerate(o.disable_pairs):
         names = tuple(cloud_of.get(n, n) for n in (a, b))
         k = by_key.get(frozenset(names))
+        if k is None and any(clouds[n].robot not in (None, rname) for n in names if n in clouds):
+            continue  # a cross pair: _cross_generated disables it
         if k is None:
             raise InvalidInput(f"{w}.disable_pairs[{i}]: ({a!r}, {b!r}) is not a generated pair of robot {rname!r} "
                                "(name two of its links, or a link and a world cloud)")
@@ -689,6 +715,35 @@ def _generated_pairs(rname: str, robot: Any, o: _UrdfOptions, clouds: Mapping[st
     pairs = [(Pair(g.a, g.b, lowered.get(frozenset((g.a, g.b)), o.self_margin_m)), o.self_range_m) if g.kind == "self" else
              (Pair(g.a, g.b, o.env_margin_m), o.env_range_m) for g in records if g.monitored]
     return tuple(records), pairs
+
+
+def _cross_generated(rname: str, robots: Mapping[str, Any], options: Mapping[str, _UrdfOptions],
+                     generated: dict[str, tuple[GeneratedPair, ...]], range_m: float
+                     ) -> list[tuple[Pair, float | None]]:
+    """The cross pairs (model.cross_pairs) of URDF robot ``rname`` with every URDF robot after it in the scene:
+    their records added to both robots' ``generated`` (kind "cross"), the monitored ones returned with their
+    margin and range (None: the scene's) -- ``rname``'s cross_margin_m and cross_range_m. A cross pair either
+    robot's disable_pairs names (by cloud names) is disabled, reason "scene"."""
+    from clearance.server.model.cross_pairs import cross_pairs
+
+    names = list(options)
+    o = options[rname]
+    out: list[tuple[Pair, float | None]] = []
+    for other in names[names.index(rname) + 1:]:
+        ob = options[other]
+        cp = cross_pairs(robots[rname], robots[other], reach_m=o.cross_range_m or range_m, samples=o.cross_samples,
+                         seed=o.seed)
+        off = {frozenset(p) for p in o.disable_pairs + ob.disable_pairs}
+        records = []
+        for (la, lb), reason in [*((k, "") for k in cp.checked), *cp.disabled.items()]:
+            a, b = o.cloud_prefix + la, ob.cloud_prefix + lb
+            if not reason and frozenset((a, b)) in off:
+                reason = "scene"
+            records.append(GeneratedPair(a, b, "cross", not reason, reason))
+        generated[rname] += tuple(records)
+        generated[other] += tuple(records)
+        out += [(Pair(g.a, g.b, o.cross_margin_m), o.cross_range_m) for g in records if g.monitored]
+    return out
 
 
 def urdf_scene(urdf: str | os.PathLike, *, environment: str | os.PathLike | None = None,

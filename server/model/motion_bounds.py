@@ -112,3 +112,36 @@ class RobotMotion:
     @property
     def sweep_radii(self) -> Mapping[str, np.ndarray]:
         return self._radii
+
+
+def link_speed_bounds(tree: Any, q: Any, spheres: Mapping[str, tuple[np.ndarray, float]]) -> dict[str, float]:
+    """link -> a bound (m/s) on how fast any point of the link can move at joints ``q`` (a KinematicTree's).
+
+    spheres : link -> (centre (3,) in the link's frame, radius m) enclosing the link's points (cross_pairs'
+    link_spheres). The lever arms of the controller's late-answer rule (controller/late_answer.MotionBound.levers):
+    a point c + u of the rigid link moves at J(c) dq + omega(dq) x u, so per joint j its speed is at most
+    |J_c[:, j]| + |omega_j| r, and the link's at most sum_j |qdot_max_j| (|J_c[:, j]| + |omega_j| r), with the
+    URDF's velocity limits (inf where a joint has none: the bound is inf). Exact at ``q``; the controller
+    adds how much the levers can grow while the state ages.
+    """
+    F = tree.link_frames(q)
+    v_max = np.abs(np.asarray(tree.velocity_max, dtype=np.float64))
+    out: dict[str, float] = {}
+    for link, (c_local, r) in spheres.items():
+        i = tree.link_index(link)
+        k = tree._ancestors[i]
+        if not len(k):
+            out[link] = 0.0
+            continue
+        c = F[i, :3, :3] @ c_local + F[i, :3, 3]
+        a = np.einsum("kij,kj->ki", F[k, :3, :3], tree.axis[k]) * tree.multiplier[k, None]  # the joint axes, world
+        rev = tree._revolute[k, None]
+        Jc_cols = np.where(rev, np.cross(a, c - F[k, :3, 3]), a)
+        om_cols = np.where(rev, a, 0.0)
+        Jc, om = np.zeros((3, tree.dof)), np.zeros((3, tree.dof))  # summed per actuated joint (a mimic and its source)
+        np.add.at(Jc.T, tree.q_index[k], Jc_cols)
+        np.add.at(om.T, tree.q_index[k], om_cols)
+        lever = np.linalg.norm(Jc, axis=0) + np.linalg.norm(om, axis=0) * r
+        moving = lever > 0.0
+        out[link] = float(np.sum(v_max[moving] * lever[moving]))
+    return out

@@ -35,7 +35,7 @@ from clearance.proto.config import (
     command_main,
     env,
 )
-from clearance.proto.errors import Busy, InvalidInput, PayloadTooLarge
+from clearance.proto.errors import Busy, ClearanceError, InvalidInput, PayloadTooLarge
 from clearance.proto.lifecycle import Lifecycle, add_realtime_argument, configure_logging
 from clearance.proto.messages import DEFAULT_MAX_PAYLOAD_BYTES, METHODS
 from clearance.server.service.fairqueue import FairQueue, client_id_of
@@ -264,6 +264,8 @@ class Server(Lifecycle):
         t = threading.Thread(target=self._slow_loop, name="clearance-slow", daemon=True)
         t.start()
         self._threads.append(t)
+        if svc.world is not None:  # the robots' joint states (server.service.world), on Zenoh's receive thread
+            self._declared.append(self.session.declare_subscriber(keys.joint_state(name), self._on_joint_state))
         self._declared.append(self.session.liveliness().declare_token(keys.alive(name)))
         log.info("%s", self._start_line())
         self.started.set()
@@ -284,6 +286,19 @@ class Server(Lifecycle):
                 f"{st.version}) listening on {where}, keys {keys.prefix(name)}/*, default method {svc.default_method}, "
                 f"store {self.config.store_dir or 'none'}, {self.realtime_words()}, pid {os.getpid()}; "
                 f"clients reach it with {client_flags(listen, name)}")
+
+    def _on_joint_state(self, sample: Any) -> None:
+        """A JointState put: recorded, or refused in the log (what came, what was expected) and counted."""
+        from clearance.proto import codec
+
+        key = str(sample.key_expr)
+        try:
+            self.service.joint_state(key, sample.payload.to_bytes(), codec.format_of(sample.encoding))
+        except ClearanceError as exc:
+            log.warning("joint_state %s -> error %s: %s", key, exc.code, str(exc)[:300])
+            self.service.stats.error(exc.code)
+        except Exception:  # a bug: logged, the server keeps serving
+            log.exception("joint_state %s", key)
 
     # ---------------------------------------------------------------- loops
     def _read(self, q: Any) -> tuple[bytes | None, str, Any]:

@@ -38,6 +38,7 @@ from clearance.proto.messages import (
     Empty,
     ErrorReply,
     JointInfo,
+    JointState,
     MotionCheckReply,
     MotionCheckRequest,
     ObjectsReply,
@@ -51,9 +52,10 @@ from clearance.proto.messages import (
 )
 from clearance.server.engine import DistanceEngine
 from clearance.server.model.robots import attached_clouds
-from clearance.server.service import hotpath
+from clearance.server.service import crossing, hotpath
 from clearance.server.service.speeds import SpeedBounds, pair_speeds
 from clearance.server.service.store import CloudStore, StoredCloud, points_sha256
+from clearance.server.service.world import WorldState
 
 log = logging.getLogger("clearance.server")
 
@@ -146,6 +148,12 @@ class Service:
         #: The compiled path for the common distance requests (None: all go the Python way).
         self._hot = hotpath.HotPath(engine, scene, self.speeds) if hot_path else None
         self._frames: tuple[Any, dict[str, str]] | None = None  # (snapshot, its moving clouds' frames)
+        #: Each URDF robot's latest joint state (server.service.world); the cross pairs of a scene with two or
+        #: more of them are answered at the other robot's state. None: a scene without URDF robots.
+        urdf = [n for n, m in (getattr(scene, "robots", None) or {}).items() if getattr(m, "kind", "") == "urdf"]
+        self.world = WorldState(scene) if urdf else None
+        self._multi = len(urdf) >= 2
+        self._robot_pairs: dict[tuple[int, str], tuple[tuple[str, str], ...]] = {}  # (version, robot) -> its pairs
 
     # ------------------------------------------------------------ dispatch
     def handle(self, kind: str, key: str, data: bytes | DistanceRequest, fmt: str, t0: float | None = None) -> Reply:
@@ -217,6 +225,8 @@ class Service:
     def distance(self, data: bytes | DistanceRequest, fmt: str, t0: float | None = None) -> bytes:
         t0 = time.perf_counter() if t0 is None else t0
         req = data if isinstance(data, DistanceRequest) else DistanceRequest.decode(data, fmt)
+        if req.robot is not None and self._multi:
+            return crossing.distance_in_world(self, req, fmt, t0)
         poses: Any = req.pose_matrices()
         if req.robot is not None:
             poses = self._robot_poses(req)
@@ -230,6 +240,15 @@ class Service:
         return DistanceReply.from_table(res.specs, res.table, res.scene_version, res.compute_s, res.method,
                                         time.perf_counter() - t0, poses if req.with_poses else None,
                                         speeds=pair_speeds(res.specs, poses, speeds), echo=echo_of(req)).encode(fmt)
+
+    def joint_state(self, key: str, data: bytes, fmt: str) -> None:
+        """A JointState put on ``.../joint_state/<robot>``: that robot's latest state (server.service.world).
+        Raises ClearanceError (InvalidInput / UnknownObject naming what came); the caller logs and counts it."""
+        robot = keys.robot_name_from_key(key)
+        msg = JointState.decode(data, fmt)
+        if self.world is None:
+            raise UnknownObject(f"robot: no URDF robot named {robot!r} in this scene (it has none)")
+        self.world.record(robot, msg.q, msg.stamp_s)
 
     def _robot_poses(self, req: DistanceRequest) -> dict[str, np.ndarray]:
         robots = getattr(self.scene, "robots", None) or {}
