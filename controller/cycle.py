@@ -118,6 +118,7 @@ class CycleConfig:
     scene version). allowance : what the continuity check allows beyond the robot's motion
     (controller.continuity.Allowance); None: no consistency checks (a test of other rules).
     clock : monotonic seconds, read by the two age checks that must count the core's own time.
+    default_mode : the law of a teleoperation command that names none (the controller's ``--law``).
     """
 
     law: Any
@@ -135,6 +136,7 @@ class CycleConfig:
     motion_latest: Callable[[], Any] = lambda: None
     allowance: Allowance | None = None
     clock: Callable[[], float] = time.monotonic
+    default_mode: str = MODE_AVOID
 
 
 def age_limits(answer_age_bound_s: float, state_timeout_s: float | None, late_answers: bool) -> tuple[float, float]:
@@ -157,6 +159,8 @@ class CycleInputs:
     ClientError the request raised; a ValueError: no request could be made). rtt_s : the request's
     round trip, s (NaN: not asked). question : the request's controller.echo.Question (its id, the joint
     state's stamp, the inputs' digest) that the reply must echo; None: not checked (a test of other rules).
+    teleop : the operator's latest control.Twist or control.Jog since the last cycle (it ends goal mode), or
+    the InvalidInput a bad one raised when decoded (dropped, the robot held), or None.
     """
 
     state: Any
@@ -166,6 +170,7 @@ class CycleInputs:
     error: BaseException | None = None
     rtt_s: float = math.nan
     question: Any = None
+    teleop: Any = None
 
 
 @dataclass(frozen=True)
@@ -178,7 +183,8 @@ class Memory:
     protective_stops : stops begun (a cycle that stops after one that commanded, or the first).
     late_used : commands issued on a late answer. last_sample : the last trusted answer
     (controller.continuity.AnswerSample), the next one's baseline, or None. last_qdot : (dof,) the
-    last command sent (the stop ramp starts from it), () before the first.
+    last command sent (the stop ramp starts from it), () before the first. teleop_said : the kinds of bad
+    teleoperation input already logged (each is logged once).
     """
 
     stopped: bool = False
@@ -191,6 +197,7 @@ class Memory:
     late_used: int = 0
     last_sample: Any = None
     last_qdot: tuple[float, ...] = ()
+    teleop_said: frozenset[str] = frozenset()
 
 
 @dataclass
@@ -269,6 +276,43 @@ def take_goal(goal: Any, memory: Memory, law: Any) -> tuple[Memory, tuple[tuple[
         return replace(memory, leg=goal.leg, mode=goal.mode, refused=refused), ((logging.WARNING, refused),)
     said = f"goal {list(goal.p_world)} ({goal.mode}, leg {goal.leg!r})"
     return replace(memory, leg=goal.leg, mode=goal.mode, refused=""), ((logging.INFO, said),)
+
+
+#: How far ahead of the controller's clock a teleoperation command's stamp may be (the same clock; rounding), s.
+TELEOP_AHEAD_S = 1e-3
+
+
+def take_teleop(cmd: Any, now_mono_s: float, memory: Memory, config: CycleConfig
+                ) -> tuple[Memory, tuple[tuple[int, str], ...]]:
+    """An operator's command that came goes to the law (ControlLaw.set_twist / set_jog, aged from its stamp);
+    it ends goal mode. A bad one (an InvalidInput from decoding: NaN, a bad version or frame; a joint the robot
+    has not; a stamp ahead of the clock) is dropped, the robot held (the law without a command: the stop ramp
+    to rest), and logged once per kind."""
+    if cmd is None:
+        return memory, ()
+    law, mode = config.law, config.default_mode
+    try:
+        if isinstance(cmd, BaseException):
+            raise cmd
+        mode = cmd.mode or config.default_mode
+        age = now_mono_s - cmd.stamp_s
+        if age < -TELEOP_AHEAD_S:
+            raise ValueError(f"stamp_s: expected no later than the controller's clock, got {-age * 1e3:.1f} ms ahead")
+        if hasattr(cmd, "joint"):
+            names = tuple(getattr(law.kin, "joint_names", ()))
+            if cmd.joint not in names:
+                raise ValueError(f"joint: expected one of {names}, got {cmd.joint!r}")
+            law.set_jog(names.index(cmd.joint), cmd.velocity, mode, max(0.0, age))
+        else:
+            law.set_twist(cmd.linear_m_s, cmd.angular_rad_s or None, mode, max(0.0, age))
+    except ValueError as exc:  # InvalidInput is a ValueError
+        law.set_goal(None, mode)
+        kind = f"{type(cmd).__name__}:{str(exc).partition(':')[0]}"
+        said = () if kind in memory.teleop_said else ((logging.WARNING, f"teleoperation command dropped, robot "
+                                                                         f"held: {exc}"),)
+        return replace(memory, mode=mode, refused=f"teleoperation command dropped: {exc}",
+                       teleop_said=memory.teleop_said | {kind}), said
+    return replace(memory, leg=cmd.leg, mode=mode, refused=""), ()
 
 
 def joint_state_problem(state: Any, now_mono_s: float, config: CycleConfig) -> str | None:
@@ -436,6 +480,8 @@ def resume_rule(fresh: bool, memory: Memory, config: CycleConfig) -> tuple[int, 
 def decide(inputs: CycleInputs, memory: Memory, config: CycleConfig) -> Decision:
     """One cycle (module docstring): the goal, the steps, the resume rule -> a command or a protective stop."""
     memory, logs = take_goal(inputs.goal, memory, config.law)
+    memory, said = take_teleop(inputs.teleop, inputs.now_mono_s, memory, config)
+    logs += said
     work = Work(inputs, memory)
     why = run_steps(work, config)
     fresh = why is None

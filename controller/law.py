@@ -101,6 +101,7 @@ from clearance.controller.robot import (  # noqa: F401
     relative_jacobians,
 )
 from clearance.controller.stopping import brake_time_bounds_s, brake_time_s, closing_while_stopping_m, stop_ramp
+from clearance.controller.teleop import TeleopCommand, jog_in_null_space, servo_halt_scale
 from clearance.controller.trust import NoSafeCommand, PairView, ProtectiveStop, UntrustedDistance, check_pairs  # noqa: F401
 from clearance.proto.errors import InvalidInput
 
@@ -108,8 +109,11 @@ MODE_AVOID = "avoid"
 MODE_CONVENTIONAL = "conventional"
 MODE_PAPER = "paper"
 MODE_CBF = "cbf"
+#: MoveIt Servo's collision behaviour (controller.teleop.servo_halt_scale): the conventional law's command scaled
+#: down by the nearest distance to a halt at the safety distance, no steering (the teleoperation baseline).
+MODE_SERVO_HALT = "servo-halt"
 #: Every mode a goal may ask for (the same strings as clearance.proto.control.MODES).
-MODES = (MODE_AVOID, MODE_CONVENTIONAL, MODE_PAPER, MODE_CBF)
+MODES = (MODE_AVOID, MODE_CONVENTIONAL, MODE_PAPER, MODE_CBF, MODE_SERVO_HALT)
 
 #: States a step reports (the same strings as clearance.proto.control).
 IDLE, MOVING, REACHED, STALLED, ESCAPING, EVADING = "idle", "moving", "reached", "stalled", "escaping", "evading"
@@ -150,7 +154,7 @@ def features_for(mode: str) -> Features:
     """The features a mode runs with (cbf: the full nominal; its repulsion is the filter)."""
     if mode == MODE_PAPER:
         return Features.paper()
-    if mode == MODE_CONVENTIONAL:
+    if mode in (MODE_CONVENTIONAL, MODE_SERVO_HALT):
         return Features.conventional()
     if mode in (MODE_AVOID, MODE_CBF):
         return Features()
@@ -190,6 +194,12 @@ class Gains:
         ``kin.q_centre``, else mid-range.
     k_w : the orientation gain of the pose task, 1/s (omega = k_w rotvec(R_d R^T),
         capped at w_max_rad_s); orientation_tol_rad : REACHED also needs this.
+    command_timeout_s : teleoperation (controller.teleop): a twist or jog older than this is stale (the operator
+        let go): the stop ramp to rest.
+    jog_hold_min : a jog holds the TCP only where the task's null space moves the joint at least this much
+        (the projector's diagonal N_jj); else the joint moves alone and the TCP with it.
+    servo_threshold_m : the servo-halt baseline's proximity threshold: its command is scaled from 1 there to 0 at
+        a pair's safety distance.
     tcp_acc_max_m_s2 : acceleration limit of the commanded TCP velocity (grabber sway).
     slide_full_m, slide_start_m : the sliding / vortex activation h(d) is 1
         below slide_full_m and fades to 0 at slide_start_m (cosine).
@@ -255,6 +265,9 @@ class Gains:
     k_w: float = 0.8
     w_max_rad_s: float = 0.5
     orientation_tol_rad: float = 0.02
+    command_timeout_s: float = 0.1
+    jog_hold_min: float = 0.2
+    servo_threshold_m: float = 0.3
 
     def __post_init__(self) -> None:
         r = self.rho_0_self_m
@@ -395,6 +408,9 @@ class ControlLaw:
         self._swap_of: dict[tuple[str, str], bool] = {}  # _canonical's decision per pair
         self.goal: np.ndarray | None = None
         self.R_goal: np.ndarray | None = None
+        #: an operator's twist or jog in place of the goal (controller.teleop), or None; a jog's held TCP point
+        self.teleop: TeleopCommand | None = None
+        self._hold_p: np.ndarray | None = None
         self.set_goal(None)
         self.reset()
 
@@ -433,6 +449,7 @@ class ControlLaw:
         if mode in (MODE_AVOID, MODE_CBF) and self._features_avoid is not None:
             self.features = self._features_avoid
         self.goal = None if p_goal_world is None else np.asarray(p_goal_world, dtype=float).copy()
+        self.teleop = None  # a goal (or a hold) ends teleoperation
         self.mode = mode
         self._via: np.ndarray | None = None
         # A new goal is a new approach: each pair's vortex sense is picked again for the new attraction (one kept
@@ -447,6 +464,33 @@ class ControlLaw:
             from clearance.controller.safety_filter import SafetyFilter
 
             self._filter = SafetyFilter(self._solver)
+
+    def set_twist(self, linear_m_s: Sequence[float], angular_rad_s: Sequence[float] | None = None,
+                  mode: str = MODE_AVOID, age_s: float = 0.0) -> None:
+        """Teleoperation: the operator's TCP velocity (3,) m/s, world frame, in place of the goal's attraction
+        (3), and for a pose task the angular velocity (3,) rad/s, world frame (None: the orientation held where
+        it is). Ends goal mode. ``age_s``: the command's age now; it lives Gains.command_timeout_s. ValueError
+        on a bad vector (controller.teleop.TeleopCommand.twist); the law then holds still."""
+        self._start_teleop(lambda: TeleopCommand.twist(linear_m_s, angular_rad_s, age_s), mode)
+
+    def set_jog(self, joint: int, velocity: float, mode: str = MODE_AVOID, age_s: float = 0.0) -> None:
+        """Teleoperation: joint ``joint`` (an index) at ``velocity`` rad/s (m/s), the TCP held where the robot is
+        redundant (controller.teleop). Ends goal mode. ValueError on a bad joint or velocity (held still)."""
+        self._start_teleop(lambda: TeleopCommand.jog(joint, velocity, self.kin.dof, age_s), mode)
+
+    def _start_teleop(self, make: Any, mode: str) -> None:
+        """The command from ``make()``; one that continues the last (same kind, joint, mode) keeps the vortex
+        senses and the jog's held TCP point, any other starts afresh."""
+        keep = self.teleop
+        try:
+            cmd = make()
+        except ValueError:
+            self.set_goal(None, mode)
+            raise
+        if keep is None or keep.is_jog != cmd.is_jog or keep.joint != cmd.joint or self.mode != mode:
+            self.set_goal(None, mode)
+            self._hold_p = None
+        self.teleop = cmd
 
     @property
     def stalled(self) -> bool:
@@ -465,20 +509,31 @@ class ControlLaw:
         J_G = fr.tcp_jacobian()
         J_T = J_G if self.task_rows == 3 else np.vstack([J_G, fr.angular_jacobian()])  # the task's rows
         d_min = min((v.distance_m for v in views), default=math.inf)
-        if self.goal is None:  # hold still: brought to rest along the path, within the limits
+        tele = self.teleop
+        if tele is not None:
+            live = not tele.stale(self.g.command_timeout_s)
+            tele.age_s += dt
+            if not live:  # the operator let go: the same stop ramp as without a goal
+                tele, self._hold_p = None, None
+        if self.goal is None and tele is None:  # hold still: brought to rest along the path, within the limits
             self._qdot_prev = stop_ramp(self._qdot_prev, self.a_max, dt, J_G, self._a_tcp)
             return LawOutput(self._qdot_prev.copy(), J_G @ self._qdot_prev, p, math.nan, IDLE, d_min)
-        near = self._near_pairs(views, fr, self.mode != MODE_CONVENTIONAL)
-        error = _norm(self.goal - p)
+        near = self._near_pairs(views, fr, self.mode not in (MODE_CONVENTIONAL, MODE_SERVO_HALT))
+        error = math.nan if tele is not None else _norm(self.goal - p)
         qdot, terms = self._nominal(q, fr, J_G, J_T, near, dt)
         scale = terms.get("joint_scale", 1.0)
         worst = None
+        if self.mode == MODE_SERVO_HALT:  # Servo's halt: the command slowed by the nearest pair, no steering
+            s_h = servo_halt_scale([c.view.distance_m for c in near], [c.safe_m for c in near],
+                                   self.g.servo_threshold_m)
+            qdot, scale = s_h * qdot, scale * s_h
+            terms["servo_scale"] = s_h
         if self.mode == MODE_CBF:
             qdot, worst = self._filtered(qdot, terms["v_task"], J_T, J_G, q, near, dt, terms)
         else:
             if self.features.limits:  # the limits on what goes out (every mode but the paper's as written)
                 qdot = self._accel_limit(qdot, J_G, dt, terms)
-            if self.mode != MODE_CONVENTIONAL and self.features.budget and near:
+            if self.mode not in (MODE_CONVENTIONAL, MODE_SERVO_HALT) and self.features.budget and near:
                 qdot, s_b, worst = self._budgeted(qdot, J_G, q, near, dt, terms)
                 scale *= s_b
         if not np.all(np.isfinite(qdot)):
@@ -486,7 +541,8 @@ class ControlLaw:
         self._qdot_prev = qdot.copy()
         pdot_cmd = J_G @ qdot
         terms["pairs"] = near
-        out = LawOutput(qdot, pdot_cmd, p, error, self._state(pdot_cmd, error, dt, p), d_min, scale, terms)
+        state = MOVING if tele is not None else self._state(pdot_cmd, error, dt, p)  # no stall without a goal
+        out = LawOutput(qdot, pdot_cmd, p, error, state, d_min, scale, terms)
         if worst is not None:  # no command kept every row: the retreat
             c = near[worst]
             closing = c.view.obstacle_speed_m_s - float(c.grad @ qdot)
@@ -501,7 +557,7 @@ class ControlLaw:
         the null space (11), none of which closes a near pair (controller.nullspace); the joint speed
         limits. Returns (qdot (dof,), terms)."""
         g, F = self.g, self.features
-        avoid = self.mode != MODE_CONVENTIONAL
+        avoid = self.mode not in (MODE_CONVENTIONAL, MODE_SERVO_HALT)
         dof, p = self.kin.dof, fr.p_tcp
         U, s, Vt = np.linalg.svd(J_T, full_matrices=True)
         m = J_T.shape[0]
@@ -509,8 +565,13 @@ class ControlLaw:
         r = int(np.sum(s > g.svd_rel_tol * s[0]))
         # the exact projector from the truncated inverse, or the paper's (leaks into the task when damped)
         N = np.eye(dof) - Vt[:r].T @ Vt[:r] if F.exact else np.eye(dof) - Jd @ J_T
-        target = self._via if self._via is not None else self.goal
-        pdot_G = attraction(p, target, g.k_v, g.pdot_max_m_s if F.cap else math.inf)  # (3)
+        tele = self.teleop if self.goal is None else None
+        z_jog, released = np.zeros(dof), False
+        if tele is not None:  # the operator's command in place of (3) (controller.teleop)
+            pdot_G, z_jog, released = self._teleop_pdot(tele, fr, J_G, np.eye(dof) - Vt[:r].T @ Vt[:r])
+        else:
+            target = self._via if self._via is not None else self.goal
+            pdot_G = attraction(p, target, g.k_v, g.pdot_max_m_s if F.cap else math.inf)  # (3)
         ee_sum, body = np.zeros(3), []
         if avoid:
             pdot_G, ee, body = self._repulsion(near, pdot_G, p, dt, filter_only=self.mode == MODE_CBF)
@@ -520,13 +581,22 @@ class ControlLaw:
         if m == 6:  # the pose task: the orientation held by omega = k_w rotvec(R_d R^T), capped
             if self.R_goal is None:
                 self.R_goal = fr.R_tcp.copy()
-            e_R = rotation_log(self.R_goal @ fr.R_tcp.T)
+            w_op = None if tele is None else tele.angular_rad_s
+            if w_op is not None and float(w_op @ w_op) > 0.0:  # turned by the operator, held where it is let go
+                self.R_goal = fr.R_tcp.copy()
+                e_R = w_op / g.k_w
+            else:
+                e_R = rotation_log(self.R_goal @ fr.R_tcp.T)
             self._rot_err = _norm(e_R)
             v_task = np.r_[pdot, bound_velocity(g.k_w * e_R, g.w_max_rad_s)]
         qdot_task = Jd @ v_task
+        if released:  # the joint alone: what the (damped) task inverse leaves of e_j v besides its TCP motion
+            e_jv = np.zeros(dof)
+            e_jv[tele.joint] = tele.jog_rad_s
+            z_jog = e_jv - Jd @ (J_T @ e_jv)
         z_body = self._body_term(body, fr, N, qdot_task)
         z_post = np.zeros(dof)
-        if avoid and F.centring:
+        if avoid and F.centring and (tele is None or not tele.is_jog):  # (centring would undo the jog)
             z_post += g.k_posture * self.W * (self.q_centre - q)
         if avoid and F.limits:
             z_post += self._limit_push(q)
@@ -535,19 +605,46 @@ class ControlLaw:
             held = [c.grad for c in near if c.view.distance_m < c.rho_0_m]
             basis = Vt[r:].T
             z_post = keep_pairs_open(z_post, basis, held)
+            if tele is not None and tele.is_jog and not released:
+                z_jog = keep_pairs_open(z_jog, basis, held)
             if held and np.any(np.array(held) @ z_body < -1e-12):
                 z_body = self._body_in_cone(body, N, qdot_task, basis, held)
         terms: dict = {"pdot_G": pdot_G, "ee_sum": ee_sum, "N": N, "z_body": z_body, "z_post": z_post,
                        "qdot_task": qdot_task, "J_G": J_G, "J_task": J_T, "pdot_task": pdot, "v_task": v_task,
-                       "qdot_law": qdot_task + z_body + z_post}
+                       "qdot_law": qdot_task + z_body + z_jog + z_post, "z_jog": z_jog}
         if F.limits:
-            qdot, beta, s_v = saturate_priority(qdot_task + z_body, z_post, self.v_max)
+            qdot, beta, s_v = saturate_priority(qdot_task + z_body + z_jog, z_post, self.v_max)
             qdot = self._limit_guard(q, qdot)
             terms.update(beta_posture=beta)
         else:
-            qdot, s_v = qdot_task + z_body + z_post, 1.0
+            qdot, s_v = qdot_task + z_body + z_jog + z_post, 1.0
         terms["joint_scale"] = s_v
         return qdot, terms
+
+    def _teleop_pdot(self, tele: TeleopCommand, fr: Any, J_G: np.ndarray,
+                     N: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """(pdot_G (3,) m/s in place of (3), z_jog (dof,) the jog's null-space motion, released) of an operator's
+        command.
+
+        A twist: its linear part bounded by pdot_max (7). A jog that can hold the TCP (controller.teleop.
+        jog_in_null_space on the exact projector N): the hold's attraction back to where the jog began (the
+        linearisation's drift) and the jog in the null space; one that cannot (released): the joint's own TCP
+        velocity J_G e_j v (the caller adds what the task's inverse leaves of e_j v: the joint alone)."""
+        g = self.g
+        if not tele.is_jog:
+            return bound_velocity(tele.linear_m_s, g.pdot_max_m_s), np.zeros(self.kin.dof), False
+        j, v = int(tele.joint), tele.jog_rad_s
+        # (hysteresis: a held jog lets go only at half the threshold, not chattering where N_jj crosses it)
+        z = jog_in_null_space(N, j, v, g.jog_hold_min * (0.5 if self._hold_p is not None else 1.0))
+        tele.angular_rad_s = None  # a held jog holds the orientation too
+        if z is not None:
+            if self._hold_p is None:
+                self._hold_p = fr.p_tcp.copy()
+            return attraction(fr.p_tcp, self._hold_p, g.k_v, g.pdot_max_m_s), z, False
+        self._hold_p = None
+        if self.task_rows == 6:  # released: the orientation follows the joint as well
+            tele.angular_rad_s = fr.angular_jacobian()[:, j] * v
+        return J_G[:, j] * v, np.zeros(self.kin.dof), True
 
     # ------------------------------------------------------------ pieces
     def influence_m(self, a: str, b: str) -> float:

@@ -47,7 +47,10 @@ The robot: the scene's crane (its DH model), or a URDF arm of the scene
 (controller.arm_scene: the chain to its TCP link, the limits, the law's settings
 from ``[control.<robot>]``); one law and one loop for both.
 
-Keys (clearance.proto.control): subscribes ``state`` and ``goal``; publishes
+Teleoperation: a ``twist`` (the TCP's velocity) or a ``jog`` (one joint's) replaces the goal until a goal
+comes (controller.teleop); a command lives ``--command-timeout-s`` (0.1 s), then the robot comes to rest.
+
+Keys (clearance.proto.control): subscribes ``state``, ``goal``, ``twist`` and ``jog``; publishes
 ``command``, ``status``, ``telemetry``.
 """
 from __future__ import annotations
@@ -271,6 +274,7 @@ class Controller(Lifecycle):
         self._declared: list[Any] = []
         self._state: Any = None
         self._goal_pending: Any = None
+        self._teleop_pending: Any = None  # the latest Twist / Jog, or the InvalidInput of a bad one
         self.cycles = 0
         self.memory = Memory()  # what the decision core carries over (controller.cycle)
         self._pacer: Pacer | None = None
@@ -424,6 +428,8 @@ class Controller(Lifecycle):
         self._declared += [self.pub_cmd, self.pub_status, self.pub_tel]
         self._declared.append(self.session.declare_subscriber(self._key(c.STATE), self._on_state))
         self._declared.append(self.session.declare_subscriber(self._key(c.GOAL), self._on_goal))
+        self._declared.append(self.session.declare_subscriber(self._key(c.TWIST), self._on_twist))
+        self._declared.append(self.session.declare_subscriber(self._key(c.JOG), self._on_jog))
 
     def _check_ranges(self, objects: Any) -> None:
         """Say at once when the server computes a monitored pair less far than the law's influence distance
@@ -448,6 +454,24 @@ class Controller(Lifecycle):
         except Exception as exc:
             log.warning("clearance control: bad goal dropped: %s", exc)
 
+    def _on_twist(self, sample: Any) -> None:
+        self._teleop_pending = self._decode_teleop(self._c.Twist, sample)
+
+    def _on_jog(self, sample: Any) -> None:
+        self._teleop_pending = self._decode_teleop(self._c.Jog, sample)
+
+    @staticmethod
+    def _decode_teleop(cls: Any, sample: Any) -> Any:
+        """The message, or the InvalidInput its decoding raised (the core drops it, holds the robot, logs it once)."""
+        from clearance.proto.errors import InvalidInput
+
+        try:
+            return cls.decode(sample.payload.to_bytes())
+        except ValueError as exc:  # InvalidInput is one
+            return exc
+        except Exception as exc:
+            return InvalidInput(f"{cls.__name__}: {exc}")
+
     # -------------------------------------------------------------- the loop
     def cycle_config(self) -> Any:
         """The decision core's CycleConfig (controller.cycle) from the configuration and what startup set."""
@@ -461,7 +485,8 @@ class Controller(Lifecycle):
                            max_answer_age_s=max_age, law_allowance_s=cfg.law_allowance_s,
                            resume_after=cfg.resume_after, expected_pairs=self.expected_pairs,
                            motion_for=self.extents.motion_for, motion_latest=self.extents.latest,
-                           allowance=Allowance(cloud_period_s=cfg.cloud_period_s), clock=time.monotonic)
+                           allowance=Allowance(cloud_period_s=cfg.cloud_period_s), clock=time.monotonic,
+                           default_mode=cfg.mode)
 
     def serve_forever(self) -> None:
         core = self.cycle_config()
@@ -480,6 +505,9 @@ class Controller(Lifecycle):
 
         pc = time.perf_counter
         t0 = pc()
+        teleop, self._teleop_pending = self._teleop_pending, None
+        if teleop is not None:  # teleoperation ends goal mode: the fallback's plan too
+            self.fallback.new_goal(self._c.Goal(()))
         goal = self._goal_pending
         if goal is not None:  # (cleared only when one came: a goal arriving meanwhile is kept for the next cycle)
             self._goal_pending = None
@@ -490,7 +518,7 @@ class Controller(Lifecycle):
         now_mono = time.monotonic()
         question, reply, error, rtt = self._request(st, now_mono, core, seq)
         tc = pc()
-        d = decide(CycleInputs(st, now_mono, goal, reply, error, rtt, question), self.memory, core)
+        d = decide(CycleInputs(st, now_mono, goal, reply, error, rtt, question, teleop), self.memory, core)
         compute = pc() - tc
         self.pub_cmd.put(self._c.JointCommand(seq, time.monotonic(), d.qdot, d.stop).encode())
         self.memory = d.memory
@@ -598,9 +626,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plan-time-limit-s", type=float, default=2.0,
                         help="the fallback's planning budget on the server (default 2.0 s)")
     parser.add_argument("--goal", help="initial TCP goal x,y,z (metres, world frame); else wait for one on Zenoh")
-    parser.add_argument("--law", choices=("avoid", "cbf", "paper", "conventional"), default="avoid",
-                        help="law of the --goal: avoid (the full APF law), cbf (the safety filter), paper (the "
-                             "paper's equations as written) or conventional (no avoidance); default avoid")
+    parser.add_argument("--law", choices=("avoid", "cbf", "paper", "conventional", "servo-halt"), default="avoid",
+                        help="law of the --goal and of a twist or jog naming none: avoid (the full APF law), cbf (the "
+                             "safety filter), paper (the paper's equations as written), conventional (no avoidance) "
+                             "or servo-halt (MoveIt Servo's: slowed to a halt near obstacles); default avoid")
+    parser.add_argument("--command-timeout-s", type=float, default=0.1,
+                        help="a twist or jog older than this is stale (the operator let go): the robot is brought to "
+                             "rest (default 0.1 s)")
     parser.add_argument("--record", metavar="FILE.npz", help="write every cycle's record here at exit")
     parser.add_argument("--gain", action="append", default=[], metavar="NAME=VALUE",
                         help="override a law gain (controller.law.Gains field), repeatable")
@@ -619,6 +651,9 @@ def config_from_args(args: argparse.Namespace) -> ControlConfig:
         if not sep:
             raise SystemExit(f"--gain: expected NAME=VALUE, got {g!r}")
         overrides.append((name.strip(), float(value)))
+    if not (math.isfinite(args.command_timeout_s) and args.command_timeout_s > 0.0):
+        raise SystemExit(f"--command-timeout-s: expected a time > 0 s, got {args.command_timeout_s}")
+    overrides.append(("command_timeout_s", args.command_timeout_s))
     from clearance.controller.arm_scene import default_scene_name
 
     return ControlConfig(scene_path=args.scene, scene_name=args.scene_name or default_scene_name(args.scene),

@@ -114,6 +114,7 @@ class CraneKinematics:
         self.lower, self.upper = model.lower, model.upper
         self.v_max, self.a_max = model.v_max, model.a_max
         self.links = frozenset(model.link_names)
+        self.joint_names = tuple(model.joint_names)
         self.ee_link = model.grabber.name if model.grabber is not None else model.links[-1][0]
         self.ee_links = frozenset((self.ee_link,))
         #: the law's joint-centring weights: the slew has none (the TCP task fixes it)

@@ -5,7 +5,9 @@ Keys live beside the server's, ``clearance/<scene>/v1/crane/<robot>/<leaf>``
 queries: the simulator publishes ``state`` (100 Hz), ``truth`` (100 Hz) and
 ``events``; the controller subscribes to ``state`` and ``goal``, publishes
 ``command`` (100 Hz), ``status`` (on change and at 10 Hz) and ``telemetry``
-(one record per control cycle).
+(one record per control cycle). An operator publishes ``twist`` or ``jog`` to the
+controller (teleoperation, controller.teleop), at the rate of its joystick
+(a command lives ``--command-timeout-s``, 0.1 s).
 
 Times: ``stamp_s`` is ``time.monotonic()`` of the sender (CLOCK_MONOTONIC, the
 same clock in every process of one machine); ``t_s`` is simulated time.
@@ -31,7 +33,13 @@ STATUS = "status"
 TELEMETRY = "telemetry"
 TRUTH = "truth"
 EVENTS = "events"
-LEAVES = (STATE, COMMAND, GOAL, STATUS, TELEMETRY, TRUTH, EVENTS)
+TWIST = "twist"
+JOG = "jog"
+LEAVES = (STATE, COMMAND, GOAL, STATUS, TELEMETRY, TRUTH, EVENTS, TWIST, JOG)
+#: The version of the teleoperation messages (Twist, Jog); a message of another version is refused.
+TELEOP_VERSION = 1
+#: The frames a Twist may be given in.
+TWIST_FRAMES = ("world",)
 
 #: Controller modes (controller.law): the full avoidance law, the conventional one (attraction
 #: only), the paper's equations as written, and the certified safety filter.
@@ -39,7 +47,9 @@ MODE_AVOID = "avoid"
 MODE_CONVENTIONAL = "conventional"
 MODE_PAPER = "paper"
 MODE_CBF = "cbf"
-MODES = (MODE_AVOID, MODE_CONVENTIONAL, MODE_PAPER, MODE_CBF)
+#: MoveIt Servo's collision behaviour, the teleoperation baseline: slowed to a halt near obstacles, no steering.
+MODE_SERVO_HALT = "servo-halt"
+MODES = (MODE_AVOID, MODE_CONVENTIONAL, MODE_PAPER, MODE_CBF, MODE_SERVO_HALT)
 
 #: Controller states reported in Status.state.
 IDLE, MOVING, REACHED, STALLED, PROTECTIVE_STOP, ESCAPING, EVADING = (
@@ -126,6 +136,69 @@ class Goal(Message, frozen=True):
             raise InvalidInput(f"p_world: expected 3 finite numbers (or none to cancel), got {list(self.p_world)}")
         if self.mode not in MODES:
             raise InvalidInput(f"mode: expected one of {MODES}, got {self.mode!r}")
+
+
+def _teleop_common(version: int, stamp_s: float, mode: str) -> None:
+    if version != TELEOP_VERSION:
+        raise InvalidInput(f"version: expected {TELEOP_VERSION}, got {version!r}")
+    if not math.isfinite(stamp_s):
+        raise InvalidInput(f"stamp_s: expected a finite time (the sender's time.monotonic()), got {stamp_s!r}")
+    if mode and mode not in MODES:
+        raise InvalidInput(f"mode: expected one of {MODES} (or empty: the controller's --law), got {mode!r}")
+
+
+class Twist(Message, frozen=True):
+    """Operator -> controller: move the TCP at this velocity (teleoperation; it replaces the goal).
+
+    stamp_s : when it was sent (time.monotonic(), the controller's clock); it lives the controller's
+    ``--command-timeout-s`` from then. linear_m_s : (3,) m/s, world frame. angular_rad_s : (3,) rad/s, world
+    frame, for a pose task (an arm's TCP pose); empty: the orientation held (a position task ignores it).
+    frame : "world" (TWIST_FRAMES). mode : the law (MODES; empty: the controller's ``--law``). leg : a free
+    label echoed in status and telemetry. version : TELEOP_VERSION. Speeds are bounded by the law's
+    pdot_max_m_s / w_max_rad_s, not refused.
+    """
+
+    stamp_s: float
+    linear_m_s: tuple[float, ...]
+    angular_rad_s: tuple[float, ...] = ()
+    frame: str = "world"
+    mode: str = ""
+    leg: str = ""
+    version: int = TELEOP_VERSION
+
+    def __post_init__(self) -> None:
+        _teleop_common(self.version, self.stamp_s, self.mode)
+        if len(self.linear_m_s) != 3 or not all(math.isfinite(x) for x in self.linear_m_s):
+            raise InvalidInput(f"linear_m_s: expected 3 finite numbers (m/s, world frame), got {list(self.linear_m_s)}")
+        if len(self.angular_rad_s) not in (0, 3) or not all(math.isfinite(x) for x in self.angular_rad_s):
+            raise InvalidInput(f"angular_rad_s: expected 3 finite numbers (rad/s, world frame) or none, got "
+                               f"{list(self.angular_rad_s)}")
+        if self.frame not in TWIST_FRAMES:
+            raise InvalidInput(f"frame: expected one of {TWIST_FRAMES}, got {self.frame!r}")
+
+
+class Jog(Message, frozen=True):
+    """Operator -> controller: move one joint at this velocity, the TCP held where the robot is redundant
+    (teleoperation; it replaces the goal; controller.teleop says what happens where the TCP cannot be held).
+
+    stamp_s : as Twist's. joint : the joint's name (the robot's: the crane's DH joints, the URDF's joints; an
+    unknown name is refused by the controller). velocity : rad/s (m/s for a prismatic joint), bounded by the
+    joint's limit. mode, leg, version : as Twist's.
+    """
+
+    stamp_s: float
+    joint: str
+    velocity: float
+    mode: str = ""
+    leg: str = ""
+    version: int = TELEOP_VERSION
+
+    def __post_init__(self) -> None:
+        _teleop_common(self.version, self.stamp_s, self.mode)
+        if not math.isfinite(self.velocity):
+            raise InvalidInput(f"velocity: expected a finite number (rad/s or m/s), got {self.velocity!r}")
+        if not self.joint:
+            raise InvalidInput("joint: expected a joint's name, got ''")
 
 
 class Status(Message, frozen=True):
