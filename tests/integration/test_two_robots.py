@@ -23,7 +23,9 @@ def scene():
 @pytest.fixture
 def server(daemon_factory, client_factory):
     d = daemon_factory("--scene", resolve_scene_path(SCENE_NAME), scene=SCENE_NAME)
-    return d, client_factory(d)
+    # not a latency test: a first query on a loaded machine (the Python path's first poses of both arms) may take
+    # longer than the client's default wait
+    return d, client_factory(d, timeout_s=10.0)
 
 
 def _random_q(tree, rng):
