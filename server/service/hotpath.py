@@ -35,6 +35,9 @@ FALLS_BACK = ("pairs", "margin_m", "exact", "method", "with_poses")
 #: The DistanceReply fields only the Python path writes: they answer a FALLS_BACK field
 #: (``poses`` answers ``with_poses``), and are absent from the wire otherwise.
 PYTHON_PATH_REPLY_FIELDS = ("poses",)
+#: The pair fields only the Python path writes (a cross pair's: the other robot's state age; a multi-robot scene's
+#: joint requests take the Python path), last in PairResult and unset (off the wire) otherwise.
+PYTHON_PATH_PAIR_FIELDS = ("obstacle_state_age_s",)
 #: Joint requests of robots with more joints than this take the Python path (the C parser's stack scratch).
 MAX_WIRE_DOF = 32
 

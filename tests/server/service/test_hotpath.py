@@ -423,7 +423,10 @@ def test_the_hot_path_knows_every_field_of_the_schema():
     assert DistanceReply.__struct_fields__[len(DistanceReply.__struct_fields__) - n_python_only:] == \
         hotpath.PYTHON_PATH_REPLY_FIELDS
     assert _native.WIRE_REPLY_KEYS == DistanceReply.__struct_fields__[:len(DistanceReply.__struct_fields__) - n_python_only]
-    assert _native.WIRE_PAIR_KEYS == PairResult.__struct_fields__
+    n_pair_python_only = len(hotpath.PYTHON_PATH_PAIR_FIELDS)
+    assert PairResult.__struct_fields__[len(PairResult.__struct_fields__) - n_pair_python_only:] == \
+        hotpath.PYTHON_PATH_PAIR_FIELDS
+    assert _native.WIRE_PAIR_KEYS == PairResult.__struct_fields__[:len(PairResult.__struct_fields__) - n_pair_python_only]
     assert set(FALLBACK_EXAMPLES) == falls_back
     e = _engine(2)
     svc = Service(e, scene_name="paper")
