@@ -14,7 +14,7 @@ from the scene's link spheres). Per case: the loop's work per cycle less the rou
 (``work_s - rtt_s`` of the cycle record: everything the loop does but wait for the server), and the
 record's ``compute_s`` (the checks and the law), p50 / p99 / mean in microseconds.
 
-    python -m clearance.controller.cycle_bench [--cycles 1500] [--late-ms 5.3] [--loop-only]
+    clearance cycle-bench [--cycles 1500] [--late-ms 5.3] [--loop-only]
 
 Then the decision core's own overhead, in this thread alone: ``decide`` (controller.cycle) on one on-time
 cycle against the same work done inline, as the loop did before the core (the trust check, the two age
@@ -222,16 +222,16 @@ def core_overhead(n: int = 200, rounds: int = 50) -> tuple[float, float]:
     return best[core], best[direct]
 
 
-def main(argv: list[str] | None = None) -> int:
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--cycles", type=int, default=1500, help="control cycles per case")
+    parser.add_argument("--late-ms", type=float, default=5.3, help="the late case's answer delay, milliseconds")
+    parser.add_argument("--loop-only", action="store_true", help="leave out the decision core's overhead against "
+                        "the same work inline")
+
+
+def run(args: argparse.Namespace) -> int:
     from clearance.controller import loop
 
-    parser = argparse.ArgumentParser(prog="python -m clearance.controller.cycle_bench",
-                                     description=__doc__.splitlines()[0])
-    parser.add_argument("--cycles", type=int, default=1500, help="control cycles per case (default 1500)")
-    parser.add_argument("--late-ms", type=float, default=5.3, help="the late case's answer delay (default 5.3 ms)")
-    parser.add_argument("--loop-only", action="store_true", help="leave out the core's overhead (a tree without "
-                        "controller.cycle)")
-    args = parser.parse_args(argv)
     print(f"loop: {loop.__file__}")
     for name, late_s in (("on time", 0.0), ("late", args.late_ms * 1e-3)):
         with open("/proc/loadavg") as fh:
@@ -248,6 +248,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"core     decide {core:.0f} us, the same work inline {direct:.0f} us: overhead {core - direct:.1f} us "
               f"per cycle  (load {' '.join(load)})")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from clearance.proto.config import command_main
+
+    return command_main("clearance cycle-bench", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

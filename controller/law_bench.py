@@ -9,8 +9,7 @@ it (the views already checked: ``check_pairs`` once, as controller.cycle does). 
 outside the timed call; only ``step`` is timed: wall time (perf_counter) p50 / p99 / max, and the thread's
 CPU time (thread_time) p50 / p99, which a shared machine's preemption does not inflate, in microseconds.
 
-    python -m clearance.controller.law_bench [--steps 2000] [--near 0 3 6 10] [--robot crane iiwa]
-        [--mode avoid cbf]
+    clearance law-bench [--steps 2000] [--near 0 3 6 10] [--robot crane iiwa] [--mode avoid cbf]
 
 Run it under ``chrt -f 20``; it prints the load average beside each line.
 """
@@ -96,7 +95,7 @@ class _Answer:
         return out
 
 
-def run(robot: str, mode: str, near: int, steps: int, seed: int = 1) -> dict[str, float]:
+def run_case(robot: str, mode: str, near: int, steps: int, seed: int = 1) -> dict[str, float]:
     """``steps`` law steps in the closed kinematic loop; figures in microseconds, and the near pairs the law saw."""
     from clearance.controller.law import ControlLaw, ProtectiveStop
     from clearance.controller.trust import check_pairs
@@ -128,20 +127,21 @@ def run(robot: str, mode: str, near: int, steps: int, seed: int = 1) -> dict[str
             "cpu_p50_us": float(np.percentile(c, 50)), "cpu_p99_us": float(np.percentile(c, 99))}
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m clearance.controller.law_bench",
-                                     description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=2000, help="law steps per case (default 2000)")
-    parser.add_argument("--near", type=int, nargs="+", default=[0, 3, 6, 10], help="near pairs per case")
-    parser.add_argument("--robot", nargs="+", default=["crane", "iiwa"], choices=sorted(ROBOTS))
-    parser.add_argument("--mode", nargs="+", default=["avoid", "cbf"], help="law modes (default avoid cbf)")
-    args = parser.parse_args(argv)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--steps", type=int, default=2000, help="law steps per case")
+    parser.add_argument("--near", type=int, nargs="+", default=[0, 3, 6, 10],
+                        help="near pairs per case (the crane has 4 pairs of the environment: at most 3 of them)")
+    parser.add_argument("--robot", nargs="+", default=["crane", "iiwa"], choices=sorted(ROBOTS), help="the robots")
+    parser.add_argument("--mode", nargs="+", default=["avoid", "cbf"], help="law modes")
+
+
+def run(args: argparse.Namespace) -> int:
     for robot in args.robot:
         for mode in args.mode:
             for k in args.near:
                 if robot == "crane" and k > 3:
                     continue
-                r = run(robot, mode, k, args.steps)
+                r = run_case(robot, mode, k, args.steps)
                 with open("/proc/loadavg") as fh:
                     load = " ".join(fh.read().split()[:3])
                 print(f"{robot:5s} {mode:6s} near {k:2d} (law saw {r['near']:.1f}, stops {r['stops']:.0f})  "
@@ -149,6 +149,12 @@ def main(argv: list[str] | None = None) -> int:
                       f"cpu p50 {r['cpu_p50_us']:5.0f} us p99 {r['cpu_p99_us']:5.0f} us  "
                       f"(load {load})", flush=True)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from clearance.proto.config import command_main
+
+    return command_main("clearance law-bench", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":
