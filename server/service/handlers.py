@@ -254,7 +254,7 @@ class Service:
         robots = getattr(self.scene, "robots", None) or {}
         if req.robot not in robots:
             raise UnknownObject(f"robot: no robot model named {req.robot!r}; known: {sorted(robots)}")
-        # Issue 16: every cloud of the current snapshot in frame "<robot>.<link>" is posed by the joints (a
+        # every cloud of the current snapshot in frame "<robot>.<link>" is posed by the joints (a
         # cloud put at run time too: a tool, a held load); q a list in joint order or a name map, checked by
         # the robot model (a URDF robot's limits, naming the joint).
         got = self.scene.poses_from_joints(req.robot, req.q, self._moving_frames())
