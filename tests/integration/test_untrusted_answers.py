@@ -1,4 +1,4 @@
-"""Fail-open cases end to end (issue 13, point 2): a lying server over real Zenoh.
+"""Fail-open cases end to end: a lying server over real Zenoh.
 
 The controller runs as a real process (`python -m clearance.controller.loop`);
 this test is its world: it publishes joint states at 100 Hz and answers the
@@ -164,10 +164,12 @@ def test_every_untrusted_answer_is_a_protective_stop_in_that_cycle(world):
         # it resumed only after two good answers: the cycle right after the bad ones was still a stop
         after = [(t, c) for t, c in st["commands"][n0:] if t > t_bad + 0.3]
         assert after[0][1].stop, (kind, [(round(t - t_bad, 4), c.stop) for t, c in st["commands"][n0:]][-40:])
-    log = ctl.log()
+    # the reasons, from the log (a stop that begins) and the status (the reason in force, at least every 0.1 s): a
+    # bad answer that comes while a stop already holds (a late state on a loaded machine) is not logged again
+    said = ctl.log() + "\n".join(s.reason for s in st["status"])
     # a contact right after a far answer is refused as a jump no motion explains (controller.continuity), before
     # the law would find it has no direction
     for word in ("distance nan", "only proven beyond 0.3", "missing from the answer", "margin nan"):
-        assert word in log, word
-    assert "no direction" in log or "then at 0.0000 m" in log
+        assert word in said, word
+    assert "no direction" in said or "then at 0.0000 m" in said
     assert ctl.alive
