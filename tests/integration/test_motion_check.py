@@ -27,39 +27,73 @@ class BruteOracle:
     def __init__(self, scene, robot: str) -> None:
         self.scene, self.robot = scene, robot
         self.trees = {n: cKDTree(c.points_local) for n, c in scene.clouds.items()}
+        # each cloud's enclosing sphere (centre (3,) in its frame, radius): the depth's whole-cloud quick reject
+        self.spheres = {}
+        for n, c in scene.clouds.items():
+            centre = (c.points_local.min(axis=0) + c.points_local.max(axis=0)) / 2.0
+            self.spheres[n] = centre, float(np.linalg.norm(c.points_local - centre, axis=1).max())
 
-    def distance(self, q: np.ndarray, a: str, b: str) -> float:
+    def distance(self, q: np.ndarray, a: str, b: str, within_m: float = np.inf) -> float:
+        """The pair's exact signed distance at q; with ``within_m``, exact when it is <= within_m and +inf for any
+        distance beyond (the nearest-neighbour search bounded there prunes every point farther away)."""
+        return self._signed(self._world(q), a, b, within_m)
+
+    def _world(self, q: np.ndarray) -> tuple[dict, dict]:
+        """(poses, every cloud's world points (n, 3)) at q, posed once for all the pairs."""
         poses = self.scene.poses_from_joints(self.robot, q)
-
-        def world(name):
-            pts = self.scene.clouds[name].points_local
+        world = {}
+        for name, cloud in self.scene.clouds.items():
             T = poses.get(name)
-            return pts if T is None else pts @ T[:3, :3].T + T[:3, 3]
+            world[name] = cloud.points_local if T is None else cloud.points_local @ T[:3, :3].T + T[:3, 3]
+        return poses, world
 
+    def _signed(self, posed: tuple[dict, dict], a: str, b: str, within_m: float) -> float:
+        poses, world = posed
         # a side's points inside the other's closed solid: penetrating, -depth of the deepest (the server's signed
         # distance; Solid.depth is held against coal in tests/server/engine/test_penetration.py)
-        depth = max(self._depth(world(a), b, poses), self._depth(world(b), a, poses))
+        depth = max(self._depth(world[a], a, b, poses), self._depth(world[b], b, a, poses))
         if depth > 0.0:
             return -depth
         if b in poses and a not in poses:  # query the moving side against the static side's tree
             a, b = b, a
-        if b in poses:  # both move: a tree of b's world points
-            return float(cKDTree(world(b)).query(world(a))[0].min())
-        return float(self.trees[b].query(world(a))[0].min())
+        T = poses.get(b)  # both move: a's points in b's frame, against the tree of b's own (rigid: same distances)
+        points = world[a] if T is None else (world[a] - T[:3, 3]) @ T[:3, :3]
+        return float(self.trees[b].query(points, distance_upper_bound=within_m)[0].min())
 
-    def _depth(self, points_world: np.ndarray, name: str, poses) -> float:
-        """How deep the deepest of points_world (n, 3) lies inside cloud ``name``'s solid (0: none inside)."""
+    def _depth(self, points_world: np.ndarray, cloud: str, name: str, poses) -> float:
+        """How deep the deepest of points_world (n, 3) (cloud ``cloud``'s) lies inside cloud ``name``'s solid
+        (0: none inside)."""
         solid = self.scene.clouds[name].solid
         if solid is None:
             return 0.0
-        T = poses.get(name)
-        local = points_world if T is None else (points_world - T[:3, 3]) @ T[:3, :3]
+        # a point outside every part's enclosing sphere (the part records' centre and radius) is outside every
+        # part, depth 0: a cloud whose enclosing sphere meets none of them has none inside, and of the others
+        # only the points in a part's sphere are given to Solid.depth (the same maximum, a fraction of the points)
+        centres, radii = solid.parts[:, 16:19], solid.parts[:, 19]  # in name's frame
+        T_world_name, T_world_cloud = poses.get(name, np.eye(4)), poses.get(cloud, np.eye(4))
+        T_cloud_name = np.linalg.inv(T_world_cloud) @ T_world_name
+        c, r = self.spheres[cloud]
+        centres_cloud = centres @ T_cloud_name[:3, :3].T + T_cloud_name[:3, 3]
+        if (np.linalg.norm(centres_cloud - c, axis=1) > radii + r).all():
+            return 0.0
+        near = np.unique(np.concatenate([  # the cloud's tree finds the points in each part's sphere
+            self.trees[cloud].query_ball_point(ck, rk * (1.0 + 1e-12), return_sorted=False)
+            for ck, rk in zip(centres_cloud, radii)]).astype(np.intp))
+        if len(near) == 0:
+            return 0.0
+        local = (points_world[near] - T_world_name[:3, 3]) @ T_world_name[:3, :3]
         return float(solid.depth(local)[0].max(initial=0.0))
 
     def clearances(self, q0, q1, pairs) -> tuple[np.ndarray, np.ndarray]:
-        """(t (DENSE + 1,), (DENSE + 1, m) distance - margin) along the segment."""
+        """(t (DENSE + 1,), (DENSE + 1, m) distance - margin) along the segment, +inf where a pair is farther
+        than its margin: the verdicts are held against the sign only, and the search bounded just above the margin
+        (exact inside it) skips the metres-wide balls an unbounded search walks in the crane's lattice ground cloud
+        (the crane's test on a 2-core machine: 89 s -> 5 s)."""
         t = np.linspace(0.0, 1.0, DENSE + 1)
-        c = np.array([[self.distance(q0 + s * (q1 - q0), a, b) - m for a, b, m in pairs] for s in t])
+        c = np.empty((len(t), len(pairs)))
+        for i, s in enumerate(t):
+            posed = self._world(q0 + s * (q1 - q0))
+            c[i] = [self._signed(posed, a, b, within_m=m * (1.0 + 1e-9) + 1e-12) - m for a, b, m in pairs]
         return t, c
 
 
