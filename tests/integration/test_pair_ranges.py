@@ -39,12 +39,15 @@ def test_the_scene_s_pair_ranges_reach_the_running_server(daemon_factory, client
     robot = scene.robots["iiwa"]
     lo, hi = (np.array([j[k] for j in robot.joint_table()]) for k in ("lower", "upper"))
     rng = np.random.default_rng(12)
-    counts = {"self_near": 0, "self_cut": 0, "env_near": 0}
-    for k in range(60):
+    counts = {(case, kind): 0 for case in ("self_near", "self_cut", "env_near") for kind in ("joints", "poses")}
+    # 24 configurations (the brute-force reference: 0.4-0.6 s each): every case class comes up in both request
+    # kinds, each at least twice (asserted below)
+    for k in range(24):
         q = lo + rng.random(7) * (hi - lo)
         poses = scene.poses_from_joints("iiwa", q)
         ref = {frozenset((p.a, p.b)): p for p in full.query(poses, method="brute").pairs}
-        reply = c.distance(robot="iiwa", q=q.tolist()) if k % 2 else c.distance(poses)
+        kind = "joints" if k % 2 else "poses"
+        reply = c.distance(robot="iiwa", q=q.tolist()) if kind == "joints" else c.distance(poses)
         assert len(reply.pairs) == len(ref)
         for p in reply.pairs:
             key = frozenset((p.a, p.b))
@@ -52,12 +55,12 @@ def test_the_scene_s_pair_ranges_reach_the_running_server(daemon_factory, client
             true = ref[key].distance_m
             if true <= r:
                 assert abs(p.distance_m - true) < 1e-9, (p.a, p.b)
-                counts["self_near" if key in self_pairs else "env_near"] += 1
+                counts["self_near" if key in self_pairs else "env_near", kind] += 1
             else:
                 assert math.isinf(p.distance_m) and r <= p.lower_bound_m <= ref[key].lower_bound_m + 1e-9, (p, true)
                 if key in self_pairs and true <= RANGE_M:
-                    counts["self_cut"] += 1  # the scene range would have computed it: the pair's own is in force
-    assert all(v > 0 for v in counts.values()), counts
+                    counts["self_cut", kind] += 1  # the scene range would have computed it: the pair's own is in force
+    assert all(v >= 2 for v in counts.values()), counts
 
 
 def test_the_arm_demo_refuses_a_server_that_computes_a_pair_less_far_than_the_law_needs(
