@@ -26,7 +26,7 @@ class SceneOracle:
     def distance(self, poses, a: str, b: str, upper_m: float = np.inf) -> float:
         """The signed distance of (a, b): the closest point pair's (inf beyond ``upper_m``), or -1 when a point
         of one lies inside the other's solid (the server's "penetrating": within any margin)."""
-        pa, Ta = self._world(a, poses)
+        pa, _ = self._world(a, poses)
         pb, Tb = self._world(b, poses)
         for cloud, pts, other in ((a, pa, b), (b, pb, a)):
             if self._inside(cloud, pts, other, poses):
