@@ -1,4 +1,4 @@
-"""The one law on a 7-DOF URDF arm (issue 14), over random configurations: the null space, self pairs, modes, the pose task.
+"""The one law on a 7-DOF URDF arm, over random configurations: the null space, self pairs, modes, the pose task.
 
 The arm is the project's iiwa 14 (server/scenes/iiwa14), its TCP the tool's tip,
 so the position task leaves 4 redundant joints. Pairs are made up per case:

@@ -1,4 +1,4 @@
-"""A stop that keeps its budget (issue 23, item 2), on the crane's hydraulic model with the law's own commands.
+"""A stop that keeps its budget, on the crane's hydraulic model with the law's own commands.
 
 Each case: a random configuration and goal, the crane moving near full speed along the law's command, a
 point obstacle placed ahead of a point of one of its links so that the command is at the edge of the

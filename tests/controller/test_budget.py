@@ -1,4 +1,4 @@
-"""The safety budget (issue 13, point 4): the speed allowed at distance d is one the crane can stop from
+"""The safety budget: the speed allowed at distance d is one the crane can stop from
 before the safety distance, given its deceleration and the latency; held in closed loop with the
 hydraulic joint model."""
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Late answers (issue 17, point 2): the bound on how far a link can have moved since an answer's poses
+"""Late answers: the bound on how far a link can have moved since an answer's poses
 holds over random configurations, speeds, accelerations and ages; a late answer is used only when its
 distances, less that bound, stay beyond the safety distances; the age bound is the budget's."""
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Late answers end to end (issue 17, point 2): the controller process against a server over real Zenoh
+"""Late answers end to end: the controller process against a server over real Zenoh
 that answers late on demand.
 
 This test is the controller's world: it publishes joint states at 100 Hz (the

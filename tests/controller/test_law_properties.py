@@ -1,4 +1,4 @@
-"""Properties of the laws over random configurations (issue 13): the body term, the null space,
+"""Properties of the laws over random configurations: the body term, the null space,
 repulsion monotonicity, the limit guard, the scaling order, receding pairs, stall detection."""
 from __future__ import annotations
 
@@ -73,7 +73,7 @@ def test_distance_gradient_matches_finite_differences_of_the_true_distance():
         np.testing.assert_allclose(g, fd, atol=1e-6)
 
 
-# ------------------------------------------------------------------ issue 13, point 1: the body term
+# ------------------------------------------------------------------ the body term
 def test_the_paper_body_term_can_move_the_point_towards_the_obstacle():
     """Why the old term failed: N J~+_O is not positive semi-definite through J_O, so the
     projected least-squares motion may shorten the distance it was meant to grow. The

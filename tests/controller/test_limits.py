@@ -1,4 +1,4 @@
-"""Limits on what goes out (issue 23, item 3): in every mode (but the paper's equations as written, the
+"""Limits on what goes out: in every mode (but the paper's equations as written, the
 baseline: test_law_properties.test_paper_mode_is_the_equations_as_written), and with no goal, the final command is within
 the joint speed limits and its change within the joint and TCP acceleration limits of the previous command,
 over random configurations, previous commands and pairs (static and moving), on the crane and the arm."""

@@ -1,4 +1,4 @@
-"""Safety when obstacles move (issue 23), closed loop in lockstep: the law, the crane's hydraulic model, the
+"""Safety when obstacles move, closed loop in lockstep: the law, the crane's hydraulic model, the
 project's own engine for the distances (in process, as the server computes them), fcl on the true solids for
 the truth. Where a safe motion exists, cbf keeps >= 1.0x and avoid >= 0.9x of every pair's safety distance;
 where none does, the robot retreats (its clearance falls slower than the obstacle comes) and says evading.

@@ -1,4 +1,4 @@
-"""Null-space terms cannot close a near pair (issue 23, item 4), over random configurations: the posture /
+"""Null-space terms cannot close a near pair, over random configurations: the posture /
 centring / limit-push term and the body term, on the crane (1 redundant DOF) and the 7-DOF arm (4: the
 null-space rotation of its end-effector links), for any number of pairs inside their influence distance.
 And closed loop: the TCP held at its goal, the centring term at work, a pair near an end-effector link and

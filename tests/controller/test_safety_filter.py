@@ -1,4 +1,4 @@
-"""The certified safety filter (``--law cbf``, issue 13 point 6): constraints always hold, the task gives
+"""The certified safety filter (``--law cbf``): constraints always hold, the task gives
 way only as much as needed, the solver agrees with an independent one, no feasible command is a stop."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The self pairs' influence distance (issue 12, Gains.rho_0_self_m), over random configurations and answers.
+"""The self pairs' influence distance (Gains.rho_0_self_m), over random configurations and answers.
 
 With rho_0_self_m set, a self pair (both sides links of the controlled robot) farther than it adds
 nothing; a clear self pair needs to be proven beyond rho_0_self_m only, every other pair beyond
@@ -131,8 +131,7 @@ def _episode(make_law, model, q0, answers, goal, mode):
 @pytest.mark.parametrize("robot", ["arm", "crane"])
 def test_without_rho_0_self_every_pair_has_rho_0_bit_for_bit(robot):
     """Unset, rho_0_self_m is rho_0_m for every pair: the law with rho_0_self_m = rho_0_m gives the very same
-    commands and stops, every mode, over random answers. (Before issue 23 this compared with the law of the
-    branch point, read from git; issue 23 changed every mode's output stage, so that oracle no longer holds.)"""
+    commands and stops, every mode, over random answers."""
     rng = np.random.default_rng(120 if robot == "arm" else 121)
     compared = {"commands": 0, "stops": 0}
     for k in range(24 if robot == "arm" else 30):

@@ -1,4 +1,4 @@
-"""Fail-open cases of issue 13 at the law's boundary: every untrusted answer is a protective stop."""
+"""Fail-open cases at the law's boundary: every untrusted answer is a protective stop."""
 from __future__ import annotations
 
 import math

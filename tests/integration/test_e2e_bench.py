@@ -25,7 +25,7 @@ IIWA_SCENE = str(__import__("pathlib").Path(__file__).parents[2] / "server" / "s
 
 
 def test_e2e_bench_sends_the_iiwas_joints(tmp_path):
-    """Issue 16: the e2e bench with joint requests for a URDF robot (the shipped iiwa scene)."""
+    """The e2e bench with joint requests for a URDF robot (the shipped iiwa scene)."""
     out = tmp_path / "e2e.json"
     r = subprocess.run([sys.executable, "-m", "clearance.client.cli", "bench", "--e2e", "--joints", "--scene", IIWA_SCENE,
                         "--e2e-queries", "60", "--warmup", "6", "--json", str(out)],

@@ -1,4 +1,4 @@
-"""Per-pair ranges from a scene file in a real `clearance serve` over real Zenoh (issue 12).
+"""Per-pair ranges from a scene file in a real `clearance serve` over real Zenoh.
 
 The shipped arm scene (iiwa_table) computes the arm's self pairs out to self_range_m = 0.1 m only, the
 environment pairs out to the scene's range_m = 0.3 m. Over random configurations, the server's answers

@@ -1,4 +1,4 @@
-"""A URDF robot in a real server over real Zenoh (issue 16).
+"""A URDF robot in a real server over real Zenoh.
 
 The kuka_iiwa of pybullet_data, loaded by `clearance serve` from a scene file (with a base pose) or by
 `--urdf`. Oracles we did not write: pinocchio (float64) and pybullet (float32, in a child process) for the

@@ -1,4 +1,4 @@
-"""Only numbers are joint values (issue 25): a bool, a string (``"0.1"``, ``"nan"``) or bytes in q is refused on
+"""Only numbers are joint values: a bool, a string (``"0.1"``, ``"nan"``) or bytes in q is refused on
 every path that takes joint values -- DistanceRequest, DistanceBatchRequest and MotionCheckRequest in msgpack and
 JSON, and the robot models' q_vector -- and the message names the index and the type that came."""
 from __future__ import annotations

@@ -62,7 +62,7 @@ def test_distance_request_roundtrip(fmt):
     got2 = _rt(m2, fmt)
     assert (got2.robot, got2.pairs, got2.margin_m, got2.exact, got2.method) == ("crane", None, None, False, None)
     assert got2.q.tolist() == [0.1, -0.2, 0.3] and got2.q.dtype == np.float64
-    # issue 16: q as a map joint name -> value, kept as one (the server orders it by the robot's joints)
+    # q as a map joint name -> value, kept as one (the server orders it by the robot's joints)
     got3 = _rt(DistanceRequest({}, "iiwa", {"joint_2": 0.5, "joint_1": -1}), fmt)
     assert got3.q == {"joint_2": 0.5, "joint_1": -1.0} and all(type(v) is float for v in got3.q.values())
 
@@ -123,13 +123,13 @@ def test_listing_messages_roundtrip(fmt):
     o = ObjectsReply("paper", 4, 1.0, "fast", (CloudInfo("env", "world", 5500, 1, "00" * 32),),
                      (Pair("boom", "env", 0.1),), (RobotInfo("crane", 5, ("boom", "jib")),), 1)
     assert _rt(o, fmt) == o
-    # issue 16: joints (limits null where there are none) and generated pairs with their reasons
+    # joints (limits null where there are none) and generated pairs with their reasons
     arm = RobotInfo("arm", 2, ("l1",), "urdf", (JointInfo("j1", "revolute", -1.0, 1.0, 2.0, None, 10.0),
                                                JointInfo("j2", "continuous")),
                     ("base", "l1"), (GeneratedPair("base", "l1", "self", False, "adjacent"),
                                      GeneratedPair("l1", "env", "environment", True)), "/x/arm.urdf")
     assert _rt(arm, fmt) == arm
-    older = msgpack.packb({"name": "crane", "n_joints": 4, "clouds": ["boom"]})  # a server before issue 16
+    older = msgpack.packb({"name": "crane", "n_joints": 4, "clouds": ["boom"]})  # an older server: no joints, no pairs
     assert RobotInfo.decode(older) == RobotInfo("crane", 4, ("boom",))
     s = StatsReply(12.5, 4, {"distance": 10}, {"not_found": 1}, 10, 1e-4, 2e-4, 3e-4)
     assert _rt(s, fmt) == s

@@ -234,7 +234,7 @@ offset_m = [{utm[0]}, {utm[1]}, {utm[2]}]
         ("spacing_m = 0.03", "spacing_m = 0", r"clouds\.environment\.spacing_m: expected a finite number > 0"),
         ("points = 1000\nseed = 1", "points = 10.5\nseed = 1", r"clouds\.grabber\.points: expected an integer"),
         ("margin_m = 0.05", "margin_m = 2.0", r"margin_m: expected <= range_m"),
-        # a pair's own range (issue 12): within [its margin, the scene's range]
+        # a pair's own range: within [its margin, the scene's range]
         ("margin_m = 0.05", "margin_m = 0.05\nrange_m = 1.5",
          r"pairs\[4\]\.range_m: expected <= range_m = 1\.0 m \(the engine computes no farther\), got 1\.5"),
         ("margin_m = 0.05", "margin_m = 0.05\nrange_m = 0.04",
@@ -284,7 +284,7 @@ def test_unreadable_scene_files(tmp_path):
 
 
 def test_a_pair_range_in_the_scene_file_reaches_the_engine(tmp_path, paper):
-    """[[pairs]] range_m (issue 12): the engine computes that pair out to it only (clear beyond, proven
+    """[[pairs]] range_m: the engine computes that pair out to it only (clear beyond, proven
     beyond it), the others out to the scene's range; without one, nothing changes."""
     assert paper.pair_ranges == () and DistanceEngine.of_scene(paper).state.ranges == {}
     text = PAPER_TOML.replace('a = "telescope"\nb = "environment"\nmargin_m = 0.10',

@@ -1,4 +1,4 @@
-"""URDF robots in scene files (issue 16): link clouds, generated self and environment pairs, the options, the errors."""
+"""URDF robots in scene files: link clouds, generated self and environment pairs, the options, the errors."""
 from __future__ import annotations
 
 import math
@@ -131,7 +131,7 @@ def test_disable_pairs_and_scene_pairs_override_the_generated(tmp_path):
 
 
 def test_self_and_environment_ranges_of_the_generated_pairs(tmp_path):
-    """self_range_m / env_range_m (issue 12) give the generated pairs their own ranges; a [[pairs]] entry
+    """self_range_m / env_range_m give the generated pairs their own ranges; a [[pairs]] entry
     naming a generated pair is the whole word on it (its range_m, or none); without them, none."""
     _arm_files(tmp_path)
     plain = _scene(tmp_path, ARM_TABLE, name="plain.toml")

@@ -1,4 +1,4 @@
-"""Links inside solids answer as penetrating (issue 25), against coal's signed distance on the URDF's own geometry.
+"""Links inside solids answer as penetrating, against coal's signed distance on the URDF's own geometry.
 
 A small URDF of our own with every kind of closed shape (a sphere, a box, a cylinder, a closed convex mesh)
 and an open mesh, two arms that swing through each other: over seeded random configurations, every pair coal

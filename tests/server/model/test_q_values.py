@@ -1,4 +1,4 @@
-"""The robot models take only numbers as joint values (issue 25), in process too (scene.poses_from_joints,
+"""The robot models take only numbers as joint values, in process too (scene.poses_from_joints,
 the engine's callers): the crane's DH chain and a URDF tree, each naming the robot, the index and the type."""
 from __future__ import annotations
 

@@ -101,7 +101,7 @@ def test_margin_keeps_pairs_that_come_near_without_touching(designed):
 
 
 def test_a_pair_within_the_margin_in_every_sample_is_always():
-    """Issue 16: with a margin, a pair within it in every configuration is disabled ("always"), as a pair always
+    """With a margin, a pair within it in every configuration is disabled ("always"), as a pair always
     in contact is: the iiwa's link_5 and link_7 are 3.1 cm apart whatever the joints (never in contact)."""
     r = load_urdf(IIWA)
     meshes = link_meshes(r)
@@ -220,7 +220,7 @@ def test_bad_parameters(designed, kw):
         compute_self_collision_pairs(designed, **args)
 
 
-# ------------------------------------------------------------------ issue 25
+# ------------------------------------------------------------------ robots we did not ship
 def _inside_robot(tmp_path):
     """A small sphere (ball) that swings inside a big one (head, r = 0.3) without ever touching its surface, a
     paddle that stays 1-3 cm from the base whatever its joint, and a finger whose rare contact needs a 2-joint chain."""

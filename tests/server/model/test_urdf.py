@@ -254,7 +254,7 @@ def test_unknown_package_lists_the_searched_folders(tmp_path):
 
 
 def test_an_installed_python_package_is_the_last_resort(tmp_path, monkeypatch):
-    """Issue 16: package://<pkg>/... names an installed Python package when no ROS package of that name is found
+    """package://<pkg>/... names an installed Python package when no ROS package of that name is found
     (pybullet_data ships robots that way); found without importing it, and after every other rule."""
     import importlib
     import sys
@@ -298,7 +298,7 @@ def test_package_search_order_is_explicit_then_ros_then_ament(tmp_path):
     assert s.package_dirs == (str(tmp_path / "x"), str(tmp_path / "r1"), str(tmp_path / "r2"), str(tmp_path / "install" / "share"))
 
 
-# ------------------------------------------------------------------ issue 25: robots we did not ship
+# ------------------------------------------------------------------ robots we did not ship
 def test_a_package_whose_folder_and_package_xml_names_differ(tmp_path):
     """example-robot-data's wheel: share/example-robot-data holds a package.xml named example_robot_descriptions,
     and the URDFs say package://example-robot-data/...: found by the ament index's name (a share folder or a

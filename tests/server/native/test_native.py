@@ -558,7 +558,7 @@ def test_the_compiled_pose_check_agrees_with_check_pose():
     assert 100 < bad_c < 350  # both kinds of case were there
 
 
-# ---------------------------------------------------------------- KinTree (issue 16)
+# ---------------------------------------------------------------- KinTree
 def _random_tree(rng, n: int = 12, dof: int = 5):
     """A random tree in topological order: types, origins, unit axes, q indices with multipliers and offsets."""
     parent = [-1] + [int(rng.integers(0, i)) for i in range(1, n)]

@@ -335,7 +335,7 @@ def test_other_joint_requests_fall_back(paper, case):
     data = _raw(JOINT_FALLBACKS[case])
     assert svc.distance_hot(data, M, time.perf_counter()) is None
     rep = svc.handle("distance", "k", data, M)
-    # the Python path takes array maps; every other one is refused (issue 25: a bool, a string, bytes are
+    # the Python path takes array maps; every other one is refused (a bool, a string, bytes are
     # not joint values, and the message says which type came at which index)
     assert rep.ok == (case == "q as an array map"), (case, rep)
     wrong_type = {"bool in q": "q[0]: expected a number (int or float), got bool True",
@@ -347,7 +347,7 @@ def test_other_joint_requests_fall_back(paper, case):
 
 
 def test_joint_requests_pose_the_clouds_attached_now(paper):
-    """Issue 16: a joint request poses every cloud of the current snapshot whose frame is "<robot>.<link>": a
+    """A joint request poses every cloud of the current snapshot whose frame is "<robot>.<link>": a
     deleted robot cloud is gone from the answer, a cloud put at run time onto a link (a load in the grabber)
     is posed by the joints -- on both paths, byte-equal."""
     from clearance.proto import keys
@@ -439,7 +439,7 @@ def test_the_hot_path_knows_every_field_of_the_schema():
         assert svc.handle("distance", "k", data, M).ok, field
 
 
-# ------------------------------------------------------------------ URDF robots (issue 16)
+# ------------------------------------------------------------------ URDF robots
 IIWA_SCENE = os.path.join(os.path.dirname(__file__), "..", "..", "..", "server", "scenes", "iiwa.toml")
 
 
