@@ -100,7 +100,7 @@ from clearance.controller.robot import (  # noqa: F401
     relative_jacobian,
     relative_jacobians,
 )
-from clearance.controller.stopping import brake_time_bounds_s, brake_time_s, closing_while_stopping_m, stop_ramp
+from clearance.controller.stopping import brake_time_bounds_s, closing_while_stopping_m, stop_ramp
 from clearance.controller.teleop import TeleopCommand, jog_in_null_space, servo_halt_scale
 from clearance.controller.trust import NoSafeCommand, PairView, ProtectiveStop, UntrustedDistance, check_pairs  # noqa: F401
 from clearance.proto.errors import InvalidInput

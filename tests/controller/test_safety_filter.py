@@ -10,7 +10,6 @@ import pytest
 
 from clearance.controller.law import ControlLaw, Features, Gains
 from clearance.controller.safety_filter import SafetyFilter
-from clearance.controller.trust import NoSafeCommand
 from clearance.server.model.kinematics import DEFAULT_CRANE, link_poses, tcp_position
 
 M = DEFAULT_CRANE

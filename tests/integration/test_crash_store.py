@@ -77,7 +77,7 @@ def test_sigkill_while_streaming_puts_loses_nothing_acknowledged(daemon_factory,
     acked: dict[str, str | None] = {}
     changes: list = []
     port = None
-    in_flight_applied = 0
+    in_flight_applied, in_flight = 0, None
     for cycle in range(3):
         d = daemon_factory("--empty", "--store", str(store), **({"port": port} if port else {}))
         port = d.port
