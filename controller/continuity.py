@@ -23,7 +23,12 @@ stamped t0 and t1 = t0 + dt, a pair's distance can change by at most
   cloud_period_s apart (a cloud is at most one update period old), and a
   replaced cloud samples the same surface anew, off by up to its point spacing
   (the closest-point switching reserve: only a re-sampling moves a distance
-  without motion). A static pair (v = 0) has no reserve;
+  without motion). A static pair (v = 0) has no reserve. A cross pair (a link of
+  another robot, posed at that robot's latest state, whatever the scene version)
+  takes at least v (dt + answer_s + max(age0, age1)): the other robot's two states
+  lie that far apart at most (each answer computed within answer_s of its joint
+  state's stamp, on a state age_i old by then), and the link is rigid (no
+  re-sampling);
 - contact: 0, unless one answer says penetrating (d <= 0) and the other not:
   then contact_m. A penetration is measured to the true surface of the other
   side's solid (the server's signed distance, -depth), a positive distance
@@ -52,12 +57,12 @@ and ``trust.check_sides(views, link_spheres_world(motion, st.q))`` for the sides
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Collection, Iterable, Mapping
 
 import numpy as np
 
-from clearance.controller.trust import SeenRange, UntrustedDistance, seen_range_of
+from clearance.controller.trust import SeenRange, UntrustedDistance, seen_range_of, state_age_of
 
 #: Rounding of two float64 answers of one server, metres.
 TOL_M = 1e-6
@@ -71,16 +76,19 @@ class Allowance:
     resample_m : how far a replaced cloud's sampling of a surface can differ from the last one's (its
         point spacing: serve-live's default 0.03 m). contact_m : how far two sampled surfaces can be apart
         where the true ones touch (the coarser sampling: link clouds 0.009 m, scene solids 0.015 m, scans
-        0.03 m), the step a pair's reading may take across penetration. tol_m : rounding.
+        0.03 m), the step a pair's reading may take across penetration. tol_m : rounding. answer_s : the
+        longest from a joint state's stamp to the server's answer to it (the budget refuses answers older than
+        its bound, 0.03 s by default), for the other robot's motion between two answers' cross pairs.
     """
 
     cloud_period_s: float = 0.1
     resample_m: float = 0.03
     contact_m: float = 0.03
     tol_m: float = TOL_M
+    answer_s: float = 0.1
 
     def __post_init__(self) -> None:
-        for f in ("cloud_period_s", "resample_m", "contact_m", "tol_m"):
+        for f in ("cloud_period_s", "resample_m", "contact_m", "tol_m", "answer_s"):
             v = getattr(self, f)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"Allowance.{f}: expected a finite number >= 0, got {v!r}")
@@ -92,6 +100,7 @@ class AnswerSample:
 
     stamp_s : the joint state's stamp (s). q, qdot : (dof,) that state (rad / m, per s).
     scene_version : the reply's. pairs : (a, b) -> (distance_m (inf: clear), obstacle_speed_m_s).
+    state_ages : the cross pairs' (a, b) -> obstacle_state_age_s (s); the other pairs have none.
     """
 
     stamp_s: float
@@ -99,6 +108,7 @@ class AnswerSample:
     qdot: np.ndarray
     scene_version: int
     pairs: Mapping[tuple[str, str], tuple[float, float]]
+    state_ages: Mapping[tuple[str, str], float] = field(default_factory=dict)
 
 
 def sample_of(pairs: Iterable[Any], *, stamp_s: float, q: Any, qdot: Any, scene_version: int) -> AnswerSample:
@@ -106,23 +116,31 @@ def sample_of(pairs: Iterable[Any], *, stamp_s: float, q: Any, qdot: Any, scene_
     obstacle_speed_m_s; the reply's PairResults) at the joint state (stamp_s, q, qdot).
     UntrustedDistance when a pair's obstacle_speed_m_s is not a finite number >= 0."""
     out: dict[tuple[str, str], tuple[float, float]] = {}
+    ages: dict[tuple[str, str], float] = {}
     for p in pairs:
         v = getattr(p, "obstacle_speed_m_s", math.nan)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0.0):
             raise UntrustedDistance(f"pair ({p.a}, {p.b}): obstacle speed bound {v!r} (expected a finite number "
                                     ">= 0, m/s)")
         out[(p.a, p.b)] = (float(p.distance_m), float(v))
+        age = state_age_of(p, f"pair ({p.a}, {p.b})")
+        if age is not None:
+            ages[(p.a, p.b)] = age
     return AnswerSample(float(stamp_s), np.asarray(q, dtype=float), np.asarray(qdot, dtype=float), int(scene_version),
-                        out)
+                        out, ages)
 
 
 def change_bound_m(moved_a: float, moved_b: float, speed_m_s: float, dt_s: float, *, same_version: bool,
-                   allowance: Allowance = Allowance(), across_contact: bool = False) -> float:
+                   allowance: Allowance = Allowance(), across_contact: bool = False,
+                   state_age_s: float | None = None) -> float:
     """How much a pair's distance may change between two answers dt_s apart (module docstring), metres.
-    across_contact : one answer penetrating (d <= 0), the other not."""
+    across_contact : one answer penetrating (d <= 0), the other not. state_age_s : a cross pair's, the older
+    of the two answers' other-robot state ages (s); None for any other pair."""
     obstacle = 0.0
     if not same_version and speed_m_s > 0.0:
         obstacle = speed_m_s * (dt_s + allowance.cloud_period_s) + allowance.resample_m
+    if state_age_s is not None:
+        obstacle = max(obstacle, speed_m_s * (dt_s + allowance.answer_s + state_age_s))
     contact = allowance.contact_m if across_contact else 0.0
     return moved_a + moved_b + obstacle + contact + allowance.tol_m
 
@@ -140,6 +158,7 @@ def check_continuity(prev: AnswerSample, now: AnswerSample, *, motion: Any, link
         raise UntrustedDistance(f"joint state stamped {now.stamp_s!r} s, before the last answer's {prev.stamp_s!r} s")
     moved = motion.displacement_m(prev.q, now.q)
     earlier = {frozenset(k): v for k, v in prev.pairs.items()}
+    prev_ages = {frozenset(k): v for k, v in prev.state_ages.items()}
     same = now.scene_version == prev.scene_version
     for (a, b), (d1, v1) in now.pairs.items():
         got = earlier.get(frozenset((a, b)))
@@ -149,8 +168,10 @@ def check_continuity(prev: AnswerSample, now: AnswerSample, *, motion: Any, link
         unknown = [n for n in (a, b) if n in links and n not in moved]
         if unknown:
             raise UntrustedDistance(f"pair ({a}, {b}): no extent known for {', '.join(unknown)} (continuity)")
+        ages = [x for x in (prev_ages.get(frozenset((a, b))), now.state_ages.get((a, b))) if x is not None]
         bound = change_bound_m(moved.get(a, 0.0), moved.get(b, 0.0), max(v0, v1), dt, same_version=same,
-                               allowance=allowance, across_contact=(d0 <= 0.0) != (d1 <= 0.0))
+                               allowance=allowance, across_contact=(d0 <= 0.0) != (d1 <= 0.0),
+                               state_age_s=max(ages) if ages else None)
         s = seen_range_of(seen_range_m, a, b)
         lo0, hi0 = (s, math.inf) if math.isinf(d0) else (d0, d0)
         lo1, hi1 = (s, math.inf) if math.isinf(d1) else (d1, d1)

@@ -36,11 +36,16 @@ when the cycle must not command (a ProtectiveStop or a ValueError from the check
    yet: a stop;
 6. ``check_answer_age``: the answer's poses, by the command (the law's allowance included), no older
    than the budget's bound (controller.budget.answer_age_bound_s);
-7. ``late_answer_rule``: an answer that came after ``on_time_s``, or for poses older than
+7. ``check_obstacle_states``: a cross pair (another robot's link, posed at its latest state) only on a
+   state at most as old as the robot's own may be (``state_limit_s``, within the budget's answer-age
+   bound); its distance reduced by how far the other robot can have moved since (its speed bound times
+   the state's age and the answer's: controller.late_answer.cross_views);
+8. ``late_answer_rule``: an answer that came after ``on_time_s``, or for poses older than
    ``on_time_age_s``, is used only when it proves every pair safe less what the links can have moved
-   since (controller.late_answer); the law then sees the reduced distances;
-8. ``run_law``: ControlLaw.step (it raises ProtectiveStop when it has no safe command);
-9. ``check_command_age``: the command's own age, the law's time included, within the bound; a late
+   since (controller.late_answer; a cross pair's other robot since its state too); the law then sees the
+   reduced distances;
+9. ``run_law``: ControlLaw.step (it raises ProtectiveStop when it has no safe command);
+10. ``check_command_age``: the command's own age, the law's time included, within the bound; a late
    answer proven again for that age when the law overran its allowance.
 
 Then ``resume_rule``: out of a stop only after ``resume_after`` consecutive fresh, trusted answers (a
@@ -83,7 +88,7 @@ import numpy as np
 from clearance.client.errors import ClientError
 from clearance.controller.continuity import Allowance, check_continuity, link_spheres_world, sample_of
 from clearance.controller.echo import check_echo
-from clearance.controller.late_answer import late_views
+from clearance.controller.late_answer import cross_views, late_views
 from clearance.controller.stopping import stop_ramp
 from clearance.controller.trust import PairView, ProtectiveStop, UntrustedDistance, check_pairs, check_sides
 from clearance.proto.control import MODE_AVOID, PROTECTIVE_STOP
@@ -402,8 +407,25 @@ def check_answer_age(work: Work, config: CycleConfig) -> None:
     work.reserve_m = 0.0
 
 
+def check_obstacle_states(work: Work, config: CycleConfig) -> None:
+    """Step 7: every cross pair's other-robot state at most ``state_limit_s`` old (and within the budget's
+    answer-age bound: the budget's latency covers no older obstacle either; trust refused an unknown one, inf),
+    and its distance reduced by how far that robot can have moved since: obstacle_speed_m_s x (the state's age +
+    the answer's, by the command) (controller.late_answer.cross_views). A late answer's rule takes the same
+    reduction (late_answer.reserve_m)."""
+    limit = min(config.max_answer_age_s, config.state_limit_s)
+    for v in work.trusted:
+        age = v.obstacle_state_age_s
+        if age is not None and not age <= limit:
+            raise UntrustedDistance(f"cross pair ({v.a}, {v.b}): the other robot's joint state is "
+                                    f"{age * 1e3:.1f} ms old, older than {limit * 1e3:.1f} ms")
+    what = f"answer (poses {work.answer_age_s * 1e3:.1f} ms old)"
+    work.views, work.reserve_m = cross_views(work.trusted, age_s=work.answer_age_s,
+                                             seen_range_m=config.law.influence_m, what=what)
+
+
 def late_answer_rule(work: Work, config: CycleConfig) -> None:
-    """Step 7: a late answer (after on_time_s, or for poses older than on_time_age_s) only when every pair,
+    """Step 8: a late answer (after on_time_s, or for poses older than on_time_age_s) only when every pair,
     less what its links can have moved since its joint state (controller.late_answer), stays beyond its
     safety distance; the law then sees the reduced distances. The baseline (late_answers off) stops on
     every answer after on_time_s. Unknown link extents for the reply's scene version: a stop."""
@@ -431,7 +453,7 @@ def _prove_late(work: Work, config: CycleConfig, age_s: float, what: str) -> tup
 
 
 def run_law(work: Work, config: CycleConfig) -> None:
-    """Step 8: the law (controller.law.ControlLaw.step, eqs 3-11) on the joints and the checked pairs. It
+    """Step 9: the law (controller.law.ControlLaw.step, eqs 3-11) on the joints and the checked pairs. It
     runs while stopped too (its checks count); it raises ProtectiveStop when it has no safe command (a
     contact first seen without a direction, the safety filter infeasible), ValueError on pairs it cannot
     read (a pair naming no link of the model)."""
@@ -439,7 +461,7 @@ def run_law(work: Work, config: CycleConfig) -> None:
 
 
 def check_command_age(work: Work, config: CycleConfig) -> None:
-    """Step 9: the command acts on poses at most max_answer_age_s old when it goes out (now: the law's time
+    """Step 10: the command acts on poses at most max_answer_age_s old when it goes out (now: the law's time
     counts); a late answer is proven again for that age when the law took longer than its allowance.
     Reads the clock."""
     age_cmd = config.clock() - work.inputs.state.stamp_s
@@ -452,8 +474,8 @@ def check_command_age(work: Work, config: CycleConfig) -> None:
 
 #: The checks of one cycle, in order (module docstring). A new rule is one more entry.
 STEPS: tuple[Callable[[Work, CycleConfig], None], ...] = (
-    check_joint_state, check_answered, check_tied, check_trust, check_consistent, check_answer_age, late_answer_rule,
-    run_law, check_command_age)
+    check_joint_state, check_answered, check_tied, check_trust, check_consistent, check_answer_age,
+    check_obstacle_states, late_answer_rule, run_law, check_command_age)
 
 
 def run_steps(work: Work, config: CycleConfig) -> str | None:

@@ -162,10 +162,43 @@ class MotionBound:
         return {link: v + second for link, v in first.items()}
 
 
+def obstacle_age_s(view: PairView, age_s: float) -> float:
+    """How long the pair's obstacle can have been moving unseen by the command, s: the answer's age (``age_s``)
+    and, for a cross pair, the age of the other robot's state it was posed at (PairView.obstacle_state_age_s)."""
+    return max(0.0, age_s) + (view.obstacle_state_age_s or 0.0)
+
+
 def reserve_m(view: PairView, moved: Mapping[str, float], age_s: float = 0.0) -> float:
     """How much a pair's distance may have shrunk in ``age_s``: the motion of its robot link(s) (``moved``),
-    and the obstacle's at its speed bound."""
-    return moved.get(view.a, 0.0) + moved.get(view.b, 0.0) + view.obstacle_speed_m_s * max(0.0, age_s)
+    and the obstacle's at its speed bound since its state (``obstacle_age_s``)."""
+    return moved.get(view.a, 0.0) + moved.get(view.b, 0.0) + view.obstacle_speed_m_s * obstacle_age_s(view, age_s)
+
+
+def cross_views(views: Sequence[PairView], *, age_s: float, seen_range_m: SeenRange, what: str
+                ) -> tuple[list[PairView], float]:
+    """An on-time answer's pairs with each cross pair's distance reduced by how far the other robot can have
+    moved since its state: obstacle_speed_m_s (state age + ``age_s``, the answer's age by the command). The robot's
+    own links are where the answer posed them (on time); every other pair is as it came. A reduced pair inside its
+    safety distance is the law's to recede from; a clear one stays clear when its proven range less the reduction
+    is still beyond its safety distance, else UntrustedDistance (``what`` names the answer). Returns (the views in
+    the answer's order, the largest reduction, m)."""
+    out, worst = [], 0.0
+    for v in views:
+        if v.obstacle_state_age_s is None:
+            out.append(v)
+            continue
+        r = v.obstacle_speed_m_s * obstacle_age_s(v, age_s)
+        worst = max(worst, r)
+        if math.isinf(v.distance_m):
+            left = seen_range_of(seen_range_m, v.a, v.b) - r
+            if not left > v.margin_m:
+                raise UntrustedDistance(f"{what}: cross pair ({v.a}, {v.b}) clear, less {r:.3f} m the other robot "
+                                        f"may have come since its state, is not beyond its safety distance "
+                                        f"{v.margin_m:.3f} m")
+            out.append(v)
+        else:
+            out.append(replace(v, distance_m=v.distance_m - r))
+    return out, worst
 
 
 def late_views(views: Sequence[PairView], moved: Mapping[str, float], *, links: Any, seen_range_m: SeenRange,

@@ -20,6 +20,9 @@ stop, exactly like a missing or late answer (README "Fail-safe"):
   (|point_a - point_b - d n| > 1e-5 m);
 - a margin (the pair's safety distance) that is NaN, inf or negative, or not
   the controller's own for that pair;
+- a cross pair (a link of another robot, posed at that robot's latest state)
+  whose state age is NaN, negative or inf (the other robot has no state yet); how
+  old a state may be is the cycle's rule (controller.cycle.check_obstacle_states);
 - a monitored pair missing from the answer;
 - in an answer checked against the monitored pairs, a pair answered twice (in
   either order): a near copy and a clear copy of one pair must not let the clear
@@ -39,6 +42,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Callable, Collection, Iterable, Mapping, Sequence, Union
 
+import msgspec
 import numpy as np
 
 #: Tolerances of the consistency checks (the server computes in float64).
@@ -81,6 +85,8 @@ class PairView:
     margin_m : the pair's safety distance from the scene (the server echoes it).
     obstacle_speed_m_s : a bound on how fast the distance can shrink from motion the request did not
     pose (a moving obstacle, a live layer), m/s >= 0; 0 for static clouds and older servers.
+    obstacle_state_age_s : a cross pair's: the age of the other robot's state its link was posed at (s, on the
+    server's clock when it answered), finite >= 0; None for every other pair.
     """
 
     a: str
@@ -91,15 +97,17 @@ class PairView:
     n: np.ndarray | None
     margin_m: float
     obstacle_speed_m_s: float = 0.0
+    obstacle_state_age_s: float | None = None
 
     @classmethod
     def of(cls, a: str, b: str, distance_m: float, point_a: np.ndarray, point_b: np.ndarray, n: np.ndarray | None,
-           margin_m: float, obstacle_speed_m_s: float = 0.0) -> "PairView":
+           margin_m: float, obstacle_speed_m_s: float = 0.0, obstacle_state_age_s: float | None = None
+           ) -> "PairView":
         """The same as the constructor, without the frozen dataclass's per-field ``object.__setattr__`` (a view
         is made per pair per cycle: ~5 us each that way); for the checks' own, already validated, fields."""
         v = object.__new__(cls)
         v.__dict__.update(a=a, b=b, distance_m=distance_m, point_a=point_a, point_b=point_b, n=n, margin_m=margin_m,
-                          obstacle_speed_m_s=obstacle_speed_m_s)
+                          obstacle_speed_m_s=obstacle_speed_m_s, obstacle_state_age_s=obstacle_state_age_s)
         return v
 
     @property
@@ -118,6 +126,22 @@ def _number(x: Any) -> float:
     return float(x)
 
 
+def state_age_of(pr: Any, name: str) -> float | None:
+    """A cross pair's ``obstacle_state_age_s`` (s) checked, or None for a pair without one (the field absent, None,
+    or msgspec's UNSET: not a cross pair). UntrustedDistance when it is not a finite number >= 0: inf is a cross
+    pair whose other robot has no state yet (not computed), NaN or negative no age at all."""
+    raw = getattr(pr, "obstacle_state_age_s", None)
+    if raw is None or raw is msgspec.UNSET:
+        return None
+    age = _number(raw)
+    if age == math.inf:
+        raise UntrustedDistance(f"{name}: the other robot has no joint state yet (obstacle_state_age_s inf): "
+                                "the pair is not computed")
+    if not (math.isfinite(age) and age >= 0.0):
+        raise UntrustedDistance(f"{name}: obstacle_state_age_s {raw!r} (expected a finite number >= 0, s)")
+    return age
+
+
 def check_pair(pr: Any, *, seen_range_m: SeenRange) -> PairView:
     """Validate one pair result (duck-typed: a, b, distance_m, lower_bound_m, point_a_world,
     point_b_world, direction_world, margin_m); UntrustedDistance says what is wrong.
@@ -134,13 +158,14 @@ def check_pair(pr: Any, *, seen_range_m: SeenRange) -> PairView:
     v_obs = 0.0 if v_raw is None else _number(v_raw)
     if not (math.isfinite(v_obs) and v_obs >= 0.0):
         raise UntrustedDistance(f"{name}: obstacle_speed_m_s {v_raw!r} (expected a finite number >= 0, m/s)")
+    age = state_age_of(pr, name)
     if math.isinf(d):
         lb = _number(getattr(pr, "lower_bound_m", None))
         seen = seen_range_of(seen_range_m, getattr(pr, "a", None), getattr(pr, "b", None))
         if not lb >= seen:  # also NaN
             raise UntrustedDistance(f"{name}: clear, but only proven beyond {lb!r} m, less than the law's "
                                     f"influence distance {seen} m for this pair")
-        return PairView.of(pr.a, pr.b, d, _NAN3, _NAN3, None, margin, v_obs)
+        return PairView.of(pr.a, pr.b, d, _NAN3, _NAN3, None, margin, v_obs, age)
     try:
         pa = np.asarray(pr.point_a_world, dtype=float).reshape(3)
         pb = np.asarray(pr.point_b_world, dtype=float).reshape(3)
@@ -162,7 +187,7 @@ def check_pair(pr: Any, *, seen_range_m: SeenRange) -> PairView:
     if err > POINT_TOL_M:
         raise UntrustedDistance(f"{name}: closest points {pa_l}, {pb_l} disagree with distance {d} m along {n_l} "
                                 f"(off by {err:.3g} m)")
-    return PairView.of(pr.a, pr.b, d, pa, pb, unit, margin, v_obs)
+    return PairView.of(pr.a, pr.b, d, pa, pb, unit, margin, v_obs, age)
 
 
 def check_pairs(pairs: Iterable[Any], *, seen_range_m: SeenRange,

@@ -552,7 +552,7 @@ def test_every_step_is_named_and_documented():
 
     names = [f.__name__ for f in STEPS]
     assert names == ["check_joint_state", "check_answered", "check_tied", "check_trust", "check_consistent",
-                     "check_answer_age", "late_answer_rule", "run_law", "check_command_age"]
+                     "check_answer_age", "check_obstacle_states", "late_answer_rule", "run_law", "check_command_age"]
     positions = [cycle.__doc__.index(f"``{n}``") for n in names]
     assert positions == sorted(positions) and all(f.__doc__ for f in STEPS)
 
