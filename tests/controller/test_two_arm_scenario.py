@@ -23,11 +23,10 @@ from clearance.server.model.cross_pairs import link_spheres
 from clearance.server.model.motion_bounds import link_speed_bounds
 from clearance.server.scene import load_scene, resolve_scene_path, scene_table
 
+pytestmark = pytest.mark.slow  # 17-33 s on the shared 2-core machine (three lockstep runs, 14 s simulated)
 
 Y = 0.25
 START = {"left": (-0.25, Y, 0.45), "right": (0.25, -Y, 0.30)}
-pytestmark = pytest.mark.slow  # 17-33 s on the shared 2-core machine (three lockstep runs, 14 s simulated)
-
 GOAL = {"left": (0.25, -Y, 0.45), "right": (-0.25, Y, 0.30)}
 
 
