@@ -212,9 +212,10 @@ class Work:
     inputs : the cycle's. memory : the last cycle's Memory (after this cycle's goal). views : the pairs
     the law gets (late: reduced by the motion since). trusted : the pairs as the trust check passed
     them. answer_age_s : the poses' age by the command (NaN: not reached). late : the answer went through
-    the late-answer rule. motion : its MotionBound. reserve_m : the largest distance taken off a pair
-    (0: on time; NaN: not reached). what : the late answer, named for messages. out : the law's
-    LawOutput. carry : Memory field -> value, what the steps want the next Memory to hold.
+    the late-answer rule. motion : its MotionBound. reserve_m : the largest distance taken off a pair (a late
+    answer's links' motion, a cross pair's other robot's; 0: neither; NaN: not reached). what : the late
+    answer, named for messages. out : the law's LawOutput. carry : Memory field -> value, what the steps want
+    the next Memory to hold.
     """
 
     inputs: CycleInputs

@@ -84,9 +84,7 @@ def run_two_arms(arms: Mapping[str, CellArm], laws: Mapping[str, Any], plants: M
     """Both arms for duration_s towards their TCP goals (module docstring). cloud_poses(robot, q) -> cloud ->
     T_world (the server's poses of its clouds); speed_bounds(robot, q) -> cloud -> m/s. mode: the law's ("avoid",
     "cbf") or "conventional" (no pairs given to the law)."""
-    from clearance.controller.late_answer import cross_views
     from clearance.controller.stopping import StopRamp
-    from clearance.controller.trust import ProtectiveStop, check_pairs
 
     names = tuple(arms)
     a0, b0 = names
@@ -104,26 +102,9 @@ def run_two_arms(arms: Mapping[str, CellArm], laws: Mapping[str, Any], plants: M
             plants[r].advance(t)
         qs = {r: plants[r].measured_q() for r in names}
         P = {n: T for r in names for n, T in cloud_poses(r, qs[r]).items()}
-        cmds = {}
-        for r in names:
-            other = b0 if r == a0 else a0
-            arm, law = arms[r], laws[r]
-            try:
-                if mode == "conventional":
-                    views = []
-                else:
-                    got = _cross_fields(query(P, arm.server_pairs), arm, speed_bounds(other, qs[other]))
-                    views = check_pairs(got, seen_range_m=law.influence_m, expected=arm.expected)
-                    views, _ = cross_views(views, age_s=act_delay_s, seen_range_m=law.influence_m, what="lockstep")
-                out = law.step(qs[r], views, PERIOD_S)
-                cmds[r] = (out.qdot, False, out.state)
-                ramps[r].sent(out.qdot)
-            except ProtectiveStop as exc:
-                law.reset()
-                qdot = ramps[r].next(PERIOD_S)
-                law.hold(qdot)
-                cmds[r] = (qdot, True, "protective_stop")
-                rec.stops.append((t, r, str(exc)))
+        cmds = {r: _step_arm(arms[r], laws[r], ramps[r], qs[r], mode, P, speed_bounds(o, qs[o]), query, act_delay_s,
+                             lambda why, r=r: rec.stops.append((t, r, why)))
+                for r, o in ((a0, b0), (b0, a0))}
         for r in names:
             qdot, stop, _ = cmds[r]
             plants[r].advance(t + act_delay_s)
@@ -138,6 +119,29 @@ def run_two_arms(arms: Mapping[str, CellArm], laws: Mapping[str, Any], plants: M
         place(plants[b0].q)
         rec.truth.append(np.asarray(truth.clearances(plants[a0].q), dtype=float))
     return rec
+
+
+def _step_arm(arm: CellArm, law: Any, ramp: Any, q: np.ndarray, mode: str, P: dict, speeds: Mapping[str, float],
+              query: Callable, act_delay_s: float, stopped: Callable[[str], None]) -> tuple[np.ndarray, bool, str]:
+    """One arm's law on this step's answer: (qdot, stop, state); a protective stop commands the stop ramp."""
+    from clearance.controller.late_answer import cross_views
+    from clearance.controller.trust import ProtectiveStop, check_pairs
+
+    try:
+        views = []
+        if mode != "conventional":
+            got = _cross_fields(query(P, arm.server_pairs), arm, speeds)
+            views = check_pairs(got, seen_range_m=law.influence_m, expected=arm.expected)
+            views, _ = cross_views(views, age_s=act_delay_s, seen_range_m=law.influence_m, what="lockstep")
+        out = law.step(q, views, PERIOD_S)
+        ramp.sent(out.qdot)
+        return out.qdot, False, out.state
+    except ProtectiveStop as exc:
+        law.reset()
+        qdot = ramp.next(PERIOD_S)
+        law.hold(qdot)
+        stopped(str(exc))
+        return qdot, True, "protective_stop"
 
 
 def summary(rec: TwoArmRecord, goals: Mapping[str, Sequence[float]], margins_m: Mapping[str, float]) -> dict:
