@@ -124,24 +124,27 @@ def link_speed_bounds(tree: Any, q: Any, spheres: Mapping[str, tuple[np.ndarray,
     URDF's velocity limits (inf where a joint has none: the bound is inf). Exact at ``q``; the controller
     adds how much the levers can grow while the state ages.
     """
+    names = list(spheres)
+    if not names:
+        return {}
     F = tree.link_frames(q)
     v_max = np.abs(np.asarray(tree.velocity_max, dtype=np.float64))
-    out: dict[str, float] = {}
-    for link, (c_local, r) in spheres.items():
-        i = tree.link_index(link)
-        k = tree._ancestors[i]
-        if not len(k):
-            out[link] = 0.0
-            continue
-        c = F[i, :3, :3] @ c_local + F[i, :3, 3]
-        a = np.einsum("kij,kj->ki", F[k, :3, :3], tree.axis[k]) * tree.multiplier[k, None]  # the joint axes, world
-        rev = tree._revolute[k, None]
-        Jc_cols = np.where(rev, np.cross(a, c - F[k, :3, 3]), a)
-        om_cols = np.where(rev, a, 0.0)
-        Jc, om = np.zeros((3, tree.dof)), np.zeros((3, tree.dof))  # summed per actuated joint (a mimic and its source)
-        np.add.at(Jc.T, tree.q_index[k], Jc_cols)
-        np.add.at(om.T, tree.q_index[k], om_cols)
-        lever = np.linalg.norm(Jc, axis=0) + np.linalg.norm(om, axis=0) * r
-        moving = lever > 0.0
-        out[link] = float(np.sum(v_max[moving] * lever[moving]))
-    return out
+    n, idx = len(F), [tree.link_index(link) for link in names]
+    M = np.zeros((len(names), n))  # M[l, k] = 1: the joint of tree link k moves link l (its ancestors)
+    for row, i in enumerate(idx):
+        M[row, tree._ancestors[i]] = 1.0
+    act = np.flatnonzero(tree.q_index >= 0)
+    S = np.zeros((n, tree.dof))  # S[k, j] = 1: tree link k's joint is (or mimics) actuated joint j
+    S[act, tree.q_index[act]] = 1.0
+    a = np.einsum("kij,kj->ki", F[:, :3, :3], tree.axis) * tree.multiplier[:, None]  # every joint axis, world
+    c = np.einsum("lij,lj->li", F[idx, :3, :3], np.array([spheres[m][0] for m in names], dtype=np.float64)) \
+        + F[idx, :3, 3]  # the spheres' centres, world (L, 3)
+    rev = tree._revolute[None, :, None]
+    lin = np.where(rev, np.cross(a[None, :, :], c[:, None, :] - F[None, :, :3, 3]), a[None, :, :])  # (L, n, 3)
+    ang = np.where(rev, a[None, :, :], 0.0)
+    Jc = np.einsum("lk,lkx,kj->lxj", M, lin, S)  # summed per actuated joint (a mimic and its source)
+    om = np.einsum("lk,lkx,kj->lxj", M, ang, S)
+    r = np.array([spheres[m][1] for m in names], dtype=np.float64)
+    lever = np.linalg.norm(Jc, axis=1) + np.linalg.norm(om, axis=1) * r[:, None]  # (L, dof)
+    speed = np.where(lever > 0.0, v_max[None, :] * np.where(lever > 0.0, lever, 1.0), 0.0).sum(axis=1)
+    return dict(zip(names, speed.tolist()))
