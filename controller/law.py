@@ -157,8 +157,10 @@ def features_for(mode: str) -> Features:
     """The features a mode runs with (cbf: the full nominal; its repulsion is the filter)."""
     if mode == MODE_PAPER:
         return Features.paper()
-    if mode in (MODE_CONVENTIONAL, MODE_SERVO_HALT):
+    if mode == MODE_CONVENTIONAL:
         return Features.conventional()
+    if mode == MODE_SERVO_HALT:  # its hard stop at each pair's own safety distance (an arm's are 3-5 cm)
+        return Features.conventional().with_(pair_margins=True)
     if mode in (MODE_AVOID, MODE_CBF):
         return Features()
     raise ValueError(f"law mode: expected one of {MODES}, got {mode!r}")

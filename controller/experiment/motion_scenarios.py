@@ -110,11 +110,13 @@ class MotionRecord:
 def run_motion(plant: Any, kin: Any, law: Any, goal: Sequence[float] | None, mode: str,
                query: Callable[[dict], Sequence[Any]], poses: Callable[[np.ndarray], dict], movers: Sequence[Mover],
                truth: Any, move: Callable[[str, np.ndarray], None], *, duration_s: float, act_delay_s: float = 0.002,
-               settle_s: float = 0.0, fallback: Any = None) -> MotionRecord:
+               settle_s: float = 0.0, fallback: Any = None, twist_m_s: Sequence[float] | None = None) -> MotionRecord:
     """Run the scenario for duration_s from the plant's state: the law towards ``goal`` in ``mode``; every step
     the movers placed (request and truth), the query, the law, the command. settle_s: steps before t = 0 (the
     movers at their start) for the robot to reach and hold its goal. fallback : a controller.fallback.Fallback
-    (told the goal, asked for each step's goal, shown each step's state, as the loop does), or None."""
+    (told the goal, asked for each step's goal, shown each step's state, as the loop does), or None.
+    twist_m_s : (3,) an operator's TCP velocity, world frame, re-sent every step from t = 0 in place of the goal
+    (teleoperation, ControlLaw.set_twist; ``goal`` then holds the robot during settle_s), or None."""
     from clearance.controller.stopping import StopRamp
     from clearance.controller.trust import ProtectiveStop
 
@@ -136,6 +138,8 @@ def run_motion(plant: Any, kin: Any, law: Any, goal: Sequence[float] | None, mod
         pairs = with_obstacle_speeds(query(P), speeds)
         t0 = time.perf_counter()
         _fallback_goal(fallback, law)
+        if twist_m_s is not None and t > -1e-9:
+            law.set_twist(twist_m_s, mode=mode)
         try:
             out = law.step(q, pairs, PERIOD_S)
             qdot, stop, state = out.qdot, False, out.state
