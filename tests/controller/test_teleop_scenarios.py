@@ -16,14 +16,14 @@ import fcl
 import numpy as np
 import pytest
 
+from clearance.controller.arm_scene import cloud_poses, load_arm, resolve_scene
 from clearance.controller.experiment.motion_scenarios import Mover, run_motion
 from clearance.controller.experiment.teleop_scenarios import straight_line_reach_m, teleop_figures
-from clearance.controller.arm_scene import cloud_poses, load_arm, resolve_scene
 from clearance.controller.law import ControlLaw, Gains, arm_gains, solve_tcp_ik
 from clearance.controller.robot import as_kinematics
-from clearance.controller.sim.groundtruth import ENVIRONMENT, GroundTruth, Solid, box_and_floor
 from clearance.controller.sim.arm_joints import KinematicArm
 from clearance.controller.sim.arm_truth import arm_truth
+from clearance.controller.sim.groundtruth import ENVIRONMENT, GroundTruth, Solid, box_and_floor
 from clearance.controller.sim.hydraulics import HydraulicCrane
 from clearance.server.engine import DistanceEngine
 from clearance.server.model.scenario import BoxObstacle
@@ -133,12 +133,20 @@ def arm_run(push, mode):
                                _reach(kin, push, q0, truth, margins))
 
 
-@functools.lru_cache(maxsize=None)
-def figures(robot, scenario, mode):
-    """One run's figures, once per session (the table reads the same runs as the tests)."""
+@functools.cache
+def run(robot, scenario, mode):
+    """One run (record, figures), once per session (the table and the picture read the same runs as the tests)."""
     if robot == "crane":
-        return crane_run(CRANE_PUSHES[scenario], mode)[1]
-    return arm_run(ARM_PUSHES[scenario], mode)[1]
+        return crane_run(CRANE_PUSHES[scenario], mode)
+    return arm_run(ARM_PUSHES[scenario], mode)
+
+
+def figures(robot, scenario, mode):
+    return run(robot, scenario, mode)[1]
+
+
+def push_of(robot, scenario):
+    return (CRANE_PUSHES if robot == "crane" else ARM_PUSHES)[scenario]
 
 
 CASES = [(r, s) for r in ("crane", "iiwa") for s in ("past", "wall", "corner")]
