@@ -30,7 +30,13 @@ HASHES = {
     "std_msgs/msg/Float64MultiArray": "RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f",
     "trajectory_msgs/msg/JointTrajectory": "RIHS01_179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e",
     "geometry_msgs/msg/PointStamped": "RIHS01_4c0296af86e01e562e9e0405d138a01537247580076c58ea38d7923ac1045897",
+    "geometry_msgs/msg/TwistStamped": "RIHS01_5f0fcd4f81d5d06ad9b4c4c63e3ea51b82d6ae4d0558f1d475229b1121db6f64",
+    # (no capture of a live system at hand: rosbags' RIHS01 of control_msgs' definition, EXTRA_MSGS below)
+    "control_msgs/msg/JointJog": "RIHS01_ba249455a20f70168a1acb7bf43b776b72ff1f7eb5fc4cfea443f749e963c6e7",
 }
+#: Definitions of types outside rosbags' core ROS 2 store (control_msgs/msg/JointJog, ros-controls/control_msgs).
+EXTRA_MSGS = {"control_msgs/msg/JointJog": "std_msgs/Header header\nstring[] joint_names\nfloat64[] displacements\n"
+                                           "float64[] velocities\nfloat64 duration\n"}
 _SEP = "=" * 80 + "\n"
 _peer: "SdkPeer | None" = None
 _lock = threading.Lock()
@@ -48,6 +54,11 @@ def write_msg_files(out: Path, types: list[str]) -> None:
 
     ts = get_typestore(Stores.ROS2_KILTED)
     for t in types:
+        if t in EXTRA_MSGS:  # (its std_msgs/Header comes with the core types that use it)
+            pkg, _, msg = t.split("/")
+            (out / pkg / "msg").mkdir(parents=True, exist_ok=True)
+            (out / pkg / "msg" / f"{msg}.msg").write_text(EXTRA_MSGS[t])
+            continue
         text, _ = ts.generate_msgdef(t, ros_version=2)
         blocks = text.split(_SEP)
         names = [t] + [b.split("\n", 1)[0].removeprefix("MSG: ") for b in blocks[1:]]

@@ -11,6 +11,14 @@ In (ROS 2 -> controller):
   twice is dropped and logged once per cause.
 - ``geometry_msgs/msg/PointStamped`` on ``--goal-topic``: the TCP goal in ``--world-frame`` (frame_id that or
   empty), put as the controller's ``goal`` (mode ``--goal-mode``).
+- teleoperation, MoveIt Servo's message types (so a joystick pipeline made for Servo plugs in):
+  ``geometry_msgs/msg/TwistStamped`` on ``--twist-topic`` (in ``--world-frame``, or empty), put as the controller's
+  ``twist`` (linear m/s, angular rad/s); ``control_msgs/msg/JointJog`` on ``--jog-topic``, one joint by its ROS
+  name with one velocity (rad/s, m/s; ``--joint-name`` renames), put as its ``jog``. Both dated by their header
+  stamp as the joint states are (the controller's ``--command-timeout-s`` counts from it), in ``--teleop-mode``.
+  A NaN, another frame, a jog naming a joint the robot has not, or more than one joint, or displacements
+  instead of velocities: dropped and logged once per cause (the controller holds the robot when its command
+  goes stale).
 
 Out (controller -> ROS 2):
 - the controller's ``command``, on ``--command-topic``, as ``std_msgs/msg/Float64MultiArray`` of joint velocities
@@ -58,6 +66,15 @@ COMMAND_TYPES = (VELOCITY, TRAJECTORY)
 FLOAT64_MULTI_ARRAY = "std_msgs/msg/Float64MultiArray"
 JOINT_TRAJECTORY = "trajectory_msgs/msg/JointTrajectory"
 POINT_STAMPED = "geometry_msgs/msg/PointStamped"
+TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
+JOINT_JOG = "control_msgs/msg/JointJog"
+#: control_msgs/msg/JointJog (ros-controls/control_msgs), not among rosbags' core ROS 2 types: registered from this.
+JOINT_JOG_MSG = """std_msgs/Header header
+string[] joint_names
+float64[] displacements
+float64[] velocities
+float64 duration
+"""
 ROS_TYPE_OF = {VELOCITY: FLOAT64_MULTI_ARRAY, TRAJECTORY: JOINT_TRAJECTORY}
 #: Controller states -> DiagnosticStatus levels (a stop is an ERROR, a detour a WARN).
 STATE_LEVELS = {"idle": rmsg.OK, "moving": rmsg.OK, "reached": rmsg.OK, "stalled": rmsg.WARN,
@@ -293,7 +310,7 @@ class ControlBridge(Lifecycle):
         self._relearn = threading.Event()  # the pair names are to be asked of the server
         self._relearn.set()
         self.nearest: tuple[str, float] | None = None
-        self.counts = {"joint_states_in": 0, "goals_in": 0, "status_in": 0}
+        self.counts = {"joint_states_in": 0, "goals_in": 0, "status_in": 0, "twists_in": 0, "jogs_in": 0}
         self.hop_s: deque = deque(maxlen=10_000)  # controller command stamp -> its ROS message put, seconds
 
     def startup(self) -> None:
@@ -354,7 +371,9 @@ class ControlBridge(Lifecycle):
         mismatch = lambda what: self.causes.report("type_hash", what)  # noqa: E731
         self.pub_state = self.session.declare_publisher(self._key(c.STATE))
         self.pub_goal = self.session.declare_publisher(self._key(c.GOAL))
-        self._declared += [self.pub_state, self.pub_goal]
+        self.pub_twist = self.session.declare_publisher(self._key(c.TWIST))
+        self.pub_jog = self.session.declare_publisher(self._key(c.JOG))
+        self._declared += [self.pub_state, self.pub_goal, self.pub_twist, self.pub_jog]
         for leaf, cb in ((c.COMMAND, self._on_command), (c.STATUS, self._on_status), (c.TELEMETRY, self._on_telemetry)):
             self._declared.append(self.session.declare_subscriber(self._key(leaf), cb))
         self.cmd_pub = node.publisher(a.command_topic, ROS_TYPE_OF[a.command_type], depth=1)
@@ -362,6 +381,11 @@ class ControlBridge(Lifecycle):
         node.subscription(a.joint_topic, rmsg.JOINT_STATE, self._on_joint_state, on_type_mismatch=mismatch)
         if a.goal_topic:
             node.subscription(a.goal_topic, POINT_STAMPED, self._on_goal, on_type_mismatch=mismatch)
+        if a.twist_topic:
+            node.subscription(a.twist_topic, TWIST_STAMPED, self._on_twist, on_type_mismatch=mismatch)
+        if a.jog_topic:
+            register_joint_jog(node.types)
+            node.subscription(a.jog_topic, JOINT_JOG, self._on_jog, on_type_mismatch=mismatch)
 
     def _send(self, msg: Any) -> None:
         with self._send_lock:
@@ -408,6 +432,57 @@ class ControlBridge(Lifecycle):
             return self.causes.report("goal_invalid", f"{a.goal_topic}: {exc}")
         self.counts["goals_in"] += 1
         self.pub_goal.put(goal.encode())
+
+    def _stamp_s(self, hdr: Any, now_mono: float, now_ns: int) -> float:
+        """A ROS header's stamp on this machine's monotonic clock (as the joint states': 0 counts from receipt)."""
+        stamp_ns = int(hdr.stamp.sec) * 1_000_000_000 + int(hdr.stamp.nanosec)
+        if self.args.state_stamp != "header" or stamp_ns <= 0:
+            return now_mono
+        return now_mono - max(0.0, (now_ns - stamp_ns) * 1e-9)
+
+    def _on_twist(self, raw: bytes, info: Any) -> None:
+        from clearance.proto import control as c
+
+        a, now_mono, now_ns = self.args, time.monotonic(), time.time_ns()
+        try:
+            msg = self.node.decode(raw, TWIST_STAMPED)
+        except Exception as exc:
+            return self.causes.report("twist_cdr", f"{a.twist_topic}: undecodable TwistStamped ({exc})")
+        if msg.header.frame_id not in ("", a.world_frame):
+            return self.causes.report("twist_frame", f"{a.twist_topic}: expected a twist in frame {a.world_frame!r} "
+                                                     f"(or ''), got frame_id {msg.header.frame_id!r}")
+        lin, ang = msg.twist.linear, msg.twist.angular
+        try:
+            twist = c.Twist(self._stamp_s(msg.header, now_mono, now_ns), (float(lin.x), float(lin.y), float(lin.z)),
+                            (float(ang.x), float(ang.y), float(ang.z)), mode=a.teleop_mode, leg=a.goal_leg)
+        except InvalidInput as exc:
+            return self.causes.report("twist_invalid", f"{a.twist_topic}: {exc}")
+        self.counts["twists_in"] += 1
+        self.pub_twist.put(twist.encode())
+
+    def _on_jog(self, raw: bytes, info: Any) -> None:
+        from clearance.proto import control as c
+
+        a, now_mono, now_ns = self.args, time.monotonic(), time.time_ns()
+        try:
+            msg = self.node.decode(raw, JOINT_JOG)
+        except Exception as exc:
+            return self.causes.report("jog_cdr", f"{a.jog_topic}: undecodable JointJog ({exc})")
+        names, v = list(msg.joint_names), list(msg.velocities)
+        if len(names) != 1 or len(v) != 1:
+            return self.causes.report("jog_shape", f"{a.jog_topic}: expected one joint with one velocity, got joints "
+                                                   f"{names} and velocities {v} (displacements are not taken)")
+        joint = self.order.map.rename.get(names[0], names[0])
+        if joint not in self.order.model_joints:
+            return self.causes.report("jog_joint", f"{a.jog_topic}: expected a joint of {list(self.order.driver_joints)}"
+                                                   f", got {names[0]!r}")
+        try:
+            jog = c.Jog(self._stamp_s(msg.header, now_mono, now_ns), joint, float(v[0]), mode=a.teleop_mode,
+                        leg=a.goal_leg)
+        except InvalidInput as exc:
+            return self.causes.report("jog_invalid", f"{a.jog_topic}: {exc}")
+        self.counts["jogs_in"] += 1
+        self.pub_jog.put(jog.encode())
 
     def _on_command(self, sample: Any) -> None:
         from clearance.proto import control as c
@@ -522,6 +597,15 @@ class ControlBridge(Lifecycle):
 
 
 # ------------------------------------------------------------------ helpers
+def register_joint_jog(types: Any) -> None:
+    """control_msgs/msg/JointJog into a rosbags typestore (its CDR and RIHS01 hash from the definition)."""
+    if JOINT_JOG in types.fielddefs:
+        return
+    from rosbags.typesys import get_types_from_msg
+
+    types.register(get_types_from_msg(JOINT_JOG_MSG, JOINT_JOG))
+
+
 def check_positive(v: float, flag: str) -> None:
     if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
         raise InvalidInput(f"{flag}: expected a number > 0, got {v}")
@@ -545,6 +629,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--joint-topic", default="/joint_states", help="sensor_msgs/msg/JointState in (the robot's joints)")
     t.add_argument("--goal-topic", default="/clearance/goal",
                    help="geometry_msgs/msg/PointStamped TCP goals in ('' for none)")
+    t.add_argument("--twist-topic", default="/servo_node/delta_twist_cmds",
+                   help="geometry_msgs/msg/TwistStamped teleoperation in (Servo's topic; '' for none)")
+    t.add_argument("--jog-topic", default="/servo_node/delta_joint_cmds",
+                   help="control_msgs/msg/JointJog teleoperation in, one joint (Servo's topic; '' for none)")
     t.add_argument("--command-topic", default=None,
                    help="the driver's command topic (default /forward_velocity_controller/commands for velocity, "
                         "/joint_trajectory_controller/joint_trajectory for trajectory)")
@@ -577,7 +665,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--scene", default=None, help="the scene file with the robot's model (default: the paper scene)")
     g.add_argument("--world-frame", default="world", help="the goals' frame_id (empty is taken as it too)")
     g.add_argument("--goal-mode", choices=MODES, default=MODE_AVOID, help="the mode of the goals put to the controller")
-    g.add_argument("--goal-leg", default="ros2", help="the leg label of the goals (echoed in status)")
+    g.add_argument("--goal-leg", default="ros2", help="the leg label of the goals and teleoperation (echoed in status)")
+    g.add_argument("--teleop-mode", choices=("",) + tuple(MODES), default="",
+                   help="the law of the twists and jogs put to the controller ('': the controller's --law)")
     add_graph_arguments(parser, node_default="clearance_control")
     parser.add_argument("--stats-out", metavar="FILE", default=None, help="write the counters here at exit")
     add_realtime_argument(parser)

@@ -36,6 +36,7 @@ Q = (0.1, 0.25, -1.0, 0.3)  # model order
 JS, PS = "sensor_msgs/msg/JointState", "geometry_msgs/msg/PointStamped"
 F64, JT = "std_msgs/msg/Float64MultiArray", "trajectory_msgs/msg/JointTrajectory"
 DA = "diagnostic_msgs/msg/DiagnosticArray"
+TS, JJ = "geometry_msgs/msg/TwistStamped", "control_msgs/msg/JointJog"
 LEAD_S = 0.05
 
 
@@ -93,12 +94,14 @@ class Controller:
 
     def __init__(self, session, scene: str) -> None:
         key = lambda leaf: c.crane_key(scene, "crane", leaf)  # noqa: E731
-        self.states, self.goals = Stream(), Stream()
+        self.states, self.goals, self.twists, self.jogs = Stream(), Stream(), Stream(), Stream()
         self.pub_cmd, self.pub_status, self.pub_tel = (session.declare_publisher(key(x))
                                                        for x in (c.COMMAND, c.STATUS, c.TELEMETRY))
         self.subs = [
             session.declare_subscriber(key(c.STATE), lambda s: self.states(c.JointState.decode(s.payload.to_bytes()))),
-            session.declare_subscriber(key(c.GOAL), lambda s: self.goals(c.Goal.decode(s.payload.to_bytes())))]
+            session.declare_subscriber(key(c.GOAL), lambda s: self.goals(c.Goal.decode(s.payload.to_bytes()))),
+            session.declare_subscriber(key(c.TWIST), lambda s: self.twists(c.Twist.decode(s.payload.to_bytes()))),
+            session.declare_subscriber(key(c.JOG), lambda s: self.jogs(c.Jog.decode(s.payload.to_bytes())))]
         self.seq = 0
 
     def command(self, qdot, stop=False) -> float:
@@ -130,16 +133,19 @@ def loop(tmp_path_factory):
            peer.subscriber("/itest/ctl/status", DA, status, "itest_ctl_monitor")]
     js_pub = peer.publisher("/itest/ctl/joint_states", JS, "itest_ctl_joints")
     goal_pub = peer.publisher("/itest/ctl/goal", PS, "itest_ctl_goal")
+    twist_pub = peer.publisher("/itest/ctl/twist", TS, "itest_ctl_joystick")
+    jog_pub = peer.publisher("/itest/ctl/jog", JJ, "itest_ctl_jog")
     common = ("--joint-topic", "/itest/ctl/joint_states", "--goal-topic", "/itest/ctl/goal")
     bv = Bridge(tmp / "velocity.log", ctl_ep, "itestctl", *common, "--command-topic", "/itest/ctl/velocity",
+                "--twist-topic", "/itest/ctl/twist", "--jog-topic", "/itest/ctl/jog",
                 "--status-topic", "/itest/ctl/status", "--joint-names", ",".join(DRIVER_V),
                 "--command-timeout-s", "0.3")
     bt = Bridge(tmp / "trajectory.log", ctl_ep, "itestctl2", *common, "--command-type", "trajectory",
                 "--command-topic", "/itest/ctl/trajectory", "--status-topic", "/itest/ctl/status2",
                 "--joint-names", ",".join(DRIVER_T), "--trajectory-lead-s", str(LEAD_S),
-                "--command-timeout-s", "0.3")
+                "--command-timeout-s", "0.3", "--twist-topic", "", "--jog-topic", "")
     world = dict(T=T, ctl_v=ctl_v, ctl_t=ctl_t, cmd_v=cmd_v, cmd_t=cmd_t, status=status, js_pub=js_pub,
-                 goal_pub=goal_pub, bv=bv, bt=bt)
+                 goal_pub=goal_pub, twist_pub=twist_pub, jog_pub=jog_pub, bv=bv, bt=bt)
     stop = threading.Event()
 
     def joints():  # the robot's joint-state publisher, 50 Hz, names in an order of its own plus another robot's
@@ -153,7 +159,7 @@ def loop(tmp_path_factory):
     yield world
     stop.set()
     world["joints_on"].join(5)
-    for e in (*sdk, js_pub, goal_pub):
+    for e in (*sdk, js_pub, goal_pub, twist_pub, jog_pub):
         e.close()
     for b in (bv, bt):
         if b.proc.poll() is None:
@@ -253,6 +259,57 @@ def test_a_goal_point_becomes_the_controllers_goal(loop):
     assert goals[0][1].p_world == (3.0, -0.5, 1.25) and goals[0][1].mode == c.MODE_AVOID
 
 
+def twist_stamped(T, linear, angular=(0.0, 0.0, 0.0), frame_id="world", t_ns=None):
+    V = T["geometry_msgs/msg/Vector3"]
+    return T[TS](header=header(T, frame_id, t_ns), twist=T["geometry_msgs/msg/Twist"](
+        linear=V(x=linear[0], y=linear[1], z=linear[2]), angular=V(x=angular[0], y=angular[1], z=angular[2])))
+
+
+def joint_jog(T, names, velocities, displacements=()):
+    return T[JJ](header=header(T), joint_names=list(names), displacements=np.asarray(displacements, float),
+                 velocities=np.asarray(velocities, float), duration=0.0)
+
+
+def test_servo_twists_and_joint_jogs_become_the_controllers_twist_and_jog(loop):
+    """TwistStamped and JointJog (MoveIt Servo's types) from the SDK: the controller's Twist / Jog, dated by the
+    header stamp (as old as the transit, never newer), a jog by its joint's name."""
+    T, ctl = loop["T"], loop["ctl_v"]
+    t0 = time.monotonic()
+    publish(loop["twist_pub"], twist_stamped(T, (0.1, -0.05, 0.02), (0.0, 0.0, 0.3)))
+    got = wait_until(lambda: ctl.twists.since(t0), 5, "the twist")
+    t_rx, tw = got[0]
+    assert tw.linear_m_s == (0.1, -0.05, 0.02) and tw.angular_rad_s == (0.0, 0.0, 0.3)
+    assert tw.frame == "world" and tw.mode == "" and 0.0 <= t_rx - tw.stamp_s < 0.5
+    publish(loop["twist_pub"], twist_stamped(T, (0.0, 0.1, 0.0), frame_id=""))  # empty frame_id: the world
+    wait_until(lambda: len(ctl.twists.since(t0)) >= 2, 5, "the second twist")
+    t_old = time.time_ns() - 200_000_000
+    publish(loop["twist_pub"], twist_stamped(T, (0.0, 0.2, 0.0), t_ns=t_old))  # 0.2 s old: its age goes along
+    t_rx, tw = wait_until(lambda: ctl.twists.since(t0)[2:], 5, "the old twist")[0]
+    assert 0.2 <= t_rx - tw.stamp_s < 0.5
+    publish(loop["jog_pub"], joint_jog(T, ["telescope"], [0.05]))
+    t_rx, jog = wait_until(lambda: ctl.jogs.since(t0), 5, "the jog")[0]
+    assert jog.joint == "telescope" and jog.velocity == 0.05 and 0.0 <= t_rx - jog.stamp_s < 0.5
+
+
+def test_bad_teleoperation_messages_are_dropped_and_logged_once(loop):
+    T, ctl = loop["T"], loop["ctl_v"]
+    t0 = time.monotonic()
+    for _ in range(3):
+        publish(loop["twist_pub"], twist_stamped(T, (math.nan, 0.0, 0.0)))
+        publish(loop["twist_pub"], twist_stamped(T, (0.1, 0.0, 0.0), frame_id="tool0"))
+        publish(loop["jog_pub"], joint_jog(T, ["elbow"], [0.1]))  # the crane has no such joint
+        publish(loop["jog_pub"], joint_jog(T, ["slew", "lift"], [0.1, 0.1]))  # one joint at a time
+        publish(loop["jog_pub"], joint_jog(T, ["slew"], [], [0.1]))  # a displacement, not a velocity
+        publish(loop["jog_pub"], joint_jog(T, ["slew"], [math.inf]))
+        time.sleep(0.05)
+    time.sleep(0.3)
+    assert not ctl.twists.since(t0) and not ctl.jogs.since(t0)
+    log = loop["bv"].log()
+    for cause in ("twist_invalid", "twist_frame", "jog_joint", "jog_shape", "jog_invalid"):
+        assert log.count(f"({cause};") == 1, (cause, log)
+    assert loop["bv"].proc.poll() is None
+
+
 def test_status_and_the_nearest_pair_go_out_as_diagnostics(loop):
     ctl = loop["ctl_v"]
     row = [math.nan] * len(c.TELEMETRY_FIELDS)
@@ -302,5 +359,7 @@ def test_the_bridges_stop_cleanly_with_their_counts(loop):
     assert stats["dropped_by_cause"]["joint_state_missing"] == 3
     assert stats["dropped_by_cause"]["joint_state_nonfinite"] == 6
     assert stats["stop_commands"] >= 1 and stats["timeouts"] >= 1 and stats["goals_in"] >= 1
+    assert stats["twists_in"] >= 3 and stats["jogs_in"] >= 1
+    assert stats["dropped_by_cause"]["jog_shape"] == 6 and stats["dropped_by_cause"]["twist_frame"] == 3
     stats = loop["bt"].stop()
     assert stats["commands_out"] >= 5 and stats["safe_out"] >= 3
