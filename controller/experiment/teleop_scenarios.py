@@ -44,7 +44,8 @@ def teleop_figures(rec: MotionRecord, start_tcp_m: Sequence[float], twist_m_s: S
     """The run's figures. start_tcp_m (3,): the TCP at t = 0; twist_m_s (3,): the command; along (3,): the unit
     direction the achieved motion is measured along (None: the twist's). achieved: the displacement along it over
     the twist's component along it times duration_s, or reachable_m where less (into a corner: as far as the
-    straight line keeps every safety distance, straight_line_reach_m). Adds summary()'s worst_over_margin, min_clearance_m, stops."""
+    straight line keeps every safety distance, straight_line_reach_m). Adds summary()'s worst_over_margin,
+    min_clearance_m, stops."""
     v = np.asarray(twist_m_s, dtype=float)
     u = v / np.linalg.norm(v) if along is None else np.asarray(along, dtype=float) / np.linalg.norm(along)
     asked_m = min(float(v @ u) * duration_s, reachable_m)

@@ -474,8 +474,8 @@ class ControlBridge(Lifecycle):
                                                    f"{names} and velocities {v} (displacements are not taken)")
         joint = self.order.map.rename.get(names[0], names[0])
         if joint not in self.order.model_joints:
-            return self.causes.report("jog_joint", f"{a.jog_topic}: expected a joint of {list(self.order.driver_joints)}"
-                                                   f", got {names[0]!r}")
+            return self.causes.report("jog_joint", f"{a.jog_topic}: expected a joint of "
+                                                   f"{list(self.order.driver_joints)}, got {names[0]!r}")
         try:
             jog = c.Jog(self._stamp_s(msg.header, now_mono, now_ns), joint, float(v[0]), mode=a.teleop_mode,
                         leg=a.goal_leg)

@@ -64,7 +64,7 @@ def test_twists_at_50_hz_move_the_tcp_and_it_comes_to_rest_when_they_stop(tmp_pa
         for p in procs[1:]:
             p.start()
         session = zenoh.open(zenoh_config(TransportConfig(listen=(), connect=tuple(ep.values())), role="client"))
-        key = lambda leaf: control.crane_key(SCENE, "crane", leaf)
+        key = lambda leaf: control.crane_key(SCENE, "crane", leaf)  # noqa: E731
         subs = [session.declare_subscriber(key(control.STATE), lambda s: states.append(
                     control.JointState.decode(s.payload.to_bytes()))),
                 session.declare_subscriber(key(control.STATUS), lambda s: statuses.append(
