@@ -50,12 +50,17 @@ def test_the_sdk_computes_the_same_type_hashes_from_its_definitions():
     sdk_peer()
     from zenoh_ros2_sdk.message_registry import get_registry
 
+    from clearance.server.ros2.control_bridge import register_joint_jog
+
     reg = get_registry()
+    stores = [typestore("kilted"), typestore("jazzy")]
+    for store in stores:  # control_msgs/msg/JointJog is not among rosbags' core types: the bridge registers it
+        register_joint_jog(store)
     for t, h in HASHES.items():
         definition = reg.get_msg_file_path(t).read_text()
         deps = load_dependencies_recursive(t, definition, reg)
         assert get_type_hash(t, msg_definition=definition, dependencies=deps) == h, t
-        assert typestore("kilted").hash_rihs01(t) == h == typestore("jazzy").hash_rihs01(t), t
+        assert stores[0].hash_rihs01(t) == h == stores[1].hash_rihs01(t), t
 
 
 def test_the_graph_sees_our_node_its_topics_types_and_qos(session):
