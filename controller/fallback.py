@@ -103,10 +103,15 @@ class Fallback:
         self._time_scale = 1.0
         self._out: Goal | None = None
         self._logs: list[tuple[int, str]] = []
+        self._enabled, self._first = enabled, plan_first  # this goal's (new_goal: the goal's fallback, if it says)
 
     def new_goal(self, goal: Goal) -> None:
-        """A goal from outside: the law alone again, the plan count reset."""
+        """A goal from outside: the law alone again, the plan count reset; the goal's ``fallback`` ("stall",
+        "first", "off") in place of the controller's (``enabled``, ``plan_first``) for this goal, "" keeps them."""
         self.user = goal if len(goal.p_world) == 3 else None
+        policy = getattr(goal, "fallback", "")
+        self._enabled = (self.enabled if not policy else policy != "off") and self.planner is not None
+        self._first = self.plan_first if not policy else policy == "first"
         self.phase, self.reason, self.vias, self.plans, self._out, self._backing = OFF, "", [], 0, None, None
 
     def goal_for_cycle(self) -> Goal | None:
@@ -133,7 +138,7 @@ class Fallback:
     def observe(self, state: str, q: Sequence[float], p_tcp: Sequence[float], dt_s: float = 0.01) -> None:
         """One decision seen: the law's (or the stop's) ``state``, the joints q (dof,) and TCP p_tcp (3,);
         dt_s : the control period (the back-off's clock)."""
-        if self.user is None or not self.enabled:
+        if self.user is None or not self._enabled:
             return
         if self.phase == PLANNING:
             self._poll(q, p_tcp)
@@ -143,7 +148,7 @@ class Fallback:
             self._back(state, q, p_tcp, dt_s)
         elif self.phase == FOLLOWING:
             self._follow(state, q, p_tcp)
-        elif self.phase == OFF and self.plan_first and self.plans == 0:
+        elif self.phase == OFF and self._first and self.plans == 0:
             self._ask(q, "the goal is behind an obstacle")
         elif self.phase == OFF and state == STALLED:
             self._back_off(q, p_tcp, "the law stalled")
@@ -206,6 +211,10 @@ class Fallback:
         self._logs.append((logging.INFO, (f"fallback: plan {self.plans} in {res.elapsed_s:.2f} s ({rep.planner}, "
                                           f"{len(rep.waypoints_q)} via joints, {rep.duration_s:.1f} s): following "
                                           f"{len(self.vias)} TCP via points to {self._goal_text()}")))
+        # the plan's TCP via points in full, for whoever follows the log (the demo's report draws them)
+        vias = [[round(float(x), 4) for x in v] for v in self.vias]
+        said = f"fallback: plan {self.plans} TCP via points of leg {self.user.leg!r} (world, m): {vias}"
+        self._logs.append((logging.INFO, said))
         self._send()
 
     def _follow(self, state: str, q: Sequence[float], p_tcp: Sequence[float]) -> None:

@@ -102,6 +102,8 @@ class ControlConfig:
     fallback : "stall": when the law stalls, a plan from the server followed as via points
     (controller.fallback); "first": every goal planned for before the law moves; "off": the law alone.
     plan_time_limit_s : the plan's budget on the server (the request waits 30 s more: the server's plan worker loads the scene with its first plan; the robot holds meanwhile).
+    plan_planner : the fallback's planner (proto.messages.PLANNERS: rrt_connect stops at its first path; bitstar,
+    rrtstar shorten it for all of the budget).
     """
 
     scene_path: str | None = None
@@ -123,6 +125,7 @@ class ControlConfig:
     cloud_period_s: float = 0.1
     fallback: str = "stall"
     plan_time_limit_s: float = 2.0
+    plan_planner: str = "rrt_connect"
     transport: TransportConfig = field(default_factory=TransportConfig)
 
 
@@ -340,7 +343,8 @@ class Controller(Lifecycle):
 
         def plan_q(q_start: Any, q_goal: Any, time_scale: float) -> Any:
             budget_s = cfg.plan_time_limit_s * time_scale
-            return self.client.plan(cfg.robot, q_start, q_goal, time_limit_s=budget_s, timeout_s=budget_s + 30.0)
+            return self.client.plan(cfg.robot, q_start, q_goal, planner=cfg.plan_planner, time_limit_s=budget_s,
+                                    timeout_s=budget_s + 30.0)
 
         planner = ThreadPlanner(plan_function(self.model, plan_q), cfg.plan_time_limit_s + 31.0, time.monotonic,
                                 budget_s=cfg.plan_time_limit_s)
@@ -625,6 +629,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "first: plan every goal before moving; off: the law alone (default stall)")
     parser.add_argument("--plan-time-limit-s", type=float, default=2.0,
                         help="the fallback's planning budget on the server (default 2.0 s)")
+    parser.add_argument("--plan-planner", choices=("rrt_connect", "bitstar", "rrtstar"), default="rrt_connect",
+                        help="the fallback's planner: rrt_connect (its first path, shortcut), bitstar or rrtstar "
+                             "(shorter paths, all of the budget); default rrt_connect")
     parser.add_argument("--goal", help="initial TCP goal x,y,z (metres, world frame); else wait for one on Zenoh")
     parser.add_argument("--law", choices=("avoid", "cbf", "paper", "conventional", "servo-halt"), default="avoid",
                         help="law of the --goal and of a twist or jog naming none: avoid (the full APF law), cbf (the "
@@ -662,6 +669,7 @@ def config_from_args(args: argparse.Namespace) -> ControlConfig:
                          late_answers=args.late_answers == "on",
                          resume_after=args.resume_after, cloud_period_s=args.cloud_period_s,
                          fallback=args.fallback, plan_time_limit_s=args.plan_time_limit_s,
+                         plan_planner=args.plan_planner,
                          goal=goal, mode=args.law, record_path=args.record, law_overrides=tuple(overrides),
                          transport=TransportConfig.from_args(args), realtime=args.realtime)
 

@@ -49,6 +49,8 @@ MODE_PAPER = "paper"
 MODE_CBF = "cbf"
 #: MoveIt Servo's collision behaviour, the teleoperation baseline: slowed to a halt near obstacles, no steering.
 MODE_SERVO_HALT = "servo-halt"
+#: A goal's fallback (Goal.fallback): "" the controller's --fallback, else as --fallback says.
+FALLBACKS = ("", "stall", "first", "off")
 MODES = (MODE_AVOID, MODE_CONVENTIONAL, MODE_PAPER, MODE_CBF, MODE_SERVO_HALT)
 
 #: Controller states reported in Status.state.
@@ -125,17 +127,22 @@ class Goal(Message, frozen=True):
 
     mode : one of MODES. leg : a free label echoed in status
     and telemetry (the demo's leg name). An empty p_world cancels (hold still).
+    fallback : one of FALLBACKS, for this goal: "" the controller's ``--fallback``; "stall" a plan when the
+    law stalls; "first" a plan before the law moves (a goal known to be behind an obstacle); "off" the law alone.
     """
 
     p_world: tuple[float, ...]
     mode: str = MODE_AVOID
     leg: str = ""
+    fallback: str = ""
 
     def __post_init__(self) -> None:
         if len(self.p_world) not in (0, 3) or not all(math.isfinite(x) for x in self.p_world):
             raise InvalidInput(f"p_world: expected 3 finite numbers (or none to cancel), got {list(self.p_world)}")
         if self.mode not in MODES:
             raise InvalidInput(f"mode: expected one of {MODES}, got {self.mode!r}")
+        if self.fallback not in FALLBACKS:
+            raise InvalidInput(f"fallback: expected one of {FALLBACKS}, got {self.fallback!r}")
 
 
 def _teleop_common(version: int, stamp_s: float, mode: str) -> None:

@@ -190,3 +190,33 @@ def test_the_fallback_plans_past_the_wall_and_the_law_reaches_the_goal():
     i0 = rec.state.index("planning")
     stall_min = float(np.min(np.asarray(rec.truth)[:i0]))
     assert float(np.min(np.asarray(rec.truth)[i0:])) >= stall_min - 1e-3  # the plan goes no nearer than the stall
+
+
+def test_a_goal_s_own_fallback_overrides_the_controller_s():
+    """Goal.fallback: "first" plans at once on a controller whose fallback waits for a stall, "off" leaves a stall
+    the law's, "" keeps the controller's; a plan's log says its time, its via points in full (the demo's report
+    reads them back: base.trap.plans_of_log); an unknown fallback is refused at the boundary."""
+    from clearance.controller.experiment.base.trap import plans_of_log
+    from clearance.proto.errors import InvalidInput
+
+    eng, _ = trap()
+    q0 = solve_tcp_ik(MODEL, START, (MODEL.lower + MODEL.upper) / 2)
+    fb = Fallback(InlinePlanner(in_process_planner(eng)))  # the controller's default: a plan on a stall
+    fb.new_goal(Goal(GOAL, "cbf", "trap-forward", "first"))
+    fb.observe("moving", q0, START)
+    assert fb.phase == PLANNING
+    fb.observe("moving", q0, START)
+    assert fb.phase == FOLLOWING and fb.goal_for_cycle().mode == "cbf", fb.reason
+    said = "\n".join(m for _, m in fb.logs())
+    (plan,) = plans_of_log(said, "trap-forward")
+    assert plan["via_points_count"] == len(fb.vias) == len(plan["via_points"]) and plan["time_to_plan_s"] >= 0.0
+    assert np.allclose(plan["via_points"], np.round(fb.vias, 4)) and plans_of_log(said, "other") == []
+    fb.new_goal(Goal(GOAL, "avoid", "x", "off"))
+    fb.observe(STALLED, q0, START)
+    assert fb.phase == OFF and fb.status_state(STALLED) == STALLED
+    fb.new_goal(Goal(GOAL, "avoid", "x"))
+    fb.observe(STALLED, q0, START)
+    assert fb.phase == BACKING
+    assert Goal.decode(Goal(GOAL, "cbf", "t", "first").encode()).fallback == "first"
+    with pytest.raises(InvalidInput, match="fallback"):
+        Goal(GOAL, "avoid", "t", "sometimes")
