@@ -80,7 +80,7 @@ def check_report_page(out, m: dict, pictures: tuple[str, ...]) -> None:
     """report.md: the verdict, a row per leg, every criterion, the pictures by relative links to files there."""
     page = (out / "report.md").read_text()
     assert page.splitlines()[0].endswith(f"acceptance {'PASS' if m['acceptance']['pass'] else 'FAIL'}")
-    assert sum(x.startswith(("| avoid |", "| conventional |")) for x in page.splitlines()) == len(m["legs"])
+    assert sum(x.startswith(("| avoid |", "| conventional |", "| trap |")) for x in page.splitlines()) == len(m["legs"])
     for c in m["acceptance"]["criteria"]:
         assert c["criterion"] in page
     for name in pictures:
@@ -96,3 +96,28 @@ def software_misses(m: dict) -> int:
     if os.environ.get("CLEARANCE_STRICT_DEADLINES"):
         return by["deadline_misses"]
     return by["classes"]["late answer"] + by["classes"]["own work"]
+
+
+def check_trap(out, m: dict, goal_tol_m: float) -> None:
+    """The trap leg's figures (controller.experiment.base.trap): it reached the goal, kept >= 1.0 x the safety
+    distance on every pair of the trap's obstacles (true clearance from the recorded joints), planning and
+    following seen, a plan followed with its time to plan and via points; its criteria passed; trap.png and
+    the report's line on it."""
+    legs = {(x["controller"], x["leg"]): x for x in m["legs"]}
+    (leg,) = [x for (c, _), x in legs.items() if c == "trap"]
+    t = m["trap"]
+    assert leg["reached"] and leg["goal_error_m"] <= goal_tol_m, (leg["goal_error_m"], t)
+    assert leg["trap_pairs"] and all(leg["min_clearance_m"][p] is not None for p in leg["trap_pairs"]), leg
+    assert t["min_clearance_over_margin"] >= 1.0, t
+    assert t["min_clearance_over_margin"] == min(leg["min_clearance_over_margin"][p] for p in leg["trap_pairs"])
+    assert leg["contacts"]["count"] == 0, leg["contacts"]
+    assert {"planning", "following"} <= set(t["states_seen"]), t["states_seen"]
+    assert t["plans"] and 0.0 < t["time_to_plan_s"] < 30.0, t["plans"]
+    assert t["via_points_count"] >= 2 and len(t["plans"][-1]["via_points"]) == t["plans"][-1]["via_points_count"]
+    assert t["law"] == "cbf" and t["fallback"] == "first"
+    assert t["plans"][-1]["planner"] == "bitstar"  # the demos' --plan-planner reaches the server
+    for c in m["acceptance"]["criteria"]:
+        if c["criterion"].startswith("trap:"):
+            assert c["pass"], c
+    assert (out / "trap.png").stat().st_size > 10_000
+    assert "trap leg (cbf, fallback first): reached" in (out / "report.md").read_text()

@@ -18,9 +18,12 @@ demo, which records everything over Zenoh:
 3. **moving**: while the arm goes from the start to the goal, a second process
    (controller.experiment.intruder) puts a box's cloud at 10 Hz that slides into
    the arm's way, stays, and leaves: the arm keeps clear, waits or goes round,
-   and reaches the goal once the way is clear.
+   and reaches the goal once the way is clear;
+4. **trap** (a scene with ``[demo.trap]``): a wall put across the way between the start and the goal, where
+   the law alone stalls; the goal is planned for before the law moves (the server's plan, followed as TCP via
+   points by the cbf law): the arm reaches the goal over or round the wall.
 
-The pole and the moving box are clouds put at run time, so the simulator does
+The pole, the moving box and the trap's wall are clouds put at run time, so the simulator does
 not know them: their ground truth is computed afterwards from the recorded
 joints and their true geometry (the intruder's position is a function of time).
 
@@ -39,7 +42,14 @@ from typing import Any
 
 import numpy as np
 
-from clearance.controller.experiment.arm_plan import ELBOW_TCP_DEVIATION_M, INTRUDER, POLE, ArmPlan, plan_of
+from clearance.controller.experiment.arm_plan import (
+    ELBOW_TCP_DEVIATION_M,
+    INTRUDER,
+    POLE,
+    TRAP_WALL,
+    ArmPlan,
+    plan_of,
+)
 from clearance.controller.experiment.base.config import DemoConfig, say
 from clearance.controller.experiment.base.legs import Ends, LegRun, run_leg
 from clearance.controller.experiment.base.processes import (
@@ -51,6 +61,7 @@ from clearance.controller.experiment.base.processes import (
 )
 from clearance.controller.experiment.base.recording import Recorder, recording_arrays, save_recording, subscribe
 from clearance.controller.experiment.base.summary import write_metrics
+from clearance.controller.experiment.base.trap import TRAP_PLAN_ARGS
 
 __all__ = ["ELBOW_TCP_DEVIATION_M", "INTRUDER", "POLE", "ArmPlan", "check_server_model", "is_arm_scene", "plan_of",
            "run_arm_demo"]
@@ -129,7 +140,7 @@ class _Rig:
                                        "--connect", self.ep["server"], "--connect", eps["sim"],
                                        "--connect", self.ep["demo"], *common,
                                        "--record", str(self.out / "logs" / f"control_cycles_{self.k}_{name}.npz"),
-                                       *self.cfg.extra_control_args],
+                                       *TRAP_PLAN_ARGS, *self.cfg.extra_control_args],
                    self.out / "logs" / f"control_{self.k}_{name}.log", realtime_priority=self.rt.get("control"))
         self.run_procs = [sim.start(), ctl.start()]
         n0 = len(rec.tel)
@@ -204,6 +215,8 @@ def _run_all(cfg: DemoConfig, rig: _Rig, rec: Recorder, runs: list[LegRun]) -> d
         _main_run(cfg, rig, rec, pub_goal, runs)
         _elbow_run(cfg, rig, rec, pub_goal, runs)
         intruder_log = _moving_run(cfg, rig, rec, pub_goal, runs)
+        if rig.plan.trap_wall is not None:
+            _trap_run(cfg, rig, rec, pub_goal, runs)
         pub_goal.put(control.Goal((), control.MODE_AVOID, "end").encode())
         time.sleep(0.2)
         for s in subs:
@@ -251,6 +264,29 @@ def _moving_run(cfg: DemoConfig, rig: _Rig, rec: Recorder, pub_goal: Any, runs: 
     log = json.loads((rig.out / "logs" / "intruder.json").read_text())
     rig.stop_run()
     return log
+
+
+def _trap_run(cfg: DemoConfig, rig: _Rig, rec: Recorder, pub_goal: Any, runs: list[LegRun]) -> None:
+    """4. trap: the wall put between start and goal, the server's plan worker started, the goal planned for
+    before the law moves (cbf on the plan's via points), the wall deleted after."""
+    from clearance.client.client import Client
+    from clearance.controller.experiment.base.trap import TRAP, TRAP_FALLBACK, TRAP_LAW, warm_plan_lane
+    from clearance.proto.config import TransportConfig
+
+    setup, plan = rig.setup, rig.plan
+    _put_extra(setup, rig.ep["server"], TRAP_WALL, plan.trap_wall, list(setup.moving_links), plan.margin_m)
+    with Client.open(TransportConfig.client(rig.ep["server"]), scene=setup.scene_name) as c:
+        warm_s = warm_plan_lane(c, setup.robot, plan.q_start)
+    say(cfg, f"clearance demo: trap wall put; the server's plan worker started in {warm_s:.1f} s")
+    try:
+        rig.start_run(TRAP, plan.q_start, rec)
+        run = run_leg(cfg, rec, pub_goal, Ends(plan.start, plan.goal), TRAP, "forward", "goal", law=TRAP_LAW,
+                      fallback=TRAP_FALLBACK)
+        run.warm_up_s = warm_s
+        runs.append(run)
+        rig.stop_run()
+    finally:
+        _delete(setup, rig.ep["server"], TRAP_WALL)
 
 
 def _finish(cfg: DemoConfig, out: Path, rec: Recorder, runs: list[LegRun], setup: Any, plan: ArmPlan,

@@ -16,6 +16,8 @@ ELBOW_TCP_DEVIATION_M = 0.005
 #: The run-time clouds: the elbow run's pole, the moving-obstacle run's box.
 POLE = "pole"
 INTRUDER = "intruder"
+#: The trap run's wall (a cloud put at run time: the [demo.trap] table's solid).
+TRAP_WALL = "trap_wall"
 
 
 @dataclass(frozen=True)
@@ -25,7 +27,8 @@ class ArmPlan:
     start, goal : the main legs' TCP ends; q_start : the joints at the start.
     elbow_start, elbow_goal, pole : the elbow run (pole: a server.model.solids.Solid).
     moving : the Intrusion of the moving-obstacle run. margin_m : the safety distance of
-    the run-time clouds' pairs (the scene's environment margin).
+    the run-time clouds' pairs (the scene's environment margin). trap_wall : the trap run's obstacle between
+    start and goal (a Solid; None: the scene has no [demo.trap], no trap run).
     """
 
     robot: str
@@ -39,6 +42,7 @@ class ArmPlan:
     moving: Intrusion
     margin_m: float
     margins: dict = field(default_factory=dict)
+    trap_wall: Any = None
 
 
 def plan_of(setup: Any, table: dict) -> ArmPlan:
@@ -59,6 +63,8 @@ def plan_of(setup: Any, table: dict) -> ArmPlan:
     e_goal = tables.vector(e, "goal_m", f"{w}.elbow", 3)
     pole = parse_solids([e.get("pole")], f"{w}.elbow.pole")[0]
     moving = Intrusion.from_table(d.get("moving", {}))
+    trap = d.get("trap")
+    trap_wall = parse_solids([trap.get("wall")], f"{w}.trap.wall")[0] if isinstance(trap, dict) else None
     g = arm_gains(setup)  # checked: refused here when the scene's ranges fall short of the law's
     centre = kin.q_centre if kin.q_centre is not None else (kin.lower + kin.upper) / 2.0
     q0 = solve_tcp_ik(kin, start, centre, g)
@@ -66,4 +72,4 @@ def plan_of(setup: Any, table: dict) -> ArmPlan:
     env_m = setup.env_margin_m
     margins = {f"{a}:{b}": m for a, b, m in setup.pairs}
     return ArmPlan(setup.robot, start, goal, tuple(q0.tolist()), e_start, e_goal, tuple(qe.tolist()), pole,  # type: ignore[arg-type]
-                   moving, env_m, margins)
+                   moving, env_m, margins, trap_wall)

@@ -28,7 +28,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from clearance.controller.experiment.arm_plan import ELBOW_TCP_DEVIATION_M, INTRUDER, POLE
+from clearance.controller.experiment.arm_plan import ELBOW_TCP_DEVIATION_M, INTRUDER, POLE, TRAP_WALL
 from clearance.controller.experiment.base.acceptance import CLEARANCE_FACTOR, Acceptance
 from clearance.controller.experiment.base.config import run_info
 from clearance.controller.experiment.base.legs import (
@@ -53,6 +53,7 @@ PICTURES = (("paths.png", "TCP paths round the box: top and front view"),
             ("joints.png", "Joint positions and velocities (measured and commanded)"),
             ("timing.png", "Control cycle timing: the deadline misses of the legs by cause, the probe's stalls"),
             ("elbow.png", "The elbow run: the same TCP line, the elbow swings away from the pole"),
+            ("trap.png", "The trap run: the plan's TCP via points and the followed TCP path over the wall"),
             ("moving.png", "The moving obstacle: clearance to it and the goal error"))
 LINKS = (("metrics.json", "every figure of the run"), ("recording.npz", "the raw recording"))
 
@@ -146,21 +147,44 @@ def compute_arm_metrics(data: dict, runs: Sequence[Any], setup: Any, plan: Any, 
     elbow = _elbow_summary(data, setup.kin, plan, runs, by)
     probes = {"probe": probe, "probe_server": probe_server}
     totals = run_totals(data, runs, legs, probes)
+    trap = _trap(data, runs, by, Path(cfg.out_dir))
     return {
         "scenario": _scenario(setup, plan),
         "run": run_info(cfg, realtime, wall_s, probes, load_at_start),
         "legs": legs,
         "elbow": elbow,
+        "trap": trap,
         "totals": totals,
-        "acceptance": acceptance(by, elbow, totals, setup).verdict(),
+        "acceptance": acceptance(by, elbow, totals, setup, trap).verdict(),
     }
+
+
+def _trap(data: dict, runs: Sequence[Any], by: dict, out: Path) -> dict | None:
+    """metrics.json's "trap" (base.trap.trap_summary; the wall's truth is in the leg's metrics), its plan read
+    from the trap run's controller log."""
+    from clearance.controller.experiment.base.trap import TRAP, plans_of_log, states_seen, trap_summary
+
+    run = next((r for r in runs if r.controller == TRAP), None)
+    if run is None:
+        return None
+    name = f"{TRAP}-{run.leg}"
+    text = "".join(p.read_text() for p in sorted((out / "logs").glob(f"control_*_{TRAP}.log")))
+    return trap_summary(by[(TRAP, run.leg)], plans_of_log(text, name), states_seen(data, name), run.warm_up_s)
 
 
 def _arm_leg(data: dict, r: Any, setup: Any, plan: Any, intruder_log: dict | None) -> dict:
     """One leg's metrics with the run-time obstacle's truth merged in (the pole, the moving box)."""
-    world = (*setup.world, POLE, INTRUDER)
+    from clearance.controller.experiment.base.trap import TRAP
+
+    world = (*setup.world, POLE, INTRUDER, TRAP_WALL)
     links = list(setup.moving_links)
     m = leg_metrics(data, r, setup.kin, dict(plan.margins), world=world, goal_tol_m=GOAL_TOL_M)
+    if r.controller == TRAP and plan.trap_wall is not None:
+        ex = extra_truth(setup, r, data, TRAP_WALL, lambda s: [plan.trap_wall], links)
+        _merge_extra(m, ex, plan.margin_m, world)
+        m["trap_pairs"] = ex["pairs"]
+        m["trap_min_clearance_over_margin"] = float(ex["clearance"].min()) / plan.margin_m \
+            if ex["clearance"].size else None
     if r.leg == "elbow":
         ex = extra_truth(setup, r, data, POLE, lambda s: [plan.pole], links)
         _merge_extra(m, ex, plan.margin_m, world)
@@ -210,7 +234,7 @@ def _elbow_summary(data: dict, kin: Any, plan: Any, runs: Sequence[Any], by: dic
             "pole_closest_link": {"conventional": ce.get("pole_closest_link"), "avoid": ae.get("pole_closest_link")}}
 
 
-def acceptance(by: dict, elbow: dict, totals: dict, setup: Any) -> Acceptance:
+def acceptance(by: dict, elbow: dict, totals: dict, setup: Any, trap: dict | None = None) -> Acceptance:
     """The arm's criteria (module docstring), in order."""
     acc = Acceptance()
     acc.clean_leg("avoid forward", by.get(("avoid", "forward")), GOAL_TOL_M)
@@ -226,6 +250,10 @@ def acceptance(by: dict, elbow: dict, totals: dict, setup: Any) -> Acceptance:
     acc.check(ELBOW_CRITERION, dev,
               ELBOW_TCP_DEVIATION_M, dev is not None and dev <= ELBOW_TCP_DEVIATION_M)
     acc.clean_leg("moving obstacle, avoid", by.get(("avoid", "moving")), GOAL_TOL_M)
+    if trap is not None:
+        from clearance.controller.experiment.base.trap import TRAP, trap_acceptance
+
+        trap_acceptance(acc, by.get((TRAP, "forward")), trap, GOAL_TOL_M)
     acc.timing(totals["late_cycles_by_cause"])
     return acc
 
@@ -257,13 +285,17 @@ def elbow_notes(metrics: dict) -> list[str]:
 
 def summary_table(metrics: dict) -> str:
     """A plain-text table of the legs and the acceptance verdicts, the timing by cause, the elbow run."""
-    return _summary_table(metrics, elbow_notes(metrics))
+    from clearance.controller.experiment.base.trap import trap_lines
+
+    return _summary_table(metrics, [*elbow_notes(metrics), *trap_lines(metrics.get("trap"))])
 
 
 def write_page(out: Path, metrics: dict) -> Path:
     """report.md: the legs table, the acceptance list, the timing by cause, the elbow run and the pictures."""
+    from clearance.controller.experiment.base.trap import trap_lines
+
     return write_report_page(out, metrics, f"clearance demo: the arm ({metrics['scenario']['robot']})", PICTURES,
-                             elbow_notes(metrics), LINKS)
+                             [*elbow_notes(metrics), *trap_lines(metrics.get("trap"))], LINKS)
 
 
 # ------------------------------------------------------------------ plots
@@ -286,9 +318,25 @@ def write_arm_plots(out: Path, data: dict, runs: Sequence[Any], setup: Any, plan
     import matplotlib.pyplot as plt
 
     clouds = {n: np.load(out / f"world_{n}.npy") for n in setup.world if (out / f"world_{n}.npy").exists()}
-    return [_plot_paths(plt, out, data, runs, setup, plan, clouds), _plot_clearance(plt, out, data, runs, setup),
-            _plot_joints(plt, out, data, runs, setup.kin), plot_timing(plt, out, data, runs, *_timing_of(metrics)),
-            _plot_elbow(plt, out, data, runs, setup, plan), _plot_moving(plt, out, data, runs, setup, plan)]
+    files = [_plot_paths(plt, out, data, runs, setup, plan, clouds), _plot_clearance(plt, out, data, runs, setup),
+             _plot_joints(plt, out, data, runs, setup.kin), plot_timing(plt, out, data, runs, *_timing_of(metrics)),
+             _plot_elbow(plt, out, data, runs, setup, plan), _plot_moving(plt, out, data, runs, setup, plan)]
+    run = next((r for r in runs if r.controller == "trap"), None)
+    if metrics.get("trap") and run is not None:
+        files.append(_plot_trap(plt, out, data, run, metrics["trap"], setup, plan))
+    return files
+
+
+def _plot_trap(plt: Any, out: Path, data: dict, run: Any, trap: dict, setup: Any, plan: Any) -> Path:
+    """trap.png: top view and front view (y-z: the wall's face), plan vs followed, the wall and the box."""
+    from clearance.controller.experiment.base.trap import plot_trap
+
+    P = _path(data, setup.kin, run)
+    vias = np.asarray(trap["plans"][-1]["via_points"] if trap["plans"] else [], dtype=float).reshape(-1, 3)
+    w = plan.trap_wall
+    return plot_trap(plt, out, P, vias, [(w.centre_m, w.size_m)], run.start, run.goal,
+                     f"Trap run: the plan's TCP via points ({len(vias)}) and the followed TCP path over the wall "
+                     f"(plan {trap['time_to_plan_s'] or float('nan'):.2f} s)", ((0, 1), (1, 2)))
 
 
 def _label(r: Any) -> str:

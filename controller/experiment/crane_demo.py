@@ -27,6 +27,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from clearance.controller.experiment import report
 from clearance.controller.experiment.base.config import DemoConfig, say
@@ -40,6 +41,7 @@ from clearance.controller.experiment.base.processes import (
 )
 from clearance.controller.experiment.base.recording import Recorder, recording_arrays, save_recording, subscribe
 from clearance.controller.experiment.base.summary import write_metrics
+from clearance.controller.experiment.base.trap import TRAP_PLAN_ARGS
 
 #: The legs: (controller role, leg name, "goal" | "start"); the "avoid" legs run DemoConfig.law.
 FULL_LEGS = (("avoid", "forward", "goal"), ("avoid", "return", "start"),
@@ -116,7 +118,8 @@ class _Rig:
                         logs / "sim.log", realtime_priority=rt.get("sim"))
         self.control = Proc("control", [py, "-m", "clearance.controller.loop", "--listen", self.ep["control"],
                                         "--connect", self.ep["server"], "--connect", self.ep["sim"], *scene,
-                                        "--record", str(logs / "control_cycles.npz"), *cfg.extra_control_args],
+                                        "--record", str(logs / "control_cycles.npz"), *TRAP_PLAN_ARGS,
+                                        *cfg.extra_control_args],
                             logs / "control.log", realtime_priority=rt.get("control"))
         self.procs: list[Proc] = [self.server]
 
@@ -196,12 +199,43 @@ def _run_legs(cfg: DemoConfig, rig: _Rig, rec: Recorder, sc: Scenario, runs: lis
             time.sleep(cfg.view_wait_s)
         for mode, leg, target in (QUICK_LEGS if cfg.quick else FULL_LEGS):
             runs.append(run_leg(cfg, rec, pub_goal, sc, mode, leg, target))
+        # the trap last, from where the last leg ended to the other side of the wall
+        runs.append(_trap_leg(cfg, rig.ep["server"], rec, pub_goal, sc, "start" if runs[-1].goal == sc.goal else "goal"))
         pub_goal.put(control.Goal((), control.MODE_AVOID, "end").encode())
         time.sleep(0.2)
         for s in subs:
             s.undeclare()
     finally:
         session.close()
+
+
+def _trap_leg(cfg: DemoConfig, ep: str, rec: Recorder, pub_goal: Any, sc: Scenario, target: str) -> LegRun:
+    """The trap leg: the wall and the ground put as clouds (paired with the crane's links), the server's plan
+    worker started, the goal planned for before the law moves (cbf on the plan's via points), the clouds deleted
+    after. The run's warm_up_s: the plan worker's start-up."""
+    from clearance.client.client import Client
+    from clearance.controller.experiment.base.trap import TRAP, TRAP_FALLBACK, TRAP_LAW, warm_plan_lane
+    from clearance.controller.experiment.motion_scenarios import Mover
+    from clearance.controller.experiment.report import TRAP_LINKS, TRAP_OBSTACLES, TRAP_SPACING_M
+    from clearance.proto.config import TransportConfig
+
+    margin_m = sc.margins.get("grabber:environment", 0.1)
+    with Client.open(TransportConfig.client(ep), scene=cfg.scene_name) as c:
+        for name, centre, size in TRAP_OBSTACLES:
+            m = Mover(name, size, centre)
+            c.put_cloud(name, m.points_local(TRAP_SPACING_M[name]) + m.centre_at(0.0), speed_bound_m_s=0.0,
+                        pairs=[(link, name, margin_m) for link in TRAP_LINKS])
+        warm_s = warm_plan_lane(c, "crane", sc.q_start)
+    say(cfg, f"clearance demo: trap wall and ground put; the server's plan worker started in {warm_s:.1f} s")
+    try:
+        run = run_leg(cfg, rec, pub_goal, sc, TRAP, "forward" if target == "goal" else "return", target,
+                      law=TRAP_LAW, fallback=TRAP_FALLBACK, timeout_s=cfg.leg_timeout_s + 30.0)
+        run.warm_up_s = warm_s
+        return run
+    finally:
+        with Client.open(TransportConfig.client(ep), scene=cfg.scene_name) as c:
+            for name, _, _ in TRAP_OBSTACLES:
+                c.delete_cloud(name)
 
 
 def _finish(cfg: DemoConfig, out: Path, rec: Recorder, runs: list[LegRun], sc: Scenario, realtime: bool,

@@ -25,12 +25,22 @@ from clearance.controller.experiment.base.summary import write_report_page
 
 #: The crane's goal tolerance: within 2 cm.
 GOAL_TOL_M = 0.02
+#: The trap leg's run-time obstacles, (name, centre (3,), size (3,)) world m: a wall 1.3 m tall across the way
+#: from +30 to -30 deg of slew, 0.8 m to 3.6 m out (the TCP's rise does not clear it: `avoid` alone stalls in
+#: front of it), and the ground (the scanned floor covers only the box's surroundings; a plan round the back
+#: would otherwise run the grabber through the true floor). Both paired with TRAP_LINKS at the environment's
+#: safety distance.
+TRAP_OBSTACLES = (("trap_wall", (2.2, 0.0, 0.65), (2.8, 0.1, 1.3)), ("trap_ground", (0.0, 0.0, -0.05), (8.0, 8.0, 0.1)))
+TRAP_LINKS = ("grabber", "boom", "jib", "telescope")
+#: The trap clouds' point spacing (m): the wall's, the ground's.
+TRAP_SPACING_M = {"trap_wall": 0.03, "trap_ground": 0.1}
 #: report.md's pictures: (file, caption).
 PICTURES = (("paths.png", "Grabber paths around the obstacle: top view over the scanned cloud, side view in the "
                           "arm's plane"),
             ("clearance.png", "True shortest distance over time, with avoidance and without"),
             ("joints.png", "Joint positions and velocities (measured and commanded)"),
             ("timing.png", "Control cycle timing: the deadline misses of the legs by cause, the probe's stalls"),
+            ("trap.png", "The trap leg: the plan's TCP via points and the followed TCP path over the wall"),
             ("modes.png", "The laws side by side in lockstep (the comparison)"))
 LINKS = (("metrics.json", "every figure of the run"), ("ablation.md", "the comparison's tables"),
          ("comparison.json", "the comparison's figures"), ("recording.npz", "the raw recording"))
@@ -49,6 +59,7 @@ def compute_metrics(data: dict, runs: Sequence[Any], sc: Any, cfg: Any, realtime
     legs = [leg_metrics(data, r, model, sc.margins, goal_tol_m=GOAL_TOL_M) for r in runs]
     by = {(m["controller"], m["leg"]): m for m in legs}
     totals = run_totals(data, runs, legs, probes or {})
+    trap = _trap(data, runs, by, model, sc, cfg)
     r = by.get(("avoid", "return"))
     q_rep = None
     if r is not None and r["q_end"] is not None:
@@ -65,11 +76,56 @@ def compute_metrics(data: dict, runs: Sequence[Any], sc: Any, cfg: Any, realtime
         "legs": legs,
         "totals": totals,
         "repeatability_q_after_return": q_rep,
-        "acceptance": acceptance(by, legs, totals).verdict(),
+        "trap": trap,
+        "acceptance": acceptance(by, legs, totals, trap).verdict(),
     }
 
 
-def acceptance(by: dict, legs: Sequence[dict], totals: dict) -> Acceptance:
+def _trap(data: dict, runs: Sequence[Any], by: dict, model: Any, sc: Any, cfg: Any) -> dict | None:
+    """metrics.json's "trap" (base.trap.trap_summary): the trap leg's true clearance to the wall and the ground
+    (from the recorded joints, fcl boxes: the simulator does not know run-time clouds) merged into its metrics,
+    its plan read from the controller's log."""
+    from clearance.controller.experiment.base.trap import (
+        TRAP,
+        merge_obstacle_truth,
+        plans_of_log,
+        states_seen,
+        trap_summary,
+    )
+
+    run = next((r for r in runs if r.controller == TRAP), None)
+    if run is None:
+        return None
+    m = by[(TRAP, run.leg)]
+    pairs, stamps, C = trap_truth(model, data, run)
+    merge_obstacle_truth(m, pairs, stamps, C, sc.margins.get("grabber:environment", 0.1))
+    log = Path(cfg.out_dir) / "logs" / "control.log"
+    plans = plans_of_log(log.read_text() if log.exists() else "", f"{TRAP}-{run.leg}")
+    return trap_summary(m, plans, states_seen(data, f"{TRAP}-{run.leg}"), run.warm_up_s)
+
+
+def trap_truth(model: Any, data: dict, run: Any) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """(pairs "<link>:<obstacle>", stamps (n,), true clearance (n, pairs) m) of the crane's links against the trap's
+    wall and ground (crane_demo.TRAP_OBSTACLES as fcl boxes) at the simulator's recorded joints over the leg."""
+    import fcl
+
+    from clearance.controller.sim.groundtruth import ENVIRONMENT, GroundTruth, Solid
+
+    S = data["state"]
+    w = window(S[:, 0], run.t_start, run.t_end)
+    truths, pairs = [], []
+    for name, centre, size in TRAP_OBSTACLES:
+        T = np.eye(4)
+        T[:3, 3] = centre
+        truths.append(GroundTruth(model, [(link, ENVIRONMENT) for link in TRAP_LINKS],
+                                  environment=[Solid(name, fcl.Box(*size), T)]))
+        pairs += [f"{link}:{name}" for link in TRAP_LINKS]
+    Q = S[w, 3:3 + dof(data)]
+    C = np.array([np.concatenate([g.clearances(q) for g in truths]) for q in Q]).reshape(len(Q), len(pairs))
+    return pairs, S[w, 0], C
+
+
+def acceptance(by: dict, legs: Sequence[dict], totals: dict, trap: dict | None = None) -> Acceptance:
     """The crane's criteria: both avoidance legs clean, the return path, the timing, no stop with avoidance,
     the conventional controller hits the box."""
     acc = Acceptance()
@@ -84,6 +140,10 @@ def acceptance(by: dict, legs: Sequence[dict], totals: dict) -> Acceptance:
     cf = by.get(("conventional", "forward"))
     acc.hit("conventional forward: contact with the obstacle",
             [c for c in (cf["contacts"]["episodes"] if cf else []) if c["pair"].endswith(":environment")])
+    from clearance.controller.experiment.base.trap import TRAP, trap_acceptance
+
+    trap_leg = next((m for m in legs if m["controller"] == TRAP), None)
+    trap_acceptance(acc, trap_leg, trap, GOAL_TOL_M)
     return acc
 
 
@@ -94,8 +154,10 @@ def summary_table(metrics: dict) -> str:
 
 def write_page(out: Path, metrics: dict) -> Path:
     """report.md: the legs table, the acceptance list, the timing by cause and the pictures."""
+    from clearance.controller.experiment.base.trap import trap_lines
+
     return write_report_page(out, metrics, "clearance demo: the crane (the paper's experiment)", PICTURES,
-                             links=LINKS)
+                             notes=trap_lines(metrics.get("trap")), links=LINKS)
 
 
 # ------------------------------------------------------------------ plots
@@ -123,7 +185,27 @@ def write_plots(out: Path, data: dict, runs: Sequence[Any], sc: Any, cfg: Any,
     env = np.load(scanned) if scanned.exists() else load_scene(cfg.scene_path).clouds["environment"].points_local
     files = [_plot_paths(plt, out, data, runs, sc, model, env), _plot_clearance(plt, out, data, runs, sc),
              _plot_joints(plt, out, data, runs, model), plot_timing(plt, out, data, runs, *_timing_of(metrics))]
+    trap = (metrics or {}).get("trap")
+    run = next((r for r in runs if r.controller == "trap"), None)
+    if trap and run is not None:
+        files.append(_plot_trap(plt, out, data, run, trap, model, sc))
     return files
+
+
+def _plot_trap(plt: Any, out: Path, data: dict, run: Any, trap: dict, model: Any, sc: Any) -> Path:
+    """trap.png: top view and the view along x (y-z: the wall's face), plan vs followed, the wall and the scene's
+    box (the law's avoidance keeps off it too)."""
+    from clearance.controller.experiment.base.trap import plot_trap
+
+    S = data["state"]
+    w = window(S[:, 0], run.t_start, run.t_reached if run.t_reached is not None else run.t_end)
+    P = tcp_path(model, S[w, 3:3 + dof(data)]) if w.any() else np.zeros((0, 3))
+    vias = np.asarray(trap["plans"][-1]["via_points"] if trap["plans"] else [], dtype=float).reshape(-1, 3)
+    boxes = [(c, s) for name, c, s in TRAP_OBSTACLES if name != "trap_ground"]
+    boxes.append(((*sc.box_centre_xy_m, sc.box_size_m[2] / 2.0), sc.box_size_m))
+    return plot_trap(plt, out, P, vias, boxes, run.start, run.goal,
+                     f"Trap leg: the plan's TCP via points ({len(vias)}) and the followed TCP path over the wall "
+                     f"(plan {trap['time_to_plan_s'] or float('nan'):.2f} s)", ((0, 1), (1, 2)))
 
 
 def _leg_label(r: Any) -> str:

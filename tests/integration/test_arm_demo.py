@@ -19,7 +19,7 @@ import subprocess
 import sys
 
 import pytest
-from demo_reports import check_one_count, check_report_page, software_misses
+from demo_reports import check_one_count, check_report_page, check_trap, software_misses
 
 from clearance.controller.experiment.arm_plan import ELBOW_TCP_DEVIATION_M
 from clearance.controller.experiment.arm_report import ELBOW_CRITERION
@@ -39,7 +39,7 @@ def test_arm_demo_quick_meets_the_acceptance_figures(tmp_path):
     crit = {c["criterion"]: c for c in m["acceptance"]["criteria"]}
     legs = {(x["controller"], x["leg"]): x for x in m["legs"]}
     assert set(legs) == {("avoid", "forward"), ("avoid", "return"), ("conventional", "forward"),
-                         ("conventional", "elbow"), ("avoid", "elbow"), ("avoid", "moving")}
+                         ("conventional", "elbow"), ("avoid", "elbow"), ("avoid", "moving"), ("trap", "forward")}
     # A protective stop (an answer or a state late on a loaded machine: the fail-safe working) brakes the arm along its
     # joint path and restarts it from rest through the drives' lag: one bent the TCP path by 2.4 mm in a measured run.
     # With a stop in the elbow legs the 5 mm between the two TCP paths is the machine's, like the deadline verdict;
@@ -74,4 +74,6 @@ def test_arm_demo_quick_meets_the_acceptance_figures(tmp_path):
     for name in ("paths.png", "clearance.png", "joints.png", "timing.png", "elbow.png", "moving.png", "recording.npz"):
         assert (out / name).stat().st_size > 10_000, name
     assert "acceptance:" in r.stdout
-    check_report_page(out, m, ("paths.png", "clearance.png", "joints.png", "timing.png", "elbow.png", "moving.png"))
+    check_report_page(out, m, ("paths.png", "clearance.png", "joints.png", "timing.png", "elbow.png", "moving.png",
+                               "trap.png"))
+    check_trap(out, m, 0.01)

@@ -18,7 +18,7 @@ import threading
 import time
 
 import pytest
-from demo_reports import check_one_count, check_report_page, software_misses
+from demo_reports import check_one_count, check_report_page, check_trap, software_misses
 
 #: Deadline misses outside machine stalls tolerated by this test (the demo's own verdict: zero). This
 #: machine's kernel is PREEMPT_NONE and shared: a bare SCHED_FIFO sleep loop alone shows 10-100 ms wake-up
@@ -112,7 +112,8 @@ def test_demo_quick_meets_the_acceptance_figures(tmp_path):
     for name in ("paths.png", "clearance.png", "joints.png", "timing.png", "recording.npz", "modes.png"):
         assert (out / name).stat().st_size > 10_000, name
     assert "acceptance:" in r.stdout
-    check_report_page(out, m, ("paths.png", "clearance.png", "joints.png", "timing.png", "modes.png"))
+    check_report_page(out, m, ("paths.png", "clearance.png", "joints.png", "timing.png", "modes.png", "trap.png"))
+    check_trap(out, m, 0.02)
     # the quick comparison (lockstep, real server): the three modes on the paper's forward leg
     comp = json.loads((out / "comparison.json").read_text())
     runs = {x["variant"]: x for x in comp["scenarios"][0]["runs"]}

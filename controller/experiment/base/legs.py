@@ -28,7 +28,8 @@ STOP_CODE = 5
 @dataclass
 class LegRun:
     """One leg as it ran: controller ("avoid" | "conventional"), leg name, its ends (TCP, world frame, m) and
-    times (monotonic s; t_reached None when it did not reach), outcome ("reached" | "stalled" | "timeout")."""
+    times (monotonic s; t_reached None when it did not reach), outcome ("reached" | "stalled" | "timeout");
+    warm_up_s: the seconds spent before the leg starting what it needs (the trap leg's plan worker), or None."""
 
     controller: str
     leg: str
@@ -38,6 +39,7 @@ class LegRun:
     t_reached: float | None = None
     t_end: float = math.nan
     outcome: str = ""
+    warm_up_s: float | None = None
 
 
 @dataclass
@@ -50,16 +52,19 @@ class Ends:
 
 # ------------------------------------------------------------------ driving
 def run_leg(cfg: DemoConfig, rec: Recorder, pub_goal: Any, ends: Any, mode: str, leg: str, target: str, *,
-            stall_ends: bool = True, timeout_s: float | None = None) -> LegRun:
+            stall_ends: bool = True, timeout_s: float | None = None, law: str | None = None,
+            fallback: str = "") -> LegRun:
     """One leg: the goal sent, then wait for REACHED (and hold), a STALLED state (when stall_ends; a
-    leg that may wait for the way to clear goes on) or the timeout. ends : anything with start and goal."""
+    leg that may wait for the way to clear goes on) or the timeout. ends : anything with start and goal.
+    law : the goal's mode (default: cfg.law for "avoid", else mode); fallback : the goal's (proto Goal.fallback)."""
     from clearance.proto import control
 
     goal, start = (ends.goal, ends.start) if target == "goal" else (ends.start, ends.goal)
     timeout_s = cfg.leg_timeout_s if timeout_s is None else timeout_s
     name = f"{mode}-{leg}"
     run = LegRun(mode, leg, goal, start, time.monotonic())
-    pub_goal.put(control.Goal(goal, cfg.law if mode == "avoid" else mode, name).encode())
+    law = law or (cfg.law if mode == "avoid" else mode)
+    pub_goal.put(control.Goal(goal, law, name, fallback).encode())
     progress = _Progress(cfg, name, run.t_start)
     hold_until = None
     while True:
